@@ -1,0 +1,110 @@
+"""Direction sets on the upper hemisphere and (θ, φ) conversions.
+
+Conventions (DESIGN.md): directions are unit vectors pointing away from the
+surface, θ measured from +z, φ from +x towards +y, radians in code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "DirectionSet",
+    "spherical_to_vector",
+    "vector_to_spherical",
+    "dome_rings",
+    "bonn81",
+    "BONN81_RINGS",
+]
+
+
+def spherical_to_vector(theta, phi) -> np.ndarray:
+    """Unit vector (x, y, z) for inclination ``theta`` and azimuth ``phi``.
+
+    x = sin θ cos φ, y = sin θ sin φ, z = cos θ; broadcasts, last axis is xyz.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    phi = np.asarray(phi, dtype=np.float64)
+    s = np.sin(theta)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+def vector_to_spherical(v) -> tuple[np.ndarray, np.ndarray]:
+    """(θ, φ) of vectors ``v`` (..., 3); they need not be unit length.
+
+    θ ∈ [0, π], φ ∈ [0, 2π).  φ is 0 at the poles (where it is undefined).
+    A zero vector gives θ = 0.
+    """
+    v = np.asarray(v, dtype=np.float64)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    rho = np.hypot(x, y)
+    theta = np.arctan2(rho, z)
+    phi = np.mod(np.arctan2(y, x), 2.0 * np.pi)
+    phi = np.where(rho > 0, phi, 0.0)
+    # mod can return exactly 2π for tiny negative angles
+    phi = np.where(phi >= 2.0 * np.pi, 0.0, phi)
+    return theta, phi
+
+
+@dataclass(frozen=True)
+class DirectionSet:
+    """An ordered set of directions on the hemisphere (θ, φ in radians)."""
+
+    name: str
+    theta: np.ndarray
+    phi: np.ndarray
+
+    def __post_init__(self):
+        theta = np.asarray(self.theta, dtype=np.float64).reshape(-1)
+        phi = np.asarray(self.phi, dtype=np.float64).reshape(-1)
+        if theta.shape != phi.shape:
+            raise ValueError("theta and phi must have the same length")
+        object.__setattr__(self, "theta", theta)
+        object.__setattr__(self, "phi", phi)
+
+    def __len__(self) -> int:
+        return self.theta.size
+
+    @property
+    def vectors(self) -> np.ndarray:
+        """Unit vectors, shape (n, 3)."""
+        return spherical_to_vector(self.theta, self.phi)
+
+    @classmethod
+    def from_vectors(cls, name: str, vectors) -> "DirectionSet":
+        theta, phi = vector_to_spherical(vectors)
+        return cls(name, theta, phi)
+
+    def nearest(self, v) -> np.ndarray:
+        """Index of the direction nearest (largest dot product) to each of ``v``."""
+        v = np.asarray(v, dtype=np.float64)
+        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+        return np.argmax(v @ self.vectors.T, axis=-1)
+
+
+def dome_rings(name: str, rings) -> DirectionSet:
+    """Directions on rings of constant θ.
+
+    ``rings`` is a sequence of ``(theta_deg, count)`` or
+    ``(theta_deg, count, phi_offset_deg)``; within a ring φ = offset + 360°·k/n,
+    k = 0..n-1, ring by ring in the given order, φ ascending.
+    """
+    thetas, phis = [], []
+    for ring in rings:
+        theta_deg, count = ring[0], int(ring[1])
+        offset = ring[2] if len(ring) > 2 else 0.0
+        k = np.arange(count)
+        thetas.append(np.full(count, np.deg2rad(theta_deg)))
+        phis.append(np.deg2rad(offset + 360.0 * k / count))
+    return DirectionSet(name, np.concatenate(thetas), np.concatenate(phis))
+
+
+#: The Bonn 81 sampling (UBO2003): rings θ = 0..75° in 15° steps.
+BONN81_RINGS = ((0.0, 1), (15.0, 6), (30.0, 12), (45.0, 18), (60.0, 20), (75.0, 24))
+
+
+def bonn81() -> DirectionSet:
+    """The 81-direction Bonn sampling used by the UBO2003 database."""
+    return dome_rings("bonn81", BONN81_RINGS)

@@ -1,0 +1,1 @@
+"""btfkit.rig.sim."""
