@@ -1,1 +1,39 @@
-"""btfkit.config."""
+"""Configuration: pydantic models loaded from TOML, and the embedded default rig."""
+
+from .loading import default_rig, load_toml, parse_toml
+from .models import (
+    BoardConfig,
+    CameraConfig,
+    ExposureConfig,
+    FittingConfig,
+    IntrinsicsPrior,
+    LightConfig,
+    LightControllerConfig,
+    PosePrior,
+    ProcessingConfig,
+    RigConfig,
+    SampleConfig,
+    SensorSimConfig,
+    SessionPlan,
+    SimConfig,
+)
+
+__all__ = [
+    "BoardConfig",
+    "CameraConfig",
+    "ExposureConfig",
+    "FittingConfig",
+    "IntrinsicsPrior",
+    "LightConfig",
+    "LightControllerConfig",
+    "PosePrior",
+    "ProcessingConfig",
+    "RigConfig",
+    "SampleConfig",
+    "SensorSimConfig",
+    "SessionPlan",
+    "SimConfig",
+    "default_rig",
+    "load_toml",
+    "parse_toml",
+]

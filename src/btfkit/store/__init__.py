@@ -1,1 +1,1 @@
-"""btfkit.store."""
+"""On-disk formats: capture dataset, BTF cube (zarr), calibration, fit results, EXR."""

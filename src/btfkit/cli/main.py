@@ -1,0 +1,206 @@
+"""The ``btfkit`` command line.  Thin: parse, call the library, print."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ..errors import BtfkitError
+from .. import progress as _progress
+
+__all__ = ["main", "build_parser"]
+
+
+def _angles(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected THETA,PHI in degrees, got {text!r}") from None
+    return a, b
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().replace("×", "x").split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from None
+    if w <= 0 or h <= 0 or w > 16384 or h > 16384:
+        raise argparse.ArgumentTypeError(f"size {text!r} out of range")
+    return w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="btfkit", description="Run a BTF measurement lab end to end.")
+    p.add_argument("--quiet", action="store_true", help="no progress or log lines")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="simulate a dome session, process, fit and render it")
+    d.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
+    d.add_argument("--seed", type=int, default=None, help="simulator seed (default: the rig's)")
+    d.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    d.add_argument("--json", action="store_true", help="print the summary as JSON")
+    d.add_argument("--workers", type=int, default=None)
+
+    c = sub.add_parser("capture", help="run a session plan on the simulated dome")
+    c.add_argument("plan", help="session plan TOML")
+    c.add_argument("--out", required=True, help="new dataset folder")
+    c.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+
+    pr = sub.add_parser("process", help="build a BTF cube from a capture dataset")
+    pr.add_argument("session", help="dataset folder")
+    pr.add_argument("--out", required=True, help="cube folder (zarr)")
+    pr.add_argument("--calibration", default=None, help="calibration JSON (default: SESSION/calibration.json)")
+    pr.add_argument("--config", default=None, help="processing TOML")
+    pr.add_argument("--workers", type=int, default=None)
+
+    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes to a cube")
+    f.add_argument("cube", help="cube folder")
+    f.add_argument("--out", required=True, help="fit folder")
+    f.add_argument("--lobes", type=int, default=1, choices=[0, 1], help="number of lobes")
+    f.add_argument("--workers", type=int, default=None)
+
+    r = sub.add_parser("render", help="render a fit offscreen (EGL) to PNG")
+    r.add_argument("fit", help="fit folder")
+    r.add_argument("-o", "--output", required=True, help="PNG file")
+    r.add_argument("--light", type=_angles, default=(30.0, 180.0), help="light THETA,PHI in degrees")
+    r.add_argument("--view", type=_angles, default=(30.0, 0.0), help="view THETA,PHI in degrees")
+    r.add_argument("--size", type=_size, default=(512, 512), help="WxH pixels")
+    r.add_argument("--exposure", type=float, default=1.0)
+
+    ds = sub.add_parser("dataset", help="capture dataset tools")
+    dss = ds.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    v = dss.add_parser("verify", help="check every file against the manifest")
+    v.add_argument("session")
+
+    cf = sub.add_parser("config", help="configuration tools")
+    cfs = cf.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    ck = cfs.add_parser("check", help="validate a config file")
+    ck.add_argument("file")
+    ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting"], default="rig")
+    return p
+
+
+def _cmd_demo(a) -> int:
+    from ..pipeline import format_summary, run_demo
+
+    summary = run_demo(a.out, rig_path=a.rig, seed=a.seed, workers=a.workers)
+    if a.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def _cmd_capture(a) -> int:
+    from ..config import SessionPlan, load_toml
+    from ..pipeline import capture_on_sim, load_rig
+
+    rig = load_rig(a.rig)
+    plan = load_toml(a.plan, SessionPlan)
+    report = capture_on_sim(rig, plan, a.out)
+    print(f"captured {report.frames} frames into {a.out}")
+    return 0
+
+
+def _cmd_process(a) -> int:
+    from pathlib import Path
+
+    from ..config import ProcessingConfig, load_toml
+    from ..processing.build import build_cube
+    from ..store.calibration import read_calibration
+    from ..store.dataset import open_dataset
+
+    ds = open_dataset(a.session)
+    cal = read_calibration(a.calibration or Path(a.session) / "calibration.json")
+    cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
+    sim = ds.rig.get("sim") or {}
+    sensor = sim.get("sensor") or {}
+    gain = sensor.get("gain_e_per_dn")
+    read_noise = sensor.get("read_noise_e", 0.0) / gain if gain else 0.0
+    with _progress.progress("process", None) as up:
+        cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers, progress=up)
+    print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")
+    return 0
+
+
+def _cmd_fit(a) -> int:
+    from ..fitting.driver import fit_cube
+    from ..fitting.lafortune_fit import FitOptions
+    from ..store.cube import open_cube
+
+    cube = open_cube(a.cube)
+    opts = FitOptions(n_lobes=a.lobes, cos_included=cube.cos_included)
+    with _progress.progress("fit", None) as up:
+        res = fit_cube(cube, a.out, opts, workers=a.workers, progress=up)
+    print(f"fit {a.out}: median relative RMSE {res.attrs['summary']['median_rel_rmse']:.4f}")
+    return 0
+
+
+def _cmd_render(a) -> int:
+    import numpy as np
+
+    from ..store.fit import read_fit
+    from ..viewer.render import render_plane, save_png
+
+    fit = read_fit(a.fit)
+    img = render_plane(
+        fit.params, fit.pitch_m,
+        view_theta=np.deg2rad(a.view[0]), view_phi=np.deg2rad(a.view[1]),
+        light_theta=np.deg2rad(a.light[0]), light_phi=np.deg2rad(a.light[1]),
+        size=a.size, exposure=a.exposure,
+    )
+    save_png(a.output, img, exposure=a.exposure)
+    print(f"wrote {a.output}")
+    return 0
+
+
+def _cmd_dataset(a) -> int:
+    from ..store.dataset import open_dataset
+
+    ds = open_dataset(a.session)
+    problems = ds.verify()
+    for line in problems:
+        print(line)
+    if problems:
+        print(f"{a.session}: {len(problems)} problem(s) in {len(ds.frames)} frames", file=sys.stderr)
+        return 1
+    print(f"{a.session}: all {len(ds.frames)} frames present and intact")
+    return 0
+
+
+def _cmd_config(a) -> int:
+    from ..config import FittingConfig, ProcessingConfig, RigConfig, SessionPlan, load_toml
+
+    model = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig}[a.kind]
+    load_toml(a.file, model)
+    print(f"{a.file}: valid {a.kind} config")
+    return 0
+
+
+_COMMANDS = {
+    "demo": _cmd_demo,
+    "capture": _cmd_capture,
+    "process": _cmd_process,
+    "fit": _cmd_fit,
+    "render": _cmd_render,
+    "dataset": _cmd_dataset,
+    "config": _cmd_config,
+}
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    _progress.set_quiet(args.quiet)
+    try:
+        return _COMMANDS[args.command](args)
+    except BtfkitError as e:
+        print(f"btfkit: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("btfkit: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""TOML loading with one-line errors that name the file and the key path."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from ..errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+__all__ = ["load_toml", "parse_toml", "default_rig", "format_validation_error"]
+
+
+def _key_path(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def format_validation_error(source: str, err: ValidationError) -> str:
+    """One line: ``source: key.path: message (got …)`` for the first error."""
+    errors = err.errors()
+    first = errors[0]
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "required key is missing"
+    got = ""
+    if first["type"] not in ("missing",) and "input" in first:
+        inp = first["input"]
+        if not isinstance(inp, (dict, list)):
+            got = f" (got {inp!r})"
+    more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
+    return f"{source}: {_key_path(first['loc'])}: {msg}{got}{more}"
+
+
+def parse_toml(text: str, model: type[M], source: str = "<string>") -> M:
+    """Parse TOML text into ``model``; raise ConfigError naming ``source``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from None
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(source, e)) from None
+
+
+def load_toml(path, model: type[M]) -> M:
+    """Load and validate a TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror}") from None
+    return parse_toml(text, model, str(path))
+
+
+def default_rig():
+    """The embedded simulated dome (``btfkit/config/default_rig.toml``)."""
+    from .models import RigConfig
+
+    text = resources.files(__package__).joinpath("default_rig.toml").read_text(encoding="utf-8")
+    return parse_toml(text, RigConfig, "<embedded default rig>")

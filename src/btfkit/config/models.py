@@ -1,0 +1,216 @@
+"""Pydantic models of every configuration file btfkit reads.
+
+Units follow DESIGN.md: metres, seconds, radians in code; angles in a file
+are in degrees only where the key's name says so (``*_deg``).  Unknown keys
+are errors (a typo must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Vec3 = tuple[float, float, float]
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class IntrinsicsPrior(_Model):
+    """Nominal intrinsics of a camera (the calibration refines them)."""
+
+    width: int = Field(gt=0, description="sensor width in pixels")
+    height: int = Field(gt=0, description="sensor height in pixels")
+    focal_px: PositiveFloat
+    cx: float | None = Field(default=None, description="principal point x; centre if omitted")
+    cy: float | None = None
+    dist: tuple[float, ...] = Field(
+        default=(0.0, 0.0, 0.0, 0.0, 0.0),
+        description="OpenCV distortion coefficients k1 k2 p1 p2 [k3 ...]",
+    )
+
+    @field_validator("dist")
+    @classmethod
+    def _dist_len(cls, v):
+        if len(v) not in (4, 5, 8, 12, 14):
+            raise ValueError("must have 4, 5, 8, 12 or 14 coefficients (OpenCV's models)")
+        return v
+
+
+class PosePrior(_Model):
+    """Nominal pose: camera centre and the point it looks at (metres, dome frame)."""
+
+    position: Vec3
+    look_at: Vec3 = (0.0, 0.0, 0.0)
+    up: Vec3 = (0.0, 1.0, 0.0)
+
+    @model_validator(mode="after")
+    def _distinct(self):
+        if self.position == self.look_at:
+            raise ValueError("position and look_at must differ")
+        return self
+
+
+class CameraConfig(_Model):
+    id: str = Field(min_length=1)
+    serial: str = Field(min_length=1, description="identifies the camera (bus addresses change)")
+    transport: Literal["sim", "usb", "ptpip"] = "sim"
+    address: str | None = Field(default=None, description="e.g. ptpip:192.0.2.10:15740")
+    pose: PosePrior
+    intrinsics: IntrinsicsPrior
+
+
+class LightConfig(_Model):
+    id: str = Field(min_length=1)
+    channel: int = Field(ge=0, le=511)
+    position: Vec3
+    intensity: tuple[float, float, float] = Field(
+        default=(1.0, 1.0, 1.0),
+        description="radiant intensity per channel (relative units: irradiance I/d² at normal incidence)",
+    )
+
+    @field_validator("intensity")
+    @classmethod
+    def _positive(cls, v):
+        if any(not (x > 0) for x in v):
+            raise ValueError("all components must be > 0")
+        return v
+
+
+class LightControllerConfig(_Model):
+    port: str = Field(default="sim", description="serial port, a pyserial URL, or 'sim'")
+    baudrate: int = Field(default=115200, gt=0)
+    timeout_s: PositiveFloat = 1.0
+
+
+class SampleConfig(_Model):
+    """The sample on its holder: the texel grid of the BTF."""
+
+    rows: int = Field(gt=0, le=8192)
+    cols: int = Field(gt=0, le=8192)
+    pitch_m: PositiveFloat = Field(description="texel size in metres")
+    marker_dictionary: str = "DICT_4X4_50"
+
+
+class BoardConfig(_Model):
+    """A ChArUco calibration board."""
+
+    squares_x: int = Field(ge=3)
+    squares_y: int = Field(ge=3)
+    square_length_m: PositiveFloat
+    marker_length_m: PositiveFloat
+    dictionary: str = "DICT_5X5_100"
+    legacy_pattern: bool = False
+
+    @model_validator(mode="after")
+    def _marker_fits(self):
+        if self.marker_length_m >= self.square_length_m:
+            raise ValueError("marker_length_m must be smaller than square_length_m")
+        return self
+
+
+class SensorSimConfig(_Model):
+    """Simulated sensor (Bayer, black/white level, noise)."""
+
+    black_level: int = Field(default=512, ge=0)
+    white_level: int = Field(default=16383, gt=0)
+    gain_e_per_dn: PositiveFloat = 1.5
+    read_noise_e: float = Field(default=3.0, ge=0)
+    sensitivity: tuple[float, float, float] = Field(
+        default=(6.0e5, 7.0e5, 5.5e5),
+        description="electrons per second per unit radiance, per channel",
+    )
+
+    @model_validator(mode="after")
+    def _levels(self):
+        if self.white_level <= self.black_level:
+            raise ValueError("white_level must exceed black_level")
+        return self
+
+
+class SimConfig(_Model):
+    """Settings of the simulated dome (used when transports are 'sim')."""
+
+    seed: int = 0
+    supersample: int = Field(default=3, ge=1, le=8)
+    sensor: SensorSimConfig = SensorSimConfig()
+
+
+class RigConfig(_Model):
+    name: str = "rig"
+    cameras: list[CameraConfig] = Field(min_length=1)
+    lights: list[LightConfig] = Field(min_length=1)
+    light_controller: LightControllerConfig = LightControllerConfig()
+    sample: SampleConfig
+    board: BoardConfig | None = None
+    sim: SimConfig | None = None
+
+    @model_validator(mode="after")
+    def _unique(self):
+        for what, values in (
+            ("camera id", [c.id for c in self.cameras]),
+            ("camera serial", [c.serial for c in self.cameras]),
+            ("light id", [l.id for l in self.lights]),
+            ("light channel", [l.channel for l in self.lights]),
+        ):
+            seen = set()
+            for v in values:
+                if v in seen:
+                    raise ValueError(f"duplicate {what} {v!r}")
+                seen.add(v)
+        return self
+
+    def camera(self, camera_id: str) -> CameraConfig:
+        for c in self.cameras:
+            if c.id == camera_id:
+                return c
+        raise KeyError(camera_id)
+
+    def light(self, light_id: str) -> LightConfig:
+        for l in self.lights:
+            if l.id == light_id:
+                return l
+        raise KeyError(light_id)
+
+
+class ExposureConfig(_Model):
+    """Exposure settings of a session plan.
+
+    ``fixed``: every light gets ``brackets_s``.  ``auto``: a preview at
+    ``brackets_s[0]`` per light; while some sample pixel saturates, shorter
+    exposures ``step_stops`` apart are added, up to ``max_brackets``.
+    """
+
+    mode: Literal["fixed", "auto"] = "auto"
+    brackets_s: list[PositiveFloat] = Field(default=[1.0 / 30.0], min_length=1)
+    step_stops: PositiveFloat = 4.0
+    max_brackets: int = Field(default=3, ge=1, le=9)
+    iso: int = Field(default=100, gt=0)
+
+
+class SessionPlan(_Model):
+    sample_id: str = Field(min_length=1)
+    notes: str = ""
+    cameras: list[str] | Literal["all"] = "all"
+    lights: list[str] | Literal["all"] = "all"
+    exposure: ExposureConfig = ExposureConfig()
+    output: str | None = None
+
+
+class ProcessingConfig(_Model):
+    working_space: Literal["sRGB", "ACEScg"] = "sRGB"
+    cos_included: bool = True
+    saturation_margin: float = Field(
+        default=0.98, gt=0, le=1, description="fraction of the white level counted as saturated"
+    )
+    tile: int = Field(default=32, ge=4, le=1024, description="texel tile edge of the cube's chunks")
+
+
+class FittingConfig(_Model):
+    n_lobes: int = Field(default=1, ge=0, le=3)
+    mode: Literal["fast", "balanced", "accurate"] = "balanced"
+    tolerance: float | None = Field(default=None, gt=0)
+    workers: int | None = Field(default=None, ge=1)

@@ -1,0 +1,232 @@
+"""Whole-pipeline runs that tie the stages together (used by the CLI).
+
+``run_demo`` is the main job on the embedded simulated dome: capture a
+session, process it into a cube, fit it, render a preview, and compare
+everything with the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .progress import log, progress
+from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_toml
+from .errors import DataError
+from .store.atomic import atomic_write_json, atomic_write_text
+
+__all__ = ["load_rig", "capture_on_sim", "run_demo", "format_summary", "demo_plan"]
+
+
+def load_rig(path=None) -> RigConfig:
+    return default_rig() if path is None else load_toml(path, RigConfig)
+
+
+def demo_plan() -> SessionPlan:
+    """Every camera and light; auto exposure: a 1/8 s preview, then brackets
+    4 stops apart (at most 3) wherever the frame saturates."""
+    return SessionPlan(
+        sample_id="sim-demo",
+        notes="btfkit demo on the embedded simulated dome",
+        exposure=ExposureConfig(mode="auto", brackets_s=[0.125], step_stops=4.0, max_brackets=3),
+    )
+
+
+def capture_on_sim(rig: RigConfig, plan: SessionPlan, out, *, seed=None, dome=None):
+    """Run ``plan`` on the simulated dome of ``rig``; also write the
+    simulator's exact calibration into the dataset."""
+    from .rig.session import run_session
+    from .rig.sim.dome import SimCamera, SimDome, SimLights
+    from .store.calibration import write_calibration
+
+    dome = dome or SimDome(rig, seed=seed)
+    cams = {c.id: SimCamera(dome, c.id) for c in rig.cameras}
+    with progress("capture (lights)", len(rig.lights)) as up:
+        report = run_session(rig, plan, out, cams, SimLights(dome), progress=lambda d, t, _l: up(d, t))
+    write_calibration(Path(out) / "calibration.json", dome.true_calibration())
+    return report
+
+
+def _rel_rmse(a, b, valid):
+    d = (a - b)[valid]
+    ref = b[valid]
+    if ref.size == 0:
+        return float("nan")
+    return float(np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(ref**2)))
+
+
+def _error_map_png(path, rel_map, regions):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3.6))
+    im = ax[0].imshow(rel_map, cmap="magma", vmin=0)
+    ax[0].set_title("fit vs ground truth: relative RMSE per texel")
+    fig.colorbar(im, ax=ax[0], shrink=0.8)
+    ax[1].imshow(regions, cmap="tab10", vmin=0, vmax=9)
+    ax[1].set_title("material regions")
+    for a_ in ax:
+        a_.set_xlabel("col (u)")
+        a_.set_ylabel("row (v)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
+    """Simulate, process, fit and render; return (and write) the summary."""
+    from .fitting.driver import fit_cube
+    from .fitting.lafortune_fit import FitOptions
+    from .processing.build import build_cube
+    from .reflectance import btf_value
+    from .rig.sim.dome import SimDome
+    from .rig.sim.material import REGIONS, material_region_interior
+    from .store.calibration import read_calibration
+    from .store.dataset import open_dataset
+    from .viewer.render import render_plane, save_png
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not (out / "summary.json").exists():
+            raise DataError(f"{out}: exists and is not an earlier demo output (refusing to overwrite it)")
+        import shutil
+
+        for name in ("session", "cube.zarr", "fit", "preview.png", "error_map.png", "summary.json", "summary.txt"):
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    rig = load_rig(rig_path)
+    timings = {}
+
+    t = time.perf_counter()
+    log("capturing on the simulated dome ...")
+    dome = SimDome(rig, seed=seed)
+    report = capture_on_sim(rig, demo_plan(), out / "session", dome=dome)
+    timings["capture_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    log("processing raw frames into the BTF cube ...")
+    ds = open_dataset(out / "session")
+    cal = read_calibration(out / "session" / "calibration.json")
+    sc = dome.sensor_cfg
+    with progress("process (camera, light)") as up:
+        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=sc.gain_e_per_dn,
+                          read_noise_dn=sc.read_noise_e / sc.gain_e_per_dn, workers=workers, progress=up)
+    timings["process_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    log("fitting one Lafortune lobe per texel ...")
+    with progress("fit (tiles)") as up:
+        fit = fit_cube(cube, out / "fit", FitOptions(n_lobes=1, cos_included=cube.cos_included), workers=workers, progress=up)
+    timings["fit_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    log("rendering the preview (EGL) ...")
+    img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(30.0), view_phi=0.0,
+                       light_theta=np.deg2rad(30.0), light_phi=np.pi, size=(512, 512))
+    save_png(out / "preview.png", img)
+    timings["render_s"] = time.perf_counter() - t
+
+    # --- comparison with the simulator's ground truth ---------------------
+    data = np.asarray(cube.data[...], dtype=np.float64)
+    valid = np.asarray(cube.mask[...]) == 0
+    wi = cube.light_dirs.astype(np.float64)[None]  # (1, L, R, C, 3)
+    wr = cube.view_dirs.astype(np.float64)[:, None]  # (V, 1, R, C, 3)
+    gt = btf_value(dome.material, wi, wr, cos_included=True)
+    model = btf_value(fit.params, wi, wr, cos_included=True)
+    interior = material_region_interior(dome.regions, margin=1)
+    vmask = valid & interior[None, None]
+    vm3 = np.broadcast_to(vmask[..., None], data.shape)
+    per_texel = np.sqrt(np.sum(np.where(vm3, (model - gt) ** 2, 0), axis=(0, 1, 4)) /
+                        np.maximum(np.sum(np.where(vm3, gt**2, 0), axis=(0, 1, 4)), 1e-300))
+    errors = {
+        "fit_vs_truth_rel_rmse": _rel_rmse(model, gt, vm3),
+        "measured_vs_truth_rel_rmse": _rel_rmse(data, gt, vm3),
+        "fit_vs_measured_rel_rmse": _rel_rmse(model, data, vm3),
+        "valid_fraction": float(valid.mean()),
+    }
+    params = {}
+    p, g = fit.params, dome.material
+    for rid, name in REGIONS.items():
+        sel = (dome.regions == rid) & interior
+        if not sel.any():
+            continue
+
+        def rel(a, b):
+            return float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b**2)), 1e-300))
+
+        params[name] = {
+            "texels": int(sel.sum()),
+            "rho_d_rel_rmse": rel(p.rho_d[sel], g.rho_d[sel]),
+            "rho_s_rel_rmse": rel(p.rho_s[sel], g.rho_s[sel]),
+            "n_rel_rmse": rel(p.lobe_n[sel][:, 0], g.lobe_n[sel][:, 0]),
+            "C_rmse": float(np.sqrt(np.mean((p.lobe_c[sel][:, 0] - g.lobe_c[sel][:, 0]) ** 2))),
+            "n_true_median": float(np.median(g.lobe_n[sel][:, 0])),
+            "n_fit_median": float(np.median(p.lobe_n[sel][:, 0])),
+        }
+    _error_map_png(out / "error_map.png", np.where(interior, per_texel, np.nan), dome.regions)
+
+    summary = {
+        "out": str(out),
+        "rig": rig.name,
+        "cameras": cube.n_views,
+        "lights": cube.n_lights,
+        "texels": [cube.rows, cube.cols],
+        "frames": report.frames,
+        "brackets": {lid: max(v.values()) for lid, v in report.brackets_per_light.items()},
+        "timings_s": {k: round(v, 2) for k, v in timings.items()},
+        "errors": errors,
+        "parameters": params,
+        "outputs": {
+            "session": str(out / "session"),
+            "cube": str(out / "cube.zarr"),
+            "fit_zarr": str(out / "fit" / "params.zarr"),
+            "fit_exr": str(out / "fit" / "params.exr"),
+            "preview": str(out / "preview.png"),
+            "error_map": str(out / "error_map.png"),
+            "summary": str(out / "summary.txt"),
+        },
+    }
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "summary.txt", format_summary(summary) + "\n")
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    lines = [
+        f"btfkit demo on {s['rig']}: {s['cameras']} cameras × {s['lights']} lights, "
+        f"{s['texels'][0]}×{s['texels'][1]} texels, {s['frames']} frames",
+        "",
+        "stage timings:",
+    ]
+    for k, v in s["timings_s"].items():
+        lines.append(f"  {k[:-2]:<10} {v:8.2f} s")
+    e = s["errors"]
+    lines += [
+        "",
+        "BTF values, relative RMSE against the simulator's ground truth (region interiors, valid samples):",
+        f"  measured cube vs truth   {e['measured_vs_truth_rel_rmse']:.4f}   (sensor noise + resampling)",
+        f"  fitted model vs truth    {e['fit_vs_truth_rel_rmse']:.4f}",
+        f"  fitted model vs measured {e['fit_vs_measured_rel_rmse']:.4f}",
+        f"  valid samples            {100 * e['valid_fraction']:.1f} %",
+        "",
+        "recovered parameters (relative RMSE per region):",
+        f"  {'region':<12} {'texels':>6} {'rho_d':>8} {'rho_s':>8} {'n':>8} {'C rmse':>8}  n true→fit (median)",
+    ]
+    for name, p in s["parameters"].items():
+        lines.append(
+            f"  {name:<12} {p['texels']:>6} {p['rho_d_rel_rmse']:>8.4f} {p['rho_s_rel_rmse']:>8.4f} "
+            f"{p['n_rel_rmse']:>8.4f} {p['C_rmse']:>8.4f}  {p['n_true_median']:.1f} → {p['n_fit_median']:.1f}"
+        )
+    lines += ["", "brackets per light: " + ", ".join(f"{k}:{v}" for k, v in s["brackets"].items()), "", "outputs:"]
+    for k, v in s["outputs"].items():
+        lines.append(f"  {k:<10} {v}")
+    return "\n".join(lines)

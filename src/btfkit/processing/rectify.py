@@ -1,0 +1,85 @@
+"""Rectification: resample a camera image onto the sample's texel grid.
+
+Each texel centre X (sample frame, z = 0) is projected through the
+calibrated camera (pinhole + OpenCV distortion); the image is sampled there
+by bilinear interpolation (``cv2.remap``, INTER_LINEAR).  Texels whose four
+bilinear neighbours include a flagged pixel inherit the flag.
+
+Images decoded at half size (2×2 CFA binning) have pixel (i, j) centred at
+full-resolution coordinates (2j + 0.5, 2i + 0.5), so a full-resolution
+position x maps to (x − 0.5)/2 in the binned image.
+
+Directions are exact per texel (near cameras and lights): ω_r from the texel
+centre to the camera centre, ω_i to the light, and the irradiance a light
+of intensity I would give at normal incidence, I/d².
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..geometry import PinholeCamera, SampleGrid
+
+__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "full_to_binned"]
+
+
+def texel_directions(grid: SampleGrid, point) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors (rows, cols, 3) from each texel centre towards ``point``,
+    and the distances (rows, cols)."""
+    d = np.asarray(point, dtype=np.float64) - grid.centres()
+    dist = np.linalg.norm(d, axis=-1)
+    return d / dist[..., None], dist
+
+
+def project_texels(camera: PinholeCamera, grid: SampleGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Full-resolution pixel position (rows, cols, 2) of every texel centre,
+    and whether it is seen: in front of the camera, camera above the sample
+    plane, and inside the image."""
+    X = grid.centres()
+    xc = camera.to_camera(X)
+    px = camera.project(X)
+    w, h = camera.width, camera.height
+    above = camera.centre[2] > 0
+    seen = (xc[..., 2] > 0) & above
+    seen &= (px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5)
+    return px, seen
+
+
+def full_to_binned(px, binning: int = 2):
+    """Map full-resolution pixel coordinates to a b×b-binned image."""
+    if binning == 1:
+        return np.asarray(px, dtype=np.float64)
+    return (np.asarray(px, dtype=np.float64) - (binning - 1) / 2.0) / binning
+
+
+def sample_at(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` (h, w[, C]) at pixel positions (..., 2);
+    NaN outside the image."""
+    shape = px.shape[:-1]
+    m = np.ascontiguousarray(px.reshape(-1, 1, 2).astype(np.float32))
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    out = cv2.remap(img, m[..., 0], m[..., 1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return out.reshape(*shape, *img.shape[2:])
+
+
+def flag_at(flags: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """True where any bilinear neighbour of ``px`` in the bool image ``flags``
+    is set (or lies outside the image)."""
+    shape = px.shape[:-1]
+    x = px.reshape(-1, 2)
+    x0 = np.floor(x).astype(np.int64)
+    h, w = flags.shape
+    out = np.zeros(x.shape[0], dtype=bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            xi, yi = x0[:, 0] + dx, x0[:, 1] + dy
+            inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+            # a neighbour with zero bilinear weight does not count
+            wx = np.abs(1 - dx - (x[:, 0] - x0[:, 0]))
+            wy = np.abs(1 - dy - (x[:, 1] - x0[:, 1]))
+            matters = (wx * wy) > 0
+            f = np.ones_like(out)
+            f[inside] = flags[yi[inside], xi[inside]]
+            out |= f & matters
+    return out.reshape(shape)

@@ -1,0 +1,157 @@
+"""The simulated dome: the embedded rig's cameras and lights, rendered.
+
+``SimDome`` holds the ground truth (material, markers, exact camera models,
+light positions, sensor) and answers captures: the camera renders the
+radiance the sample sends it under the light that is on, exposes its Bayer
+sensor with noise and returns a DNG.  Every frame is reproducible: its noise
+is seeded from (seed, camera, light, exposure, how many frames that camera
+took with that light and exposure).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...config import RigConfig
+from ...errors import DeviceError
+from ...geometry import PinholeCamera, SampleGrid, look_at
+from ...store.calibration import Calibration, CameraCalibration, LightCalibration
+from .dng import write_dng
+from .markers import default_marker_layout
+from .material import default_material
+from .optics import CameraFootprint, SimScene, render_radiance
+from .sensor import SensorModel, expose
+
+__all__ = ["SimDome", "SimCamera", "SimLights", "camera_from_config"]
+
+
+def camera_from_config(cfg) -> PinholeCamera:
+    """The pinhole camera a rig entry describes (its priors taken as exact)."""
+    intr = cfg.intrinsics
+    cx = intr.cx if intr.cx is not None else (intr.width - 1) / 2.0
+    cy = intr.cy if intr.cy is not None else (intr.height - 1) / 2.0
+    K = np.array([[intr.focal_px, 0.0, cx], [0.0, intr.focal_px, cy], [0.0, 0.0, 1.0]])
+    R, t = look_at(cfg.pose.position, cfg.pose.look_at, cfg.pose.up)
+    return PinholeCamera(K, np.asarray(intr.dist, dtype=float), R, t, intr.width, intr.height, name=cfg.id)
+
+
+class SimDome:
+    """Ground truth and state of the simulated dome for a rig config."""
+
+    def __init__(self, rig: RigConfig, seed: int | None = None):
+        self.rig = rig
+        sim = rig.sim
+        if sim is None:
+            from ...config import SimConfig
+
+            sim = SimConfig()
+        self.seed = sim.seed if seed is None else int(seed)
+        self.supersample = sim.supersample
+        s = rig.sample
+        self.grid = SampleGrid(s.rows, s.cols, s.pitch_m)
+        self.material, self.regions = default_material(self.grid, seed=self.seed)
+        self.markers = default_marker_layout(self.grid, dictionary=s.marker_dictionary)
+        self.scene = SimScene(self.grid, self.material, self.markers)
+        self.cameras = {c.id: camera_from_config(c) for c in rig.cameras}
+        self.serials = {c.id: c.serial for c in rig.cameras}
+        self.sensor_cfg = sim.sensor
+        self.lights = {l.id: l for l in rig.lights}
+        self._footprints: dict[str, CameraFootprint] = {}
+        self._radiance: dict[tuple[str, str], np.ndarray] = {}
+        self._counts: dict[tuple, int] = {}
+        self.light_on: str | None = None
+
+    # -- ground truth ------------------------------------------------------
+    def sensor(self, camera_id: str) -> SensorModel:
+        cam = self.cameras[camera_id]
+        sc = self.sensor_cfg
+        return SensorModel(
+            width=cam.width,
+            height=cam.height,
+            black_level=sc.black_level,
+            white_level=sc.white_level,
+            gain_e_per_dn=sc.gain_e_per_dn,
+            read_noise_e=sc.read_noise_e,
+            sensitivity=np.asarray(sc.sensitivity, dtype=float),
+        )
+
+    def radiometric(self, camera_id: str) -> np.ndarray:
+        """DN above black per second per unit radiance (what calibration measures)."""
+        return np.asarray(self.sensor_cfg.sensitivity, dtype=float) / self.sensor_cfg.gain_e_per_dn
+
+    def true_calibration(self) -> Calibration:
+        return Calibration(
+            cameras=[CameraCalibration(cid, self.serials[cid], cam, self.radiometric(cid)) for cid, cam in self.cameras.items()],
+            lights=[LightCalibration(l.id, np.asarray(l.position, float), np.asarray(l.intensity, float)) for l in self.lights.values()],
+            grid=self.grid,
+            source="simulator ground truth",
+        )
+
+    # -- rendering ---------------------------------------------------------
+    def footprint(self, camera_id: str) -> CameraFootprint:
+        if camera_id not in self._footprints:
+            self._footprints[camera_id] = CameraFootprint(self.scene, self.cameras[camera_id], supersample=self.supersample)
+        return self._footprints[camera_id]
+
+    def radiance(self, camera_id: str, light_id: str | None) -> np.ndarray:
+        cam = self.cameras[camera_id]
+        if light_id is None:
+            return np.zeros((cam.height, cam.width, 3), dtype=np.float32)
+        key = (camera_id, light_id)
+        if key not in self._radiance:
+            l = self.lights[light_id]
+            self._radiance[key] = render_radiance(
+                self.scene, self.footprint(camera_id), np.asarray(l.position, float), np.asarray(l.intensity, float)
+            )
+        return self._radiance[key]
+
+    def capture_dng(self, camera_id: str, exposure_s: float, iso: int = 100) -> bytes:
+        """Render, expose and encode one frame of ``camera_id`` under the light that is on."""
+        if camera_id not in self.cameras:
+            raise DeviceError(f"simulated dome has no camera {camera_id!r}")
+        light = self.light_on
+        key = (camera_id, light, round(float(exposure_s), 12))
+        count = self._counts.get(key, 0)
+        self._counts[key] = count + 1
+        cam_index = list(self.cameras).index(camera_id)
+        light_index = -1 if light is None else list(self.lights).index(light)
+        t_code = int(round(float(exposure_s) * 1e9))
+        rng = np.random.default_rng([self.seed, cam_index, light_index + 1, t_code, count])
+        mosaic = expose(self.radiance(camera_id, light), exposure_s, self.sensor(camera_id), rng)
+        fd, tmp = tempfile.mkstemp(suffix=".dng")
+        os.close(fd)
+        try:
+            write_dng(tmp, mosaic, self.sensor(camera_id), exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
+            with open(tmp, "rb") as f:
+                return f.read()
+        finally:
+            os.unlink(tmp)
+
+
+@dataclass
+class SimCamera:
+    """A camera link straight into the simulator (no wire)."""
+
+    dome: SimDome
+    id: str
+
+    @property
+    def serial(self) -> str:
+        return self.dome.serials[self.id]
+
+    def capture(self, exposure_s: float, iso: int) -> bytes:
+        return self.dome.capture_dng(self.id, exposure_s, iso)
+
+
+@dataclass
+class SimLights:
+    dome: SimDome
+
+    def set_light(self, light_id: str | None) -> None:
+        if light_id is not None and light_id not in self.dome.lights:
+            raise DeviceError(f"simulated light controller has no light {light_id!r}")
+        self.dome.light_on = light_id

@@ -1,0 +1,151 @@
+"""The calibration file: everything downstream needs to know about the dome.
+
+JSON, versioned (``format: btfkit-calibration``)::
+
+    cameras[]: id, serial, width, height, K (3×3), dist, R (3×3), t (3)
+               (world = sample frame → camera, OpenCV), radiometric (3):
+               DN above black per second per unit radiance, per channel
+    lights[]:  id, position (3, metres), intensity (3): irradiance at normal
+               incidence is intensity / d²
+    sample:    rows, cols, pitch_m
+    source:    how it was obtained (e.g. "simulator ground truth")
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError
+from ..geometry import PinholeCamera, SampleGrid
+from .atomic import atomic_write_json
+
+__all__ = ["CALIBRATION_FORMAT", "CameraCalibration", "LightCalibration", "Calibration", "write_calibration", "read_calibration"]
+
+CALIBRATION_FORMAT = "btfkit-calibration"
+CALIBRATION_VERSION = 1
+
+
+@dataclass
+class CameraCalibration:
+    id: str
+    serial: str
+    camera: PinholeCamera
+    radiometric: np.ndarray  # (3,) DN/s per unit radiance
+
+
+@dataclass
+class LightCalibration:
+    id: str
+    position: np.ndarray
+    intensity: np.ndarray
+
+
+@dataclass
+class Calibration:
+    cameras: list[CameraCalibration]
+    lights: list[LightCalibration]
+    grid: SampleGrid
+    source: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def camera(self, camera_id: str) -> CameraCalibration:
+        for c in self.cameras:
+            if c.id == camera_id:
+                return c
+        raise DataError(f"calibration has no camera {camera_id!r}")
+
+    def light(self, light_id: str) -> LightCalibration:
+        for l in self.lights:
+            if l.id == light_id:
+                return l
+        raise DataError(f"calibration has no light {light_id!r}")
+
+    def to_dict(self) -> dict:
+        return {
+            "format": CALIBRATION_FORMAT,
+            "version": CALIBRATION_VERSION,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "source": self.source,
+            "sample": {"rows": self.grid.rows, "cols": self.grid.cols, "pitch_m": self.grid.pitch},
+            "cameras": [
+                {
+                    "id": c.id,
+                    "serial": c.serial,
+                    "width": c.camera.width,
+                    "height": c.camera.height,
+                    "K": c.camera.K.tolist(),
+                    "dist": c.camera.dist.tolist(),
+                    "R": c.camera.R.tolist(),
+                    "t": c.camera.t.tolist(),
+                    "radiometric": np.asarray(c.radiometric, dtype=float).tolist(),
+                }
+                for c in self.cameras
+            ],
+            "lights": [
+                {"id": l.id, "position": np.asarray(l.position, float).tolist(), "intensity": np.asarray(l.intensity, float).tolist()}
+                for l in self.lights
+            ],
+            **({"extra": self.extra} if self.extra else {}),
+        }
+
+
+def write_calibration(path, cal: Calibration) -> None:
+    atomic_write_json(path, cal.to_dict())
+
+
+def _array(path, where, value, shape):
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(f"{path}: {where}: not numbers") from None
+    if shape is not None and a.shape != shape:
+        raise DataError(f"{path}: {where}: shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise DataError(f"{path}: {where}: contains NaN or inf")
+    return a
+
+
+def read_calibration(path) -> Calibration:
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such calibration file") from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    if not isinstance(d, dict) or d.get("format") != CALIBRATION_FORMAT:
+        raise DataError(f"{path}: format is not {CALIBRATION_FORMAT!r}")
+    if d.get("version") != CALIBRATION_VERSION:
+        raise DataError(f"{path}: version {d.get('version')!r} not supported")
+    try:
+        s = d["sample"]
+        grid = SampleGrid(int(s["rows"]), int(s["cols"]), float(s["pitch_m"]))
+        cams = []
+        for i, c in enumerate(d["cameras"]):
+            w = f"cameras[{i}]"
+            cam = PinholeCamera(
+                _array(path, f"{w}.K", c["K"], (3, 3)),
+                _array(path, f"{w}.dist", c["dist"], None),
+                _array(path, f"{w}.R", c["R"], (3, 3)),
+                _array(path, f"{w}.t", c["t"], (3,)),
+                int(c["width"]),
+                int(c["height"]),
+                name=str(c["id"]),
+            )
+            cams.append(CameraCalibration(str(c["id"]), str(c.get("serial", "")), cam, _array(path, f"{w}.radiometric", c["radiometric"], (3,))))
+        lights = [
+            LightCalibration(
+                str(l["id"]),
+                _array(path, f"lights[{i}].position", l["position"], (3,)),
+                _array(path, f"lights[{i}].intensity", l["intensity"], (3,)),
+            )
+            for i, l in enumerate(d["lights"])
+        ]
+    except KeyError as e:
+        raise DataError(f"{path}: missing key {e}") from None
+    return Calibration(cams, lights, grid, str(d.get("source", "")), d.get("extra", {}))

@@ -1,0 +1,205 @@
+"""The capture dataset: one folder per session.
+
+::
+
+    SESSION/
+      manifest.json    what the session is and every frame it holds (atomic rewrite)
+      journal.jsonl    append-only log of events, one JSON object per line (fsynced)
+      calibration.json the calibration the session was taken with (optional)
+      raw/<camera>/<light>_b<k>.dng
+
+Each frame in the manifest records its file (relative, POSIX), sha256, size
+in bytes, camera id and serial number, light id, exposure time (s), ISO and
+bracket index.  A frame is listed only after its file is complete on disk,
+so a manifest never names a file that is missing or partial.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from ..errors import DataError
+from .atomic import atomic_write_bytes, atomic_write_json
+
+__all__ = ["DATASET_FORMAT", "DATASET_VERSION", "Frame", "Dataset", "create_dataset", "open_dataset", "sha256_file"]
+
+DATASET_FORMAT = "btfkit-dataset"
+DATASET_VERSION = 1
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def sha256_file(path, bufsize: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(bufsize):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Frame:
+    file: str
+    sha256: str
+    size: int
+    camera: str
+    serial: str
+    light: str
+    exposure_s: float
+    iso: int
+    bracket: int
+    captured_at: str = ""
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.camera, self.light, self.bracket)
+
+
+_FRAME_FIELDS = {f for f in Frame.__dataclass_fields__}
+
+
+class Dataset:
+    """An open capture dataset."""
+
+    def __init__(self, path: Path, manifest: dict):
+        self.path = Path(path)
+        self.manifest = manifest
+        self.frames: list[Frame] = [self._frame(i, f) for i, f in enumerate(manifest.get("frames", []))]
+
+    def _frame(self, i, f) -> Frame:
+        if not isinstance(f, dict) or not _FRAME_FIELDS - {"captured_at"} <= f.keys():
+            missing = sorted(_FRAME_FIELDS - {"captured_at"} - (f.keys() if isinstance(f, dict) else set()))
+            raise DataError(f"{self.path / 'manifest.json'}: frames[{i}]: missing {', '.join(missing)}")
+        try:
+            return Frame(**{k: f[k] for k in _FRAME_FIELDS if k in f})
+        except TypeError as e:
+            raise DataError(f"{self.path / 'manifest.json'}: frames[{i}]: {e}") from None
+
+    # -- reading -----------------------------------------------------------
+    @property
+    def session_id(self) -> str:
+        return self.manifest["session_id"]
+
+    @property
+    def rig(self) -> dict:
+        return self.manifest.get("rig", {})
+
+    def frame_path(self, frame: Frame) -> Path:
+        return self.path / frame.file
+
+    def frames_for(self, camera: str, light: str) -> list[Frame]:
+        """All brackets of one (camera, light), in bracket order."""
+        return sorted((f for f in self.frames if f.camera == camera and f.light == light), key=lambda f: f.bracket)
+
+    def verify(self) -> list[str]:
+        """Check every file against the manifest; return one line per problem."""
+        problems = []
+        seen = set()
+        for f in self.frames:
+            p = self.frame_path(f)
+            if f.key in seen:
+                problems.append(f"{f.file}: duplicate frame for camera {f.camera}, light {f.light}, bracket {f.bracket}")
+            seen.add(f.key)
+            if not p.is_file():
+                problems.append(f"{f.file}: missing")
+                continue
+            size = p.stat().st_size
+            if size != f.size:
+                problems.append(f"{f.file}: size {size} bytes, manifest says {f.size}")
+                continue
+            if sha256_file(p) != f.sha256:
+                problems.append(f"{f.file}: sha256 differs from the manifest (corrupt)")
+        return problems
+
+    # -- writing -----------------------------------------------------------
+    def journal(self, event: str, **fields) -> None:
+        """Append one event to journal.jsonl and fsync it."""
+        line = json.dumps({"t": _now(), "event": event, **fields}, sort_keys=False) + "\n"
+        with open(self.path / "journal.jsonl", "a", encoding="utf-8") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add_frame(
+        self, data: bytes, *, camera: str, serial: str, light: str, exposure_s: float, iso: int, bracket: int, ext: str = "dng"
+    ) -> Frame:
+        """Write a frame's bytes atomically, journal it and list it (manifest
+        is rewritten by :meth:`commit`)."""
+        rel = f"raw/{camera}/{light}_b{bracket}.{ext}"
+        atomic_write_bytes(self.path / rel, data)
+        frame = Frame(
+            file=rel,
+            sha256=hashlib.sha256(data).hexdigest(),
+            size=len(data),
+            camera=camera,
+            serial=serial,
+            light=light,
+            exposure_s=float(exposure_s),
+            iso=int(iso),
+            bracket=int(bracket),
+            captured_at=_now(),
+        )
+        self.frames = [f for f in self.frames if f.key != frame.key] + [frame]
+        self.journal("frame", **asdict(frame))
+        return frame
+
+    def commit(self, **manifest_fields) -> None:
+        """Rewrite manifest.json atomically with the current frame list."""
+        self.manifest.update(manifest_fields)
+        self.manifest["frames"] = [asdict(f) for f in self.frames]
+        self.manifest["updated"] = _now()
+        atomic_write_json(self.path / "manifest.json", self.manifest)
+
+
+def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: dict | None = None, notes: str = "") -> Dataset:
+    """Create a new, empty dataset folder.  Refuses to touch an existing one."""
+    path = Path(path)
+    if (path / "manifest.json").exists():
+        raise DataError(f"{path}: a dataset already exists here (refusing to overwrite it)")
+    (path / "raw").mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "format": DATASET_FORMAT,
+        "version": DATASET_VERSION,
+        "session_id": session_id,
+        "sample_id": sample_id,
+        "notes": notes,
+        "created": _now(),
+        "rig": rig,
+        "plan": plan or {},
+        "frames": [],
+    }
+    ds = Dataset(path, manifest)
+    ds.commit()
+    ds.journal("created", session_id=session_id)
+    return ds
+
+
+def open_dataset(path) -> Dataset:
+    """Open a dataset folder and validate its manifest."""
+    path = Path(path)
+    mpath = path / "manifest.json"
+    if not path.is_dir():
+        raise DataError(f"{path}: no such dataset folder")
+    if not mpath.is_file():
+        raise DataError(f"{mpath}: missing (not a btfkit dataset?)")
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise DataError(f"{mpath}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except UnicodeDecodeError as e:
+        raise DataError(f"{mpath}: not UTF-8 (byte {e.start})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise DataError(f"{mpath}: format is not {DATASET_FORMAT!r}")
+    if manifest.get("version") != DATASET_VERSION:
+        raise DataError(f"{mpath}: version {manifest.get('version')!r} not supported (expected {DATASET_VERSION})")
+    for key in ("session_id", "frames"):
+        if key not in manifest:
+            raise DataError(f"{mpath}: missing key {key!r}")
+    return Dataset(path, manifest)

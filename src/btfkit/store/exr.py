@@ -1,0 +1,76 @@
+"""OpenEXR helpers (the ``OpenEXR`` File API), written atomically.
+
+OpenEXR's writer silently corrupts non-contiguous arrays, so every array is
+passed through ``np.ascontiguousarray`` first.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+from ..errors import FormatError
+from .atomic import atomic_path
+
+__all__ = ["write_exr_parts", "read_exr_parts", "write_exr_rgb", "read_exr_rgb"]
+
+_DTYPES = {"half": np.float16, "float": np.float32}
+
+
+def write_exr_parts(path, parts: dict[str, dict[str, np.ndarray]], *, precision: str = "float", attributes: dict | None = None) -> None:
+    """Write a multi-part EXR: ``parts`` maps part name → {channel: (H, W) array}.
+
+    All parts must share one size.  ``attributes`` (str/float/int values) go
+    into every part's header.
+    """
+    dtype = _DTYPES[precision]
+    exr_parts = []
+    for name, channels in parts.items():
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        for k, v in (attributes or {}).items():
+            header[k] = v
+        ch = {c: np.ascontiguousarray(a, dtype=dtype) for c, a in channels.items()}
+        exr_parts.append(OpenEXR.Part(header, ch, name))
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(exr_parts) as f:
+            f.write(str(tmp))
+
+
+def read_exr_parts(path) -> dict[str, dict[str, np.ndarray]]:
+    """Read every part of an EXR: part name → {channel: array}."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: no such file")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            out = {}
+            for i, part in enumerate(f.parts):
+                name = part.name() if callable(getattr(part, "name", None)) else getattr(part, "name", f"part{i}")
+                out[name or f"part{i}"] = {k: np.array(c.pixels) for k, c in part.channels.items()}
+            return out
+    except FormatError:
+        raise
+    except Exception as e:  # OpenEXR raises plain RuntimeError on bad files
+        raise FormatError(f"{path}: not a readable OpenEXR file ({e})") from None
+
+
+def write_exr_rgb(path, rgb: np.ndarray, *, precision: str = "half", attributes: dict | None = None) -> None:
+    """Write an (H, W, 3) linear image as a single-part RGB EXR."""
+    rgb = np.asarray(rgb)
+    write_exr_parts(
+        path,
+        {"rgb": {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2]}},
+        precision=precision,
+        attributes=attributes,
+    )
+
+
+def read_exr_rgb(path) -> np.ndarray:
+    parts = read_exr_parts(path)
+    ch = next(iter(parts.values()))
+    try:
+        return np.stack([ch["R"], ch["G"], ch["B"]], axis=-1).astype(np.float32)
+    except KeyError:
+        raise FormatError(f"{path}: no R, G, B channels") from None
