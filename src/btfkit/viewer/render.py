@@ -1,0 +1,365 @@
+"""Offscreen OpenGL rendering of fitted Lafortune parameter maps.
+
+The shaders in ``shaders/`` evaluate the model of
+:mod:`btfkit.reflectance.lafortune` per fragment; the model's constants reach
+them as ``#define`` lines from :func:`btfkit.reflectance.constants.glsl_defines`
+inserted after the ``#version`` line, so the GPU and the CPU clamp alike.
+Parameters travel to the GPU as float16 textures: ρ_d and ρ_s as RGBA 2D
+textures, the lobes as a 2D array texture with one layer per lobe holding
+(C_x, C_y, C_z, n).
+
+Two entry points:
+
+* :func:`evaluate_texels_gl` — one fragment per texel with per-texel
+  directions, the hook that checks the shaders against the CPU model;
+* :func:`render_plane` — the sample as a textured plane seen by a perspective
+  camera under one distant light, the preview.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import tempfile
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import colour
+import moderngl
+import numpy as np
+
+from ..errors import DataError, ConfigError
+from ..geometry import PinholeCamera, look_at, spherical_to_vector
+from ..reflectance import LafortuneParams, MAX_LOBES
+from ..reflectance import constants
+from .gl import create_context
+
+__all__ = [
+    "shader_source",
+    "parameter_maps",
+    "evaluate_texels_gl",
+    "plane_camera",
+    "world_to_clip",
+    "render_plane",
+    "save_png",
+]
+
+_INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
+
+
+def shader_source(name: str) -> str:
+    """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
+    replaced by that file from ``shaders/`` and the model's ``#define`` lines
+    inserted right after the ``#version`` line (GLSL requires ``#version``
+    first)."""
+    folder = resources.files(__package__) / "shaders"
+    text = (folder / name).read_text(encoding="utf-8")
+    text = _INCLUDE.sub(lambda m: (folder / m.group(1)).read_text(encoding="utf-8"), text)
+    first, _, rest = text.partition("\n")
+    if not first.startswith("#version"):
+        raise DataError(f"shader {name}: first line must be #version, got {first!r}")
+    return f"{first}\n{constants.glsl_defines()}\n{rest}"
+
+
+def _program(ctx: moderngl.Context, stem: str) -> moderngl.Program:
+    return ctx.program(
+        vertex_shader=shader_source(f"{stem}.vert"),
+        fragment_shader=shader_source(f"{stem}.frag"),
+    )
+
+
+@contextlib.contextmanager
+def _gl(ctx):
+    """Make ``ctx`` (or a fresh context, released afterwards) current and
+    release every GL object registered on the yielded list on exit."""
+    own = ctx is None
+    ctx = create_context() if own else ctx
+    objects: list = []
+    try:
+        with ctx:
+            try:
+                yield ctx, objects
+            finally:
+                for obj in reversed(objects):
+                    obj.release()
+    finally:
+        if own:
+            ctx.release()
+
+
+def _rgb_map(name: str, values, rows: int, cols: int) -> np.ndarray:
+    """(rows, cols, 1 or 3) → (rows, cols, 4) float16 RGBA, alpha 0."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.shape not in ((rows, cols, 1), (rows, cols, 3)):
+        raise DataError(f"{name}: shape {a.shape}, expected ({rows}, {cols}, 1 or 3)")
+    out = np.zeros((rows, cols, 4), dtype=np.float16)
+    with np.errstate(over="ignore"):  # overflow to inf is reported by _check_float16
+        out[..., :3] = a  # one channel broadcasts to grey
+    return out
+
+
+def _check_float16(name: str, a16: np.ndarray, a) -> None:
+    bad = ~np.isfinite(a16)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise DataError(
+            f"{name}[{', '.join(map(str, idx))}] = {np.asarray(a)[idx]!r} "
+            "is not finite in float16 (|x| ≤ 65504)"
+        )
+
+
+def parameter_maps(params: LafortuneParams) -> dict[str, np.ndarray]:
+    """The float16 arrays uploaded as textures, validated.
+
+    ``rho_d``/``rho_s``: (rows, cols, 4) RGBA; ``lobes``: (layers, rows, cols,
+    4) with layer j = (C_x, C_y, C_z, n) of lobe j (one zero layer when K = 0,
+    since an array texture needs a layer); ``n_lobes``: K as a 0-d array.
+    """
+    rho_d = np.asarray(params.rho_d)
+    if rho_d.ndim != 3:
+        raise DataError(f"rho_d: shape {rho_d.shape}, expected (rows, cols, channels)")
+    rows, cols = rho_d.shape[:2]
+    k = params.n_lobes
+    if k > MAX_LOBES:
+        raise DataError(f"lobe_n: {k} lobes, at most {MAX_LOBES}")
+    lobe_c = np.asarray(params.lobe_c, dtype=np.float64)
+    lobe_n = np.asarray(params.lobe_n, dtype=np.float64)
+    if lobe_c.shape != (rows, cols, k, 3) or lobe_n.shape != (rows, cols, k):
+        raise DataError(
+            f"lobe_c {lobe_c.shape} / lobe_n {lobe_n.shape}: "
+            f"expected ({rows}, {cols}, {k}, 3) / ({rows}, {cols}, {k})"
+        )
+    maps = {"rho_d": _rgb_map("rho_d", params.rho_d, rows, cols),
+            "rho_s": _rgb_map("rho_s", params.rho_s, rows, cols)}
+    lobes = np.zeros((max(k, 1), rows, cols, 4), dtype=np.float16)
+    with np.errstate(over="ignore"):
+        lobes[:k, ..., :3] = np.moveaxis(lobe_c, 2, 0)
+        lobes[:k, ..., 3] = np.moveaxis(lobe_n, 2, 0)
+    maps["lobes"] = lobes
+    _check_float16("rho_d", maps["rho_d"][..., :3], np.broadcast_to(params.rho_d, (rows, cols, 3)))
+    _check_float16("rho_s", maps["rho_s"][..., :3], np.broadcast_to(params.rho_s, (rows, cols, 3)))
+    _check_float16("lobe_c", np.moveaxis(lobes[:k, ..., :3], 0, 2), lobe_c)
+    _check_float16("lobe_n", np.moveaxis(lobes[:k, ..., 3], 0, 2), lobe_n)
+    maps["n_lobes"] = np.asarray(k)
+    return maps
+
+
+def _bind_parameters(ctx, prog, maps, objects, *, linear: bool, repeat: bool) -> None:
+    """Upload the float16 maps, set their filters and bind them to ``prog``."""
+    layers, rows, cols, _ = maps["lobes"].shape
+    textures = {
+        "rho_d_map": ctx.texture((cols, rows), 4, maps["rho_d"].tobytes(), dtype="f2"),
+        "rho_s_map": ctx.texture((cols, rows), 4, maps["rho_s"].tobytes(), dtype="f2"),
+        "lobe_maps": ctx.texture_array((cols, rows, layers), 4, maps["lobes"].tobytes(), dtype="f2"),
+    }
+    filt = (moderngl.LINEAR, moderngl.LINEAR) if linear else (moderngl.NEAREST, moderngl.NEAREST)
+    for unit, (name, tex) in enumerate(textures.items()):
+        objects.append(tex)
+        tex.filter = filt
+        tex.repeat_x = tex.repeat_y = repeat
+        tex.use(location=unit)
+        prog[name].value = unit
+    prog["n_lobes"].value = int(maps["n_lobes"])
+
+
+def _direction_map(name: str, w, rows: int, cols: int) -> np.ndarray:
+    a = np.asarray(w, dtype=np.float32)
+    if a.shape != (rows, cols, 3):
+        raise DataError(f"{name}: shape {a.shape}, expected ({rows}, {cols}, 3)")
+    if not np.isfinite(a).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+        raise DataError(f"{name}[{', '.join(map(str, idx))}] is not finite")
+    out = np.zeros((rows, cols, 4), dtype=np.float32)
+    out[..., :3] = a
+    return out
+
+
+def _check_size(ctx, cols: int, rows: int, what: str) -> None:
+    limit = int(ctx.info["GL_MAX_TEXTURE_SIZE"])
+    if not (0 < cols <= limit and 0 < rows <= limit):
+        raise DataError(f"{what}: {cols} × {rows} outside 1..{limit} (GL_MAX_TEXTURE_SIZE)")
+
+
+def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = True, *, ctx=None) -> np.ndarray:
+    """BTF values (rows, cols, 3) float32 computed by the shaders.
+
+    One fragment per texel of a cols × rows float32 framebuffer evaluates
+    :func:`btfkit.reflectance.btf_value` for the texel's float16 parameters
+    and its own directions ``wi``/``wr`` (rows, cols, 3), read as float32.
+    ``ctx``: a moderngl context to use; a fresh one by default.
+    """
+    maps = parameter_maps(params)
+    rows, cols = maps["rho_d"].shape[:2]
+    wi_map = _direction_map("wi", wi, rows, cols)
+    wr_map = _direction_map("wr", wr, rows, cols)
+    with _gl(ctx) as (ctx, objects):
+        _check_size(ctx, cols, rows, "parameter maps")
+        prog = _program(ctx, "texels")
+        objects.append(prog)
+        _bind_parameters(ctx, prog, maps, objects, linear=False, repeat=False)
+        for unit, (name, data) in enumerate((("wi_map", wi_map), ("wr_map", wr_map)), start=3):
+            tex = ctx.texture((cols, rows), 4, data.tobytes(), dtype="f4")
+            objects.append(tex)
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            tex.use(location=unit)
+            prog[name].value = unit
+        prog["cos_included"].value = bool(cos_included)
+        out = _draw(ctx, objects, prog, (cols, rows), [], moderngl.TRIANGLE_STRIP, vertices=4)
+    return out  # framebuffer row y is texel row y: no flip
+
+
+def _draw(ctx, objects, prog, size, content, mode, vertices=-1) -> np.ndarray:
+    """Render into a cleared float32 framebuffer of ``size`` = (W, H) and read
+    it back as (H, W, 3), bottom row first (GL window coordinates)."""
+    target = ctx.texture(size, 4, dtype="f4")
+    fbo = ctx.framebuffer(color_attachments=[target])
+    vao = ctx.vertex_array(prog, content)
+    objects.extend([target, fbo, vao])
+    fbo.use()
+    ctx.viewport = (0, 0, *size)
+    ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+    fbo.clear(0.0, 0.0, 0.0, 0.0)
+    vao.render(mode, vertices=vertices)
+    data = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32)
+    return data.reshape(size[1], size[0], 4)[..., :3].copy()
+
+
+def plane_camera(rows: int, cols: int, pitch_m: float, *, view_theta: float, view_phi: float,
+                 size=(512, 512), distance=None, fov_deg: float = 30.0, tiles: int = 1) -> PinholeCamera:
+    """The distortion-free camera :func:`render_plane` sees the sample with.
+
+    It sits at ``distance`` (metres) from the sample centre in direction
+    (θ_v, φ_v) and looks at the centre; ``fov_deg`` is the vertical field of
+    view; the principal point is the image centre, ((W−1)/2, (H−1)/2), since
+    pixel centres are integers.  By default the distance makes the sphere
+    around the (tiled) plane just fill the narrower field of view:
+    d = R / sin(fov/2).  Image "up" is −∂ω/∂θ, the direction towards the
+    zenith, which stays defined at θ_v = 0 (it then points away from φ_v).
+    """
+    width, height = (int(s) for s in size)
+    if not (0.0 <= view_theta < np.pi / 2):
+        raise ConfigError(f"view_theta: {view_theta!r} rad, must lie in [0, π/2) (above the sample)")
+    if not (0.0 < fov_deg < 180.0):
+        raise ConfigError(f"fov_deg: {fov_deg!r}, must lie in (0, 180)")
+    if width < 1 or height < 1:
+        raise ConfigError(f"size: {size!r}, must be positive")
+    half_v = np.deg2rad(fov_deg) / 2.0
+    half_h = np.arctan(np.tan(half_v) * width / height)
+    radius = 0.5 * np.hypot(rows, cols) * pitch_m * tiles
+    if distance is None:
+        distance = radius / np.sin(min(half_v, half_h))
+    if not distance > 0:
+        raise ConfigError(f"distance: {distance!r} m, must be positive")
+    view = spherical_to_vector(view_theta, view_phi)
+    up = -np.array([np.cos(view_theta) * np.cos(view_phi), np.cos(view_theta) * np.sin(view_phi),
+                    -np.sin(view_theta)])
+    R, t = look_at(distance * view, np.zeros(3), up)
+    f = (height / 2.0) / np.tan(half_v)
+    K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return PinholeCamera(K, np.zeros(5), R, t, width, height, name="plane-view")
+
+
+def world_to_clip(camera: PinholeCamera, near: float, far: float) -> np.ndarray:
+    """4×4 matrix from sample-frame points to GL clip coordinates whose
+    window position equals ``camera.project`` (OpenCV pixel (u, v), v down)
+    at window (u + ½, H − v − ½); depth maps [near, far] to [−1, 1]."""
+    W, H = camera.width, camera.height
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    proj = np.array([
+        [2 * fx / W, 0.0, 2 * (cx + 0.5) / W - 1, 0.0],
+        [0.0, -2 * fy / H, 1 - 2 * (cy + 0.5) / H, 0.0],
+        [0.0, 0.0, (far + near) / (far - near), -2 * far * near / (far - near)],
+        [0.0, 0.0, 1.0, 0.0],
+    ])
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3], extrinsic[:3, 3] = camera.R, camera.t
+    return proj @ extrinsic
+
+
+def render_plane(params: LafortuneParams, pitch_m: float, *, view_theta: float, view_phi: float,
+                 light_theta: float, light_phi: float, size=(512, 512), exposure: float = 1.0,
+                 distance=None, fov_deg: float = 30.0, light_irradiance=1.0, tiles: int = 1,
+                 linear_filter: bool = True, ctx=None) -> np.ndarray:
+    """Linear image (H, W, 3) float32 of the sample lit by a distant light.
+
+    The sample is the plane z = 0 of the sample frame, ``tiles`` × ``tiles``
+    copies of the rows × cols texel map of pitch ``pitch_m`` centred on the
+    origin (x along columns, y along rows, DESIGN.md), seen by
+    :func:`plane_camera`.  Each pixel is
+    exposure · E · f_r(ω_i, ω_r) · max(0, cos θ_i) with ω_i the light
+    direction (θ_l, φ_l), ω_r the unit vector from the surface point to the
+    eye and E = ``light_irradiance`` (scalar or RGB) the irradiance at normal
+    incidence; the background is black.  Row 0 of the image is its top.
+    ``linear_filter`` interpolates the parameters between texels (a
+    preview); False shows each texel's own parameters.
+    """
+    if int(tiles) < 1:
+        raise ConfigError(f"tiles: {tiles!r}, must be ≥ 1")
+    tiles = int(tiles)
+    maps = parameter_maps(params)
+    rows, cols = maps["rho_d"].shape[:2]
+    camera = plane_camera(rows, cols, pitch_m, view_theta=view_theta, view_phi=view_phi, size=size,
+                          distance=distance, fov_deg=fov_deg, tiles=tiles)
+    irradiance = np.broadcast_to(np.asarray(light_irradiance, dtype=np.float64), (3,))
+    eye = camera.centre
+    reach = 0.5 * np.hypot(rows, cols) * pitch_m * tiles
+    dist = float(np.linalg.norm(eye))
+    near = 0.5 * max(dist - reach, 1e-3 * dist)
+    far = 2.0 * (dist + reach)
+    half_x, half_y = 0.5 * cols * pitch_m * tiles, 0.5 * rows * pitch_m * tiles
+    # (x, y, u, v) at the corners; u, v run 0..tiles so the map repeats.
+    quad = np.array([[-half_x, -half_y, 0, 0], [half_x, -half_y, tiles, 0],
+                     [-half_x, half_y, 0, tiles], [half_x, half_y, tiles, tiles]], dtype=np.float32)
+    with _gl(ctx) as (ctx, objects):
+        _check_size(ctx, camera.width, camera.height, "image")
+        _check_size(ctx, cols, rows, "parameter maps")
+        prog = _program(ctx, "plane")
+        objects.append(prog)
+        _bind_parameters(ctx, prog, maps, objects, linear=linear_filter, repeat=tiles > 1)
+        prog["world_to_clip"].write(world_to_clip(camera, near, far).T.astype("f4").tobytes())
+        prog["eye"].value = tuple(float(v) for v in eye)
+        prog["light_dir"].value = tuple(float(v) for v in spherical_to_vector(light_theta, light_phi))
+        prog["irradiance"].value = tuple(float(v) for v in irradiance)
+        vbo = ctx.buffer(quad.tobytes())
+        objects.append(vbo)
+        image = _draw(ctx, objects, prog, (camera.width, camera.height),
+                      [(vbo, "2f 2f", "position", "texcoord")], moderngl.TRIANGLE_STRIP)
+    # GL's first row is the bottom one; images start at the top.
+    return np.ascontiguousarray(image[::-1]) * np.float32(exposure)
+
+
+def save_png(path, linear_rgb, exposure: float = 1.0) -> None:
+    """Write linear RGB (H, W, 3) as an 8-bit sRGB PNG, atomically.
+
+    Values are scaled by ``exposure``, encoded with the sRGB transfer
+    function (IEC 61966-2-1, via ``colour.cctf_encoding``), clipped to
+    [0, 1] and rounded to 8 bits; +inf saturates to white.  The file is
+    written to a temporary name beside ``path``, fsynced and renamed, so an
+    existing file is never left half-written.
+    """
+    path = Path(path)
+    rgb = np.asarray(linear_rgb, dtype=np.float64)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
+        raise DataError(f"{path}: image shape {rgb.shape}, expected (H, W, 3)")
+    if np.isnan(rgb).any():
+        idx = tuple(int(i) for i in np.argwhere(np.isnan(rgb))[0])
+        raise DataError(f"{path}: image pixel {idx[:2]} channel {idx[2]} is NaN")
+    scaled = np.clip(rgb * float(exposure), 0.0, 1.0)  # clip first: the sRGB curve is for [0, 1]
+    encoded = np.clip(colour.cctf_encoding(scaled, function="sRGB"), 0.0, 1.0)
+    codes = np.rint(encoded * 255.0).astype(np.uint8)
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(codes[..., ::-1]))  # OpenCV wants BGR
+    if not ok:
+        raise DataError(f"{path}: PNG encoding failed")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(png.tobytes())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,8 @@
+#version 330 core
+// A full-screen quad drawn as a 4-vertex triangle strip without vertex
+// buffers: one fragment per framebuffer pixel, i.e. per texel.
+void main()
+{
+    vec2 corner = vec2(float(gl_VertexID & 1), float((gl_VertexID >> 1) & 1));
+    gl_Position = vec4(corner * 2.0 - 1.0, 0.0, 1.0);
+}
