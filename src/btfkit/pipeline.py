@@ -26,12 +26,12 @@ def load_rig(path=None) -> RigConfig:
 
 
 def demo_plan() -> SessionPlan:
-    """Every camera and light; auto exposure: a 1/8 s preview, then brackets
+    """Every camera and light; auto exposure: a 1/60 s preview, then brackets
     4 stops apart (at most 3) wherever the frame saturates."""
     return SessionPlan(
         sample_id="sim-demo",
         notes="btfkit demo on the embedded simulated dome",
-        exposure=ExposureConfig(mode="auto", brackets_s=[0.125], step_stops=4.0, max_brackets=3),
+        exposure=ExposureConfig(mode="auto", brackets_s=[1.0 / 60.0], step_stops=4.0, max_brackets=3),
     )
 
 

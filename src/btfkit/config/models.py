@@ -120,7 +120,7 @@ class SensorSimConfig(_Model):
     gain_e_per_dn: PositiveFloat = 1.5
     read_noise_e: float = Field(default=3.0, ge=0)
     sensitivity: tuple[float, float, float] = Field(
-        default=(6.0e5, 7.0e5, 5.5e5),
+        default=(4.0e6, 4.0e6, 4.0e6),
         description="electrons per second per unit radiance, per channel",
     )
 

@@ -9,6 +9,7 @@ results are assembled into parameter maps and written with
 from __future__ import annotations
 
 import os
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -71,7 +72,7 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
     tiles = list(cube.tiles())
     jobs = [(str(cube.path), t, options) for t in tiles]
     workers = workers or os.cpu_count() or 1
-    pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 and len(jobs) > 1 else None
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) if workers > 1 and len(jobs) > 1 else None
     results = pool.map(fit_tile, jobs) if pool else map(fit_tile, jobs)
     try:
         for done, ((r0, r1, c0, c1), p, e, re) in enumerate(results, 1):

@@ -18,6 +18,7 @@ the cube itself (V·L·R·C·3 float32) plus one decoded image set per worker.
 from __future__ import annotations
 
 import os
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ from ..store.cube import MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEE
 from ..store.dataset import Dataset
 from .hdr import merge_exposures
 from .raw import decode_raw
-from .rectify import flag_at, full_to_binned, project_texels, sample_at, texel_directions
+from .rectify import cfa_channel_offsets, flag_at, project_texels, sample_channels_at, texel_directions
 
 __all__ = ["PairJob", "process_pair", "build_cube"]
 
@@ -69,9 +70,10 @@ def process_pair(job: PairJob):
     )
     grid = cal.grid
     px_full, seen = project_texels(cc.camera, grid)
-    px = full_to_binned(px_full, 2)
-    values = sample_at(rate, px)
-    sat = flag_at(all_sat, px)
+    offsets = cfa_channel_offsets(raws[0].pattern)
+    values = sample_channels_at(rate, px_full, offsets)
+    # a texel is saturated if any channel's bilinear neighbours are
+    sat = np.any([flag_at(all_sat, (px_full - off) / 2.0) for off in offsets], axis=0)
     wi, dist_l = texel_directions(grid, lc.position)
     e_n = lc.intensity[None, None, :] / (dist_l**2)[..., None]
     btf = values / np.asarray(cc.radiometric)[None, None, :] / e_n
@@ -131,7 +133,7 @@ def build_cube(
         results = map(process_pair, jobs)
         pool = None
     else:
-        pool = ProcessPoolExecutor(max_workers=workers)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
         results = pool.map(process_pair, jobs, chunksize=max(1, len(jobs) // (8 * workers)))
     try:
         for v, l, vals, m in results:

@@ -7,7 +7,12 @@ bilinear neighbours include a flagged pixel inherit the flag.
 
 Images decoded at half size (2×2 CFA binning) have pixel (i, j) centred at
 full-resolution coordinates (2j + 0.5, 2i + 0.5), so a full-resolution
-position x maps to (x − 0.5)/2 in the binned image.
+position x maps to (x − 0.5)/2 in the binned image.  Each colour channel of
+a binned pixel, though, was measured at its own CFA site(s): for RGGB, R at
+(2j, 2i), B at (2j + 1, 2i + 1), G at the mean of its two sites.  Sampling
+every channel at the block centre would shift R and B by half a
+full-resolution pixel in opposite directions (colour fringes at edges), so
+each channel is sampled at its own site offset (``cfa_channel_offsets``).
 
 Directions are exact per texel (near cameras and lights): ω_r from the texel
 centre to the camera centre, ω_i to the light, and the irradiance a light
@@ -21,7 +26,7 @@ import numpy as np
 
 from ..geometry import PinholeCamera, SampleGrid
 
-__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "full_to_binned"]
+__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "full_to_binned", "cfa_channel_offsets", "sample_channels_at"]
 
 
 def texel_directions(grid: SampleGrid, point) -> tuple[np.ndarray, np.ndarray]:
@@ -51,6 +56,29 @@ def full_to_binned(px, binning: int = 2):
     if binning == 1:
         return np.asarray(px, dtype=np.float64)
     return (np.asarray(px, dtype=np.float64) - (binning - 1) / 2.0) / binning
+
+
+def cfa_channel_offsets(pattern) -> np.ndarray:
+    """(x, y) offset (3, 2) of each channel's CFA site(s) within a 2×2 block,
+    in full-resolution pixels; ``pattern`` is 2×2 channel indices (0 R, 1 G, 2 B)."""
+    pattern = np.asarray(pattern)
+    out = np.zeros((3, 2))
+    for ch in range(3):
+        ys, xs = np.nonzero(pattern == ch)
+        if xs.size == 0:
+            raise ValueError(f"CFA pattern {pattern.tolist()} has no channel {ch}")
+        out[ch] = xs.mean(), ys.mean()
+    return out
+
+
+def sample_channels_at(image: np.ndarray, px_full: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Bilinear samples (..., C) of a 2×2-binned image at full-resolution
+    positions, each channel at its own CFA site offset."""
+    out = []
+    for ch in range(image.shape[-1]):
+        px = (np.asarray(px_full, dtype=np.float64) - offsets[ch]) / 2.0
+        out.append(sample_at(image[..., ch], px))
+    return np.stack(out, axis=-1)
 
 
 def sample_at(image: np.ndarray, px: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from ...store.calibration import Calibration, CameraCalibration, LightCalibratio
 from .dng import write_dng
 from .markers import default_marker_layout
 from .material import default_material
-from .optics import CameraFootprint, SimScene, render_radiance
+from .optics import CameraFootprint, SimScene, camera_footprint, render_radiance
 from .sensor import SensorModel, expose
 
 __all__ = ["SimDome", "SimCamera", "SimLights", "camera_from_config"]
@@ -94,7 +94,7 @@ class SimDome:
     # -- rendering ---------------------------------------------------------
     def footprint(self, camera_id: str) -> CameraFootprint:
         if camera_id not in self._footprints:
-            self._footprints[camera_id] = CameraFootprint(self.scene, self.cameras[camera_id], supersample=self.supersample)
+            self._footprints[camera_id] = camera_footprint(self.scene, self.cameras[camera_id], supersample=self.supersample)
         return self._footprints[camera_id]
 
     def radiance(self, camera_id: str, light_id: str | None) -> np.ndarray:
