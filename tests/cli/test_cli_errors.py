@@ -1,0 +1,78 @@
+"""Bad input at the command line: one line on stderr, non-zero exit, no traceback."""
+
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "btfkit", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def _one_line_error(p, *needles):
+    assert p.returncode != 0
+    assert "Traceback" not in p.stderr
+    lines = [l for l in p.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("btfkit: error: ")
+    for n in needles:
+        assert n in lines[0]
+
+
+def test_bad_rig_config(tmp_path):
+    rig = tmp_path / "rig.toml"
+    from btfkit.config.loading import default_rig  # noqa: F401  (the embedded rig is the template)
+    from importlib import resources
+
+    text = resources.files("btfkit.config").joinpath("default_rig.toml").read_text()
+    rig.write_text(text.replace("cols = 48", 'cols = "four"'))
+    p = run("config", "check", str(rig))
+    _one_line_error(p, str(rig), "sample.cols")
+    plan = tmp_path / "plan.toml"
+    plan.write_text('sample_id = "x"\n')
+    p = run("--quiet", "capture", str(plan), "--rig", str(rig), "--out", str(tmp_path / "s"))
+    _one_line_error(p, str(rig))
+    assert not (tmp_path / "s").exists()
+
+
+def test_missing_files(tmp_path):
+    _one_line_error(run("config", "check", str(tmp_path / "nope.toml")), "nope.toml", "no such file")
+    _one_line_error(run("process", str(tmp_path / "nosession"), "--out", str(tmp_path / "c.zarr")), "nosession")
+    _one_line_error(run("fit", str(tmp_path / "nocube.zarr"), "--out", str(tmp_path / "fit")), "nocube.zarr")
+    _one_line_error(run("render", str(tmp_path / "nofit"), "-o", str(tmp_path / "x.png")), "nofit")
+
+
+def test_verify_reports_missing_frame(tmp_path):
+    from btfkit.store.dataset import create_dataset
+
+    ds = create_dataset(tmp_path / "s", session_id="s", sample_id="x", rig={})
+    f = ds.add_frame(b"abc", camera="c", serial="S", light="L", exposure_s=0.1, iso=100, bracket=0)
+    ds.commit()
+    assert run("dataset", "verify", str(tmp_path / "s")).returncode == 0
+    (tmp_path / "s" / f.file).unlink()
+    p = run("dataset", "verify", str(tmp_path / "s"))
+    assert p.returncode == 1 and "missing" in p.stdout
+
+
+def test_corrupt_dng_in_dataset(tmp_path):
+    """A truncated DNG in a session: `process` names the file, exits non-zero
+    and leaves no cube behind."""
+    from btfkit.config import ExposureConfig, SessionPlan, default_rig
+    from btfkit.rig.session import run_session
+    from btfkit.rig.sim.dome import SimCamera, SimDome, SimLights
+    from btfkit.store.calibration import write_calibration
+
+    rig = default_rig()
+    dome = SimDome(rig)
+    plan = SessionPlan(sample_id="x", cameras=["cam0"], lights=["L00"], exposure=ExposureConfig(mode="fixed", brackets_s=[0.01]))
+    run_session(rig, plan, tmp_path / "s", {"cam0": SimCamera(dome, "cam0")}, SimLights(dome))
+    write_calibration(tmp_path / "s" / "calibration.json", dome.true_calibration())
+    frame = tmp_path / "s" / "raw" / "cam0" / "L00_b0.dng"
+    blob = frame.read_bytes()
+    frame.write_bytes(blob[: len(blob) // 2])
+    p = run("--quiet", "process", str(tmp_path / "s"), "--out", str(tmp_path / "c.zarr"), "--workers", "1")
+    _one_line_error(p, "L00_b0.dng")
+    assert not (tmp_path / "c.zarr").exists()
+    p = run("dataset", "verify", str(tmp_path / "s"))
+    assert p.returncode == 1 and "L00_b0.dng" in p.stdout
