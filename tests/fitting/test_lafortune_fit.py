@@ -116,7 +116,8 @@ def test_noise_free_parameters_are_recovered(dirs, name):
 @pytest.mark.parametrize("n", [0.5, 1e4])
 def test_exponents_at_the_bounds(n):
     wi, wr = bonn_subsample()
-    truth = material([0.2, 0.1, 0.1], [0.5, 0.4, 0.3], [-1.0, -1.0, 1.0], n)
+    # ρ_s within the default albedo bound: α = ρ_s·2π/(n + 2) ≤ 1
+    truth = material([0.2, 0.1, 0.1], [0.3, 0.25, 0.2], [-1.0, -1.0, 1.0], n)
     y = btf_value(truth, wi, wr)
     fit = fit_texel(y, wi, wr, options=ACCURATE)
     for a in (fit.params.rho_d, fit.params.rho_s, fit.params.lobe_c, fit.params.lobe_n):
@@ -142,12 +143,14 @@ def test_grazing_directions():
 
 def test_value_scale_does_not_matter():
     """Dark and bright texels (1e-8, 1e4, and 1e∓300 where squares leave the
-    float range): ρ scales, the lobe shape does not."""
+    float range): ρ scales, the lobe shape does not.  (The albedo bound is in
+    absolute units, so it is lifted here.)"""
     wi, wr = small_dome()
     y = btf_value(ANISO, wi, wr)
-    ref = fit_texel(y, wi, wr, options=ACCURATE)
+    unbounded = FitOptions(xtol_rel=1e-10, max_evals=1000, max_lobe_albedo=None)
+    ref = fit_texel(y, wi, wr, options=unbounded)
     for k in (1e-8, 1e4, 1e-300, 1e300):
-        fit = fit_texel(k * y, wi, wr, options=ACCURATE)
+        fit = fit_texel(k * y, wi, wr, options=unbounded)
         # both fits stop within solver tolerance of the same optimum
         np.testing.assert_allclose(fit.params.rho_d, k * ref.params.rho_d, rtol=1e-6)
         np.testing.assert_allclose(fit.params.rho_s, k * ref.params.rho_s, rtol=1e-6)
@@ -155,7 +158,7 @@ def test_value_scale_does_not_matter():
         np.testing.assert_allclose(fit.params.lobe_n, ref.params.lobe_n, rtol=1e-6)
         assert fit.rmse == pytest.approx(k * ref.rmse, rel=1e-3, abs=k * 1e-9 * np.max(y))
     # weights far from 1 only change the objective by a constant factor
-    huge = fit_texel(y, wi, wr, options=ACCURATE, weights=np.full(len(y), 1e300))
+    huge = fit_texel(y, wi, wr, options=unbounded, weights=np.full(len(y), 1e300))
     np.testing.assert_allclose(huge.params.rho_s, ref.params.rho_s, rtol=1e-6)
 
 
@@ -343,6 +346,7 @@ def test_integer_weights_equal_repeated_samples():
 
 
 def test_nnls2_matches_scipy():
+    """The closed-form 2-unknown bounded least squares against scipy's BVLS."""
     rng = np.random.default_rng(11)
     for trial in range(300):
         d = 12
@@ -354,38 +358,65 @@ def test_nnls2_matches_scipy():
             lobe = np.zeros(d)  # the lobe misses every sample
         w = rng.uniform(0.1, 2, d)
         y = rng.normal(0, 1, d) + rng.uniform(-1, 2) * a + rng.uniform(-1, 2) * a * lobe
+        s_max = np.inf if trial % 3 == 0 else rng.uniform(0, 2)
         s = a * lobe
-        got = lf._nnls2(w @ (a * a), w @ (a * s), w @ (s * s), w @ (a * y), w @ (s * y))
+        got = lf._nnls2(w @ (a * a), w @ (a * s), w @ (s * s), w @ (a * y), w @ (s * y), s_max)
         sw = np.sqrt(w)
         design = np.column_stack([sw * a, sw * s])
-        ref, _ = optimize.nnls(design, sw * y)
-        # compare objective values (the minimiser is not unique when the
-        # columns are collinear); both are exact up to rounding
+        ref = optimize.lsq_linear(design, sw * y, bounds=([0, 0], [np.inf, s_max]), method="bvls", tol=1e-14).x
+        # Compare objective values (the minimiser is not unique when the
+        # columns are collinear); the closed form is exact up to rounding.
         cost = lambda x: np.sum((design @ np.asarray(x) - sw * y) ** 2)
-        assert min(got) >= 0
+        assert got[0] >= 0 and 0 <= got[1] <= s_max
         assert cost(got) <= cost(ref) * (1 + 1e-12) + 1e-12
         if np.linalg.cond(design) < 1e6:
             np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-10)
 
 
-@pytest.mark.parametrize("n_lobes", [1, 2])
-def test_projected_gradient_matches_finite_differences(n_lobes):
+def test_lobe_albedo_bound():
+    """A glossy texel whose specular samples are masked (as saturation does):
+    nothing in the data limits ρ_s, the energy bound does."""
+    wi, wr = small_dome()
+    y = btf_value(GLOSSY, wi, wr)
+    lobe = btf_value(LafortuneParams(np.zeros(3), np.ones(3), GLOSSY.lobe_c, GLOSSY.lobe_n), wi, wr)[:, 0]
+    valid = lobe < 0.1 * np.max(lobe)
+    rng = np.random.default_rng(4)
+    noisy = y + rng.normal(0, 0.002, y.shape)
+    bounded = fit_texel(noisy, wi, wr, valid=valid)
+    free = fit_texel(noisy, wi, wr, valid=valid, options=FitOptions(max_lobe_albedo=None))
+    for fit in (bounded, free):
+        _assert_finite(fit)
+    g = (bounded.params.lobe_n[0] + 2) / (2 * np.pi)
+    assert np.all(bounded.params.rho_s <= g * (1 + 1e-12))
+    # without the bound the fit runs off to a lobe that peaks between samples
+    g_free = (free.params.lobe_n[0] + 2) / (2 * np.pi)
+    assert np.max(free.params.rho_s / g_free) > 10
+    # the bound holds whatever the data: here with a tighter one
+    tight = fit_texel(y, wi, wr, options=FitOptions(max_lobe_albedo=0.1))
+    g = (tight.params.lobe_n[0] + 2) / (2 * np.pi)
+    assert np.all(tight.params.rho_s <= 0.1 * g * (1 + 1e-12))
+
+
+@pytest.mark.parametrize("n_lobes,albedo_max", [(1, np.inf), (2, np.inf), (1, 0.2), (2, 0.2)])
+def test_projected_gradient_matches_finite_differences(n_lobes, albedo_max):
     wi, wr = bonn_subsample(200)
     rng = np.random.default_rng(n_lobes)
     y = btf_value(ANISO, wi, wr) + rng.normal(0, 0.05, (len(wi), 3))
     w = rng.uniform(0.5, 2.0, (len(wi), 3))
     yv, wv, a, p = lf._prepare(y, wi, wr, None, w, True)
-    problem = lf._TexelProblem(yv, wv, a, p, n_lobes)
-    checked = 0
+    # with albedo_max = 0.2 the bound is active in some channels at some points
+    problem = lf._TexelProblem(yv, wv, a, p, n_lobes, albedo_max)
+    checked = at_bound = 0
     for _ in range(20):
         x = np.concatenate(
             [[*rng.uniform(-1.5, 1.5, 3), rng.uniform(0, 4)]]
             + [[*rng.uniform(-1, 1, 3), rng.uniform(0, 3)] for _ in range(n_lobes - 1)]
         )
         c, n, _, _ = problem.lobes(x)
-        rho_d, rho_s = problem.albedos(problem.lobe_terms(c, n)[0].sum(axis=0))
-        if not np.all(rho_s > 0):
+        rho_d, albedo = problem.albedos(problem.lobe_terms(c, n)[0].sum(axis=0) * (n[0] + 2) / (2 * np.pi))
+        if not np.all(albedo > 0):
             continue  # the lobe shape has no influence where ρ_s = 0
+        at_bound += int(np.any(albedo == albedo_max))
         grad = np.zeros(x.size)
         problem.objective(x, grad)
         fd = np.zeros(x.size)
@@ -400,6 +431,7 @@ def test_projected_gradient_matches_finite_differences(n_lobes):
         np.testing.assert_allclose(grad, fd, rtol=0, atol=1e-5 * np.linalg.norm(fd) + 1e-9)
         checked += 1
     assert checked >= 5
+    assert at_bound > 0 or albedo_max == np.inf
 
 
 def test_inline_lobe_kernel_matches_reflectance():

@@ -25,8 +25,7 @@ def spherical_to_vector(theta, phi) -> np.ndarray:
 
     x = sin θ cos φ, y = sin θ sin φ, z = cos θ; broadcasts, last axis is xyz.
     """
-    theta = np.asarray(theta, dtype=np.float64)
-    phi = np.asarray(phi, dtype=np.float64)
+    theta, phi = np.broadcast_arrays(np.asarray(theta, dtype=np.float64), np.asarray(phi, dtype=np.float64))
     s = np.sin(theta)
     return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
 

@@ -89,13 +89,32 @@ def _clamped_exponent(n):
     return np.clip(n, EXPONENT_MIN, EXPONENT_MAX)
 
 
+def _working_dtype(*arrays):
+    """The float dtype lobes are evaluated and returned in: at least float32.
+
+    float16 cannot hold the intermediates n·log b (n up to 1e4) nor the
+    derivative n·b^(n−1), which is ≈ n near a sharp lobe's peak and grows
+    past float16's maximum (65504) as soon as rounded directions make b
+    slightly exceed 1; float32 is also what the shaders compute in.
+    """
+    out = np.result_type(*arrays)
+    if not np.issubdtype(out, np.floating):
+        out = np.dtype(np.float64)
+    return np.promote_types(out, np.float32)
+
+
 def lobe_value(c, n, wi, wr):
-    """max(0, b)^n evaluated as exp(n·log b), zero where b ≤ BASE_MIN."""
-    b = lobe_base(c, wi, wr)
-    n = _clamped_exponent(np.asarray(n, dtype=b.dtype))
+    """max(0, b)^n evaluated as exp(n·log b), zero where b ≤ BASE_MIN.
+
+    float64 for float64 inputs, else float32 (see ``_working_dtype``).
+    """
+    c, wi, wr = np.asarray(c), np.asarray(wi), np.asarray(wr)
+    work = _working_dtype(c, wi, wr)
+    b = lobe_base(c.astype(work, copy=False), wi.astype(work, copy=False), wr.astype(work, copy=False))
+    n = _clamped_exponent(np.asarray(n, dtype=work))
     positive = b > BASE_MIN
     logb = np.log(np.where(positive, b, 1.0))
-    return np.where(positive, np.exp(n * logb), 0.0).astype(b.dtype, copy=False)
+    return np.where(positive, np.exp(n * logb), 0.0)
 
 
 def lobe_value_and_grad(c, n, wi, wr):
@@ -103,19 +122,22 @@ def lobe_value_and_grad(c, n, wi, wr):
 
     d/dC_k = n·b^(n−1)·ω_r,k ω_i,k,  d/dn = bⁿ·log b; both zero where
     b ≤ BASE_MIN (the value is identically zero there).  b^(n−1) is formed
-    as value/b so it never overflows where the value is finite.  Where n is
-    clamped the derivative with respect to n is zero.
+    as value/b, before multiplying by n, so it never overflows where the
+    value and the derivative are finite.  Where n is clamped the derivative
+    with respect to n is zero.  float64 for float64 inputs, else float32.
     """
-    wi = np.asarray(wi)
-    wr = np.asarray(wr)
-    b = lobe_base(c, wi, wr)
-    n_raw = np.asarray(n, dtype=b.dtype)
-    n_cl = _clamped_exponent(n_raw)
+    c, wi, wr = np.asarray(c), np.asarray(wi), np.asarray(wr)
+    work = _working_dtype(c, wi, wr)
+    wi = wi.astype(work, copy=False)
+    wr = wr.astype(work, copy=False)
+    b = lobe_base(c.astype(work, copy=False), wi, wr)
+    n_raw = np.asarray(n, dtype=np.promote_types(work, np.asarray(n).dtype))
+    n_cl = _clamped_exponent(n_raw).astype(work, copy=False)
     positive = b > BASE_MIN
     bs = np.where(positive, b, 1.0)
     logb = np.log(bs)
     value = np.where(positive, np.exp(n_cl * logb), 0.0)
-    dvalue_db = np.where(positive, n_cl * value / bs, 0.0)
+    dvalue_db = np.where(positive, n_cl * (value / bs), 0.0)
     d_c = dvalue_db[..., None] * (wi * wr)
     inside = (n_raw >= EXPONENT_MIN) & (n_raw <= EXPONENT_MAX)
     d_n = np.where(positive & inside, value * logb, 0.0)

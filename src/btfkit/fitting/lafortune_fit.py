@@ -1,0 +1,612 @@
+"""Per-texel fit of Lafortune lobes to BTF samples, by variable projection.
+
+For a fixed lobe shape (C, n) the model value of sample d, channel c is
+linear in the two albedos of that channel,
+
+    m_dc = ρ_d,c · a_d + ρ_s,c · a_d · L_d,    L_d = Σ_j max(0, b_dj)^n_j,
+
+with a_d = max(0, cos θ_i) when the cube includes cos θ_i and 1 otherwise.
+The weighted least-squares problem min Σ w_dc (y_dc − m_dc)² therefore
+separates (Golub & Pereyra, "The differentiation of pseudo-inverses and
+nonlinear least squares problems whose variables separate", SIAM J. Numer.
+Anal. 10, 1973): ρ is solved exactly by a 2-unknown bounded least squares
+per channel, and nlopt optimises only the lobe shape.
+
+The specular unknown is the lobe albedo α = ρ_s·2π/(n₁ + 2), the fraction
+of light a Phong-like lobe reflects at normal incidence (Lafortune &
+Willems, "Using the modified Phong reflectance model for physically based
+rendering", KU Leuven CW 197, 1994; the simulator's materials use the same
+normalisation), bounded by 0 ≤ α ≤ ``max_lobe_albedo``.  Without that bound
+a sparse dome admits lobes that peak between the samples, are ~10⁻¹⁰⁰ at
+every sample and carry ρ_s ~ 10¹⁰⁰.  Because the box 0 ≤ ρ_d, 0 ≤ α ≤ α_max
+does not depend on the lobe shape, the gradient of the projected objective
+is the partial derivative at the optimal (ρ_d, α) (Danskin's theorem), so
+the analytic lobe derivatives give it directly.
+
+Nonlinear variables, per lobe: three coefficients and log n, with log n in
+[log EXPONENT_MIN, log EXPONENT_MAX].  The first lobe's coefficients u are
+used as C = u / max_k |u_k| (the normalisation of ``reflectance.lafortune``):
+for one lobe the projected objective is invariant under u → k·u (ρ_s absorbs
+kⁿ), so it is a smooth function of u and the normalisation only keeps lobe
+values ≤ 1.  Further lobes use C directly in [−1, 1]³.
+
+Several starts are screened by one objective evaluation each and the best
+``n_refine`` are refined locally: a dome samples sharp lobes sparsely, so
+the objective has several basins along n.  Where the exact NNLS sets ρ_s = 0
+in every channel the objective does not depend on the lobe shape at all (a
+flat region without gradient); such starts have the diffuse-only cost and
+rank last in the screening.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import nlopt
+import numpy as np
+
+from ..errors import FitError
+from ..reflectance import (
+    BASE_MIN,
+    EXPONENT_MAX,
+    EXPONENT_MIN,
+    MAX_LOBES,
+    LafortuneParams,
+)
+
+__all__ = [
+    "DEFAULT_STARTS",
+    "FitOptions",
+    "FitStatus",
+    "TexelFit",
+    "fit_texel",
+    "fit_texels",
+    "n_parameters",
+]
+
+#: Initial single-lobe guesses ((C_x, C_y, C_z), n): standard (mirror)
+#: reflection at exponents a decade apart, two anisotropic lobes and a
+#: retro-reflective one.
+DEFAULT_STARTS: tuple = (
+    ((-1.0, -1.0, 1.0), 3.0),
+    ((-1.0, -1.0, 1.0), 30.0),
+    ((-1.0, -1.0, 1.0), 300.0),
+    ((-1.0, -1.0, 1.0), 3000.0),
+    ((-1.0, -0.5, 1.0), 30.0),
+    ((-0.5, -1.0, 1.0), 30.0),
+    ((1.0, 1.0, 1.0), 10.0),
+)
+
+_LOG_N_MIN = math.log(EXPONENT_MIN)
+_LOG_N_MAX = math.log(EXPONENT_MAX)
+#: Bounds of the first lobe's unnormalised coefficients u.  The objective
+#: does not depend on |u|, so any bound above 1 reaches every normalised C
+#: while starts (max|u| = 1) stay inside the box as the algorithms require.
+_U_BOUND = 2.0
+#: det of the 2×2 normal equations below this fraction of Saa·Sss means the
+#: lobe and diffuse columns are collinear: solve with one of them only.
+_COLLINEAR = 1e-12
+
+
+class FitStatus(enum.IntEnum):
+    """How a texel's fit ended (stored as int8 in ``fit_texels``' info)."""
+
+    CONVERGED = 0  #: the local solver met its tolerance
+    MAX_EVALS = 1  #: the local solver used ``max_evals``; best point kept
+    STOPPED = 2  #: nlopt stopped early (round-off, failure); best point kept
+    DIFFUSE_ONLY = 3  #: ``n_lobes`` is 0, or too few valid samples for a lobe
+    BLACK = 4  #: no positive valid value: all ρ = 0
+    NO_DATA = 5  #: no valid sample: all ρ = 0
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of the per-texel Lafortune fit.
+
+    algorithm: an nlopt local algorithm name (``LD_*`` with the analytic
+    gradient, ``LN_*`` derivative-free).  The default, LD_SLSQP, refining
+    the two best-screened starts, leaves the fewest texels in a wrong basin:
+    on noisy glossy data (60-sample dome, 400-pair Bonn subsample) 0.3–1.3%
+    of texels end with a residual above the χ² 99.9% quantile, against
+    0.7–3% for LD_LBFGS, which needs about 25% fewer evaluations (~100 per
+    texel against ~125); LN_BOBYQA needs over twice as many.
+    max_evals: objective evaluations per local run.
+    xtol_rel: relative step tolerance of the local runs; the same value is
+    used as absolute tolerance for variables near zero.
+    starts: single-lobe initial guesses ((C_x, C_y, C_z), n); lobe j > 1 of a
+    multi-lobe start takes guess (i + j) mod len(starts) at 0.9 times its C.
+    random_starts: extra starts with C uniform in [−1, 1]³ and log n uniform,
+    drawn once from ``seed`` (the same for every texel, whatever the tiling).
+    n_refine: how many of the screened starts are refined locally; a fit of
+    several lobes needs more (all starts, say) than one of a single lobe.
+    max_lobe_albedo: bound on α = ρ_s·2π/(n₁ + 2), the light fraction the
+    lobes reflect at normal incidence (energy conservation: 1 for values in
+    sr⁻¹, the cube's unit); None leaves ρ_s unbounded above.  For several
+    lobes only the first one's exponent enters the bound.
+    dtype: output float dtype ("float64" or "float32").
+    """
+
+    n_lobes: int = 1
+    cos_included: bool = True
+    algorithm: str = "LD_SLSQP"
+    max_evals: int = 200
+    xtol_rel: float = 1e-7
+    starts: tuple = DEFAULT_STARTS
+    random_starts: int = 0
+    n_refine: int = 2
+    max_lobe_albedo: float | None = 1.0
+    seed: int = 0
+    dtype: str = "float64"
+
+    def __post_init__(self):
+        if not 0 <= self.n_lobes <= MAX_LOBES:
+            raise FitError(f"FitOptions.n_lobes: {self.n_lobes} not in 0..{MAX_LOBES}")
+        name = str(self.algorithm)
+        # AUGLAG needs a subsidiary optimiser and constraints this fit has not
+        if not hasattr(nlopt, name) or not name.startswith(("LD_", "LN_")) or "AUGLAG" in name:
+            raise FitError(f"FitOptions.algorithm: {self.algorithm!r} is not an nlopt local algorithm")
+        if self.max_evals < 1:
+            raise FitError(f"FitOptions.max_evals: {self.max_evals} < 1")
+        if not (0.0 < self.xtol_rel < 1.0):
+            raise FitError(f"FitOptions.xtol_rel: {self.xtol_rel} not in (0, 1)")
+        if self.n_refine < 1:
+            raise FitError(f"FitOptions.n_refine: {self.n_refine} < 1")
+        if self.max_lobe_albedo is not None and not self.max_lobe_albedo > 0:
+            raise FitError(f"FitOptions.max_lobe_albedo: {self.max_lobe_albedo} is not > 0")
+        if self.random_starts < 0:
+            raise FitError(f"FitOptions.random_starts: {self.random_starts} < 0")
+        if self.dtype not in ("float64", "float32", np.float64, np.float32):
+            raise FitError(f"FitOptions.dtype: {self.dtype!r} is not float64 or float32")
+        if self.n_lobes > 0 and len(self.starts) + self.random_starts == 0:
+            raise FitError("FitOptions.starts: no start for a lobe fit")
+        for i, start in enumerate(self.starts):
+            try:
+                c, n = start
+                c = np.asarray(c, dtype=np.float64)
+                n = float(n)
+            except (TypeError, ValueError):
+                raise FitError(f"FitOptions.starts[{i}]: expected ((Cx, Cy, Cz), n)") from None
+            if c.shape != (3,) or not np.all(np.isfinite(c)) or not np.max(np.abs(c)) > 0:
+                raise FitError(f"FitOptions.starts[{i}]: C must be 3 finite values, not all zero")
+            if not EXPONENT_MIN <= n <= EXPONENT_MAX:
+                raise FitError(f"FitOptions.starts[{i}]: n = {n} outside [{EXPONENT_MIN}, {EXPONENT_MAX}]")
+
+
+@dataclass
+class TexelFit:
+    """Result of :func:`fit_texel`.
+
+    params: rho_d (C,), rho_s (C,), lobe_c (K, 3), lobe_n (K,), first lobe
+    normalised (max|C| = 1); rmse: root mean square residual, unweighted,
+    over the valid samples and all channels; n_valid: valid samples;
+    n_evals: objective evaluations; status: :class:`FitStatus`.
+    """
+
+    params: LafortuneParams
+    rmse: float
+    n_valid: int
+    n_evals: int
+    status: FitStatus
+
+
+def n_parameters(n_lobes: int, n_channels: int) -> int:
+    """Free parameters of the model: ρ_d, ρ_s per channel and the lobe shapes.
+
+    The first lobe has 2 free coefficients (its scale is ρ_s's) and n; every
+    further lobe 3 coefficients and n.  A diffuse model has ρ_d only.
+    """
+    if n_lobes == 0:
+        return n_channels
+    return 2 * n_channels + _lobe_dof(n_lobes)
+
+
+def _lobe_dof(n_lobes: int) -> int:
+    return 3 + 4 * (n_lobes - 1) if n_lobes else 0
+
+
+# --- start points --------------------------------------------------------------
+
+
+def _start_vectors(options: FitOptions) -> list[np.ndarray]:
+    """Nonlinear start vectors x = [u or C (3), log n] per lobe."""
+    guesses = [(np.asarray(c, dtype=np.float64), float(n)) for c, n in options.starts]
+    rng = np.random.default_rng(options.seed)
+    for _ in range(options.random_starts):
+        c = rng.uniform(-1.0, 1.0, 3)
+        n = math.exp(rng.uniform(_LOG_N_MIN, _LOG_N_MAX))
+        guesses.append((c, n))
+    out = []
+    for i in range(len(guesses)):
+        x = []
+        for j in range(options.n_lobes):
+            c, n = guesses[(i + j) % len(guesses)]
+            c = c / np.max(np.abs(c))
+            if j > 0:
+                c = 0.9 * c
+            x.extend([*c, math.log(n)])
+        out.append(np.array(x))
+    return out
+
+
+def _bounds(n_lobes: int) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = [], []
+    for j in range(n_lobes):
+        cb = _U_BOUND if j == 0 else 1.0
+        lo.extend([-cb] * 3 + [_LOG_N_MIN])
+        hi.extend([cb] * 3 + [_LOG_N_MAX])
+    return np.array(lo), np.array(hi)
+
+
+# --- the projected problem of one texel ----------------------------------------
+
+
+def _nnls2(s_aa, s_as, s_ss, s_ay, s_sy, s_max=math.inf):
+    """argmin of q(d, s) = (d, s) S (d, s)ᵀ − 2 (d, s)·t over d ≥ 0, 0 ≤ s ≤ s_max.
+
+    S = [[s_aa, s_as], [s_as, s_ss]], t = (s_ay, s_sy): the weighted normal
+    equations of y ≈ d·a + s·a·L for one channel.  q is a convex quadratic
+    on a box: its minimum is the unconstrained one when that is feasible,
+    else the best of the minima on the edges s = 0, d = 0 and s = s_max,
+    each a clipped one-variable solution.  Plain floats: for a few channels
+    this is several times cheaper than numpy on arrays of length C.
+    """
+    det = s_aa * s_ss - s_as * s_as
+    if det > _COLLINEAR * s_aa * s_ss:
+        rd = (s_ss * s_ay - s_as * s_sy) / det
+        rs = (s_aa * s_sy - s_as * s_ay) / det
+        if rd >= 0.0 and 0.0 <= rs <= s_max:
+            return rd, rs
+    best = (0.0, 0.0)
+    best_q = 0.0
+    edges = [
+        (max(s_ay, 0.0) / s_aa if s_aa > 0.0 else 0.0, 0.0),
+        (0.0, min(max(s_sy, 0.0) / s_ss, s_max) if s_ss > 0.0 else 0.0),
+    ]
+    if s_max < math.inf:
+        edges.append((max(s_ay - s_max * s_as, 0.0) / s_aa if s_aa > 0.0 else 0.0, s_max))
+    for d, s_ in edges:
+        q = d * (d * s_aa + 2.0 * s_ * s_as - 2.0 * s_ay) + s_ * (s_ * s_ss - 2.0 * s_sy)
+        if q < best_q:
+            best, best_q = (d, s_), q
+    return best
+
+
+class _TexelProblem:
+    """The projected least-squares problem of one texel's valid samples.
+
+    y (D, C) values scaled to rms 1; w (D, C) weights scaled to mean 1;
+    a (D,) cos θ_i or 1; p (D, 3) the products ω_i,k ω_r,k, formed once;
+    albedo_max the bound of α in the units of y.  The lobe column is
+    S_d = g(n₁)·Σ_j v_dj with g(n) = (n + 2)/(2π), so that its coefficient is
+    the lobe albedo α and ρ_s = α·g(n₁).
+    Everything that does not depend on the lobe shape is precomputed so an
+    evaluation costs a few numpy calls on arrays of length D.
+    """
+
+    def __init__(self, y, w, a, p, n_lobes, albedo_max=math.inf):
+        self.y, self.w, self.a, self.p = y, w, a, p
+        self.n_lobes = n_lobes
+        self.albedo_max = albedo_max
+        self.pt = np.ascontiguousarray(p.T)
+        self.a_col = a[:, None]
+        self.minus_2a = -2.0 * a
+        wa2 = w * (a * a)[:, None]
+        way = w * a[:, None] * y
+        self.wa2_t = np.ascontiguousarray(wa2.T)
+        # one product with L gives Σ w a² L and Σ w a y L for every channel
+        self.stat_t = np.ascontiguousarray(np.hstack([wa2, way]).T)
+        self.s_aa = wa2.sum(axis=0).tolist()
+        self.s_ay = way.sum(axis=0).tolist()
+        self.n_ch = y.shape[1]
+        self.n_evals = 0
+        self.best_f = math.inf
+        self.best_x = None
+
+    def lobes(self, x):
+        """(C (K, 3), n (K,), m, k) at x: C with the first lobe normalised,
+        m = |u_k| the largest magnitude of the first lobe's u."""
+        xs = x.reshape(self.n_lobes, 4)
+        c = xs[:, :3].copy()
+        mags = [abs(u) for u in c[0].tolist()]
+        k = mags.index(max(mags))
+        m = max(mags[k], 1e-12)
+        c[0] /= m
+        return c, np.exp(xs[:, 3]), m, k
+
+    def lobe_terms(self, c, n):
+        """Lobe values v (K, D), log b and max(b, BASE_MIN).
+
+        The rules of ``reflectance.lafortune.lobe_value``: exactly zero where
+        b ≤ BASE_MIN, the power as exp(n·log b).  Multiplying by the mask
+        (rather than np.where) keeps the zero exact since exp(…) is finite.
+        """
+        b = c @ self.pt
+        bm = np.maximum(b, BASE_MIN)
+        logb = np.log(bm)
+        v = np.exp(n[:, None] * logb)
+        v *= b > BASE_MIN
+        return v, logb, bm
+
+    def albedos(self, column):
+        """Per-channel bounded (ρ_d, α) for the lobe column S (D,)."""
+        nc = self.n_ch
+        st = (self.stat_t @ column).tolist()
+        s_ss = (self.wa2_t @ (column * column)).tolist()
+        rd, al = [], []
+        for ch in range(nc):
+            d, s_ = _nnls2(self.s_aa[ch], st[ch], s_ss[ch], self.s_ay[ch], st[nc + ch], self.albedo_max)
+            rd.append(d)
+            al.append(s_)
+        return np.array(rd), np.array(al)
+
+    def residual(self, column, rho_d, albedo):
+        return self.y - self.a_col * (np.multiply.outer(column, albedo) + rho_d)
+
+    def solve(self, x):
+        """(C, n, ρ_d, ρ_s, residual) at nonlinear variables x."""
+        c, n, _, _ = self.lobes(x)
+        v, _, _ = self.lobe_terms(c, n)
+        g = _albedo_factor(n[0])
+        column = v.sum(axis=0) * g
+        rho_d, albedo = self.albedos(column)
+        return c, n, rho_d, albedo * g, self.residual(column, rho_d, albedo)
+
+    def objective(self, x, grad):
+        """Σ w r² at the optimal ρ; its gradient goes into ``grad`` if sized."""
+        self.n_evals += 1
+        c, n, m, k = self.lobes(x)
+        v, logb, bm = self.lobe_terms(c, n)
+        lobe_sum = v[0] if self.n_lobes == 1 else v.sum(axis=0)
+        g = _albedo_factor(n[0])
+        column = lobe_sum * g
+        rho_d, albedo = self.albedos(column)
+        r = self.residual(column, rho_d, albedo)
+        w_r = self.w * r
+        f = float(np.vdot(w_r, r))
+        if grad.size > 0:
+            # dF/dS_d = −2 a_d Σ_c w r α: (ρ_d, α) held at their optimum (Danskin).
+            g_s = self.minus_2a * (w_r @ albedo)
+            # dv/db = n·v/b and dv/dn = v·log b (both 0 where v = 0).  They
+            # are finite: v/b = b^(n−1) ≤ BASE_MIN^(−1/2) for n ≥ 1/2.
+            out = np.empty((self.n_lobes, 4))
+            out[:, :3] = g * ((v * (n[:, None] / bm) * g_s) @ self.p)
+            out[:, 3] = g * ((v * logb) @ g_s) * n
+            # S = g(n₁)·L: dg/d log n₁ = n₁/(2π)
+            out[0, 3] += n[0] / (2.0 * math.pi) * float(lobe_sum @ g_s)
+            # C₁ = u/m with m = |u_k|: dC₁/du = (I − C₁ e_kᵀ sgn u_k)/m
+            g0 = out[0, :3]
+            radial = float(np.dot(c[0], g0))
+            g0 /= m
+            g0[k] -= radial / m * math.copysign(1.0, x[k])
+            grad[:] = out.ravel()
+        if not math.isfinite(f):
+            f = 1e300
+        if f < self.best_f:
+            self.best_f, self.best_x = f, x.copy()
+        return f
+
+
+def _albedo_factor(n1) -> float:
+    """g(n) = (n + 2)/(2π): ρ_s = α·g(n₁) for a lobe albedo α."""
+    return (float(n1) + 2.0) / (2.0 * math.pi)
+
+
+def _run_local(problem: _TexelProblem, x0, options: FitOptions) -> int:
+    """One nlopt run from x0; returns the nlopt result code."""
+    dim = x0.size
+    opt = nlopt.opt(getattr(nlopt, options.algorithm), dim)
+    lo, hi = _bounds(problem.n_lobes)
+    opt.set_lower_bounds(lo)
+    opt.set_upper_bounds(hi)
+    opt.set_min_objective(problem.objective)
+    opt.set_maxeval(options.max_evals)
+    opt.set_xtol_rel(options.xtol_rel)
+    opt.set_xtol_abs(options.xtol_rel)
+    # Near a noisy minimum f ≈ σ²·N, and a relative change xtol² of f is a
+    # parameter step of about xtol·√N standard deviations: negligible.  On
+    # noise-free data f → 0 and this never stops the run early.
+    opt.set_ftol_rel(options.xtol_rel**2)
+    # failures (round-off, …) come back as result codes; the best point seen
+    # is kept by the problem whatever the code
+    opt.set_exceptions_enabled(False)
+    nlopt.srand(options.seed)  # only stochastic algorithms draw from it
+    opt.optimize(np.clip(x0, lo, hi))
+    return int(opt.last_optimize_result())
+
+
+def _status_of(code: int) -> FitStatus:
+    if code == nlopt.MAXEVAL_REACHED:
+        return FitStatus.MAX_EVALS
+    if code > 0:
+        return FitStatus.CONVERGED
+    return FitStatus.STOPPED
+
+
+# --- public functions -----------------------------------------------------------
+
+
+def _placeholder_lobes(options: FitOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Lobe shape reported when ρ_s = 0: the first start's (no information)."""
+    if options.n_lobes == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    x = _start_vectors(options)[0].reshape(options.n_lobes, 4)
+    return x[:, :3].copy(), np.exp(x[:, 3])
+
+
+def _prepare(values, wi, wr, valid, weights, cos_included):
+    """Valid samples of one texel as float64: values y (D', C), weights
+    w (D', C), a = cos θ_i or 1 (D',), and the products ω_i·ω_r (D', 3)."""
+    y = np.asarray(values, dtype=np.float64)
+    wi = np.asarray(wi, dtype=np.float64)
+    wr = np.asarray(wr, dtype=np.float64)
+    if y.ndim != 2 or y.shape[1] < 1:
+        raise FitError(f"values: expected shape (D, C), got {y.shape}")
+    d, n_ch = y.shape
+    for name, arr in (("wi", wi), ("wr", wr)):
+        if arr.shape != (d, 3):
+            raise FitError(f"{name}: expected shape ({d}, 3), got {arr.shape}")
+    ok = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(wi), axis=1) & np.all(np.isfinite(wr), axis=1)
+    if valid is not None:
+        valid = np.asarray(valid)
+        if valid.shape != (d,):
+            raise FitError(f"valid: expected shape ({d},), got {valid.shape}")
+        ok &= valid.astype(bool)
+    if weights is None:
+        w = np.ones((d, n_ch))
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape == (d,):
+            w = w[:, None]
+        if w.shape not in ((d, 1), (d, n_ch)):
+            raise FitError(f"weights: expected shape ({d},) or ({d}, {n_ch}), got {w.shape}")
+        w = np.broadcast_to(w, (d, n_ch))
+        # a non-finite, negative or zero weight excludes the sample
+        ok &= np.all(np.isfinite(w) & (w > 0), axis=1)
+    y, w, wi, wr = y[ok], w[ok], wi[ok], wr[ok]
+    a = np.maximum(wi[:, 2], 0.0) if cos_included else np.ones(len(y))
+    return y, w, a, wi * wr
+
+
+def _rms(a) -> float:
+    """Root mean square, formed on a/max|a| so that squares cannot overflow."""
+    peak = float(np.max(np.abs(a))) if a.size else 0.0
+    if peak == 0.0:
+        return 0.0
+    return peak * float(np.sqrt(np.mean((a / peak) ** 2)))
+
+
+def _diffuse_albedo(y, w, a):
+    """NNLS for ρ_d alone per channel: Σ w a y / Σ w a², clipped at 0."""
+    s_aa = (w * (a * a)[:, None]).sum(axis=0)
+    s_ay = (w * a[:, None] * y).sum(axis=0)
+    ok = (s_aa > 0) & (s_ay > 0)
+    return np.where(ok, s_ay / np.where(ok, s_aa, 1.0), 0.0)
+
+
+def _fit_prepared(y, w, a, p, n_channels, options: FitOptions):
+    """Fit one texel's valid samples: (ρ_d, ρ_s, C, n, rmse, n_evals, status)."""
+    k = options.n_lobes
+    c_none, n_none = _placeholder_lobes(options)
+    zeros = np.zeros(n_channels)
+    if len(y) == 0:
+        return zeros, zeros, c_none, n_none, 0.0, 0, FitStatus.NO_DATA
+    if not np.any(y > 0):
+        return zeros, zeros, c_none, n_none, _rms(y), 0, FitStatus.BLACK
+    # Values to rms 1 and weights to mean 1: the objective is then O(1) for
+    # a dark and a bright texel alike, so the tolerances mean the same.
+    # Dividing by the largest first keeps the squares in range.
+    w = w / np.max(w)
+    w = w / np.mean(w)
+    scale = _rms(y * np.sqrt(w))
+    y = y / scale
+    if k == 0 or len(y) < 2 + _lobe_dof(k):
+        rho_d = _diffuse_albedo(y, w, a)
+        rmse = scale * _rms(y - a[:, None] * rho_d)
+        return rho_d * scale, zeros, c_none, n_none, rmse, 0, FitStatus.DIFFUSE_ONLY
+
+    albedo_max = math.inf if options.max_lobe_albedo is None else options.max_lobe_albedo / scale
+    problem = _TexelProblem(y, w, a, p, k, albedo_max)
+    empty = np.zeros(0)
+    screened = sorted(_start_vectors(options), key=lambda x0: problem.objective(x0, empty))
+    best_code, best_f = nlopt.FAILURE, math.inf
+    for x0 in screened[: options.n_refine]:
+        code = _run_local(problem, x0, options)
+        # the status reported is that of the run that found the best point
+        if problem.best_f < best_f:
+            best_f, best_code = problem.best_f, code
+    c, n, rho_d, rho_s, r = problem.solve(problem.best_x)
+    rmse = scale * _rms(r)
+    return rho_d * scale, rho_s * scale, c, n, rmse, problem.n_evals, _status_of(best_code)
+
+
+def fit_texel(values, wi, wr, valid=None, options: FitOptions | None = None, weights=None) -> TexelFit:
+    """Fit Lafortune lobes to one texel's samples.
+
+    values (D, C) BTF values (any float dtype; computed in float64); wi, wr
+    (D, 3) light and view directions in the sample frame; valid (D,) bool or
+    None; weights (D,) or (D, C), e.g. inverse noise variances, or None.
+    A sample is used when it is valid and its values, directions and
+    weights are finite, with weights > 0.  With ``options.cos_included`` the
+    model compared is ``btf_value`` = f_r·max(0, cos θ_i).
+
+    With no valid sample, or no positive value, all ρ are 0.  With fewer
+    valid samples than the unknowns of one channel (ρ_d, ρ_s and the lobe
+    shape, see :func:`n_parameters`), only ρ_d is fitted (ρ_s = 0).  The lobe
+    shape reported where ρ_s = 0 is the first start's.
+    """
+    options = options or FitOptions()
+    y, w, a, p = _prepare(values, wi, wr, valid, weights, options.cos_included)
+    n_ch = np.shape(values)[1]
+    rho_d, rho_s, c, n, rmse, n_evals, status = _fit_prepared(y, w, a, p, n_ch, options)
+    dt = np.dtype(options.dtype)
+    params = LafortuneParams(rho_d, rho_s, c, n).astype(dt)
+    return TexelFit(params, rmse, len(y), n_evals, status)
+
+
+def fit_texels(
+    values,
+    wi,
+    wr,
+    valid=None,
+    options: FitOptions | None = None,
+    progress: Callable[[int], None] | None = None,
+    weights=None,
+    progress_every: int = 16,
+):
+    """Fit every texel of a tile independently with :func:`fit_texel`.
+
+    values (T, D, C); wi, wr (T, D, 3) or (D, 3) shared by all texels;
+    valid (T, D) or None; weights (T, D) or (T, D, C) or None.  ``progress``
+    is called with the number of texels done every ``progress_every`` texels
+    and at the end.
+
+    Returns (params with texel shape (T,), rmse (T,), info) where info holds
+    ``status`` (T,) int8 (:class:`FitStatus`), ``n_valid`` (T,) and
+    ``n_evals`` (T,).
+    """
+    options = options or FitOptions()
+    values = np.asarray(values)
+    if values.ndim != 3:
+        raise FitError(f"values: expected shape (T, D, C), got {values.shape}")
+    t, d, n_ch = values.shape
+    wi, wr = np.asarray(wi), np.asarray(wr)
+    for name, arr in (("wi", wi), ("wr", wr)):
+        if arr.shape not in ((d, 3), (t, d, 3)):
+            raise FitError(f"{name}: expected shape ({d}, 3) or ({t}, {d}, 3), got {arr.shape}")
+    if valid is not None and np.shape(valid) != (t, d):
+        raise FitError(f"valid: expected shape ({t}, {d}), got {np.shape(valid)}")
+    if weights is not None and np.shape(weights)[:2] != (t, d):
+        raise FitError(f"weights: expected shape ({t}, {d}) or ({t}, {d}, {n_ch}), got {np.shape(weights)}")
+    k = options.n_lobes
+    dt = np.dtype(options.dtype)
+    rho_d = np.zeros((t, n_ch), dt)
+    rho_s = np.zeros((t, n_ch), dt)
+    lobe_c = np.zeros((t, k, 3), dt)
+    lobe_n = np.zeros((t, k), dt)
+    rmse = np.zeros(t, dt)
+    info = {
+        "status": np.zeros(t, np.int8),
+        "n_valid": np.zeros(t, np.int32),
+        "n_evals": np.zeros(t, np.int32),
+    }
+    for i in range(t):
+        fit = fit_texel(
+            values[i],
+            wi if wi.ndim == 2 else wi[i],
+            wr if wr.ndim == 2 else wr[i],
+            None if valid is None else valid[i],
+            options,
+            None if weights is None else weights[i],
+        )
+        rho_d[i], rho_s[i] = fit.params.rho_d, fit.params.rho_s
+        lobe_c[i], lobe_n[i] = fit.params.lobe_c, fit.params.lobe_n
+        rmse[i] = fit.rmse
+        info["status"][i] = fit.status
+        info["n_valid"][i] = fit.n_valid
+        info["n_evals"][i] = fit.n_evals
+        if progress is not None and ((i + 1) % progress_every == 0 or i + 1 == t):
+            progress(i + 1)
+    return LafortuneParams(rho_d, rho_s, lobe_c, lobe_n), rmse, info
