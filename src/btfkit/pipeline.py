@@ -130,9 +130,13 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
 
     t = time.perf_counter()
     log("rendering the preview (EGL) ...")
-    img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(30.0), view_phi=0.0,
-                       light_theta=np.deg2rad(30.0), light_phi=np.pi, size=(512, 512))
-    save_png(out / "preview.png", img)
+    # seen from −y (columns run left to right), lit from near the mirror
+    # direction so the glossy band shows its highlight
+    img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(35.0), view_phi=np.deg2rad(270.0),
+                       light_theta=np.deg2rad(30.0), light_phi=np.deg2rad(90.0), size=(512, 512))
+    lit = img[img.max(axis=-1) > 0]
+    exposure = 0.3 / float(np.median(lit)) if lit.size else 1.0  # mid-grey for the median pixel
+    save_png(out / "preview.png", img, exposure=exposure)
     timings["render_s"] = time.perf_counter() - t
 
     # --- comparison with the simulator's ground truth ---------------------
@@ -169,6 +173,8 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
             "rho_s_rel_rmse": rel(p.rho_s[sel], g.rho_s[sel]),
             "n_rel_rmse": rel(p.lobe_n[sel][:, 0], g.lobe_n[sel][:, 0]),
             "C_rmse": float(np.sqrt(np.mean((p.lobe_c[sel][:, 0] - g.lobe_c[sel][:, 0]) ** 2))),
+            "rho_s_median_rel_err": float(np.median(np.abs(p.rho_s[sel] / g.rho_s[sel] - 1))),
+            "n_median_rel_err": float(np.median(np.abs(p.lobe_n[sel][:, 0] / g.lobe_n[sel][:, 0] - 1))),
             "n_true_median": float(np.median(g.lobe_n[sel][:, 0])),
             "n_fit_median": float(np.median(p.lobe_n[sel][:, 0])),
         }
@@ -219,12 +225,13 @@ def format_summary(s: dict) -> str:
         f"  valid samples            {100 * e['valid_fraction']:.1f} %",
         "",
         "recovered parameters (relative RMSE per region):",
-        f"  {'region':<12} {'texels':>6} {'rho_d':>8} {'rho_s':>8} {'n':>8} {'C rmse':>8}  n true→fit (median)",
+        f"  {'region':<12} {'texels':>6} {'rho_d':>8} {'rho_s':>8} {'n':>8} {'C rmse':>8}  n true→fit (median), median |n error|",
     ]
     for name, p in s["parameters"].items():
         lines.append(
             f"  {name:<12} {p['texels']:>6} {p['rho_d_rel_rmse']:>8.4f} {p['rho_s_rel_rmse']:>8.4f} "
-            f"{p['n_rel_rmse']:>8.4f} {p['C_rmse']:>8.4f}  {p['n_true_median']:.1f} → {p['n_fit_median']:.1f}"
+            f"{p['n_rel_rmse']:>8.4f} {p['C_rmse']:>8.4f}  {p['n_true_median']:.1f} → {p['n_fit_median']:.1f}, "
+            f"{100 * p['n_median_rel_err']:.2f} %"
         )
     lines += ["", "brackets per light: " + ", ".join(f"{k}:{v}" for k, v in s["brackets"].items()), "", "outputs:"]
     for k, v in s["outputs"].items():

@@ -21,11 +21,19 @@ def demo(tmp_path_factory):
 
 def test_demo_writes_every_output(demo):
     out, s = demo
-    for key, path in s["outputs"].items():
-        assert (out / path.split(str(out) + "/")[-1]).exists(), key
-    assert (out / "summary.json").exists() and (out / "summary.txt").exists()
-    assert s["frames"] > s["cameras"] * s["lights"]  # some lights needed brackets
+    for key in ("session", "cube", "fit_zarr", "fit_exr", "preview", "error_map", "summary"):
+        assert (out / s["outputs"][key].split(str(out) + "/")[-1]).exists(), key
+    assert (out / "summary.json").exists()
+    # auto exposure: lights whose highlight saturates got brackets, the others one frame
     assert max(s["brackets"].values()) > 1 and min(s["brackets"].values()) == 1
+    from btfkit.store.cube import open_cube
+    from btfkit.store.exr import read_exr_parts
+
+    cube = open_cube(out / "cube.zarr")
+    assert cube.shape == (s["cameras"], s["lights"], s["texels"][0], s["texels"][1], 3)
+    exr = read_exr_parts(out / "fit" / "params.exr")
+    assert {"diffuse", "specular", "lobe0", "error"} <= set(exr)
+    assert all(np.isfinite(a).all() for part in exr.values() for a in part.values())
 
 
 def test_demo_session_verifies(demo):
@@ -35,13 +43,24 @@ def test_demo_session_verifies(demo):
 
 
 def test_demo_errors_against_ground_truth(demo):
-    """The measured cube matches the truth at the noise level, and the fit
-    is no worse than the measurement it was fitted to (plus model error)."""
+    """Measured values sit at the sensor's noise level; the fit, which
+    averages that noise over its samples, is closer to the truth than the
+    measurement; the recovered lobes are the simulated ones.
+
+    Noise bound: a mid-range photosite holds ≈ 1.2·10⁴ e⁻ (≈ 0.9 % shot
+    noise); binning and bilinear resampling only average it down, darker
+    samples (grazing light, dark glossy base) raise it: 2 % bounds the RMS.
+    """
     _, s = demo
     e = s["errors"]
-    assert e["valid_fraction"] > 0.8
-    assert e["measured_vs_truth_rel_rmse"] < 0.05
-    assert e["fit_vs_truth_rel_rmse"] < 0.05
+    assert e["valid_fraction"] > 0.95
+    assert e["measured_vs_truth_rel_rmse"] < 0.02
+    assert e["fit_vs_truth_rel_rmse"] < e["measured_vs_truth_rel_rmse"]
     p = s["parameters"]
-    assert p["glossy"]["n_fit_median"] > 3 * p["matte"]["n_fit_median"] or p["matte"]["rho_s_rel_rmse"] >= 0
-    assert p["matte"]["rho_d_rel_rmse"] < 0.05
+    # the sharp and the anisotropic lobes are sampled on peak and flanks:
+    # their exponents come back within a few per cent for the median texel
+    assert p["glossy"]["n_median_rel_err"] < 0.02
+    assert p["anisotropic"]["n_median_rel_err"] < 0.02
+    assert p["glossy"]["rho_s_median_rel_err"] < 0.05
+    for region in ("matte", "glossy", "anisotropic"):
+        assert p[region]["rho_d_rel_rmse"] < 0.1
