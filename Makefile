@@ -10,7 +10,7 @@ DEMO_OUT ?= demo-out
 # gphoto2 as a real PTP/IP peer, xvfb for the window smoke test.
 APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 gphoto2 xvfb
 
-.PHONY: all setup system-deps demo test test-fast bench clean
+.PHONY: all setup system-deps demo test test-fast clean
 
 all: test
 
@@ -45,9 +45,6 @@ test: setup
 
 test-fast: setup
 	$(PY) -m pytest -n 2 --dist loadfile -q -m "not slow"
-
-bench: setup
-	$(PY) benchmarks/run_all.py --smoke
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache
