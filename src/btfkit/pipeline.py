@@ -82,7 +82,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     """Simulate, process, fit and render; return (and write) the summary."""
     from .fitting.driver import fit_cube
     from .fitting.lafortune_fit import FitOptions
-    from .processing.build import build_cube
+    from .processing.build import build_cube, noise_model_from_rig
     from .reflectance import btf_value
     from .rig.sim.dome import SimDome
     from .rig.sim.material import REGIONS, material_region_interior
@@ -116,10 +116,10 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     log("processing raw frames into the BTF cube ...")
     ds = open_dataset(out / "session")
     cal = read_calibration(out / "session" / "calibration.json")
-    sc = dome.sensor_cfg
+    gain, read_noise = noise_model_from_rig(ds.rig)
     with progress("process (camera, light)") as up:
-        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=sc.gain_e_per_dn,
-                          read_noise_dn=sc.read_noise_e / sc.gain_e_per_dn, workers=workers, progress=up)
+        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain,
+                          read_noise_dn=read_noise, workers=workers, progress=up)
     timings["process_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

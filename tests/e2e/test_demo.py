@@ -62,5 +62,10 @@ def test_demo_errors_against_ground_truth(demo):
     assert p["glossy"]["n_median_rel_err"] < 0.02
     assert p["anisotropic"]["n_median_rel_err"] < 0.02
     assert p["glossy"]["rho_s_median_rel_err"] < 0.05
-    for region in ("matte", "glossy", "anisotropic"):
-        assert p[region]["rho_d_rel_rmse"] < 0.1
+    # ρ_d is a least-squares average over ~100 samples per texel: no worse
+    # than one sample's noise bound where the diffuse term dominates
+    for region in ("matte", "anisotropic"):
+        assert p[region]["rho_d_rel_rmse"] < 0.02
+    # the glossy base lies under a lobe ~3000× brighter; this bound is a
+    # regression guard, not derived from the noise
+    assert p["glossy"]["rho_d_rel_rmse"] < 0.1

@@ -46,7 +46,8 @@ def test_merge_variance_beats_single_exposure():
     var_k = [(2e4 * t / gain + read_dn**2) / t**2 for t in times]
     expected = 1 / sum(1 / v for v in var_k)
     assert var_merged < var_long
-    assert abs(var_merged / expected - 1) < 0.05  # sampling error of a variance over 60000 samples ≈ 0.6 %
+    # relative standard error of a sample variance of N near-Gaussian values: √(2/(N−1))
+    assert abs(var_merged / expected - 1) < 4 * np.sqrt(2 / (merged.size - 1))
 
 
 def test_all_saturated_and_nan_are_flagged():

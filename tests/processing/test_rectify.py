@@ -81,9 +81,14 @@ def test_rectified_values_match_truth(dot_cube):
     far[BRIGHT[0] - 3 : BRIGHT[0] + 4, BRIGHT[1] - 3 : BRIGHT[1] + 4] = False
     rel = (data - truth)[:, :, far] / truth[:, :, far]
     assert np.all(np.asarray(cube.mask[...]) == 0)
-    # mean bias below 0.5 %, spread consistent with ≈ 1 % noise per sample
-    assert abs(rel.mean()) < 0.005
-    assert rel.std() < 0.06
+    # per-photosite relative noise of the dark material (shot + read); binning
+    # and bilinear resampling only average it, so it bounds the spread
+    sc = dome.sensor_cfg
+    electrons = 0.01 * cos_i.min() * np.linalg.norm(dome.lights["L00"].position) ** -2 * sc.sensitivity[1] * 0.01
+    sigma = np.sqrt(electrons + sc.read_noise_e**2) / electrons
+    assert rel.std() < sigma
+    # no bias beyond 4 standard errors of the mean
+    assert abs(rel.mean()) < 4 * sigma / np.sqrt(rel.size)
 
 
 def test_per_channel_cfa_sites():

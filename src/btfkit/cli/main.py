@@ -107,17 +107,14 @@ def _cmd_process(a) -> int:
     from pathlib import Path
 
     from ..config import ProcessingConfig, load_toml
-    from ..processing.build import build_cube
+    from ..processing.build import build_cube, noise_model_from_rig
     from ..store.calibration import read_calibration
     from ..store.dataset import open_dataset
 
     ds = open_dataset(a.session)
     cal = read_calibration(a.calibration or Path(a.session) / "calibration.json")
     cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
-    sim = ds.rig.get("sim") or {}
-    sensor = sim.get("sensor") or {}
-    gain = sensor.get("gain_e_per_dn")
-    read_noise = sensor.get("read_noise_e", 0.0) / gain if gain else 0.0
+    gain, read_noise = noise_model_from_rig(ds.rig)
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers, progress=up)
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")

@@ -52,3 +52,10 @@ class SampleGrid:
         r, c = np.meshgrid(np.arange(self.rows), np.arange(self.cols), indexing="ij")
         x, y = self.texel_to_xy(r, c)
         return np.stack([x, y, np.zeros_like(x)], axis=-1)
+
+    def directions_to(self, point) -> tuple[np.ndarray, np.ndarray]:
+        """Unit vectors (rows, cols, 3) from each texel centre towards
+        ``point`` (3,), and the distances (rows, cols)."""
+        d = np.asarray(point, dtype=np.float64).reshape(3) - self.centres()
+        dist = np.linalg.norm(d, axis=-1)
+        return d / dist[..., None], dist

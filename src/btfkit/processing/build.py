@@ -26,6 +26,7 @@ import numpy as np
 
 from ..config import ProcessingConfig
 from ..errors import DataError
+from ..geometry import vector_to_spherical
 from ..store.calibration import Calibration
 from ..store.cube import MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, write_cube
 from ..store.dataset import Dataset
@@ -33,7 +34,17 @@ from .hdr import merge_exposures
 from .raw import decode_raw
 from .rectify import cfa_channel_offsets, flag_at, project_texels, sample_channels_at, texel_directions
 
-__all__ = ["PairJob", "process_pair", "build_cube"]
+__all__ = ["PairJob", "process_pair", "build_cube", "noise_model_from_rig"]
+
+
+def noise_model_from_rig(rig: dict) -> tuple[float | None, float]:
+    """(gain e⁻/DN, read noise DN) of the sensor a dataset's rig states, for
+    the HDR weights; (None, 0) when the rig states none."""
+    sensor = (rig.get("sim") or {}).get("sensor") or {}
+    gain = sensor.get("gain_e_per_dn")
+    if not gain:
+        return None, 0.0
+    return float(gain), float(sensor.get("read_noise_e", 0.0)) / float(gain)
 
 
 @dataclass
@@ -107,16 +118,21 @@ def build_cube(
     config = config or ProcessingConfig()
     if not config.cos_included:
         raise DataError("processing: cos_included = false is not supported yet (the measured value includes cos θ_i)")
-    cams = cameras or sorted({f.camera for f in dataset.frames}, key=lambda c: [x.id for x in calibration.cameras].index(c) if c in [x.id for x in calibration.cameras] else 1 << 30)
-    lts = lights or sorted({f.light for f in dataset.frames}, key=lambda l: [x.id for x in calibration.lights].index(l) if l in [x.id for x in calibration.lights] else 1 << 30)
+    # calibration order, restricted to what the dataset holds
+    have_cams = {f.camera for f in dataset.frames}
+    have_lights = {f.light for f in dataset.frames}
+    for cid in sorted(have_cams):
+        calibration.camera(cid)  # a frame from an uncalibrated camera is an error
+    for lid in sorted(have_lights):
+        calibration.light(lid)
+    cams = cameras or [c.id for c in calibration.cameras if c.id in have_cams]
+    lts = lights or [l.id for l in calibration.lights if l.id in have_lights]
     if not cams or not lts:
         raise DataError(f"{dataset.path}: the dataset has no frames")
     grid = calibration.grid
     jobs = []
     for v, cid in enumerate(cams):
-        calibration.camera(cid)
         for l, lid in enumerate(lts):
-            calibration.light(lid)
             frames = dataset.frames_for(cid, lid)
             if not frames:
                 raise DataError(f"{dataset.path}: no frame for camera {cid}, light {lid}")
@@ -147,8 +163,6 @@ def build_cube(
             pool.shutdown(cancel_futures=True)
     view_dirs = np.stack([texel_directions(grid, calibration.camera(c).camera.centre)[0] for c in cams]).astype(np.float32)
     light_dirs = np.stack([texel_directions(grid, calibration.light(l).position)[0] for l in lts]).astype(np.float32)
-    from ..geometry import vector_to_spherical
-
     def nominal(points):
         th, ph = vector_to_spherical(np.asarray(points))
         return np.rad2deg(np.stack([th, ph], -1)).round(6).tolist()

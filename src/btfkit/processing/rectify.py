@@ -32,9 +32,7 @@ __all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "full_t
 def texel_directions(grid: SampleGrid, point) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors (rows, cols, 3) from each texel centre towards ``point``,
     and the distances (rows, cols)."""
-    d = np.asarray(point, dtype=np.float64) - grid.centres()
-    dist = np.linalg.norm(d, axis=-1)
-    return d / dist[..., None], dist
+    return grid.directions_to(point)
 
 
 def project_texels(camera: PinholeCamera, grid: SampleGrid) -> tuple[np.ndarray, np.ndarray]:

@@ -82,6 +82,10 @@ def run_session(
     )
     report = SessionReport(ds)
     exp = plan.exposure
+    if exp.mode == "fixed":
+        times = list(exp.brackets_s)
+    else:
+        times = next_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
     status = "interrupted"
     try:
         for li, lid in enumerate(light_ids):
@@ -89,20 +93,13 @@ def run_session(
             ds.journal("light_on", light=lid)
             for cid in cam_ids:
                 cam = cameras[cid]
-                if exp.mode == "fixed":
-                    times = list(exp.brackets_s)
-                    for b, t in enumerate(times):
-                        data = cam.capture(t, exp.iso)
-                        ds.add_frame(data, camera=cid, serial=cam.serial, light=lid, exposure_s=t, iso=exp.iso, bracket=b)
-                        report.frames += 1
-                else:
-                    times = next_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
-                    for b, t in enumerate(times):
-                        data = cam.capture(t, exp.iso)
-                        ds.add_frame(data, camera=cid, serial=cam.serial, light=lid, exposure_s=t, iso=exp.iso, bracket=b)
-                        report.frames += 1
-                        if saturated_fraction(data, source=f"camera {cid}") == 0.0:
-                            break
+                for b, t in enumerate(times):
+                    data = cam.capture(t, exp.iso)
+                    ds.add_frame(data, camera=cid, serial=cam.serial, light=lid, exposure_s=t, iso=exp.iso, bracket=b)
+                    report.frames += 1
+                    # auto: stop once a frame has no saturated pixel
+                    if exp.mode == "auto" and saturated_fraction(data, source=f"camera {cid}") == 0.0:
+                        break
                 report.brackets_per_light.setdefault(lid, {})[cid] = b + 1
             lights.set_light(None)
             ds.journal("light_off", light=lid)

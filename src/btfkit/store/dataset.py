@@ -71,7 +71,22 @@ class Dataset:
     def __init__(self, path: Path, manifest: dict):
         self.path = Path(path)
         self.manifest = manifest
-        self.frames: list[Frame] = [self._frame(i, f) for i, f in enumerate(manifest.get("frames", []))]
+        self._frames: dict[tuple[str, str, int], Frame] = {}
+        self._by_pair: dict[tuple[str, str], dict[int, Frame]] = {}
+        self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
+        for i, f in enumerate(manifest.get("frames", [])):
+            self._put(self._frame(i, f), duplicates=self._duplicates)
+
+    def _put(self, frame: Frame, duplicates: list | None = None) -> None:
+        if duplicates is not None and frame.key in self._frames:
+            duplicates.append(frame)
+        self._frames[frame.key] = frame
+        self._by_pair.setdefault((frame.camera, frame.light), {})[frame.bracket] = frame
+
+    @property
+    def frames(self) -> list[Frame]:
+        """Every frame, in the order first written."""
+        return list(self._frames.values())
 
     def _frame(self, i, f) -> Frame:
         if not isinstance(f, dict) or not _FRAME_FIELDS - {"captured_at"} <= f.keys():
@@ -96,17 +111,16 @@ class Dataset:
 
     def frames_for(self, camera: str, light: str) -> list[Frame]:
         """All brackets of one (camera, light), in bracket order."""
-        return sorted((f for f in self.frames if f.camera == camera and f.light == light), key=lambda f: f.bracket)
+        brackets = self._by_pair.get((camera, light), {})
+        return [brackets[b] for b in sorted(brackets)]
 
     def verify(self) -> list[str]:
         """Check every file against the manifest; return one line per problem."""
-        problems = []
-        seen = set()
+        problems = [
+            f"{f.file}: duplicate frame for camera {f.camera}, light {f.light}, bracket {f.bracket}" for f in self._duplicates
+        ]
         for f in self.frames:
             p = self.frame_path(f)
-            if f.key in seen:
-                problems.append(f"{f.file}: duplicate frame for camera {f.camera}, light {f.light}, bracket {f.bracket}")
-            seen.add(f.key)
             if not p.is_file():
                 problems.append(f"{f.file}: missing")
                 continue
@@ -146,7 +160,7 @@ class Dataset:
             bracket=int(bracket),
             captured_at=_now(),
         )
-        self.frames = [f for f in self.frames if f.key != frame.key] + [frame]
+        self._put(frame)  # a re-take of the same (camera, light, bracket) replaces it
         self.journal("frame", **asdict(frame))
         return frame
 

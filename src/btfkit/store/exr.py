@@ -47,8 +47,7 @@ def read_exr_parts(path) -> dict[str, dict[str, np.ndarray]]:
         with OpenEXR.File(str(path), separate_channels=True) as f:
             out = {}
             for i, part in enumerate(f.parts):
-                name = part.name() if callable(getattr(part, "name", None)) else getattr(part, "name", f"part{i}")
-                out[name or f"part{i}"] = {k: np.array(c.pixels) for k, c in part.channels.items()}
+                out[part.name() or f"part{i}"] = {k: np.array(c.pixels) for k, c in part.channels.items()}
             return out
     except FormatError:
         raise

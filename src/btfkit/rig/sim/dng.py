@@ -11,16 +11,15 @@ under CalibrationIlluminant1 = D65 and AsShotNeutral is the camera's response
 to D65 white, (1, 1, 1) for equal channel sensitivities.  A DNG reader's
 camera → XYZ → Rec.709 transform is then the identity.
 
-The file is written to a temporary name beside ``path``, fsynced and renamed,
-so a reader never sees half a file and an existing file is replaced whole.
+:func:`write_dng` writes it to a temporary name beside ``path``, fsyncs and
+renames it, so a reader never sees half a file and an existing file is
+replaced whole.
 """
 
 from __future__ import annotations
 
 import io
-import os
 import struct
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 
@@ -28,9 +27,10 @@ import colour
 import numpy as np
 import tifffile
 
+from ...store.atomic import atomic_write_bytes
 from .sensor import SensorModel
 
-__all__ = ["write_dng", "rec709_xyz_to_rgb", "DNG_VERSION"]
+__all__ = ["dng_bytes", "write_dng", "rec709_xyz_to_rgb", "DNG_VERSION"]
 
 DNG_VERSION = (1, 4, 0, 0)
 _D65 = 21  # EXIF LightSource code of CIE D65
@@ -83,8 +83,7 @@ def _tiff_bytes(mosaic, extratags) -> bytes:
     return buf.getvalue()
 
 
-def write_dng(
-    path,
+def dng_bytes(
     mosaic,
     sensor: SensorModel,
     *,
@@ -94,15 +93,14 @@ def write_dng(
     model: str = "SimCam",
     serial: str = "SIM0001",
     colour_matrix=None,
-) -> Path:
-    """Write the raw frame ``mosaic`` (sensor.height, sensor.width) uint16 as a DNG.
+) -> bytes:
+    """The DNG file (bytes) of the raw frame ``mosaic`` (sensor.height, sensor.width) uint16.
 
     ``colour_matrix`` is ColorMatrix1 (3×3, XYZ → camera under D65); the
     default is diag(s / max s) · M₇₀₉ with s the sensor's channel
     sensitivities and M₇₀₉ from :func:`rec709_xyz_to_rgb`, and AsShotNeutral
     is s / max s.  The same inputs always give the same bytes.
     """
-    path = Path(path)
     data = np.asarray(mosaic)
     if data.dtype != np.uint16:
         raise ValueError(f"mosaic must be uint16, got {data.dtype}")
@@ -149,29 +147,13 @@ def write_dng(
     body = _tiff_bytes(data, tags(exif_offset))
     if len(body) != len(first):
         raise RuntimeError("tifffile layout changed between passes")
-    blob = body + b"\0" * (exif_offset - len(body)) + _exif_ifd(exif_offset, exposure_s, int(iso))
-    _write_atomically(path, blob)
+    return body + b"\0" * (exif_offset - len(body)) + _exif_ifd(exif_offset, exposure_s, int(iso))
+
+
+def write_dng(path, mosaic, sensor: SensorModel, **kwargs) -> Path:
+    """Write :func:`dng_bytes` to ``path`` atomically (temp name, fsync, rename)."""
+    path = Path(path)
+    atomic_write_bytes(path, dng_bytes(mosaic, sensor, **kwargs))
     return path
 
 
-def _write_atomically(path: Path, blob: bytes) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    # Make the rename itself durable.
-    dfd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)

@@ -10,8 +10,6 @@ took with that light and exposure).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +18,7 @@ from ...config import RigConfig
 from ...errors import DeviceError
 from ...geometry import PinholeCamera, SampleGrid, look_at
 from ...store.calibration import Calibration, CameraCalibration, LightCalibration
-from .dng import write_dng
+from .dng import dng_bytes
 from .markers import default_marker_layout
 from .material import default_material
 from .optics import CameraFootprint, SimScene, camera_footprint, render_radiance
@@ -122,14 +120,7 @@ class SimDome:
         t_code = int(round(float(exposure_s) * 1e9))
         rng = np.random.default_rng([self.seed, cam_index, light_index + 1, t_code, count])
         mosaic = expose(self.radiance(camera_id, light), exposure_s, self.sensor(camera_id), rng)
-        fd, tmp = tempfile.mkstemp(suffix=".dng")
-        os.close(fd)
-        try:
-            write_dng(tmp, mosaic, self.sensor(camera_id), exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
-            with open(tmp, "rb") as f:
-                return f.read()
-        finally:
-            os.unlink(tmp)
+        return dng_bytes(mosaic, self.sensor(camera_id), exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
 
 
 @dataclass

@@ -221,13 +221,11 @@ def render_radiance(
 
 def texel_directions(grid: SampleGrid, point) -> np.ndarray:
     """Unit vectors (rows, cols, 3) from each texel centre to ``point`` (3,)."""
-    v = np.asarray(point, dtype=np.float64).reshape(3) - grid.centres()
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return grid.directions_to(point)[0]
 
 
 def texel_irradiance_normal(grid: SampleGrid, light_position, intensity) -> np.ndarray:
     """I/d² (rows, cols, 3): the irradiance a point light of RGB intensity
     ``intensity`` gives at normal incidence at each texel centre."""
-    v = np.asarray(light_position, dtype=np.float64).reshape(3) - grid.centres()
-    d2 = np.einsum("...k,...k->...", v, v)
-    return np.asarray(intensity, dtype=np.float64).reshape(3) / d2[..., None]
+    d = grid.directions_to(light_position)[1]
+    return np.asarray(intensity, dtype=np.float64).reshape(3) / (d**2)[..., None]
