@@ -54,12 +54,6 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--config", default=None, help="processing TOML")
     pr.add_argument("--workers", type=int, default=None)
 
-    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes to a cube")
-    f.add_argument("cube", help="cube folder")
-    f.add_argument("--out", required=True, help="fit folder")
-    f.add_argument("--lobes", type=int, default=1, choices=[0, 1], help="number of lobes")
-    f.add_argument("--workers", type=int, default=None)
-
     r = sub.add_parser("render", help="render a fit offscreen (EGL) to PNG")
     r.add_argument("fit", help="fit folder")
     r.add_argument("-o", "--output", required=True, help="PNG file")
@@ -78,7 +72,17 @@ def build_parser() -> argparse.ArgumentParser:
     ck = cfs.add_parser("check", help="validate a config file")
     ck.add_argument("file")
     ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting"], default="rig")
+
+    # Command groups that live in their own modules: each ``register(sub)``
+    # adds its parsers and sets ``run`` (a function of the parsed args -> exit code).
+    import importlib
+
+    for name in _GROUP_MODULES:
+        importlib.import_module(f"{__package__}.{name}").register(sub)
     return p
+
+
+_GROUP_MODULES = ("fitting", "rig", "calibrate", "importing")
 
 
 def _cmd_demo(a) -> int:
@@ -118,19 +122,6 @@ def _cmd_process(a) -> int:
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers, progress=up)
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")
-    return 0
-
-
-def _cmd_fit(a) -> int:
-    from ..fitting.driver import fit_cube
-    from ..fitting.lafortune_fit import FitOptions
-    from ..store.cube import open_cube
-
-    cube = open_cube(a.cube)
-    opts = FitOptions(n_lobes=a.lobes, cos_included=cube.cos_included)
-    with _progress.progress("fit", None) as up:
-        res = fit_cube(cube, a.out, opts, workers=a.workers, progress=up)
-    print(f"fit {a.out}: median relative RMSE {res.attrs['summary']['median_rel_rmse']:.4f}")
     return 0
 
 
@@ -179,7 +170,6 @@ _COMMANDS = {
     "demo": _cmd_demo,
     "capture": _cmd_capture,
     "process": _cmd_process,
-    "fit": _cmd_fit,
     "render": _cmd_render,
     "dataset": _cmd_dataset,
     "config": _cmd_config,
@@ -190,7 +180,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _progress.set_quiet(args.quiet)
     try:
-        return _COMMANDS[args.command](args)
+        run = getattr(args, "run", None) or _COMMANDS[args.command]
+        return run(args)
     except BtfkitError as e:
         print(f"btfkit: error: {e}", file=sys.stderr)
         return e.exit_code
