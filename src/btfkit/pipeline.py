@@ -18,7 +18,7 @@ from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_to
 from .errors import DataError
 from .store.atomic import atomic_write_json, atomic_write_text
 
-__all__ = ["load_rig", "capture_on_sim", "run_demo", "format_summary", "demo_plan"]
+__all__ = ["load_rig", "capture_session", "run_demo", "format_summary", "demo_plan"]
 
 
 def load_rig(path=None) -> RigConfig:
@@ -35,18 +35,21 @@ def demo_plan() -> SessionPlan:
     )
 
 
-def capture_on_sim(rig: RigConfig, plan: SessionPlan, out, *, seed=None, dome=None):
-    """Run ``plan`` on the simulated dome of ``rig``; also write the
-    simulator's exact calibration into the dataset."""
+def capture_session(rig: RigConfig, plan: SessionPlan, out, *, seed=None, dome=None, wire=None):
+    """Run ``plan`` on the devices of ``rig`` through their wires (PTP over USB
+    or PTP/IP, lights over a serial port); simulated devices are started for
+    entries marked ``sim``, and then the simulator's exact calibration is
+    written into the dataset too."""
+    from .rig.connect import connect_rig
     from .rig.session import run_session
-    from .rig.sim.dome import SimCamera, SimDome, SimLights
     from .store.calibration import write_calibration
 
-    dome = dome or SimDome(rig, seed=seed)
-    cams = {c.id: SimCamera(dome, c.id) for c in rig.cameras}
-    with progress("capture (lights)", len(rig.lights)) as up:
-        report = run_session(rig, plan, out, cams, SimLights(dome), progress=lambda d, t, _l: up(d, t))
-    write_calibration(Path(out) / "calibration.json", dome.true_calibration())
+    with connect_rig(rig, wire=wire, seed=seed, dome=dome) as links:
+        with progress("capture (lights)", len(rig.lights)) as up:
+            report = run_session(rig, plan, out, links.cameras, links.lights, progress=lambda d, t, _l: up(d, t))
+        report.link_stats = {cid: link.stats for cid, link in links.cameras.items()}
+        if links.sim is not None:
+            write_calibration(Path(out) / "calibration.json", links.sim.dome.true_calibration())
     return report
 
 
@@ -107,9 +110,10 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     timings = {}
 
     t = time.perf_counter()
-    log("capturing on the simulated dome ...")
+    wire = rig.sim.camera_wire if rig.sim is not None else "usb"
+    log(f"capturing on the simulated dome (cameras: PTP over {'USB' if wire == 'usb' else 'PTP/IP'}, lights: serial pty) ...")
     dome = SimDome(rig, seed=seed)
-    report = capture_on_sim(rig, demo_plan(), out / "session", dome=dome)
+    report = capture_session(rig, demo_plan(), out / "session", dome=dome)
     timings["capture_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the summary as JSON")
     d.add_argument("--workers", type=int, default=None)
 
-    c = sub.add_parser("capture", help="run a session plan on the simulated dome")
+    c = sub.add_parser("capture", help="run a session plan (on the simulated dome unless --rig names real devices)")
     c.add_argument("plan", help="session plan TOML")
     c.add_argument("--out", required=True, help="new dataset folder")
     c.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
@@ -98,11 +98,11 @@ def _cmd_demo(a) -> int:
 
 def _cmd_capture(a) -> int:
     from ..config import SessionPlan, load_toml
-    from ..pipeline import capture_on_sim, load_rig
+    from ..pipeline import capture_session, load_rig
 
     rig = load_rig(a.rig)
     plan = load_toml(a.plan, SessionPlan)
-    report = capture_on_sim(rig, plan, a.out)
+    report = capture_session(rig, plan, a.out)
     print(f"captured {report.frames} frames into {a.out}")
     return 0
 

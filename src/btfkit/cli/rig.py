@@ -1,9 +1,80 @@
-"""``btfkit rig``: command group (see ``register``)."""
+"""``btfkit rig sim|list|selftest``: the dome's devices."""
 
 from __future__ import annotations
+
+import sys
+
+from .. import progress as _progress
 
 __all__ = ["register"]
 
 
 def register(sub) -> None:
-    """Add this group's parsers to the top-level subparsers ``sub``."""
+    r = sub.add_parser("rig", help="the dome's cameras and lights: simulate, list, self-test")
+    rs = r.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
+
+    s = rs.add_parser("sim", help="serve the simulated dome's devices (PTP/IP cameras, light controller on a pty) until Ctrl-C")
+    s.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    s.set_defaults(run=_cmd_sim)
+
+    ls = rs.add_parser("list", help="find cameras and light controllers; print model, serial number and state")
+    ls.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    ls.add_argument("--wire", choices=["usb", "ptpip"], default=None, help="wire of simulated cameras (default: the rig's)")
+    ls.add_argument("--usb", action="store_true", help="also scan the host's USB buses for PTP cameras")
+    ls.set_defaults(run=_cmd_list)
+
+    st = rs.add_parser("selftest", help="toggle each light and take a dark and a lit frame per camera")
+    st.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    st.add_argument("--wire", choices=["usb", "ptpip"], default=None, help="wire of simulated cameras (default: the rig's)")
+    st.add_argument("--exposure", type=float, default=1 / 60, help="exposure time in seconds (default 1/60)")
+    st.add_argument("--out", default=None, help="keep the test frames in this folder")
+    st.set_defaults(run=_cmd_selftest)
+
+
+def _cmd_sim(a) -> int:
+    import threading
+
+    from ..pipeline import load_rig
+    from ..rig.sim.devices import SimDevices
+
+    rig = load_rig(a.rig)
+    with SimDevices(rig, wire="ptpip", seed=a.seed) as sim:
+        print(f"simulated dome {rig.name!r}: {len(rig.cameras)} cameras on PTP/IP, light controller on a pty")
+        for cam in rig.cameras:
+            server = sim.servers[cam.id]
+            print(f"  camera {cam.id:<8} serial {cam.serial:<10} {server.url}   gphoto2 --port {server.gphoto2_port}")
+        print(f"  lights  {'':<8} serial {sim.controller.identity.serial:<10} {sim.light_port}")
+        print("Ctrl-C stops." if a.duration is None else f"stopping after {a.duration:g} s.", flush=True)
+        try:
+            threading.Event().wait(a.duration)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def _cmd_list(a) -> int:
+    from ..pipeline import load_rig
+    from ..rig.inventory import format_rows, list_rig, scan_usb
+
+    rows = list_rig(load_rig(a.rig), wire=a.wire)
+    if a.usb:
+        rows += scan_usb()
+    print(format_rows(rows))
+    bad = [r for r in rows if not r.ok]
+    if bad:
+        print(f"btfkit: {len(bad)} device(s) did not answer", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_selftest(a) -> int:
+    from ..pipeline import load_rig
+    from ..rig.inventory import selftest
+
+    rig = load_rig(a.rig)
+    with _progress.progress("selftest", len(rig.lights) + len(rig.cameras)) as up:
+        result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up)
+    print(result.format())
+    return 0 if result.passed else 1

@@ -16,6 +16,7 @@ from .models import (
     SensorSimConfig,
     SessionPlan,
     SimConfig,
+    SimTimingConfig,
 )
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "SensorSimConfig",
     "SessionPlan",
     "SimConfig",
+    "SimTimingConfig",
     "default_rig",
     "load_toml",
     "parse_toml",

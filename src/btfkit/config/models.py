@@ -84,6 +84,14 @@ class LightControllerConfig(_Model):
     port: str = Field(default="sim", description="serial port, a pyserial URL, or 'sim'")
     baudrate: int = Field(default=115200, gt=0)
     timeout_s: PositiveFloat = 1.0
+    serial_number: str | None = Field(
+        default=None, description="the controller to use; a device with another number is refused")
+    candidates: str | None = Field(
+        default=None, description="glob of ports to search when the controller re-enumerates, e.g. /dev/ttyUSB*")
+    retries: int = Field(default=3, ge=0, le=20)
+    watchdog_s: PositiveFloat | None = Field(
+        default=10.0, description="device watchdog: all off after this long without a frame (None: keep the device's)")
+    level: int = Field(default=1000, ge=1, le=1000, description="level of a light that is on, per mille")
 
 
 class SampleConfig(_Model):
@@ -131,12 +139,23 @@ class SensorSimConfig(_Model):
         return self
 
 
+class SimTimingConfig(_Model):
+    """How long the simulated cameras take (exposure time is added by the camera)."""
+
+    readout_s: float = Field(default=0.1, ge=0, description="sensor readout and file write, per frame")
+    usb_bus_MBps: PositiveFloat = Field(default=35.0, description="bulk throughput of one USB bus, shared by its cameras")
+    cameras_per_bus: int = Field(default=4, ge=1, description="cameras behind one host controller / hub")
+
+
 class SimConfig(_Model):
     """Settings of the simulated dome (used when transports are 'sim')."""
 
     seed: int = 0
     supersample: int = Field(default=3, ge=1, le=8)
     sensor: SensorSimConfig = SensorSimConfig()
+    camera_wire: Literal["usb", "ptpip"] = Field(
+        default="usb", description="how the simulated cameras are reached: simulated USB bus or PTP/IP on loopback")
+    timing: SimTimingConfig = SimTimingConfig()
 
 
 class RigConfig(_Model):

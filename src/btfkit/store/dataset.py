@@ -20,6 +20,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -66,11 +67,12 @@ _FRAME_FIELDS = {f for f in Frame.__dataclass_fields__}
 
 
 class Dataset:
-    """An open capture dataset."""
+    """An open capture dataset (writing methods may be called from several threads)."""
 
     def __init__(self, path: Path, manifest: dict):
         self.path = Path(path)
         self.manifest = manifest
+        self._lock = threading.RLock()
         self._frames: dict[tuple[str, str, int], Frame] = {}
         self._by_pair: dict[tuple[str, str], dict[int, Frame]] = {}
         self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
@@ -136,7 +138,7 @@ class Dataset:
     def journal(self, event: str, **fields) -> None:
         """Append one event to journal.jsonl and fsync it."""
         line = json.dumps({"t": _now(), "event": event, **fields}, sort_keys=False) + "\n"
-        with open(self.path / "journal.jsonl", "a", encoding="utf-8") as f:
+        with self._lock, open(self.path / "journal.jsonl", "a", encoding="utf-8") as f:
             f.write(line)
             f.flush()
             os.fsync(f.fileno())
@@ -160,16 +162,18 @@ class Dataset:
             bracket=int(bracket),
             captured_at=_now(),
         )
-        self._put(frame)  # a re-take of the same (camera, light, bracket) replaces it
-        self.journal("frame", **asdict(frame))
+        with self._lock:
+            self._put(frame)  # a re-take of the same (camera, light, bracket) replaces it
+            self.journal("frame", **asdict(frame))
         return frame
 
     def commit(self, **manifest_fields) -> None:
         """Rewrite manifest.json atomically with the current frame list."""
-        self.manifest.update(manifest_fields)
-        self.manifest["frames"] = [asdict(f) for f in self.frames]
-        self.manifest["updated"] = _now()
-        atomic_write_json(self.path / "manifest.json", self.manifest)
+        with self._lock:
+            self.manifest.update(manifest_fields)
+            self.manifest["frames"] = [asdict(f) for f in self.frames]
+            self.manifest["updated"] = _now()
+            atomic_write_json(self.path / "manifest.json", self.manifest)
 
 
 def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: dict | None = None, notes: str = "") -> Dataset:

@@ -21,7 +21,7 @@ from typing import Iterable, Sequence
 from ...errors import DeviceError
 from .codes import DataType, DevicePropCode, EventCode, ObjectFormat, OperationCode as Op, ResponseCode
 from .container import DatasetReader, DatasetWriter, DeviceInfo, DevicePropDesc, ObjectInfo, StorageInfo, decode_value, encode_value
-from .errors import DeviceBusyError, PTPTimeoutError, SessionAlreadyOpenError, StoreFullError, error_for_response
+from .errors import DeviceBusyError, NoCaptureError, ObjectSizeError, PTPTimeoutError, SessionAlreadyOpenError, StoreFullError, error_for_response
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink
 
 __all__ = [
@@ -192,7 +192,7 @@ class PTPCamera:
         """The object's bytes; with ``sink`` (callable or file object) stream them there and return the count.
 
         ``expected_size`` (ObjectInfo's compressed size) is checked against
-        the bytes received: a short object raises DeviceError.
+        the bytes received: a short object raises :class:`ObjectSizeError`.
         """
         parts: list[bytes] = []
         count = 0
@@ -205,7 +205,7 @@ class PTPCamera:
 
         self.transact(Op.GET_OBJECT, (handle,), data_in=counted, timeout=timeout)
         if expected_size is not None and count != expected_size:
-            raise DeviceError(f"GetObject 0x{handle:08x}: received {count} bytes, ObjectInfo says {expected_size}")
+            raise ObjectSizeError(f"GetObject 0x{handle:08x}: received {count} bytes, ObjectInfo says {expected_size}")
         return count if sink is not None else b"".join(parts)
 
     def delete_object(self, handle: int) -> None:
@@ -273,19 +273,21 @@ class PTPCamera:
 
     def initiate_capture(self, storage_id: int = 0, object_format: int = 0) -> int:
         """InitiateCapture; returns the transaction id the capture's events refer to."""
-        tid_before = self._next_tid
-        self.transact(Op.INITIATE_CAPTURE, (storage_id, object_format))
-        return tid_before
+        # the id of the attempt that succeeded (DeviceBusy retries use new ids)
+        return self.transact(Op.INITIATE_CAPTURE, (storage_id, object_format)).transaction_id
 
     def capture(self, timeout: float = 100.0) -> tuple[int, ObjectInfo]:
         """Trigger one frame: InitiateCapture, then wait for ObjectAdded and CaptureComplete.
 
-        Returns (handle, ObjectInfo) of the new (non-folder) object.  No
-        ObjectAdded within ``timeout`` s (a camera that silently failed to
-        shoot) raises :class:`PTPTimeoutError`; StoreFull as response or event
-        raises :class:`StoreFullError`.
+        Returns (handle, ObjectInfo) of the new (non-folder) object.  Events
+        carrying another transaction's id (late events of an earlier trigger)
+        are ignored; id 0 or 0xFFFFFFFF (cameras that do not fill it in) counts
+        as this capture's.  No ObjectAdded within ``timeout`` s (a camera that
+        silently failed to shoot) raises :class:`NoCaptureError` (a
+        :class:`PTPTimeoutError`); StoreFull as response or event raises
+        :class:`StoreFullError`.
         """
-        self.initiate_capture()
+        tid = self.initiate_capture()
         deadline = time.monotonic() + timeout
         handle = info = None
         complete = False
@@ -298,7 +300,12 @@ class PTPCamera:
                 event = None
             if event is None:
                 missing = "ObjectAdded" if handle is None else "CaptureComplete"
-                raise PTPTimeoutError(f"PTP capture: no {missing} within {timeout:g} s (the camera may not have shot)")
+                raise NoCaptureError(f"PTP capture: no {missing} within {timeout:g} s (the camera may not have shot)")
+            if event.transaction_id not in (tid, 0, 0xFFFFFFFF):
+                # ISO 15740 gives capture events the InitiateCapture's transaction id;
+                # another id is a late event of an earlier trigger: not this frame
+                log.info("ignoring event 0x%04x of transaction %d (waiting for %d)", event.code, event.transaction_id, tid)
+                continue
             if event.code == EventCode.STORE_FULL:
                 raise StoreFullError("PTP capture: camera reported StoreFull (card full)", ResponseCode.STORE_FULL,
                                      Op.INITIATE_CAPTURE)

@@ -14,6 +14,8 @@ __all__ = [
     "PTPError",
     "PTPTimeoutError",
     "PTPConnectionError",
+    "NoCaptureError",
+    "ObjectSizeError",
     "PTPResponseError",
     "DeviceBusyError",
     "SessionNotOpenError",
@@ -39,6 +41,22 @@ class PTPTimeoutError(PTPError):
 
 class PTPConnectionError(PTPError):
     """The wire failed: peer closed, reset, or framed garbage."""
+
+
+class NoCaptureError(PTPTimeoutError):
+    """InitiateCapture was accepted but no new object followed: the camera did not shoot.
+
+    The wire is still in step (only an event did not come), so triggering
+    again on the same session is safe.
+    """
+
+    retryable = True
+
+
+class ObjectSizeError(PTPError):
+    """An object arrived with another size than its ObjectInfo states (cut short or padded)."""
+
+    retryable = True
 
 
 class PTPResponseError(PTPError):

@@ -2,7 +2,8 @@
 
 The file is one uncompressed 16-bit CFA IFD (Adobe, "Digital Negative
 Specification" 1.4.0.0, chapter 4 tags; TIFF/EP ISO 12234-2 for the CFA
-tags) written with tifffile, plus an EXIF IFD (CIPA DC-008 Exif 2.32) with
+tags; NewRawImageDigest so that a reader can tell a damaged file) written
+with tifffile, plus an EXIF IFD (CIPA DC-008 Exif 2.32) with
 ExposureTime and ISOSpeedRatings, which LibRaw reads only from there.
 
 Colour: the simulated camera's RGB is linear Rec.709 (ITU-R BT.709 primaries,
@@ -18,6 +19,7 @@ replaced whole.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import struct
 from fractions import Fraction
@@ -30,9 +32,10 @@ import tifffile
 from ...store.atomic import atomic_write_bytes
 from .sensor import SensorModel
 
-__all__ = ["dng_bytes", "write_dng", "rec709_xyz_to_rgb", "DNG_VERSION"]
+__all__ = ["dng_bytes", "write_dng", "rec709_xyz_to_rgb", "raw_image_digest", "DNG_VERSION", "NEW_RAW_IMAGE_DIGEST"]
 
 DNG_VERSION = (1, 4, 0, 0)
+NEW_RAW_IMAGE_DIGEST = 51111  # 0xC7A7, DNG 1.4
 _D65 = 21  # EXIF LightSource code of CIE D65
 _RATIONAL_DENOMINATOR = 1_000_000
 
@@ -41,6 +44,12 @@ def rec709_xyz_to_rgb() -> np.ndarray:
     """The XYZ → linear Rec.709 RGB matrix (D65 white maps to RGB (1, 1, 1));
     colour-science's sRGB colourspace, which has the BT.709 primaries."""
     return np.array(colour.RGB_COLOURSPACES["sRGB"].matrix_XYZ_to_RGB, dtype=np.float64)
+
+
+def raw_image_digest(raw) -> bytes:
+    """NewRawImageDigest (DNG 1.4.0.0, tag 0xC7A7): MD5 of the raw pixels in
+    row-scan order, each zero-padded to 16 bits and stored little-endian."""
+    return hashlib.md5(np.ascontiguousarray(raw, dtype="<u2").tobytes()).digest()
 
 
 def _srational(values) -> list[int]:
@@ -138,6 +147,7 @@ def dng_bytes(
             (50728, "2I", 3, [x for v in neutral for x in _rational(v)], True),  # AsShotNeutral
             (50735, "s", 0, serial, True),  # CameraSerialNumber
             (50778, "H", 1, _D65, True),  # CalibrationIlluminant1
+            (NEW_RAW_IMAGE_DIGEST, "B", 16, tuple(raw_image_digest(data)), True),
         ]
 
     # The EXIF IFD goes after tifffile's output; its offset is an inline value,

@@ -11,6 +11,7 @@ took with that light and exposure).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from ...config import RigConfig
 from ...errors import DeviceError
 from ...geometry import PinholeCamera, SampleGrid, look_at
 from ...store.calibration import Calibration, CameraCalibration, LightCalibration
+from ..camera_link import Shot
 from .dng import dng_bytes
 from .markers import default_marker_layout
 from .material import default_material
@@ -62,6 +64,9 @@ class SimDome:
         self._radiance: dict[tuple[str, str], np.ndarray] = {}
         self._counts: dict[tuple, int] = {}
         self.light_on: str | None = None
+        # What is lit: {light id: fraction of full power}.  By default the one
+        # ``light_on``; a simulated light controller on a pty replaces it.
+        self.light_state: Callable[[], dict[str, float]] = lambda: {} if self.light_on is None else {self.light_on: 1.0}
 
     # -- ground truth ------------------------------------------------------
     def sensor(self, camera_id: str) -> SensorModel:
@@ -108,19 +113,29 @@ class SimDome:
         return self._radiance[key]
 
     def capture_dng(self, camera_id: str, exposure_s: float, iso: int = 100) -> bytes:
-        """Render, expose and encode one frame of ``camera_id`` under the light that is on."""
+        """Render, expose and encode one frame of ``camera_id`` under the lights that are on.
+
+        Radiance is linear in the sources, so several lights at partial
+        levels add up as ``Σ level · radiance(light)``.
+        """
         if camera_id not in self.cameras:
             raise DeviceError(f"simulated dome has no camera {camera_id!r}")
-        light = self.light_on
-        key = (camera_id, light, round(float(exposure_s), 12))
+        lit = {lid: float(level) for lid, level in sorted(self.light_state().items()) if level > 0}
+        key = (camera_id, tuple(lit.items()), round(float(exposure_s), 12))
         count = self._counts.get(key, 0)
         self._counts[key] = count + 1
         cam_index = list(self.cameras).index(camera_id)
-        light_index = -1 if light is None else list(self.lights).index(light)
+        light_codes = [list(self.lights).index(lid) + 1 for lid in lit] or [0]
+        level_codes = [int(round(level * 1000)) for level in lit.values() if level != 1.0]
         t_code = int(round(float(exposure_s) * 1e9))
-        rng = np.random.default_rng([self.seed, cam_index, light_index + 1, t_code, count])
-        mosaic = expose(self.radiance(camera_id, light), exposure_s, self.sensor(camera_id), rng)
-        return dng_bytes(mosaic, self.sensor(camera_id), exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
+        rng = np.random.default_rng([self.seed, cam_index, *light_codes, t_code, count, *level_codes])
+        if lit:
+            radiance = sum(level * self.radiance(camera_id, lid) for lid, level in lit.items())
+        else:
+            radiance = self.radiance(camera_id, None)
+        sensor = self.sensor(camera_id)
+        mosaic = expose(radiance, exposure_s, sensor, rng)
+        return dng_bytes(mosaic, sensor, exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
 
 
 @dataclass
@@ -134,8 +149,8 @@ class SimCamera:
     def serial(self) -> str:
         return self.dome.serials[self.id]
 
-    def capture(self, exposure_s: float, iso: int) -> bytes:
-        return self.dome.capture_dng(self.id, exposure_s, iso)
+    def capture(self, exposure_s: float, iso: int) -> Shot:
+        return Shot(self.dome.capture_dng(self.id, exposure_s, iso), float(exposure_s), int(iso))
 
 
 @dataclass

@@ -1,0 +1,74 @@
+"""Is a downloaded raw frame whole?  And how much of it is saturated?
+
+PTP has no checksum, and a size check cannot see flipped bytes, so each
+frame is checked before the camera is told to delete it:
+
+* LibRaw (rawpy) must open and unpack it as a Bayer raw;
+* where the file carries a NewRawImageDigest (DNG 1.4.0.0, tag 0xC7A7: MD5
+  of the raw pixels in row-scan order, 16-bit little-endian), the pixels
+  must match it — the simulator writes one, as DNG cameras do;
+* (for auto exposure) the fraction of pixels at or above ``margin`` × the
+  white level is measured on the same decode.
+
+A frame that fails raises :class:`CorruptFrameError`; the camera link then
+downloads it again from the card.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import rawpy
+
+from ..errors import DeviceError
+
+__all__ = ["FrameCheck", "CorruptFrameError", "check_raw_frame", "NEW_RAW_IMAGE_DIGEST"]
+
+NEW_RAW_IMAGE_DIGEST = 51111
+
+
+class CorruptFrameError(DeviceError):
+    """The bytes received are not an intact raw file."""
+
+
+@dataclass(frozen=True)
+class FrameCheck:
+    saturated_fraction: float
+    digest_checked: bool  # False: the file carries no digest (only the decode vouches for it)
+
+
+def _stored_digest(data: bytes, source: str) -> bytes | None:
+    if data[:4] not in (b"II*\0", b"MM\0*"):
+        return None  # not TIFF-based (e.g. CR3, RAF): no DNG digest to check
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(io.BytesIO(data)) as tif:
+            for page in tif.pages:
+                tag = page.tags.get(NEW_RAW_IMAGE_DIGEST)
+                if tag is not None:
+                    return bytes(tag.value)
+    except Exception as exc:  # tifffile raises many types on a damaged IFD chain
+        raise CorruptFrameError(f"{source}: the raw file's TIFF structure is damaged ({exc.__class__.__name__})") from None
+    return None
+
+
+def check_raw_frame(data: bytes, *, source: str = "frame", margin: float = 0.98) -> FrameCheck:
+    """Decode ``data`` as a camera raw, check its digest, measure saturation (see module doc)."""
+    digest = _stored_digest(data, source)
+    try:
+        with rawpy.imread(io.BytesIO(data)) as r:
+            raw = r.raw_image
+            visible = r.raw_image_visible
+            white = float(r.white_level)
+            if digest is not None:
+                actual = hashlib.md5(np.ascontiguousarray(raw, dtype="<u2").tobytes()).digest()
+                if actual != digest:
+                    raise CorruptFrameError(f"{source}: raw pixels do not match the file's NewRawImageDigest (corrupt)")
+            saturated = float(np.count_nonzero(visible >= margin * white)) / visible.size
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        raise CorruptFrameError(f"{source}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
+    return FrameCheck(saturated, digest is not None)
