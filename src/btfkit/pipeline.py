@@ -35,20 +35,46 @@ def demo_plan() -> SessionPlan:
     )
 
 
-def capture_session(rig: RigConfig, plan: SessionPlan, out, *, seed=None, dome=None, wire=None):
-    """Run ``plan`` on the devices of ``rig`` through their wires (PTP over USB
-    or PTP/IP, lights over a serial port); simulated devices are started for
-    entries marked ``sim``, and then the simulator's exact calibration is
-    written into the dataset too."""
-    from .rig.connect import connect_rig
-    from .rig.session import run_session
-    from .store.calibration import write_calibration
+def link_options(plan: SessionPlan) -> dict:
+    """Camera-link settings from a plan's fault policy."""
+    f = plan.faults
+    return dict(timeout_s=f.operation_timeout_s, capture_timeout_s=f.capture_timeout_s, capture_retries=f.capture_retries,
+                reconnect_retries=f.reconnect_retries, reconnect_backoff_s=f.reconnect_backoff_s,
+                corrupt_retries=f.corrupt_retries)
 
-    with connect_rig(rig, wire=wire, seed=seed, dome=dome) as links:
-        with progress("capture (lights)", len(rig.lights)) as up:
-            report = run_session(rig, plan, out, links.cameras, links.lights, progress=lambda d, t, _l: up(d, t))
-        report.link_stats = {cid: link.stats for cid, link in links.cameras.items()}
-        if links.sim is not None:
+
+def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, resume=False, seed=None, dome=None,
+                    wire=None, free_bytes=None, sim_faults=None):
+    """Run ``plan`` on the devices of ``rig`` through their wires (PTP over USB
+    or PTP/IP, lights over a serial port) into the dataset ``out``;
+    simulated devices are started for entries marked ``sim``, and then the
+    simulator's exact calibration is written into the dataset too.
+
+    ``resume``: continue the unfinished session at ``out`` with the rig and
+    plan it was started with (``rig`` and ``plan`` may be None).  The
+    session report is written into the dataset either way.  ``sim_faults``:
+    inject random faults into the simulated devices (see
+    :class:`~btfkit.rig.sim.faults.FaultInjector`).
+    """
+    from .rig.connect import connect_rig
+    from .rig.session import plan_of_dataset, run_session
+    from .rig.session_report import format_report, report_dict, write_session_report
+    from .store.calibration import write_calibration
+    from .store.dataset import open_dataset
+
+    if resume:
+        rig, plan = plan_of_dataset(open_dataset(out))
+    with connect_rig(rig, wire=wire, seed=seed, dome=dome, link_options=link_options(plan), sim_faults=sim_faults) as links:
+        def on_end(report):
+            # also after a failure or Ctrl-C: the report says what there is and how to resume
+            report.link_stats = {cid: link.stats for cid, link in links.cameras.items()}
+            write_session_report(report)
+            log(format_report(report_dict(report)))
+
+        with progress("capture (camera, light) pairs") as up:
+            report = run_session(rig, plan, out, links.cameras, links.lights, resume=resume,
+                                 progress=lambda d, t, _l: up(d, t), free_bytes=free_bytes, on_end=on_end)
+        if links.sim is not None and not (Path(out) / "calibration.json").exists():
             write_calibration(Path(out) / "calibration.json", links.sim.dome.true_calibration())
     return report
 

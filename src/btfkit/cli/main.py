@@ -42,10 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the summary as JSON")
     d.add_argument("--workers", type=int, default=None)
 
-    c = sub.add_parser("capture", help="run a session plan (on the simulated dome unless --rig names real devices)")
-    c.add_argument("plan", help="session plan TOML")
-    c.add_argument("--out", required=True, help="new dataset folder")
+    c = sub.add_parser("capture", help="run a session plan now, or resume an unfinished session",
+                       description="btfkit capture PLAN --out SESSION [--rig RIG]  |  btfkit capture resume SESSION")
+    c.add_argument("plan", metavar="PLAN|resume", help="session plan TOML, or the word 'resume'")
+    c.add_argument("session", nargs="?", default=None, help="with 'resume': the unfinished dataset folder")
+    c.add_argument("--out", default=None, help="new dataset folder (default: the plan's output)")
     c.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    c.add_argument("--sim-faults", type=float, default=None, metavar="RATE",
+                   help="rehearsal: inject random faults into the simulated devices, RATE per operation (e.g. 0.05)")
+    c.add_argument("--sim-fault-seed", type=int, default=0, help="seed of the injected faults")
+    c.add_argument("--sim-fault-log", default=None, help="append each injected fault to this file")
 
     pr = sub.add_parser("process", help="build a BTF cube from a capture dataset")
     pr.add_argument("session", help="dataset folder")
@@ -98,13 +104,31 @@ def _cmd_demo(a) -> int:
 
 def _cmd_capture(a) -> int:
     from ..config import SessionPlan, load_toml
+    from ..errors import ConfigError
     from ..pipeline import capture_session, load_rig
 
-    rig = load_rig(a.rig)
-    plan = load_toml(a.plan, SessionPlan)
-    report = capture_session(rig, plan, a.out)
-    print(f"captured {report.frames} frames into {a.out}")
-    return 0
+    faults = None
+    if a.sim_faults is not None:
+        if not 0 <= a.sim_faults <= 0.5:
+            raise ConfigError(f"--sim-faults {a.sim_faults:g}: a rate per operation in 0 … 0.5")
+        faults = dict(rate=a.sim_faults, seed=a.sim_fault_seed, log_path=a.sim_fault_log)
+    if a.plan == "resume":
+        if not a.session or a.out or a.rig:
+            raise ConfigError("capture resume: give the session folder only: btfkit capture resume SESSION")
+        report = capture_session(None, None, a.session, resume=True, sim_faults=faults)
+    else:
+        if a.session:
+            raise ConfigError(f"capture: unexpected argument {a.session!r} (did you mean --out?)")
+        plan = load_toml(a.plan, SessionPlan)
+        out = a.out or plan.output
+        if not out:
+            raise ConfigError(f"{a.plan}: no output folder: give --out or set 'output' in the plan")
+        report = capture_session(load_rig(a.rig), plan, out, sim_faults=faults)
+    ds = report.dataset
+    print(f"{ds.path}: {report.status}: {report.pairs_done} of {report.pairs_total} (camera, light) pairs, "
+          f"{len(ds.frames)} frames; report in {ds.path / 'report.txt'}")
+    # 0 complete; 3 incomplete (some pairs failed and were skipped) or stopped by the fault policy
+    return 0 if report.complete else 3
 
 
 def _cmd_process(a) -> int:

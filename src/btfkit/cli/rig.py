@@ -32,6 +32,28 @@ def register(sub) -> None:
     st.add_argument("--out", default=None, help="keep the test frames in this folder")
     st.set_defaults(run=_cmd_selftest)
 
+    cp = rs.add_parser("campaign", help="fault-injection campaign on the simulated dome: faults, kill -9, resume, audit")
+    cp.add_argument("--runs", type=int, default=3)
+    cp.add_argument("--kills", type=int, default=2, help="SIGKILLs per run, each followed by a resume")
+    cp.add_argument("--rate", type=float, default=0.05, help="fault probability per PTP operation")
+    cp.add_argument("--seed", type=int, default=0)
+    cp.add_argument("--wire", choices=["usb", "ptpip"], default="usb")
+    cp.add_argument("--out", default=None, help="keep the runs' datasets here (default: a temporary folder)")
+    cp.set_defaults(run=_cmd_campaign)
+
+
+def _cmd_campaign(a) -> int:
+    import tempfile
+
+    from ..rig.sim.campaign import format_campaign, run_campaign
+
+    with tempfile.TemporaryDirectory(prefix="btfkit-campaign-") as tmp:
+        with _progress.progress("campaign runs", a.runs) as up:
+            rows = run_campaign(a.out or tmp, runs=a.runs, kills=a.kills, rate=a.rate, seed=a.seed, wire=a.wire,
+                                progress=up)
+    print(format_campaign(rows))
+    return 0 if all(r.clean for r in rows) else 1
+
 
 def _cmd_sim(a) -> int:
     import threading

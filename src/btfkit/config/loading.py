@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -13,7 +14,7 @@ from ..errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 
-__all__ = ["load_toml", "parse_toml", "default_rig", "format_validation_error"]
+__all__ = ["load_toml", "parse_toml", "dump_toml", "default_rig", "format_validation_error"]
 
 
 def _key_path(loc) -> str:
@@ -78,3 +79,42 @@ def default_rig():
 
     text = resources.files(__package__).joinpath("default_rig.toml").read_text(encoding="utf-8")
     return parse_toml(text, RigConfig, "<embedded default rig>")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} as a TOML value")
+
+
+def _toml_table(data: dict, prefix: str, out: list[str]) -> None:
+    tables, arrays = [], []
+    for key, value in data.items():
+        if value is None:
+            continue  # TOML has no null: an omitted key takes its default
+        if isinstance(value, dict):
+            tables.append((key, value))
+        elif isinstance(value, list) and value and all(isinstance(x, dict) for x in value):
+            arrays.append((key, value))
+        else:
+            out.append(f"{key} = {_toml_value(value)}")
+    for key, value in tables:
+        out += ["", f"[{prefix}{key}]"]
+        _toml_table(value, f"{prefix}{key}.", out)
+    for key, items in arrays:
+        for item in items:
+            out += ["", f"[[{prefix}{key}]]"]
+            _toml_table(item, f"{prefix}{key}.", out)
+
+
+def dump_toml(model: BaseModel) -> str:
+    """A config model as TOML text that :func:`parse_toml` reads back to an equal model."""
+    out: list[str] = []
+    _toml_table(model.model_dump(mode="json"), "", out)
+    return "\n".join(out).lstrip("\n") + "\n"

@@ -210,6 +210,22 @@ class ExposureConfig(_Model):
     iso: int = Field(default=100, gt=0)
 
 
+class FaultPolicy(_Model):
+    """What a session does when devices misbehave (see docs/sessions.md)."""
+
+    capture_retries: int = Field(default=2, ge=0, le=20, description="re-triggers after a capture that produced no object")
+    reconnect_retries: int = Field(default=3, ge=0, le=20, description="reconnects (found again by serial number) per frame")
+    corrupt_retries: int = Field(default=2, ge=0, le=20, description="downloads again of a frame that fails the check")
+    reconnect_backoff_s: float = Field(default=0.5, ge=0, description="first wait before a reconnect; doubles")
+    pair_retries: int = Field(default=1, ge=0, le=10,
+                              description="passes over the (camera, light) pairs that failed, after the others")
+    max_light_failures: int = Field(default=3, ge=1,
+                                    description="stop the session after this many lights in a row failed to switch")
+    operation_timeout_s: PositiveFloat = 20.0
+    capture_timeout_s: PositiveFloat = 100.0
+    disk_margin: float = Field(default=1.5, ge=1.0, description="free space needed = this × the next light's estimate")
+
+
 class SessionPlan(_Model):
     sample_id: str = Field(min_length=1)
     notes: str = ""
@@ -217,6 +233,9 @@ class SessionPlan(_Model):
     lights: list[str] | Literal["all"] = "all"
     exposure: ExposureConfig = ExposureConfig()
     output: str | None = None
+    faults: FaultPolicy = FaultPolicy()
+    reference_calibration: str | None = Field(
+        default=None, description="calibration file to check the rig against before the session (scheduler hook)")
 
 
 class ProcessingConfig(_Model):

@@ -111,11 +111,26 @@ class PTPCameraLink:
 
     # -- life cycle ------------------------------------------------------------
     def open(self) -> "PTPCameraLink":
-        """Connect, check the serial number, open a session, read the exposure range."""
+        """Connect, check the serial number, open a session, read the exposure range.
+
+        A wire that fails during this (the camera dropped off, a timeout) is
+        tried again up to ``reconnect_retries`` times with backoff; a camera
+        with the wrong serial number or one that refuses is not.
+        """
+        for attempt in range(self.reconnect_retries + 1):
+            try:
+                return self._open_once()
+            except (PTPConnectionError, PTPTimeoutError) as exc:
+                if attempt == self.reconnect_retries:
+                    raise DeviceError(f"{self.name}: cannot open a session: {exc}") from None
+                time.sleep(self.reconnect_backoff_s * 2**attempt)
+        raise AssertionError("unreachable")
+
+    def _open_once(self) -> "PTPCameraLink":
         try:
             transport = open_transport(self.url, timeout=self.connect_timeout_s, **self.transport_options)
         except (PTPConnectionError, PTPTimeoutError) as exc:
-            raise DeviceError(f"{self.name}: cannot connect: {exc}") from None
+            raise type(exc)(f"cannot connect: {exc}") from None
         camera = PTPCamera(transport, timeout=self.timeout_s)
         try:
             info = camera.get_device_info()

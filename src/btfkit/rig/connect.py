@@ -34,6 +34,7 @@ class RigLinks:
     controller: LightController | None
     lights: DomeLights | None
     sim: object | None = None
+    injector: object | None = None  # the FaultInjector of a rehearsal, if any
     problems: list[str] = field(default_factory=list)  # devices that did not open (with ``strict=False``)
 
     def close(self) -> None:
@@ -84,19 +85,29 @@ def _light_controller(rig: RigConfig, sim) -> LightController:
 @contextlib.contextmanager
 def connect_rig(rig: RigConfig, *, wire: str | None = None, seed: int | None = None, dome=None,
                 cameras: bool = True, lights: bool = True, strict: bool = True,
-                link_options: dict | None = None) -> Iterator[RigLinks]:
+                link_options: dict | None = None, sim_faults: dict | None = None) -> Iterator[RigLinks]:
     """Open every camera and the light controller of ``rig`` (simulated ones started here).
 
     ``strict=False`` keeps going when a device does not open and lists it in
     ``problems`` (for ``rig list`` / ``rig selftest``); otherwise the first
-    failure raises.  On leaving, the lights go all off and everything closes.
+    failure raises.  ``sim_faults``: arguments of a
+    :class:`~btfkit.rig.sim.faults.FaultInjector` for the simulated devices
+    (a rehearsal of a bad day).  On leaving, the lights go all off and
+    everything closes.
     """
     sim = None
     if needs_sim(rig):
         from .sim.devices import SimDevices
 
         sim = SimDevices(rig, wire=wire, seed=seed, dome=dome).start()
-    links = RigLinks(rig, {}, None, None, sim)
+    elif sim_faults:
+        raise ConfigError("fault injection needs simulated devices (transport/port 'sim' in the rig file)")
+    injector = None
+    if sim is not None and sim_faults:
+        from .sim.faults import FaultInjector
+
+        injector = FaultInjector(sim, **sim_faults)
+    links = RigLinks(rig, {}, None, None, sim, injector)
     try:
         if lights:
             try:
@@ -118,4 +129,8 @@ def connect_rig(rig: RigConfig, *, wire: str | None = None, seed: int | None = N
                     links.problems.append(f"camera {cfg.id}: {exc}")
         yield links
     finally:
-        links.close()
+        try:
+            links.close()
+        finally:
+            if injector is not None:
+                injector.close()

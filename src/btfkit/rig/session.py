@@ -1,11 +1,26 @@
-"""The capture-session runner.
+"""The capture-session runner: plan → dataset, losing nothing.
 
-For each light: switch it on, then on every camera at once (one thread
-per camera, at most ``max_parallel``) take the exposures the plan asks for (``auto``: a preview at the base exposure, then shorter
-brackets while the frame has saturated pixels), write every frame
-atomically into the dataset, journal it, switch the light off.  The
-manifest is rewritten after each light, so an interrupted session leaves a
-consistent dataset.  The lights go all-off however the run ends.
+For each light of the plan: check there is room on disk for it, switch it
+on (the controller confirms), then on every camera at once (one thread per
+camera) take the exposures the plan asks for — ``auto``: a preview at the
+base exposure, then shorter brackets while the frame has saturated pixels —
+write every frame atomically into the dataset and journal it, journal the
+(camera, light) pair as done, switch the light off, rewrite the manifest.
+
+Faults (see docs/sessions.md): the camera links retry, re-trigger and
+reconnect by serial number on their own; a (camera, light) pair that still
+fails is listed and tried again after the other pairs (``pair_retries``
+passes); what fails then is skipped, listed in the report, and the session
+ends ``incomplete``.  A light that does not switch fails its pairs; several
+in a row stop the session.  A disk that is about to fill stops the session
+before the next light, with the room needed; a write that hits a full disk
+leaves no partial file.  Ctrl-C and SIGTERM stop after the frames in
+flight, with the lights off and the journal consistent.
+
+Resume (``resume=True``): the dataset recovers from the journal (see
+:meth:`Dataset.recover`), the pairs already done are kept, the unfinished
+ones are taken again from their first bracket, so no frame is missing and
+none is duplicated.
 
 Cameras and lights are reached through small interfaces (``CameraLink``,
 ``LightLink``) so the same runner drives the simulated dome and real
@@ -14,18 +29,22 @@ hardware.
 
 from __future__ import annotations
 
+import errno
+import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Protocol
 
 from ..config import RigConfig, SessionPlan
-from ..store.dataset import Dataset, create_dataset
+from ..errors import ConfigError, DataError, DeviceError
+from ..store.dataset import Dataset, create_dataset, open_dataset
 from .camera_link import Shot
 from .exposure import next_brackets
 from .frame_check import check_raw_frame
 
-__all__ = ["CameraLink", "LightLink", "SessionReport", "run_session"]
+__all__ = ["CameraLink", "LightLink", "SessionReport", "Failure", "DiskFullError", "run_session", "plan_of_dataset"]
 
 
 class CameraLink(Protocol):
@@ -41,13 +60,37 @@ class LightLink(Protocol):
         """Switch exactly this light on (None: all off)."""
 
 
+class DiskFullError(DataError):
+    """The dataset's disk has no room for the next frames."""
+
+
+@dataclass(frozen=True)
+class Failure:
+    camera: str
+    light: str
+    reason: str
+
+
 @dataclass
 class SessionReport:
     dataset: Dataset
-    frames: int = 0
-    brackets_per_light: dict = field(default_factory=dict)
+    status: str = "running"  # complete | incomplete | interrupted | stopped
+    stop_reason: str = ""
+    frames: int = 0  # frames taken by this run
+    brackets_per_light: dict = field(default_factory=dict)  # light → camera → brackets
     seconds: float = 0.0
+    light_seconds: dict = field(default_factory=dict)  # light → wall time of its pass(es)
+    failures: list[Failure] = field(default_factory=list)  # pairs that still failed at the end
+    retried: list[Failure] = field(default_factory=list)  # pairs that failed once and were tried again
+    recovered: list[str] = field(default_factory=list)  # what resume repaired
+    resumed: bool = False
+    pairs_total: int = 0
+    pairs_done: int = 0
     link_stats: dict = field(default_factory=dict)  # camera id → LinkStats, where the links keep them
+
+    @property
+    def complete(self) -> bool:
+        return self.status == "complete"
 
 
 def _select(ids, wanted, what):
@@ -55,10 +98,24 @@ def _select(ids, wanted, what):
         return list(ids)
     unknown = [w for w in wanted if w not in ids]
     if unknown:
-        from ..errors import ConfigError
-
         raise ConfigError(f"session plan: {what}: unknown id(s) {', '.join(unknown)}")
     return list(wanted)
+
+
+def plan_of_dataset(ds: Dataset) -> tuple[RigConfig, SessionPlan]:
+    """The rig and plan a dataset was started with (for resume)."""
+    try:
+        return RigConfig.model_validate(ds.rig), SessionPlan.model_validate(ds.manifest.get("plan") or {})
+    except Exception as exc:  # pydantic's ValidationError, with its first line
+        raise DataError(f"{ds.path / 'manifest.json'}: rig or plan not usable: {str(exc).splitlines()[0]}") from None
+
+
+def _frame_bytes_estimate(rig: RigConfig, ds: Dataset) -> int:
+    sizes = [f.size for f in ds.frames]
+    if sizes:
+        return max(sizes)
+    # a 16-bit raw of the largest sensor plus headers
+    return max(c.intrinsics.width * c.intrinsics.height * 2 for c in rig.cameras) + (64 << 10)
 
 
 def run_session(
@@ -68,80 +125,164 @@ def run_session(
     cameras: dict[str, CameraLink],
     lights: LightLink,
     *,
+    resume: bool = False,
     session_id: str | None = None,
     progress: Callable[[int, int, str], None] | None = None,
-    max_parallel: int = 32,
+    max_parallel: int = 128,
+    free_bytes: Callable[[Path], int] | None = None,
+    on_end: Callable[[SessionReport], None] | None = None,
 ) -> SessionReport:
-    """Run ``plan`` on the given links; write the dataset at ``out_path``."""
+    """Run ``plan`` on the given links into the dataset at ``out_path`` (see module doc).
+
+    ``progress(done_pairs, total_pairs, light)`` after each light;
+    ``free_bytes(path)`` the free space on the dataset's disk (default
+    :func:`shutil.disk_usage`); ``on_end(report)`` however the run ends,
+    after the manifest is final (e.g. to write the session report).
+    """
     t0 = time.perf_counter()
+    policy = plan.faults
+    free_bytes = free_bytes or (lambda p: shutil.disk_usage(p).free)
     cam_ids = _select([c.id for c in rig.cameras], plan.cameras, "cameras")
     light_ids = _select([l.id for l in rig.lights], plan.lights, "lights")
-    session_id = session_id or f"{plan.sample_id}-{time.strftime('%Y%m%dT%H%M%S')}"
-    ds = create_dataset(
-        out_path,
-        session_id=session_id,
-        sample_id=plan.sample_id,
-        rig=rig.model_dump(mode="json"),
-        plan=plan.model_dump(mode="json"),
-        notes=plan.notes,
-    )
-    report = SessionReport(ds)
+    missing = [cid for cid in cam_ids if cid not in cameras]
+    if missing:
+        raise DeviceError(f"session: no link to camera(s) {', '.join(missing)}")
+    if resume:
+        ds = open_dataset(out_path)
+        recovered = ds.recover()
+    else:
+        session_id = session_id or f"{plan.sample_id}-{time.strftime('%Y%m%dT%H%M%S')}"
+        ds = create_dataset(out_path, session_id=session_id, sample_id=plan.sample_id,
+                            rig=rig.model_dump(mode="json"), plan=plan.model_dump(mode="json"), notes=plan.notes)
+        recovered = []
+    report = SessionReport(ds, recovered=recovered, resumed=resume)
+    done = ds.pairs_done
+    todo = [(lid, [cid for cid in cam_ids if (cid, lid) not in done]) for lid in light_ids]
+    todo = [(lid, cids) for lid, cids in todo if cids]
+    report.pairs_total = len(cam_ids) * len(light_ids)
+    report.pairs_done = report.pairs_total - sum(len(c) for _, c in todo)
+    ds.journal("session_resume" if resume else "session_start", pairs_todo=report.pairs_total - report.pairs_done,
+               repaired=recovered)
     exp = plan.exposure
     if exp.mode == "fixed":
         times = list(exp.brackets_s)
     else:
         times = next_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
+
+    def disk_full_message(need: int, free: int) -> str:
+        return (f"{ds.path}: disk full: {free / 1e6:.0f} MB free, the next light needs about {need / 1e6:.0f} MB; "
+                f"free at least {(need - free) / 1e6:.0f} MB and run `btfkit capture resume {ds.path}`")
+
     def shoot(cid: str, lid: str) -> int:
-        """The exposures camera ``cid`` needs under light ``lid``; returns how many."""
+        """Every exposure camera ``cid`` needs under light ``lid``; returns how many."""
         cam = cameras[cid]
+        if ds.frames_for(cid, lid) or any((ds.path / "raw" / cid).glob(f"{lid}_b*")):
+            ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
         taken: list[float] = []
         for t in times:
             shot = cam.capture(t, exp.iso)
             if taken and shot.exposure_s >= taken[-1]:
                 break  # the camera cannot go shorter: this frame adds nothing
-            ds.add_frame(shot.data, camera=cid, serial=cam.serial, light=lid, exposure_s=shot.exposure_s,
-                         iso=shot.iso, bracket=len(taken))
+            try:
+                ds.add_frame(shot.data, camera=cid, serial=cam.serial, light=lid, exposure_s=shot.exposure_s,
+                             iso=shot.iso, bracket=len(taken))
+            except OSError as exc:
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise DiskFullError(disk_full_message(len(shot.data) * len(cam_ids) * len(times),
+                                                          free_bytes(ds.path))) from None
+                raise DataError(f"{ds.path}: cannot write a frame of camera {cid}: {exc.strerror}") from None
             taken.append(shot.exposure_s)
-            # auto: stop once a frame has no saturated pixel
-            saturated = shot.check.saturated_fraction if shot.check is not None else None
-            if saturated is None and exp.mode == "auto":
-                saturated = check_raw_frame(shot.data, source=f"camera {cid}").saturated_fraction
-            if exp.mode == "auto" and saturated == 0.0:
-                break
+            if exp.mode == "auto":
+                saturated = shot.check.saturated_fraction if shot.check is not None else \
+                    check_raw_frame(shot.data, source=f"camera {cid}").saturated_fraction
+                if saturated == 0.0:
+                    break  # auto: this light needs no shorter exposure on this camera
+        ds.mark_pair_done(cid, lid, len(taken))
         return len(taken)
 
-    status = "interrupted"
-    # Cameras shoot in parallel under each light, as a dome's do: one thread
-    # per camera, each with its own wire.
+    def run_light(lid: str, cids: list[str], pool) -> list[Failure]:
+        need = int(_frame_bytes_estimate(rig, ds) * len(cids) * len(times) * policy.disk_margin)
+        free = free_bytes(ds.path)
+        if free < need:
+            raise DiskFullError(disk_full_message(need, free))
+        t_light = time.perf_counter()
+        try:
+            lights.set_light(lid)
+        except DeviceError as exc:
+            return [Failure(cid, lid, f"light {lid} did not switch on: {exc}") for cid in cids]
+        ds.journal("light_on", light=lid)
+        futures = {cid: pool.submit(shoot, cid, lid) for cid in cids}
+        failures, fatal = [], None
+        for cid, fut in futures.items():
+            try:
+                n = fut.result()  # every camera finishes before the light goes off
+            except DeviceError as exc:
+                failures.append(Failure(cid, lid, str(exc)))
+                continue
+            except BaseException as exc:  # a full disk, Ctrl-C, a bug: stop after the others
+                fatal = fatal or exc
+                continue
+            report.brackets_per_light.setdefault(lid, {})[cid] = n
+            report.frames += n
+            report.pairs_done += 1
+        lights.set_light(None)  # if the lights cannot be switched off, the session must stop
+        ds.journal("light_off", light=lid)
+        ds.commit()
+        report.light_seconds[lid] = report.light_seconds.get(lid, 0.0) + time.perf_counter() - t_light
+        if fatal is not None:
+            raise fatal
+        return failures
+
     pool = ThreadPoolExecutor(max_workers=max(1, min(len(cam_ids), max_parallel)), thread_name_prefix="camera")
     try:
-        for li, lid in enumerate(light_ids):
-            lights.set_light(lid)
-            ds.journal("light_on", light=lid)
-            futures = {cid: pool.submit(shoot, cid, lid) for cid in cam_ids}
-            errors = []
-            for cid, fut in futures.items():
-                try:
-                    n = fut.result()
-                except BaseException as exc:  # every camera finishes before the light goes off
-                    errors.append(exc)
-                    continue
-                report.brackets_per_light.setdefault(lid, {})[cid] = n
-                report.frames += n
-            if errors:
-                raise errors[0]
-            lights.set_light(None)
-            ds.journal("light_off", light=lid)
-            ds.commit()
-            if progress:
-                progress(li + 1, len(light_ids), lid)
-        status = "complete"
+        for attempt in range(policy.pair_retries + 1):
+            failures: list[Failure] = []
+            light_failures_in_a_row = 0
+            for lid, cids in todo:
+                failed = run_light(lid, cids, pool)
+                failures += failed
+                switch_failed = failed and all(f.reason.startswith(f"light {lid} did not switch") for f in failed)
+                light_failures_in_a_row = light_failures_in_a_row + 1 if switch_failed else 0
+                if light_failures_in_a_row >= policy.max_light_failures:
+                    report.failures = failures
+                    report.status = "stopped"
+                    report.stop_reason = f"{light_failures_in_a_row} lights in a row did not switch on: {failed[0].reason}"
+                    raise _Stop()
+                if progress:
+                    progress(report.pairs_done, report.pairs_total, lid)
+            report.failures = failures
+            if not failures or attempt == policy.pair_retries:
+                break
+            report.retried += failures
+            by_light: dict[str, list[str]] = {}
+            for f in failures:
+                by_light.setdefault(f.light, []).append(f.camera)
+            todo = [(lid, by_light[lid]) for lid in light_ids if lid in by_light]
+            ds.journal("retry_pass", pairs=[[f.camera, f.light] for f in failures])
+        report.status = "complete" if not report.failures else "incomplete"
+    except _Stop:
+        pass
+    except DiskFullError as exc:
+        report.status, report.stop_reason = "stopped", str(exc)
+        raise
+    except BaseException as exc:
+        report.status = "interrupted"
+        report.stop_reason = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        report.seconds = time.perf_counter() - t0
         try:
             lights.set_light(None)
         finally:
-            ds.commit(status=status)
-            ds.journal("session_end", status=status)
-    report.seconds = time.perf_counter() - t0
+            ds.commit(status=report.status, failures=[vars(f) for f in report.failures],
+                      stop_reason=report.stop_reason)
+            ds.journal("session_end", status=report.status, frames=report.frames,
+                       failures=[[f.camera, f.light] for f in report.failures], reason=report.stop_reason)
+            if on_end is not None:
+                on_end(report)
     return report
+
+
+class _Stop(Exception):
+    """The fault policy ended the session (status and reason are in the report)."""

@@ -4,7 +4,9 @@
 
     SESSION/
       manifest.json    what the session is and every frame it holds (atomic rewrite)
-      journal.jsonl    append-only log of events, one JSON object per line (fsynced)
+      journal.jsonl    append-only log of events, one JSON object per line (fsynced):
+                       frame, pair_done (a camera has every bracket under a light),
+                       pair_reset, light_on/light_off, session_start/resume/end …
       calibration.json the calibration the session was taken with (optional)
       raw/<camera>/<light>_b<k>.dng
 
@@ -78,6 +80,11 @@ class Dataset:
         self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
         for i, f in enumerate(manifest.get("frames", [])):
             self._put(self._frame(i, f), duplicates=self._duplicates)
+        self._pairs_done: dict[tuple[str, str], int] = {}
+        for i, entry in enumerate(manifest.get("pairs_done", [])):
+            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[2], int)):
+                raise DataError(f"{self.path / 'manifest.json'}: pairs_done[{i}]: expected [camera, light, brackets]")
+            self._pairs_done[(entry[0], entry[1])] = entry[2]
 
     def _put(self, frame: Frame, duplicates: list | None = None) -> None:
         if duplicates is not None and frame.key in self._frames:
@@ -132,7 +139,21 @@ class Dataset:
                 continue
             if sha256_file(p) != f.sha256:
                 problems.append(f"{f.file}: sha256 differs from the manifest (corrupt)")
+        for camera, light in self.planned_pairs():
+            if (camera, light) not in self._pairs_done:
+                have = len(self._by_pair.get((camera, light), {}))
+                problems.append(f"camera {camera} under light {light}: not captured"
+                                + (f" completely ({have} frame(s) of an unfinished bracket set)" if have else ""))
         return problems
+
+    def planned_pairs(self) -> list[tuple[str, str]]:
+        """(camera, light) pairs the session's plan asks for, light by light (empty without a plan)."""
+        plan, rig = self.manifest.get("plan") or {}, self.rig
+        if not plan or not rig:
+            return []
+        cams = [c["id"] for c in rig.get("cameras", [])] if plan.get("cameras", "all") == "all" else plan["cameras"]
+        lights = [l["id"] for l in rig.get("lights", [])] if plan.get("lights", "all") == "all" else plan["lights"]
+        return [(c, l) for l in lights for c in cams]
 
     # -- writing -----------------------------------------------------------
     def journal(self, event: str, **fields) -> None:
@@ -167,11 +188,93 @@ class Dataset:
             self.journal("frame", **asdict(frame))
         return frame
 
+    # -- pairs and resume ---------------------------------------------------
+    def mark_pair_done(self, camera: str, light: str, brackets: int) -> None:
+        """Journal that (camera, light) has all its frames; :meth:`commit` lists it."""
+        with self._lock:
+            self._pairs_done[(camera, light)] = int(brackets)
+            self.journal("pair_done", camera=camera, light=light, brackets=int(brackets))
+
+    @property
+    def pairs_done(self) -> dict[tuple[str, str], int]:
+        """{(camera, light): number of brackets} of every finished pair."""
+        return dict(self._pairs_done)
+
+    def drop_pair(self, camera: str, light: str) -> list[str]:
+        """Forget an unfinished pair's frames and delete its files (listed or not): it is taken again."""
+        with self._lock:
+            self._pairs_done.pop((camera, light), None)
+            brackets = self._by_pair.pop((camera, light), {})
+            for frame in brackets.values():
+                self._frames.pop(frame.key, None)
+            removed = []
+            folder = self.path / "raw" / camera
+            for p in sorted(folder.glob(f"{light}_b*.*")) if folder.is_dir() else []:
+                if p.name[len(light) + 2 :].split(".")[0].isdigit():
+                    p.unlink()
+                    removed.append(p.relative_to(self.path).as_posix())
+            if removed or brackets:
+                self.journal("pair_reset", camera=camera, light=light, removed=removed)
+            return removed
+
+    def recover(self) -> list[str]:
+        """Make the dataset consistent after a crash; returns what was repaired.
+
+        The journal (appended and fsynced per event) is the record: frames and
+        finished pairs it lists are merged into the manifest's; a torn last
+        line (a kill during its write) is cut off; frames whose file is
+        missing or does not match its sha256 are dropped, and so is the
+        'done' mark of their pair; leftover temporary files are removed.
+        """
+        notes: list[str] = []
+        jpath = self.path / "journal.jsonl"
+        entries: list[dict] = []
+        if jpath.exists():
+            raw = jpath.read_bytes()
+            end = raw.rfind(b"\n") + 1
+            if end != len(raw):
+                notes.append(f"journal.jsonl: cut a torn last line of {len(raw) - end} bytes")
+                with open(jpath, "r+b") as f:
+                    f.truncate(end)
+                    os.fsync(f.fileno())
+            for n, line in enumerate(raw[:end].splitlines(), 1):
+                try:
+                    entries.append(json.loads(line))
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    raise DataError(f"{jpath}: line {n} is not JSON (the journal is damaged)") from None
+        with self._lock:
+            for e in entries:
+                kind = e.get("event")
+                if kind == "frame":
+                    self._put(self._frame(0, {k: e[k] for k in _FRAME_FIELDS if k in e}))
+                elif kind == "pair_done":
+                    self._pairs_done[(e["camera"], e["light"])] = int(e["brackets"])
+                elif kind == "pair_reset":
+                    self._pairs_done.pop((e["camera"], e["light"]), None)
+                    for frame in self._by_pair.pop((e["camera"], e["light"]), {}).values():
+                        self._frames.pop(frame.key, None)
+            for frame in list(self._frames.values()):
+                p = self.frame_path(frame)
+                if not p.is_file() or p.stat().st_size != frame.size or sha256_file(p) != frame.sha256:
+                    notes.append(f"{frame.file}: missing or damaged, will be taken again")
+                    self._frames.pop(frame.key, None)
+                    self._by_pair.get((frame.camera, frame.light), {}).pop(frame.bracket, None)
+                    self._pairs_done.pop((frame.camera, frame.light), None)
+            for pair, n in list(self._pairs_done.items()):
+                if len(self._by_pair.get(pair, {})) != n:
+                    self._pairs_done.pop(pair)
+            for tmp in (self.path).rglob(".*.tmp"):
+                tmp.unlink()
+                notes.append(f"{tmp.relative_to(self.path).as_posix()}: removed an unfinished write")
+            self.commit()
+        return notes
+
     def commit(self, **manifest_fields) -> None:
         """Rewrite manifest.json atomically with the current frame list."""
         with self._lock:
             self.manifest.update(manifest_fields)
             self.manifest["frames"] = [asdict(f) for f in self.frames]
+            self.manifest["pairs_done"] = [[c, l, n] for (c, l), n in self._pairs_done.items()]
             self.manifest["updated"] = _now()
             atomic_write_json(self.path / "manifest.json", self.manifest)
 

@@ -83,9 +83,13 @@ def test_set_only_verifies_and_switches_again(sim, lc):
         lc.set_only(8, 800)
 
 
-def test_all_off_verifies(sim, lc):
+def test_all_off_verifies_and_switches_off_again(sim, lc):
     lc.set_level(2, 20)
-    sim.inject("ack_only")
+    sim.inject("ack_only")  # one OFF acknowledged but not done: the second one is
+    lc.all_off()
+    assert sim.levels == {}
+    lc.set_level(2, 20)
+    sim.inject("ack_only", count=2)
     with pytest.raises(DeviceError, match=r"state \{2: 20\} after all-off"):
         lc.all_off()
 

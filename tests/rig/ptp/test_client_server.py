@@ -59,8 +59,8 @@ def test_url_forms():
     for bad in ("ptpip:", "ptpip:h:x", "ptpip://h:99999999"):
         with pytest.raises(ConfigError, match="camera address"):
             parse_ptpip_url(bad)
-    with pytest.raises(ConfigError, match="unknown transport 'usb'"):
-        open_transport("usb:SERIAL123")
+    with pytest.raises(ConfigError, match="unknown transport 'serial'"):
+        open_transport("serial:/dev/ttyS0")
 
 
 def test_unit_conversions():

@@ -178,11 +178,19 @@ class LightController:
             self._expected.pop(channel, None)
 
     def all_off(self, verify: bool = True) -> None:
-        """``OFF``, then (``verify``) check with ``STATE?`` that nothing is on."""
-        self._transact("OFF")
-        self._expected.clear()
-        if verify:
-            self._verify({}, "after all-off")
+        """``OFF``, then (``verify``) check with ``STATE?`` that nothing is on
+        (one more ``OFF`` if something still is)."""
+        with self._lock:
+            for attempt in range(2):
+                self._transact("OFF")
+                self._expected.clear()
+                if not verify:
+                    return
+                got = self.state()
+                if not got:
+                    return
+                log.warning("%s: state %s after all-off; switching off again", self.name, got)
+        raise DeviceError(f"{self.name}: state {got} after all-off, expected {{}}")
 
     def state(self) -> dict[int, int]:
         """``STATE?``: {channel: level} of the channels that are on."""

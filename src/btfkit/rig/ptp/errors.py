@@ -15,6 +15,7 @@ __all__ = [
     "PTPTimeoutError",
     "PTPConnectionError",
     "NoCaptureError",
+    "CameraNotFoundError",
     "ObjectSizeError",
     "PTPResponseError",
     "DeviceBusyError",
@@ -41,6 +42,10 @@ class PTPTimeoutError(PTPError):
 
 class PTPConnectionError(PTPError):
     """The wire failed: peer closed, reset, or framed garbage."""
+
+
+class CameraNotFoundError(PTPConnectionError):
+    """No camera with the asked-for serial number is on the wire (now: it may be re-enumerating)."""
 
 
 class NoCaptureError(PTPTimeoutError):

@@ -9,7 +9,8 @@ URL forms::
 
     ptpip://HOST:PORT[?event_port=P]   PTP/IP (TCP); PORT defaults to 15740
     ptpip:HOST[:PORT[:EVENT_PORT]]     the same, in gphoto2's --port spelling
-    usb:SERIAL                         USB still-image class (not yet available)
+    usb:SERIAL                         USB still-image class, camera picked by serial number
+                                       (``btfkit.rig.ptp.usb``; ``usb:`` = the only camera)
 
 New schemes register an opener with :func:`register_scheme`.
 """
@@ -137,8 +138,10 @@ def open_transport(url: str, timeout: float = 8.0, **options) -> Transport:
     scheme = url.split(":", 1)[0].lower()
     if scheme == "ptpip" and scheme not in _OPENERS:
         from . import ptpip  # noqa: F401  (registers itself)
+    if scheme == "usb" and scheme not in _OPENERS:
+        from . import usb  # noqa: F401  (registers itself)
     opener = _OPENERS.get(scheme)
     if opener is None:
-        known = ", ".join(sorted(set(_OPENERS) | {"ptpip"}))
+        known = ", ".join(sorted(set(_OPENERS) | {"ptpip", "usb"}))
         raise ConfigError(f"camera address {url!r}: unknown transport {scheme!r} (known: {known})")
     return opener(url, timeout=timeout, **options)

@@ -3,14 +3,17 @@
 :meth:`PTPResponder.handle` takes one operation (code, transaction id,
 params, optional host → camera data) and returns a :class:`Reply` (response
 code, params, optional camera → host data); :meth:`PTPResponder.next_event`
-hands out queued events.  A wire simulator (the PTP/IP server, later a
-pyusb backend) only moves these over its framing.
+hands out queued events.  A wire simulator (the PTP/IP server, the pyusb
+backend) only moves these over its framing.
 
 Behaviour follows ISO 15740: operations other than GetDeviceInfo and
 OpenSession need an open session; InitiateCapture answers OK at once and a
 worker calls ``render(exposure_s, iso) -> bytes``, stores the object and
 queues ObjectAdded(handle) then CaptureComplete, both carrying the
-InitiateCapture's transaction id.
+InitiateCapture's transaction id.  With a :class:`~.timing.TimingModel` the
+worker first waits the exposure plus the readout time.  :meth:`device_reset`
+is what a camera does on the USB class request Device Reset: the session
+ends, undelivered events are dropped, and a DeviceReset event is queued.
 
 :class:`Faults` switches make it misbehave the ways cameras do; see
 docs/ptp.md for what the client does about each.
@@ -29,6 +32,7 @@ from ..ptp.codes import DataType, DevicePropCode, EventCode, ObjectFormat, Opera
 from ..ptp.container import DatasetReader, DatasetWriter, DeviceInfo, DevicePropDesc, ObjectInfo, StorageInfo, decode_value, encode_value
 from ..ptp.transport import Event
 from ...errors import DeviceError
+from .timing import TimingModel
 
 __all__ = ["PTPResponder", "Reply", "Faults", "ConnectionDropped", "STORAGE_ID"]
 
@@ -91,7 +95,8 @@ class PTPResponder:
 
     def __init__(self, render: Callable[[float, int], bytes], *, serial: str = "SIM00001",
                  manufacturer: str = "btfkit", model: str = "btfkit simulated dome camera",
-                 capacity_bytes: int = 1 << 30, seed: int = 0, event_delay_s: float = 0.0):
+                 capacity_bytes: int = 1 << 30, seed: int = 0, event_delay_s: float = 0.0,
+                 timing: TimingModel | None = None):
         for vendor in ("canon", "nikon", "fuji", "leica"):
             # libgphoto2 switches to vendor code paths on these names
             if vendor in manufacturer.lower() or vendor in model.lower():
@@ -103,6 +108,7 @@ class PTPResponder:
         self.capacity_bytes = capacity_bytes
         self.seed = seed
         self.event_delay_s = event_delay_s
+        self.timing = timing
         self.faults = Faults()
         self.props = _default_props()
         self.objects: dict[int, tuple[ObjectInfo, bytes]] = {}
@@ -121,7 +127,8 @@ class PTPResponder:
         return DeviceInfo(
             standard_version=100, vendor_extension_id=0, vendor_extension_version=0, vendor_extension_desc="",
             functional_mode=0, operations_supported=[int(o) for o in self.OPERATIONS],
-            events_supported=[EventCode.OBJECT_ADDED, EventCode.STORE_FULL, EventCode.CAPTURE_COMPLETE],
+            events_supported=[EventCode.OBJECT_ADDED, EventCode.STORE_FULL, EventCode.DEVICE_RESET,
+                              EventCode.CAPTURE_COMPLETE],
             device_properties_supported=[int(c) for c in self.props], capture_formats=[ObjectFormat.TIFF_EP],
             image_formats=[ObjectFormat.TIFF_EP], manufacturer=self.manufacturer, model=self.model,
             device_version="1.0", serial_number=self.serial)
@@ -141,6 +148,15 @@ class PTPResponder:
             self.session_id = None
             while not self._events.empty():
                 self._events.get_nowait()
+
+    def device_reset(self) -> None:
+        """USB Device Reset (class request 0x66): end the session, then queue DeviceReset 0x400B.
+
+        The card keeps its objects, as a camera's does.
+        """
+        with self._lock:
+            self.reset_session()
+            self.queue_event(EventCode.DEVICE_RESET)
 
     def wait_idle(self, timeout: float = 5.0) -> None:
         """Wait for pending capture workers (tests)."""
@@ -286,8 +302,9 @@ class PTPResponder:
 
     def _capture(self, tid: int, exposure_s: float, iso: int) -> None:
         # Runs after the OK went out, as a camera exposes and writes the file.
-        if self.event_delay_s:
-            threading.Event().wait(self.event_delay_s)
+        delay = self.event_delay_s + (self.timing.capture_delay(exposure_s) if self.timing is not None else 0.0)
+        if delay > 0:
+            threading.Event().wait(delay)
         try:
             blob = bytes(self.render(exposure_s, iso))
         except BaseException as exc:  # a broken render must not kill the wire

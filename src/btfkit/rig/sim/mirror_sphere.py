@@ -1,0 +1,81 @@
+"""A mirror sphere on the holder, seen by a simulated camera under one light.
+
+The light is a small emitting disc-like ball of radius ``light_radius``
+(an LED behind a diffuser) of radiance 1; the sphere is a perfect mirror
+(Fresnel and the sphere's own tint ignored) that reflects a dark dome of
+radiance ``dome_radiance`` elsewhere; rays that miss the sphere see 0.
+Each pixel is the mean of S×S stratified sub-pixel rays (as in
+:mod:`.optics`); the image is then blurred by a Gaussian PSF and given
+Gaussian noise.  Ground truth: the pixel where the camera model projects the
+exact specular point of the light's centre
+(:func:`btfkit.calibration.lights.specular_point`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ...geometry import PinholeCamera
+from .board import _subpixel_rays
+
+__all__ = ["MirrorSphereView", "render_mirror_sphere"]
+
+_BLOCK_ROWS = 32
+
+
+@dataclass
+class MirrorSphereView:
+    image: np.ndarray  # (H, W) float32 linear
+    highlight: np.ndarray  # (2,) true pixel of the light's specular point
+    specular_point: np.ndarray  # (3,)
+
+
+def render_mirror_sphere(
+    camera: PinholeCamera,
+    centre,
+    radius: float,
+    light_position,
+    *,
+    light_radius: float = 0.02,
+    dome_radiance: float = 0.02,
+    supersample: int = 4,
+    blur_sigma_px: float = 1.0,
+    noise: float = 1e-4,
+    seed: int = 0,
+) -> MirrorSphereView:
+    """Render the mirror sphere (``centre``, ``radius``, metres) lit by a
+    light at ``light_position`` through ``camera``."""
+    from ...calibration.lights import specular_point
+
+    o = np.asarray(centre, np.float64)
+    L = np.asarray(light_position, np.float64)
+    c = camera.centre
+    w, h, s = int(camera.width), int(camera.height), int(supersample)
+    img = np.zeros((h, w))
+    for y0 in range(0, h, _BLOCK_ROWS):
+        y1 = min(h, y0 + _BLOCK_ROWS)
+        d = _subpixel_rays(camera, y0, y1, s)
+        oc = c - o
+        b = d @ oc
+        disc = b**2 - (oc @ oc - radius**2)
+        hit = disc > 0
+        tt = -b - np.sqrt(np.where(hit, disc, 0.0))
+        hit &= tt > 0
+        p = c + tt[:, None] * d
+        n = (p - o) / radius
+        r = d - 2 * np.sum(d * n, axis=1, keepdims=True) * n
+        v = L - p
+        along = np.sum(v * r, axis=1)
+        miss = np.linalg.norm(v - along[:, None] * r, axis=1)
+        lit = hit & (along > 0) & (miss < light_radius)
+        val = np.where(hit, dome_radiance, 0.0)
+        val[lit] = 1.0
+        img[y0:y1] = val.reshape(y1 - y0, w, s * s).mean(axis=-1)
+    if blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), float(blur_sigma_px))
+    img += np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    sp = specular_point(o, radius, c, L)
+    return MirrorSphereView(img.astype(np.float32), camera.project(sp), sp)
