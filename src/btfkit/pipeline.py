@@ -15,10 +15,10 @@ import numpy as np
 
 from .progress import log, progress
 from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_toml
-from .errors import DataError
+from .errors import BtfkitError, DataError
 from .store.atomic import atomic_write_json, atomic_write_text
 
-__all__ = ["load_rig", "capture_session", "run_demo", "format_summary", "demo_plan"]
+__all__ = ["load_rig", "capture_session", "pre_session_check", "run_demo", "format_summary", "demo_plan"]
 
 
 def load_rig(path=None) -> RigConfig:
@@ -77,6 +77,44 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
         if links.sim is not None and not (Path(out) / "calibration.json").exists():
             write_calibration(Path(out) / "calibration.json", links.sim.dome.true_calibration())
     return report
+
+
+def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
+    """May this session start?  (The scheduler's pre-session hook.)
+
+    With no ``reference_calibration`` in the plan there is nothing to check
+    and the session proceeds.  With one, the calibration check
+    (:func:`btfkit.calibration.check.check_rig`) takes a frame of the
+    calibration board on the sample holder with every camera and compares
+    it with the reference by what it projects; the session proceeds only if
+    every camera passes, and is held otherwise, with the failing cameras
+    named and the HTML report's path.
+    """
+    from .rig.schedule import Verdict
+
+    if not plan.reference_calibration:
+        return Verdict(True, "no reference calibration in the plan: no check")
+    reference = Path(plan.reference_calibration)
+    if not reference.is_file():
+        return Verdict(False, f"reference calibration {reference} not found")
+    from .calibration.check import check_rig
+    from .rig.connect import connect_rig, needs_sim
+
+    out = Path(report_dir) if report_dir is not None else reference.parent / "checks"
+    try:
+        if needs_sim(rig):
+            result = check_rig(rig, reference, out_dir=out)
+        else:
+            with connect_rig(rig) as links:
+                result = check_rig(rig, reference, out_dir=out, links=links)
+    except BtfkitError as exc:
+        return Verdict(False, f"calibration check could not run: {exc}")
+    failed = [c.id for c in result.cameras if not c.passed]
+    report = str(out / "index.html") if (out / "index.html").exists() else None
+    if failed:
+        return Verdict(False, f"calibration check failed for camera(s) {', '.join(failed)}"
+                       + (f" (report: {report})" if report else ""), report)
+    return Verdict(True, f"calibration check passed for {len(result.cameras)} cameras", report)
 
 
 def _rel_rmse(a, b, valid):

@@ -81,3 +81,14 @@ def test_plan_validation():
         parse_toml('sample_id = "wool"\n[exposure]\nbrackets_s = [0.1, 0]\n', SessionPlan, "plan.toml")
     with pytest.raises(ConfigError, match=r"exposure\.mode"):
         parse_toml('sample_id = "wool"\n[exposure]\nmode = "bracketed"\n', SessionPlan, "plan.toml")
+
+
+def test_dump_toml_round_trips_every_model():
+    from btfkit.config import FaultPolicy, SessionPlan, default_rig
+    from btfkit.config.loading import dump_toml, parse_toml
+    from btfkit.config.models import RigConfig
+
+    rig = default_rig()
+    assert parse_toml(dump_toml(rig), RigConfig) == rig
+    plan = SessionPlan(sample_id='odd "name" \\ ü', lights=["L00"], faults=FaultPolicy(pair_retries=4))
+    assert parse_toml(dump_toml(plan), SessionPlan) == plan

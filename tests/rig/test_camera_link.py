@@ -167,3 +167,26 @@ def test_busy_bursts_are_ridden_out(camera):
     with make() as link:
         responder.faults.busy_next = 3
         assert link.capture(0.01, 100).data == responder.rendered[-1]
+
+
+def test_camera_reset_during_capture_reconnects_and_shoots_again(camera):
+    responder, make, _ = camera
+    with make(capture_timeout_s=5.0) as link:
+        handle = responder.handle
+
+        def resets_after_first_trigger(code, tid, params, data=None):
+            if code != OperationCode.INITIATE_CAPTURE or responder.rendered or getattr(responder, "was_reset", False):
+                return handle(code, tid, params, data)
+            responder.faults.capture_without_object = True
+            try:
+                reply = handle(code, tid, params, data)  # accepted, but no frame comes
+            finally:
+                responder.faults.capture_without_object = False
+            responder.was_reset = True
+            threading.Timer(0.05, responder.device_reset).start()  # session gone, DeviceReset queued
+            return reply
+
+        responder.handle = resets_after_first_trigger
+        shot = link.capture(0.01, 100)
+        assert link.stats.reconnects == 1 and link.stats.retriggers == 0
+        assert shot.data == responder.rendered[-1]

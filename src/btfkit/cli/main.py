@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_GROUP_MODULES = ("fitting", "rig", "calibrate", "importing")
+_GROUP_MODULES = ("fitting", "rig", "schedule", "calibrate", "importing")
 
 
 def _cmd_demo(a) -> int:

@@ -3,6 +3,7 @@
 from .loading import default_rig, load_toml, parse_toml
 from .models import (
     BoardConfig,
+    CalibrationCheckConfig,
     CameraConfig,
     ExposureConfig,
     FaultPolicy,
@@ -22,6 +23,7 @@ from .models import (
 
 __all__ = [
     "BoardConfig",
+    "CalibrationCheckConfig",
     "CameraConfig",
     "ExposureConfig",
     "FaultPolicy",

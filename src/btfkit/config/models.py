@@ -120,6 +120,20 @@ class BoardConfig(_Model):
         return self
 
 
+class CalibrationCheckConfig(_Model):
+    """Pass/fail limits of the pre-measurement calibration check (rig file table ``[check]``)."""
+
+    max_texel_displacement_px: PositiveFloat = Field(default=0.5, description="worst texel-grid shift")
+    max_corner_rms_px: PositiveFloat = Field(default=0.5, description="board corners, reference vs now")
+    # Pose changes from one view are confounded for narrow lenses (a turn
+    # looks like a shift; a fronto-parallel view leaves both loose by
+    # degrees and centimetres while every pixel agrees): reported always,
+    # judged only when a limit is set.  The pixel limits above are the test.
+    max_rotation_deg: PositiveFloat | None = None
+    max_translation_mm: PositiveFloat | None = None
+    min_corners: int = Field(default=8, ge=6)
+
+
 class SensorSimConfig(_Model):
     """Simulated sensor (Bayer, black/white level, noise)."""
 
@@ -165,6 +179,7 @@ class RigConfig(_Model):
     light_controller: LightControllerConfig = LightControllerConfig()
     sample: SampleConfig
     board: BoardConfig | None = None
+    check: CalibrationCheckConfig = CalibrationCheckConfig()
     sim: SimConfig | None = None
 
     @model_validator(mode="after")

@@ -60,6 +60,9 @@ class LightLink(Protocol):
         """Switch exactly this light on (None: all off)."""
 
 
+COMMIT_INTERVAL_S = 10.0  # the manifest is rewritten at most this often during a session (the journal always)
+
+
 class DiskFullError(DataError):
     """The dataset's disk has no room for the next frames."""
 
@@ -111,9 +114,8 @@ def plan_of_dataset(ds: Dataset) -> tuple[RigConfig, SessionPlan]:
 
 
 def _frame_bytes_estimate(rig: RigConfig, ds: Dataset) -> int:
-    sizes = [f.size for f in ds.frames]
-    if sizes:
-        return max(sizes)
+    if ds.max_frame_size:
+        return ds.max_frame_size
     # a 16-bit raw of the largest sensor plus headers
     return max(c.intrinsics.width * c.intrinsics.height * 2 for c in rig.cameras) + (64 << 10)
 
@@ -176,7 +178,7 @@ def run_session(
     def shoot(cid: str, lid: str) -> int:
         """Every exposure camera ``cid`` needs under light ``lid``; returns how many."""
         cam = cameras[cid]
-        if ds.frames_for(cid, lid) or any((ds.path / "raw" / cid).glob(f"{lid}_b*")):
+        if ds.frames_for(cid, lid) or (resume and any((ds.path / "raw" / cid).glob(f"{lid}_b*"))):
             ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
         taken: list[float] = []
         for t in times:
@@ -212,6 +214,8 @@ def run_session(
             return [Failure(cid, lid, f"light {lid} did not switch on: {exc}") for cid in cids]
         ds.journal("light_on", light=lid)
         futures = {cid: pool.submit(shoot, cid, lid) for cid in cids}
+        # the manifest catches up with the journal while the cameras work (off the critical path)
+        ds.commit(min_interval_s=COMMIT_INTERVAL_S)
         failures, fatal = [], None
         for cid, fut in futures.items():
             try:
@@ -227,7 +231,6 @@ def run_session(
             report.pairs_done += 1
         lights.set_light(None)  # if the lights cannot be switched off, the session must stop
         ds.journal("light_off", light=lid)
-        ds.commit()
         report.light_seconds[lid] = report.light_seconds.get(lid, 0.0) + time.perf_counter() - t_light
         if fatal is not None:
             raise fatal
@@ -279,6 +282,7 @@ def run_session(
                       stop_reason=report.stop_reason)
             ds.journal("session_end", status=report.status, frames=report.frames,
                        failures=[[f.camera, f.light] for f in report.failures], reason=report.stop_reason)
+            ds.close()
             if on_end is not None:
                 on_end(report)
     return report

@@ -13,6 +13,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
+# mkstemp creates files 0600; a finished file gets what open() would give it.
+# The umask is read once, at import (reading it means setting it).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+_FILE_MODE = 0o666 & ~_UMASK
+
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_directory", "fsync_dir"]
 
 
@@ -48,6 +54,7 @@ def atomic_path(path, suffix: str | None = None):
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
         fsync_dir(path.parent)
     except BaseException:

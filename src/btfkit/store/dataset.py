@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import threading
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -75,6 +76,14 @@ class Dataset:
         self.path = Path(path)
         self.manifest = manifest
         self._lock = threading.RLock()
+        self._commit_lock = threading.Lock()  # one manifest rewrite at a time
+        self._jlock = threading.Lock()  # appends to the journal
+        self._jcond = threading.Condition()  # its group fsync
+        self._jfile = None
+        self._jwritten = self._jsynced = 0
+        self._jsyncing = False
+        self._last_commit = 0.0
+        self.max_frame_size = 0  # the largest frame listed, in bytes
         self._frames: dict[tuple[str, str, int], Frame] = {}
         self._by_pair: dict[tuple[str, str], dict[int, Frame]] = {}
         self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
@@ -91,6 +100,7 @@ class Dataset:
             duplicates.append(frame)
         self._frames[frame.key] = frame
         self._by_pair.setdefault((frame.camera, frame.light), {})[frame.bracket] = frame
+        self.max_frame_size = max(self.max_frame_size, frame.size)
 
     @property
     def frames(self) -> list[Frame]:
@@ -157,12 +167,44 @@ class Dataset:
 
     # -- writing -----------------------------------------------------------
     def journal(self, event: str, **fields) -> None:
-        """Append one event to journal.jsonl and fsync it."""
-        line = json.dumps({"t": _now(), "event": event, **fields}, sort_keys=False) + "\n"
-        with self._lock, open(self.path / "journal.jsonl", "a", encoding="utf-8") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+        """Append one event to journal.jsonl; return once it is on disk (fsynced).
+
+        Group commit: lines are appended under a short lock, and one fsync
+        makes every line written so far durable, so threads journaling at
+        the same time share fsyncs instead of queueing for one each.
+        """
+        line = (json.dumps({"t": _now(), "event": event, **fields}, sort_keys=False) + "\n").encode("utf-8")
+        with self._jlock:
+            if self._jfile is None:
+                self._jfile = open(self.path / "journal.jsonl", "ab")
+            self._jfile.write(line)
+            self._jfile.flush()
+            self._jwritten += 1
+            mine = self._jwritten
+            fd = self._jfile.fileno()
+        with self._jcond:
+            while self._jsynced < mine:
+                if self._jsyncing:
+                    self._jcond.wait()
+                    continue
+                self._jsyncing = True
+                with self._jlock:
+                    target = self._jwritten  # every line flushed so far
+                self._jcond.release()
+                try:
+                    os.fsync(fd)
+                finally:
+                    self._jcond.acquire()
+                    self._jsyncing = False
+                    self._jcond.notify_all()
+                self._jsynced = max(self._jsynced, target)
+
+    def close(self) -> None:
+        """Close the journal file (reopened by the next :meth:`journal`)."""
+        with self._jlock:
+            if self._jfile is not None:
+                self._jfile.close()
+                self._jfile = None
 
     def add_frame(
         self, data: bytes, *, camera: str, serial: str, light: str, exposure_s: float, iso: int, bracket: int, ext: str = "dng"
@@ -185,7 +227,7 @@ class Dataset:
         )
         with self._lock:
             self._put(frame)  # a re-take of the same (camera, light, bracket) replaces it
-            self.journal("frame", **asdict(frame))
+        self.journal("frame", **asdict(frame))
         return frame
 
     # -- pairs and resume ---------------------------------------------------
@@ -193,7 +235,7 @@ class Dataset:
         """Journal that (camera, light) has all its frames; :meth:`commit` lists it."""
         with self._lock:
             self._pairs_done[(camera, light)] = int(brackets)
-            self.journal("pair_done", camera=camera, light=light, brackets=int(brackets))
+        self.journal("pair_done", camera=camera, light=light, brackets=int(brackets))
 
     @property
     def pairs_done(self) -> dict[tuple[str, str], int]:
@@ -228,6 +270,7 @@ class Dataset:
         """
         notes: list[str] = []
         jpath = self.path / "journal.jsonl"
+        self.close()
         entries: list[dict] = []
         if jpath.exists():
             raw = jpath.read_bytes()
@@ -269,14 +312,24 @@ class Dataset:
             self.commit()
         return notes
 
-    def commit(self, **manifest_fields) -> None:
-        """Rewrite manifest.json atomically with the current frame list."""
-        with self._lock:
-            self.manifest.update(manifest_fields)
-            self.manifest["frames"] = [asdict(f) for f in self.frames]
-            self.manifest["pairs_done"] = [[c, l, n] for (c, l), n in self._pairs_done.items()]
-            self.manifest["updated"] = _now()
-            atomic_write_json(self.path / "manifest.json", self.manifest)
+    def commit(self, *, min_interval_s: float = 0.0, **manifest_fields) -> None:
+        """Rewrite manifest.json atomically with the current frame list.
+
+        ``min_interval_s``: skip the rewrite if the last one was more recent
+        (the journal already holds everything; resume merges it in), so a
+        long session does not rewrite a growing manifest after every light.
+        """
+        if min_interval_s and not manifest_fields and time.monotonic() - self._last_commit < min_interval_s:
+            return
+        with self._commit_lock:
+            with self._lock:  # a snapshot; writers wait only for this, not for the file
+                self._last_commit = time.monotonic()
+                self.manifest.update(manifest_fields)
+                self.manifest["frames"] = [asdict(f) for f in self.frames]
+                self.manifest["pairs_done"] = [[c, l, n] for (c, l), n in self._pairs_done.items()]
+                self.manifest["updated"] = _now()
+                snapshot = dict(self.manifest)
+            atomic_write_json(self.path / "manifest.json", snapshot)
 
 
 def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: dict | None = None, notes: str = "") -> Dataset:

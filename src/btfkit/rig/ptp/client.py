@@ -21,7 +21,7 @@ from typing import Iterable, Sequence
 from ...errors import DeviceError
 from .codes import DataType, DevicePropCode, EventCode, ObjectFormat, OperationCode as Op, ResponseCode
 from .container import DatasetReader, DatasetWriter, DeviceInfo, DevicePropDesc, ObjectInfo, StorageInfo, decode_value, encode_value
-from .errors import DeviceBusyError, NoCaptureError, ObjectSizeError, PTPTimeoutError, SessionAlreadyOpenError, StoreFullError, error_for_response
+from .errors import DeviceBusyError, NoCaptureError, ObjectSizeError, PTPConnectionError, PTPTimeoutError, SessionAlreadyOpenError, StoreFullError, error_for_response
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink
 
 __all__ = [
@@ -285,13 +285,14 @@ class PTPCamera:
         as this capture's.  No ObjectAdded within ``timeout`` s (a camera that
         silently failed to shoot) raises :class:`NoCaptureError` (a
         :class:`PTPTimeoutError`); StoreFull as response or event raises
-        :class:`StoreFullError`.
+        :class:`StoreFullError`; a DeviceReset event (the camera reset and
+        its session ended) raises :class:`PTPConnectionError`.
         """
         tid = self.initiate_capture()
         deadline = time.monotonic() + timeout
         handle = info = None
         complete = False
-        wanted = (EventCode.OBJECT_ADDED, EventCode.CAPTURE_COMPLETE, EventCode.STORE_FULL)
+        wanted = (EventCode.OBJECT_ADDED, EventCode.CAPTURE_COMPLETE, EventCode.STORE_FULL, EventCode.DEVICE_RESET)
         while handle is None or not complete:
             remaining = deadline - time.monotonic()
             try:
@@ -306,6 +307,10 @@ class PTPCamera:
                 # another id is a late event of an earlier trigger: not this frame
                 log.info("ignoring event 0x%04x of transaction %d (waiting for %d)", event.code, event.transaction_id, tid)
                 continue
+            if event.code == EventCode.DEVICE_RESET:
+                # the camera reset itself: the session is gone, and with it this capture
+                self.session_id = None
+                raise PTPConnectionError("PTP capture: the camera sent DeviceReset (its session ended)")
             if event.code == EventCode.STORE_FULL:
                 raise StoreFullError("PTP capture: camera reported StoreFull (card full)", ResponseCode.STORE_FULL,
                                      Op.INITIATE_CAPTURE)

@@ -26,7 +26,7 @@ from ...calibration.board import board_bitmap, board_corner_points, board_size_m
 from ...config import BoardConfig
 from ...geometry import PinholeCamera
 
-__all__ = ["BoardView", "render_board", "board_poses_facing", "render_dome_frames", "DOME_BOARD_POSES"]
+__all__ = ["BoardView", "render_board", "render_board_linear", "board_raw_frame", "board_poses_facing", "render_dome_frames", "DOME_BOARD_POSES"]
 
 BLACK = 0.05
 WHITE = 0.85
@@ -52,20 +52,21 @@ class BoardView:
     camera: PinholeCamera
 
 
-def _subpixel_rays(camera: PinholeCamera, y0: int, y1: int, s: int) -> np.ndarray:
+def _subpixel_rays(camera: PinholeCamera, y0: int, y1: int, s: int, x0: int = 0, x1: int | None = None) -> np.ndarray:
     """World ray directions (n, 3) of the S×S sub-pixel samples of pixel rows
-    y0..y1−1, pixel-major.  The undistortion (iterative, the costly part) is
+    y0..y1−1 (columns x0..x1−1, default all), pixel-major.  The undistortion (iterative, the costly part) is
     evaluated exactly on the integer pixel lattice and interpolated
     bilinearly in between: the distortion is smooth at the scale of a pixel,
     so the interpolation error is of the order of its second derivative
     (below 10⁻⁴ pixel for the lenses simulated here)."""
-    w = int(camera.width)
-    gy, gx = np.mgrid[y0 - 1 : y1 + 1, -1 : w + 1].astype(np.float64)
+    x1 = int(camera.width) if x1 is None else int(x1)
+    w = x1 - x0
+    gy, gx = np.mgrid[y0 - 1 : y1 + 1, x0 - 1 : x1 + 1].astype(np.float64)
     lattice = camera.undistort_normalized(np.stack([gx, gy], axis=-1))  # (rows+2, w+2, 2)
     rows = y1 - y0
     xy = np.empty((rows, w, s, s, 2))
     # Bilinear interpolation, separable: along y on the lattice, then along x.
-    # Lattice row/col index of pixel y/x is y − y0 + 1 / x + 1.
+    # Lattice row/col index of pixel y/x is y − y0 + 1 / x − x0 + 1.
     oy = (np.arange(s) + 0.5) / s - 0.5
     for ky, o in enumerate(oy):
         i = 0 if o < 0 else 1
@@ -90,7 +91,7 @@ def _occluded(points, polygons) -> np.ndarray:
     return out
 
 
-def render_board(
+def render_board_linear(
     camera: PinholeCamera,
     cfg: BoardConfig,
     board_R,
@@ -98,16 +99,13 @@ def render_board(
     *,
     supersample: int = 3,
     blur_sigma_px: float = 0.0,
-    noise_dn: float = 1.0,
-    exposure: float = 1.0,
     occluders=None,
     paper_margin_m: float | None = None,
-    seed: int = 0,
-) -> BoardView:
-    """Render the board with pose board → world ``(board_R, board_t)`` through
-    ``camera``.  ``occluders``: polygons in pixel coordinates painted with the
-    occluder's reflectance (a hand, a clamp); ``paper_margin_m``: white border
-    around the board (default one square).  Noise is seeded by ``seed``."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The noise-free reflectance image (H, W) float64 of the board with
+    pose board → world ``(board_R, board_t)`` seen by ``camera`` (module
+    docstring: sub-pixel rays, occluders, blur), and the true corner pixels
+    (N, 2) with their visibility (N,)."""
     R = np.asarray(board_R, dtype=np.float64).reshape(3, 3)
     t = np.asarray(board_t, dtype=np.float64).reshape(3)
     s = int(supersample)
@@ -140,16 +138,12 @@ def render_board(
             val[on_board] = albedo[row[on_board], col[on_board]]
         img[y0:y1] = val.reshape(y1 - y0, w, s * s).mean(axis=-1)
     if occluders:
-        yy, xx = np.mgrid[0:h, 0:w]
         mask = np.zeros((h, w), dtype=np.uint8)
         for poly in occluders:
             cv2.fillPoly(mask, [np.round(np.asarray(poly, dtype=np.float64) * 16).astype(np.int32)], 1, shift=4)
         img[mask > 0] = OCCLUDER
     if blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), float(blur_sigma_px))
-    rng = np.random.default_rng(seed)
-    dn = img * (255.0 * float(exposure)) + rng.normal(0.0, float(noise_dn), size=img.shape)
-    image = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
     obj = board_corner_points(cfg)
     world = obj @ R.T + t
@@ -157,7 +151,66 @@ def render_board(
     in_front = camera.to_camera(world)[:, 2] > 0
     inside = (corners[:, 0] >= 0) & (corners[:, 0] <= w - 1) & (corners[:, 1] >= 0) & (corners[:, 1] <= h - 1)
     visible = in_front & inside & facing & ~_occluded(corners, occluders)
-    return BoardView(image, corners, visible, R, t, camera)
+    return img, corners, visible
+
+
+def render_board(
+    camera: PinholeCamera,
+    cfg: BoardConfig,
+    board_R,
+    board_t,
+    *,
+    supersample: int = 3,
+    blur_sigma_px: float = 0.0,
+    noise_dn: float = 1.0,
+    exposure: float = 1.0,
+    occluders=None,
+    paper_margin_m: float | None = None,
+    seed: int = 0,
+) -> BoardView:
+    """Render the board with pose board → world ``(board_R, board_t)`` through
+    ``camera`` as an 8-bit image.  ``occluders``: polygons in pixel
+    coordinates painted with the occluder's reflectance (a hand, a clamp);
+    ``paper_margin_m``: white border around the board (default one square).
+    Noise is seeded by ``seed``."""
+    img, corners, visible = render_board_linear(
+        camera, cfg, board_R, board_t, supersample=supersample, blur_sigma_px=blur_sigma_px,
+        occluders=occluders, paper_margin_m=paper_margin_m,
+    )
+    rng = np.random.default_rng(seed)
+    dn = img * (255.0 * float(exposure)) + rng.normal(0.0, float(noise_dn), size=img.shape)
+    image = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+    R = np.asarray(board_R, dtype=np.float64).reshape(3, 3)
+    return BoardView(image, corners, visible, R, np.asarray(board_t, dtype=np.float64).reshape(3), camera)
+
+
+def board_raw_frame(
+    camera: PinholeCamera,
+    cfg: BoardConfig,
+    board_R,
+    board_t,
+    sensor,
+    *,
+    exposure_s: float,
+    iso: int = 100,
+    radiance: float = 0.5,
+    supersample: int = 3,
+    blur_sigma_px: float = 0.7,
+    serial: str = "SIM0001",
+    seed: int = 0,
+) -> bytes:
+    """A DNG (bytes) of the board as a camera of the dome takes it: the board's
+    reflectance lit to ``radiance`` (grey, per unit reflectance), exposed on
+    the Bayer ``sensor`` (:func:`.sensor.expose`: shot and read noise, ADC)
+    for ``exposure_s`` and encoded by :func:`.dng.dng_bytes`.  The sensor's
+    size is the camera's; noise is seeded by ``seed``."""
+    from .dng import dng_bytes
+    from .sensor import expose
+
+    img, _corners, _visible = render_board_linear(camera, cfg, board_R, board_t, supersample=supersample, blur_sigma_px=blur_sigma_px)
+    rad = np.repeat((img * float(radiance))[..., None], 3, axis=-1)
+    raw = expose(rad, float(exposure_s), sensor, np.random.default_rng(seed))
+    return dng_bytes(raw, sensor, exposure_s=float(exposure_s), iso=int(iso), serial=serial)
 
 
 def board_poses_facing(

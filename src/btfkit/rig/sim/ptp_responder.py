@@ -142,6 +142,13 @@ class PTPResponder:
     def queue_event(self, code: int, tid: int = 0, params: Sequence[int] = ()) -> None:
         self._events.put(Event(int(code), tid, tuple(params)))
 
+    def requeue_event(self, event: Event) -> None:
+        """Put back, first in line, an event a wire took but could not deliver (its connection died)."""
+        with self._events.mutex:
+            self._events.queue.appendleft(event)
+            self._events.unfinished_tasks += 1
+            self._events.not_empty.notify()
+
     def reset_session(self) -> None:
         """The wire went away: the session ends and undelivered events are dropped."""
         with self._lock:

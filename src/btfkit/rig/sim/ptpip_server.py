@@ -226,10 +226,15 @@ class PTPIPServer:
         stream.send(pack_packet(PacketType.INIT_EVENT_ACK), time.monotonic() + PEER_TIMEOUT_S)
         while link.alive and not self._stop.is_set():
             event = self.responder.next_event(POLL_S)
-            if event is None or not link.alive:
+            if event is None:
                 continue
+            if not link.alive:
+                # this connection was replaced while we waited: the event is the new one's
+                self.responder.requeue_event(event)
+                break
             body = struct.pack(f"<HI{len(event.params)}I", event.code, event.transaction_id, *event.params)
             try:
                 stream.send(pack_packet(PacketType.EVENT, body), time.monotonic() + PEER_TIMEOUT_S)
             except (PTPConnectionError, PTPTimeoutError):
+                self.responder.requeue_event(event)
                 break

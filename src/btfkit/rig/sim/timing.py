@@ -27,10 +27,11 @@ from typing import Callable
 
 from ...errors import ConfigError
 
-__all__ = ["TimingModel", "USBBus", "HIGH_SPEED_BULK_BPS", "PACKET_SIZE"]
+__all__ = ["TimingModel", "USBBus", "HIGH_SPEED_BULK_BPS", "PACKET_SIZE", "INTERLEAVE_BYTES"]
 
 HIGH_SPEED_BULK_BPS = 35e6  # bytes per second, effective, one USB 2.0 bus
 PACKET_SIZE = 512  # wMaxPacketSize of a high-speed bulk endpoint
+INTERLEAVE_BYTES = 4 * PACKET_SIZE  # transfers this short interleave with others' bulk data
 
 
 @dataclass(frozen=True)
@@ -73,14 +74,21 @@ class TimingModel:
 class USBBus:
     """One USB bus: a FIFO of time slots at ``bandwidth_Bps`` (thread-safe).
 
+    Short transfers (commands, responses, events: at most
+    ``interleave_bytes``) do not queue behind other cameras' bulk data: a
+    host controller schedules every device's transactions within each
+    125 µs microframe (USB 2.0, 5.11), so they take their own time at once
+    and push the queued bulk slots back by as much.
+
     ``reserve`` only does arithmetic under a short lock; the caller sleeps
     until its slot ends without holding anything, so a camera waiting for
     the bus never blocks a camera on another bus.
     """
 
     def __init__(self, number: int, bandwidth_Bps: float = HIGH_SPEED_BULK_BPS, *,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, interleave_bytes: int = INTERLEAVE_BYTES):
         self.number = number
+        self.interleave_bytes = interleave_bytes
         self.bandwidth_Bps = bandwidth_Bps
         self.clock = clock
         self._free_at = -math.inf
@@ -96,7 +104,16 @@ class USBBus:
         transfer after its last completed packet.
         """
         with self._lock:
-            start = max(self.clock(), self._free_at)
+            now = self.clock()
+            if 0 < nbytes <= self.interleave_bytes and not math.isinf(self.bandwidth_Bps):
+                # a short transfer goes out in the next microframes beside the
+                # queued bulk data, and delays that data by its own time
+                took = nbytes / self.bandwidth_Bps
+                if self._free_at > now:
+                    self._free_at += took
+                self.bytes_moved += nbytes
+                return nbytes, now + took
+            start = max(now, self._free_at)
             if math.isinf(self.bandwidth_Bps):
                 booked, end = nbytes, start
             else:
