@@ -2,28 +2,69 @@
 
 from __future__ import annotations
 
+import json
+
 from .. import progress as _progress
 
 __all__ = ["register"]
 
 
 def register(sub) -> None:
-    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes to a cube")
+    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes (and a residual) to a cube")
     f.add_argument("cube", help="cube folder")
-    f.add_argument("--out", required=True, help="fit folder")
-    f.add_argument("--lobes", type=int, default=1, choices=[0, 1], help="number of lobes")
-    f.add_argument("--workers", type=int, default=None)
+    f.add_argument("--out", required=True, help="fit folder (a rerun resumes the tiles already done)")
+    f.add_argument("--mode", choices=["fast", "balanced", "accurate"], default="balanced",
+                   help="speed/accuracy trade (docs/fitting.md)")
+    f.add_argument("--lobes", type=int, default=1, choices=[0, 1, 2, 3],
+                   help="number of lobes; with --select the most tried")
+    f.add_argument("--lobe-type", choices=["aniso", "iso", "auto"], default="aniso",
+                   help="anisotropic lobes, isotropic (C_x = C_y), or chosen per texel (needs --select)")
+    f.add_argument("--select", choices=["bic", "tolerance"], default=None,
+                   help="choose lobes per texel by BIC or by --tolerance")
+    f.add_argument("--tolerance", type=float, default=None,
+                   help="relative RMSE target (implies --select tolerance)")
+    f.add_argument("--residual-rank", default="0",
+                   help="rank of the residual s·H: an integer, or 'auto' (chosen by the criterion)")
+    f.add_argument("--clusters", type=int, default=0, help="fast mode: k-means materials per tile (0: off)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    f.add_argument("--json", action="store_true", help="print the summary as JSON")
     f.set_defaults(run=_cmd_fit)
+
+
+def _options(a, cube):
+    from ..errors import ConfigError
+    from ..fitting.options import FitOptions
+
+    select = a.select or ("tolerance" if a.tolerance is not None else None)
+    iso = {"aniso": False, "iso": True, "auto": None}[a.lobe_type]
+    if iso is None and select is None:
+        raise ConfigError("--lobe-type auto: needs --select (or --tolerance)")
+    if a.residual_rank == "auto":
+        rank = None
+    else:
+        try:
+            rank = int(a.residual_rank)
+        except ValueError:
+            raise ConfigError(f"--residual-rank: {a.residual_rank!r} is not an integer or 'auto'") from None
+    return FitOptions(n_lobes=a.lobes, isotropic=iso, cos_included=cube.cos_included, mode=a.mode,
+                      select=select, tolerance=a.tolerance, residual_rank=rank, clusters=a.clusters, seed=a.seed)
 
 
 def _cmd_fit(a) -> int:
     from ..fitting.driver import fit_cube
-    from ..fitting.lafortune_fit import FitOptions
     from ..store.cube import open_cube
 
     cube = open_cube(a.cube)
-    opts = FitOptions(n_lobes=a.lobes, cos_included=cube.cos_included)
-    with _progress.progress("fit", None) as up:
-        res = fit_cube(cube, a.out, opts, workers=a.workers, progress=up)
-    print(f"fit {a.out}: median relative RMSE {res.attrs['summary']['median_rel_rmse']:.4f}")
+    opts = _options(a, cube)
+    with _progress.progress("fit (tiles)", None) as up:
+        res = fit_cube(cube, a.out, opts, workers=a.workers, scheduler=a.scheduler, progress=up)
+    s = res.attrs["summary"]
+    if a.json:
+        print(json.dumps({"out": str(a.out), **s}))
+    else:
+        chosen = ", ".join(f"{k}: {v}" for k, v in s["chosen_models"].items())
+        print(f"fit {a.out}: median relative RMSE {s['median_rel_rmse']:.4f} "
+              f"(mode {opts.mode}, models {chosen}, residual rank {s['residual_rank']})")
     return 0

@@ -1,9 +1,78 @@
-"""``btfkit importing``: command group (see ``register``)."""
+"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in, OpenEXR images out."""
 
 from __future__ import annotations
 
-__all__ = ["register"]
+import argparse
+
+from .. import progress as _progress
+
+__all__ = ["register", "parse_indices"]
+
+
+def parse_indices(text: str) -> list[int]:
+    """``"0,3,5-8"`` → [0, 3, 5, 6, 7, 8] (ranges inclusive)."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected indices like 0,3,5-8, got {text!r}") from None
+    if any(i < 0 for i in out):
+        raise argparse.ArgumentTypeError(f"indices must be ≥ 0, got {text!r}")
+    return out
 
 
 def register(sub) -> None:
-    """Add this group's parsers to the top-level subparsers ``sub``."""
+    """Add ``import`` and ``export`` to the top-level subparsers ``sub``."""
+    i = sub.add_parser("import", help="import a Bonn BTF dataset (UBO2003 zip/folder, UBO2014 .btf) as a cube")
+    i.add_argument("source", help="UBO2003 zip file or folder, or UBO2014 .btf file")
+    i.add_argument("--out", required=True, help="cube folder (zarr)")
+    i.add_argument("--format", choices=["auto", "ubo2003", "ubo2014"], default="auto")
+    i.add_argument("--tile", type=int, default=None, help="texel tile of a cube chunk (default 32 UBO2003, 16 UBO2014)")
+    i.add_argument("--pitch-mm", type=float, default=None, help="texel pitch for UBO2003 (not in its files)")
+    i.set_defaults(run=_cmd_import)
+
+    e = sub.add_parser("export", help="export a cube as one OpenEXR image per (view, light)")
+    e.add_argument("cube", help="cube folder")
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--views", type=parse_indices, default=None, help="view indices, e.g. 0,3,5-8 (default all)")
+    e.add_argument("--lights", type=parse_indices, default=None, help="light indices (default all)")
+    e.add_argument("--precision", choices=["half", "float"], default="half")
+    e.set_defaults(run=_cmd_export)
+
+
+def _cmd_import(a) -> int:
+    from ..errors import ConfigError
+    from ..processing.formats import detect_format, import_source
+
+    fmt = detect_format(a.source) if a.format == "auto" else a.format
+    kwargs = {}
+    if a.tile is not None:
+        if a.tile < 1:
+            raise ConfigError(f"--tile must be ≥ 1, got {a.tile}")
+        kwargs["tile"] = a.tile
+    if a.pitch_mm is not None:
+        if fmt != "ubo2003" or not a.pitch_mm > 0:
+            raise ConfigError("--pitch-mm takes a positive value and applies to UBO2003 only")
+        kwargs["pitch_m"] = a.pitch_mm * 1e-3
+    with _progress.progress(f"import {fmt}", None) as up:
+        cube = import_source(a.source, a.out, format=fmt, progress=up, **kwargs)
+    print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels "
+          f"(from {cube.attrs.get('source_format', fmt)})")
+    return 0
+
+
+def _cmd_export(a) -> int:
+    from ..store.export import export_exr
+
+    with _progress.progress("export", None) as up:
+        paths = export_exr(a.cube, a.out, views=a.views, lights=a.lights, precision=a.precision, progress=up)
+    print(f"wrote {len(paths)} EXR images into {a.out}")
+    return 0

@@ -1,25 +1,51 @@
-"""Fit a whole cube tile by tile, in parallel on local cores.
+"""Fit a whole cube tile by tile: local cores or a Dask cluster, resumable.
 
-Each chunk-aligned tile of texels (all directions) is read from the cube and
-fitted independently by :func:`btfkit.fitting.lafortune_fit.fit_texels`; the
-results are assembled into parameter maps and written with
-:func:`btfkit.store.fit.write_fit`.
+Pass 1 fits each chunk-aligned tile of texels (all directions, one chunk
+read) with :func:`modes.fit_tile_samples` and returns its parameter maps
+and, when a residual is wanted, the sketch of its residual matrix
+(:mod:`residual`).  Every finished tile is saved under ``FIT/tiles/``
+before the next is collected, so an interrupted run resumes: a rerun with
+the same options and cube loads the saved tiles and fits only the rest.
+Pass 2 merges the sketches into the shared residual basis H, chooses its
+rank, and solves each tile's coefficients s.  The maps are then assembled
+and written with :func:`btfkit.store.fit.write_fit`, with a report.
+
+A job is (cube path, tile, options) and depends on nothing else, so local
+processes and Dask workers compute the same numbers: the results do not
+depend on where or in which order tiles run.  Dask workers must see the
+cube under the same path (a shared file system).
 """
 
 from __future__ import annotations
 
-import os
+import json
 import multiprocessing
+import os
+import shutil
+import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
+from ..errors import ConfigError, FormatError
 from ..reflectance import LafortuneParams
+from ..store.atomic import atomic_path, atomic_write_json
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
-from .lafortune_fit import FitOptions, fit_texels
+from . import residual as res
+from .modes import fit_tile_samples
+from .options import FitOptions, FitStatus
+from .samples import tile_samples as _build_samples
+from .selection import choose_residual_rank
 
-__all__ = ["tile_samples", "fit_tile", "fit_cube"]
+__all__ = ["tile_samples", "fit_tile", "fit_cube", "TILES_DIR"]
+
+TILES_DIR = "tiles"
+#: rows of each tile's residual sketch beyond the largest rank asked for
+_SKETCH_MARGIN = 4
+_MAP_KEYS = ("rho_d", "rho_s", "lobe_c", "lobe_n", "rmse", "rel_rmse", "n_lobes", "isotropic", "status",
+             "criterion", "n_valid", "n_evals")
 
 
 def tile_samples(values, mask, wi, wr):
@@ -27,7 +53,7 @@ def tile_samples(values, mask, wi, wr):
 
     values (V, L, tr, tc, C), mask (V, L, tr, tc), wi (L, tr, tc, 3),
     wr (V, tr, tc, 3) → values (T, D, C), wi (T, D, 3), wr (T, D, 3),
-    valid (T, D) with T = tr·tc and D = V·L (view-major).
+    valid (T, D) with T = tr·tc (row-major) and D = V·L (view-major).
     """
     V, L, tr, tc, C = values.shape
     T, D = tr * tc, V * L
@@ -40,71 +66,293 @@ def tile_samples(values, mask, wi, wr):
     return vals, wi_t.astype(np.float64), wr_t.astype(np.float64), valid
 
 
-def fit_tile(args):
-    path, (r0, r1, c0, c1), options = args
-    cube = open_cube(path)
+def _read_samples(cube: BtfCube, tile):
+    r0, r1, c0, c1 = tile
     values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
     vals, wi_t, wr_t, valid = tile_samples(values, mask, wi, wr)
-    params, rmse, _info = fit_texels(vals, wi_t, wr_t, valid, options)
-    scale = np.sqrt(np.array([np.mean(np.square(v[m])) if m.any() else 0.0 for v, m in zip(vals, valid)]))
-    rel = np.where(scale > 0, rmse / np.where(scale > 0, scale, 1.0), 0.0)
-    return (r0, r1, c0, c1), params, rmse, rel
+    return _build_samples(vals, wi_t, wr_t, valid, cos_included=cube.cos_included, shape=(r1 - r0, c1 - c0))
+
+
+def _wants_residual(options: FitOptions) -> bool:
+    return options.residual_rank is None or options.residual_rank > 0
+
+
+def _sketch_rank(options: FitOptions) -> int:
+    k = options.residual_max_rank if options.residual_rank is None else options.residual_rank
+    return k + _SKETCH_MARGIN
+
+
+def fit_tile(args) -> dict:
+    """Pass 1 of one tile: (cube path, (r0, r1, c0, c1), options) → arrays."""
+    path, tile, options = args
+    cube = open_cube(path)
+    samples = _read_samples(cube, tile)
+    fit = fit_tile_samples(samples, options)
+    tr, tc = samples.shape
+    p = fit.params
+    out = {
+        "tile": np.array(tile),
+        "rho_d": p.rho_d.reshape(tr, tc, -1),
+        "rho_s": p.rho_s.reshape(tr, tc, -1),
+        "lobe_c": p.lobe_c.reshape(tr, tc, -1, 3),
+        "lobe_n": p.lobe_n.reshape(tr, tc, -1),
+        "rmse": fit.rmse.reshape(tr, tc),
+        "rel_rmse": fit.rel_rmse.reshape(tr, tc),
+        "n_lobes": fit.n_lobes.reshape(tr, tc),
+        "isotropic": fit.isotropic.reshape(tr, tc),
+        "status": fit.status.reshape(tr, tc),
+        "criterion": fit.criterion.reshape(tr, tc),
+        "n_valid": fit.n_valid.reshape(tr, tc),
+        "n_evals": fit.n_evals.reshape(tr, tc),
+    }
+    valid = samples.valid
+    out["sum_sq"] = np.array(float(np.sum(samples.y**2 * valid[..., None])))
+    out["n_values"] = np.array(int(np.count_nonzero(valid)) * samples.n_channels)
+    if _wants_residual(options):
+        r = res.residual_matrix(p, samples)
+        out["rss0"] = np.array(float(np.sum(r * r)))
+        out["sketch"] = res.tile_sketch(r, _sketch_rank(options))
+    return out
+
+
+def _residual_tile(args) -> dict:
+    """Pass 2 of one tile: coefficients s on H and the final rmse."""
+    path, tile, params, h = args
+    cube = open_cube(path)
+    samples = _read_samples(cube, tile)
+    r = res.residual_matrix(params, samples)
+    valid = samples.valid
+    s = res.residual_coefficients(r, valid, h, samples.n_channels)
+    left = r.reshape(samples.n_texels, samples.n_channels, -1) - np.einsum("tck,kd->tcd", s, h) * valid[:, None, :]
+    n = np.maximum(np.count_nonzero(valid, axis=1) * samples.n_channels, 1)
+    rmse = np.sqrt(np.einsum("tcd,tcd->t", left, left) / n)
+    rms = np.sqrt(np.einsum("tdc,tdc->t", samples.y, samples.y * valid[..., None]) / n)
+    rel = np.where(rms > 0, rmse / np.where(rms > 0, rms, 1.0), 0.0)
+    tr, tc = samples.shape
+    return {"tile": np.array(tile), "s": s.reshape(tr, tc, samples.n_channels, -1), "rmse": rmse.reshape(tr, tc),
+            "rel_rmse": rel.reshape(tr, tc)}
+
+
+# --- resumable tile store ----------------------------------------------------------
+
+
+def _tile_file(folder: Path, tile) -> Path:
+    return folder / f"tile_r{tile[0]}_c{tile[2]}.npz"
+
+
+def _open_tile_store(out: Path, cube: BtfCube, options: FitOptions) -> Path:
+    """``FIT/tiles/`` for this cube and these options; stale tiles (other
+    options or another cube) cannot be resumed and are removed."""
+    folder = out / TILES_DIR
+    ident = {"fingerprint": options.fingerprint(), "cube": str(Path(cube.path).resolve()),
+             "shape": list(cube.shape), "tile": cube.tile}
+    manifest = folder / "manifest.json"
+    if folder.exists():
+        try:
+            same = json.loads(manifest.read_text()) == ident
+        except (OSError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not manifest.exists():
+        atomic_write_json(manifest, ident)
+    return folder
+
+
+def _save_tile(folder: Path, data: dict) -> None:
+    with atomic_path(_tile_file(folder, data["tile"])) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **data)
+
+
+def _load_tile(folder: Path, tile) -> dict | None:
+    path = _tile_file(folder, tile)
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except Exception:  # a damaged tile file is refitted
+        return None
+
+
+# --- schedulers -------------------------------------------------------------------------
+
+
+def _run_jobs(func, jobs, workers, scheduler):
+    """Yield func(job) results as they complete (any order)."""
+    if not jobs:
+        return
+    if scheduler is not None:
+        try:
+            from distributed import Client, as_completed
+        except ImportError:  # pragma: no cover - a dependency
+            raise ConfigError("--scheduler needs dask.distributed installed") from None
+        client = scheduler if isinstance(scheduler, Client) else None
+        own = client is None
+        if own:
+            try:
+                client = Client(str(scheduler), timeout="30s")
+            except Exception as e:
+                raise ConfigError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
+        try:
+            futures = client.map(func, jobs, pure=False)
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            if own:
+                client.close()
+        return
+    workers = workers or os.cpu_count() or 1
+    if workers > 1 and len(jobs) > 1:
+        ctx = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+            yield from pool.map(func, jobs)
+    else:
+        yield from map(func, jobs)
+
+
+# --- the cube --------------------------------------------------------------------------
 
 
 def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *, workers: int | None = None,
-             mode: str = "balanced", progress=None) -> FitResult:
-    """Fit every texel of ``cube``; write and return the result.
+             mode: str | None = None, scheduler=None, progress=None, report: bool = True) -> FitResult:
+    """Fit every texel of ``cube``; write ``out_path`` and return the result.
 
-    ``progress(done_tiles, total_tiles)`` is called after each tile.
+    options: :class:`FitOptions` (default: accurate, one lobe, the cube's
+    cos θ_i convention); ``mode`` overrides ``options.mode``; workers:
+    local processes (default all cores); scheduler: a Dask scheduler
+    address ("tcp://host:8786") or a ``distributed.Client`` — then tiles
+    run there instead; ``progress(done_tiles, total_tiles)`` after each
+    tile (resumed tiles count as done at once); report: write
+    ``report.md`` and figures.
     """
+    t_start = time.perf_counter()
     if not isinstance(cube, BtfCube):
         cube = open_cube(cube)
     options = options or FitOptions(cos_included=cube.cos_included)
-    R, C = cube.rows, cube.cols
-    K = options.n_lobes
-    ch = cube.data.shape[-1]
-    rho_d = np.zeros((R, C, ch))
-    rho_s = np.zeros((R, C, ch))
-    lobe_c = np.zeros((R, C, K, 3))
-    lobe_n = np.ones((R, C, K))
-    rmse = np.zeros((R, C))
-    rel = np.zeros((R, C))
-    tiles = list(cube.tiles())
-    jobs = [(str(cube.path), t, options) for t in tiles]
-    workers = workers or os.cpu_count() or 1
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) if workers > 1 and len(jobs) > 1 else None
-    results = pool.map(fit_tile, jobs) if pool else map(fit_tile, jobs)
-    try:
-        for done, ((r0, r1, c0, c1), p, e, re) in enumerate(results, 1):
-            tr, tc = r1 - r0, c1 - c0
-            rho_d[r0:r1, c0:c1] = p.rho_d.reshape(tr, tc, ch)
-            rho_s[r0:r1, c0:c1] = p.rho_s.reshape(tr, tc, ch)
-            lobe_c[r0:r1, c0:c1] = p.lobe_c.reshape(tr, tc, K, 3)
-            lobe_n[r0:r1, c0:c1] = p.lobe_n.reshape(tr, tc, K)
-            rmse[r0:r1, c0:c1] = e.reshape(tr, tc)
-            rel[r0:r1, c0:c1] = re.reshape(tr, tc)
-            if progress:
-                progress(done, len(jobs))
-    finally:
-        if pool:
-            pool.shutdown(cancel_futures=True)
-    result = FitResult(
-        LafortuneParams(rho_d, rho_s, lobe_c, lobe_n),
-        rmse,
-        rel,
-        {
-            "cos_included": cube.cos_included,
-            "pitch_m": float(cube.attrs.get("pitch_m", 0.0)),
-            "working_space": cube.attrs.get("working_space", "sRGB"),
-            "mode": mode,
-            "solver": options.algorithm,
-            "source": str(cube.path),
-            "summary": {
-                "median_rel_rmse": float(np.median(rel)),
-                "mean_rel_rmse": float(np.mean(rel)),
-                "max_rel_rmse": float(np.max(rel)),
-            },
-        },
-    )
-    write_fit(out_path, result)
+    if mode is not None:
+        options = options.replace(mode=mode)
+    if options.cos_included != cube.cos_included:
+        raise ConfigError(
+            f"FitOptions.cos_included={options.cos_included} but cube {cube.path} has cos_included={cube.cos_included}"
+        )
+    out = Path(out_path)
+    folder = _open_tile_store(out, cube, options)
+    tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
+    done: dict = {}
+    for t in tiles:
+        data = _load_tile(folder, t)
+        if data is not None:
+            done[t] = data
+    resumed = len(done)
+    if progress:
+        progress(len(done), len(tiles))
+    jobs = [(str(cube.path), t, options) for t in tiles if t not in done]
+    for data in _run_jobs(fit_tile, jobs, workers, scheduler):
+        t = tuple(int(v) for v in data["tile"])
+        _save_tile(folder, data)
+        done[t] = data
+        if progress:
+            progress(len(done), len(tiles))
+    maps = _assemble(cube, tiles, done, options)
+    h = s = None
+    sing = np.zeros(0)
+    rank = 0
+    lobe_rel = maps["rel_rmse"].copy()
+    if _wants_residual(options):
+        sing, basis = res.merge_sketches([done[t]["sketch"] for t in tiles], _sketch_rank(options))
+        rss0 = sum(float(done[t]["rss0"]) for t in tiles)
+        n_values = sum(int(done[t]["n_values"]) for t in tiles)
+        rms = np.sqrt(sum(float(done[t]["sum_sq"]) for t in tiles) / max(n_values, 1))
+        rank = choose_residual_rank(options, sing, rss0, n_values, cube.rows * cube.cols * cube.data.shape[-1],
+                                    cube.n_views * cube.n_lights, rms)
+        if rank:
+            h = basis[:rank]
+            s = np.zeros((cube.rows, cube.cols, cube.data.shape[-1], rank))
+            rjobs = [(str(cube.path), t, _tile_params(maps, t), h) for t in tiles]
+            for data in _run_jobs(_residual_tile, rjobs, workers, scheduler):
+                r0, r1, c0, c1 = (int(v) for v in data["tile"])
+                s[r0:r1, c0:c1] = data["s"]
+                maps["rmse"][r0:r1, c0:c1] = data["rmse"]
+                maps["rel_rmse"][r0:r1, c0:c1] = data["rel_rmse"]
+    elapsed = time.perf_counter() - t_start
+    result = _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, len(tiles), elapsed)
+    write_fit(out, result)
+    if report:
+        from .report import write_report
+
+        write_report(out, result)
     return result
+
+
+def _assemble(cube: BtfCube, tiles, done, options: FitOptions) -> dict:
+    R, C, ch, K = cube.rows, cube.cols, cube.data.shape[-1], options.n_lobes
+    shapes = {"rho_d": (ch,), "rho_s": (ch,), "lobe_c": (K, 3), "lobe_n": (K,)}
+    maps = {}
+    for key in _MAP_KEYS:
+        sample = done[tiles[0]][key]
+        maps[key] = np.zeros((R, C) + shapes.get(key, ()), dtype=sample.dtype)
+    for t in tiles:
+        r0, r1, c0, c1 = t
+        for key in _MAP_KEYS:
+            maps[key][r0:r1, c0:c1] = done[t][key]
+    for key in ("rmse", "rel_rmse"):
+        maps[key] = maps[key].astype(np.float64)
+    return maps
+
+
+def _tile_params(maps, tile) -> LafortuneParams:
+    r0, r1, c0, c1 = tile
+    ch = maps["rho_d"].shape[-1]
+    k = maps["lobe_n"].shape[-1]
+    return LafortuneParams(
+        maps["rho_d"][r0:r1, c0:c1].reshape(-1, ch),
+        maps["rho_s"][r0:r1, c0:c1].reshape(-1, ch),
+        maps["lobe_c"][r0:r1, c0:c1].reshape(-1, k, 3),
+        maps["lobe_n"][r0:r1, c0:c1].reshape(-1, k),
+    )
+
+
+def _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, n_tiles, elapsed) -> FitResult:
+    has = maps["status"] != FitStatus.NO_DATA
+    rel = maps["rel_rmse"][has] if has.any() else np.zeros(1)
+    chosen = {}
+    for k, iso in zip(maps["n_lobes"][has].ravel(), maps["isotropic"][has].ravel()):
+        key = f"{int(k)}" + ("" if k == 0 else ("i" if iso else "a"))
+        chosen[key] = chosen.get(key, 0) + 1
+    status = {FitStatus(v).name.lower(): int(np.count_nonzero(maps["status"] == v)) for v in np.unique(maps["status"])}
+    summary = {
+        "median_rel_rmse": float(np.median(rel)),
+        "mean_rel_rmse": float(np.mean(rel)),
+        "max_rel_rmse": float(np.max(rel)),
+        "median_rel_rmse_lobes": float(np.median(lobe_rel[has])) if has.any() else 0.0,
+        "texels": int(cube.rows * cube.cols),
+        "texels_no_data": int(np.count_nonzero(~has)),
+        "status": status,
+        "chosen_models": dict(sorted(chosen.items())),
+        "residual_rank": int(rank),
+        "residual_singular_values": [float(v) for v in sing],
+        "tiles": int(n_tiles),
+        "tiles_resumed": int(resumed),
+        "seconds": float(elapsed),
+    }
+    criterion = options.select or "fixed"
+    attrs = {
+        "cos_included": cube.cos_included,
+        "pitch_m": float(cube.attrs.get("pitch_m", 0.0)),
+        "working_space": cube.attrs.get("working_space", "sRGB"),
+        "mode": options.mode,
+        "solver": {"fast": "batched-lm" if not options.clusters else "clustered-nlopt",
+                   "balanced": f"batched-lm+{options.algorithm}", "accurate": options.algorithm}[options.mode],
+        "criterion": criterion if options.select != "tolerance" else f"tolerance {options.tolerance:g}",
+        "options": options.to_dict(),
+        "source": str(cube.path),
+        "summary": summary,
+    }
+    params = LafortuneParams(maps["rho_d"], maps["rho_s"], maps["lobe_c"], maps["lobe_n"])
+    extra = {k: maps[k] for k in ("n_lobes", "isotropic", "status", "criterion", "n_valid")}
+    if h is not None:
+        h = h.reshape(rank, cube.n_views, cube.n_lights)
+    return FitResult(params, maps["rmse"], maps["rel_rmse"], attrs, extra, h, s)

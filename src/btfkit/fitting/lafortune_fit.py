@@ -40,10 +40,9 @@ rank last in the screening.
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import nlopt
 import numpy as np
@@ -53,12 +52,13 @@ from ..reflectance import (
     BASE_MIN,
     EXPONENT_MAX,
     EXPONENT_MIN,
-    MAX_LOBES,
     LafortuneParams,
 )
+from .options import DEFAULT_STARTS, GRID_STARTS, FitOptions, FitStatus
 
 __all__ = [
     "DEFAULT_STARTS",
+    "PreparedFit",
     "FitOptions",
     "FitStatus",
     "TexelFit",
@@ -66,19 +66,6 @@ __all__ = [
     "fit_texels",
     "n_parameters",
 ]
-
-#: Initial single-lobe guesses ((C_x, C_y, C_z), n): standard (mirror)
-#: reflection at exponents a decade apart, two anisotropic lobes and a
-#: retro-reflective one.
-DEFAULT_STARTS: tuple = (
-    ((-1.0, -1.0, 1.0), 3.0),
-    ((-1.0, -1.0, 1.0), 30.0),
-    ((-1.0, -1.0, 1.0), 300.0),
-    ((-1.0, -1.0, 1.0), 3000.0),
-    ((-1.0, -0.5, 1.0), 30.0),
-    ((-0.5, -1.0, 1.0), 30.0),
-    ((1.0, 1.0, 1.0), 10.0),
-)
 
 _LOG_N_MIN = math.log(EXPONENT_MIN)
 _LOG_N_MAX = math.log(EXPONENT_MAX)
@@ -89,90 +76,6 @@ _U_BOUND = 2.0
 #: det of the 2×2 normal equations below this fraction of Saa·Sss means the
 #: lobe and diffuse columns are collinear: solve with one of them only.
 _COLLINEAR = 1e-12
-
-
-class FitStatus(enum.IntEnum):
-    """How a texel's fit ended (stored as int8 in ``fit_texels``' info)."""
-
-    CONVERGED = 0  #: the local solver met its tolerance
-    MAX_EVALS = 1  #: the local solver used ``max_evals``; best point kept
-    STOPPED = 2  #: nlopt stopped early (round-off, failure); best point kept
-    DIFFUSE_ONLY = 3  #: ``n_lobes`` is 0, or too few valid samples for a lobe
-    BLACK = 4  #: no positive valid value: all ρ = 0
-    NO_DATA = 5  #: no valid sample: all ρ = 0
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """Options of the per-texel Lafortune fit.
-
-    algorithm: an nlopt local algorithm name (``LD_*`` with the analytic
-    gradient, ``LN_*`` derivative-free).  The default, LD_SLSQP, refining
-    the two best-screened starts, leaves the fewest texels in a wrong basin:
-    on noisy glossy data (60-sample dome, 400-pair Bonn subsample) 0.3–1.3%
-    of texels end with a residual above the χ² 99.9% quantile, against
-    0.7–3% for LD_LBFGS, which needs about 25% fewer evaluations (~100 per
-    texel against ~125); LN_BOBYQA needs over twice as many.
-    max_evals: objective evaluations per local run.
-    xtol_rel: relative step tolerance of the local runs; the same value is
-    used as absolute tolerance for variables near zero.
-    starts: single-lobe initial guesses ((C_x, C_y, C_z), n); lobe j > 1 of a
-    multi-lobe start takes guess (i + j) mod len(starts) at 0.9 times its C.
-    random_starts: extra starts with C uniform in [−1, 1]³ and log n uniform,
-    drawn once from ``seed`` (the same for every texel, whatever the tiling).
-    n_refine: how many of the screened starts are refined locally; a fit of
-    several lobes needs more (all starts, say) than one of a single lobe.
-    max_lobe_albedo: bound on α = ρ_s·2π/(n₁ + 2), the light fraction the
-    lobes reflect at normal incidence (energy conservation: 1 for values in
-    sr⁻¹, the cube's unit); None leaves ρ_s unbounded above.  For several
-    lobes only the first one's exponent enters the bound.
-    dtype: output float dtype ("float64" or "float32").
-    """
-
-    n_lobes: int = 1
-    cos_included: bool = True
-    algorithm: str = "LD_SLSQP"
-    max_evals: int = 200
-    xtol_rel: float = 1e-7
-    starts: tuple = DEFAULT_STARTS
-    random_starts: int = 0
-    n_refine: int = 2
-    max_lobe_albedo: float | None = 1.0
-    seed: int = 0
-    dtype: str = "float64"
-
-    def __post_init__(self):
-        if not 0 <= self.n_lobes <= MAX_LOBES:
-            raise FitError(f"FitOptions.n_lobes: {self.n_lobes} not in 0..{MAX_LOBES}")
-        name = str(self.algorithm)
-        # AUGLAG needs a subsidiary optimiser and constraints this fit has not
-        if not hasattr(nlopt, name) or not name.startswith(("LD_", "LN_")) or "AUGLAG" in name:
-            raise FitError(f"FitOptions.algorithm: {self.algorithm!r} is not an nlopt local algorithm")
-        if self.max_evals < 1:
-            raise FitError(f"FitOptions.max_evals: {self.max_evals} < 1")
-        if not (0.0 < self.xtol_rel < 1.0):
-            raise FitError(f"FitOptions.xtol_rel: {self.xtol_rel} not in (0, 1)")
-        if self.n_refine < 1:
-            raise FitError(f"FitOptions.n_refine: {self.n_refine} < 1")
-        if self.max_lobe_albedo is not None and not self.max_lobe_albedo > 0:
-            raise FitError(f"FitOptions.max_lobe_albedo: {self.max_lobe_albedo} is not > 0")
-        if self.random_starts < 0:
-            raise FitError(f"FitOptions.random_starts: {self.random_starts} < 0")
-        if self.dtype not in ("float64", "float32", np.float64, np.float32):
-            raise FitError(f"FitOptions.dtype: {self.dtype!r} is not float64 or float32")
-        if self.n_lobes > 0 and len(self.starts) + self.random_starts == 0:
-            raise FitError("FitOptions.starts: no start for a lobe fit")
-        for i, start in enumerate(self.starts):
-            try:
-                c, n = start
-                c = np.asarray(c, dtype=np.float64)
-                n = float(n)
-            except (TypeError, ValueError):
-                raise FitError(f"FitOptions.starts[{i}]: expected ((Cx, Cy, Cz), n)") from None
-            if c.shape != (3,) or not np.all(np.isfinite(c)) or not np.max(np.abs(c)) > 0:
-                raise FitError(f"FitOptions.starts[{i}]: C must be 3 finite values, not all zero")
-            if not EXPONENT_MIN <= n <= EXPONENT_MAX:
-                raise FitError(f"FitOptions.starts[{i}]: n = {n} outside [{EXPONENT_MIN}, {EXPONENT_MAX}]")
 
 
 @dataclass
@@ -192,26 +95,65 @@ class TexelFit:
     status: FitStatus
 
 
-def n_parameters(n_lobes: int, n_channels: int) -> int:
+def n_parameters(n_lobes: int, n_channels: int, isotropic: bool = False) -> int:
     """Free parameters of the model: ρ_d, ρ_s per channel and the lobe shapes.
 
     The first lobe has 2 free coefficients (its scale is ρ_s's) and n; every
-    further lobe 3 coefficients and n.  A diffuse model has ρ_d only.
+    further lobe 3 coefficients and n.  An isotropic lobe (C_x = C_y) has
+    one coefficient fewer.  A diffuse model has ρ_d only.
     """
     if n_lobes == 0:
         return n_channels
-    return 2 * n_channels + _lobe_dof(n_lobes)
+    return 2 * n_channels + _lobe_dof(n_lobes, isotropic)
 
 
-def _lobe_dof(n_lobes: int) -> int:
-    return 3 + 4 * (n_lobes - 1) if n_lobes else 0
+def _lobe_dof(n_lobes: int, isotropic: bool = False) -> int:
+    if not n_lobes:
+        return 0
+    per = 3 if isotropic else 4
+    return per - 1 + per * (n_lobes - 1)
+
+
+class _Layout:
+    """Map between the solver's variables z and the lobe variables x.
+
+    x holds [C_x, C_y, C_z, log n] per lobe (the first lobe's C as the
+    unnormalised u).  Anisotropic lobes use x directly; isotropic ones
+    z = [C_xy, C_z, log n] with x = E z, so the gradient is Eᵀ ∂f/∂x.
+    """
+
+    def __init__(self, n_lobes: int, isotropic: bool):
+        self.n_lobes, self.isotropic = n_lobes, bool(isotropic)
+        if self.isotropic:
+            e = np.zeros((4, 3))
+            e[0, 0] = e[1, 0] = e[2, 1] = e[3, 2] = 1.0
+            self.expand_matrix = np.kron(np.eye(n_lobes), e)
+        else:
+            self.expand_matrix = np.eye(4 * n_lobes)
+
+    def expand(self, z):
+        return self.expand_matrix @ z
+
+    def reduce(self, x):
+        """z closest to x: C_xy = (C_x + C_y)/2 for isotropic lobes."""
+        if not self.isotropic:
+            return np.array(x, dtype=np.float64)
+        xs = np.asarray(x, dtype=np.float64).reshape(self.n_lobes, 4)
+        return np.column_stack([(xs[:, 0] + xs[:, 1]) / 2, xs[:, 2], xs[:, 3]]).ravel()
+
+    def bounds(self):
+        lo, hi = _bounds(self.n_lobes)
+        if not self.isotropic:
+            return lo, hi
+        return self.reduce(lo), self.reduce(hi)
 
 
 # --- start points --------------------------------------------------------------
 
 
-def _start_vectors(options: FitOptions) -> list[np.ndarray]:
+def _start_vectors(options: FitOptions, n_lobes: int | None = None) -> list[np.ndarray]:
     """Nonlinear start vectors x = [u or C (3), log n] per lobe."""
+    n_lobes = options.n_lobes if n_lobes is None else n_lobes
     guesses = [(np.asarray(c, dtype=np.float64), float(n)) for c, n in options.starts]
     rng = np.random.default_rng(options.seed)
     for _ in range(options.random_starts):
@@ -221,7 +163,7 @@ def _start_vectors(options: FitOptions) -> list[np.ndarray]:
     out = []
     for i in range(len(guesses)):
         x = []
-        for j in range(options.n_lobes):
+        for j in range(n_lobes):
             c, n = guesses[(i + j) % len(guesses)]
             c = c / np.max(np.abs(c))
             if j > 0:
@@ -229,6 +171,14 @@ def _start_vectors(options: FitOptions) -> list[np.ndarray]:
             x.extend([*c, math.log(n)])
         out.append(np.array(x))
     return out
+
+
+def screening_starts(options: FitOptions, n_lobes: int) -> list[np.ndarray]:
+    """Start vectors the tile modes screen: the options' starts and, for one
+    lobe, ``GRID_STARTS`` too (for more lobes their combinations are too many)."""
+    if n_lobes == 1:
+        options = options.replace(starts=tuple(options.starts) + GRID_STARTS)
+    return _start_vectors(options, n_lobes)
 
 
 def _bounds(n_lobes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -394,14 +344,28 @@ def _albedo_factor(n1) -> float:
     return (float(n1) + 2.0) / (2.0 * math.pi)
 
 
-def _run_local(problem: _TexelProblem, x0, options: FitOptions) -> int:
-    """One nlopt run from x0; returns the nlopt result code."""
-    dim = x0.size
+def _run_local(problem: _TexelProblem, x0, options: FitOptions, layout: _Layout | None = None) -> int:
+    """One nlopt run from x0 (lobe variables); returns the nlopt result code."""
+    layout = layout or _Layout(problem.n_lobes, False)
+    z0 = layout.reduce(x0)
+    dim = z0.size
     opt = nlopt.opt(getattr(nlopt, options.algorithm), dim)
-    lo, hi = _bounds(problem.n_lobes)
+    lo, hi = layout.bounds()
     opt.set_lower_bounds(lo)
     opt.set_upper_bounds(hi)
-    opt.set_min_objective(problem.objective)
+    e = layout.expand_matrix
+    if layout.isotropic:
+        gx = np.zeros(e.shape[0])
+
+        def objective(z, grad):
+            if grad.size > 0:
+                f = problem.objective(e @ z, gx)
+                grad[:] = gx @ e
+                return f
+            return problem.objective(e @ z, grad)
+    else:
+        objective = problem.objective
+    opt.set_min_objective(objective)
     opt.set_maxeval(options.max_evals)
     opt.set_xtol_rel(options.xtol_rel)
     opt.set_xtol_abs(options.xtol_rel)
@@ -413,7 +377,7 @@ def _run_local(problem: _TexelProblem, x0, options: FitOptions) -> int:
     # is kept by the problem whatever the code
     opt.set_exceptions_enabled(False)
     nlopt.srand(options.seed)  # only stochastic algorithms draw from it
-    opt.optimize(np.clip(x0, lo, hi))
+    opt.optimize(np.clip(z0, lo, hi))
     return int(opt.last_optimize_result())
 
 
@@ -428,11 +392,12 @@ def _status_of(code: int) -> FitStatus:
 # --- public functions -----------------------------------------------------------
 
 
-def _placeholder_lobes(options: FitOptions) -> tuple[np.ndarray, np.ndarray]:
+def _placeholder_lobes(options: FitOptions, n_lobes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Lobe shape reported when ρ_s = 0: the first start's (no information)."""
-    if options.n_lobes == 0:
+    k = options.n_lobes if n_lobes is None else n_lobes
+    if k == 0:
         return np.zeros((0, 3)), np.zeros(0)
-    x = _start_vectors(options)[0].reshape(options.n_lobes, 4)
+    x = _start_vectors(options, k)[0].reshape(k, 4)
     return x[:, :3].copy(), np.exp(x[:, 3])
 
 
@@ -486,15 +451,44 @@ def _diffuse_albedo(y, w, a):
     return np.where(ok, s_ay / np.where(ok, s_aa, 1.0), 0.0)
 
 
-def _fit_prepared(y, w, a, p, n_channels, options: FitOptions):
-    """Fit one texel's valid samples: (ρ_d, ρ_s, C, n, rmse, n_evals, status)."""
-    k = options.n_lobes
-    c_none, n_none = _placeholder_lobes(options)
+class PreparedFit(NamedTuple):
+    """One texel's fit in float64: parameters, errors and the lobe variables.
+
+    cost: Σ w (y − m)² with the weights scaled to mean 1 and the values to
+    weighted rms 1 (scale-free: what model selection compares; the number
+    of samples where the model is 0); x: the lobe variables
+    [u or C (3), log n] per lobe, a warm start for a richer model.
+    """
+
+    rho_d: np.ndarray
+    rho_s: np.ndarray
+    lobe_c: np.ndarray
+    lobe_n: np.ndarray
+    rmse: float
+    cost: float
+    n_evals: int
+    status: FitStatus
+    x: np.ndarray
+
+
+def _fit_prepared(y, w, a, p, n_channels, options: FitOptions, *, n_lobes=None, isotropic=None,
+                  x_starts=None, n_refine=None) -> PreparedFit:
+    """Fit one texel's valid samples (see :func:`fit_texel`).
+
+    n_lobes, isotropic: the structure (default: the options'); x_starts:
+    start vectors screened instead of the options' starts; n_refine: local
+    runs from the best screened starts (default: the options').
+    """
+    k = options.n_lobes if n_lobes is None else n_lobes
+    iso = (not options.aniso) if isotropic is None else bool(isotropic)
+    c_none, n_none = _placeholder_lobes(options, k)
+    x_none = np.column_stack([c_none, np.log(n_none)]).ravel() if k else np.zeros(0)
     zeros = np.zeros(n_channels)
     if len(y) == 0:
-        return zeros, zeros, c_none, n_none, 0.0, 0, FitStatus.NO_DATA
+        return PreparedFit(zeros, zeros, c_none, n_none, 0.0, 0.0, 0, FitStatus.NO_DATA, x_none)
     if not np.any(y > 0):
-        return zeros, zeros, c_none, n_none, _rms(y), 0, FitStatus.BLACK
+        cost = float(y.size) if np.any(y < 0) else 0.0
+        return PreparedFit(zeros, zeros, c_none, n_none, _rms(y), cost, 0, FitStatus.BLACK, x_none)
     # Values to rms 1 and weights to mean 1: the objective is then O(1) for
     # a dark and a bright texel alike, so the tolerances mean the same.
     # Dividing by the largest first keeps the squares in range.
@@ -502,24 +496,30 @@ def _fit_prepared(y, w, a, p, n_channels, options: FitOptions):
     w = w / np.mean(w)
     scale = _rms(y * np.sqrt(w))
     y = y / scale
-    if k == 0 or len(y) < 2 + _lobe_dof(k):
+    if k == 0 or len(y) < 2 + _lobe_dof(k, iso):
         rho_d = _diffuse_albedo(y, w, a)
-        rmse = scale * _rms(y - a[:, None] * rho_d)
-        return rho_d * scale, zeros, c_none, n_none, rmse, 0, FitStatus.DIFFUSE_ONLY
+        r = y - a[:, None] * rho_d
+        return PreparedFit(rho_d * scale, zeros, c_none, n_none, scale * _rms(r),
+                           float(np.sum(w * r * r)), 0, FitStatus.DIFFUSE_ONLY, x_none)
 
     albedo_max = math.inf if options.max_lobe_albedo is None else options.max_lobe_albedo / scale
     problem = _TexelProblem(y, w, a, p, k, albedo_max)
+    layout = _Layout(k, iso)
     empty = np.zeros(0)
-    screened = sorted(_start_vectors(options), key=lambda x0: problem.objective(x0, empty))
+    starts = _start_vectors(options, k) if x_starts is None else list(x_starts)
+    # an isotropic fit screens the starts as it will run them: C_x = C_y
+    starts = [layout.expand(layout.reduce(x0)) for x0 in starts]
+    screened = sorted(starts, key=lambda x0: problem.objective(x0, empty))
     best_code, best_f = nlopt.FAILURE, math.inf
-    for x0 in screened[: options.n_refine]:
-        code = _run_local(problem, x0, options)
+    for x0 in screened[: options.n_refine if n_refine is None else n_refine]:
+        code = _run_local(problem, x0, options, layout)
         # the status reported is that of the run that found the best point
         if problem.best_f < best_f:
             best_f, best_code = problem.best_f, code
-    c, n, rho_d, rho_s, r = problem.solve(problem.best_x)
-    rmse = scale * _rms(r)
-    return rho_d * scale, rho_s * scale, c, n, rmse, problem.n_evals, _status_of(best_code)
+    x = problem.best_x
+    c, n, rho_d, rho_s, r = problem.solve(x)
+    return PreparedFit(rho_d * scale, rho_s * scale, c, n, scale * _rms(r),
+                       float(np.vdot(w * r, r)), problem.n_evals, _status_of(best_code), x.copy())
 
 
 def fit_texel(values, wi, wr, valid=None, options: FitOptions | None = None, weights=None) -> TexelFit:
@@ -540,10 +540,10 @@ def fit_texel(values, wi, wr, valid=None, options: FitOptions | None = None, wei
     options = options or FitOptions()
     y, w, a, p = _prepare(values, wi, wr, valid, weights, options.cos_included)
     n_ch = np.shape(values)[1]
-    rho_d, rho_s, c, n, rmse, n_evals, status = _fit_prepared(y, w, a, p, n_ch, options)
+    f = _fit_prepared(y, w, a, p, n_ch, options)
     dt = np.dtype(options.dtype)
-    params = LafortuneParams(rho_d, rho_s, c, n).astype(dt)
-    return TexelFit(params, rmse, len(y), n_evals, status)
+    params = LafortuneParams(f.rho_d, f.rho_s, f.lobe_c, f.lobe_n).astype(dt)
+    return TexelFit(params, f.rmse, len(y), f.n_evals, f.status)
 
 
 def fit_texels(

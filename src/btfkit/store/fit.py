@@ -1,22 +1,31 @@
-"""Fit results: per-texel Lafortune parameter maps.
+"""Fit results: per-texel Lafortune parameter maps, selection maps, residual.
 
 A fit is a folder::
 
     FIT/
       params.zarr   zarr 3 group: rho_d (R, C, 3), rho_s (R, C, 3),
                     lobe_c (R, C, K, 3), lobe_n (R, C, K), rmse (R, C),
-                    rel_rmse (R, C); attrs: format, version, model, n_lobes,
-                    cos_included, pitch_m, working_space, mode, source, summary
+                    rel_rmse (R, C); the per-texel maps n_lobes (int8),
+                    isotropic (uint8), status (int8), criterion, n_valid;
+                    the residual residual_h (k, V, L) and residual_s
+                    (R, C, 3, k) when k > 0; attrs: format, version, model,
+                    n_lobes, residual_rank, cos_included, pitch_m,
+                    working_space, mode, solver, criterion, options, source,
+                    summary
       params.exr    the same maps as a multi-part OpenEXR (float): parts
                     "diffuse" (R,G,B), "specular" (R,G,B), "lobe<j>"
-                    (Cx,Cy,Cz,n), "error" (rmse, rel_rmse)
+                    (Cx,Cy,Cz,n), "error" (rmse, rel_rmse), "model"
+                    (n_lobes, isotropic, status, criterion), "residual<i>"
+                    (R,G,B of s_i) and "residual_basis" (h<i>, a V × L image)
+      tiles/        per-tile results of a run, kept so a rerun resumes
+      report.md     what was fitted and chosen, with figures (PNG)
 
 The zarr group is the source of truth; the EXR is for other tools.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,18 +36,28 @@ from ..reflectance import LafortuneParams
 from .atomic import atomic_directory
 from .exr import write_exr_parts
 
-__all__ = ["FIT_FORMAT", "FitResult", "write_fit", "read_fit"]
+__all__ = ["FIT_FORMAT", "FIT_VERSION", "MAP_DTYPES", "FitResult", "write_fit", "read_fit"]
 
 FIT_FORMAT = "btfkit-fit"
 FIT_VERSION = 1
 
+#: per-texel maps beside the parameters, with their stored dtypes
+MAP_DTYPES = {"n_lobes": "int8", "isotropic": "uint8", "status": "int8", "criterion": "float32", "n_valid": "int32"}
+
 
 @dataclass
 class FitResult:
+    """params: texel shape (rows, cols); rmse, rel_rmse (rows, cols); attrs;
+    maps: name → (rows, cols) array (see ``MAP_DTYPES``); residual_h
+    (k, V, L) and residual_s (rows, cols, C, k), or None without residual."""
+
     params: LafortuneParams  # texel shape (rows, cols)
     rmse: np.ndarray
     rel_rmse: np.ndarray
     attrs: dict
+    maps: dict = field(default_factory=dict)
+    residual_h: np.ndarray | None = None
+    residual_s: np.ndarray | None = None
 
     @property
     def pitch_m(self) -> float:
@@ -48,30 +67,14 @@ class FitResult:
     def cos_included(self) -> bool:
         return bool(self.attrs["cos_included"])
 
+    @property
+    def residual_rank(self) -> int:
+        return 0 if self.residual_h is None else int(self.residual_h.shape[0])
 
-def write_fit(path, result: FitResult) -> None:
-    """Write ``FIT/params.zarr`` and ``FIT/params.exr`` atomically."""
-    path = Path(path)
+
+def _exr_parts(result: FitResult) -> dict:
     p = result.params
-    R, C = p.rho_d.shape[:2]
     K = p.n_lobes
-    attrs = {"format": FIT_FORMAT, "version": FIT_VERSION, "model": "lafortune", "n_lobes": K, **result.attrs}
-    path.mkdir(parents=True, exist_ok=True)
-    with atomic_directory(path / "params.zarr") as tmp:
-        g = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
-        g.attrs.update(attrs)
-        for name, arr in (
-            ("rho_d", p.rho_d),
-            ("rho_s", p.rho_s),
-            ("lobe_c", np.asarray(p.lobe_c).reshape(R, C, K, 3)),
-            ("lobe_n", np.asarray(p.lobe_n).reshape(R, C, K)),
-            ("rmse", result.rmse),
-            ("rel_rmse", result.rel_rmse),
-        ):
-            arr = np.asarray(arr, dtype=np.float32)
-            a = g.create_array(name, shape=arr.shape, chunks=arr.shape if arr.size else None, dtype="float32")
-            if arr.size:
-                a[...] = arr
     parts = {
         "diffuse": {"R": p.rho_d[..., 0], "G": p.rho_d[..., 1], "B": p.rho_d[..., 2]},
         "specular": {"R": p.rho_s[..., 0], "G": p.rho_s[..., 1], "B": p.rho_s[..., 2]},
@@ -84,15 +87,62 @@ def write_fit(path, result: FitResult) -> None:
             "n": p.lobe_n[..., j],
         }
     parts["error"] = {"rmse": result.rmse, "rel_rmse": result.rel_rmse}
-    write_exr_parts(
-        path / "params.exr",
-        parts,
-        precision="float",
-        attributes={"btfkit_model": "lafortune", "btfkit_n_lobes": K, "btfkit_pitch_m": float(result.attrs.get("pitch_m", 0.0))},
-    )
+    model = {k: result.maps[k] for k in ("n_lobes", "isotropic", "status", "criterion") if k in result.maps}
+    if model:
+        parts["model"] = model
+    if result.residual_rank:
+        s = result.residual_s
+        for i in range(result.residual_rank):
+            parts[f"residual{i}"] = {"R": s[..., 0, i], "G": s[..., 1, i], "B": s[..., 2, i]}
+        parts["residual_basis"] = {f"h{i}": result.residual_h[i] for i in range(result.residual_rank)}
+    return parts
+
+
+def write_fit(path, result: FitResult) -> None:
+    """Write ``FIT/params.zarr`` and ``FIT/params.exr`` atomically."""
+    path = Path(path)
+    p = result.params
+    R, C = p.rho_d.shape[:2]
+    K = p.n_lobes
+    attrs = {"format": FIT_FORMAT, "version": FIT_VERSION, "model": "lafortune", "n_lobes": K,
+             "residual_rank": result.residual_rank, **result.attrs}
+    arrays = [
+        ("rho_d", p.rho_d, "float32"),
+        ("rho_s", p.rho_s, "float32"),
+        ("lobe_c", np.asarray(p.lobe_c).reshape(R, C, K, 3), "float32"),
+        ("lobe_n", np.asarray(p.lobe_n).reshape(R, C, K), "float32"),
+        ("rmse", result.rmse, "float32"),
+        ("rel_rmse", result.rel_rmse, "float32"),
+    ]
+    arrays += [(k, result.maps[k], MAP_DTYPES[k]) for k in MAP_DTYPES if k in result.maps]
+    if result.residual_rank:
+        arrays += [("residual_h", result.residual_h, "float32"), ("residual_s", result.residual_s, "float32")]
+    path.mkdir(parents=True, exist_ok=True)
+    with atomic_directory(path / "params.zarr") as tmp:
+        g = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+        g.attrs.update(attrs)
+        for name, arr, dtype in arrays:
+            arr = np.asarray(arr, dtype=dtype)
+            a = g.create_array(name, shape=arr.shape, chunks=arr.shape if arr.size else None, dtype=dtype)
+            if arr.size:
+                a[...] = arr
+    summary = result.attrs.get("summary", {})
+    header = {
+        "btfkit_model": "lafortune",
+        "btfkit_n_lobes": K,
+        "btfkit_pitch_m": float(result.attrs.get("pitch_m", 0.0)),
+        "btfkit_residual_rank": result.residual_rank,
+    }
+    for key in ("mode", "criterion"):
+        if key in result.attrs:
+            header[f"btfkit_{key}"] = str(result.attrs[key])
+    if "median_rel_rmse" in summary:
+        header["btfkit_median_rel_rmse"] = float(summary["median_rel_rmse"])
+    write_exr_parts(path / "params.exr", _exr_parts(result), precision="float", attributes=header)
 
 
 def read_fit(path) -> FitResult:
+    """Read a fit folder's ``params.zarr``; maps and residual when stored."""
     path = Path(path)
     zpath = path / "params.zarr"
     if not zpath.exists():
@@ -103,11 +153,21 @@ def read_fit(path) -> FitResult:
         if attrs.get("format") != FIT_FORMAT:
             raise FormatError(f"{zpath}: attrs.format is {attrs.get('format')!r}, expected {FIT_FORMAT!r}")
         arrs = {k: np.asarray(g[k][...], dtype=np.float64) for k in ("rho_d", "rho_s", "lobe_c", "lobe_n", "rmse", "rel_rmse")}
+        names = set(g.array_keys())
+        maps = {k: np.asarray(g[k][...]) for k in MAP_DTYPES if k in names}
+        rank = int(attrs.get("residual_rank", 0))
+        h = s = None
+        if rank:
+            h = np.asarray(g["residual_h"][...], dtype=np.float64)
+            s = np.asarray(g["residual_s"][...], dtype=np.float64)
     except FormatError:
         raise
     except KeyError as e:
         raise FormatError(f"{zpath}: missing array {e}") from None
     except Exception as e:
         raise FormatError(f"{zpath}: unreadable ({e})") from None
+    R, C = arrs["rho_d"].shape[:2]
+    if h is not None and (h.shape[0] != rank or s.shape[:2] != (R, C) or s.shape[-1] != rank):
+        raise FormatError(f"{zpath}: residual_h {h.shape} / residual_s {s.shape} do not match rank {rank}")
     params = LafortuneParams(arrs["rho_d"], arrs["rho_s"], arrs["lobe_c"], arrs["lobe_n"])
-    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs)
+    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s)

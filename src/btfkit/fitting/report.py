@@ -1,0 +1,107 @@
+"""A fit's report: what was fitted, what the selection chose, how well.
+
+``FIT/report.md`` with PNG figures beside it: the histogram of chosen
+models, maps of the number of lobes, isotropy, relative error and status,
+and the residual's singular values.  Plain markdown so it reads in a
+terminal, a browser or a repository viewer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..store.atomic import atomic_path, atomic_write_text
+from ..store.fit import FitResult
+from .options import FitStatus
+
+__all__ = ["write_report"]
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+
+
+def write_report(folder, result: FitResult) -> Path:
+    """Write ``report.md`` and its figures into the fit folder; return its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    s = result.attrs.get("summary", {})
+    chosen = s.get("chosen_models", {})
+    figs = []
+
+    fig, ax = plt.subplots(figsize=(5, 3))
+    labels = list(chosen)
+    ax.bar(range(len(labels)), [chosen[k] for k in labels])
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set_xlabel("lobes (i: isotropic, a: anisotropic)")
+    ax.set_ylabel("texels")
+    ax.set_title("chosen models")
+    fig.tight_layout()
+    _save(fig, folder / "chosen_models.png")
+    plt.close(fig)
+    figs.append(("Chosen models", "chosen_models.png"))
+
+    maps = result.maps
+    panels = [("lobes", maps.get("n_lobes"), "viridis"), ("isotropic", maps.get("isotropic"), "gray"),
+              ("relative RMSE", result.rel_rmse, "magma"), ("status", maps.get("status"), "tab10")]
+    panels = [p for p in panels if p[1] is not None]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3))
+    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
+        im = ax.imshow(np.asarray(img, dtype=float), cmap=cmap, interpolation="nearest")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    _save(fig, folder / "maps.png")
+    plt.close(fig)
+    figs.append(("Maps", "maps.png"))
+
+    sing = s.get("residual_singular_values", [])
+    if sing:
+        fig, ax = plt.subplots(figsize=(5, 3))
+        ax.semilogy(range(1, len(sing) + 1), sing, "o-")
+        ax.axvline(result.residual_rank + 0.5, color="r", lw=0.8)
+        ax.set_xlabel("rank")
+        ax.set_ylabel("singular value")
+        ax.set_title(f"residual (rank {result.residual_rank} kept)")
+        fig.tight_layout()
+        _save(fig, folder / "residual.png")
+        plt.close(fig)
+        figs.append(("Residual", "residual.png"))
+
+    lines = [
+        "# Fit report",
+        "",
+        f"Source: `{result.attrs.get('source', '?')}`  ",
+        f"Mode: {result.attrs.get('mode', '?')} ({result.attrs.get('solver', '?')}), "
+        f"criterion: {result.attrs.get('criterion', '?')}, residual rank {result.residual_rank}",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+        f"| texels | {s.get('texels', '?')} ({s.get('texels_no_data', 0)} without valid samples) |",
+        f"| median relative RMSE | {s.get('median_rel_rmse', float('nan')):.4g} |",
+        f"| mean relative RMSE | {s.get('mean_rel_rmse', float('nan')):.4g} |",
+        f"| max relative RMSE | {s.get('max_rel_rmse', float('nan')):.4g} |",
+        f"| median relative RMSE, lobes only | {s.get('median_rel_rmse_lobes', float('nan')):.4g} |",
+        f"| tiles (resumed) | {s.get('tiles', '?')} ({s.get('tiles_resumed', 0)}) |",
+        f"| time | {s.get('seconds', float('nan')):.1f} s |",
+        "",
+        "Chosen models (texels): " + ", ".join(f"{k}: {v}" for k, v in chosen.items()),
+        "",
+        "Status (texels): " + ", ".join(f"{k}: {v}" for k, v in s.get("status", {}).items()),
+        f" (codes: {', '.join(f'{m.value} {m.name.lower()}' for m in FitStatus)})",
+        "",
+    ]
+    for title, name in figs:
+        lines += [f"## {title}", "", f"![{title}]({name})", ""]
+    path = folder / "report.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path

@@ -1,0 +1,96 @@
+"""fit_cube on a cube rendered from the simulator's material: output files,
+resume, Dask identical to local, the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from btfkit.fitting import FitOptions, fit_cube
+from btfkit.fitting.driver import TILES_DIR
+from btfkit.fitting.synthetic import render_cube
+from btfkit.geometry import SampleGrid, bonn81
+from btfkit.rig.sim.material import default_material, material_region_interior
+from btfkit.store.exr import read_exr_parts
+from btfkit.store.fit import read_fit
+
+OPTS = FitOptions(mode="fast", select="bic", n_lobes=1, isotropic=None, residual_rank=None, residual_max_rank=3)
+
+
+@pytest.fixture(scope="module")
+def cube(tmp_path_factory):
+    grid = SampleGrid(6, 9, 1e-4)
+    params, regions = default_material(grid, seed=0)
+    dirs = bonn81().vectors[::4]  # 21 views × 21 lights
+    path = tmp_path_factory.mktemp("cube") / "cube.zarr"
+    return render_cube(path, params, dirs, dirs, noise_rel=0.01, seed=1, tile=3), params, regions
+
+
+def _same(a, b):
+    for x, y in [(a.params.rho_d, b.params.rho_d), (a.params.lobe_c, b.params.lobe_c), (a.params.lobe_n, b.params.lobe_n),
+                 (a.rmse, b.rmse), (a.maps["n_lobes"], b.maps["n_lobes"]), (a.residual_s, b.residual_s)]:
+        np.testing.assert_array_equal(x, y)
+
+
+def test_fit_cube_writes_maps_residual_and_report(cube, tmp_path):
+    c, truth, regions = cube
+    res = fit_cube(c, tmp_path / "fit", OPTS, workers=1)
+    back = read_fit(tmp_path / "fit")
+    assert back.params.lobe_c.shape == (6, 9, 1, 3) and back.maps["n_lobes"].shape == (6, 9)
+    assert back.residual_rank == res.residual_rank <= 3
+    assert back.attrs["mode"] == "fast" and back.attrs["criterion"] == "bic"
+    np.testing.assert_allclose(back.params.rho_d, res.params.rho_d.astype(np.float32))
+    parts = read_exr_parts(tmp_path / "fit" / "params.exr")
+    assert {"diffuse", "specular", "lobe0", "error", "model"} <= set(parts)
+    np.testing.assert_array_equal(parts["model"]["n_lobes"], back.maps["n_lobes"].astype(np.float32))
+    if back.residual_rank:
+        assert parts["residual_basis"]["h0"].shape == (21, 21)
+    assert (tmp_path / "fit" / "report.md").read_text().startswith("# Fit report")
+    assert (tmp_path / "fit" / "maps.png").stat().st_size > 0
+    # model selection: fewer lobes on the matte band than on the glossy one
+    inner = material_region_interior(regions, 0)
+    lobes = back.maps["n_lobes"]
+    assert lobes[(regions == 0) & inner].mean() < lobes[(regions == 1) & inner].mean()
+    s = back.attrs["summary"]
+    assert sum(s["chosen_models"].values()) == 54 and s["tiles"] == 6
+
+
+def test_resume_keeps_done_tiles_and_gives_the_same_result(cube, tmp_path):
+    c, _, _ = cube
+    first = fit_cube(c, tmp_path / "fit", OPTS, workers=1, report=False)
+    tiles = sorted((tmp_path / "fit" / TILES_DIR).glob("tile_*.npz"))
+    assert len(tiles) == 6
+    tiles[0].unlink()
+    tiles[1].write_bytes(b"damaged")  # a damaged tile is refitted
+    seen = []
+    again = fit_cube(c, tmp_path / "fit", OPTS, workers=1, report=False, progress=lambda d, t: seen.append(d))
+    assert again.attrs["summary"]["tiles_resumed"] == 4 and seen[0] == 4 and seen[-1] == 6
+    _same(first, again)
+    # other options cannot resume these tiles: they are refitted
+    other = fit_cube(c, tmp_path / "fit", OPTS.replace(seed=1), workers=1, report=False)
+    assert other.attrs["summary"]["tiles_resumed"] == 0
+
+
+def test_dask_results_are_identical_to_local(cube, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    c, _, _ = cube
+    local = fit_cube(c, tmp_path / "local", OPTS, workers=2, report=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as lc:
+        remote = fit_cube(c, tmp_path / "dask", OPTS, scheduler=lc.scheduler_address, report=False)
+    _same(local, remote)
+
+
+def test_cli_fit(cube, tmp_path):
+    c, _, _ = cube
+    out = tmp_path / "cli"
+    p = subprocess.run([sys.executable, "-m", "btfkit", "fit", str(c.path), "--out", str(out), "--mode", "fast",
+                        "--lobes", "1", "--tolerance", "0.5", "--workers", "1", "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["tiles"] == 6 and read_fit(out).attrs["criterion"] == "tolerance 0.5"
+    bad = subprocess.run([sys.executable, "-m", "btfkit", "fit", str(c.path), "--out", str(out), "--lobe-type", "auto"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr and "--lobe-type" in bad.stderr
