@@ -42,11 +42,32 @@ def _object(size: int) -> bytes:
     return (block * (size // len(block) + 1))[:size]
 
 
+def _serve_in_child(n_cameras: int, size: int, timing: TimingModel, urls_out, stop) -> None:
+    """Child process: PTP/IP servers for ``n_cameras`` simulated cameras until ``stop`` is set."""
+    from btfkit.rig.sim.ptpip_server import PTPIPServer
+
+    blob = _object(size)
+    servers = [PTPIPServer(PTPResponder(lambda t, iso: blob, serial=f"BENCH{i:04d}", timing=timing)).start()
+               for i in range(n_cameras)]
+    urls_out.put([srv.url for srv in servers])
+    stop.wait()
+    for srv in servers:
+        srv.stop()
+
+
 def _run(n_cameras: int, wire: str, size: int, captures: int, timing: TimingModel, per_bus: int, exposure_s: float):
     blob = _object(size)
     responders = [PTPResponder(lambda t, iso, b=blob: b, serial=f"BENCH{i:04d}", timing=timing) for i in range(n_cameras)]
-    servers, backend = [], None
-    if wire == "usb":
+    servers, backend, child = [], None, None
+    if wire == "ptpip-proc":
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        urls_q, stop = ctx.Queue(), ctx.Event()
+        child = ctx.Process(target=_serve_in_child, args=(n_cameras, size, timing, urls_q, stop), daemon=True)
+        child.start()
+        urls = [(url, {}) for url in urls_q.get(timeout=120)]
+    elif wire == "usb":
         from btfkit.rig.sim.usb_backend import SimUSBBackend
 
         backend = SimUSBBackend(responders, timing=timing, cameras_per_bus=per_bus)
@@ -98,6 +119,9 @@ def _run(n_cameras: int, wire: str, size: int, captures: int, timing: TimingMode
         cam.close()
     for s in servers:
         s.stop()
+    if child is not None:
+        stop.set()
+        child.join(30)
     if errors:
         raise errors[0]
     buses = math.ceil(n_cameras / per_bus) if wire == "usb" else 0
@@ -140,17 +164,18 @@ def main(argv=None) -> int:
     size = int(a.size_mb * 1e6)
     timing = TimingModel(exposure_scale=1.0, readout_s=0.05, bus_bandwidth_Bps=a.bandwidth_mbps * 1e6)
     rows = []
-    for wire in ("usb", "ptpip"):
+    for wire in ("usb", "ptpip", "ptpip-proc"):
         for n in a.cameras:
             rows.append(_run(n, wire, size, a.captures, timing, a.per_bus, exposure_s=0.01))
     print(f"rig benchmark: {size / 1e6:.2f} MB objects, {a.captures} captures per camera, exposure 10 ms, "
           f"readout {timing.readout_s * 1e3:.0f} ms, USB bus {a.bandwidth_mbps:g} MB/s, {a.per_bus} cameras per bus")
-    head = f"{'wire':<6} {'cams':>5} {'buses':>5} {'device ms':>10} {'overhead ms':>12} {'1 cam MB/s':>11} " \
+    head = f"{'wire':<10} {'cams':>5} {'buses':>5} {'device ms':>10} {'overhead ms':>12} {'1 cam MB/s':>11} " \
            f"{'all MB/s':>9} {'ideal MB/s':>11} {'all/ideal':>10} {'wall s':>7}"
     print(head)
+    # ptpip-proc: the simulated cameras run in another process, so the row shows the client alone
     print("-" * len(head))
     for r in rows:
-        print(f"{r['wire']:<6} {r['cameras']:>5} {r['buses']!s:>5} {r['device_ms']:>10.1f} {r['overhead_ms']:>12.1f} "
+        print(f"{r['wire']:<10} {r['cameras']:>5} {r['buses']!s:>5} {r['device_ms']:>10.1f} {r['overhead_ms']:>12.1f} "
               f"{r['cam_MBps']:>11.1f} {r['all_MBps']:>9.1f} {r['ideal_MBps']:>11.1f} {r['efficiency']:>10.2f} {r['wall_s']:>7.1f}")
     return 0
 

@@ -81,6 +81,8 @@ class LightConfig(_Model):
 
 
 class LightControllerConfig(_Model):
+    protocol: Literal["btfkit", "enttec-dmx-pro"] = Field(
+        default="btfkit", description="the controller's protocol: docs/light-protocol.md, or an ENTTEC DMX USB Pro")
     port: str = Field(default="sim", description="serial port, a pyserial URL, or 'sim'")
     baudrate: int = Field(default=115200, gt=0)
     timeout_s: PositiveFloat = 1.0

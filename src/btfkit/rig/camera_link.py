@@ -233,14 +233,9 @@ class PTPCameraLink:
                 self.stats.retriggers += 1
                 self.stats.events.append(f"no object after trigger, retriggered: {exc}")
                 log.warning("%s: %s; triggering again", self.name, exc)
-            except PTPTimeoutError as exc:
-                if reconnects >= self.reconnect_retries:
-                    raise DeviceError(f"{self.name}: {exc}") from None
-                reconnects += 1
-                self._reconnect(exc)
-            except (PTPConnectionError, ObjectSizeError) as exc:
-                # a lost wire, or an object cut short: the wire may be out of
-                # step, so start again from a fresh connection
+            except (PTPTimeoutError, PTPConnectionError, ObjectSizeError) as exc:
+                # a wire that timed out or was lost, or an object cut short: the
+                # wire may be out of step, so start again from a fresh connection
                 if reconnects >= self.reconnect_retries:
                     raise DeviceError(f"{self.name}: {exc}") from None
                 reconnects += 1

@@ -70,14 +70,18 @@ def camera_address(cfg, sim) -> tuple[str, dict]:
     return cfg.address, {}
 
 
-def _light_controller(rig: RigConfig, sim) -> LightController:
+def _light_controller(rig: RigConfig, sim):
+    """The light-controller client of the rig file: btfkit's protocol or an ENTTEC DMX USB Pro."""
     lc = rig.light_controller
     if lc.port == "sim":
-        from .sim.devices import LIGHT_CONTROLLER_SERIAL
-
-        port, candidates, serial = sim.light_port, sim.light_candidates, LIGHT_CONTROLLER_SERIAL
+        port, candidates, serial = sim.light_port, sim.light_candidates, sim.light_serial
     else:
         port, candidates, serial = lc.port, lc.candidates, lc.serial_number
+    if lc.protocol == "enttec-dmx-pro":
+        from .lights.dmx import EnttecDMXPro
+
+        return EnttecDMXPro(port, timeout_s=lc.timeout_s, retries=lc.retries, serial_number=serial,
+                            candidates=candidates)
     return LightController(port, baudrate=lc.baudrate, timeout_s=lc.timeout_s, retries=lc.retries,
                            serial_number=serial, candidates=candidates, watchdog_s=lc.watchdog_s)
 

@@ -8,7 +8,9 @@ pixel edges, so chessboard corners are exact); the paper margin around the
 board is white, everything beyond it background.  Reflectances: black 0.05,
 white 0.85, background 0.25, an occluder 0.12.  The image is then blurred
 (Gaussian PSF, optional), scaled to ``exposure`` · 255, given Gaussian
-noise of ``noise_dn`` (8-bit DN) and rounded and clipped to 8 bits.
+noise of ``noise_dn`` (8-bit DN) and rounded and clipped to 8 bits
+(:func:`render_board`); or, as a dome camera takes it, exposed on the
+simulated Bayer sensor and encoded as DNG (:func:`board_raw_frame`).
 
 Ground truth: the chessboard corners projected by the same camera model
 (``cv2.projectPoints``), and which of them are visible (in front of the

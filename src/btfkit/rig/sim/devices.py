@@ -3,7 +3,8 @@
 :class:`SimDevices` starts, for a rig config, one simulated PTP camera per
 camera entry (a :class:`~.ptp_responder.PTPResponder` rendering the
 dome's frames) served either over the simulated USB bus (a pyusb backend)
-or over PTP/IP on loopback, and a simulated light controller on a pty.
+or over PTP/IP on loopback, and a simulated light controller on a pty (the protocol of
+docs/light-protocol.md, or an ENTTEC DMX USB Pro widget).
 The dome renders under whatever the light controller's channels say is on,
 so a capture through these devices exercises exactly the code that drives
 a real dome: PTP framing, the light protocol, serial ports, timeouts.
@@ -22,10 +23,11 @@ from .dome import SimDome
 from .light_controller import SimLightController
 from .ptp_responder import PTPResponder
 
-__all__ = ["SimDevices", "WIRES", "LIGHT_CONTROLLER_SERIAL"]
+__all__ = ["SimDevices", "WIRES", "LIGHT_CONTROLLER_SERIAL", "DMX_WIDGET_SERIAL"]
 
 WIRES = ("usb", "ptpip")
 LIGHT_CONTROLLER_SERIAL = "SIM-LC-0001"
+DMX_WIDGET_SERIAL = "00012345"
 
 
 class SimDevices:
@@ -91,7 +93,16 @@ class SimDevices:
             self._tmp = tempfile.TemporaryDirectory(prefix="btfkit-sim-tty-")
             link_dir = self._tmp.name
         self.link_dir = Path(link_dir)
-        self.controller = SimLightController(LIGHT_CONTROLLER_SERIAL, link_dir=self.link_dir, seed=self.dome.seed).start()
+        if self.rig.light_controller.protocol == "enttec-dmx-pro":
+            from .dmx_widget import SimDMXWidget
+
+            self.light_serial = DMX_WIDGET_SERIAL
+            self.controller = SimDMXWidget(DMX_WIDGET_SERIAL, link_dir=self.link_dir).start()
+            self.light_glob = str(self.link_dir / "ttyDMX*")
+        else:
+            self.light_serial = LIGHT_CONTROLLER_SERIAL
+            self.controller = SimLightController(LIGHT_CONTROLLER_SERIAL, link_dir=self.link_dir, seed=self.dome.seed).start()
+            self.light_glob = str(self.link_dir / "ttyLC*")
         by_channel = {ch: lid for lid, ch in self._light_of_channel.items()}
         controller = self.controller
 
@@ -135,7 +146,7 @@ class SimDevices:
     @property
     def light_candidates(self) -> str:
         """A glob that finds the controller again after it re-enumerates (like /dev/ttyUSB*)."""
-        return str(self.link_dir / "ttyLC*")
+        return self.light_glob
 
 
 def timing_from_rig(rig: RigConfig):

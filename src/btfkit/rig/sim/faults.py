@@ -75,7 +75,7 @@ class FaultInjector:
     def _light_glitch(self) -> None:
         controller = self.devices.controller
         with self._lock:
-            if controller is None or self.rng.random() >= self.light_rate:
+            if not hasattr(controller, "inject") or self.rng.random() >= self.light_rate:
                 return
             fault = self.rng.choice(self.light_faults)
         controller.inject(fault, delay_s=self.late_s)
