@@ -98,12 +98,12 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
     if not reference.is_file():
         return Verdict(False, f"reference calibration {reference} not found")
     from .calibration.check import check_rig
-    from .rig.connect import connect_rig, needs_sim
+    from .rig.connect import connect_rig
 
     out = Path(report_dir) if report_dir is not None else reference.parent / "checks"
     try:
-        if needs_sim(rig):
-            result = check_rig(rig, reference, out_dir=out)
+        if all(c.transport == "sim" for c in rig.cameras):
+            result = check_rig(rig, reference, out_dir=out)  # the simulator renders the board
         else:
             with connect_rig(rig) as links:
                 result = check_rig(rig, reference, out_dir=out, links=links)

@@ -1,4 +1,9 @@
-"""``btfkit calibrate``: command group (see ``register``)."""
+"""``btfkit calibrate``: boards, intrinsics, dome, lights and the pre-measurement check.
+
+Each action takes image files or, with ``--sim``, renders them on the
+simulated dome of the rig file; each writes its file (intrinsics,
+calibration, report) and prints a short summary.
+"""
 
 from __future__ import annotations
 
@@ -7,3 +12,271 @@ __all__ = ["register"]
 
 def register(sub) -> None:
     """Add this group's parsers to the top-level subparsers ``sub``."""
+    c = sub.add_parser("calibrate", help="calibration boards, intrinsics, dome, lights and the pre-measurement check")
+    cs = c.add_subparsers(dest="calibrate_command", required=True, metavar="ACTION")
+    b = cs.add_parser("board", help="write the rig's ChArUco board as PNG and PDF at exact scale")
+    b.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    b.add_argument("--out", required=True, help="output path without extension")
+    b.add_argument("--dpi", type=int, default=600)
+    b.set_defaults(run=_cmd_board)
+
+    i = cs.add_parser("intrinsics", help="calibrate a camera from board images (or --sim) into an intrinsics file")
+    i.add_argument("images", nargs="*", help="board images of one camera")
+    i.add_argument("--camera", default=None, help="camera id (default 'camera'; with --sim: all cameras)")
+    i.add_argument("--out", required=True, help="intrinsics JSON; an existing file keeps its other cameras")
+    i.add_argument("--sim", action="store_true", help="render board views on the simulated dome instead")
+    i.add_argument("--views", type=int, default=8, help="with --sim: board views per camera")
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--rig", default=None)
+    i.add_argument("--model", default="auto")
+    i.set_defaults(run=_cmd_intrinsics)
+
+    d = cs.add_parser("dome", help="camera poses in the dome frame from board frames on the holder")
+    d.add_argument("folder", nargs="?", help="FOLDER/<camera>/<frame>.<ext>, frame 0 the reference placement")
+    d.add_argument("--intrinsics", nargs="*", default=[], help="intrinsics file(s) (with --sim: default, calibrate them too)")
+    d.add_argument("--out", required=True, help="calibration JSON")
+    d.add_argument("--sim", action="store_true", help="render the frames on the simulated dome instead")
+    d.add_argument("--views", type=int, default=8, help="with --sim and no intrinsics: board views per camera")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--rig", default=None)
+    d.set_defaults(run=_cmd_dome)
+
+    l = cs.add_parser("lights", help="refine light positions from mirror-sphere highlights")
+    l.add_argument("folder", nargs="?", help="FOLDER/<light>/<camera>.<ext>")
+    l.add_argument("--calibration", required=True, help="calibration JSON whose lights are refined")
+    l.add_argument("--out", required=True, help="calibration JSON written with the refined lights")
+    l.add_argument("--sphere-radius-m", type=float, default=0.012)
+    l.add_argument("--sphere-centre-m", type=_vec3, default=None, help="X,Y,Z (default: resting on the sample centre)")
+    l.add_argument("--prior-sigma-m", type=float, default=0.01, help="1-σ of the calibration's positions")
+    l.add_argument("--pixel-sigma", type=float, default=0.1, help="1-σ of a highlight centroid, pixels")
+    l.add_argument("--sim", action="store_true", help="render the sphere on the simulated dome instead")
+    l.add_argument("--lights", default=None, help="with --sim: comma-separated light ids (default: all)")
+    l.add_argument("--seed", type=int, default=0)
+    l.add_argument("--rig", default=None)
+    l.set_defaults(run=_cmd_lights)
+
+    k = cs.add_parser("check", help="compare a reference calibration with the rig now; exit 0 only on pass")
+    k.add_argument("--reference", required=True, help="calibration JSON")
+    k.add_argument("images", nargs="*", help="CAMERA=IMAGE pairs, one per camera (default: capture on the rig)")
+    k.add_argument("--sim", action="store_true", help="render the board on the simulated dome instead")
+    k.add_argument("--rig", default=None)
+    k.add_argument("--report", default=None, help="folder for the HTML report")
+    k.set_defaults(run=_cmd_check)
+
+
+def _vec3(text: str):
+    import argparse
+
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres, got {text!r}")
+    return v
+
+
+def _rig(path):
+    from ..errors import ConfigError
+    from ..pipeline import load_rig
+
+    rig = load_rig(path)
+    if rig.board is None:
+        raise ConfigError(f"{path or '<embedded default rig>'}: board: no [board] table")
+    return rig
+
+
+def _intrinsics_line(cid, r) -> str:
+    return (f"{cid}: model {r.model}, {r.n_views} views, RMS {r.rms_px:.3f} px, fx {r.K[0, 0]:.2f} fy {r.K[1, 1]:.2f} "
+            f"cx {r.K[0, 2]:.2f} cy {r.K[1, 2]:.2f}, projection 1σ {r.projection_sigma_rms_px:.3f} px RMS "
+            f"({r.projection_sigma_max_px:.3f} max)")
+
+
+def _cmd_board(a) -> int:
+    from ..calibration.board import write_board_pdf, write_board_png
+
+    rig = _rig(a.rig)
+    png = write_board_png(a.out + ".png", rig.board, dpi=a.dpi)
+    pdf = write_board_pdf(a.out + ".pdf", rig.board)
+    print(f"wrote {png} ({a.dpi} dpi) and {pdf}: print at 100 %")
+    return 0
+
+
+def _cmd_intrinsics(a) -> int:
+    from pathlib import Path
+
+    from ..calibration.detect import detect_board
+    from ..calibration.intrinsics import calibrate_intrinsics
+    from ..calibration.output import intrinsics_record
+    from ..calibration.workflow import read_grey, simulated_intrinsics
+    from ..errors import ConfigError
+    from ..store.calibration import read_intrinsics, write_intrinsics
+
+    rig = _rig(a.rig)
+    results = {}
+    if a.sim:
+        if a.images:
+            raise ConfigError("calibrate intrinsics: give images or --sim, not both")
+        from ..rig.sim.dome import SimDome
+
+        dome = SimDome(rig)
+        ids = [a.camera] if a.camera else list(dome.cameras)
+        for cid in ids:
+            if cid not in dome.cameras:
+                raise ConfigError(f"--camera {cid!r}: the rig has cameras {', '.join(dome.cameras)}")
+            results[cid] = simulated_intrinsics(dome, rig.board, cid, a.views, seed=a.seed, model=a.model)
+    else:
+        if not a.images:
+            raise ConfigError("calibrate intrinsics: give board images or --sim")
+        dets = [detect_board(read_grey(p), rig.board, source=str(p)) for p in a.images]
+        for d in dets:
+            if not d.ok:
+                print(f"skipped {d.message}")
+        cid = a.camera or "camera"
+        results[cid] = calibrate_intrinsics(dets, model=a.model, name=cid)
+    keep = [c for c in read_intrinsics(a.out) if c.id not in results] if Path(a.out).exists() else []
+    write_intrinsics(a.out, keep + [intrinsics_record(r, cid) for cid, r in results.items()])
+    for cid, r in results.items():
+        print(_intrinsics_line(cid, r))
+    print(f"wrote {a.out}")
+    return 0
+
+
+def _load_intrinsics(paths) -> dict:
+    from ..calibration.output import intrinsics_from_record
+    from ..store.calibration import read_intrinsics
+
+    return {rec.id: intrinsics_from_record(rec) for p in paths for rec in read_intrinsics(p)}
+
+
+def _cmd_dome(a) -> int:
+    from ..calibration.extrinsics import calibrate_dome, texel_grid_points
+    from ..calibration.output import calibration_from_results, nominal_lights
+    from ..calibration.workflow import dome_detections_from_folder, simulated_dome_detections, simulated_intrinsics
+    from ..errors import ConfigError
+    from ..geometry import SampleGrid
+    from ..store.calibration import write_calibration
+
+    rig = _rig(a.rig)
+    grid = SampleGrid(rig.sample.rows, rig.sample.cols, rig.sample.pitch_m)
+    intr = _load_intrinsics(a.intrinsics)
+    dome = None
+    if a.sim:
+        if a.folder:
+            raise ConfigError("calibrate dome: give a folder or --sim, not both")
+        from ..rig.sim.dome import SimDome
+
+        dome = SimDome(rig)
+        for cid in dome.cameras:
+            if cid not in intr:
+                intr[cid] = simulated_intrinsics(dome, rig.board, cid, a.views, seed=a.seed)
+                print(_intrinsics_line(cid, intr[cid]))
+        dets = simulated_dome_detections(dome, rig.board, intr, seed=a.seed)
+    else:
+        if not a.folder:
+            raise ConfigError("calibrate dome: give the image folder or --sim")
+        if not intr:
+            raise ConfigError("calibrate dome: give the cameras' intrinsics files (--intrinsics FILE…)")
+        dets = dome_detections_from_folder(a.folder, rig.board, intr)
+    for per in dets.values():
+        for d in per.values():
+            if not d.ok:
+                print(f"skipped {d.message}")
+    res = calibrate_dome(dets, intr, rig.board, grid)
+    serials = {c.id: c.serial for c in rig.cameras}
+    cal = calibration_from_results(res, grid, nominal_lights(rig), serials=serials,
+                                   radiometric={c: dome.radiometric(c) for c in res.cameras} if dome else None,
+                                   source="btfkit calibrate dome" + (" --sim" if a.sim else ""))
+    write_calibration(a.out, cal)
+    pts = texel_grid_points(grid)
+    for cid, r in res.cameras.items():
+        line = (f"{cid}: {r.n_frames} frames, RMS {r.rms_px:.3f} px, texel grid 1σ {r.projection_sigma_max_px:.3f} px max, "
+                f"centre 1σ {r.centre_sigma_mm:.3f} mm, orientation 1σ {r.rotation_sigma_deg:.4f}°")
+        if dome is not None:
+            import numpy as np
+
+            err = np.linalg.norm(r.camera.project(pts) - dome.cameras[cid].project(pts), axis=1).max()
+            line += f", texel error vs truth {err:.3f} px"
+        print(line)
+    print(f"wrote {a.out} (lights: the rig's nominal positions; refine them with `btfkit calibrate lights`)")
+    return 0
+
+
+def _cmd_lights(a) -> int:
+    import numpy as np
+
+    from ..calibration.workflow import highlights_from_folder, refine_lights, simulated_highlights
+    from ..errors import ConfigError
+    from ..store.calibration import read_calibration, write_calibration
+
+    cal = read_calibration(a.calibration)
+    radius = float(a.sphere_radius_m)
+    if not radius > 0:
+        raise ConfigError(f"--sphere-radius-m {a.sphere_radius_m}: must be > 0")
+    centre = np.array(a.sphere_centre_m if a.sphere_centre_m is not None else (0.0, 0.0, radius))
+    dome = None
+    if a.sim:
+        if a.folder:
+            raise ConfigError("calibrate lights: give a folder or --sim, not both")
+        from ..rig.sim.dome import SimDome
+
+        dome = SimDome(_rig(a.rig))
+        ids = a.lights.split(",") if a.lights else list(dome.lights)
+        for lid in ids:
+            if lid not in dome.lights:
+                raise ConfigError(f"--lights: the rig has no light {lid!r}")
+        highlights = simulated_highlights(dome, ids, centre, radius, seed=a.seed)
+    else:
+        if not a.folder:
+            raise ConfigError("calibrate lights: give the image folder or --sim")
+        highlights = highlights_from_folder(a.folder)
+    before = {l.id: l.position for l in cal.lights}
+    new, results = refine_lights(cal, highlights, centre, radius, prior_sigma_m=a.prior_sigma_m, pixel_sigma=a.pixel_sigma)
+    write_calibration(a.out, new)
+    for lid, r in results.items():
+        line = (f"{lid}: moved {1000 * np.linalg.norm(r.position - before[lid]):.2f} mm, 1σ {r.sigma_mm:.2f} mm, "
+                f"{r.n_observations} highlights, RMS {r.rms_px:.3f} px")
+        if dome is not None:
+            line += f", error vs truth {1000 * np.linalg.norm(r.position - np.asarray(dome.lights[lid].position)):.2f} mm"
+        print(line)
+    print(f"wrote {a.out}")
+    return 0
+
+
+def _cmd_check(a) -> int:
+    from ..calibration.check import check_calibration, check_rig, write_check_report
+    from ..calibration.detect import detect_board
+    from ..calibration.workflow import read_grey
+    from ..errors import ConfigError
+    from ..store.calibration import read_calibration
+
+    rig = _rig(a.rig)
+    if a.sim and a.images:
+        raise ConfigError("calibrate check: give CAMERA=IMAGE pairs or --sim, not both")
+    if a.images:
+        ref = read_calibration(a.reference)
+        images = {}
+        for pair in a.images:
+            if "=" not in pair:
+                raise ConfigError(f"{pair}: expected CAMERA=IMAGE")
+            cid, path = pair.split("=", 1)
+            images[cid] = read_grey(path)
+        dets = {c: detect_board(img, rig.board, source=c) for c, img in images.items()}
+        res = check_calibration(ref, dets, rig.board, rig.check)
+        if a.report:
+            write_check_report(res, ref, a.report, reference_name=a.reference)
+    elif a.sim:
+        from ..rig.sim.dome import SimDome
+
+        res = check_rig(rig, a.reference, out_dir=a.report, dome=SimDome(rig))
+    else:
+        from ..rig.connect import connect_rig
+
+        read_calibration(a.reference)  # a bad reference fails before the rig is opened
+        with connect_rig(rig) as links:
+            res = check_rig(rig, a.reference, out_dir=a.report, links=links)
+    for line in res.lines():
+        print(line)
+    if a.report:
+        print(f"report {a.report}/index.html")
+    return 0 if res.passed else 1

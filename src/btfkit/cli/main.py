@@ -12,24 +12,6 @@ from .. import progress as _progress
 __all__ = ["main", "build_parser"]
 
 
-def _angles(text: str) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected THETA,PHI in degrees, got {text!r}") from None
-    return a, b
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().replace("×", "x").split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from None
-    if w <= 0 or h <= 0 or w > 16384 or h > 16384:
-        raise argparse.ArgumentTypeError(f"size {text!r} out of range")
-    return w, h
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="btfkit", description="Run a BTF measurement lab end to end.")
     p.add_argument("--quiet", action="store_true", help="no progress or log lines")
@@ -60,14 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--config", default=None, help="processing TOML")
     pr.add_argument("--workers", type=int, default=None)
 
-    r = sub.add_parser("render", help="render a fit offscreen (EGL) to PNG")
-    r.add_argument("fit", help="fit folder")
-    r.add_argument("-o", "--output", required=True, help="PNG file")
-    r.add_argument("--light", type=_angles, default=(30.0, 180.0), help="light THETA,PHI in degrees")
-    r.add_argument("--view", type=_angles, default=(30.0, 0.0), help="view THETA,PHI in degrees")
-    r.add_argument("--size", type=_size, default=(512, 512), help="WxH pixels")
-    r.add_argument("--exposure", type=float, default=1.0)
-
     ds = sub.add_parser("dataset", help="capture dataset tools")
     dss = ds.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     v = dss.add_parser("verify", help="check every file against the manifest")
@@ -88,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_GROUP_MODULES = ("fitting", "rig", "schedule", "calibrate", "importing")
+_GROUP_MODULES = ("fitting", "viewer", "rig", "schedule", "calibrate", "importing")
 
 
 def _cmd_demo(a) -> int:
@@ -149,24 +123,6 @@ def _cmd_process(a) -> int:
     return 0
 
 
-def _cmd_render(a) -> int:
-    import numpy as np
-
-    from ..store.fit import read_fit
-    from ..viewer.render import render_plane, save_png
-
-    fit = read_fit(a.fit)
-    img = render_plane(
-        fit.params, fit.pitch_m,
-        view_theta=np.deg2rad(a.view[0]), view_phi=np.deg2rad(a.view[1]),
-        light_theta=np.deg2rad(a.light[0]), light_phi=np.deg2rad(a.light[1]),
-        size=a.size, exposure=a.exposure,
-    )
-    save_png(a.output, img, exposure=a.exposure)
-    print(f"wrote {a.output}")
-    return 0
-
-
 def _cmd_dataset(a) -> int:
     from ..store.dataset import open_dataset
 
@@ -194,7 +150,6 @@ _COMMANDS = {
     "demo": _cmd_demo,
     "capture": _cmd_capture,
     "process": _cmd_process,
-    "render": _cmd_render,
     "dataset": _cmd_dataset,
     "config": _cmd_config,
 }

@@ -9,6 +9,20 @@ JSON, versioned (``format: btfkit-calibration``)::
                incidence is intensity / d²
     sample:    rows, cols, pitch_m
     source:    how it was obtained (e.g. "simulator ground truth")
+
+Version 2 adds, all optional (absent when not known, e.g. ground truth):
+
+    cameras[].stats:       {model, rms_px, sigma_px, n_views, n_points,
+                            projection_sigma_rms_px, projection_sigma_max_px,
+                            centre_sigma_mm, rotation_sigma_deg}
+    cameras[].covariance:  {params: [names], matrix: P×P} of the camera's
+                            parameters (e.g. fx fy cx cy k1 rx ry rz tx ty tz)
+    lights[].covariance:   3×3 of the position (m²)
+
+Version 1 files are read as before (no statistics).
+
+The intrinsics file (``format: btfkit-intrinsics``) that ``btfkit calibrate
+intrinsics`` writes and ``btfkit calibrate dome`` reads is described below.
 """
 
 from __future__ import annotations
@@ -24,10 +38,14 @@ from ..errors import DataError
 from ..geometry import PinholeCamera, SampleGrid
 from .atomic import atomic_write_json
 
-__all__ = ["CALIBRATION_FORMAT", "CameraCalibration", "LightCalibration", "Calibration", "write_calibration", "read_calibration"]
+__all__ = [
+    "CALIBRATION_FORMAT", "CameraCalibration", "LightCalibration", "Calibration", "write_calibration", "read_calibration",
+    "INTRINSICS_FORMAT", "CameraIntrinsics", "write_intrinsics", "read_intrinsics",
+]
 
 CALIBRATION_FORMAT = "btfkit-calibration"
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 
 
 @dataclass
@@ -36,6 +54,9 @@ class CameraCalibration:
     serial: str
     camera: PinholeCamera
     radiometric: np.ndarray  # (3,) DN/s per unit radiance
+    stats: dict = field(default_factory=dict)
+    covariance_params: list[str] = field(default_factory=list)
+    covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -43,6 +64,7 @@ class LightCalibration:
     id: str
     position: np.ndarray
     intensity: np.ndarray
+    covariance: np.ndarray | None = None  # (3, 3) m²
 
 
 @dataclass
@@ -83,11 +105,20 @@ class Calibration:
                     "R": c.camera.R.tolist(),
                     "t": c.camera.t.tolist(),
                     "radiometric": np.asarray(c.radiometric, dtype=float).tolist(),
+                    **({"stats": c.stats} if c.stats else {}),
+                    **(
+                        {"covariance": {"params": list(c.covariance_params), "matrix": np.asarray(c.covariance, float).tolist()}}
+                        if c.covariance is not None else {}
+                    ),
                 }
                 for c in self.cameras
             ],
             "lights": [
-                {"id": l.id, "position": np.asarray(l.position, float).tolist(), "intensity": np.asarray(l.intensity, float).tolist()}
+                {
+                    "id": l.id, "position": np.asarray(l.position, float).tolist(),
+                    "intensity": np.asarray(l.intensity, float).tolist(),
+                    **({"covariance": np.asarray(l.covariance, float).tolist()} if l.covariance is not None else {}),
+                }
                 for l in self.lights
             ],
             **({"extra": self.extra} if self.extra else {}),
@@ -120,7 +151,7 @@ def read_calibration(path) -> Calibration:
         raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
     if not isinstance(d, dict) or d.get("format") != CALIBRATION_FORMAT:
         raise DataError(f"{path}: format is not {CALIBRATION_FORMAT!r}")
-    if d.get("version") != CALIBRATION_VERSION:
+    if d.get("version") not in _READABLE_VERSIONS:
         raise DataError(f"{path}: version {d.get('version')!r} not supported")
     try:
         s = d["sample"]
@@ -137,15 +168,94 @@ def read_calibration(path) -> Calibration:
                 int(c["height"]),
                 name=str(c["id"]),
             )
-            cams.append(CameraCalibration(str(c["id"]), str(c.get("serial", "")), cam, _array(path, f"{w}.radiometric", c["radiometric"], (3,))))
+            cc = CameraCalibration(str(c["id"]), str(c.get("serial", "")), cam, _array(path, f"{w}.radiometric", c["radiometric"], (3,)))
+            if "stats" in c:
+                if not isinstance(c["stats"], dict):
+                    raise DataError(f"{path}: {w}.stats: not an object")
+                cc.stats = dict(c["stats"])
+            if "covariance" in c:
+                names = [str(n) for n in c["covariance"]["params"]]
+                cc.covariance_params = names
+                cc.covariance = _array(path, f"{w}.covariance.matrix", c["covariance"]["matrix"], (len(names), len(names)))
+            cams.append(cc)
         lights = [
             LightCalibration(
                 str(l["id"]),
                 _array(path, f"lights[{i}].position", l["position"], (3,)),
                 _array(path, f"lights[{i}].intensity", l["intensity"], (3,)),
+                _array(path, f"lights[{i}].covariance", l["covariance"], (3, 3)) if "covariance" in l else None,
             )
             for i, l in enumerate(d["lights"])
         ]
     except KeyError as e:
         raise DataError(f"{path}: missing key {e}") from None
     return Calibration(cams, lights, grid, str(d.get("source", "")), d.get("extra", {}))
+
+
+# -- intrinsics files -------------------------------------------------------
+#
+# ``btfkit calibrate intrinsics`` writes one per set of cameras (JSON,
+# ``format: btfkit-intrinsics``, version 1); ``btfkit calibrate dome`` reads it:
+#
+#     cameras[]: id, width, height, K (3×3), dist (5), model (distortion model
+#                name), params ([names] of the free intrinsics), covariance
+#                (P×P of params), stats {rms_px, sigma_px, n_views, n_points,
+#                projection_sigma_rms_px, projection_sigma_max_px,
+#                working_distance_m}
+
+INTRINSICS_FORMAT = "btfkit-intrinsics"
+INTRINSICS_VERSION = 1
+
+
+@dataclass
+class CameraIntrinsics:
+    id: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    model: str
+    params: list[str]
+    covariance: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
+    atomic_write_json(path, {
+        "format": INTRINSICS_FORMAT,
+        "version": INTRINSICS_VERSION,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cameras": [
+            {"id": c.id, "width": int(c.width), "height": int(c.height), "K": np.asarray(c.K, float).tolist(),
+             "dist": np.asarray(c.dist, float).tolist(), "model": c.model, "params": list(c.params),
+             "covariance": np.asarray(c.covariance, float).tolist(), "stats": dict(c.stats)}
+            for c in cameras
+        ],
+    })
+
+
+def read_intrinsics(path) -> list[CameraIntrinsics]:
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such intrinsics file") from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    if not isinstance(d, dict) or d.get("format") != INTRINSICS_FORMAT:
+        raise DataError(f"{path}: format is not {INTRINSICS_FORMAT!r}")
+    if d.get("version") != INTRINSICS_VERSION:
+        raise DataError(f"{path}: version {d.get('version')!r} not supported")
+    out = []
+    try:
+        for i, c in enumerate(d["cameras"]):
+            w = f"cameras[{i}]"
+            names = [str(n) for n in c["params"]]
+            out.append(CameraIntrinsics(
+                str(c["id"]), int(c["width"]), int(c["height"]), _array(path, f"{w}.K", c["K"], (3, 3)),
+                _array(path, f"{w}.dist", c["dist"], (5,)), str(c["model"]), names,
+                _array(path, f"{w}.covariance", c["covariance"], (len(names), len(names))), dict(c.get("stats", {})),
+            ))
+    except KeyError as e:
+        raise DataError(f"{path}: missing key {e}") from None
+    return out

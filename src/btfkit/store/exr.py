@@ -22,13 +22,18 @@ _DTYPES = {"half": np.float16, "float": np.float32}
 def write_exr_parts(path, parts: dict[str, dict[str, np.ndarray]], *, precision: str = "float", attributes: dict | None = None) -> None:
     """Write a multi-part EXR: ``parts`` maps part name → {channel: (H, W) array}.
 
-    All parts must share one size.  ``attributes`` (str/float/int values) go
-    into every part's header.
+    Channels of one part share a size; parts may differ (each has its own
+    data window), and all share one display window, the smallest holding
+    every part, as OpenEXR requires of a multi-part file.  ``attributes``
+    (str/float/int values) go into every part's header.
     """
     dtype = _DTYPES[precision]
+    sizes = [np.shape(a)[:2] for channels in parts.values() for a in channels.values()]
+    height, width = max(h for h, _ in sizes), max(w for _, w in sizes)
+    display = ((0, 0), (width - 1, height - 1))
     exr_parts = []
     for name, channels in parts.items():
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, "displayWindow": display}
         for k, v in (attributes or {}).items():
             header[k] = v
         ch = {c: np.ascontiguousarray(a, dtype=dtype) for c, a in channels.items()}

@@ -15,7 +15,8 @@ A fit is a folder::
       params.exr    the same maps as a multi-part OpenEXR (float): parts
                     "diffuse" (R,G,B), "specular" (R,G,B), "lobe<j>"
                     (Cx,Cy,Cz,n), "error" (rmse, rel_rmse), "model"
-                    (n_lobes, isotropic, status, criterion), "residual<i>"
+                    (n_lobes, isotropic, status; criterion when a selection
+                    ran), "residual<i>"
                     (R,G,B of s_i) and "residual_basis" (h<i>, a V × L image)
       tiles/        per-tile results of a run, kept so a rerun resumes
       report.md     what was fitted and chosen, with figures (PNG)
@@ -88,6 +89,8 @@ def _exr_parts(result: FitResult) -> dict:
         }
     parts["error"] = {"rmse": result.rmse, "rel_rmse": result.rel_rmse}
     model = {k: result.maps[k] for k in ("n_lobes", "isotropic", "status", "criterion") if k in result.maps}
+    if "criterion" in model and not np.isfinite(model["criterion"]).any():
+        del model["criterion"]  # no selection ran: no criterion to show (NaN everywhere)
     if model:
         parts["model"] = model
     if result.residual_rank:

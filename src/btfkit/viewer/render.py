@@ -35,6 +35,7 @@ from ..geometry import PinholeCamera, look_at, spherical_to_vector
 from ..reflectance import LafortuneParams, MAX_LOBES
 from ..reflectance import constants
 from .gl import create_context
+from .residual import MAX_RESIDUAL_RANK, WALK_STEPS, WALK_TOLERANCE
 
 __all__ = [
     "shader_source",
@@ -49,23 +50,48 @@ __all__ = [
 _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 
 
+#: Most lights the mesh shaders sum.
+MAX_LIGHTS = 8
+
+
+def viewer_defines() -> str:
+    """``#define`` lines of the viewer's own limits (after the model's)."""
+    return "\n".join([
+        f"#define VIEWER_MAX_LIGHTS {MAX_LIGHTS}",
+        f"#define VIEWER_MAX_RESIDUAL_GROUPS {MAX_RESIDUAL_RANK // 4}",
+        f"#define VIEWER_MAX_RESIDUAL_LAYERS {3 * (MAX_RESIDUAL_RANK // 4)}",
+        f"#define VIEWER_WALK_STEPS {WALK_STEPS}",
+        f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
+        f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
+        f"#define VIEWER_PI {np.pi:.9e}",
+    ])
+
+
 def shader_source(name: str) -> str:
     """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
-    replaced by that file from ``shaders/`` and the model's ``#define`` lines
-    inserted right after the ``#version`` line (GLSL requires ``#version``
-    first)."""
+    replaced (recursively, each file once) by that file from ``shaders/``,
+    and the model's ``#define`` lines, then the viewer's, inserted right
+    after the ``#version`` line (GLSL requires ``#version`` first)."""
     folder = resources.files(__package__) / "shaders"
-    text = (folder / name).read_text(encoding="utf-8")
-    text = _INCLUDE.sub(lambda m: (folder / m.group(1)).read_text(encoding="utf-8"), text)
+    seen: set[str] = set()
+
+    def expand(match):
+        file = match.group(1)
+        if file in seen:
+            return ""
+        seen.add(file)
+        return _INCLUDE.sub(expand, (folder / file).read_text(encoding="utf-8"))
+
+    text = _INCLUDE.sub(expand, (folder / name).read_text(encoding="utf-8"))
     first, _, rest = text.partition("\n")
     if not first.startswith("#version"):
         raise DataError(f"shader {name}: first line must be #version, got {first!r}")
-    return f"{first}\n{constants.glsl_defines()}\n{rest}"
+    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines()}\n{rest}"
 
 
-def _program(ctx: moderngl.Context, stem: str) -> moderngl.Program:
+def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None) -> moderngl.Program:
     return ctx.program(
-        vertex_shader=shader_source(f"{stem}.vert"),
+        vertex_shader=shader_source(f"{vertex or stem}.vert"),
         fragment_shader=shader_source(f"{stem}.frag"),
     )
 
@@ -182,15 +208,21 @@ def _check_size(ctx, cols: int, rows: int, what: str) -> None:
         raise DataError(f"{what}: {cols} × {rows} outside 1..{limit} (GL_MAX_TEXTURE_SIZE)")
 
 
-def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = True, *, ctx=None) -> np.ndarray:
-    """BTF values (rows, cols, 3) float32 computed by the shaders.
+def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = True, *, residual=None,
+                       ctx=None) -> np.ndarray:
+    """Cube values (rows, cols, 3) float32 computed by the shaders.
 
     One fragment per texel of a cols × rows float32 framebuffer evaluates
     :func:`btfkit.reflectance.btf_value` for the texel's float16 parameters
-    and its own directions ``wi``/``wr`` (rows, cols, 3), read as float32.
+    and its own directions ``wi``/``wr`` (rows, cols, 3), read as float32,
+    plus, with a :class:`~btfkit.viewer.material.Residual`, the residual
+    s·H of :func:`btfkit.viewer.residual.residual_value` (where ω_i,z > 0
+    when ``cos_included``; float16 s, float32 H).
     ``ctx``: a moderngl context to use; a fresh one by default.
     """
-    maps = parameter_maps(params)
+    from .material import Material, bind_material, material_maps
+
+    maps = material_maps(Material(params, 1.0, cos_included, residual))
     rows, cols = maps["rho_d"].shape[:2]
     wi_map = _direction_map("wi", wi, rows, cols)
     wr_map = _direction_map("wr", wr, rows, cols)
@@ -198,14 +230,13 @@ def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = Tru
         _check_size(ctx, cols, rows, "parameter maps")
         prog = _program(ctx, "texels")
         objects.append(prog)
-        _bind_parameters(ctx, prog, maps, objects, linear=False, repeat=False)
-        for unit, (name, data) in enumerate((("wi_map", wi_map), ("wr_map", wr_map)), start=3):
+        unit = bind_material(ctx, prog, maps, objects, linear=False, repeat=False, cos_included=cos_included)
+        for unit, (name, data) in enumerate((("wi_map", wi_map), ("wr_map", wr_map)), start=unit):
             tex = ctx.texture((cols, rows), 4, data.tobytes(), dtype="f4")
             objects.append(tex)
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             tex.use(location=unit)
             prog[name].value = unit
-        prog["cos_included"].value = bool(cos_included)
         out = _draw(ctx, objects, prog, (cols, rows), [], moderngl.TRIANGLE_STRIP, vertices=4)
     return out  # framebuffer row y is texel row y: no flip
 

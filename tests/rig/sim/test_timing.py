@@ -42,7 +42,7 @@ def test_model_values_and_validation():
 
 def test_bus_books_slots_in_request_order():
     clock = FakeClock()
-    bus = USBBus(1, bandwidth_Bps=1000.0, clock=clock)
+    bus = USBBus(1, bandwidth_Bps=1000.0, clock=clock, interleave_bytes=0)  # every transfer queues
     assert bus.reserve(500) == (500, 0.5)
     assert bus.reserve(500) == (500, 1.0)  # queued behind the first: two users, half the rate each
     clock.t = 2.0
@@ -53,6 +53,20 @@ def test_bus_books_slots_in_request_order():
     booked, end = bus.reserve(5000, deadline=3.5, packet=512)
     assert booked == 0 and end == pytest.approx(3.0)  # 0.5 s would hold 500 bytes: not one packet
     assert bus.bytes_moved == 2000
+
+
+def test_short_transfers_interleave_with_queued_bulk_data():
+    """A command or response (≤ interleave_bytes) goes out beside the queued bulk
+    transfers and delays them by its own time, as microframe scheduling does."""
+    clock = FakeClock()
+    bus = USBBus(1, bandwidth_Bps=1000.0, clock=clock, interleave_bytes=64)
+    assert bus.reserve(500) == (500, 0.5)
+    assert bus.reserve(32) == (32, pytest.approx(0.032))  # not behind the 500 bytes
+    assert bus.reserve(500) == (500, pytest.approx(1.032))  # the queued slot moved back by 32 bytes' time
+    clock.t = 5.0
+    assert bus.reserve(32) == (32, pytest.approx(5.032))  # an idle bus: the same
+    assert bus.reserve(100) == (100, pytest.approx(5.1))  # and the idle bus was not booked by it
+    assert bus.bytes_moved == 1164
 
 
 def test_unlimited_bus_never_waits():

@@ -1,0 +1,319 @@
+"""Camera poses in the dome frame from board views shared by the cameras.
+
+The board is placed on the sample holder in several poses (frames); every
+camera that sees it detects its corners.  Frame ``reference`` is the board
+in its reference placement (:func:`.board.board_to_sample_reference`): that
+placement *defines* the dome (sample) frame, so no gauge is left free.
+
+Unknowns: each camera's intrinsics θ_c (its distortion model fixed by the
+intrinsics step) and pose (R_c, t_c: dome → camera), each non-reference
+frame's board pose (R_f, t_f: board → dome).  The bundle adjustment
+(Triggs et al., "Bundle adjustment — a modern synthesis", 2000) minimises
+
+    Σ_obs |π(R_c (R_f X + t_f) + t_c; θ_c) − q|² / σ_c²  +  Σ_c |L_c (θ_c − θ̂_c)|²
+
+where the second term is the intrinsics step's result as a Gaussian prior
+(L_cᵀL_c = Σ_θc⁻¹), so that board views of the dome refine the intrinsics
+without forgetting what the dedicated views measured.  σ_c is re-estimated
+from the dome residuals of each camera.  Initialisation: ``cv2.solvePnP`` of
+every view with the prior intrinsics, chained from the reference frame
+through shared frames (breadth first).  The covariance of the solution is
+(JᵀJ)⁻¹ of the whitened problem; it is propagated to the pixel positions of
+the sample's texel grid in each camera (what processing relies on), and to
+the camera's centre (mm) and orientation (degrees).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+
+from ..config import BoardConfig
+from ..errors import DataError, FitError
+from ..geometry import PinholeCamera, SampleGrid
+from .board import board_to_sample_reference
+from .detect import BoardDetection
+from .intrinsics import DISTORTION_MODELS, IntrinsicsResult
+
+__all__ = ["CameraPoseResult", "DomeResult", "calibrate_dome", "texel_grid_points", "pose_difference"]
+
+
+@dataclass
+class CameraPoseResult:
+    """One camera of a dome calibration and its uncertainty.
+
+    covariance: of (fx fy cx cy dist[free], rvec, tvec) in that order;
+    projection_sigma_*: 1-σ worst-direction pixel uncertainty of the texel
+    grid; centre_sigma_mm / rotation_sigma_deg: RMS-over-axes 1-σ of the
+    camera centre and of its orientation."""
+
+    id: str
+    camera: PinholeCamera
+    model: str
+    covariance: np.ndarray
+    sigma_px: float
+    rms_px: float
+    n_frames: int
+    n_points: int
+    projection_sigma_rms_px: float
+    projection_sigma_max_px: float
+    centre_sigma_mm: float
+    rotation_sigma_deg: float
+
+
+@dataclass
+class DomeResult:
+    cameras: dict[str, CameraPoseResult]
+    frames: dict[int, tuple[np.ndarray, np.ndarray]]  # board → dome of each frame
+    rms_px: float
+
+
+def texel_grid_points(grid: SampleGrid, n: int = 9) -> np.ndarray:
+    """An n × n subset (n², 3) of the texel centres, corners included."""
+    r = np.linspace(0, grid.rows - 1, n)
+    c = np.linspace(0, grid.cols - 1, n)
+    rr, cc = np.meshgrid(r, c, indexing="ij")
+    x, y = grid.texel_to_xy(rr, cc)
+    return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=-1)
+
+
+def pose_difference(R1, t1, R2, t2) -> tuple[float, float]:
+    """(rotation angle in degrees, camera-centre distance in metres) between
+    two world → camera poses."""
+    dR = np.asarray(R1) @ np.asarray(R2).T
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    c1 = -np.asarray(R1).T @ np.asarray(t1)
+    c2 = -np.asarray(R2).T @ np.asarray(t2)
+    return float(ang), float(np.linalg.norm(c1 - c2))
+
+
+def _theta(K, dist, free):
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.asarray(dist)[list(free)]])
+
+
+def _K_dist(theta, free):
+    K = np.array([[theta[0], 0, theta[2]], [0, theta[1], theta[3]], [0, 0, 1.0]])
+    dist = np.zeros(5)
+    dist[list(free)] = theta[4:]
+    return K, dist
+
+
+def _compose(R_c, t_c, R_f, t_f):
+    return R_c @ R_f, R_c @ t_f + t_c
+
+
+def _initial_poses(obs, intr, R0, t0, reference):
+    """PnP of every view, chained from the reference frame (BFS)."""
+    pnp = {}
+    for (c, f), d in obs.items():
+        ok, r, t = cv2.solvePnP(d.object_points, d.image_points, intr[c].K, intr[c].dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        if ok:
+            pnp[(c, f)] = (cv2.Rodrigues(r)[0], t.ravel())
+    cams, frames = {}, {reference: (R0, t0)}
+    changed = True
+    while changed:
+        changed = False
+        for (c, f), (Rcf, tcf) in pnp.items():
+            if c not in cams and f in frames:
+                Rf, tf = frames[f]
+                R = Rcf @ Rf.T
+                cams[c] = (R, tcf - R @ tf)
+                changed = True
+            elif f not in frames and c in cams:
+                Rc, tc = cams[c]
+                frames[f] = (Rc.T @ Rcf, Rc.T @ (tcf - tc))
+                changed = True
+    return cams, frames
+
+
+def calibrate_dome(
+    detections: dict[str, dict[int, BoardDetection]],
+    intrinsics: dict[str, IntrinsicsResult],
+    board: BoardConfig,
+    grid: SampleGrid,
+    *,
+    reference: int = 0,
+    refine_intrinsics: bool = True,
+) -> DomeResult:
+    """Dome calibration from ``detections[camera][frame]`` (views that are
+    not ``ok`` are ignored).  Raises DataError when a camera shares no
+    frame (directly or through other cameras) with the reference frame, and
+    FitError when the solution is not determined."""
+    obs = {(c, f): d for c, per in detections.items() for f, d in per.items() if d is not None and d.ok}
+    cam_ids = [c for c in detections]
+    for c in cam_ids:
+        if c not in intrinsics:
+            raise DataError(f"camera {c}: no intrinsics given")
+    R0, t0 = board_to_sample_reference(board)
+    init_c, init_f = _initial_poses(obs, intrinsics, R0, t0, reference)
+    missing = [c for c in cam_ids if c not in init_c]
+    if missing:
+        raise DataError(f"camera(s) {', '.join(missing)}: share no board view with the reference frame {reference}")
+    frame_ids = sorted(f for f in init_f if f != reference)
+    obs = {k: d for k, d in obs.items() if k[1] in init_f}
+    free = {c: DISTORTION_MODELS[intrinsics[c].model][0] for c in cam_ids}
+    nth = {c: (4 + len(free[c])) if refine_intrinsics else 0 for c in cam_ids}
+    # parameter layout
+    off, pos = {}, 0
+    for c in cam_ids:
+        off[c] = pos
+        pos += nth[c] + 6
+    foff = {}
+    for f in frame_ids:
+        foff[f] = pos
+        pos += 6
+    x0 = np.zeros(pos)
+    theta0 = {c: _theta(intrinsics[c].K, intrinsics[c].dist, free[c]) for c in cam_ids}
+    prior_L = {}
+    for c in cam_ids:
+        if nth[c]:
+            x0[off[c] : off[c] + nth[c]] = theta0[c]
+            prior_L[c] = np.linalg.cholesky(np.linalg.inv(intrinsics[c].covariance)).T
+        R, t = init_c[c]
+        x0[off[c] + nth[c] : off[c] + nth[c] + 6] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
+    for f in frame_ids:
+        R, t = init_f[f]
+        x0[foff[f] : foff[f] + 6] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
+    keys = sorted(obs)
+    sigma = {c: max(intrinsics[c].sigma_px, 1e-3) for c in cam_ids}
+
+    def unpack_cam(x, c):
+        th = x[off[c] : off[c] + nth[c]] if nth[c] else theta0[c]
+        K, dist = _K_dist(th, free[c])
+        p = x[off[c] + nth[c] : off[c] + nth[c] + 6]
+        return K, dist, cv2.Rodrigues(p[:3])[0], p[3:]
+
+    def frame_pose(x, f):
+        if f == reference:
+            return R0, t0
+        p = x[foff[f] : foff[f] + 6]
+        return cv2.Rodrigues(p[:3])[0], p[3:]
+
+    def image_residuals(x):
+        out = []
+        for c, f in keys:
+            d = obs[(c, f)]
+            K, dist, Rc, tc = unpack_cam(x, c)
+            R, t = _compose(Rc, tc, *frame_pose(x, f))
+            q = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
+            out.append(((q - d.image_points) / sigma[c]).ravel())
+        return out
+
+    def residuals(x):
+        r = image_residuals(x)
+        for c in prior_L:
+            r.append(prior_L[c] @ (x[off[c] : off[c] + nth[c]] - theta0[c]))
+        return np.concatenate(r)
+
+    def jacobian(x):
+        # Analytic: the board → camera pose of an observation is the
+        # composition (cv2.composeRT) of frame and camera poses, and
+        # cv2.projectPoints gives ∂q/∂(pose, intrinsics) of the composite.
+        rows, cols, vals = [], [], []
+        row = 0
+        for c, f in keys:
+            d = obs[(c, f)]
+            K, dist, Rc, tc = unpack_cam(x, c)
+            pc = x[off[c] + nth[c] : off[c] + nth[c] + 6]
+            if f == reference:
+                rf, tf = cv2.Rodrigues(R0)[0], t0.reshape(3, 1)
+            else:
+                rf, tf = x[foff[f] : foff[f] + 3].reshape(3, 1), x[foff[f] + 3 : foff[f] + 6].reshape(3, 1)
+            r3, t3, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = cv2.composeRT(
+                rf, tf, pc[:3].reshape(3, 1), pc[3:].reshape(3, 1))
+            _, jac = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), r3, t3, K, dist)
+            jac = jac / sigma[c]
+            dq_pose = jac[:, :6]
+            blocks = [(off[c] + nth[c], dq_pose @ np.block([[dr3dr2, dr3dt2], [dt3dr2, dt3dt2]]))]
+            if nth[c]:
+                blocks.append((off[c], jac[:, [6, 7, 8, 9] + [10 + i for i in free[c]]]))
+            if f != reference:
+                blocks.append((foff[f], dq_pose @ np.block([[dr3dr1, dr3dt1], [dt3dr1, dt3dt1]])))
+            m = jac.shape[0]
+            for c0, B in blocks:
+                rr, cc = np.meshgrid(np.arange(row, row + m), np.arange(c0, c0 + B.shape[1]), indexing="ij")
+                rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(B.ravel())
+            row += m
+        for c in prior_L:
+            rr, cc = np.meshgrid(np.arange(row, row + nth[c]), np.arange(off[c], off[c] + nth[c]), indexing="ij")
+            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(prior_L[c].ravel())
+            row += nth[c]
+        # A dome has ~10² unknowns: the dense exact trust-region step converges
+        # in a few iterations where the sparse (lsmr) one takes dozens.
+        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(row, pos)).toarray()
+
+    n_res = sum(2 * obs[k].n for k in keys) + sum(nth[c] for c in prior_L)
+    x = x0
+    for _ in range(1):  # solve, re-estimate each camera's σ from its residuals, solve again
+        sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
+        x = sol.x
+        res = image_residuals(x)
+        for c in cam_ids:
+            rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, res) if cc == c])
+            sigma[c] = max(float(np.sqrt(np.mean(rc**2))), 1e-3)
+    sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
+    x = sol.x
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+    m_img = n_res - sum(nth[c] for c in prior_L)
+    dof = max(m_img - pos, 1)
+    scale = float(np.sum(residuals(x)[:m_img] ** 2)) / dof  # ≈ 1 when the σ_c are right
+    try:
+        cov = np.linalg.inv(J.T @ J) * max(scale, 1.0)
+    except np.linalg.LinAlgError:
+        raise FitError("dome calibration: normal equations are singular (too few shared views)") from None
+    if not np.all(np.isfinite(cov)):
+        raise FitError("dome calibration: covariance is not finite")
+    pts = texel_grid_points(grid)
+    cams = {}
+    all_res = []
+    for c in cam_ids:
+        K, dist, Rc, tc = unpack_cam(x, c)
+        idx = np.r_[off[c] : off[c] + nth[c] + 6]
+        Cc = cov[np.ix_(idx, idx)]
+        rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, image_residuals(x)) if cc == c])
+        all_res.append(rc)
+        pc = x[idx]
+        Jq = _numeric_jacobian(lambda p: _project_with(p, c, nth[c], free[c], theta0[c], pts), pc)
+        Sq = Jq @ Cc @ Jq.T
+        sq = np.sqrt(np.maximum([np.linalg.eigvalsh(Sq[2 * i : 2 * i + 2, 2 * i : 2 * i + 2])[-1] for i in range(len(pts))], 0))
+        Jc = _numeric_jacobian(lambda p: _centre_of(p[-6:]), pc)
+        centre_sigma = float(np.sqrt(np.trace(Jc @ Cc @ Jc.T) / 3))
+        Cr = Cc[nth[c] : nth[c] + 3, nth[c] : nth[c] + 3]
+        cams[c] = CameraPoseResult(
+            id=c, camera=PinholeCamera(K, dist, Rc, tc, intrinsics[c].image_size[0], intrinsics[c].image_size[1], name=c),
+            model=intrinsics[c].model, covariance=Cc if nth[c] else Cc, sigma_px=sigma[c],
+            rms_px=float(np.sqrt(np.mean(rc.reshape(-1, 2) ** 2) * 2)),
+            n_frames=sum(1 for k in keys if k[0] == c), n_points=int(rc.size // 2),
+            projection_sigma_rms_px=float(np.sqrt(np.mean(sq**2))), projection_sigma_max_px=float(np.max(sq)),
+            centre_sigma_mm=1000 * centre_sigma, rotation_sigma_deg=float(np.degrees(np.sqrt(np.trace(Cr) / 3))),
+        )
+    frames = {reference: (R0, t0)}
+    for f in frame_ids:
+        frames[f] = frame_pose(x, f)
+    allr = np.concatenate(all_res).reshape(-1, 2)
+    return DomeResult(cams, frames, float(np.sqrt(np.mean(np.sum(allr**2, axis=1)))))
+
+
+def _project_with(p, c, nth, free, theta0, pts):
+    th = p[:nth] if nth else theta0
+    K, dist = _K_dist(th, free)
+    return cv2.projectPoints(pts.reshape(-1, 1, 3), p[nth : nth + 3], p[nth + 3 : nth + 6], K, dist)[0].ravel()
+
+
+def _centre_of(pose):
+    return -cv2.Rodrigues(pose[:3])[0].T @ pose[3:]
+
+
+def _numeric_jacobian(fun, x, rel=1e-6):
+    f0 = fun(x)
+    J = np.empty((f0.size, x.size))
+    for k in range(x.size):
+        h = rel * max(1.0, abs(x[k]))
+        e = np.zeros_like(x)
+        e[k] = h
+        J[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
+    return J

@@ -1,0 +1,111 @@
+"""``btfkit render`` (offscreen images and sequences) and ``btfkit view``."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register", "parse_angles", "parse_size"]
+
+
+def parse_angles(text: str) -> tuple[float, float]:
+    """``THETA,PHI`` in degrees."""
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected THETA,PHI in degrees, got {text!r}") from None
+    return a, b
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``WxH`` (or ``W×H``) in pixels, 1…16384 each."""
+    try:
+        w, h = (int(x) for x in text.lower().replace("×", "x").split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from None
+    if not (0 < w <= 16384 and 0 < h <= 16384):
+        raise argparse.ArgumentTypeError(f"size {text!r} out of range")
+    return w, h
+
+
+def _common(p) -> None:
+    p.add_argument("fit", help="fit folder")
+    p.add_argument("--cube", default=None, help="the fitted cube (direction tables of the residual; "
+                   "default: the fit's source cube)")
+    p.add_argument("--mesh", default="plane", help="plane, sphere, cylinder or FILE.obj (default: plane)")
+    p.add_argument("--light", type=parse_angles, action="append", default=None, metavar="THETA,PHI",
+                   help="a distant light in degrees, repeatable (default: 30,180)")
+    p.add_argument("--view", type=parse_angles, default=(30.0, 0.0), metavar="THETA,PHI", help="view in degrees")
+    p.add_argument("--exposure", type=float, default=1.0)
+    p.add_argument("--ambient", type=float, default=0.0, help="uniform environment radiance")
+    p.add_argument("--tiling", type=float, default=1.0, help="copies of the map per its physical size")
+    p.add_argument("--tiles", type=float, default=1.0, help="mesh size in map tiles (plane side, sphere circumference)")
+
+
+def register(sub) -> None:
+    r = sub.add_parser("render", help="render a fit offscreen (EGL) to PNG/EXR, or a turntable / light sweep")
+    _common(r)
+    r.add_argument("-o", "--output", required=True, help="out.png or out.exr; with --sequence a folder")
+    r.add_argument("--size", type=parse_size, default=(512, 512), help="WxH pixels")
+    r.add_argument("--sequence", choices=["turntable", "light-sweep"], default=None)
+    r.add_argument("--frames", type=int, default=36)
+    r.add_argument("--format", choices=["png", "exr"], default="png", help="sequence frame format")
+    r.add_argument("--video", action="store_true", help="also encode OUTPUT/video.mp4 when ffmpeg is on the PATH")
+    r.set_defaults(run=run_render)
+    v = sub.add_parser("view", help="interactive viewer (needs a display)")
+    _common(v)
+    v.add_argument("--size", type=parse_size, default=(1024, 640), help="window WxH")
+    v.add_argument("--material", action="append", default=[], metavar="FIT",
+                   help="further fit folders to switch between (keys 1-9)")
+    v.add_argument("--frames", type=int, default=None, help="close after this many frames (scripts, tests)")
+    v.add_argument("--screenshot", default=None, help="write the last frame to this PNG")
+    v.set_defaults(run=run_view)
+
+
+def _scene(a):
+    import numpy as np
+
+    from ..viewer.material import load_material
+    from ..viewer.mesh import mesh_by_name
+    from ..viewer.scene import Light
+
+    material = load_material(a.fit, a.cube)
+    mesh = mesh_by_name(a.mesh, material.tile_size_m, a.tiles)
+    lights = [Light.distant(np.deg2rad(t), np.deg2rad(p)) for t, p in (a.light or [(30.0, 180.0)])]
+    return material, mesh, lights, np.deg2rad(a.view[0]), np.deg2rad(a.view[1])
+
+
+def run_render(a) -> int:
+    from pathlib import Path
+
+    from ..viewer.gl import create_context
+    from ..viewer.output import encode_video, render_sequence, save_image
+    from ..viewer.scene import render_mesh
+
+    material, mesh, lights, vt, vp = _scene(a)
+    ctx = create_context()
+    try:
+        if a.sequence:
+            paths = render_sequence(ctx, material, mesh, a.output, kind=a.sequence, frames=a.frames,
+                                    view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=a.exposure,
+                                    ambient=a.ambient, tiling=a.tiling, fmt=a.format)
+            print(f"wrote {len(paths)} frames to {a.output}")
+            if a.video:
+                if a.format != "png":
+                    print("video: needs --format png; skipped")
+                else:
+                    video = encode_video(a.output, Path(a.output) / "video.mp4")
+                    print(f"wrote {video}" if video else "video: ffmpeg is not on the PATH; skipped")
+        else:
+            img = render_mesh(material, mesh, lights, view_theta=vt, view_phi=vp, size=a.size,
+                              ambient=a.ambient, tiling=a.tiling, ctx=ctx)
+            save_image(a.output, img, exposure=a.exposure)
+            print(f"wrote {a.output}")
+    finally:
+        ctx.release()
+    return 0
+
+
+def run_view(a) -> int:
+    from ..viewer.app import run_viewer
+
+    return run_viewer(a)

@@ -1,0 +1,89 @@
+// The residual s(x)·H(w_i, w_r) between measured directions, as
+// btfkit.viewer.residual computes it on the CPU: each direction set is
+// triangulated in the Lambert azimuthal equal-area projection
+// q = xy * sqrt(2 / (1 + z)); a lookup grid gives a starting triangle, a
+// short walk finds the containing one, and H is interpolated bilinearly
+// over the (light triangle) x (view triangle) vertex pairs.
+//
+// *_triangles, triangle t: texel (2t, 0) direction index per vertex,
+// (2t + 1, 0) neighbour opposite each vertex (-1 on the hull), (2t, 1) the
+// barycentric transform T row-major, (2t + 1, 1) its origin r.
+// residual_basis layer g, texel (light, view): H_{4g..4g+3}[view][light].
+
+uniform sampler2D light_lookup;
+uniform sampler2D light_triangles;
+uniform sampler2D view_lookup;
+uniform sampler2D view_triangles;
+uniform sampler2DArray residual_basis;
+uniform int residual_groups;  // ceil(rank / 4); 0 without a residual
+uniform int residual_layers;  // layers of residual_maps in use: 3 groups
+
+vec2 equal_area(vec3 w)
+{
+    return w.xy * sqrt(2.0 / (1.0 + max(w.z, 0.0)));
+}
+
+vec3 barycentric(sampler2D triangles, int t, vec2 q)
+{
+    vec4 m = texelFetch(triangles, ivec2(2 * t, 1), 0);
+    vec2 d = q - texelFetch(triangles, ivec2(2 * t + 1, 1), 0).xy;
+    vec2 b = vec2(m.x * d.x + m.y * d.y, m.z * d.x + m.w * d.y);
+    return vec3(b, 1.0 - b.x - b.y);
+}
+
+// Direction indices and weights of direction w in one triangulated set.
+void interpolation_weights(sampler2D lookup, sampler2D triangles, vec3 w,
+                           out ivec3 index, out vec3 weight)
+{
+    vec2 q = equal_area(w);
+    int size = textureSize(lookup, 0).x;
+    ivec2 cell = ivec2(floor((q * VIEWER_INV_SQRT2 + 1.0) * float(size) / 2.0));
+    cell = clamp(cell, ivec2(0), ivec2(size - 1));
+    int t = int(texelFetch(lookup, cell, 0).r);
+    for (int step = 0; step < VIEWER_WALK_STEPS; ++step) {
+        vec3 b = barycentric(triangles, t, q);
+        float low = min(b.x, min(b.y, b.z));
+        // the CPU's argmin: first of equal minima
+        int j = b.x == low ? 0 : (b.y == low ? 1 : 2);
+        int next = int(texelFetch(triangles, ivec2(2 * t + 1, 0), 0)[j]);
+        if (!(low < -VIEWER_WALK_TOLERANCE) || next < 0) {
+            break;
+        }
+        t = next;
+    }
+    vec3 b = max(barycentric(triangles, t, q), vec3(0.0));
+    weight = b / (b.x + b.y + b.z);
+    index = ivec3(texelFetch(triangles, ivec2(2 * t, 0), 0).xyz);
+}
+
+// sum_b wv_b * H_group[view_b][light], four basis functions at once.
+vec4 basis_row(int group, int light, ivec3 views, vec3 wv)
+{
+    return wv.x * texelFetch(residual_basis, ivec3(light, views.x, group), 0)
+         + wv.y * texelFetch(residual_basis, ivec3(light, views.y, group), 0)
+         + wv.z * texelFetch(residual_basis, ivec3(light, views.z, group), 0);
+}
+
+// s: per group g, layers g (R), groups + g (G), 2 groups + g (B).
+vec3 residual_value(vec4 s[VIEWER_MAX_RESIDUAL_LAYERS], vec3 wi, vec3 wr)
+{
+    vec3 total = vec3(0.0);
+    if (residual_groups == 0) {
+        return total;
+    }
+    ivec3 li, vi;
+    vec3 lw, vw;
+    interpolation_weights(light_lookup, light_triangles, wi, li, lw);
+    interpolation_weights(view_lookup, view_triangles, wr, vi, vw);
+    for (int g = 0; g < VIEWER_MAX_RESIDUAL_GROUPS; ++g) {
+        if (g >= residual_groups) {
+            break;
+        }
+        vec4 h = lw.x * basis_row(g, li.x, vi, vw)
+               + lw.y * basis_row(g, li.y, vi, vw)
+               + lw.z * basis_row(g, li.z, vi, vw);
+        total += vec3(dot(s[g], h), dot(s[residual_groups + g], h),
+                      dot(s[2 * residual_groups + g], h));
+    }
+    return total;
+}

@@ -1,0 +1,202 @@
+"""Meshes, tangent frames, the mesh renderer, the CLI and the window."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from btfkit.cli.viewer import parse_angles, parse_size, register
+from btfkit.errors import DataError
+from btfkit.reflectance import LafortuneParams
+from btfkit.viewer.material import Material
+from btfkit.viewer.mesh import cylinder_mesh, load_obj, plane_mesh, sphere_mesh
+from btfkit.viewer.render import render_plane
+from btfkit.viewer.scene import Light, orbit_camera, render_mesh
+
+from .test_render import gamma
+
+
+def _material(rows=8, cols=12, pitch=1e-3, seed=0, lobe=True):
+    rng = np.random.default_rng(seed)
+    k = 1 if lobe else 0
+    p = LafortuneParams(rng.uniform(0, 1, (rows, cols, 3)), rng.uniform(0, 1, (rows, cols, 3)),
+                        np.tile([-1.0, -1.0, 1.0], (rows, cols, k, 1)), np.full((rows, cols, k), 20.0))
+    return Material(p.astype(np.float16).astype(np.float64), pitch)
+
+
+def test_analytic_meshes_have_the_analytic_tangent_frames():
+    s = sphere_mesh(0.02, 48, 24)
+    away = np.abs(s.normals[:, 2]) < 0.95  # the UV frame is singular at the poles
+    e_phi = np.stack([-s.normals[:, 1], s.normals[:, 0], np.zeros(len(s.normals))], 1)
+    e_phi /= np.maximum(np.linalg.norm(e_phi, axis=1, keepdims=True), 1e-300)
+    # Averaging over the chords of neighbouring cells tilts t by ≤ the cell angle (π/24).
+    assert np.all(np.sum(s.tangents[away, :3] * e_phi[away], axis=1) > np.cos(np.pi / 24))
+    assert np.all(s.tangents[:, 3] == 1.0)
+    np.testing.assert_allclose(np.sum(s.tangents[:, :3] * s.normals, axis=1), 0, atol=1e-12)
+    c = cylinder_mesh(0.01, 0.02, 32)
+    e_phi = np.stack([-c.normals[:, 1], c.normals[:, 0], np.zeros(len(c.normals))], 1)
+    assert np.all(np.sum(c.tangents[:, :3] * e_phi, axis=1) > np.cos(np.pi / 32))
+    p = plane_mesh(0.02, 0.01)
+    np.testing.assert_allclose(p.tangents, np.tile([1.0, 0, 0, 1], (len(p.positions), 1)), atol=1e-12)
+
+
+def test_obj_round_trip_and_physical_uv_scale(tmp_path):
+    s = sphere_mesh(0.02, 16, 8)
+    path = tmp_path / "ball.obj"
+    scale = 0.05  # metres per UV unit in the file
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in s.positions]
+    lines += [f"vt {u / scale!r} {v / scale!r}" for u, v in s.uv_m]
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in s.triangles]
+    path.write_text("# a sphere\n" + "\n".join(lines) + "\n")
+    m = load_obj(path, uv_scale_m=scale)
+    np.testing.assert_allclose(m.uv_m[m.triangles], s.uv_m[s.triangles], atol=1e-12)
+    # Normals averaged from faces point outwards on a convex mesh.
+    assert np.all(np.sum(m.normals * m.positions, axis=1) > 0)
+    # Estimated scale: UV area = surface area.  The sphere's (φ, θ) map is
+    # not equal-area, so that is √(A_xyz / A_uv) times the true metres.
+    f = s.triangles
+    area_xyz = np.linalg.norm(np.cross(s.positions[f[:, 1]] - s.positions[f[:, 0]],
+                                       s.positions[f[:, 2]] - s.positions[f[:, 0]]), axis=1).sum() / 2
+    d1, d2 = s.uv_m[f[:, 1]] - s.uv_m[f[:, 0]], s.uv_m[f[:, 2]] - s.uv_m[f[:, 0]]
+    area_uv = np.abs(d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]).sum() / 2
+    est = load_obj(path)
+    np.testing.assert_allclose(est.uv_m[est.triangles], s.uv_m[s.triangles] * np.sqrt(area_xyz / area_uv),
+                               rtol=1e-9, atol=1e-15)
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(DataError, match=r"bad.obj:4: .*no texture coordinate"):
+        load_obj(bad)
+    bad.write_text("v 0 0 0\nvt 0 0\nf 1/1 2/1 1/1\n")
+    with pytest.raises(DataError, match=r"bad.obj:3: vertex index 2 out of range"):
+        load_obj(bad)
+
+
+def test_plane_mesh_matches_render_plane(gl_ctx):
+    m = _material()
+    rows, cols = m.shape
+    kw = dict(view_theta=np.deg2rad(35), view_phi=np.deg2rad(200), size=(64, 48), linear_filter=False, ctx=gl_ctx)
+    light = (np.deg2rad(30), 0.3)
+    a = render_mesh(m, plane_mesh(cols * m.pitch_m, rows * m.pitch_m), [Light.distant(*light)], **kw)
+    b = render_plane(m.params, m.pitch_m, light_theta=light[0], light_phi=light[1], **kw)
+    same = (a > 0) == (b > 0)
+    assert same.mean() > 0.995  # edge pixels may rasterise differently
+    both = (a > 0) & (b > 0)
+    # Same model and directions; the surface point is interpolated over
+    # other triangles, so ω_r differs in rounding only (n = 20 amplifies it).
+    np.testing.assert_allclose(a[both], b[both], rtol=1e-4, atol=1e-6)
+
+
+def test_lights_add_and_ambient_is_pi_rho_d(gl_ctx):
+    m = _material(lobe=False)
+    mesh = sphere_mesh(0.01)
+    kw = dict(view_theta=1.0, view_phi=0.5, size=(40, 40), ctx=gl_ctx)
+    l1, l2 = Light.distant(0.3, 0.2, 2.0), Light.at((0.0, 0.05, 0.05), 0.004)
+    a = render_mesh(m, mesh, [l1], **kw)
+    b = render_mesh(m, mesh, [l2], **kw)
+    ab = render_mesh(m, mesh, [l1, l2], **kw)
+    np.testing.assert_allclose(ab, a + b, rtol=gamma(4), atol=1e-7)
+    amb = render_mesh(m, mesh, [], ambient=0.25, **kw)
+    ambient_only = amb[amb.sum(-1) > 0]
+    lo, hi = np.pi * 0.25 * m.params.rho_d.min(), np.pi * 0.25 * m.params.rho_d.max()
+    assert ambient_only.size and ambient_only.min() >= lo * (1 - 1e-6) and ambient_only.max() <= hi * (1 + 1e-6)
+
+
+def test_diffuse_sphere_follows_lambert(gl_ctx):
+    """Constant ρ_d: each pixel is ρ_d·E·max(0, n·l) with n the sphere's normal
+    where the pixel's ray meets it; flat facets with interpolated normals
+    tilt n by ≤ the facet angle π/64, so |Δ(n·l)| ≤ sin(π/64)."""
+    rows = cols = 4
+    p = LafortuneParams(np.full((rows, cols, 3), 0.5), np.zeros((rows, cols, 3)), np.zeros((rows, cols, 0, 3)),
+                        np.zeros((rows, cols, 0)))
+    m = Material(p, 1e-3)
+    mesh = sphere_mesh(0.01, 128, 64)
+    view = (1.1, 0.4)
+    light = Light.distant(0.6, 2.0, 1.5)
+    img = render_mesh(m, mesh, [light], view_theta=view[0], view_phi=view[1], size=(48, 48), ctx=gl_ctx)
+    cam = orbit_camera(mesh.radius, view_theta=view[0], view_phi=view[1], size=(48, 48))
+    v, u = np.mgrid[:48, :48]
+    rays = cam.pixel_rays(np.stack([u.ravel(), v.ravel()], 1).astype(float))
+    o = cam.centre
+    bq = rays @ o
+    disc = bq**2 - (o @ o - 0.01**2)
+    hit = disc > (0.01 * 0.05) ** 2 * 40  # well inside the silhouette
+    tpar = -bq - np.sqrt(np.where(disc > 0, disc, 0))
+    n = (o + tpar[:, None] * rays) / 0.01
+    expected = 0.5 * 1.5 * np.maximum(n @ np.asarray(light.vector), 0.0)
+    got = img[..., 0].ravel()
+    assert hit.sum() > 800
+    assert np.all(np.abs(got[hit] - expected[hit]) <= 0.75 * np.sin(np.pi / 64) + 1e-6)
+    assert np.all(got[disc < 0] == 0)
+
+
+def test_parsers():
+    assert parse_angles("30,180") == (30.0, 180.0)
+    assert parse_size("64×48") == (64, 48) and parse_size("64x48") == (64, 48)
+    for bad in ("30", "a,b"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_angles(bad)
+    with pytest.raises(argparse.ArgumentTypeError):
+        parse_size("0x5")
+
+
+def _parser():
+    p = argparse.ArgumentParser()
+    register(p.add_subparsers(dest="command"))
+    return p
+
+
+def test_render_command_writes_png_exr_and_sequences(fitted, tmp_path):
+    from btfkit.store.exr import read_exr_rgb
+
+    _, fit = fitted
+    for name, mesh in (("a.png", "sphere"), ("b.exr", "plane")):
+        a = _parser().parse_args(["render", str(fit), "--mesh", mesh, "--size", "32x24", "--light", "20,0",
+                                  "--light", "50,90", "-o", str(tmp_path / name)])
+        assert a.run(a) == 0
+    png = cv2.imread(str(tmp_path / "a.png"))
+    assert png.shape == (24, 32, 3) and png.max() > 0
+    exr = read_exr_rgb(tmp_path / "b.exr")
+    assert exr.shape == (24, 32, 3) and np.isfinite(exr).all() and exr.max() > 0
+    a = _parser().parse_args(["render", str(fit), "--mesh", "cylinder", "--size", "16x16", "--sequence",
+                              "light-sweep", "--frames", "3", "--video", "-o", str(tmp_path / "seq")])
+    assert a.run(a) == 0
+    frames = sorted(p.name for p in (tmp_path / "seq").glob("frame_*.png"))
+    assert frames == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+    assert (tmp_path / "seq" / "video.mp4").exists() == (shutil.which("ffmpeg") is not None)
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="Xvfb is not installed")
+def test_interactive_viewer_under_xvfb(fitted, tmp_path):
+    """Open the window, draw frames, screenshot: the left half shows the
+    sample, the right half the measured cube image (its sRGB codes within
+    the range of the cube's values, since bilinear magnification does not
+    leave it)."""
+    cube, fit = fitted
+    shot = tmp_path / "shot.png"
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    cmd = ["xvfb-run", "-a", "-s", "-screen 0 320x240x24", sys.executable, "-m", "btfkit.viewer.app", str(fit),
+           "--cube", str(cube.path), "--size", "160x80", "--view", "0,0", "--light", "0,0", "--frames", "3",
+           "--screenshot", str(shot)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "FPS" in out.stdout
+    img = cv2.imread(str(shot))[..., ::-1]
+    assert img.shape == (80, 160, 3)
+    left, right = img[:, :80], img[:, 80:]
+    assert left[30:50, 30:50].min() > 0  # the sample fills the middle of the render
+    from btfkit.viewer.app import nearest_measured
+    from btfkit.viewer.material import cube_directions
+
+    lights, views = cube_directions(cube)
+    values = np.asarray(cube.data[nearest_measured(views, [0, 0, 1]), nearest_measured(lights, [0, 0, 1])])
+    v = np.clip(values, 0, 1)
+    codes = np.rint(255 * np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055))
+    assert right.min() >= codes.min() - 1 and right.max() <= codes.max() + 1
+    assert right.std() > 0
