@@ -67,7 +67,7 @@ def _cmd_sim(a) -> int:
         for cam in rig.cameras:
             server = sim.servers[cam.id]
             print(f"  camera {cam.id:<8} serial {cam.serial:<10} {server.url}   gphoto2 --port {server.gphoto2_port}")
-        print(f"  lights  {'':<8} serial {sim.controller.identity.serial:<10} {sim.light_port}")
+        print(f"  lights  {'':<8} serial {sim.light_serial:<10} {sim.light_port}")
         print("Ctrl-C stops." if a.duration is None else f"stopping after {a.duration:g} s.", flush=True)
         try:
             threading.Event().wait(a.duration)
