@@ -186,7 +186,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     cal = read_calibration(out / "session" / "calibration.json")
     gain, read_noise = noise_model_from_rig(ds.rig)
     with progress("process (camera, light)") as up:
-        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain,
+        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain, on_warning=log,
                           read_noise_dn=read_noise, workers=workers, progress=up)
     timings["process_s"] = time.perf_counter() - t
 

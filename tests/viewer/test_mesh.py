@@ -181,7 +181,7 @@ def test_interactive_viewer_under_xvfb(fitted, tmp_path):
     cube, fit = fitted
     shot = tmp_path / "shot.png"
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
-    cmd = ["xvfb-run", "-a", "-s", "-screen 0 320x240x24", sys.executable, "-m", "btfkit.viewer.app", str(fit),
+    cmd = ["xvfb-run", "-a", "-s", "-screen 0 320x240x24", sys.executable, "-m", "btfkit", "view", str(fit),
            "--cube", str(cube.path), "--size", "160x80", "--view", "0,0", "--light", "0,0", "--frames", "3",
            "--screenshot", str(shot)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)

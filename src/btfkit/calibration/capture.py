@@ -9,7 +9,7 @@ The board lies on the sample holder in its reference placement
   camera looks like to the check.
 * A real camera takes a frame through its link under one light
   (:func:`board_light`).  The raw file is checked and measured by
-  :func:`btfkit.processing.raw.decode_raw` (a frame that is saturated or dark
+  :func:`btfkit.rig.frame_check.raw_levels` (a frame that is saturated or dark
   is taken once more with the exposure scaled to put its 99th percentile at
   half the white level), then demosaicked at full resolution by LibRaw
   (rawpy, AHD, linear) for the detection: the calibration's pixels are
@@ -94,23 +94,21 @@ def raw_to_grey(path) -> np.ndarray:
     return rgb.astype(np.float64).mean(axis=-1)
 
 
-def _take(link, cid: str, exposure_s: float, iso: int, folder: Path):
+def _take(link, cid: str, exposure_s: float, iso: int, folder: Path) -> Path:
     """Take one frame, retaking once at a scaled exposure if it is saturated
-    or dark; returns the decoded half-size image."""
-    from ..processing.raw import decode_raw
+    or dark; returns the raw file's path."""
+    from ..rig.frame_check import raw_levels
 
     for attempt in range(2):
         shot = link.capture(exposure_s, iso)
         path = folder / f"board_{cid}.dng"
         path.write_bytes(shot.data)
-        raw = decode_raw(path)
-        green = raw.rgb[..., 1]
-        white = float(raw.white_dn[1])
-        p99 = float(np.percentile(green, 99))
-        if attempt == 0 and (raw.saturated.mean() > _MAX_SATURATED or p99 < _MIN_P99 * white):
-            exposure_s = float(exposure_s) * float(np.clip(_TARGET_P99 * white / max(p99, 1.0), 1 / 64, 64))
+        p99, saturated = raw_levels(shot.data, source=str(path))
+        if attempt == 0 and (saturated > _MAX_SATURATED or p99 < _MIN_P99):
+            exposure_s = float(exposure_s) * float(np.clip(_TARGET_P99 / max(p99, 1e-6), 1 / 64, 64))
             continue
-        return raw
+        return path
+    return path
 
 
 def board_detections(
@@ -160,11 +158,11 @@ def board_detections(
             for cid in real_ids:
                 if cid not in links.cameras:
                     raise ConfigError(f"rig: camera {cid!r} is not connected")
-                raw = _take(links.cameras[cid], cid, exposure_s, iso, folder)
+                path = _take(links.cameras[cid], cid, exposure_s, iso, folder)
                 cam = reference.camera(cid).camera
-                det = detect_board(raw_to_grey(raw.path), board, K=cam.K, dist=cam.dist, source=cid)
+                det = detect_board(raw_to_grey(path), board, K=cam.K, dist=cam.dist, source=cid)
                 if det.image_size != (cam.width, cam.height):
-                    raise DataError(f"{raw.path}: frame is {det.image_size[0]}×{det.image_size[1]} pixels, "
+                    raise DataError(f"{path}: frame is {det.image_size[0]}×{det.image_size[1]} pixels, "
                                     f"the reference calibrates {cid} at {cam.width}×{cam.height}")
                 dets[cid] = det
         finally:

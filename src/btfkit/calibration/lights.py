@@ -26,35 +26,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq, least_squares
+from scipy.optimize import least_squares
 
 from ..errors import DataError, FitError
 from ..geometry import PinholeCamera
+from ..geometry.mirror import specular_point  # noqa: F401  (part of this module's API)
 
 __all__ = ["specular_point", "highlight_centroid", "LightResult", "locate_light"]
-
-
-def specular_point(centre, radius: float, eye, light) -> np.ndarray:
-    """The point (3,) of the sphere (centre, radius) where ``eye`` sees the
-    mirror image of a point at ``light``."""
-    o = np.asarray(centre, np.float64)
-    c = np.asarray(eye, np.float64) - o
-    l = np.asarray(light, np.float64) - o
-    uc = c / np.linalg.norm(c)
-    w = l - uc * np.dot(l, uc)
-    if np.linalg.norm(w) < 1e-12 * np.linalg.norm(l):  # light behind or at the eye: normal towards the eye
-        return o + radius * uc
-    uw = w / np.linalg.norm(w)
-    end = np.arctan2(np.dot(l, uw), np.dot(l, uc))  # angle of the light direction from uc
-
-    def mismatch(a):
-        n = np.cos(a) * uc + np.sin(a) * uw
-        p = radius * n
-        to_c, to_l = c - p, l - p
-        return np.dot(n, to_c) / np.linalg.norm(to_c) - np.dot(n, to_l) / np.linalg.norm(to_l)
-
-    a = brentq(mismatch, 0.0, end, xtol=1e-14)
-    return o + radius * (np.cos(a) * uc + np.sin(a) * uw)
 
 
 def highlight_centroid(image, window: int = 7, threshold: float = 0.5) -> np.ndarray:

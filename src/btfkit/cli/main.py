@@ -118,7 +118,8 @@ def _cmd_process(a) -> int:
     cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
     gain, read_noise = noise_model_from_rig(ds.rig)
     with _progress.progress("process", None) as up:
-        cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers, progress=up)
+        cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers,
+                          progress=up, on_warning=lambda msg: _progress.log(f"btfkit: warning: {msg}"))
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")
     return 0
 

@@ -262,6 +262,22 @@ class ProcessingConfig(_Model):
         default=0.98, gt=0, le=1, description="fraction of the white level counted as saturated"
     )
     tile: int = Field(default=32, ge=4, le=1024, description="texel tile edge of the cube's chunks")
+    colour_matrix: Literal["dng", "identity"] | tuple[Vec3, Vec3, Vec3] = Field(
+        default="dng", description="camera RGB → XYZ: the raw file's matrices, the identity, or a 3×3 (rows)")
+    chromatic_adaptation: Literal["Bradford", "CAT02"] = "Bradford"
+    dark_frames: dict[str, list[str]] = Field(
+        default_factory=dict, description="camera id → dark raw files (relative to the dataset folder)")
+    flat_fields: dict[str, list[str]] = Field(
+        default_factory=dict, description="camera id → flat-field raw files (relative to the dataset folder)")
+    exposure_ratio: Literal["estimate", "warn", "exif"] = Field(
+        default="estimate", description="HDR: bracket ratios measured from the pixels, only checked, or as the files say")
+    exposure_ratio_tolerance: PositiveFloat = 0.01
+    reference_iso: PositiveFloat = 100.0
+    resample_to: Literal["none", "bonn81"] = "none"
+    resample_interpolation: Literal["barycentric", "nearest"] = "barycentric"
+    resample_max_angle_deg: PositiveFloat = 10.0
+    max_view_theta_deg: float = Field(default=85.0, gt=0, le=90)
+    memory_bytes: int = Field(default=256 << 20, ge=1 << 20, description="staging buffer of the streaming cube writer")
 
 
 class FittingConfig(_Model):

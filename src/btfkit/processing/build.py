@@ -1,40 +1,63 @@
-"""Cube building: dataset + calibration → BTF cube.
+"""Cube building: dataset + calibration → BTF cube, streamed.
 
 For every (camera, light): decode each bracket (linear, 2×2 CFA binning),
-merge the brackets (noise-optimal HDR), rectify onto the texel grid, and
-convert to the BTF value of DESIGN.md
+subtract the dark frame, merge the brackets (noise-optimal HDR, exposure
+ratios checked against the pixels), divide by the flat field, rectify onto
+the texel grid, convert to the BTF value of DESIGN.md
 
     BTF = L / E_n,   L = rate / k_cam,   E_n = I / d²
 
-where rate is DN above black per second, k_cam the camera's radiometric
-response (DN/s per unit radiance, per channel; from the calibration), I the
-light's intensity and d the texel–light distance.  The value then includes
-cos θ_i (it is what a flat sample reflects); ``cos_included`` is recorded.
+(rate: DN/s above black at the reference gain; k_cam: the camera's response,
+DN/s per unit radiance per channel, from the calibration; I: the light's
+intensity; d: the texel–light distance; the value includes cos θ_i), and
+convert white-balanced camera RGB to the working space (:mod:`.colour`).
+Optionally the cube is resampled onto a canonical direction set
+(:mod:`.resample`).
 
-Work is spread over processes, one (camera, light) pair per task; memory is
-the cube itself (V·L·R·C·3 float32) plus one decoded image set per worker.
+Streaming and memory.  Pairs run in a process pool, at most 2 × workers in
+flight; each finished (camera, light) image is written at once to the
+cube's staging file (:class:`btfkit.store.cube.CubeWriter`), which is then
+rechunked block by block.  Peak memory is therefore about
+
+    workers × one pair (its decoded brackets, float32, plus the merge's
+              float64 temporaries: ≈ (4 + 8·4)·H/2·W/2·3 bytes)
+  + 2 × workers finished texel images (rows·cols·3 float32)
+  + 2 × ``memory_bytes`` (one staging block and zarr's encoded copy of it)
+  + with resampling, the per-texel direction maps ((V + L)·rows·cols·3 float32),
+
+independent of the number of (camera, light) pairs: a 256² × 81 × 81 RGB
+cube (1.5 GiB float32) builds in well under 2 GiB with 2 workers and
+640 × 480 images.  Disk: the staging file (the cube's uncompressed size)
+until the end.
 """
 
 from __future__ import annotations
 
-import os
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+import os
+import warnings
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ..config import ProcessingConfig
 from ..errors import DataError
-from ..geometry import vector_to_spherical
+from ..geometry import bonn81, vector_to_spherical
 from ..store.calibration import Calibration
-from ..store.cube import MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, write_cube
+from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, ImageStaging,
+                          create_cube)
 from ..store.dataset import Dataset
-from .hdr import merge_exposures
+from .calframes import CalibrationFrames, load_calibration_frames
+from .colour import apply_colour_matrix, colour_transform_for
+from .hdr import merge_brackets
+from .options import ProcessingOptions
 from .raw import decode_raw
 from .rectify import cfa_channel_offsets, flag_at, project_texels, sample_channels_at, texel_directions
+from .resample import resample_block
 
-__all__ = ["PairJob", "process_pair", "build_cube", "noise_model_from_rig"]
+__all__ = ["PairJob", "PairResult", "process_pair", "build_cube", "noise_model_from_rig"]
 
 
 def noise_model_from_rig(rig: dict) -> tuple[float | None, float]:
@@ -58,44 +81,125 @@ class PairJob:
     light_id: str
     gain_e_per_dn: float | None
     read_noise_dn: float
+    options: ProcessingOptions = ProcessingOptions()
+    dark_frames: tuple[str, ...] = ()
+    flat_fields: tuple[str, ...] = ()
 
 
-def process_pair(job: PairJob):
-    """One (camera, light) → (values (R, C, 3), mask (R, C) uint8)."""
+@dataclass
+class PairResult:
+    """One (camera, light): values (R, C, 3) float32, mask (R, C) uint8,
+    the colour transform used and how it was chosen, and warnings raised."""
+
+    camera_index: int
+    light_index: int
+    values: np.ndarray
+    mask: np.ndarray
+    colour_matrix: np.ndarray
+    colour_source: str
+    warnings: list[str]
+
+    def __iter__(self):  # (v, l, values, mask), as process_pair returned before
+        return iter((self.camera_index, self.light_index, self.values, self.mask))
+
+
+_FRAMES_CACHE: dict[tuple, CalibrationFrames] = {}
+
+
+def _calibration_frames(job: PairJob) -> CalibrationFrames:
+    key = (job.camera_id, job.dark_frames, job.flat_fields)
+    if key not in _FRAMES_CACHE:
+        _FRAMES_CACHE.clear()  # one camera's frames at a time per worker
+        _FRAMES_CACHE[key] = load_calibration_frames(job.dark_frames, job.flat_fields, source=f"camera {job.camera_id}")
+    return _FRAMES_CACHE[key]
+
+
+def process_pair(job: PairJob) -> PairResult:
+    """One (camera, light) → texel values and mask (see the module docstring)."""
+    opt = job.options
     cal = job.calibration
     cc = cal.camera(job.camera_id)
     lc = cal.light(job.light_id)
-    raws = [decode_raw(f) for f in job.files]
+    raws = [decode_raw(f, saturation_fraction=opt.saturation_margin) for f in job.files]
     for r, f in zip(raws, job.files):
         if r.rgb.shape[:2] != (cc.camera.height // 2, cc.camera.width // 2):
             raise DataError(
                 f"{f}: image is {r.rgb.shape[1] * 2}×{r.rgb.shape[0] * 2}, calibration of {job.camera_id} says "
                 f"{cc.camera.width}×{cc.camera.height}"
             )
-    rate, all_sat, _ = merge_exposures(
-        [r.rgb for r in raws],
-        [r.saturated for r in raws],
-        job.exposures_s,
-        gain_e_per_dn=job.gain_e_per_dn,
-        read_noise_dn=job.read_noise_dn,
-    )
+    frames = _calibration_frames(job) if (job.dark_frames or job.flat_fields) else CalibrationFrames()
+    images = [frames.subtract_dark(r.rgb, t, f) for r, t, f in zip(raws, job.exposures_s, job.files)]
+    isos = [r.iso for r in raws]
+    relative_gain = [iso / opt.reference_iso for iso in isos] if all(isos) else None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        hdr = merge_brackets(
+            images, [r.saturated for r in raws], job.exposures_s,
+            gain_e_per_dn=job.gain_e_per_dn, read_noise_dn=job.read_noise_dn,
+            black_clipped=[r.black_clipped for r in raws], relative_gain=relative_gain,
+            ratio_policy=opt.exposure_ratio, ratio_tolerance=opt.exposure_ratio_tolerance,
+            names=[Path(f).name for f in job.files],
+        )
+    notes = [f"{job.camera_id}/{job.light_id}: {w.message}" for w in caught]
+    rate = frames.divide_flat(hdr.rate, job.files[0])
+    matrix, how = colour_transform_for(raws[0], opt.working_space, opt.colour_matrix, opt.chromatic_adaptation)
+
     grid = cal.grid
     px_full, seen = project_texels(cc.camera, grid)
     offsets = cfa_channel_offsets(raws[0].pattern)
     values = sample_channels_at(rate, px_full, offsets)
-    # a texel is saturated if any channel's bilinear neighbours are
-    sat = np.any([flag_at(all_sat, (px_full - off) / 2.0) for off in offsets], axis=0)
+
+    def touched(flags):  # a texel whose bilinear neighbours (any channel) include a flagged pixel
+        return np.any([flag_at(flags, (px_full - off) / 2.0) for off in offsets], axis=0)
+
+    wr, _ = texel_directions(grid, cc.camera.centre)
     wi, dist_l = texel_directions(grid, lc.position)
     e_n = lc.intensity[None, None, :] / (dist_l**2)[..., None]
-    btf = values / np.asarray(cc.radiometric)[None, None, :] / e_n
-    mask = np.zeros(seen.shape, dtype=np.uint8)
-    mask[~seen] |= MASK_UNSEEN
-    mask[sat & seen] |= MASK_SATURATED
-    mask[wi[..., 2] <= 0] |= MASK_SHADOWED
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        btf = values / np.asarray(cc.radiometric)[None, None, :] / e_n
     bad = ~np.all(np.isfinite(btf), axis=-1)
-    mask[bad & seen] |= MASK_INVALID
-    btf = np.where(np.isfinite(btf), btf, 0.0)
-    return job.camera_index, job.light_index, btf.astype(np.float32), mask
+    btf = apply_colour_matrix(np.where(np.isfinite(btf), btf, 0.0), matrix)
+    mask = np.zeros(seen.shape, dtype=np.uint8)
+    seen &= wr[..., 2] > np.cos(np.deg2rad(opt.max_view_theta_deg))
+    mask[~seen] |= MASK_UNSEEN
+    mask[seen & touched(hdr.saturated)] |= MASK_SATURATED
+    mask[seen & touched(hdr.dark)] |= MASK_DARK
+    mask[wi[..., 2] <= 0] |= MASK_SHADOWED
+    mask[seen & (bad | touched(hdr.invalid))] |= MASK_INVALID
+    return PairResult(job.camera_index, job.light_index, btf.astype(np.float32), mask, matrix, how, notes)
+
+
+def _paths(dataset: Dataset, paths) -> tuple[str, ...]:
+    return tuple(str(p if Path(p).is_absolute() else Path(dataset.path) / p) for p in paths)
+
+
+def _nominal_deg(vectors) -> list:
+    th, ph = vector_to_spherical(np.asarray(vectors, dtype=np.float64))
+    return np.rad2deg(np.stack([th, ph], -1)).round(6).tolist()
+
+
+def _results(jobs, workers: int):
+    """process_pair over ``jobs``, as they finish, at most 2 × workers in flight."""
+    if workers == 1:
+        yield from map(process_pair, jobs)
+        return
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
+    try:
+        pending = set()
+        it = iter(jobs)
+        for job in it:
+            pending.add(pool.submit(process_pair, job))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield fut.result()
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.add(pool.submit(process_pair, nxt))
+    finally:
+        pool.shutdown(cancel_futures=True)
 
 
 def build_cube(
@@ -103,22 +207,26 @@ def build_cube(
     calibration: Calibration,
     out_path,
     *,
-    config: ProcessingConfig | None = None,
+    config: ProcessingConfig | ProcessingOptions | None = None,
     cameras: list[str] | None = None,
     lights: list[str] | None = None,
     gain_e_per_dn: float | None = None,
     read_noise_dn: float = 0.0,
     workers: int | None = None,
     progress=None,
+    on_warning=None,
 ):
-    """Build the cube for every (camera, light) with frames in ``dataset``.
+    """Build the cube for every (camera, light) with frames in ``dataset``,
+    streaming it to ``out_path`` (memory bound in the module docstring).
 
-    ``progress(done, total)`` is called after each pair.  Returns the opened cube.
+    ``config``: a ProcessingConfig or :class:`ProcessingOptions`;
+    ``progress(done, total)`` after each pair and each rechunked block;
+    ``on_warning(message)`` for each warning (exposure ratios; default:
+    :func:`warnings.warn`).  Returns the opened cube.
     """
-    config = config or ProcessingConfig()
-    if not config.cos_included:
+    opt = ProcessingOptions.from_config(config)
+    if not opt.cos_included:
         raise DataError("processing: cos_included = false is not supported yet (the measured value includes cos θ_i)")
-    # calibration order, restricted to what the dataset holds
     have_cams = {f.camera for f in dataset.frames}
     have_lights = {f.light for f in dataset.frames}
     for cid in sorted(have_cams):
@@ -129,6 +237,9 @@ def build_cube(
     lts = lights or [l.id for l in calibration.lights if l.id in have_lights]
     if not cams or not lts:
         raise DataError(f"{dataset.path}: the dataset has no frames")
+    for cid in list(opt.dark_frames) + list(opt.flat_fields):
+        if cid not in cams:
+            raise DataError(f"processing: calibration frames given for camera {cid!r}, which is not in {dataset.path}")
     grid = calibration.grid
     jobs = []
     for v, cid in enumerate(cams):
@@ -136,46 +247,77 @@ def build_cube(
             frames = dataset.frames_for(cid, lid)
             if not frames:
                 raise DataError(f"{dataset.path}: no frame for camera {cid}, light {lid}")
-            jobs.append(
-                PairJob(v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
-                        calibration, cid, lid, gain_e_per_dn, read_noise_dn)
-            )
+            jobs.append(PairJob(
+                v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
+                calibration, cid, lid, gain_e_per_dn, read_noise_dn, opt,
+                _paths(dataset, opt.dark_frames.get(cid, ())), _paths(dataset, opt.flat_fields.get(cid, ())),
+            ))
     V, L = len(cams), len(lts)
-    data = np.zeros((V, L, grid.rows, grid.cols, 3), dtype=np.float32)
-    mask = np.zeros((V, L, grid.rows, grid.cols), dtype=np.uint8)
-    workers = workers or os.cpu_count() or 1
-    done = 0
-    if workers == 1:
-        results = map(process_pair, jobs)
-        pool = None
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
-        results = pool.map(process_pair, jobs, chunksize=max(1, len(jobs) // (8 * workers)))
-    try:
-        for v, l, vals, m in results:
-            data[v, l] = vals
-            mask[v, l] = m
-            done += 1
-            if progress:
-                progress(done, len(jobs))
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-    view_dirs = np.stack([texel_directions(grid, calibration.camera(c).camera.centre)[0] for c in cams]).astype(np.float32)
-    light_dirs = np.stack([texel_directions(grid, calibration.light(l).position)[0] for l in lts]).astype(np.float32)
-    def nominal(points):
-        th, ph = vector_to_spherical(np.asarray(points))
-        return np.rad2deg(np.stack([th, ph], -1)).round(6).tolist()
-
+    warn = on_warning or (lambda msg: warnings.warn(msg, stacklevel=3))
+    view_centres = [calibration.camera(c).camera.centre for c in cams]
+    light_positions = [calibration.light(l).position for l in lts]
     attrs = {
-        "working_space": config.working_space,
+        "working_space": opt.working_space,
         "cos_included": True,
         "pitch_m": grid.pitch,
-        "view_ids": cams,
-        "light_ids": lts,
-        "view_theta_phi_deg": nominal([calibration.camera(c).camera.centre for c in cams]),
-        "light_theta_phi_deg": nominal([calibration.light(l).position for l in lts]),
+        "units_note": "BTF value sr^-1 from DN/s at ISO %g" % opt.reference_iso,
         "source": str(dataset.path),
         "session_id": dataset.session_id,
     }
-    return write_cube(out_path, data, mask, view_dirs, light_dirs, attrs, tile=config.tile)
+    resampling = opt.resample_to != "none"
+    if resampling and opt.resample_to != "bonn81":
+        raise DataError(f"processing.resample_to: {opt.resample_to!r} is not 'none' or 'bonn81'")
+    targets = bonn81().vectors if resampling else None
+    shape = (len(targets), len(targets), grid.rows, grid.cols, 3) if resampling else (V, L, grid.rows, grid.cols, 3)
+    workers = workers or os.cpu_count() or 1
+    colour_sources = {}
+    with create_cube(out_path, shape, tile=opt.tile, block_bytes=opt.memory_bytes) as writer:
+        sink = ImageStaging(writer.scratch("measured"), (V, L, grid.rows, grid.cols, 3), opt.tile,
+                            block_bytes=opt.memory_bytes) if resampling else writer.staging
+        total = len(jobs) + len(sink.blocks)
+        done = 0
+        for res in _results(jobs, workers):
+            sink.write_image(res.camera_index, res.light_index, res.values, res.mask)
+            colour_sources.setdefault(cams[res.camera_index], res.colour_source)
+            for msg in res.warnings:
+                warn(msg)
+            done += 1
+            if progress:
+                progress(done, total)
+        if not resampling:
+            for v, c in enumerate(view_centres):
+                writer.write_view_dirs(v, texel_directions(grid, c)[0])
+            for l, p in enumerate(light_positions):
+                writer.write_light_dirs(l, texel_directions(grid, p)[0])
+            attrs.update(view_ids=cams, light_ids=lts, view_theta_phi_deg=_nominal_deg(view_centres),
+                         light_theta_phi_deg=_nominal_deg(light_positions))
+        else:
+            vd = np.stack([texel_directions(grid, c)[0] for c in view_centres]).astype(np.float32)
+            ld = np.stack([texel_directions(grid, p)[0] for p in light_positions]).astype(np.float32)
+            nominal_v = np.array([c / np.linalg.norm(c) for c in view_centres])
+            nominal_l = np.array([p / np.linalg.norm(p) for p in light_positions])
+            for b, (r0, r1, c0, c1) in enumerate(sink.blocks):
+                values, mask = sink.read_block(b)
+                out_v, out_m = resample_block(
+                    values, mask, vd[:, r0:r1, c0:c1], ld[:, r0:r1, c0:c1], targets, targets,
+                    method=opt.resample_interpolation, max_angle_deg=opt.resample_max_angle_deg,
+                    nominal_views=nominal_v, nominal_lights=nominal_l)
+                writer.write_tile(r0, c0, out_v, out_m)
+                done += 1
+                if progress:
+                    progress(done, total)
+            sink.remove()
+            for i, d in enumerate(targets):
+                writer.write_view_dirs(i, d)
+                writer.write_light_dirs(i, d)
+            names = [f"bonn81-{i:02d}" for i in range(len(targets))]
+            attrs.update(view_ids=names, light_ids=names, view_theta_phi_deg=_nominal_deg(targets),
+                         light_theta_phi_deg=_nominal_deg(targets),
+                         resampled={"to": "bonn81", "interpolation": opt.resample_interpolation,
+                                    "measured_view_ids": cams, "measured_light_ids": lts,
+                                    "measured_view_theta_phi_deg": _nominal_deg(view_centres),
+                                    "measured_light_theta_phi_deg": _nominal_deg(light_positions)})
+        attrs["colour"] = {"matrix_source": colour_sources, "chromatic_adaptation": opt.chromatic_adaptation}
+        writer.set_attrs(attrs)
+        cube = writer.commit(progress=(lambda d, t: progress(len(jobs) + d, total)) if progress and not resampling else None)
+    return cube

@@ -16,7 +16,10 @@ a full-resolution pixel in x and y (a property of 2×2 binning).  An odd last
 row or column of the visible area is dropped.
 
 A half-size pixel is ``saturated`` when any of its four photosites is at or
-above the white level (per channel where LibRaw knows one).
+above the white level (per channel where LibRaw knows one; optionally a
+fraction of the range above black, ``saturation_fraction``), and
+``black_clipped`` when any photosite is at the ADC's floor (raw value 0 or
+less than ``floor_dn``): its value is then an upper bound, not a measurement.
 
 Damaged files: LibRaw (0.22) reports truncated data as an I/O error and
 garbage as an unsupported format.  For TIFF-based files the IFD chain, tag
@@ -64,6 +67,7 @@ class RawImage:
     exposure_s: float | None
     iso: float | None
     path: Path
+    black_clipped: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- TIFF layout
@@ -179,7 +183,7 @@ def _dng_colour_matrix(path: Path) -> np.ndarray | None:
 # ---------------------------------------------------------------- decoding
 
 
-def _half_size(raw, path: Path):
+def _half_size(raw, path: Path, saturation_fraction: float = 1.0, floor_dn: int = 0):
     if raw.num_colors != 3 or raw.raw_pattern is None:
         raise DataError(f"{path}: not a Bayer CFA raw (LibRaw reports {raw.num_colors} colours, no 2×2 pattern)")
     if np.shape(raw.raw_pattern) != (2, 2):
@@ -206,6 +210,7 @@ def _half_size(raw, path: Path):
         white = np.where(cam_white > 0, cam_white, white)
     rgb = np.zeros((h2, w2, 3), dtype=np.float32)
     saturated = np.zeros((h2, w2), dtype=bool)
+    clipped = np.zeros((h2, w2), dtype=bool)
     white_dn = np.full(3, np.inf)
     for a in range(2):
         for b in range(2):
@@ -213,14 +218,22 @@ def _half_size(raw, path: Path):
             ch = pattern[a, b]
             site = img[a : 2 * h2 : 2, b : 2 * w2 : 2]
             rgb[..., ch] += site.astype(np.float32) - np.float32(black[index])
-            saturated |= site >= white[index]
+            level = black[index] + saturation_fraction * (white[index] - black[index])
+            saturated |= site >= (white[index] if saturation_fraction >= 1 else level)
+            clipped |= site <= floor_dn
             white_dn[ch] = min(white_dn[ch], white[index] - black[index])
     rgb[..., 1] *= np.float32(0.5)
-    return rgb, saturated, white_dn.astype(np.float32), pattern, desc
+    return rgb, saturated, white_dn.astype(np.float32), pattern, desc, clipped
 
 
-def decode_raw(path) -> RawImage:
-    """Decode the raw file at ``path``; bad input raises :class:`DataError`."""
+def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> RawImage:
+    """Decode the raw file at ``path``; bad input raises :class:`DataError`.
+
+    ``saturation_fraction``: a photosite at or above black + fraction·(white −
+    black) counts as saturated (1: at the white level); ``floor_dn``: a raw
+    value at or below it counts as clipped at black."""
+    if not 0 < saturation_fraction <= 1:
+        raise ValueError(f"saturation_fraction must be in (0, 1], got {saturation_fraction}")
     p = Path(path)
     if not p.exists():
         raise DataError(f"{p}: no such file")
@@ -242,7 +255,7 @@ def decode_raw(path) -> RawImage:
         raise DataError(f"{p}: a plain TIFF image (no DNGVersion, no camera Make), not a camera raw")
     try:
         with rawpy.imread(str(p)) as raw:
-            rgb, saturated, white_dn, pattern, desc = _half_size(raw, p)
+            rgb, saturated, white_dn, pattern, desc, clipped = _half_size(raw, p, saturation_fraction, floor_dn)
             table = np.asarray(raw.rgb_xyz_matrix, dtype=np.float64)
             rows = [desc.index(ch) for ch in "RGB"]
             other = raw.other
@@ -271,4 +284,5 @@ def decode_raw(path) -> RawImage:
         exposure_s=float(other.shutter_speed) if other.shutter_speed > 0 else None,
         iso=float(other.iso_speed) if other.iso_speed > 0 else None,
         path=p,
+        black_clipped=clipped,
     )

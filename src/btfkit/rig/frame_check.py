@@ -25,7 +25,7 @@ import rawpy
 
 from ..errors import DeviceError
 
-__all__ = ["FrameCheck", "CorruptFrameError", "check_raw_frame", "NEW_RAW_IMAGE_DIGEST"]
+__all__ = ["FrameCheck", "CorruptFrameError", "check_raw_frame", "raw_levels", "raw_preview", "NEW_RAW_IMAGE_DIGEST"]
 
 NEW_RAW_IMAGE_DIGEST = 51111
 
@@ -72,3 +72,31 @@ def check_raw_frame(data: bytes, *, source: str = "frame", margin: float = 0.98)
     except (rawpy.LibRawError, OSError, ValueError) as exc:
         raise CorruptFrameError(f"{source}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
     return FrameCheck(saturated, digest is not None)
+
+
+def raw_levels(data: bytes, *, percentile: float = 99.0, margin: float = 0.98, source: str = "frame") -> tuple[float, float]:
+    """(``percentile`` of the raw pixels above black as a fraction of the
+    white level above black, fraction at or above ``margin`` × white): how
+    well a frame is exposed, straight from the CFA values."""
+    try:
+        with rawpy.imread(io.BytesIO(data)) as r:
+            visible = r.raw_image_visible.astype(np.float64)
+            black = float(np.mean(r.black_level_per_channel))
+            white = float(r.white_level)
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        raise CorruptFrameError(f"{source}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
+    level = (float(np.percentile(visible, percentile)) - black) / max(white - black, 1.0)
+    return level, float(np.count_nonzero(visible >= margin * white)) / visible.size
+
+
+def raw_preview(data: bytes, max_side: int = 320, *, source: str = "frame") -> np.ndarray:
+    """A small linear camera-RGB image of a raw frame (LibRaw half-size, no
+    white balance or brightening), float in [0, 1] of the white level."""
+    try:
+        with rawpy.imread(io.BytesIO(data)) as r:
+            rgb = r.postprocess(half_size=True, gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
+                                user_wb=[1.0, 1.0, 1.0, 1.0], output_color=rawpy.ColorSpace.raw, user_flip=0)
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        raise CorruptFrameError(f"{source}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
+    step = max(1, -(-max(rgb.shape[:2]) // max_side))
+    return rgb[::step, ::step].astype(np.float64) / 65535.0

@@ -106,12 +106,23 @@ class SelftestResult:
 
 
 def _frame_stats(data: bytes, folder: Path, name: str):
-    from ..processing.raw import decode_raw
+    """(width, height, mean raw level above black) of a frame, which is kept in ``folder``."""
+    import io
 
-    path = folder / f"{name}.dng"
-    path.write_bytes(data)
-    img = decode_raw(path)
-    return img.rgb.shape[1] * 2, img.rgb.shape[0] * 2, img.rgb.astype(np.float64)
+    import rawpy
+
+    from .frame_check import CorruptFrameError
+
+    (folder / f"{name}.dng").write_bytes(data)
+    try:
+        with rawpy.imread(io.BytesIO(data)) as r:
+            raw = r.raw_image_visible.astype(np.float64)
+            black = float(np.mean(r.black_level_per_channel))
+            if r.raw_type != rawpy.RawType.Flat or r.num_colors < 3:
+                raise DeviceError(f"{name}: not a Bayer (CFA) raw")
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        raise CorruptFrameError(f"{name}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
+    return raw.shape[1], raw.shape[0], raw - black
 
 
 def selftest(rig: RigConfig, *, wire: str | None = None, exposure_s: float = 1 / 60, iso: int = 100,

@@ -7,8 +7,9 @@ Written into the dataset folder at the end of every run (complete or not):
 * ``report.txt`` — the same for people, with the command that resumes an
   unfinished session;
 * ``contact_sheet.png`` — one frame per camera (the longest exposure under
-  the plan's middle light), demosaiced at half size, scaled to its 99.5th
-  percentile and sRGB-encoded, labelled with camera, light and exposure.
+  the plan's middle light), demosaiced at half size by LibRaw in camera RGB,
+  scaled to its 99.5th percentile and sRGB-encoded, labelled with camera,
+  light and exposure.
 """
 
 from __future__ import annotations
@@ -84,11 +85,9 @@ def format_report(d: dict) -> str:
 def _srgb_preview(path: Path, max_side: int = 320) -> np.ndarray:
     import colour
 
-    from ..processing.raw import decode_raw
+    from .frame_check import raw_preview
 
-    rgb = decode_raw(path).rgb.astype(np.float64)
-    step = max(1, math.ceil(max(rgb.shape[:2]) / max_side))
-    rgb = rgb[::step, ::step]
+    rgb = raw_preview(Path(path).read_bytes(), max_side, source=str(path))
     scale = np.percentile(rgb, 99.5) or 1.0
     return np.clip(colour.cctf_encoding(np.clip(rgb / scale, 0, 1), function="sRGB"), 0, 1)
 

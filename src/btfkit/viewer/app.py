@@ -11,7 +11,6 @@ ones, in the sample frame).  The window title shows frames per second.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import sys
@@ -192,22 +191,3 @@ def run_viewer(a) -> int:
 
     mglw.run_window_config(Viewer, args=["--window", "pyglet"])
     return 0
-
-
-def main(argv=None) -> int:
-    """``python -m btfkit.viewer.app FIT …``: the ``view`` command alone."""
-    from ..cli.viewer import register
-
-    parser = argparse.ArgumentParser(prog="btfkit")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    args = parser.parse_args(["view", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.run(args)
-    except BtfkitError as e:
-        print(f"btfkit: error: {e}", file=sys.stderr)
-        return getattr(e, "exit_code", 1)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

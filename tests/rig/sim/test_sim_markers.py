@@ -4,6 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
+from btfkit.errors import ConfigError
+
 from btfkit.geometry import SampleGrid
 from btfkit.rig.sim.markers import (
     HOLDER_ALBEDO,
@@ -99,7 +101,7 @@ def test_top_view_print_is_detected_by_aruco():
 
 
 def test_bad_dictionary_and_sizes():
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError, match="sample.marker_dictionary: unknown ArUco dictionary 'DICT_NOPE'"):
         default_marker_layout(GRID, dictionary="DICT_NOPE")
     with pytest.raises(ValueError):
         default_marker_layout(GRID, marker_size=0.03)  # wider than the sample: edge and corner markers collide

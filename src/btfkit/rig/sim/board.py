@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ...calibration.board import board_bitmap, board_corner_points, board_size_m
+from ...geometry.charuco import board_bitmap, board_corner_points, board_size_m
 from ...config import BoardConfig
 from ...geometry import PinholeCamera
 
@@ -233,7 +233,7 @@ def board_poses_facing(
     (default: the camera's distance to the world origin) × (1 ± spread),
     tilted by a random angle in [min_tilt, max_tilt] about a random axis and
     rotated at random in its plane.  Seeded by ``seed``."""
-    from ...calibration.board import rotation_about
+    from ...geometry.charuco import rotation_about
 
     rng = np.random.default_rng(seed)
     d0 = float(np.linalg.norm(camera.centre)) if distance is None else float(distance)
@@ -260,7 +260,7 @@ def render_dome_frames(cameras: dict, cfg: BoardConfig, poses=DOME_BOARD_POSES, 
     """Views of the board on the holder in each of ``poses`` (see
     :data:`DOME_BOARD_POSES`) by every camera: {camera: {frame: BoardView}}.
     Frame i's noise is seeded by (seed, camera index, i)."""
-    from ...calibration.board import board_pose_on_holder
+    from ...geometry.charuco import board_pose_on_holder
 
     out = {}
     for ci, (cid, cam) in enumerate(cameras.items()):

@@ -21,14 +21,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from btfkit.geometry import SampleGrid
+from ...geometry import SampleGrid
+from ...geometry.charuco import aruco_dictionary
 
 __all__ = [
     "HOLDER_ALBEDO",
     "MARKER_BLACK",
     "MARKER_WHITE",
     "MarkerLayout",
-    "aruco_dictionary",
     "default_marker_layout",
     "marker_albedo",
     "marker_cells",
@@ -37,14 +37,6 @@ __all__ = [
 HOLDER_ALBEDO = 0.3
 MARKER_BLACK = 0.04
 MARKER_WHITE = 0.8
-
-
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    """The predefined ArUco dictionary called ``name`` (e.g. "DICT_4X4_50")."""
-    code = getattr(cv2.aruco, name, None)
-    if not name.startswith("DICT_") or not isinstance(code, int):
-        raise ValueError(f"unknown ArUco dictionary {name!r}")
-    return cv2.aruco.getPredefinedDictionary(code)
 
 
 @dataclass(frozen=True)
@@ -75,7 +67,7 @@ class MarkerLayout:
 
 def marker_cells(dictionary: str, marker_id: int) -> np.ndarray:
     """The printed pattern of one marker, (bits + 2)² cells, True = white."""
-    d = aruco_dictionary(dictionary)
+    d = aruco_dictionary(dictionary, key="sample.marker_dictionary")
     cells = d.markerSize + 2
     img = cv2.aruco.generateImageMarker(d, int(marker_id), cells, borderBits=1)
     return img > 127
@@ -88,7 +80,7 @@ def default_marker_layout(
     the middle of each edge and one off each corner, counter-clockwise from
     +x.  ``marker_size`` defaults to 0.3 × the sample's shorter side; ``gap``
     (sample edge to a marker's black border) to two modules."""
-    d = aruco_dictionary(dictionary)
+    d = aruco_dictionary(dictionary, key="sample.marker_dictionary")
     if len(d.bytesList) < 8:
         raise ValueError(f"{dictionary} has fewer than 8 markers")
     s = 0.3 * min(grid.width, grid.height) if marker_size is None else float(marker_size)

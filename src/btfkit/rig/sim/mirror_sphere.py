@@ -8,7 +8,7 @@ Each pixel is the mean of S×S stratified sub-pixel rays (as in
 :mod:`.optics`), traced only in the box of pixels that holds the sphere; the image is then blurred by a Gaussian PSF and given
 Gaussian noise.  Ground truth: the pixel where the camera model projects the
 exact specular point of the light's centre
-(:func:`btfkit.calibration.lights.specular_point`).
+(:func:`btfkit.geometry.mirror.specular_point`).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def render_mirror_sphere(
 ) -> MirrorSphereView:
     """Render the mirror sphere (``centre``, ``radius``, metres) lit by a
     light at ``light_position`` through ``camera``."""
-    from ...calibration.lights import specular_point
+    from ...geometry.mirror import specular_point
 
     o = np.asarray(centre, np.float64)
     L = np.asarray(light_position, np.float64)
