@@ -128,9 +128,9 @@ def test_folder_round_trip_with_angles_not_in_a_table(tmp_path):
     np.testing.assert_allclose(cube.light_dirs[:, 4, 4], spherical_to_vector(th, ph), atol=1e-7)
 
 
-def test_streaming_one_view_at_a_time_gives_the_same_cube(small_zip, tmp_path):
-    """A memory budget below one view forces one-view blocks; the cube is
-    identical to the one built with every view in one block."""
+def test_streaming_one_tile_at_a_time_gives_the_same_cube(small_zip, tmp_path):
+    """A memory budget below one tile forces one-tile staging blocks; the
+    cube is identical to the one built with the whole texture in one block."""
     a = import_ubo2003(small_zip, tmp_path / "a.zarr", tile=3)
     b = import_ubo2003(small_zip, tmp_path / "b.zarr", tile=3, memory_bytes=1)
     assert a.data.chunks == (7, 7, 3, 3, 3)

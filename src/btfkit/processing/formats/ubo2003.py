@@ -37,9 +37,9 @@ import numpy as np
 
 from ...errors import ConfigError, FormatError
 from ...geometry import spherical_to_vector
-from ...store.cube import MASK_SATURATED, open_cube
+from ...store.cube import MASK_SATURATED, create_cube
 from ...store.export import bonn_angle, direction_file_name, parse_direction_name
-from .common import DEFAULT_PITCH_M, ViewStaging, cube_writer, nominal_theta_phi_deg
+from .common import DEFAULT_PITCH_M, nominal_theta_phi_deg
 
 __all__ = ["parse_ubo2003_name", "scan_ubo2003", "import_ubo2003", "write_ubo2003", "srgb_to_linear_lut", "jpeg_size"]
 
@@ -260,25 +260,22 @@ def _decode(src: _Source, img: _Image, lut: np.ndarray, shape) -> tuple[np.ndarr
     return lut[codes], (codes[..., 0] == 255) | (codes[..., 1] == 255) | (codes[..., 2] == 255)
 
 
-def _stage_views(src, layout, lut, shape, staging, block, progress, total) -> None:
-    """Decode every image, a block of whole views at a time, into ``staging``."""
-    V, L, H, W, _ = shape
+def _stage_images(src, layout, lut, writer, progress, total) -> None:
+    """Decode every image, one at a time, into the writer's staging file."""
+    V, L, H, W, _ = writer.shape
+    no_mask = np.zeros((H, W), dtype=np.uint8)
     done = 0
-    for v0 in range(0, V, block):
-        n = min(block, V - v0)
-        vals = np.zeros((n, L, H, W, 3), dtype=np.float32)
-        mask = np.zeros((n, L, H, W), dtype=np.uint8)
-        for i in range(n):
-            for l in range(L):
-                rgb, sat = _decode(src, layout.images[(v0 + i, l)], lut, (H, W))
-                vals[i, l] = rgb
-                if sat is not None:  # masked values are stored as 0 (docs/formats.md)
-                    vals[i, l][sat] = 0.0
-                    mask[i, l][sat] = MASK_SATURATED
-                done += 1
-                if progress:
-                    progress(done, total)
-        staging.write_views(v0, vals, mask)
+    for v in range(V):
+        for l in range(L):
+            rgb, sat = _decode(src, layout.images[(v, l)], lut, (H, W))
+            mask = no_mask
+            if sat is not None:  # masked values are stored as 0 (docs/formats.md)
+                rgb[sat] = 0.0
+                mask = np.where(sat, MASK_SATURATED, np.uint8(0))
+            writer.write_image(v, l, rgb, mask)
+            done += 1
+            if progress:
+                progress(done, total)
 
 
 def _cube_attrs(layout: Ubo2003Layout, vvec, lvec, pitch_m) -> dict:
@@ -309,13 +306,12 @@ def import_ubo2003(
 ):
     """Import a UBO2003 zip file or folder into a cube at ``out``; return it opened.
 
-    Images are decoded a block of whole views at a time (at most
-    ``memory_bytes`` of float32, at least one view) into a staging array
-    beside ``out``, then rechunked into the cube one tile at a time; the
-    staging array is removed at the end.  Memory is one view block plus one
-    cube chunk (V·L·t²·3·4 bytes).  ``pitch_m`` is recorded as the texel
-    pitch (UBO2003 does not state one; default 0.1 mm).
-    ``progress(done, total)`` counts images and then tiles.
+    Images are decoded one at a time into the cube writer's staging file
+    (:func:`btfkit.store.cube.create_cube`), which is then rechunked into
+    the cube a block of tiles at a time (a block: at most ``memory_bytes``,
+    at least one tile of every direction) and removed.  ``pitch_m`` is
+    recorded as the texel pitch (UBO2003 does not state one; default
+    0.1 mm).  ``progress(done, total)`` counts images and then blocks.
     """
     if pitch_m is not None and not pitch_m > 0:
         raise ConfigError(f"texel pitch must be positive, got {pitch_m!r} m")
@@ -326,21 +322,17 @@ def import_ubo2003(
         lut = srgb_to_linear_lut()
         first, _ = _decode(src, layout.images[(0, 0)], lut, None)
         H, W = first.shape[:2]
-        shape = (V, L, H, W, 3)
-        block = max(1, min(V, int(memory_bytes) // (L * H * W * (3 * 4 + 1))))
-        t = min(tile, H, W)
-        total = V * L + -(-H // t) * -(-W // t)
         vdeg, ldeg = np.deg2rad(layout.views_deg), np.deg2rad(layout.lights_deg)
         vvec = spherical_to_vector(vdeg[:, 0], vdeg[:, 1])
         lvec = spherical_to_vector(ldeg[:, 0], ldeg[:, 1])
-        with cube_writer(out, shape, tile=tile) as w, ViewStaging(out, shape, tile) as staging:
-            _stage_views(src, layout, lut, shape, staging, block, progress, total)
-            staging.copy_to(w, (lambda d, _t: progress(V * L + d, total)) if progress else None)
+        attrs = _cube_attrs(layout, vvec, lvec, pitch_m)
+        with create_cube(out, (V, L, H, W, 3), tile=tile, attrs=attrs, block_bytes=memory_bytes) as w:
+            total = V * L + len(w.staging.blocks)
+            _stage_images(src, layout, lut, w, progress, total)
             w.write_directions(vvec, lvec)
-            w.write_attrs(_cube_attrs(layout, vvec, lvec, pitch_m))
+            return w.commit((lambda d, _t: progress(V * L + d, total)) if progress else None)
     finally:
         src.close()
-    return open_cube(out)
 
 
 def write_ubo2003(dest, codes: np.ndarray, views_deg, lights_deg, *, quality: int = 100, as_zip: bool = False,

@@ -47,9 +47,9 @@ import numpy as np
 
 from ...errors import FormatError
 from ...geometry import spherical_to_vector
-from ...store.cube import MASK_INVALID, MASK_UNSEEN, open_cube
+from ...store.cube import MASK_INVALID, MASK_UNSEEN, create_cube
 from .binary import BoundedReader
-from .common import DEFAULT_PITCH_M, cube_writer, nominal_theta_phi_deg
+from .common import DEFAULT_PITCH_M, nominal_theta_phi_deg
 
 __all__ = [
     "SIGNATURES",
@@ -441,7 +441,7 @@ def import_ubo2014(source, out, *, tile: int = 16, progress=None):
     """Import a UBO2014 `.btf` file (DFMF or BDI) into a cube at ``out``; return it opened.
 
     Every header is validated first (:func:`read_ubo2014_layout`); then the
-    cube is written one tile at a time.  Memory: U of every channel
+    cube is written one tile at a time (:func:`btfkit.store.cube.create_cube`).  Memory: U of every channel
     (nV·nL·k doubles) and one tile of every direction in float64 (DFMF), or
     one tile of ABRDFs (BDI): at the default ``tile`` = 16 and 151 × 151
     directions a few copies of 140 MB, about 0.5 GB.
@@ -453,33 +453,33 @@ def import_ubo2014(source, out, *, tile: int = 16, progress=None):
     lvec = spherical_to_vector(lay.lights[:, 0], lay.lights[:, 1])
     ppmm = lay.header.pixels_per_mm
     pitch_ok = math.isfinite(ppmm) and ppmm > 0
-    with cube_writer(out, shape, tile=tile) as w:
+    h = lay.header
+    attrs = {
+        "working_space": "sRGB",
+        "cos_included": bool(h.cosine_flag),
+        "pitch_m": 1e-3 / ppmm if pitch_ok else DEFAULT_PITCH_M,
+        "pitch_source": "header pixels per mm" if pitch_ok else "assumed (the header states no pixel pitch)",
+        "view_ids": [f"v{k:03d}" for k in range(nV)],
+        "light_ids": [f"l{k:03d}" for k in range(nL)],
+        "view_theta_phi_deg": nominal_theta_phi_deg(vvec),
+        "light_theta_phi_deg": nominal_theta_phi_deg(lvec),
+        "source": str(lay.path),
+        "source_format": f"UBO2014 {lay.variant} ({lay.signature})",
+        "session_id": lay.path.stem,
+        "ubo2014": {
+            "header_version": h.version,
+            "measurement_setup": h.measurement_setup,
+            "image_sensor": h.image_sensor,
+            "light_source": h.light_source,
+            "pixels_per_mm": ppmm if math.isfinite(ppmm) else None,
+            "rgb_scale": [x if math.isfinite(x) else None for x in h.rgb_scale],
+            "cosine_flag": h.cosine_flag,
+            "channel_names": h.channel_names,
+            "colour_model": lay.colour_model,
+            "rotations": lay.n_rotations,
+        },
+    }
+    with create_cube(out, shape, tile=tile, attrs=attrs) as w:
         (_dfmf_tiles if lay.variant == "DFMF" else _bdi_tiles)(lay, w, progress)
         w.write_directions(vvec, lvec)
-        h = lay.header
-        w.write_attrs({
-            "working_space": "sRGB",
-            "cos_included": bool(h.cosine_flag),
-            "pitch_m": 1e-3 / ppmm if pitch_ok else DEFAULT_PITCH_M,
-            "pitch_source": "header pixels per mm" if pitch_ok else "assumed (the header states no pixel pitch)",
-            "view_ids": [f"v{k:03d}" for k in range(nV)],
-            "light_ids": [f"l{k:03d}" for k in range(nL)],
-            "view_theta_phi_deg": nominal_theta_phi_deg(vvec),
-            "light_theta_phi_deg": nominal_theta_phi_deg(lvec),
-            "source": str(lay.path),
-            "source_format": f"UBO2014 {lay.variant} ({lay.signature})",
-            "session_id": lay.path.stem,
-            "ubo2014": {
-                "header_version": h.version,
-                "measurement_setup": h.measurement_setup,
-                "image_sensor": h.image_sensor,
-                "light_source": h.light_source,
-                "pixels_per_mm": ppmm if math.isfinite(ppmm) else None,
-                "rgb_scale": [x if math.isfinite(x) else None for x in h.rgb_scale],
-                "cosine_flag": h.cosine_flag,
-                "channel_names": h.channel_names,
-                "colour_model": lay.colour_model,
-                "rotations": lay.n_rotations,
-            },
-        })
-    return open_cube(out)
+        return w.commit()
