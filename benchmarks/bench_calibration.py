@@ -21,7 +21,14 @@ and tangential distortion) sees the rig's board waved in front of it
 Medians over the seeds; "refused" counts calibrations that said the views
 do not determine the camera (never a silently bad one).
 
-    python benchmarks/bench_calibration.py [--smoke] [--seeds S] [--views 4,6,8,12,16,24]
+``--inits``: the dome step's two initialisations (``calibrate_dome(init=…)``:
+PnP chained from the reference frame, or ``cv2.calibrateMultiviewExtended``)
+on a three-camera dome (the tests' cameras: θ 0°, 30°, 45°; f 2400 px;
+7 holder poses), per seed: the initial poses' worst rotation (°) and centre
+(mm) error against the truth, the final worst texel error (px), the bundle
+adjustment's residual evaluations and the CPU time of ``calibrate_dome``.
+
+    python benchmarks/bench_calibration.py [--smoke] [--seeds S] [--views 4,6,8,12,16,24] [--inits]
 """
 
 from __future__ import annotations
@@ -107,12 +114,55 @@ def run_one(cam, board, n, seed):
     return row
 
 
+def compare_initialisations(seeds: int) -> None:
+    from btfkit.calibration.extrinsics import calibrate_dome, pose_difference, texel_grid_points
+    from btfkit.geometry import SampleGrid
+    from btfkit.rig.sim.board import DOME_BOARD_POSES, render_dome_frames
+
+    board = BoardConfig(squares_x=6, squares_y=5, square_length_m=0.008, marker_length_m=0.006, dictionary="DICT_4X4_50")
+    grid = SampleGrid(48, 48, 0.0005)
+    pts = texel_grid_points(grid)
+    place = [(0, 0, 0.0), (30, 0, 0.0), (45, 120, 0.0)]
+    dists = [(-0.04, 0.02, 0, 0, 0), (-0.03, 0, 0, 0, 0), (-0.05, 0.03, 0, 0, 0)]
+    cams = {}
+    for k, ((th, ph, _), d) in enumerate(zip(place, dists)):
+        th, ph = np.deg2rad(th), np.deg2rad(ph)
+        pos = 0.6 * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+        R, t = look_at(pos, (0, 0, 0), (0, 0, 1) if k else (0, 1, 0))
+        cams[f"c{k}"] = PinholeCamera([[2400, 0, 161.0], [0, 2400, 118.5], [0, 0, 1]], d, R, t, 320, 240, f"c{k}")
+    print(f"dome initialisation, {len(cams)} cameras, {len(DOME_BOARD_POSES)} holder poses, {seeds} seed(s)")
+    head = f"{'seed':>4} {'init':>9} {'used':>9} {'init °':>7} {'init mm':>8} {'texel px':>8} {'nfev':>5} {'cpu ms':>7}"
+    print(head)
+    print("-" * len(head))
+    for seed in range(seeds):
+        intr = {}
+        for k, (cid, cam) in enumerate(cams.items()):
+            poses = board_poses_facing(cam, board, 8, seed=100 * seed + k)
+            dets = [detect_board(render_board(cam, board, R, t, blur_sigma_px=0.7, seed=10000 * seed + 100 * k + i).image, board)
+                    for i, (R, t) in enumerate(poses)]
+            intr[cid] = calibrate_intrinsics(dets, name=cid)
+        views = render_dome_frames(cams, board, DOME_BOARD_POSES, seed=seed, blur_sigma_px=0.7)
+        dets = {c: {f: detect_board(v.image, board, K=intr[c].K, dist=intr[c].dist) for f, v in per.items()} for c, per in views.items()}
+        for init in ("chained", "multiview"):
+            t0 = time.process_time()
+            res = calibrate_dome(dets, intr, board, grid, init=init)
+            cpu = time.process_time() - t0
+            errs = [pose_difference(*res.initial_cameras[c], cam.R, cam.t) for c, cam in cams.items()]
+            texel = max(float(np.linalg.norm(res.cameras[c].camera.project(pts) - cam.project(pts), axis=1).max()) for c, cam in cams.items())
+            print(f"{seed:>4} {init:>9} {res.init:>9} {max(e[0] for e in errs):>7.2f} {1000 * max(e[1] for e in errs):>8.1f} "
+                  f"{texel:>8.3f} {res.nfev:>5} {1000 * cpu:>7.0f}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--smoke", action="store_true", help="a small camera, few sizes, one seed (seconds)")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--views", default=None, help="comma-separated numbers of views")
+    p.add_argument("--inits", action="store_true", help="compare the dome step's initialisations instead")
     a = p.parse_args(argv)
+    if a.inits:
+        compare_initialisations(a.seeds or 3)
+        return 0
     views = [int(v) for v in (a.views or ("4,6,8" if a.smoke else "4,6,8,12,16,24")).split(",")]
     seeds = a.seeds or (1 if a.smoke else 5)
     cam, board = setup(a.smoke)

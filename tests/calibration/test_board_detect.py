@@ -72,9 +72,10 @@ def test_printable_pdf_page_size(tmp_path, board):
 
 @pytest.mark.parametrize("tilt,found,rms", [(0, 1.0, 0.1), (40, 1.0, 0.1), (65, 0.5, 0.3)])
 def test_detection_matches_ground_truth(board, tilt, found, rms):
-    """Corners within 0.15 px of the truth: the render's 3×3 box filter
-    places an edge to ±1/6 px in one sub-sample row, which cornerSubPix
-    averages down along the edge; noise (1 DN of 200 contrast) adds ~0.01 px.
+    """Corners within 0.1 px RMS of the truth: the render's jittered 3×3
+    sub-pixel samples place an edge to ~0.1 px per pixel, independently from
+    pixel to pixel, which cornerSubPix averages down over its window (≈ 0.05
+    px measured); noise (1 DN of 200 contrast) adds ~0.01 px.
     At 65° the markers are 1.7 px per module across: some are not decoded,
     and the corners next to them are not returned (never returned wrong);
     squares 13 px across put marker edges in cornerSubPix's window, a bias

@@ -43,7 +43,7 @@ def test_calibrate_chain_on_the_simulated_dome(tmp_path, small_rig_file, capsys)
     rig_path, rig = small_rig_file
     r = ["--rig", str(rig_path)]
     intr, cal, cal2 = tmp_path / "intr.json", tmp_path / "cal.json", tmp_path / "cal2.json"
-    assert main(["calibrate", "intrinsics", "--sim", "--views", "6", "--out", str(intr), *r]) == 0
+    assert main(["calibrate", "intrinsics", "--sim", "--views", "8", "--out", str(intr), *r]) == 0
     assert [c.id for c in read_intrinsics(intr)] == ["a", "b"]
     assert main(["calibrate", "dome", "--sim", "--intrinsics", str(intr), "--out", str(cal), *r]) == 0
     out = capsys.readouterr().out

@@ -38,14 +38,13 @@ def test_camera_without_shared_view_is_an_error(dome_calibration, board, grid):
         calibrate_dome(lonely, intr, board, grid)
 
 
-def test_rendered_views_noise_level_and_stated_coverage_limit(dome_calibration, small_dome, board, grid):
-    """What holds on rendered views (docs/calibration.md, "Uncertainty on
-    rendered images"): the per-corner noise σ that the dome residuals give
-    matches the true corner error (±25 %: χ² of ~10³ residuals is ±5 %, the
-    rest allows for the render's corner bias), so the noise level is right;
-    the texel errors stay within 4 × 1.6 × the reported worst 1-σ, 1.6 being
-    the stated factor by which corner errors correlated within a view (the
-    3×3 box-filtered render's edge aliasing) widen the true spread."""
+def test_rendered_views_noise_level_and_coverage(dome_calibration, small_dome, board, grid):
+    """On rendered views (docs/calibration.md, "Uncertainty on rendered
+    images"): the per-corner noise σ that the dome residuals give matches
+    the true corner error (±25 %: χ² of ~10³ residuals is ±5 %, the rest
+    allows for the detector's bias on foreshortened squares), and with the
+    jittered render's independent corner errors the texel errors stay within
+    4 × the reported worst 1-σ, with no factor for correlated errors."""
     from btfkit.calibration.board import board_corner_points, board_pose_on_holder
     from btfkit.rig.sim.board import DOME_BOARD_POSES
 
@@ -59,4 +58,4 @@ def test_rendered_views_noise_level_and_stated_coverage_limit(dome_calibration, 
         r = res.cameras[cid]
         assert np.sqrt(np.mean(e**2)) == pytest.approx(r.sigma_px, rel=0.25), cid
         err = np.linalg.norm(r.camera.project(pts) - cam.project(pts), axis=1)
-        assert err.max() < 4 * 1.6 * r.projection_sigma_max_px, cid
+        assert err.max() < 4 * r.projection_sigma_max_px, cid

@@ -15,9 +15,12 @@ frame's board pose (R_f, t_f: board → dome).  The bundle adjustment
 where the second term is the intrinsics step's result as a Gaussian prior
 (L_cᵀL_c = Σ_θc⁻¹), so that board views of the dome refine the intrinsics
 without forgetting what the dedicated views measured.  σ_c is re-estimated
-from the dome residuals of each camera.  Initialisation: ``cv2.solvePnP`` of
-every view with the prior intrinsics, chained from the reference frame
-through shared frames (breadth first).  The covariance of the solution is
+from the dome residuals of each camera.  Initialisation (``init``):
+"chained", ``cv2.solvePnP`` of every view with the prior intrinsics, chained
+from the reference frame through shared frames (breadth first); or
+"multiview", ``cv2.calibrateMultiviewExtended`` on the complete views.  Both
+reach the same minimum on the simulated dome (docs/calibration.md, "Dome
+initialisation"); the chained start is cheaper and the default.  The covariance of the solution is
 (JᵀJ)⁻¹ of the whitened problem; it is propagated to the pixel positions of
 the sample's texel grid in each camera (what processing relies on), and to
 the camera's centre (mm) and orientation (degrees).
@@ -25,7 +28,7 @@ the camera's centre (mm) and orientation (degrees).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -35,11 +38,11 @@ from scipy.sparse import csr_matrix
 from ..config import BoardConfig
 from ..errors import DataError, FitError
 from ..geometry import PinholeCamera, SampleGrid
-from .board import board_to_sample_reference
+from .board import board_corner_points, board_to_sample_reference
 from .detect import BoardDetection
 from .intrinsics import DISTORTION_MODELS, IntrinsicsResult
 
-__all__ = ["CameraPoseResult", "DomeResult", "calibrate_dome", "texel_grid_points", "pose_difference"]
+__all__ = ["INITIALISATIONS", "CameraPoseResult", "DomeResult", "calibrate_dome", "texel_grid_points", "pose_difference"]
 
 
 @dataclass
@@ -64,12 +67,40 @@ class CameraPoseResult:
     centre_sigma_mm: float
     rotation_sigma_deg: float
 
+    def parameters(self) -> np.ndarray:
+        """The parameter vector that ``covariance`` describes: (fx fy cx cy
+        dist[free]) when the intrinsics were refined, then rvec, tvec."""
+        pose = np.concatenate([cv2.Rodrigues(self.camera.R)[0].ravel(), self.camera.t])
+        if self.covariance.shape[0] == 6:
+            return pose
+        return np.concatenate([_theta(self.camera.K, self.camera.dist, DISTORTION_MODELS[self.model][0]), pose])
+
+    def projection_covariance(self, points) -> np.ndarray:
+        """Σ_q (n, 2, 2) of the pixels where this camera projects the dome-frame
+        points (n, 3): J Σ Jᵀ with J = ∂q/∂(parameters) by central differences."""
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        nth = self.covariance.shape[0] - 6
+        free = DISTORTION_MODELS[self.model][0]
+        theta = _theta(self.camera.K, self.camera.dist, free)
+        J = _numeric_jacobian(lambda p: _project_with(p, nth, free, theta, pts), self.parameters())
+        S = J @ self.covariance @ J.T
+        idx = np.arange(len(pts))
+        return np.stack([[S[2 * idx, 2 * idx], S[2 * idx, 2 * idx + 1]], [S[2 * idx + 1, 2 * idx], S[2 * idx + 1, 2 * idx + 1]]]).transpose(2, 0, 1)
+
 
 @dataclass
 class DomeResult:
+    """cameras: the calibrated cameras; frames: board → dome of each frame;
+    init: the initialisation used (:data:`INITIALISATIONS`); initial_cameras:
+    its dome → camera poses (R, t); nfev: residual evaluations of the bundle
+    adjustment."""
+
     cameras: dict[str, CameraPoseResult]
-    frames: dict[int, tuple[np.ndarray, np.ndarray]]  # board → dome of each frame
+    frames: dict[int, tuple[np.ndarray, np.ndarray]]
     rms_px: float
+    init: str = "chained"
+    initial_cameras: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    nfev: int = 0
 
 
 def texel_grid_points(grid: SampleGrid, n: int = 9) -> np.ndarray:
@@ -130,6 +161,66 @@ def _initial_poses(obs, intr, R0, t0, reference):
     return cams, frames
 
 
+def _initial_poses_multiview(obs, intr, cam_ids, R0, t0, reference, corners):
+    """Initial poses from ``cv2.calibrateMultiviewExtended`` (OpenCV 5: PnP per
+    view, pairwise ``stereoCalibrate`` over a maximum spanning tree of the
+    cameras, then a robust Levenberg–Marquardt over the relative camera
+    poses and the frame poses, intrinsics fixed to the prior), expressed in
+    the dome frame through the reference frame.  Only complete views (every
+    corner found) enter: the function needs the same number of points in
+    every view, and with its (−1, −1) mark for unseen corners the pairwise
+    stereo step put a camera with one partial view 40° off on the test dome.  None when it cannot run (fewer than two cameras, a camera
+    without a complete view, camera 0 without a complete reference view, or
+    OpenCV refuses the input)."""
+    frames = sorted({f for _c, f in obs})
+    order = sorted(cam_ids, key=lambda c: (c, reference) not in obs)  # camera 0 must see the reference
+    n = len(corners)
+    mask = np.array([[(c, f) in obs and obs[(c, f)].n == n for f in frames] for c in order], np.uint8)
+    if len(order) < 2 or not mask[0, frames.index(reference)] or not mask.any(axis=1).all():
+        return None
+    obj_pts = [np.asarray(corners, np.float32)] * len(frames)
+    img_pts = []
+    for i, c in enumerate(order):
+        row = []
+        for j, f in enumerate(frames):
+            q = np.zeros((n, 2), np.float32)
+            if mask[i, j]:
+                d = obs[(c, f)]
+                q[d.ids] = d.image_points
+            row.append(q)
+        img_pts.append(row)
+    sizes = [tuple(int(v) for v in intr[c].image_size) for c in order]
+    Ks = [np.asarray(intr[c].K, np.float64) for c in order]
+    ds = [np.asarray(intr[c].dist, np.float64).reshape(1, -1) for c in order]
+    try:
+        out = cv2.calibrateMultiviewExtended(
+            obj_pts, img_pts, sizes, mask, np.zeros((len(order), 1), np.uint8), Ks, ds, None, None,
+            flags=cv2.CALIB_USE_INTRINSIC_GUESS)
+    except cv2.error:
+        return None
+    _rms, _K, _d, Rs, Ts, _pairs, rvecs0, tvecs0, _err = out
+    jr = frames.index(reference)
+    R_r0 = cv2.Rodrigues(np.asarray(rvecs0[jr], np.float64))[0]  # reference board → camera 0
+    R_c0 = R_r0 @ R0.T  # dome → camera 0
+    t_c0 = np.asarray(tvecs0[jr], np.float64).ravel() - R_c0 @ t0
+    cams, fr = {}, {reference: (R0, t0)}
+    for i, c in enumerate(order):
+        Ri = cv2.Rodrigues(np.asarray(Rs[i], np.float64))[0]  # camera 0 → camera i
+        cams[c] = (Ri @ R_c0, Ri @ t_c0 + np.asarray(Ts[i], np.float64).ravel())
+    for j, f in enumerate(frames):
+        if f == reference or rvecs0[j] is None or np.size(rvecs0[j]) != 3:
+            continue
+        Rf0 = cv2.Rodrigues(np.asarray(rvecs0[j], np.float64))[0]
+        fr[f] = (R_c0.T @ Rf0, R_c0.T @ (np.asarray(tvecs0[j], np.float64).ravel() - t_c0))
+    if not all(np.all(np.isfinite(np.concatenate([R.ravel(), t]))) for R, t in list(cams.values()) + list(fr.values())):
+        return None
+    return cams, fr
+
+
+#: Initialisations of the bundle adjustment (``calibrate_dome(init=…)``).
+INITIALISATIONS = ("chained", "multiview")
+
+
 def calibrate_dome(
     detections: dict[str, dict[int, BoardDetection]],
     intrinsics: dict[str, IntrinsicsResult],
@@ -138,11 +229,18 @@ def calibrate_dome(
     *,
     reference: int = 0,
     refine_intrinsics: bool = True,
+    init: str = "chained",
 ) -> DomeResult:
     """Dome calibration from ``detections[camera][frame]`` (views that are
-    not ``ok`` are ignored).  Raises DataError when a camera shares no
-    frame (directly or through other cameras) with the reference frame, and
+    not ``ok`` are ignored).  ``init``: the bundle adjustment's starting
+    poses, "chained" (PnP of each view chained from the reference frame) or
+    "multiview" (``cv2.calibrateMultiviewExtended``; the chained poses where
+    it cannot run: one camera, or input OpenCV refuses; ``DomeResult.init``
+    says which was used).  Raises DataError when a camera shares no frame
+    (directly or through other cameras) with the reference frame, and
     FitError when the solution is not determined."""
+    if init not in INITIALISATIONS:
+        raise DataError(f"dome calibration: unknown initialisation {init!r} (choose from {', '.join(INITIALISATIONS)})")
     obs = {(c, f): d for c, per in detections.items() for f, d in per.items() if d is not None and d.ok}
     cam_ids = [c for c in detections]
     for c in cam_ids:
@@ -153,6 +251,11 @@ def calibrate_dome(
     missing = [c for c in cam_ids if c not in init_c]
     if missing:
         raise DataError(f"camera(s) {', '.join(missing)}: share no board view with the reference frame {reference}")
+    used = "chained"
+    if init == "multiview":
+        mv = _initial_poses_multiview(obs, intrinsics, cam_ids, R0, t0, reference, board_corner_points(board))
+        if mv is not None and set(mv[1]) >= set(init_f):
+            init_c, init_f, used = mv[0], mv[1], "multiview"
     frame_ids = sorted(f for f in init_f if f != reference)
     obs = {k: d for k, d in obs.items() if k[1] in init_f}
     free = {c: DISTORTION_MODELS[intrinsics[c].model][0] for c in cam_ids}
@@ -248,14 +351,17 @@ def calibrate_dome(
 
     n_res = sum(2 * obs[k].n for k in keys) + sum(nth[c] for c in prior_L)
     x = x0
+    nfev = 0
     for _ in range(1):  # solve, re-estimate each camera's σ from its residuals, solve again
         sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
+        nfev += sol.nfev
         x = sol.x
         res = image_residuals(x)
         for c in cam_ids:
             rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, res) if cc == c])
             sigma[c] = max(float(np.sqrt(np.mean(rc**2))), 1e-3)
     sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
+    nfev += sol.nfev
     x = sol.x
     J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
     m_img = n_res - sum(nth[c] for c in prior_L)
@@ -277,7 +383,7 @@ def calibrate_dome(
         rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, image_residuals(x)) if cc == c])
         all_res.append(rc)
         pc = x[idx]
-        Jq = _numeric_jacobian(lambda p: _project_with(p, c, nth[c], free[c], theta0[c], pts), pc)
+        Jq = _numeric_jacobian(lambda p: _project_with(p, nth[c], free[c], theta0[c], pts), pc)
         Sq = Jq @ Cc @ Jq.T
         sq = np.sqrt(np.maximum([np.linalg.eigvalsh(Sq[2 * i : 2 * i + 2, 2 * i : 2 * i + 2])[-1] for i in range(len(pts))], 0))
         Jc = _numeric_jacobian(lambda p: _centre_of(p[-6:]), pc)
@@ -295,10 +401,11 @@ def calibrate_dome(
     for f in frame_ids:
         frames[f] = frame_pose(x, f)
     allr = np.concatenate(all_res).reshape(-1, 2)
-    return DomeResult(cams, frames, float(np.sqrt(np.mean(np.sum(allr**2, axis=1)))))
+    return DomeResult(cams, frames, float(np.sqrt(np.mean(np.sum(allr**2, axis=1)))), init=used,
+                      initial_cameras={c: init_c[c] for c in cam_ids}, nfev=int(nfev))
 
 
-def _project_with(p, c, nth, free, theta0, pts):
+def _project_with(p, nth, free, theta0, pts):
     th = p[:nth] if nth else theta0
     K, dist = _K_dist(th, free)
     return cv2.projectPoints(pts.reshape(-1, 1, 3), p[nth : nth + 3], p[nth + 3 : nth + 6], K, dist)[0].ravel()

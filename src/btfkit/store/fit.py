@@ -8,7 +8,8 @@ A fit is a folder::
                     rel_rmse (R, C); the per-texel maps n_lobes (int8),
                     isotropic (uint8), status (int8), criterion, n_valid;
                     the residual residual_h (k, V, L) and residual_s
-                    (R, C, 3, k) when k > 0; attrs: format, version, model,
+                    (R, C, 3, k) when k > 0, with the direction tables
+                    view_dirs (V, 3) and light_dirs (L, 3) it is over; attrs: format, version, model,
                     n_lobes, residual_rank, cos_included, pitch_m,
                     working_space, mode, solver, criterion, options, source,
                     summary
@@ -59,6 +60,11 @@ class FitResult:
     maps: dict = field(default_factory=dict)
     residual_h: np.ndarray | None = None
     residual_s: np.ndarray | None = None
+    # the directions residual_h is tabulated over, seen from the sample as a
+    # whole (unit vectors): views (V, 3), lights (L, 3); stored with the
+    # residual so that a viewer needs no cube
+    view_dirs: np.ndarray | None = None
+    light_dirs: np.ndarray | None = None
 
     @property
     def pitch_m(self) -> float:
@@ -120,6 +126,12 @@ def write_fit(path, result: FitResult) -> None:
     arrays += [(k, result.maps[k], MAP_DTYPES[k]) for k in MAP_DTYPES if k in result.maps]
     if result.residual_rank:
         arrays += [("residual_h", result.residual_h, "float32"), ("residual_s", result.residual_s, "float32")]
+        k, V, L = np.shape(result.residual_h)
+        for name, dirs, n in (("view_dirs", result.view_dirs, V), ("light_dirs", result.light_dirs, L)):
+            if dirs is not None:
+                if np.shape(dirs) != (n, 3):
+                    raise FormatError(f"{path}: {name} is {np.shape(dirs)}, the residual needs ({n}, 3)")
+                arrays.append((name, dirs, "float32"))
     path.mkdir(parents=True, exist_ok=True)
     with atomic_directory(path / "params.zarr") as tmp:
         g = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
@@ -159,10 +171,12 @@ def read_fit(path) -> FitResult:
         names = set(g.array_keys())
         maps = {k: np.asarray(g[k][...]) for k in MAP_DTYPES if k in names}
         rank = int(attrs.get("residual_rank", 0))
-        h = s = None
+        h = s = vd = ld = None
         if rank:
             h = np.asarray(g["residual_h"][...], dtype=np.float64)
             s = np.asarray(g["residual_s"][...], dtype=np.float64)
+            vd = np.asarray(g["view_dirs"][...], dtype=np.float64) if "view_dirs" in names else None
+            ld = np.asarray(g["light_dirs"][...], dtype=np.float64) if "light_dirs" in names else None
     except FormatError:
         raise
     except KeyError as e:
@@ -173,4 +187,7 @@ def read_fit(path) -> FitResult:
     if h is not None and (h.shape[0] != rank or s.shape[:2] != (R, C) or s.shape[-1] != rank):
         raise FormatError(f"{zpath}: residual_h {h.shape} / residual_s {s.shape} do not match rank {rank}")
     params = LafortuneParams(arrs["rho_d"], arrs["rho_s"], arrs["lobe_c"], arrs["lobe_n"])
-    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s)
+    for name, dirs, n in (("view_dirs", vd, None if h is None else h.shape[1]), ("light_dirs", ld, None if h is None else h.shape[2])):
+        if dirs is not None and dirs.shape != (n, 3):
+            raise FormatError(f"{zpath}: {name} is {dirs.shape}, residual_h needs ({n}, 3)")
+    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s, vd, ld)

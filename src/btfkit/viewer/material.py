@@ -74,9 +74,10 @@ def cube_directions(cube) -> tuple[np.ndarray, np.ndarray]:
 def load_material(fit_path, cube_path=None) -> Material:
     """The material of fit folder ``fit_path``.
 
-    A residual needs the cube's direction tables: from ``cube_path``, else
-    from the cube the fit names in ``attrs.source``; when that cannot be
-    opened the residual is left out with a warning.
+    A residual needs the direction tables it is over: the fit's own
+    (``view_dirs``, ``light_dirs``), else those of ``cube_path`` or of the
+    cube the fit names in ``attrs.source``; when none can be had the
+    residual is left out with a warning.
     """
     from ..store.cube import open_cube
     from ..store.fit import read_fit
@@ -86,7 +87,11 @@ def load_material(fit_path, cube_path=None) -> Material:
     if not pitch > 0:
         raise DataError(f"{fit_path}: attrs.pitch_m is {pitch!r}, must be positive")
     residual = None
-    if fit.residual_rank:
+    if fit.residual_rank and cube_path is None and fit.view_dirs is not None and fit.light_dirs is not None:
+        # the fit carries the direction tables of its residual: no cube needed
+        residual = Residual(fit.residual_s, fit.residual_h, build_lookup(fit.light_dirs, name="light_dirs"),
+                            build_lookup(fit.view_dirs, name="view_dirs"))
+    elif fit.residual_rank:
         source = cube_path or fit.attrs.get("source")
         cube = None
         if source and Path(source).exists():

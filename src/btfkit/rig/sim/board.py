@@ -1,7 +1,8 @@
 """A ChArUco board as a simulated camera sees it, with ground truth.
 
-Each pixel is the mean of S×S stratified sub-pixel rays (offsets
-(k + ½)/S − ½ pixel, as in :mod:`.optics`), traced through the camera's
+Each pixel is the mean of S×S stratified sub-pixel rays, one at a random
+point of each of the S×S cells of the pixel, drawn afresh for every pixel
+(jittered sampling, :func:`subpixel_offsets`; seeded), traced through the camera's
 distortion (``PinholeCamera.undistort_normalized``) to the board plane.  A ray that
 meets the printed face samples the board bitmap (square edges on bitmap
 pixel edges, so chessboard corners are exact); the paper margin around the
@@ -28,13 +29,15 @@ from ...geometry.charuco import board_bitmap, board_corner_points, board_size_m
 from ...config import BoardConfig
 from ...geometry import PinholeCamera
 
-__all__ = ["BoardView", "render_board", "render_board_linear", "board_raw_frame", "board_poses_facing", "render_dome_frames", "DOME_BOARD_POSES"]
+__all__ = ["SAMPLINGS", "subpixel_offsets", "BoardView", "render_board", "render_board_linear", "board_raw_frame", "board_poses_facing", "render_dome_frames", "DOME_BOARD_POSES"]
 
 BLACK = 0.05
 WHITE = 0.85
 BACKGROUND = 0.25
 OCCLUDER = 0.12
 _PIXELS_PER_SQUARE = 160
+#: Sub-pixel sampling patterns of :func:`render_board_linear`.
+SAMPLINGS = ("jittered", "regular")
 _BLOCK_ROWS = 48
 
 
@@ -54,31 +57,48 @@ class BoardView:
     camera: PinholeCamera
 
 
-def _subpixel_rays(camera: PinholeCamera, y0: int, y1: int, s: int, x0: int = 0, x1: int | None = None) -> np.ndarray:
-    """World ray directions (n, 3) of the S×S sub-pixel samples of pixel rows
-    y0..y1−1 (columns x0..x1−1, default all), pixel-major.  The undistortion (iterative, the costly part) is
-    evaluated exactly on the integer pixel lattice and interpolated
-    bilinearly in between: the distortion is smooth at the scale of a pixel,
-    so the interpolation error is of the order of its second derivative
-    (below 10⁻⁴ pixel for the lenses simulated here)."""
+def subpixel_offsets(rows: int, w: int, s: int, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Sub-pixel sample offsets (rows, w, S, S, 2) as (dx, dy) from the pixel
+    centre, in [−½, ½).  Stratified: sample (i, j) lies in cell
+    [(j, i) / S − ½, (j + 1, i + 1) / S − ½).  ``rng`` None: the cell
+    centres, the same in every pixel (regular supersampling); else jittered
+    sampling, one uniform point per cell, drawn afresh for every pixel
+    (Cook, "Stochastic sampling in computer graphics", ACM TOG 5(1), 1986):
+    its mean is the exact box-filtered pixel value, and its error is
+    independent from pixel to pixel instead of repeating along an edge."""
+    k = np.arange(s, dtype=np.float64)
+    if rng is None:
+        u = np.full((rows, w, s, s, 2), 0.5)
+    else:
+        u = rng.random((rows, w, s, s, 2))
+    off = np.empty((rows, w, s, s, 2))
+    off[..., 0] = (k[None, None, None, :] + u[..., 0]) / s - 0.5
+    off[..., 1] = (k[None, None, :, None] + u[..., 1]) / s - 0.5
+    return off
+
+
+def _subpixel_rays(camera: PinholeCamera, y0: int, y1: int, s: int, x0: int = 0, x1: int | None = None,
+                   rng: np.random.Generator | None = None) -> np.ndarray:
+    """World ray directions (n, 3) of the S×S sub-pixel samples
+    (:func:`subpixel_offsets`, jittered when ``rng`` is given) of pixel rows
+    y0..y1−1 (columns x0..x1−1, default all), pixel-major.  The undistortion
+    (iterative, the costly part) is evaluated exactly on the integer pixel
+    lattice; a sample at offset o from a pixel centre p gets the first-order
+    expansion u(p) + Du(p)·o, Du from central differences on the lattice.
+    The distortion is smooth at the scale of a pixel, so the error is of the
+    order of ½|o|²|D²u| (below 10⁻³ pixel for the widest lens simulated
+    here: k1 = −0.25 at f = 300 px)."""
     x1 = int(camera.width) if x1 is None else int(x1)
     w = x1 - x0
+    rows = y1 - y0
     gy, gx = np.mgrid[y0 - 1 : y1 + 1, x0 - 1 : x1 + 1].astype(np.float64)
     lattice = camera.undistort_normalized(np.stack([gx, gy], axis=-1))  # (rows+2, w+2, 2)
-    rows = y1 - y0
-    xy = np.empty((rows, w, s, s, 2))
-    # Bilinear interpolation, separable: along y on the lattice, then along x.
-    # Lattice row/col index of pixel y/x is y − y0 + 1 / x − x0 + 1.
-    oy = (np.arange(s) + 0.5) / s - 0.5
-    for ky, o in enumerate(oy):
-        i = 0 if o < 0 else 1
-        f = o + 1 - i
-        col = lattice[i : i + rows] * (1 - f) + lattice[i + 1 : i + 1 + rows] * f  # (rows, w+2, 2)
-        for kx, q in enumerate(oy):
-            j = 0 if q < 0 else 1
-            g = q + 1 - j
-            xy[:, :, ky, kx] = col[:, j : j + w] * (1 - g) + col[:, j + 1 : j + 1 + w] * g
-    xy = xy.reshape(-1, 2)
+    centre = lattice[1:-1, 1:-1]
+    du_dx = 0.5 * (lattice[1:-1, 2:] - lattice[1:-1, :-2])
+    du_dy = 0.5 * (lattice[2:, 1:-1] - lattice[:-2, 1:-1])
+    off = subpixel_offsets(rows, w, s, rng)
+    xy = (centre[:, :, None, None, :] + off[..., 0:1] * du_dx[:, :, None, None, :]
+          + off[..., 1:2] * du_dy[:, :, None, None, :]).reshape(-1, 2)
     d = np.concatenate([xy, np.ones((len(xy), 1))], axis=-1)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     return d @ camera.R
@@ -93,6 +113,34 @@ def _occluded(points, polygons) -> np.ndarray:
     return out
 
 
+def _paper_window(camera: PinholeCamera, R, t, rect, margin_px: float = 3.0) -> tuple[int, int, int, int]:
+    """Pixel columns x0..x1 and rows y0..y1 (end exclusive) outside which no
+    sub-pixel ray meets the sheet ``rect`` = (x_min, y_min, x_max, y_max) in
+    the board plane: the pixels whose undistorted normalised coordinates fall
+    in the bounding box of the sheet's four corners in the normalised image
+    plane (a plane quad in front of a pinhole projects to a quad there),
+    grown by ``margin_px`` times the largest pixel footprint.  Computed from
+    the same undistortion that traces the rays, so it holds wherever the
+    lens model folds back beyond the image.  The whole image when a corner
+    is not in front of the camera."""
+    w, h = int(camera.width), int(camera.height)
+    x_min, y_min, x_max, y_max = rect
+    quad = np.array([[x_min, y_min, 0], [x_max, y_min, 0], [x_max, y_max, 0], [x_min, y_max, 0]], float) @ R.T + t
+    pc = camera.to_camera(quad)
+    if np.any(pc[:, 2] <= 0):
+        return 0, w, 0, h
+    n = pc[:, :2] / pc[:, 2:]
+    gy, gx = np.mgrid[-1 : h + 1, -1 : w + 1].astype(np.float64)
+    u = camera.undistort_normalized(np.stack([gx, gy], axis=-1))  # (h+2, w+2, 2)
+    step = max(float(np.abs(np.diff(u, axis=1)).max()), float(np.abs(np.diff(u, axis=0)).max()))
+    lo, hi = n.min(axis=0) - margin_px * step, n.max(axis=0) + margin_px * step
+    inside = np.all((u[1:-1, 1:-1] >= lo) & (u[1:-1, 1:-1] <= hi), axis=-1)
+    if not inside.any():
+        return 0, 0, 0, 0
+    rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    return int(cols[0]), int(cols[-1]) + 1, int(rows[0]), int(rows[-1]) + 1
+
+
 def render_board_linear(
     camera: PinholeCamera,
     cfg: BoardConfig,
@@ -100,19 +148,27 @@ def render_board_linear(
     board_t,
     *,
     supersample: int = 3,
+    sampling: str = "jittered",
     blur_sigma_px: float = 0.0,
     occluders=None,
     paper_margin_m: float | None = None,
+    seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The noise-free reflectance image (H, W) float64 of the board with
     pose board → world ``(board_R, board_t)`` seen by ``camera`` (module
     docstring: sub-pixel rays, occluders, blur), and the true corner pixels
-    (N, 2) with their visibility (N,)."""
+    (N, 2) with their visibility (N,).  ``sampling``: "jittered" (the sub-pixel
+    positions drawn per pixel, seeded by ``seed``) or "regular" (the same
+    S×S grid in every pixel; its edge aliasing repeats along an edge, so the
+    corner errors of one view are alike)."""
     R = np.asarray(board_R, dtype=np.float64).reshape(3, 3)
     t = np.asarray(board_t, dtype=np.float64).reshape(3)
     s = int(supersample)
     if s < 1:
         raise ValueError("supersample must be ≥ 1")
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1])) if sampling == "jittered" else None
     bitmap = board_bitmap(cfg, _PIXELS_PER_SQUARE).astype(np.float32) / 255.0
     albedo = BLACK + (WHITE - BLACK) * bitmap
     bw, bh = board_size_m(cfg)
@@ -123,9 +179,11 @@ def render_board_linear(
     facing = float(np.dot(c - t, normal)) < 0  # the printed face looks along −z_board
     w, h = int(camera.width), int(camera.height)
     img = np.full((h, w), BACKGROUND, dtype=np.float64)
-    for y0 in range(0, h, _BLOCK_ROWS):
-        y1 = min(h, y0 + _BLOCK_ROWS)
-        d = _subpixel_rays(camera, y0, y1, s)
+    # The back of the sheet is background-coloured: nothing to trace then.
+    wx0, wx1, wy0, wy1 = _paper_window(camera, R, t, (-margin, -margin, bw + margin, bh + margin)) if facing else (0, 0, 0, 0)
+    for y0 in range(wy0, wy1, _BLOCK_ROWS):
+        y1 = min(wy1, y0 + _BLOCK_ROWS)
+        d = _subpixel_rays(camera, y0, y1, s, wx0, wx1, rng=rng)
         with np.errstate(divide="ignore", invalid="ignore"):
             dist = np.dot(t - c, normal) / (d @ normal)
         hit = np.isfinite(dist) & (dist > 0)
@@ -138,7 +196,7 @@ def render_board_linear(
             row = np.floor(p[:, 1] / pitch).astype(np.int64)
             on_board = hit & (col >= 0) & (col < albedo.shape[1]) & (row >= 0) & (row < albedo.shape[0])
             val[on_board] = albedo[row[on_board], col[on_board]]
-        img[y0:y1] = val.reshape(y1 - y0, w, s * s).mean(axis=-1)
+        img[y0:y1, wx0:wx1] = val.reshape(y1 - y0, wx1 - wx0, s * s).mean(axis=-1)
     if occluders:
         mask = np.zeros((h, w), dtype=np.uint8)
         for poly in occluders:
@@ -163,6 +221,7 @@ def render_board(
     board_t,
     *,
     supersample: int = 3,
+    sampling: str = "jittered",
     blur_sigma_px: float = 0.0,
     noise_dn: float = 1.0,
     exposure: float = 1.0,
@@ -174,10 +233,11 @@ def render_board(
     ``camera`` as an 8-bit image.  ``occluders``: polygons in pixel
     coordinates painted with the occluder's reflectance (a hand, a clamp);
     ``paper_margin_m``: white border around the board (default one square).
-    Noise is seeded by ``seed``."""
+    Noise and the sub-pixel jitter (``sampling``, see
+    :func:`render_board_linear`) are seeded by ``seed``."""
     img, corners, visible = render_board_linear(
-        camera, cfg, board_R, board_t, supersample=supersample, blur_sigma_px=blur_sigma_px,
-        occluders=occluders, paper_margin_m=paper_margin_m,
+        camera, cfg, board_R, board_t, supersample=supersample, sampling=sampling, blur_sigma_px=blur_sigma_px,
+        occluders=occluders, paper_margin_m=paper_margin_m, seed=seed,
     )
     rng = np.random.default_rng(seed)
     dn = img * (255.0 * float(exposure)) + rng.normal(0.0, float(noise_dn), size=img.shape)
@@ -205,11 +265,11 @@ def board_raw_frame(
     reflectance lit to ``radiance`` (grey, per unit reflectance), exposed on
     the Bayer ``sensor`` (:func:`.sensor.expose`: shot and read noise, ADC)
     for ``exposure_s`` and encoded by :func:`.dng.dng_bytes`.  The sensor's
-    size is the camera's; noise is seeded by ``seed``."""
+    size is the camera's; noise and sub-pixel jitter are seeded by ``seed``."""
     from .dng import dng_bytes
     from .sensor import expose
 
-    img, _corners, _visible = render_board_linear(camera, cfg, board_R, board_t, supersample=supersample, blur_sigma_px=blur_sigma_px)
+    img, _corners, _visible = render_board_linear(camera, cfg, board_R, board_t, supersample=supersample, blur_sigma_px=blur_sigma_px, seed=seed)
     rad = np.repeat((img * float(radiance))[..., None], 3, axis=-1)
     raw = expose(rad, float(exposure_s), sensor, np.random.default_rng(seed))
     return dng_bytes(raw, sensor, exposure_s=float(exposure_s), iso=int(iso), serial=serial)
@@ -259,7 +319,7 @@ DOME_BOARD_POSES = ((0, 0, 0), (20, 0, 15), (20, 90, -20), (20, 180, 30), (20, 2
 def render_dome_frames(cameras: dict, cfg: BoardConfig, poses=DOME_BOARD_POSES, *, seed: int = 0, **render) -> dict:
     """Views of the board on the holder in each of ``poses`` (see
     :data:`DOME_BOARD_POSES`) by every camera: {camera: {frame: BoardView}}.
-    Frame i's noise is seeded by (seed, camera index, i)."""
+    Frame i's noise and jitter are seeded by (seed, camera index, i)."""
     from ...geometry.charuco import board_pose_on_holder
 
     out = {}
