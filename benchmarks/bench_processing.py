@@ -1,6 +1,6 @@
 """Processing speed, memory and HDR quality against baselines measured in the same run.
 
-    python benchmarks/bench_processing.py [--smoke]
+    python benchmarks/bench_processing.py [--smoke | --full] [--workers N]
 
 Speed (images per second, ratio = btfkit time / baseline time):
 - raw decode: ``decode_raw`` (half-size CFA binning) vs rawpy's own
@@ -9,7 +9,12 @@ Speed (images per second, ratio = btfkit time / baseline time):
 - rectification: ``sample_channels_at`` (per-CFA-site bilinear) vs one plain
   ``cv2.remap`` of the RGB image at the same positions;
 - cube build memory: traced peak of streaming V×L images into a cube
-  (``create_cube``) against the cube's size.
+  (``create_cube``) against the cube's size;
+- cube build end to end (``build_cube``, process pool and staging file) of
+  a synthetic dome: peak resident memory of the process tree, wall time and
+  peak disk against the bound of :mod:`btfkit.processing.build`.  ``--full``
+  builds the full-size cube, 81 × 81 directions × 256² texels RGB, from
+  1280 × 960 DNGs (minutes); the other modes build a scaled one.
 
 HDR quality on the same simulated brackets (shot + read noise, 4 stops
 apart, a ramp of rates over 5 decades): relative bias and noise of the
@@ -21,7 +26,11 @@ MergeRobertson given the same data quantised to 8 bits with a linear response
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
 import tempfile
+import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -128,6 +137,216 @@ def bench_build_memory(work: Path, V: int, L: int, R: int):
             f"peak {peak / 2**20:.0f} MiB of a {nbytes / 2**20:.0f} MiB cube (ratio = peak/cube)")
 
 
+# -- end-to-end build: synthetic dome, process tree memory, disk -------------
+
+def synthetic_dome(folder: Path, n_dirs: int, rows: int, width: int, height: int, *, bracket_every: int = 9, seed: int = 5):
+    """A capture dataset of ``n_dirs`` cameras × ``n_dirs`` lights on the Bonn
+    81 directions (cameras at 0.6 m, lights at 0.5 m, looking at a rows²
+    texel sample of 0.5 mm pitch that fills ~70 % of the image height) and
+    its calibration.  Rendering 81 × 81 frames would take hours, so every
+    pair reuses a few DNGs: most pairs one 10 ms frame (two mosaics,
+    alternating), every ``bracket_every``-th pair three brackets 2 stops
+    apart of a scene with saturated highlights.  The manifest lists one
+    frame per (camera, light, bracket), as a capture would."""
+    from btfkit.geometry import PinholeCamera, SampleGrid, bonn81, look_at
+    from btfkit.rig.sim.dng import dng_bytes
+    from btfkit.rig.sim.sensor import SensorModel, expose
+    from btfkit.store.calibration import Calibration, CameraCalibration, LightCalibration
+    from btfkit.store.dataset import open_dataset, sha256_file
+
+    dirs = bonn81().vectors[:n_dirs]
+    grid = SampleGrid(rows, rows, 0.0005)
+    sensor = SensorModel(width=width, height=height)
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:height, 0:width] / max(width, height)
+    texture = 0.05 + 0.3 * (0.5 + 0.5 * np.sin(40 * xx) * np.cos(30 * yy))
+    scene = np.repeat(texture[..., None], 3, -1) * np.array([1.0, 0.8, 0.6])
+    shiny = scene.copy()
+    shiny[(xx - 0.4) ** 2 + (yy - 0.35) ** 2 < 0.01] = 6.0  # a highlight 2 stops over full scale at 10 ms
+    raw = folder / "raw" / "shared"
+    raw.mkdir(parents=True)
+    shots = {}
+    for name, img, times in (("a", scene, [0.01]), ("b", scene[::-1], [0.01]), ("h", shiny, [0.01, 0.0025, 0.000625])):
+        shots[name] = []
+        for k, t in enumerate(times):
+            rel = f"raw/shared/{name}_b{k}.dng"
+            (folder / rel).write_bytes(dng_bytes(expose(img, t, sensor, rng), sensor, exposure_s=t, iso=100))
+            shots[name].append((rel, t, sha256_file(folder / rel), (folder / rel).stat().st_size))
+    f = 0.7 * height * 0.6 / grid.height
+    K = [[f, 0, width / 2 - 0.5], [0, f, height / 2 - 0.5], [0, 0, 1]]
+    k_cam = np.asarray(sensor.sensitivity) / sensor.gain_e_per_dn  # DN/s per unit radiance
+    cams = [CameraCalibration(f"C{i:02d}", f"S{i:02d}", PinholeCamera(K, np.zeros(5), *look_at(0.6 * d, (0, 0, 0), (0, 0, 1)),
+                                                                       width, height, f"C{i:02d}"), k_cam)
+            for i, d in enumerate(dirs)]
+    lights = [LightCalibration(f"L{i:02d}", 0.5 * d, np.ones(3)) for i, d in enumerate(dirs)]
+    frames = []
+    for v, c in enumerate(cams):
+        for l, li in enumerate(lights):
+            name = "h" if (v * n_dirs + l) % bracket_every == 0 else "ab"[(v + l) % 2]
+            for k, (rel, t, sha, size) in enumerate(shots[name]):
+                frames.append({"file": rel, "sha256": sha, "size": size, "camera": c.id, "serial": c.serial,
+                               "light": li.id, "exposure_s": t, "iso": 100, "bracket": k})
+    manifest = {"format": "btfkit-dataset", "version": 1, "session_id": "synthetic-full", "sample_id": "synthetic",
+                "rig": {}, "plan": {}, "frames": frames}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    return open_dataset(folder), Calibration(cams, lights, grid, source="synthetic"), sensor
+
+
+def _proc_tree(root: int) -> list[int]:
+    """``root`` and its descendants (the pool's forkserver and workers)."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    tree, frontier = [root], [root]
+    while frontier:
+        frontier = [p for p, pp in parent.items() if pp in frontier]
+        tree += frontier
+    return tree
+
+
+def _status_kib(pid: int, keys=("VmRSS", "VmHWM")) -> dict:
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                k = line.split(":", 1)[0]
+                if k in keys:
+                    out[k] = int(line.split()[1])
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    out["Pss"] = int(line.split()[1])
+    except OSError:
+        pass
+    return out
+
+
+def _disk_bytes(folder: Path) -> int:
+    """Bytes allocated under ``folder`` (the staging files are sparse until written)."""
+    total = 0
+    for root, _dirs, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(root, name)).st_blocks * 512
+            except OSError:
+                pass
+    return total
+
+
+class TreeSampler(threading.Thread):
+    """Samples the resident memory of this process and its descendants and
+    the disk used under a folder every ``period`` seconds.  Peaks shorter
+    than a period can be missed by the summed RSS; each process's own
+    high-water mark (VmHWM, exact) is kept as well, and their sum bounds
+    the concurrent peak from above."""
+
+    def __init__(self, folder: Path, period: float = 0.2):
+        super().__init__(daemon=True)
+        self.folder, self.period = folder, period
+        self.peak_rss = self.peak_pss = self.peak_disk = 0
+        self.hwm: dict[int, int] = {}
+        self._halt = threading.Event()
+
+    def sample(self):
+        rss = pss = 0
+        for pid in _proc_tree(os.getpid()):
+            s = _status_kib(pid)
+            rss += s.get("VmRSS", 0) * 1024
+            pss += s.get("Pss", 0) * 1024
+            self.hwm[pid] = max(self.hwm.get(pid, 0), s.get("VmHWM", 0) * 1024)
+        self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+        self.peak_disk = max(self.peak_disk, _disk_bytes(self.folder))
+
+    def run(self):
+        while not self._halt.wait(self.period):
+            self.sample()
+
+    def stop(self):
+        self._halt.set()
+        self.join()
+        self.sample()
+
+
+def stated_bound(workers: int, width: int, height: int, brackets: int, image_bytes: int, memory_bytes: int) -> int:
+    """The memory bound of :mod:`btfkit.processing.build`'s docstring for
+    this build, without the interpreters and libraries themselves: the
+    larger of the pairs phase and the rechunk phase."""
+    pair = (4 * brackets + 8 * 4) * (height // 2) * (width // 2) * 3
+    return max(workers * pair + 2 * workers * image_bytes, 3 * memory_bytes)
+
+
+def bench_build_full(work: Path, n_dirs: int, rows: int, width: int, height: int, workers: int, *, verbose: bool = False):
+    """build_cube of a synthetic dome (see :func:`synthetic_dome`) under a
+    :class:`TreeSampler`; returns a dict of the measurements."""
+    import resource
+
+    from btfkit.processing.build import build_cube
+    from btfkit.processing.options import ProcessingOptions
+
+    t0 = time.perf_counter()
+    ds, cal, sensor = synthetic_dome(work / "session", n_dirs, rows, width, height)
+    t_setup = time.perf_counter() - t0
+    opt = ProcessingOptions()
+    out = work / "out"
+    out.mkdir(parents=True)
+    sampler = TreeSampler(out)
+    sampler.sample()
+    baseline = sampler.peak_rss
+    pairs = n_dirs * n_dirs
+    phase = {}
+
+    def progress(done, total):
+        if done == pairs:
+            phase["pairs_s"] = time.perf_counter() - t1
+        if verbose and (done % max(1, total // 20) == 0 or done == total):
+            print(f"  {done}/{total} {time.perf_counter() - t1:7.1f} s  rss {sampler.peak_rss / 2**20:6.0f} MiB"
+                  f"  disk {sampler.peak_disk / 2**30:5.2f} GiB", file=sys.stderr, flush=True)
+
+    sampler.start()
+    t1 = time.perf_counter()
+    try:
+        cube = build_cube(ds, cal, out / "cube.zarr", config=opt, gain_e_per_dn=sensor.gain_e_per_dn,
+                          read_noise_dn=sensor.read_noise_e / sensor.gain_e_per_dn, workers=workers,
+                          progress=progress, on_warning=lambda m: None)
+    finally:
+        wall = time.perf_counter() - t1
+        sampler.stop()
+    assert cube.shape == (n_dirs, n_dirs, rows, rows, 3)
+    nbytes = pairs * rows * rows * 3 * 4
+    return {
+        "cube": f"{n_dirs}×{n_dirs}×{rows}²×3", "images": f"{width}×{height}", "workers": workers,
+        "cube_bytes": nbytes, "mask_bytes": pairs * rows * rows,
+        "setup_s": t_setup, "wall_s": wall, "pairs_s": phase.get("pairs_s", wall),
+        "peak_rss": sampler.peak_rss, "peak_pss": sampler.peak_pss, "rss_before": baseline,
+        "sum_hwm": sum(sampler.hwm.values()), "processes": len(sampler.hwm),
+        "main_maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "peak_disk": sampler.peak_disk, "cube_disk": _disk_bytes(out),
+        "bound": stated_bound(workers, width, height, 3, rows * rows * 3 * 4, opt.memory_bytes),
+    }
+
+
+def _size(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB" if abs(n) >= 2**30 else f"{n / 2**20:.0f} MiB"
+
+
+def print_build(r: dict):
+    print(f"cube build, end to end: {r['cube']} from {r['images']} DNGs, {r['workers']} workers")
+    print(f"  cube {_size(r['cube_bytes'])} float32 + {_size(r['mask_bytes'])} mask;"
+          f" wall {r['wall_s']:.0f} s ({r['pairs_s']:.0f} s pairs, {r['wall_s'] - r['pairs_s']:.0f} s rechunk);"
+          f" setup {r['setup_s']:.0f} s")
+    print(f"  peak RSS, process tree (sampled, {r['processes']} processes): {_size(r['peak_rss'])}"
+          f" (PSS {_size(r['peak_pss'])}; {_size(r['rss_before'])} before the build);"
+          f" sum of per-process high-water marks {_size(r['sum_hwm'])}; main process {_size(r['main_maxrss'])}")
+    print(f"  stated bound (build.py, without interpreters): {_size(r['bound'])};"
+          f" peak RSS − RSS before = {_size(r['peak_rss'] - r['rss_before'])}")
+    print(f"  disk: peak {_size(r['peak_disk'])} beside the output (staging + cube), cube {_size(r['cube_disk'])}")
+
+
 def hdr_table(n: int):
     import cv2
 
@@ -163,10 +382,19 @@ def hdr_table(n: int):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, runs in seconds")
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--smoke", action="store_true", help="tiny sizes, runs in seconds")
+    size.add_argument("--full", action="store_true",
+                      help="only the end-to-end build of a full-size cube (81×81×256²; minutes, ~8 GiB of disk)")
+    ap.add_argument("--workers", type=int, default=None, help="build workers (default: the CPU count)")
+    ap.add_argument("--tmp", default=None, help="folder for the temporary dataset and cube (default: the system's)")
     a = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
+    workers = a.workers or os.cpu_count() or 1
+    with tempfile.TemporaryDirectory(dir=a.tmp) as tmp:
         work = Path(tmp)
+        if a.full:
+            print_build(bench_build_full(work, 81, 256, 1280, 960, workers, verbose=True))
+            return
         if a.smoke:
             rows = [bench_decode(work, 128, 96, 4), bench_merge(96, 128, 2), bench_rectify(96, 128, 32, 3),
                     bench_build_memory(work, 5, 5, 64)]
@@ -175,6 +403,7 @@ def main(argv=None):
             rows = [bench_decode(work, 640, 480, 20), bench_merge(480, 640, 5), bench_rectify(480, 640, 256, 10),
                     bench_build_memory(work, 81, 81, 128)]
             n = 5000
+        build = bench_build_full(work / "e2e", *((3, 32, 128, 96) if a.smoke else (9, 256, 1280, 960)), workers)
         print(f"{'stage':<24} {'size':<18} {'rate':>10} {'unit':<10} {'ratio':>7}  baseline")
         print("-" * 100)
         for name, size, rate, unit, ratio, note in rows:
@@ -187,6 +416,8 @@ def main(argv=None):
         for name, bias, noise in hdr:
             cells = " ".join("            -" if not np.isfinite(b) else f"{100 * b:+5.1f}/{100 * s:5.1f}%" for b, s in zip(bias, noise))
             print(f"{name:<22} {cells}")
+        print()
+        print_build(build)
 
 
 if __name__ == "__main__":

@@ -62,3 +62,34 @@ def test_resampled_onto_bonn81(dot_cube, build_dot_cube, tmp_path):
             np.testing.assert_array_equal(data[i, j], src[a, b])
     np.testing.assert_allclose(cube.view_dirs[:, 0, 0], t.astype(np.float32))
     assert cube.attrs["resampled"]["interpolation"] == "nearest"
+
+
+def test_grid_with_more_texels_than_cv2_remap_takes(dot_session):
+    """cv2.remap refuses maps of 32767 pixels or more a side; a 182² grid
+    (33124 texels, as a 256² one) is sampled in bands and gives, texel for
+    texel, what the 180² grid (32400, one call) of the same pitch gives: its
+    centres are the inner ones of the larger grid."""
+    import dataclasses
+
+    from btfkit.geometry import SampleGrid
+    from btfkit.processing.build import PairJob, process_pair
+    from btfkit.store.dataset import open_dataset
+
+    dome, session = dot_session
+    ds = open_dataset(session)
+    cal = dome.true_calibration()
+    sc = dome.sensor_cfg
+    cam = cal.cameras[0].id
+    frames = ds.frames_for(cam, "L00")
+    pitch = cal.grid.width / 182
+
+    def pair(n):
+        c = dataclasses.replace(cal, grid=SampleGrid(n, n, pitch))
+        return process_pair(PairJob(0, 0, [str(ds.frame_path(f)) for f in frames], [f.exposure_s for f in frames], c,
+                                    cam, "L00", sc.gain_e_per_dn, sc.read_noise_e / sc.gain_e_per_dn))
+
+    big, small = pair(182), pair(180)
+    assert big.values.shape == (182, 182, 3)
+    np.testing.assert_array_equal(big.values[1:-1, 1:-1], small.values)
+    np.testing.assert_array_equal(big.mask[1:-1, 1:-1], small.mask)
+    assert (small.mask == 0).mean() > 0.5  # the comparison is over measured texels

@@ -17,18 +17,22 @@ Optionally the cube is resampled onto a canonical direction set
 Streaming and memory.  Pairs run in a process pool, at most 2 × workers in
 flight; each finished (camera, light) image is written at once to the
 cube's staging file (:class:`btfkit.store.cube.CubeWriter`), which is then
-rechunked block by block.  Peak memory is therefore about
+rechunked block by block, after the pool has shut down.  Peak memory is
+therefore about the larger of
 
     workers × one pair (its decoded brackets, float32, plus the merge's
-              float64 temporaries: ≈ (4 + 8·4)·H/2·W/2·3 bytes)
-  + 2 × workers finished texel images (rows·cols·3 float32)
-  + 2 × ``memory_bytes`` (one staging block and zarr's encoded copy of it)
-  + with resampling, the per-texel direction maps ((V + L)·rows·cols·3 float32),
+              float64 temporaries: ≈ (4·B + 8·4)·H/2·W/2·3 bytes, B brackets)
+  + 2 × workers finished texel images (rows·cols·3 float32)        (pairs)
 
-independent of the number of (camera, light) pairs: a 256² × 81 × 81 RGB
-cube (1.5 GiB float32) builds in well under 2 GiB with 2 workers and
-640 × 480 images.  Disk: the staging file (the cube's uncompressed size)
-until the end.
+    3 × ``memory_bytes`` (one staging block, zarr's contiguous and
+              compressed copies of its chunks)                     (rechunk)
+
+plus, with resampling, the per-texel direction maps ((V + L)·rows·cols·3
+float32) and each process's interpreter and libraries, independent of the
+number of (camera, light) pairs.  Measured for a 256² × 81 × 81 RGB cube
+(4.8 GiB float32) from 1280 × 960 images with 2 workers: 954 MiB for the
+whole process tree (docs/processing.md).  Disk: the staging file (the
+cube's uncompressed size) until the end.
 """
 
 from __future__ import annotations

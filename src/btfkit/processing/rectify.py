@@ -79,13 +79,20 @@ def sample_channels_at(image: np.ndarray, px_full: np.ndarray, offsets: np.ndarr
     return np.stack(out, axis=-1)
 
 
+REMAP_MAX = 32000  # points per cv2.remap call (its maps must be shorter than 32767)
+
+
 def sample_at(image: np.ndarray, px: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` (h, w[, C]) at pixel positions (..., 2);
     NaN outside the image."""
     shape = px.shape[:-1]
     m = np.ascontiguousarray(px.reshape(-1, 1, 2).astype(np.float32))
     img = np.ascontiguousarray(image, dtype=np.float32)
-    out = cv2.remap(img, m[..., 0], m[..., 1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    # cv2.remap takes maps shorter than SHRT_MAX (32767) pixels: sample in pieces
+    pieces = [cv2.remap(img, m[i : i + REMAP_MAX, :, 0], m[i : i + REMAP_MAX, :, 1], interpolation=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+              for i in range(0, max(len(m), 1), REMAP_MAX)]
+    out = np.concatenate(pieces, axis=0) if len(pieces) > 1 else pieces[0]
     return out.reshape(*shape, *img.shape[2:])
 
 

@@ -19,10 +19,12 @@ tiles (:meth:`CubeWriter.write_tile`); image-ordered sources (processing,
 one (view, light) image at a time) write images (:meth:`CubeWriter.write_image`)
 into an uncompressed staging file laid out block by block (a block is a
 stripe of whole tiles, every direction), which :meth:`CubeWriter.commit`
-rechunks one block at a time.  Memory: one block (``block_bytes``, 256 MiB
-by default, at least one tile of every direction) plus zarr's encoded copy
-of its chunks; disk: the staging file (the cube's uncompressed size) beside
-the output until the commit.  Everything is written into a temporary folder
+rechunks one block at a time.  Memory: about 3 × one block (``block_bytes``,
+256 MiB by default, at least one tile of every direction): the block, and
+zarr's contiguous and compressed copies of its chunks (measured: a 928 MiB
+high-water mark, interpreter included, committing an 81 × 81 × 256² cube);
+disk: the staging file (the cube's uncompressed size) beside the output
+until the commit.  Everything is written into a temporary folder
 beside the target, fsynced and renamed into place only when complete.
 """
 
