@@ -20,10 +20,11 @@ wall time is compared with both, measured in the same run.
 
 The simulated cameras run in the benchmark's own process, so their work
 competes with the client's for the CPU: the faster the scaled clock, the
-more that shows (on 2 cores, 81 cameras: about 1.03× at ``--scale 0.25``,
-1.2-1.4× at 0.1; 8 cameras: 1.00× at 0.1).
+more that shows (on 2 cores, 81 cameras × 81 lights: 1.025× at the default
+``--scale 0.5``, 1.035-1.06× at 0.25, 1.2-1.4× at 0.1; 8 cameras: 1.00× at
+0.1).
 
-    python benchmarks/bench_session.py              # 81 cameras, 81 lights, 3 brackets (about 6 minutes)
+    python benchmarks/bench_session.py              # 81 cameras, 81 lights, 3 brackets (about 12 minutes)
     python benchmarks/bench_session.py --smoke      # seconds
 """
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
     p.add_argument("--real-mb", type=float, default=25.0, help="real raw file size, MB")
     p.add_argument("--real-mbps", type=float, default=35.0, help="real bus bandwidth, MB/s")
     p.add_argument("--size-kb", type=float, default=128.0, help="simulated object size, kB")
-    p.add_argument("--scale", type=float, default=0.25, help="simulated seconds per real second")
+    p.add_argument("--scale", type=float, default=0.5, help="simulated seconds per real second")
     p.add_argument("--out", default=None, help="dataset folder (default: a temporary one)")
     a = p.parse_args(argv)
     if a.smoke:
