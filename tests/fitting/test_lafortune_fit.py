@@ -450,10 +450,14 @@ def test_inline_lobe_kernel_matches_reflectance():
     p = wi * wr
     b = np.abs(c @ p.T)
     spread = np.abs(c) @ np.abs(p).T
+    # values below exp(LOG_VALUE_MIN) ≈ 1e-304 are flushed to zero (the slow
+    # path of exp for subnormal results is avoided); above, the bound holds
+    tiny = ref < np.exp(lf.LOG_VALUE_MIN) * (1 + 1e-9)
+    assert np.all(v[tiny] <= np.exp(lf.LOG_VALUE_MIN) * (1 + 1e-9))
     rel = np.abs(v - ref) / np.where(ref > 0, ref, 1.0)
     bound = 4 * np.finfo(float).eps * (1 + n[:, None] * spread / np.maximum(b, 1e-300))
-    np.testing.assert_array_less(rel, bound)
-    assert np.array_equal(v == 0, ref == 0)
+    np.testing.assert_array_less(rel[~tiny], bound[~tiny])
+    assert np.array_equal((v == 0)[~tiny], (ref == 0)[~tiny])
 
 
 # --- fit_texels, options ------------------------------------------------------------

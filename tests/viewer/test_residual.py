@@ -159,6 +159,8 @@ def test_render_reproduces_cube_at_measured_directions(gl_ctx, fitted):
 
 
 def test_missing_source_cube_renders_without_residual(fitted, tmp_path, caplog):
+    """A fit without its residual's direction tables (written before they were
+    stored) whose cube is gone: rendered without the residual, with a warning."""
     import shutil
 
     from btfkit.errors import DataError
@@ -166,6 +168,8 @@ def test_missing_source_cube_renders_without_residual(fitted, tmp_path, caplog):
     _, fit_path = fitted
     copy = tmp_path / "fit"
     shutil.copytree(fit_path, copy)
+    for name in ("view_dirs", "light_dirs"):
+        shutil.rmtree(copy / "params.zarr" / name)
     import zarr
 
     g = zarr.open_group(str(copy / "params.zarr"), mode="r+")
@@ -181,3 +185,25 @@ def test_cube_directions_are_the_mean_directions(fitted):
     lights, views = cube_directions(cube)
     np.testing.assert_allclose(lights, cube.light_dirs[:, 0, 0], atol=1e-6)
     np.testing.assert_allclose(views, cube.view_dirs[:, 0, 0], atol=1e-6)
+
+
+def test_fit_with_residual_carries_its_direction_tables(fitted, tmp_path):
+    """A fit's residual renders without its cube: the fit stores the direction tables."""
+    import shutil
+
+    from btfkit.store.fit import read_fit
+    from btfkit.viewer.material import load_material
+
+    cube, fit_dir = fitted
+    f = read_fit(fit_dir)
+    assert f.residual_rank > 0
+    assert f.view_dirs.shape == (cube.n_views, 3) and f.light_dirs.shape == (cube.n_lights, 3)
+    np.testing.assert_allclose(np.linalg.norm(f.view_dirs, axis=1), 1.0, atol=1e-6)
+    moved = tmp_path / "fit"
+    shutil.copytree(fit_dir, moved)
+    import zarr
+
+    g = zarr.open_group(store=str(moved / "params.zarr"), mode="r+")
+    g.attrs["source"] = str(tmp_path / "no-such-cube.zarr")  # the fit alone: its cube out of reach
+    mat = load_material(moved)
+    assert mat.residual is not None

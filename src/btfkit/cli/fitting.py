@@ -1,4 +1,5 @@
-"""``btfkit fit``: per-texel Lafortune fits of a cube."""
+"""``btfkit fit``: per-texel Lafortune fits of a cube; ``btfkit fit bench``:
+the speed/accuracy benchmark of the modes (:mod:`btfkit.fitting.bench`)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes (and a residual) to a cube")
-    f.add_argument("cube", help="cube folder")
-    f.add_argument("--out", required=True, help="fit folder (a rerun resumes the tiles already done)")
+    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes (and a residual) to a cube",
+                       description="btfkit fit CUBE --out FIT [options]  |  btfkit fit bench [bench options]")
+    f.add_argument("cube", help="cube folder, or 'bench' to run the speed/accuracy benchmark")
+    f.add_argument("--out", default=None, help="fit folder (a rerun resumes the tiles already done); required")
     f.add_argument("--mode", choices=["fast", "balanced", "accurate"], default="balanced",
                    help="speed/accuracy trade (docs/fitting.md)")
     f.add_argument("--lobes", type=int, default=1, choices=[0, 1, 2, 3],
@@ -29,7 +31,15 @@ def register(sub) -> None:
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
-    f.add_argument("--json", action="store_true", help="print the summary as JSON")
+    f.add_argument("--json", action="store_true", help="print the summary (bench: the rows) as JSON")
+    b = f.add_argument_group("bench", "options of 'btfkit fit bench' (docs/fitting.md, Speed and accuracy)")
+    size = b.add_mutually_exclusive_group()
+    size.add_argument("--smoke", action="store_true", help="a tiny cube (seconds)")
+    size.add_argument("--full", action="store_true", help="256x256 texels x 81x81 directions (many minutes)")
+    b.add_argument("--rows", type=int, default=None, help="texel rows = columns of the benchmark cube")
+    b.add_argument("--step", type=int, default=None, help="every step-th Bonn 81 direction as view and light")
+    b.add_argument("--noise", type=float, default=0.01, help="noise, relative to the clean cube's rms")
+    b.add_argument("--plot", default=None, help="write the Pareto plot (PNG) here")
     f.set_defaults(run=_cmd_fit)
 
 
@@ -52,9 +62,30 @@ def _options(a, cube):
                       select=select, tolerance=a.tolerance, residual_rank=rank, clusters=a.clusters, seed=a.seed)
 
 
+def _cmd_bench(a) -> int:
+    import sys
+
+    from ..fitting.bench import format_table, pareto_plot, run_bench, to_json
+
+    size = "smoke" if a.smoke else "full" if a.full else "default"
+    say = None if a.json else (lambda m: print(f"... {m}", file=sys.stderr, flush=True))
+    result = run_bench(size, workers=a.workers or 2, noise=a.noise, rows=a.rows, step=a.step, seed=a.seed,
+                       progress=say)
+    print(to_json(result) if a.json else format_table(result))
+    if a.plot:
+        pareto_plot(result, a.plot)
+    return 0
+
+
 def _cmd_fit(a) -> int:
+    from ..errors import ConfigError
     from ..fitting.driver import fit_cube
     from ..store.cube import open_cube
+
+    if a.cube == "bench":
+        return _cmd_bench(a)
+    if a.out is None:
+        raise ConfigError("btfkit fit: --out FIT is required")
 
     cube = open_cube(a.cube)
     opts = _options(a, cube)

@@ -7,14 +7,28 @@ at once: the lobe values, Jacobians and normal equations are stacked arrays
 and one ``np.linalg.solve`` call takes every texel's step.
 
 Step (Levenberg 1944, Marquardt 1963): (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr, taken
-when it lowers the texel's cost (λ /= 3) and refused otherwise (λ *= 4).
-J is Kaufman's approximation of the Jacobian of the variable-projection
-residual, the lobe derivative projected off the span of the free linear
-columns (Kaufman, "A variable projection method for solving separable
-nonlinear least squares problems", BIT 15, 1975); it keeps the step from
-fighting the re-solved albedos.  Steps are clipped to the bounds of
-``lafortune_fit`` (a projected LM) and the first lobe is renormalised to
-max|C| = 1 after every step, which does not change the cost.
+when it lowers the texel's cost (λ /= 3) and refused otherwise (λ *= 4; the
+normal equations of a refused step are reused).  J is Kaufman's
+approximation of the Jacobian of the variable-projection residual, the lobe
+derivative projected off the span of the free linear columns (Kaufman, "A
+variable projection method for solving separable nonlinear least squares
+problems", BIT 15, 1975); it keeps the step from fighting the re-solved
+albedos.  With G = √w·a·∂S/∂x and Q = √w·[a, a·S] the free columns,
+JᵀJ = Σ_c α_c² (GᵀG − GᵀQ (QᵀQ)⁻¹ QᵀG) and Jᵀr = −Σ_c α_c (Gᵀr_c −
+GᵀQ (QᵀQ)⁻¹ Qᵀr_c): one product [G Q]ᵀ[G Q r] per texel gives every term,
+so the long direction axis is reduced once per step.  Steps are clipped to
+the bounds of ``lafortune_fit`` (a projected LM) and the first lobe is
+renormalised to max|C| = 1 after every step, which does not change the cost.
+
+Direction subsets (when the tile has more directions than
+``fast_directions`` + ``fast_highlight_directions``): the starts are
+screened and a first LM pass runs on a stratified subset
+(:func:`samples.stratified_directions`, weighted so that its cost estimates
+the cost over all directions); a second pass refines each texel on the
+``fast_highlight_directions`` directions where its fitted lobes are largest
+(all samples there, weight 1: they carry the lobe shape) plus the
+stratified subset re-weighted to stand for the remaining directions.  ρ, the
+rmse and the cost are then computed on all directions.
 
 Warm starts: every texel begins at the best, by cost, of the options'
 starts (or of given candidates); a second pass then offers each texel its
@@ -32,15 +46,26 @@ import numpy as np
 from ..reflectance import BASE_MIN
 from . import lafortune_fit as lf
 from .options import FitOptions, FitStatus
-from .samples import TileSamples
+from .samples import TileSamples, stratified_directions
 
 __all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched"]
 
-#: texels per block of the Jacobian arrays (T·D·C·P floats each)
-_BLOCK = 128
+#: texels per block of the all-direction evaluations (cache-sized temporaries)
+_BLOCK = 32
 _LAMBDA0 = 1e-3
 _LAMBDA_MAX = 1e12
 _TWO_PI = 2.0 * math.pi
+#: the working set of an LM pass is compacted when fewer texels than this
+#: fraction of it are still iterating (a copy costs about one evaluation)
+_COMPACT = 0.6
+#: loose relative tolerance of the first pass when a refinement pass follows
+_SCREEN_PASS_XTOL = 1e-4
+#: below this fraction of Σ w y² the cost is summed from the residual
+#: (cancellation in the normal-equation form loses ~1e−16 of Σ w y²)
+_EXACT_COST = 1e-6
+#: an accepted step whose cost decrease is below this fraction of the noise
+#: variance (cost / values) ends a texel's iterations
+_CHI2_STOP = 1e-3
 
 
 @dataclass
@@ -66,19 +91,25 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
     and right side (s_ay, s_sy); all arguments broadcast (s_max may be inf).
     The minimum of a convex quadratic on a box is the unconstrained one when
     feasible, else the best of the clipped one-variable minima on the edges."""
+    s_aa, s_as, s_ss, s_ay, s_sy = np.broadcast_arrays(s_aa, s_as, s_ss, s_ay, s_sy)
     det = s_aa * s_ss - s_as * s_as
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ok = det > lf._COLLINEAR * s_aa * s_ss
-        rd = np.where(ok, (s_ss * s_ay - s_as * s_sy) / np.where(ok, det, 1.0), -1.0)
-        rs = np.where(ok, (s_aa * s_sy - s_as * s_ay) / np.where(ok, det, 1.0), -1.0)
+        inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        rd = np.where(ok, (s_ss * s_ay - s_as * s_sy) * inv_det, -1.0)
+        rs = np.where(ok, (s_aa * s_sy - s_as * s_ay) * inv_det, -1.0)
         inv_aa = np.where(s_aa > 0, 1.0 / np.where(s_aa > 0, s_aa, 1.0), 0.0)
         inv_ss = np.where(s_ss > 0, 1.0 / np.where(s_ss > 0, s_ss, 1.0), 0.0)
     s_max = np.broadcast_to(s_max, np.shape(rd))
+    feasible = ok & (rd >= 0.0) & (rs >= 0.0) & (rs <= s_max)
+    if feasible.all():
+        return rd, rs
+    finite_max = np.where(np.isfinite(s_max), s_max, 0.0)
+    zero = np.zeros_like(rd)
     cands = [
-        (np.maximum(s_ay, 0.0) * inv_aa, np.zeros_like(rd)),
-        (np.zeros_like(rd), np.minimum(np.maximum(s_sy, 0.0) * inv_ss, s_max)),
-        (np.maximum(s_ay - np.where(np.isfinite(s_max), s_max, 0.0) * s_as, 0.0) * inv_aa,
-         np.where(np.isfinite(s_max), s_max, 0.0)),
+        (np.maximum(s_ay, 0.0) * inv_aa, zero),
+        (zero, np.minimum(np.maximum(s_sy, 0.0) * inv_ss, s_max)),
+        (np.maximum(s_ay - finite_max * s_as, 0.0) * inv_aa, finite_max),
     ]
     best_d, best_s = np.zeros_like(rd), np.zeros_like(rd)
     best_q = np.zeros_like(rd)
@@ -87,28 +118,55 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
             q = d * (d * s_aa + 2.0 * s * s_as - 2.0 * s_ay) + s * (s * s_ss - 2.0 * s_sy)
         better = q < best_q  # False where q is NaN: such a candidate is never taken
         best_d, best_s, best_q = np.where(better, d, best_d), np.where(better, s, best_s), np.where(better, q, best_q)
-    feasible = ok & (rd >= 0.0) & (rs >= 0.0) & (rs <= s_max)
     return np.where(feasible, rd, best_d), np.where(feasible, rs, best_s)
 
 
 class _Batch:
-    """The scaled problem of a set of texels: y/scale, w/mean(w)."""
+    """The scaled problem of a set of texels on a set of directions.
+
+    Held in √w-weighted form, channel axis before the direction axis:
+    yt = √w·y (T, C, D), at = √w·a (T, Cw, D) with Cw = 1 when the weights
+    are shared by the channels, pt = p transposed (T, 3, D).  The cost is
+    then Σ (yt − at·(ρ_d + α·S))², unweighted.
+    """
 
     def __init__(self, y, w, a, p, albedo_max, n_lobes, layout):
-        self.y, self.w, self.a, self.p = y, w, a, p
+        """From y (T, D, C), w (T, D, 1 or C), a (T, D), p (T, D, 3)."""
+        sw = np.sqrt(w)
+        at = np.swapaxes(sw * a[..., None], 1, 2)
+        yt = np.swapaxes(sw * y, 1, 2)
+        pt = np.swapaxes(p, 1, 2)
+        self._init(np.ascontiguousarray(yt), np.ascontiguousarray(at), np.ascontiguousarray(pt),
+                   albedo_max, n_lobes, layout)
+
+    @classmethod
+    def from_transposed(cls, yt, at, pt, albedo_max, n_lobes, layout) -> "_Batch":
+        b = object.__new__(cls)
+        b._init(yt, at, pt, albedo_max, n_lobes, layout)
+        return b
+
+    def _init(self, yt, at, pt, albedo_max, n_lobes, layout):
+        self.yt, self.at, self.pt = yt, at, pt
         self.albedo_max = albedo_max  # (T,)
-        self.n_lobes = n_lobes
-        self.layout = layout
-        self.wa2 = w * (a * a)[..., None]  # (T, D, C)
-        self.way = w * a[..., None] * y
-        self.s_aa = self.wa2.sum(axis=1)
-        self.s_ay = self.way.sum(axis=1)
+        self.n_lobes, self.layout = n_lobes, layout
+        at2 = at * at
+        # one product with S gives Σ at² S and Σ at yt S for every channel
+        self.stat = np.concatenate([at2, at * yt], axis=1)  # (T, Cw + C, D)
+        self.s_aa = at2.sum(axis=2)  # (T, Cw)
+        self.s_ay = np.einsum("tcd,tcd->tc", np.broadcast_to(at, yt.shape), yt)
+        self.s_yy = np.einsum("tcd,tcd->tc", yt, yt)
+        # values per texel (the cost's noise scale is cost / n_obs)
+        self.n_obs = np.count_nonzero(at, axis=(1, 2)) * (yt.shape[1] // at.shape[1])
+        self.unit = np.ones(len(yt))  # the cost of values at rms 1 (round-off test)
+
+    @property
+    def n_texels(self) -> int:
+        return self.yt.shape[0]
 
     def subset(self, idx) -> "_Batch":
         b = object.__new__(_Batch)
-        for name in ("y", "w", "a", "p", "albedo_max", "wa2", "way", "s_aa", "s_ay"):
+        for name in ("yt", "at", "pt", "albedo_max", "stat", "s_aa", "s_ay", "s_yy", "n_obs", "unit"):
             setattr(b, name, getattr(self, name)[idx])
-        b._pt = None if getattr(self, "_pt", None) is None else self._pt[idx]
         b.n_lobes, b.layout = self.n_lobes, self.layout
         return b
 
@@ -121,81 +179,117 @@ class _Batch:
         return c, np.exp(x[..., 3])
 
     def terms(self, x):
-        """Lobe values v (T, K, D), log b, max(b, BASE_MIN), C, n; the rules
-        of ``reflectance.lafortune.lobe_value`` (zero where b ≤ BASE_MIN)."""
+        """Lobe values v (T, K, D), log b, max(b, BASE_MIN), C, n."""
         c, n = self.lobes(x)
-        b = c @ self.pt  # (T, K, D)
-        bm = np.maximum(b, BASE_MIN)
-        logb = np.log(bm)
-        v = np.exp(n[..., None] * logb)
-        v *= b > BASE_MIN
+        v, logb, bm = lf.lobe_terms(c, n, self.pt)
         return v, logb, bm, c, n
-
-    @property
-    def pt(self):
-        """p transposed (T, 3, D), formed once."""
-        if getattr(self, "_pt", None) is None:
-            self._pt = np.ascontiguousarray(np.swapaxes(self.p, 1, 2))
-        return self._pt
 
     def column(self, v, n):
         """S (T, D) = g(n₁)·Σ_j v_j with g(n) = (n + 2)/(2π)."""
-        return v.sum(axis=1) * ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
+        s = v[:, 0] if v.shape[1] == 1 else v.sum(axis=1)
+        return s * ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
 
-    def albedos(self, s):
-        """Bounded (ρ_d, α) (T, C) for the lobe column S (T, D)."""
-        ss = np.stack([s, s * s], axis=1)  # (T, 2, D)
-        m = ss @ self.wa2  # (T, 2, C): Σ w a² S, Σ w a² S²
-        s_sy = (s[:, None, :] @ self.way)[:, 0]
-        return nnls2_batched(self.s_aa, m[:, 0], m[:, 1], self.s_ay, s_sy, self.albedo_max[:, None])
+    def albedos(self, s, stats=False):
+        """Bounded (ρ_d, α) (T, C) for the lobe column S (T, D); with
+        ``stats`` also (Σ at²S, Σ at²S², Σ at·yt·S)."""
+        cw = self.at.shape[1]
+        m = (self.stat @ s[..., None])[..., 0]  # (T, Cw + C)
+        s_ss = ((self.stat[:, :cw] @ (s * s)[..., None]))[..., 0]
+        rd, al = nnls2_batched(self.s_aa, m[:, :cw], s_ss, self.s_ay, m[:, cw:], self.albedo_max[:, None])
+        return (rd, al, (m[:, :cw], s_ss, m[:, cw:])) if stats else (rd, al)
 
     def residual(self, s, rho_d, al):
-        return self.y - self.a[..., None] * (rho_d[:, None, :] + s[..., None] * al[:, None, :])
+        """yt − at·(ρ_d + α·S) (T, C, D)."""
+        ats = self.at * s[:, None, :]
+        r = self.at * rho_d[..., None]
+        r += ats * al[..., None]
+        np.subtract(self.yt, r, out=r)
+        return r
 
-    def cost(self, x):
-        """Projected cost Σ w r² (T,) and (ρ_d, α, S)."""
-        v, _, _, _, n = self.terms(x)
-        s = self.column(v, n)
-        rho_d, al = self.albedos(s)
-        r = self.residual(s, rho_d, al)
-        f = np.sum(self.w * r * r, axis=(1, 2))
-        return np.where(np.isfinite(f), f, np.inf), rho_d, al, s
+    def cost(self, x, keep=False):
+        """Projected cost Σ w r² (T,) and (ρ_d, α, S).
 
-    def step_system(self, x):
-        """(JᵀJ, Jᵀr) (T, P, P), (T, P) in the solver's variables z."""
-        v, logb, bm, c, n = self.terms(x)
-        g1 = (n[:, 0] + 2.0) / _TWO_PI
+        From the normal equations, Σ_c [Σyt² − 2ρ_d Σat·yt − 2α Σat·yt·S +
+        ρ_d² Σat² + 2ρ_d α Σat²S + α² Σat²S²], which needs no pass over the
+        residual; where that is below ``_EXACT_COST`` of Σyt² (a near-exact
+        fit, whose digits it would lose to cancellation) from the residual.
+        ``keep`` also returns the lobe terms (v, log b, max(b, BASE_MIN)).
+        """
+        v, logb, bm, _, n = self.terms(x)
         s = self.column(v, n)
-        rho_d, al = self.albedos(s)
-        # dS/dC_jk = g₁ n_j v_j p_k / b_j; dS/dlog n_j = g₁ n_j v_j log b_j (+ n₁L/2π for j = 1)
-        dv_db = v * (n[..., None] / bm)  # (T, K, D)
+        rho_d, al, (s_as, s_ss, s_sy) = self.albedos(s, stats=True)
+        with np.errstate(over="ignore", invalid="ignore"):
+            f = self.s_yy - 2.0 * (rho_d * self.s_ay + al * s_sy) + rho_d * rho_d * self.s_aa \
+                + 2.0 * rho_d * al * s_as + al * al * s_ss
+            f = f.sum(axis=1)
+            near = ~(f > _EXACT_COST * self.s_yy.sum(axis=1))
+        if near.any():
+            i = np.flatnonzero(near)
+            r = self.subset(i).residual(s[i], rho_d[i], al[i])
+            f[i] = np.einsum("tcd,tcd->t", r, r)
+        out = np.where(np.isfinite(f), f, np.inf), rho_d, al, s
+        return out + ((v, logb, bm),) if keep else out
+
+    def step_system(self, x, terms=None):
+        """(JᵀJ, Jᵀr) (T, P, P), (T, P) in the solver's variables z;
+        ``terms``: the lobe terms at x, when a cost evaluation kept them."""
+        if terms is None:
+            v, logb, bm, c, n = self.terms(x)
+        else:
+            (v, logb, bm), (c, n) = terms, self.lobes(x)
         t, k, d = v.shape
-        js = np.empty((t, d, k, 4))
-        js[..., :3] = g1[:, None, None, None] * (dv_db[:, :, :, None] * self.p[:, None, :, :]).swapaxes(1, 2)
-        js[..., 3] = g1[:, None, None] * np.swapaxes(v * logb * n[..., None], 1, 2)
-        js[:, :, 0, 3] += (n[:, 0] / _TWO_PI)[:, None] * v.sum(axis=1)
+        g1 = ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
+        s = self.column(v, n)
+        rho_d, al = self.albedos(s)
+        r = self.residual(s, rho_d, al)  # (T, C, D)
+        at = self.at
+        cw, n_ch, nx = at.shape[1], r.shape[1], 4 * k
+        # per weight channel the rows [G (nx), √w a, √w a S] with
+        # dS/dC_jk = g₁ n_j v_j p_k / b_j, dS/dlog n_j = g₁ n_j v_j log b_j (+ n₁L/2π for j = 1)
+        m_all = []
+        for ci in range(cw):
+            a_c = at[:, ci]
+            rows = np.empty((t, nx + 2, d))
+            for j in range(k):
+                nv = v[:, j] * (g1 * n[:, j, None])
+                np.multiply((nv / bm[:, j] * a_c)[:, None, :], self.pt, out=rows[:, 4 * j : 4 * j + 3])
+                np.multiply(nv * logb[:, j], a_c, out=rows[:, 4 * j + 3])
+            rows[:, 3] += (n[:, 0] / _TWO_PI)[:, None] * (v[:, 0] if k == 1 else v.sum(axis=1)) * a_c
+            rows[:, nx] = a_c
+            np.multiply(a_c, s, out=rows[:, nx + 1])
+            rr = r if cw == 1 else r[:, ci : ci + 1]
+            m_all.append(np.concatenate([rows @ np.swapaxes(rows, 1, 2), rows @ np.swapaxes(rr, 1, 2)], axis=2))
+        m = np.stack(m_all, axis=1)  # (T, Cw, nx + 2, nx + 2 + Cr)
+        a_gg = m[:, :, :nx, :nx]
+        b_gq = m[:, :, :nx, nx : nx + 2]
+        e_qq = m[:, :, nx : nx + 2, nx : nx + 2]
+        g_r = np.swapaxes(m[:, :, :nx, nx + 2 :], 2, 3)  # (T, Cw, Cr, nx)
+        h_r = np.swapaxes(m[:, :, nx : nx + 2, nx + 2 :], 2, 3)  # (T, Cw, Cr, 2)
+        if cw == 1:  # shared weights: one block for every channel
+            a_gg, b_gq, e_qq = (np.broadcast_to(q, (t, n_ch) + q.shape[2:]) for q in (a_gg, b_gq, e_qq))
+            g_r, h_r = g_r[:, 0], h_r[:, 0]
+        else:
+            g_r, h_r = g_r[:, :, 0], h_r[:, :, 0]
+        # Kaufman: project off the free linear columns of each channel
+        free = np.stack([rho_d > 0, (al > 0) & (al < self.albedo_max[:, None])], axis=-1)  # (T, C, 2)
+        b_f = b_gq * free[:, :, None, :]
+        e_f = e_qq * (free[..., :, None] & free[..., None, :]) + np.eye(2) * (~free)[..., None]
+        rhs = np.concatenate([np.swapaxes(b_f, 2, 3), (h_r * free)[..., None]], axis=3)  # (T, C, 2, nx + 1)
+        with np.errstate(all="ignore"):
+            sol = np.linalg.solve(e_f, rhs)
+        sol = np.where(np.isfinite(sol), sol, 0.0)
+        a2 = (al * al)[..., None, None]
+        jtj = np.sum(a2 * (a_gg - b_f @ sol[..., :nx]), axis=1)
+        jtr = -np.sum(al[..., None] * (g_r - (b_f @ sol[..., nx:])[..., 0]), axis=1)
         # first lobe: C₁ = u/m at m = 1 (x is kept normalised): dC/du = I − C e_kᵀ sgn u_k
         kmax = np.argmax(np.abs(c[:, 0]), axis=-1)
-        radial = (js[:, :, 0, :3] @ c[:, 0, :, None])[..., 0]  # (T, D)
         sgn = np.sign(c[np.arange(t), 0, kmax])
-        js[np.arange(t)[:, None], np.arange(d)[None, :], 0, kmax[:, None]] -= radial * sgn[:, None]
-        jz = js.reshape(t, d, 4 * k) @ self.layout.expand_matrix  # (T, D, P)
-        sw = np.sqrt(self.w)
-        r = np.swapaxes(sw * self.residual(s, rho_d, al), 1, 2)  # (T, C, D) weighted residual
-        # residual Jacobian: −√w a α_c dS/dz, then Kaufman: minus its projection
-        # on the free linear columns √w a and √w a S of each channel
-        swa = np.swapaxes(sw * self.a[..., None], 1, 2)  # (T, C, D)
-        jr = (-swa * al[..., None])[..., None] * jz[:, None]  # (T, C, D, P)
-        cols = np.stack([swa, swa * s[:, None, :]], axis=-1)  # (T, C, D, 2)
-        free = np.stack([rho_d > 0, (al > 0) & (al < self.albedo_max[:, None])], axis=-1)  # (T, C, 2)
-        cols = cols * free[:, :, None, :]
-        colt = np.swapaxes(cols, -1, -2)
-        gram = colt @ cols + np.eye(2) * (~free)[..., None]  # 1 on the diagonal of fixed columns
-        coef = np.linalg.solve(gram, colt @ jr)  # (T, C, 2, P)
-        jr -= cols @ coef
-        jr = jr.reshape(t, -1, jr.shape[-1])
-        jrt = np.swapaxes(jr, 1, 2)
-        return jrt @ jr, (jrt @ r.reshape(t, -1, 1))[..., 0]
+        jac = np.broadcast_to(np.eye(nx), (t, nx, nx)).copy()
+        jac[np.arange(t), :3, kmax] -= c[:, 0, :] * sgn[:, None]
+        jz = jac @ self.layout.expand_matrix  # dx/dz per texel
+        jtj = np.swapaxes(jz, 1, 2) @ jtj @ jz
+        jtr = (np.swapaxes(jz, 1, 2) @ jtr[..., None])[..., 0]
+        return jtj, jtr
 
 
 def _normalise(x):
@@ -206,55 +300,92 @@ def _normalise(x):
     return x
 
 
+def _reduce(layout: lf._Layout, x):
+    """Solver variables z (T, P) of lobe variables x (T, K, 4)."""
+    if not layout.isotropic:
+        return x.reshape(len(x), -1).copy()
+    return np.concatenate([(x[..., 0:1] + x[..., 1:2]) / 2, x[..., 2:4]], axis=-1).reshape(len(x), -1)
+
+
+def _expand(layout: lf._Layout, z, k):
+    return (z @ layout.expand_matrix.T).reshape(len(z), k, 4)
+
+
 def _lm(batch: _Batch, x, iterations, xtol):
     """Run LM from x (T, K, 4) for at most ``iterations`` steps per texel;
     returns (x, cost, evals, converged)."""
     layout = batch.layout
     lo, hi = layout.bounds()
+    k = batch.n_lobes
     t = x.shape[0]
-    z = np.array([layout.reduce(xi.ravel()) for xi in x]) if t else np.zeros((0, lo.size))
-    f, _, _, _ = batch.cost(x)
+    if t == 0:
+        return x, np.zeros(0), np.zeros(0, np.int32), np.zeros(0, bool)
+    x = _normalise(x)
+    z = _reduce(layout, x)
+    f = batch.cost(x)[0]
+    p = z.shape[1]
     lam = np.full(t, _LAMBDA0)
     evals = np.ones(t, np.int32)
     done = np.zeros(t, bool)
-    expand = layout.expand_matrix
-    k = batch.n_lobes
+    stale = np.ones(t, bool)  # normal equations to (re)compute at z
+    jtj, jtr = np.zeros((t, p, p)), np.zeros((t, p))
+    # lobe terms at z from the accepted trial step (saves their recomputation)
+    kept, have = None, np.zeros(t, bool)
+    work, widx = batch, np.arange(t)  # the working set: a compacted copy of the batch
     for _ in range(iterations):
-        act = np.flatnonzero(~done)
-        if act.size == 0:
+        live = ~done[widx]
+        if not live.any():
             break
-        for b0 in range(0, act.size, _BLOCK):
-            idx = act[b0 : b0 + _BLOCK]
-            sub = batch.subset(idx)
-            xs = (z[idx] @ expand.T).reshape(-1, k, 4)
-            jtj, jtr = sub.step_system(xs)
-            diag = np.einsum("tpp->tp", jtj)
-            floor = 1e-12 * np.max(diag, axis=1, keepdims=True) + 1e-300
-            damp = lam[idx, None] * np.maximum(diag, floor)
-            a = jtj + damp[..., None] * np.eye(diag.shape[1])
-            with np.errstate(all="ignore"):
-                try:
-                    delta = -np.linalg.solve(a, jtr[..., None])[..., 0]
-                except np.linalg.LinAlgError:
-                    delta = -np.stack([np.linalg.lstsq(ai, gi, rcond=None)[0] for ai, gi in zip(a, jtr)])
-            delta = np.where(np.isfinite(delta), delta, 0.0)
-            z_new = np.clip(z[idx] + delta, lo, hi)
-            x_new = _normalise((z_new @ expand.T).reshape(-1, k, 4))
-            z_new = np.array([layout.reduce(xi.ravel()) for xi in x_new])
-            f_new, _, _, _ = sub.cost(x_new)
-            evals[idx] += 1
-            better = f_new < f[idx]
-            step = np.max(np.abs(z_new - z[idx]) / (np.abs(z[idx]) + 1.0), axis=1)
-            rel = (f[idx] - f_new) / np.maximum(f[idx], 1e-300)
-            z[idx] = np.where(better[:, None], z_new, z[idx])
-            # converged: an accepted step that changed little, or a cost at round-off
-            small = better & ((step < xtol) | (rel < xtol**2))
-            tiny = f[idx] <= 1e-28 * batch.y[idx].shape[1]
-            f[idx] = np.where(better, f_new, f[idx])
-            lam[idx] = np.where(better, lam[idx] / 3.0, lam[idx] * 4.0)
-            done[idx] |= small | tiny | (lam[idx] > _LAMBDA_MAX)
-    x = (z @ expand.T).reshape(-1, k, 4) if t else x
-    return _normalise(x) if t else x, f, evals, done
+        if np.count_nonzero(live) < _COMPACT * widx.size:
+            work, widx = work.subset(np.flatnonzero(live)), widx[live]
+            live = np.ones(widx.size, bool)
+        need = live & stale[widx]
+        if need.any():
+            loc = np.flatnonzero(need)
+            g = widx[loc]
+            sub = work if loc.size == widx.size else work.subset(loc)
+            pre = tuple(q[g] for q in kept) if kept is not None and have[g].all() else None
+            jtj[g], jtr[g] = sub.step_system(_expand(layout, z[g], k), pre)
+            stale[g] = False
+        idx = widx  # every texel of the working set takes a trial step (done ones are not updated)
+        a = jtj[idx]
+        diag = np.einsum("tpp->tp", a)
+        floor = 1e-12 * np.max(diag, axis=1, keepdims=True) + 1e-300
+        damp = lam[idx, None] * np.maximum(diag, floor)
+        a = a + damp[..., None] * np.eye(p)
+        with np.errstate(all="ignore"):
+            try:
+                delta = -np.linalg.solve(a, jtr[idx][..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                delta = -np.stack([np.linalg.lstsq(ai, gi, rcond=None)[0] for ai, gi in zip(a, jtr[idx])])
+        delta = np.where(np.isfinite(delta), delta, 0.0)
+        z_new = np.clip(z[idx] + delta, lo, hi)
+        x_new = _normalise(_expand(layout, z_new, k))
+        z_new = _reduce(layout, x_new)
+        f_new, _, _, _, terms_new = work.cost(x_new, keep=True)
+        upd = ~done[idx]
+        evals[idx[upd]] += 1
+        better = (f_new < f[idx]) & upd
+        step = np.max(np.abs(z_new - z[idx]) / (np.abs(z[idx]) + 1.0), axis=1)
+        rel = (f[idx] - f_new) / np.maximum(f[idx], 1e-300)
+        # converged: an accepted step that changed little, a cost decrease far
+        # below the noise (f/N estimates σ²; a decrease of _CHI2_STOP·σ² is a
+        # change of about √_CHI2_STOP standard errors; on noise-free data f
+        # falls by a large factor per step and this never stops the run), or
+        # a cost at round-off
+        small = better & ((step < xtol) | (rel < xtol**2) | ((f[idx] - f_new) * work.n_obs < _CHI2_STOP * f[idx]))
+        tiny = f[idx] <= 1e-28 * work.yt.shape[2] * work.unit
+        z[idx[better]] = z_new[better]
+        f[idx[better]] = f_new[better]
+        stale[idx[better]] = True
+        if kept is None:
+            kept = tuple(np.empty((t,) + q.shape[1:]) for q in terms_new)
+        for q, qn in zip(kept, terms_new):
+            q[idx[better]] = qn[better]
+        have[idx[better]] = True
+        lam[idx] = np.where(better, lam[idx] / 3.0, np.where(upd, lam[idx] * 4.0, lam[idx]))
+        done[idx] |= upd & (small | tiny | (lam[idx] > _LAMBDA_MAX))
+    return _normalise(_expand(layout, z, k)), f, evals, done
 
 
 def _candidates(options: FitOptions, n_lobes, extra=None):
@@ -268,22 +399,23 @@ def _candidates(options: FitOptions, n_lobes, extra=None):
 
 def _screen(batch: _Batch, cands):
     """Per texel the candidate of least cost: cands (S, K, 4) or (T, S, K, 4)."""
-    t = batch.y.shape[0]
+    t = batch.n_texels
     if cands.ndim == 3:
         cands = np.broadcast_to(cands, (t,) + cands.shape)
     best_f = np.full(t, np.inf)
     best = cands[:, 0].copy()
     layout = batch.layout
+    lo, hi = (b.reshape(-1, 4) for b in lf._bounds(batch.n_lobes))
     for s in range(cands.shape[1]):
         xs = cands[:, s]
         if layout.isotropic:
             xs = xs.copy()
             xs[..., 0] = xs[..., 1] = (xs[..., 0] + xs[..., 1]) / 2
-        xs = _normalise(np.clip(xs, *[b.reshape(-1, 4) for b in lf._bounds(batch.n_lobes)]))
-        f, _, _, _ = batch.cost(xs)
+        xs = _normalise(np.clip(xs, lo, hi))
+        f = batch.cost(xs)[0]
         better = f < best_f
         best[better], best_f[better] = xs[better], f[better]
-    return best
+    return best, best_f
 
 
 def _neighbour_candidates(x, shape):
@@ -295,68 +427,221 @@ def _neighbour_candidates(x, shape):
     return np.stack([o.reshape(rows * cols, *x.shape[1:]) for o in out], axis=1)
 
 
-def _scaled(samples: TileSamples, options: FitOptions, idx):
-    """Scaled arrays of texels ``idx``: y/scale, w/mean(w) over valid samples."""
-    y = samples.y[idx]
-    w = np.broadcast_to(samples.w[idx], y.shape).astype(np.float64)
-    wmax = np.max(w, axis=(1, 2))
-    w = w / wmax[:, None, None]
-    nval = np.count_nonzero(w, axis=(1, 2))
-    w = w / (np.sum(w, axis=(1, 2)) / nval)[:, None, None]
+def _texel_scale(y, w, valid_count):
+    """Weighted rms of y (T, D, C) with weights w (T, D, 1 or C), formed on
+    y/max|y| so that squares cannot overflow."""
     peak = np.max(np.abs(y), axis=(1, 2))
-    scale = peak * np.sqrt(np.sum(w * (y / peak[:, None, None]) ** 2, axis=(1, 2)) / nval)
-    albedo_max = np.full(len(idx), np.inf) if options.max_lobe_albedo is None else options.max_lobe_albedo / scale
-    return y / scale[:, None, None], w, samples.a[idx], samples.p[idx], scale, albedo_max
+    safe = np.where(peak > 0, peak, 1.0)
+    yn = y / safe[:, None, None]
+    ms = np.einsum("tdc,tdc->t", np.broadcast_to(w, y.shape), yn * yn) / valid_count
+    return peak * np.sqrt(ms)
 
 
-def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=False):
-    """ρ_d, ρ_s (T, C), rmse (T,), cost (T,) for fixed lobe variables x (T, K, 4).
+def _weights(samples: TileSamples, idx):
+    """Weights of texels ``idx`` scaled to mean 1 over their valid values,
+    (T, D, Cw), and the count of valid values (T,)."""
+    w = samples.w[idx]
+    per = samples.n_channels // w.shape[2]  # values per weight
+    wmax = np.max(w, axis=(1, 2))
+    w = w / np.where(wmax > 0, wmax, 1.0)[:, None, None]
+    nval = np.maximum(np.count_nonzero(w, axis=(1, 2)) * per, 1)
+    mean = np.sum(w, axis=(1, 2)) * per / nval
+    return w / np.where(mean > 0, mean, 1.0)[:, None, None], nval
+
+
+def _scaled(samples: TileSamples, options: FitOptions, idx):
+    """Scaled arrays of texels ``idx``: y/scale (T, D, C), w/mean(w) over
+    valid samples (T, D, Cw), a, p, the scale (T,) and the bound of α in
+    scaled units (T,)."""
+    y = samples.y[idx]
+    w, nval = _weights(samples, idx)
+    scale = _texel_scale(y, w, nval)
+    return y / scale[:, None, None], w, samples.a[idx], samples.p[idx], scale, _albedo_bound(options, scale)
+
+
+def _albedo_bound(options: FitOptions, scale):
+    """Bound of α (T,) for values divided by ``scale`` (T,), or in their
+    own units when ``scale`` is a texel count."""
+    n = scale if np.ndim(scale) == 0 else len(scale)
+    bound = np.full(n, np.inf if options.max_lobe_albedo is None else float(options.max_lobe_albedo))
+    return bound if np.ndim(scale) == 0 else bound / scale
+
+
+def _rows(arr, idx):
+    """arr[idx] along the first axis; a view when idx is a contiguous range."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return arr[idx[0] : idx[-1] + 1]
+    return arr[idx]
+
+
+def _gathered_batch(samples: TileSamples, options: FitOptions, idx, dirs, n_lobes, layout, dir_weight=None):
+    """The batch of texels ``idx`` on directions ``dirs`` (T, M) per texel,
+    (M,) shared or None (all), the weights times ``dir_weight`` (T, M); in
+    the values' units (``TileSamples.weighted``)."""
+    yt, at, pt, scale, _ = samples.weighted
+    scale = _rows(scale, idx)
+    yt, at, pt = _rows(yt, idx), _rows(at, idx), _rows(pt, idx)
+    if dirs is not None and dirs.ndim == 1:
+        yt, at, pt = yt[:, :, dirs], at[:, :, dirs], pt[:, :, dirs]
+    elif dirs is not None:
+        yt, at, pt = (np.take_along_axis(q, dirs[:, None, :], axis=2) for q in (yt, at, pt))
+    bound = _albedo_bound(options, len(scale))
+    if dir_weight is None:
+        batch = _Batch.from_transposed(yt, at, pt, bound, n_lobes, layout)
+    else:
+        sq = np.sqrt(dir_weight)[:, None, :]
+        batch = _Batch.from_transposed(yt * sq, at * sq, pt, bound, n_lobes, layout)
+        # the weighted subset stands for the values of every direction
+        batch.n_obs = np.sum(dir_weight * (at[:, 0] != 0), axis=1) * samples.n_channels
+    batch.unit = scale * scale
+    return batch
+
+
+def _highlight_directions(samples: TileSamples, idx, x, n_keep, exclude):
+    """Per texel the ``n_keep`` directions (T, n_keep) where its lobes at x
+    (T, K, 4) are largest, among the valid ones not in ``exclude``.
+
+    For one lobe b^n grows with the base b, so the base ranks the
+    directions; several lobes are ranked by the largest n_j·log b_j.
+    """
+    out = np.empty((len(idx), n_keep), np.intp)
+    c, n = _Batch.lobes(x)
+    for b0 in range(0, len(idx), _BLOCK):
+        sl = slice(b0, b0 + _BLOCK)
+        i = idx[sl]
+        base = samples.p[i] @ np.swapaxes(c[sl], 1, 2)  # (tb, D, K)
+        if base.shape[2] == 1:
+            key = base[..., 0]
+        else:
+            key = np.max(n[sl, None, :] * np.log(np.maximum(base, BASE_MIN)), axis=2)
+        valid = samples.w[i][..., 0] > 0 if samples.w.shape[2] == 1 else np.all(samples.w[i] > 0, axis=2)
+        key = np.where(valid & (samples.a[i] > 0), key, -np.inf)
+        key[:, exclude] = -np.inf
+        out[sl] = np.argpartition(-key, n_keep - 1, axis=1)[:, :n_keep]
+    return out
+
+
+def _strata_weights(valid, bins, chosen_dirs, n_bins, taken=None):
+    """Per texel (T, n_bins) weights of the chosen directions of each bin:
+    the bin's valid directions (minus those ``taken`` (T, M) elsewhere)
+    over its valid chosen ones, so that the weighted sum over the chosen
+    directions estimates the sum over the bin (stratified sampling)."""
+    onehot = (bins[:, None] == np.arange(n_bins)).astype(np.float64)  # (D, nb)
+    pop = valid.astype(np.float64) @ onehot
+    if taken is not None:
+        hv = np.take_along_axis(valid, taken, axis=1)
+        pop -= np.stack([np.bincount(bins[h][v], minlength=n_bins) for h, v in zip(taken, hv)])
+    chosen = valid[:, chosen_dirs].astype(np.float64) @ onehot[chosen_dirs]
+    return np.where(chosen > 0, np.maximum(pop, 0.0) / np.where(chosen > 0, chosen, 1.0), 0.0)
+
+
+def _refine_on_highlights(samples, options, idx, x, strata, layout):
+    """Second LM pass of texels ``idx`` from x on their highlight directions
+    plus the stratified subset re-weighted for the rest; returns (x, evals,
+    converged)."""
+    k = x.shape[1]
+    chosen, bins = strata
+    n_high = min(options.fast_highlight_directions, samples.n_directions - chosen.size)
+    high = _highlight_directions(samples, idx, x, n_high, chosen)
+    valid = samples.valid[idx]
+    wbin = _strata_weights(valid, bins, chosen, int(bins.max()) + 1, taken=high)
+    dir_weight = np.concatenate([np.ones(high.shape), wbin[:, bins[chosen]]], axis=1)
+    dirs = np.concatenate([high, np.broadcast_to(chosen, (len(idx), chosen.size))], axis=1)
+    batch = _gathered_batch(samples, options, idx, dirs, k, layout, dir_weight)
+    # the refinement on every direction follows: this pass need not be tight
+    xtol = options.xtol_rel if not options.fast_refine_iterations else max(options.xtol_rel, _SCREEN_PASS_XTOL)
+    xt, _, ev, conv = _lm(batch, x, options.fast_iterations, xtol)
+    return xt, ev, conv
+
+
+def _texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout):
+    """The batch of texels ``i`` on every direction, in the values' units;
+    returns (batch, scale (T,), uniform) (see ``TileSamples.weighted``)."""
+    yt, at, pt, scale, uniform = samples.weighted
+    scale = _rows(scale, i)
+    batch = _Batch.from_transposed(_rows(yt, i), _rows(at, i), _rows(pt, i), _albedo_bound(options, len(i)),
+                                   n_lobes, layout)
+    batch.unit = scale * scale
+    return batch, scale, uniform
+
+
+def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=False, iterations=0, texels=None,
+                  only=None):
+    """ρ_d, ρ_s (T, C), rmse (T,), cost (T,) for lobe variables x (T, K, 4),
+    after at most ``iterations`` LM steps on every direction (then x is
+    updated in place, and the LM evaluations and convergence are returned
+    too: (ρ_d, ρ_s, rmse, cost, evals, converged)).
 
     The exact bounded least squares of :mod:`lafortune_fit`, on every valid
-    sample; texels without a positive valid value get ρ = 0.
+    sample; texels without a positive valid value get ρ = 0.  ``texels``
+    (bool (T,)) restricts the LM steps to some texels, ``only`` (bool (T,))
+    the whole computation (the others are left 0).  Texels are taken in
+    blocks of ``_BLOCK``, each block's arrays formed once, so that the
+    iterations of a block run on cache-sized arrays.
     """
     t, _, n_ch = samples.y.shape
     k = x.shape[1]
     rho_d, rho_s = np.zeros((t, n_ch)), np.zeros((t, n_ch))
     rmse, cost = np.zeros(t), np.zeros(t)
+    evals, conv = np.zeros(t, np.int32), np.ones(t, bool)
     live = _live(samples)
+    if only is not None:
+        live = live & only
     idx = np.flatnonzero(live)
+    layout = lf._Layout(k, isotropic)
+    if k:
+        x[:] = _normalise(x)
+    steer = np.ones(t, bool) if texels is None else np.asarray(texels, bool)
     for b0 in range(0, idx.size, _BLOCK):
         i = idx[b0 : b0 + _BLOCK]
-        y, w, a, p, scale, amax = _scaled(samples, options, i)
-        batch = _Batch(y, w, a, p, amax, k, lf._Layout(k, isotropic))
+        batch, scale, uniform = _texel_batch(samples, options, i, k, layout)
+        if k and iterations:
+            m = np.flatnonzero(steer[i])
+            if m.size:
+                sub = batch if m.size == i.size else batch.subset(m)
+                xm, _, ev, cv = _lm(sub, x[i[m]], iterations, options.xtol_rel)
+                x[i[m]], evals[i[m]], conv[i[m]] = xm, ev, cv
         if k == 0:
-            s = np.zeros(y.shape[:2])
+            s = np.zeros((len(i), batch.yt.shape[2]))
             rd, al = nnls2_batched(batch.s_aa, 0.0, 0.0, batch.s_ay, 0.0, 0.0)
             n1 = np.zeros(len(i))
         else:
-            v, _, _, _, n = batch.terms(_normalise(x[i]))
+            v, _, _, _, n = batch.terms(x[i])
             s = batch.column(v, n)
             rd, al = batch.albedos(s)
             n1 = n[:, 0]
-        r = batch.residual(s, rd, al)
-        cost[i] = np.einsum("tdc,tdc->t", w * r, r)
-        rho_d[i] = rd * scale[:, None]
-        rho_s[i] = al * ((n1 + 2.0) / _TWO_PI)[:, None] * scale[:, None]
-        valid = np.all(samples.w[i] > 0, axis=2)
-        nval = np.count_nonzero(valid, axis=1) * n_ch
-        rmse[i] = scale * np.sqrt(np.einsum("tdc,tdc->t", r * valid[..., None], r) / nval)
+        r = batch.residual(s, rd, al)  # weighted by √w, in the values' units
+        ss = np.einsum("tcd,tcd->t", r, r)
+        cost[i] = ss / (scale * scale)  # values at weighted rms 1, as PreparedFit.cost
+        rho_d[i] = rd
+        rho_s[i] = al * ((n1 + 2.0) / _TWO_PI)[:, None]
+        # rmse: unweighted, over the valid samples (r is 0 at invalid ones)
+        nval = np.count_nonzero(samples.valid[i], axis=1) * n_ch
+        if not uniform:
+            wt = np.swapaxes(np.broadcast_to(_weights(samples, i)[0], samples.y[i].shape), 1, 2)
+            r = np.where(wt > 0, r / np.sqrt(np.where(wt > 0, wt, 1.0)), 0.0)
+            ss = np.einsum("tcd,tcd->t", r, r)
+        rmse[i] = np.sqrt(ss / nval)
     # black texels: the model is 0; rmse of the values, cost as in PreparedFit
-    black = _has_data(samples) & ~live
+    black = _has_data(samples) & ~_live(samples)
+    if only is not None:
+        black &= only
     for i in np.flatnonzero(black):
         yv = samples.texel(i)[0]
         rmse[i] = lf._rms(yv)
         cost[i] = float(yv.size) if np.any(yv < 0) else 0.0
+    if iterations:
+        return rho_d, rho_s, rmse, cost, evals, conv
     return rho_d, rho_s, rmse, cost
 
 
 def _has_data(samples: TileSamples):
-    return np.any(samples.valid, axis=1)
+    return samples.has_data
 
 
 def _live(samples: TileSamples):
     """Texels with a positive valid value (fitted; others are black or empty)."""
-    return np.any((samples.y > 0) & (samples.w > 0), axis=(1, 2))
+    return samples.live
 
 
 def eligible(samples: TileSamples, n_lobes: int, isotropic: bool):
@@ -366,17 +651,22 @@ def eligible(samples: TileSamples, n_lobes: int, isotropic: bool):
 
 
 def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None, isotropic=None,
-                      texels=None, init=None, directions=None, neighbours=True) -> BatchedFit:
+                      texels=None, init=None, directions="auto", neighbours=True, solve=None) -> BatchedFit:
     """Fit ``n_lobes`` lobes to every texel of a tile with batched LM.
 
     texels: bool mask (T,) of the texels to fit (default all; the others
-    keep the placeholder lobes); init: (T, S, K, 4) or (S, K, 4) extra start candidates (e.g. a simpler
-    model's solution with a lobe added), screened with the options' starts;
-    directions: indices of the directions the iterations use (ρ, rmse and
-    cost are then computed on all); neighbours: run the neighbour pass
-    (needs ``samples.shape`` to be the tile's).  Texels that are black, have
-    no data or too few samples for the lobes get the diffuse-only fit and
-    the status :func:`lafortune_fit.fit_texel` gives them.
+    keep the placeholder lobes); init: (T, S, K, 4) or (S, K, 4) extra
+    start candidates (e.g. a simpler model's solution with a lobe added),
+    screened with the options' starts; directions: "auto" — the options'
+    stratified subset and highlight pass (see the module doc) when the
+    tile has more directions than they hold, else all; None — all
+    directions (ρ, rmse and cost are always computed on all); neighbours:
+    run the neighbour pass (needs ``samples.shape`` to be the tile's);
+    solve: bool mask (T,) of the texels whose ρ, rmse and cost are computed
+    (default all; the others are left 0, for a caller that fits them).
+    Texels that are black, have no data or too few samples for the lobes
+    get the diffuse-only fit and the status :func:`lafortune_fit.fit_texel`
+    gives them.
     """
     k = options.n_lobes if n_lobes is None else n_lobes
     iso = (not options.aniso) if isotropic is None else bool(isotropic)
@@ -391,31 +681,43 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
         fit_mask &= np.asarray(texels, bool)
     idx = np.flatnonzero(fit_mask)
     if idx.size:
-        sub = samples if directions is None else samples.take(directions=directions)
-        y, w, a, p, _, amax = _scaled(sub, options, idx)
         layout = lf._Layout(k, iso)
-        batch = _Batch(y, w, a, p, amax, k, layout)
+        strata = None
+        if directions == "auto" and samples.n_directions > options.fast_directions + options.fast_highlight_directions:
+            strata = stratified_directions(samples, options.fast_directions, options.seed)
+        if strata is not None:
+            chosen, bins = strata
+            wbin = _strata_weights(samples.valid[idx], bins, chosen, int(bins.max()) + 1)
+            batch = _gathered_batch(samples, options, idx, chosen, k, layout, wbin[:, bins[chosen]])
+            xtol1 = max(options.xtol_rel, _SCREEN_PASS_XTOL)
+        else:
+            dirs = directions if isinstance(directions, np.ndarray) else None
+            batch = _gathered_batch(samples, options, idx, dirs, k, layout)
+            xtol1 = options.xtol_rel
         cands = _candidates(options, k)
         if init is not None:
             init = np.asarray(init, dtype=np.float64)
             init = init[idx] if init.ndim == 4 else np.broadcast_to(init, (idx.size,) + init.shape)
             cands = np.concatenate([init, np.broadcast_to(cands, (idx.size,) + cands.shape)], axis=1)
-        xt = _screen(batch, cands)
-        xt, f, ev, conv = _lm(batch, xt, options.fast_iterations, options.xtol_rel)
+        xt, _ = _screen(batch, cands)
+        xt, f, ev, conv = _lm(batch, xt, options.fast_iterations, xtol1)
         evals[idx] += ev + cands.shape[-3]
         if neighbours and samples.shape[0] * samples.shape[1] == t and t > 1:
             full = np.broadcast_to(x_none, (t, k, 4)).copy()
             full[idx] = xt
             nb = _neighbour_candidates(full, samples.shape)[idx]
             # a neighbour outside the fitted set offers the placeholder; harmless
-            x2 = _screen(batch, nb)
+            x2, _ = _screen(batch, nb)
             moved = np.any(x2 != xt, axis=(1, 2))
             if np.any(moved):
                 m = np.flatnonzero(moved)
-                xm, fm, evm, convm = _lm(batch.subset(m), x2[m], options.fast_iterations, options.xtol_rel)
+                xm, fm, evm, convm = _lm(batch.subset(m), x2[m], options.fast_iterations, xtol1)
                 keep = fm < f[m]
                 xt[m[keep]], conv[m[keep]] = xm[keep], convm[keep]
                 evals[idx[m]] += evm + 5
+        if strata is not None and options.fast_highlight_directions:
+            xt, ev2, conv = _refine_on_highlights(samples, options, idx, xt, strata, layout)
+            evals[idx] += ev2
         x[idx] = xt
         status[idx] = np.where(conv, FitStatus.CONVERGED, FitStatus.MAX_EVALS)
     has = _has_data(samples)
@@ -423,12 +725,18 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
     status[~fit_mask & live] = FitStatus.DIFFUSE_ONLY
     status[has & ~live] = FitStatus.BLACK
     status[~has] = FitStatus.NO_DATA
-    rho_d, rho_s, rmse, cost = solve_albedos(samples, np.where(fit_mask[:, None, None], x, x_none) if k else x,
-                                             options, isotropic=iso)
+    refine = options.fast_refine_iterations if (k and idx.size and strata is not None) else 0
+    out = solve_albedos(samples, x, options, isotropic=iso, iterations=refine, texels=fit_mask, only=solve)
+    rho_d, rho_s, rmse, cost = out[:4]
+    if refine:
+        evals += out[4]
+        # a texel whose subset passes converged but whose refinement on all
+        # directions used its steps is reported as such
+        status[fit_mask & ~out[5] & (status == FitStatus.CONVERGED)] = FitStatus.MAX_EVALS
     if k:
         rho_s[~fit_mask] = 0.0
         # diffuse-only texels: ρ_d alone (the column is dropped, not zeroed by NNLS)
-        dif = np.flatnonzero(~fit_mask & live)
+        dif = np.flatnonzero(~fit_mask & live & (True if solve is None else solve))
         if dif.size:
             rd0, _, rm0, co0 = solve_albedos(samples.take(texels=dif), np.zeros((dif.size, 0, 4)), options)
             rho_d[dif], rmse[dif], cost[dif] = rd0, rm0, co0

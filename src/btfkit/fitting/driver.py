@@ -18,6 +18,7 @@ cube under the same path (a shared file system).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, FormatError
+from ..errors import ConfigError
 from ..reflectance import LafortuneParams
 from ..store.atomic import atomic_path, atomic_write_json
 from ..store.cube import BtfCube, open_cube
@@ -36,7 +37,7 @@ from ..store.fit import FitResult, write_fit
 from . import residual as res
 from .modes import fit_tile_samples
 from .options import FitOptions, FitStatus
-from .samples import tile_samples as _build_samples
+from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
 __all__ = ["tile_samples", "fit_tile", "fit_cube", "TILES_DIR"]
@@ -69,8 +70,7 @@ def tile_samples(values, mask, wi, wr):
 def _read_samples(cube: BtfCube, tile):
     r0, r1, c0, c1 = tile
     values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
-    vals, wi_t, wr_t, valid = tile_samples(values, mask, wi, wr)
-    return _build_samples(vals, wi_t, wr_t, valid, cos_included=cube.cos_included, shape=(r1 - r0, c1 - c0))
+    return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included)
 
 
 def _wants_residual(options: FitOptions) -> bool:
@@ -106,7 +106,8 @@ def fit_tile(args) -> dict:
         "n_evals": fit.n_evals.reshape(tr, tc),
     }
     valid = samples.valid
-    out["sum_sq"] = np.array(float(np.sum(samples.y**2 * valid[..., None])))
+    n_values = np.count_nonzero(valid, axis=1) * samples.n_channels
+    out["sum_sq"] = np.array(float(np.sum(samples.rms**2 * n_values)))  # Σ y² over valid values
     out["n_values"] = np.array(int(np.count_nonzero(valid)) * samples.n_channels)
     if _wants_residual(options):
         r = res.residual_matrix(p, samples)
@@ -179,6 +180,26 @@ def _load_tile(folder: Path, tile) -> dict | None:
 
 # --- schedulers -------------------------------------------------------------------------
 
+#: BLAS thread counts of the local worker processes: one process per core
+#: already, and BLAS threads woken for the solver's many small products cost
+#: more than the products (OpenBLAS threads dot products over 10⁴ long)
+_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def _worker_context():
+    """The multiprocessing context of local workers, with ``_WORKER_ENV``
+    set while they start (the forkserver inherits the environment when it
+    starts) and the caller's environment restored afterwards."""
+    saved = {k: os.environ.get(k) for k in _WORKER_ENV}
+    os.environ.update({k: v for k, v in _WORKER_ENV.items() if saved[k] is None})
+    try:
+        yield multiprocessing.get_context("forkserver")
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+
 
 def _run_jobs(func, jobs, workers, scheduler):
     """Yield func(job) results as they complete (any order)."""
@@ -206,8 +227,7 @@ def _run_jobs(func, jobs, workers, scheduler):
         return
     workers = workers or os.cpu_count() or 1
     if workers > 1 and len(jobs) > 1:
-        ctx = multiprocessing.get_context("forkserver")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        with _worker_context() as ctx, ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
             yield from pool.map(func, jobs)
     else:
         yield from map(func, jobs)
@@ -353,6 +373,17 @@ def _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, n_tiles, e
     }
     params = LafortuneParams(maps["rho_d"], maps["rho_s"], maps["lobe_c"], maps["lobe_n"])
     extra = {k: maps[k] for k in ("n_lobes", "isotropic", "status", "criterion", "n_valid")}
+    view_dirs = light_dirs = None
     if h is not None:
         h = h.reshape(rank, cube.n_views, cube.n_lights)
-    return FitResult(params, maps["rmse"], maps["rel_rmse"], attrs, extra, h, s)
+        # the residual's direction tables travel with it (a viewer needs no cube):
+        # each direction seen from the sample as a whole, the normalised mean
+        # of its per-texel directions
+        view_dirs, light_dirs = (_mean_direction(cube.view_dirs), _mean_direction(cube.light_dirs))
+    return FitResult(params, maps["rmse"], maps["rel_rmse"], attrs, extra, h, s, view_dirs, light_dirs)
+
+
+def _mean_direction(dirs) -> np.ndarray:
+    d = np.asarray(dirs, dtype=np.float64)
+    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
+    return m / np.linalg.norm(m, axis=1, keepdims=True)

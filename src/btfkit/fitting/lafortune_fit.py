@@ -250,6 +250,10 @@ class _TexelProblem:
         self.stat_t = np.ascontiguousarray(np.hstack([wa2, way]).T)
         self.s_aa = wa2.sum(axis=0).tolist()
         self.s_ay = way.sum(axis=0).tolist()
+        self.s_yy = np.einsum("dc,dc->c", w * y, y)
+        self.uniform = bool(np.all(w == 1.0))  # then Σ w r² needs no product with w
+        self.a_s = np.empty((len(a), 2))
+        self.a_s[:, 0] = a
         self.n_ch = y.shape[1]
         self.n_evals = 0
         self.best_f = math.inf
@@ -273,12 +277,7 @@ class _TexelProblem:
         b ≤ BASE_MIN, the power as exp(n·log b).  Multiplying by the mask
         (rather than np.where) keeps the zero exact since exp(…) is finite.
         """
-        b = c @ self.pt
-        bm = np.maximum(b, BASE_MIN)
-        logb = np.log(bm)
-        v = np.exp(n[:, None] * logb)
-        v *= b > BASE_MIN
-        return v, logb, bm
+        return lobe_terms(c, n, self.pt)
 
     def albedos(self, column):
         """Per-channel bounded (ρ_d, α) for the lobe column S (D,)."""
@@ -293,7 +292,39 @@ class _TexelProblem:
         return np.array(rd), np.array(al)
 
     def residual(self, column, rho_d, albedo):
-        return self.y - self.a_col * (np.multiply.outer(column, albedo) + rho_d)
+        """y − a·ρ_d − a·S·α (D, C), as one product [a, a·S] @ [ρ_d; α]."""
+        self.a_s[:, 1] = self.a * column
+        m = self.a_s @ np.vstack([rho_d, albedo])
+        return np.subtract(self.y, m, out=m)
+
+    def screen(self, starts) -> np.ndarray:
+        """Objective values (S,) of start vectors (S, 4K), no gradient, in
+        one vectorised pass over the directions; counted as S evaluations.
+
+        For ranking only: the cost comes from the normal equations,
+        Σ_c [Σwy² − 2ρ_d Σway − 2α Σway·S + ρ_d² Σwa² + 2ρ_d α Σwa²S +
+        α² Σwa²S²], which loses the digits of a near-exact fit to
+        cancellation but orders the starts as the residual would.
+        """
+        from .batched import nnls2_batched
+
+        xs = np.asarray(starts, dtype=np.float64).reshape(len(starts), self.n_lobes, 4)
+        self.n_evals += len(xs)
+        c = xs[..., :3].copy()
+        c[:, 0] /= np.maximum(np.max(np.abs(c[:, 0]), axis=-1), 1e-12)[:, None]
+        n = np.exp(xs[..., 3])
+        v, _, _ = lobe_terms(c, n, self.pt)  # (S, K, D)
+        col = v.sum(axis=1) * ((n[:, 0] + 2.0) / (2.0 * math.pi))[:, None]
+        nc = self.n_ch
+        st = col @ self.stat_t.T  # (S, 2C): Σ w a² S, Σ w a y S
+        s_ss = (col * col) @ self.wa2_t.T
+        s_aa, s_ay = np.array(self.s_aa), np.array(self.s_ay)
+        rd, al = nnls2_batched(s_aa, st[:, :nc], s_ss, s_ay, st[:, nc:], self.albedo_max)
+        with np.errstate(over="ignore", invalid="ignore"):
+            f = self.s_yy - 2.0 * (rd * s_ay + al * st[:, nc:]) + rd * rd * s_aa + 2.0 * rd * al * st[:, :nc] \
+                + al * al * s_ss
+            f = np.maximum(f.sum(axis=1), 0.0)
+        return np.where(np.isfinite(f), f, 1e300)
 
     def solve(self, x):
         """(C, n, ρ_d, ρ_s, residual) at nonlinear variables x."""
@@ -314,8 +345,10 @@ class _TexelProblem:
         column = lobe_sum * g
         rho_d, albedo = self.albedos(column)
         r = self.residual(column, rho_d, albedo)
-        w_r = self.w * r
-        f = float(np.vdot(w_r, r))
+        w_r = r if self.uniform else self.w * r
+        # einsum, not vdot: OpenBLAS threads dot products longer than 10⁴, and
+        # waking threads for every evaluation costs more than the product
+        f = float(np.einsum("dc,dc->", w_r, r))
         if grad.size > 0:
             # dF/dS_d = −2 a_d Σ_c w r α: (ρ_d, α) held at their optimum (Danskin).
             g_s = self.minus_2a * (w_r @ albedo)
@@ -337,6 +370,32 @@ class _TexelProblem:
         if f < self.best_f:
             self.best_f, self.best_x = f, x.copy()
         return f
+
+
+#: Lobe values below exp(LOG_VALUE_MIN) ≈ 1e−304 are flushed to zero (a
+#: change of less than 1e−304): numpy's vectorised exp takes a slow path,
+#: about ten times slower, for arguments whose result is subnormal or
+#: underflows, which every sample with b ≤ BASE_MIN would otherwise be.
+LOG_VALUE_MIN = -700.0
+
+
+def lobe_terms(c, n, pt):
+    """Lobe values v (…, K, D), log max(b, BASE_MIN) and max(b, BASE_MIN) of
+    lobes C (…, K, 3), n (…, K) at the products p transposed (…, 3, D).
+
+    The rules of ``reflectance.lafortune.lobe_value``: exactly zero where
+    b ≤ BASE_MIN (the mask multiplies a finite exp), the power as
+    exp(n·log b); values below exp(``LOG_VALUE_MIN``) are flushed to zero.
+    """
+    b = c @ pt
+    bm = np.maximum(b, BASE_MIN)
+    logb = np.log(bm)
+    arg = n[..., None] * logb
+    keep = (b > BASE_MIN) & (arg > LOG_VALUE_MIN)
+    np.maximum(arg, LOG_VALUE_MIN, out=arg)
+    v = np.exp(arg, out=arg)
+    v *= keep
+    return v, logb, bm
 
 
 def _albedo_factor(n1) -> float:
@@ -505,11 +564,11 @@ def _fit_prepared(y, w, a, p, n_channels, options: FitOptions, *, n_lobes=None, 
     albedo_max = math.inf if options.max_lobe_albedo is None else options.max_lobe_albedo / scale
     problem = _TexelProblem(y, w, a, p, k, albedo_max)
     layout = _Layout(k, iso)
-    empty = np.zeros(0)
     starts = _start_vectors(options, k) if x_starts is None else list(x_starts)
     # an isotropic fit screens the starts as it will run them: C_x = C_y
     starts = [layout.expand(layout.reduce(x0)) for x0 in starts]
-    screened = sorted(starts, key=lambda x0: problem.objective(x0, empty))
+    order = np.argsort(problem.screen(starts), kind="stable")
+    screened = [starts[i] for i in order]
     best_code, best_f = nlopt.FAILURE, math.inf
     for x0 in screened[: options.n_refine if n_refine is None else n_refine]:
         code = _run_local(problem, x0, options, layout)
@@ -519,7 +578,7 @@ def _fit_prepared(y, w, a, p, n_channels, options: FitOptions, *, n_lobes=None, 
     x = problem.best_x
     c, n, rho_d, rho_s, r = problem.solve(x)
     return PreparedFit(rho_d * scale, rho_s * scale, c, n, scale * _rms(r),
-                       float(np.vdot(w * r, r)), problem.n_evals, _status_of(best_code), x.copy())
+                       float(np.einsum("dc,dc->", w * r, r)), problem.n_evals, _status_of(best_code), x.copy())
 
 
 def fit_texel(values, wi, wr, valid=None, options: FitOptions | None = None, weights=None) -> TexelFit:

@@ -4,10 +4,12 @@ For each candidate structure (number of lobes, isotropic or not; see
 :mod:`selection`) the mode's solver fits the texels still climbing the
 ladder:
 
-* ``fast``: :func:`batched.fit_lobes_batched` on the options' direction
-  subset, or :func:`clustered.fit_lobes_clustered` when ``clusters`` > 0;
-* ``balanced``: the fast solver's result, then one nlopt run per texel
-  from the best of it and the warm starts;
+* ``fast``: :func:`batched.fit_lobes_batched` (direction subsets, then
+  steps on every direction), or :func:`clustered.fit_lobes_clustered`
+  when ``clusters`` > 0;
+* ``balanced``: the fast solver's result (without its steps on every
+  direction, which nlopt takes next), then one nlopt run per texel from
+  the best of it and the warm starts;
 * ``accurate``: nlopt per texel, ``n_refine`` runs from the best of the
   screened starts (the options' and the warm starts).
 
@@ -26,10 +28,10 @@ import numpy as np
 
 from ..reflectance import LafortuneParams
 from . import lafortune_fit as lf
-from .batched import BatchedFit, fit_lobes_batched, solve_albedos
+from .batched import BatchedFit, fit_lobes_batched
 from .clustered import fit_lobes_clustered
 from .options import GRID_STARTS, FitOptions, FitStatus
-from .samples import TileSamples, direction_subset
+from .samples import TileSamples, stratified_directions
 from .selection import ladder, texel_criterion
 
 __all__ = ["TileFit", "fit_tile_samples"]
@@ -82,9 +84,11 @@ def _grow(x_prev, options: FitOptions):
 def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, first: BatchedFit | None) -> BatchedFit:
     """nlopt per texel of ``mask``; starts: ``first``'s x (balanced, one
     run) or the options' starts (accurate), with ``init`` screened too."""
-    out = fit_lobes_batched(samples, options, n_lobes=k, isotropic=iso, texels=np.zeros(samples.n_texels, bool))
-    eligible = mask & (out.status == FitStatus.DIFFUSE_ONLY) if k else np.zeros_like(mask)
+    eligible = mask & samples.live if k else np.zeros_like(mask)
     eligible &= np.count_nonzero(samples.valid, axis=1) >= 2 + lf._lobe_dof(k, iso)
+    # the container, with the diffuse-only fit of the texels nlopt does not fit
+    out = fit_lobes_batched(samples, options, n_lobes=k, isotropic=iso, texels=np.zeros(samples.n_texels, bool),
+                            solve=~eligible)
     default = lf.screening_starts(options, k) if k else []
     n_ch = samples.n_channels
     for i in np.flatnonzero(eligible):
@@ -107,26 +111,25 @@ def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, fi
 def _fit_structure(samples: TileSamples, options: FitOptions, k, iso, mask, init) -> BatchedFit:
     if k == 0:
         return fit_lobes_batched(samples, options, n_lobes=0)
-    subset = direction_subset(samples.n_directions, options.fast_directions, options.seed)
     if options.mode == "fast" and options.clusters > 0:
+        keep = options.fast_directions + options.fast_highlight_directions
+        strata = stratified_directions(samples, keep, options.seed)
+        subset = None if strata is None else strata[0]
         return fit_lobes_clustered(samples, options, n_lobes=k, isotropic=iso, texels=mask, init=init,
                                    directions=subset)
     if options.mode in ("fast", "balanced"):
-        fast = fit_lobes_batched(samples, options, n_lobes=k, isotropic=iso, texels=mask, init=init,
-                                 directions=subset)
         if options.mode == "fast":
-            return fast
+            return fit_lobes_batched(samples, options, n_lobes=k, isotropic=iso, texels=mask, init=init)
+        # balanced: nlopt refines on every direction next, so the fast
+        # solver's own all-direction steps would be spent twice
+        fast = fit_lobes_batched(samples, options.replace(fast_refine_iterations=0), n_lobes=k, isotropic=iso,
+                                 texels=mask, init=init)
         return _fit_nlopt(samples, options, k, iso, mask, init, fast)
     return _fit_nlopt(samples, options, k, iso, mask, init, None)
 
 
 def _rms_valid(samples: TileSamples):
-    valid = samples.valid
-    n = np.count_nonzero(valid, axis=1) * samples.n_channels
-    peak = np.max(np.abs(samples.y), axis=(1, 2))
-    peak_safe = np.where(peak > 0, peak, 1.0)
-    ms = np.sum((samples.y / peak_safe[:, None, None]) ** 2 * valid[..., None], axis=(1, 2)) / np.maximum(n, 1)
-    return peak * np.sqrt(ms), n
+    return samples.rms, np.count_nonzero(samples.valid, axis=1) * samples.n_channels
 
 
 def fit_tile_samples(samples: TileSamples, options: FitOptions) -> TileFit:

@@ -80,14 +80,22 @@ class FitOptions:
     mode: "accurate" — nlopt per texel, ``n_refine`` local runs from the
     best of the screened starts; "balanced" — the fast solver's result,
     then one nlopt run per texel from it; "fast" — a batched
-    Levenberg–Marquardt solver over all texels of a tile at once on
-    ``fast_directions`` subsampled directions, warm-started from the best
-    start and then from the texel's neighbours; with ``clusters`` > 0
+    Levenberg–Marquardt solver over all texels of a tile at once, on
+    direction subsets and then on every direction (below), warm-started
+    from the best start and then from the texel's neighbours; with ``clusters`` > 0
     instead k-means materials per tile, lobes per cluster by nlopt and only
     ρ_d, ρ_s per texel.
-    fast_directions: directions the fast solver uses (a seeded subset the
-    same for every tile; all of them if fewer); ρ is then solved on all.
-    fast_iterations: Levenberg–Marquardt iterations per pass.
+    fast_directions: directions of the stratified subset (by mirror angle,
+    seeded) on which the fast solver screens its starts and takes its first
+    pass; fast_highlight_directions: directions per texel, those where its
+    lobes from the first pass are largest, added to the subset for the
+    second pass (0: no second pass).  With no more directions than the two
+    together, every pass uses all of them; ρ is always solved on all.
+    fast_iterations: Levenberg–Marquardt iterations per pass (at most;
+    a texel stops when its step or cost change is below ``xtol_rel``, or
+    its cost decrease below 10⁻³ of the noise variance cost/values).
+    fast_refine_iterations: when the passes ran on subsets, LM iterations
+    on every direction at the end (0: none; the subsets' shape is kept).
     clusters: materials per tile in the clustered variant of "fast".
 
     Model selection:
@@ -126,7 +134,9 @@ class FitOptions:
     isotropic: bool | None = False
     max_lobe_albedo: float | None = 1.0
     mode: str = "accurate"
-    fast_directions: int = 512
+    fast_directions: int = 256
+    fast_highlight_directions: int = 256
+    fast_refine_iterations: int = 3
     fast_iterations: int = 30
     clusters: int = 0
     select: str | None = None
@@ -161,6 +171,10 @@ class FitOptions:
             raise FitError(f"FitOptions.residual_max_rank: {self.residual_max_rank} < 1")
         if self.fast_directions < 8:
             raise FitError(f"FitOptions.fast_directions: {self.fast_directions} < 8")
+        if self.fast_highlight_directions < 0:
+            raise FitError(f"FitOptions.fast_highlight_directions: {self.fast_highlight_directions} < 0")
+        if self.fast_refine_iterations < 0:
+            raise FitError(f"FitOptions.fast_refine_iterations: {self.fast_refine_iterations} < 0")
         if self.fast_iterations < 1:
             raise FitError(f"FitOptions.fast_iterations: {self.fast_iterations} < 1")
         if self.clusters < 0:

@@ -11,13 +11,15 @@ with weight > 0.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from ..errors import FitError
 
-__all__ = ["TileSamples", "tile_samples", "direction_subset"]
+__all__ = ["TileSamples", "tile_samples", "cube_tile_samples", "stratified_directions"]
 
 
 @dataclass
@@ -44,10 +46,73 @@ class TileSamples:
     def n_channels(self) -> int:
         return self.y.shape[2]
 
-    @property
+    @cached_property
     def valid(self) -> np.ndarray:
-        """(T, D) bool: the sample counts (in every channel)."""
+        """(T, D) bool: the sample counts (in every channel); formed once
+        (the arrays are not modified after construction)."""
+        if self.w.shape[2] == 1:
+            return self.w[..., 0] > 0
         return np.all(self.w > 0, axis=2)
+
+    @cached_property
+    def has_data(self) -> np.ndarray:
+        """(T,) bool: the texel has a valid sample."""
+        return np.any(self.valid, axis=1)
+
+    @cached_property
+    def live(self) -> np.ndarray:
+        """(T,) bool: the texel has a positive valid value (it is fitted;
+        the others are black or empty)."""
+        return np.any((self.y > 0) & (self.w > 0), axis=(1, 2))
+
+    @cached_property
+    def rms(self) -> np.ndarray:
+        """(T,) root mean square of the valid values (0 where none)."""
+        valid = self.valid
+        n = np.count_nonzero(valid, axis=1) * self.n_channels
+        peak = np.max(np.abs(self.y), axis=(1, 2))
+        safe = np.where((peak > 1e-150) & (peak < 1e150), 1.0, np.where(peak > 0, peak, 1.0))
+        ys = self.y if np.all(safe == 1.0) else self.y / safe[:, None, None]
+        yv = ys if self.w.shape[2] == 1 and np.all(self.y[~valid] == 0) else ys * valid[..., None]
+        return safe * np.sqrt(np.einsum("tdc,tdc->t", yv, ys) / np.maximum(n, 1))
+
+    @cached_property
+    def weighted(self):
+        """The arrays the batched solvers read, formed once per tile:
+        (yt, at, pt, scale, uniform) with yt = √w·y (T, C, D),
+        at = √w·a (T, Cw, D), pt = p transposed (T, 3, D); w the weights of
+        each texel divided by their mean over its valid values, scale (T,)
+        its weighted rms of y (1 where it has none; the unit of the costs
+        the solvers report), and uniform: every
+        valid weight is 1 after that division (then √w is the validity and
+        the weighted residual is the plain one on valid samples)."""
+        t, d, n_ch = self.y.shape
+        w = self.w
+        valid = self.valid
+        nval = np.maximum(np.count_nonzero(valid, axis=1) * n_ch, 1)
+        uniform = w.shape[2] == 1 and bool(np.all(w[..., 0][valid] == 1.0))
+        if uniform:
+            # y is 0 at invalid samples: the weighted rms is the rms of y
+            yy = self.y
+        else:
+            wmax = np.max(w, axis=(1, 2))
+            w = w / np.where(wmax > 0, wmax, 1.0)[:, None, None]
+            per = n_ch // w.shape[2]
+            mean = np.sum(w, axis=(1, 2)) * per / nval
+            w = w / np.where(mean > 0, mean, 1.0)[:, None, None]
+            yy = np.sqrt(w) * self.y
+        peak = np.max(np.abs(yy), axis=(1, 2))
+        # squares of values beyond ~1e150 would overflow: divide by the peak first there
+        safe = np.where((peak > 1e-150) & (peak < 1e150), 1.0, np.where(peak > 0, peak, 1.0))
+        ys = yy if np.all(safe == 1.0) else yy / safe[:, None, None]
+        scale = safe * np.sqrt(np.einsum("tdc,tdc->t", ys, ys) / nval)
+        scale = np.where(scale > 0, scale, 1.0)
+        # y and a are 0 at invalid samples, so with uniform weights √w is not needed
+        yt = np.ascontiguousarray(np.swapaxes(yy, 1, 2))
+        aw = self.a[..., None] if uniform else np.sqrt(w) * self.a[..., None]
+        at = np.ascontiguousarray(np.swapaxes(aw, 1, 2))
+        pt = np.ascontiguousarray(np.swapaxes(self.p, 1, 2))
+        return yt, at, pt, scale, uniform
 
     def take(self, texels=None, directions=None) -> "TileSamples":
         """The samples of some texels and/or directions (copies)."""
@@ -106,11 +171,81 @@ def tile_samples(values, wi, wr, valid=None, weights=None, *, cos_included=True,
     return TileSamples(y, w, a, wi * wr, shape)
 
 
-def direction_subset(n_directions: int, n_keep: int, seed: int) -> np.ndarray | None:
-    """Sorted indices of a seeded random subset of ``n_keep`` directions, or
-    None (all) when there are no more than that.  It depends only on the
-    direction count and the seed, so every tile uses the same subset."""
-    if n_directions <= n_keep:
+def cube_tile_samples(values, mask, wi, wr, *, cos_included=True) -> TileSamples:
+    """:class:`TileSamples` of one tile as the cube stores it: values
+    (V, L, tr, tc, C), mask (V, L, tr, tc) (0 = valid), light directions
+    (L, tr, tc, 3), view directions (V, tr, tc, 3).  Texels row-major,
+    directions view-major (d = v·L + l).  The same samples as
+    :func:`tile_samples` of the rearranged arrays, built with one pass per
+    output array: the products p = ω_i ⊙ ω_r and the factor a are formed
+    straight from the per-view and per-light tables."""
+    V, L, tr, tc, n_ch = values.shape
+    t, d = tr * tc, V * L
+    ok = np.moveaxis((mask == 0) & np.all(np.isfinite(values), axis=-1), (2, 3), (0, 1))  # (tr, tc, V, L)
+    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)  # (tr, tc, L, 3)
+    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)  # (tr, tc, V, 3)
+    ok &= np.all(np.isfinite(wi_t), axis=-1)[:, :, None, :] & np.all(np.isfinite(wr_t), axis=-1)[:, :, :, None]
+    # channel-first storage (the solvers' layout); y and p are views of it
+    yt = np.empty((tr, tc, n_ch, V, L))
+    yt[...] = np.moveaxis(values, (2, 3, 4), (0, 1, 2))
+    pt = np.empty((tr, tc, 3, V, L))
+    with np.errstate(invalid="ignore", over="ignore"):
+        np.multiply(np.moveaxis(wr_t, 3, 2)[..., None], np.moveaxis(wi_t, 3, 2)[..., None, :], out=pt)
+    if cos_included:
+        a = np.empty((tr, tc, V, L))
+        a[...] = np.maximum(np.nan_to_num(wi_t[..., 2]), 0.0)[:, :, None, :]
+    else:
+        a = ok.astype(np.float64)
+    yt, pt, a, ok = yt.reshape(t, n_ch, d), pt.reshape(t, 3, d), a.reshape(t, d), ok.reshape(t, d)
+    if not ok.all():
+        keep = ok[:, None, :]
+        yt, pt, a = np.where(keep, yt, 0.0), np.where(keep, pt, 0.0), np.where(ok, a, 0.0)
+    w = ok.astype(np.float64)[..., None]
+    samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc))
+    nval = np.count_nonzero(ok, axis=1) * n_ch
+    rms = np.sqrt(np.einsum("tcd,tcd->t", yt, yt) / np.maximum(nval, 1))
+    # the cached properties, from the arrays just built (weights are 0 or 1)
+    samples.__dict__.update(valid=ok, rms=rms, weighted=(yt, a[:, None, :], pt, np.where(rms > 0, rms, 1.0), True))
+    return samples
+
+
+def stratified_directions(samples: TileSamples, n_keep: int, seed: int, n_bins: int = 24):
+    """A seeded subset of about ``n_keep`` directions, stratified by the
+    mirror angle, or None when there are no more than ``n_keep``.
+
+    The mirror angle θ_m = arccos(ω_i · (−ω_r,x, −ω_r,y, ω_r,z)) is the
+    angle between the light and the view mirrored about the normal: 0 at
+    the peak of a standard (specular) lobe, which a uniform subset of a
+    dome's pairs would rarely hit (the density of pairs grows like sin θ_m).
+    [0, π] is cut into ``n_bins`` equal bins; each bin gets an equal share
+    of the subset (all of a bin smaller than its share, the rest shared by
+    the others), drawn at random within the bin.  Directions are taken from
+    the tile's mean p = ω_i ⊙ ω_r over valid samples.
+
+    Returns (chosen (M,) sorted direction indices, bins (D,) the bin of
+    every direction); :func:`batched._strata_weights` turns them into the
+    per-texel weights of a stratified estimate of a sum over directions.
+    """
+    d = samples.n_directions
+    if d <= n_keep:
         return None
-    rng = np.random.default_rng([seed, n_directions, n_keep])
-    return np.sort(rng.choice(n_directions, n_keep, replace=False))
+    valid = samples.valid
+    count = np.count_nonzero(valid, axis=0)
+    pm = np.einsum("tdk,td->dk", samples.p, valid.astype(np.float64)) / np.maximum(count, 1)[:, None]
+    cos_m = np.clip(pm[:, 2] - pm[:, 0] - pm[:, 1], -1.0, 1.0)
+    bins = np.minimum((np.arccos(cos_m) / math.pi * n_bins).astype(np.intp), n_bins - 1)
+    pop = np.bincount(bins, minlength=n_bins)
+    # water filling: bins smaller than the share take all, the rest split what is left
+    quota = np.zeros(n_bins, np.intp)
+    left, open_bins = n_keep, pop > 0
+    while left > 0 and open_bins.any():
+        share = max(left // int(np.count_nonzero(open_bins)), 1)
+        take = np.minimum(pop - quota, share) * open_bins
+        # fewer left than open bins: one more each for the first ones
+        take[np.cumsum(take) > left] = 0
+        quota += take
+        left -= int(take.sum())
+        open_bins &= quota < pop
+    rng = np.random.default_rng([seed, d, n_keep])
+    chosen = [rng.choice(np.flatnonzero(bins == b), quota[b], replace=False) for b in range(n_bins) if quota[b]]
+    return np.sort(np.concatenate(chosen)), bins

@@ -13,7 +13,7 @@ import numpy as np
 from ..reflectance import LafortuneParams, btf_value
 from ..store.cube import BtfCube, write_cube
 
-__all__ = ["render_values", "render_cube"]
+__all__ = ["render_values", "render_cube", "render_cube_tiled", "cube_rms"]
 
 
 def render_values(params: LafortuneParams, views, lights, *, cos_included: bool = True) -> np.ndarray:
@@ -41,3 +41,41 @@ def render_cube(path, params: LafortuneParams, views, lights, *, noise_rel: floa
     attrs = {"working_space": "sRGB", "cos_included": cos_included, "pitch_m": pitch_m, "source": "synthetic"}
     return write_cube(path, values.astype(np.float32), mask, np.ascontiguousarray(view_dirs),
                       np.ascontiguousarray(light_dirs), attrs, tile=tile)
+
+
+def render_cube_tiled(path, params: LafortuneParams, views, lights, *, noise_sigma: float = 0.0, seed: int = 0,
+                      tile: int = 16, cos_included: bool = True, pitch_m: float = 1e-4) -> BtfCube:
+    """Write the cube of ``render_values`` plus N(0, noise_sigma²) noise one
+    stripe of tile rows at a time (memory: one stripe), for cubes too large
+    to hold.  The noise of stripe i is drawn from ``default_rng([seed, i])``,
+    so the first rows of a cube match a smaller cube of those rows."""
+    from ..store.cube import create_cube
+
+    views, lights = np.asarray(views, np.float64), np.asarray(lights, np.float64)
+    rows, cols = np.shape(params.rho_d)[:2]
+    V, L = len(views), len(lights)
+    attrs = {"working_space": "sRGB", "cos_included": cos_included, "pitch_m": pitch_m, "source": "synthetic"}
+    with create_cube(path, (V, L, rows, cols, 3), tile=tile, attrs=attrs) as w:
+        t = w.tile
+        for i, r0 in enumerate(range(0, rows, t)):
+            r1 = min(r0 + t, rows)
+            values = render_values(params[r0:r1], views, lights, cos_included=cos_included)
+            if noise_sigma:
+                values += np.random.default_rng([seed, i]).normal(0.0, noise_sigma, values.shape)
+            w.write_tile(r0, 0, values.astype(np.float32), np.zeros(values.shape[:4], np.uint8))
+        w.write_directions(views, lights)
+    from ..store.cube import open_cube
+
+    return open_cube(path)
+
+
+def cube_rms(params: LafortuneParams, views, lights, *, cos_included: bool = True, rows_per_block: int = 16) -> float:
+    """Root mean square of ``render_values`` over the whole cube, a block of
+    rows at a time."""
+    rows = np.shape(params.rho_d)[0]
+    total, count = 0.0, 0
+    for r0 in range(0, rows, rows_per_block):
+        v = render_values(params[r0 : r0 + rows_per_block], views, lights, cos_included=cos_included)
+        total += float(np.sum(v * v))
+        count += v.size
+    return float(np.sqrt(total / max(count, 1)))
