@@ -34,7 +34,7 @@ from ...errors import DeviceError
 from . import protocol as P
 from .safety import ExitGuard
 
-__all__ = ["LightController", "candidate_ports"]
+__all__ = ["LightController", "SerialDevice", "candidate_ports"]
 
 log = logging.getLogger(__name__)
 # what a port whose device went away raises: pyserial wraps most of it, but
@@ -64,7 +64,54 @@ def candidate_ports(candidates, current: str | None = None) -> list[str]:
     return names + [n for n in found if n != current]
 
 
-class LightController:
+class SerialDevice:
+    """What the light clients share: a device on a serial port, found (again)
+    by its serial number among candidate ports.
+
+    Subclasses set ``kind`` (for messages), ``port``, ``serial_number``,
+    ``candidates``, ``reconnect_timeout_s`` and ``_serial`` (the open port or
+    None), and implement ``_probe(port) -> bool`` (open ``port`` and check
+    the device there is the one wanted) and ``_restore()`` (put back what
+    the host had set, after a reconnect).
+    """
+
+    kind = "device"
+    _port_errors: tuple = _PORT_ERRORS
+
+    def _drop_port(self) -> None:
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except self._port_errors:
+                pass
+        self._serial = None
+
+    def _find(self) -> bool:
+        self._tried = candidate_ports(self.candidates, self.port)
+        return any(self._probe(port) for port in self._tried)
+
+    def _not_found(self, waited_s: float) -> str:
+        who = f"{self.kind} {self.serial_number}" if self.serial_number else self.kind
+        after = f" within {waited_s:g} s" if waited_s else ""
+        return f"{who}: not found{after} (ports tried: {', '.join(self._tried) or 'none'})"
+
+    def _reconnect(self) -> None:
+        """Find the device again by serial number among the candidate ports,
+        then :meth:`_restore`."""
+        deadline = time.monotonic() + self.reconnect_timeout_s
+        while not self._find():
+            if time.monotonic() > deadline:
+                raise DeviceError(self._not_found(self.reconnect_timeout_s))
+            time.sleep(0.05)
+        self.reconnects += 1
+        log.warning("%s: reconnected", self.name)
+        self._restore()
+
+    def _restore(self) -> None:
+        pass
+
+
+class LightController(SerialDevice):
     """A dome light controller (``docs/light-protocol.md``) on a serial port.
 
     ``serial_number``: the device to talk to; when given, a device on ``port``
@@ -74,6 +121,8 @@ class LightController:
     ``keepalive``: ping while idle so that the device watchdog does not fire.
     ``watchdog_s``: set the device watchdog at open (None: keep the device's).
     """
+
+    kind = "light controller"
 
     def __init__(self, port: str, *, baudrate: int = 115200, timeout_s: float = 1.0, retries: int = 3,
                  serial_number: str | None = None,
@@ -245,14 +294,6 @@ class LightController:
             raise DeviceError(f"light controller on {port}: cannot open: {e}") from None
         self._rx.clear()
 
-    def _drop_port(self) -> None:
-        if self._serial is not None:
-            try:
-                self._serial.close()
-            except _PORT_ERRORS:
-                pass
-        self._serial = None
-
     def _exchange(self, command: str, *args: str) -> P.Reply:
         """One try: send the request, wait for its reply.  Raises ``_Retry``
         for what another try may fix, ``DeviceError`` for what it will not."""
@@ -314,27 +355,6 @@ class LightController:
                 log.info("%s: %s: try %d failed: %s", self.name, command, attempt + 1, why)
             raise DeviceError(f"{self.name}: {' '.join([command, *args])}: no valid reply after "
                               f"{self.retries + 1} tries; last: {why}")
-
-    def _reconnect(self) -> None:
-        """Find the device again by serial number among the candidate ports and
-        put back the levels the host had set."""
-        deadline = time.monotonic() + self.reconnect_timeout_s
-        while not self._find():
-            if time.monotonic() > deadline:
-                raise DeviceError(self._not_found(self.reconnect_timeout_s))
-            time.sleep(0.05)
-        self.reconnects += 1
-        log.warning("%s: reconnected", self.name)
-        self._restore()
-
-    def _find(self) -> bool:
-        self._tried = candidate_ports(self.candidates, self.port)
-        return any(self._probe(port) for port in self._tried)
-
-    def _not_found(self, waited_s: float) -> str:
-        who = f"light controller {self.serial_number}" if self.serial_number else "light controller"
-        after = f" within {waited_s:g} s" if waited_s else ""
-        return f"{who}: not found{after} (ports tried: {', '.join(self._tried) or 'none'})"
 
     def _probe(self, port: str) -> bool:
         try:

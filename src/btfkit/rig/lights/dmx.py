@@ -37,7 +37,7 @@ import serial
 
 from ...errors import DeviceError
 from . import protocol as P
-from .client import candidate_ports
+from .client import SerialDevice
 from .safety import ExitGuard
 
 __all__ = ["EnttecDMXPro", "WrongDeviceError", "pack_message", "MessageReader", "SOM", "EOM",
@@ -114,10 +114,12 @@ def level_to_dmx(level: int) -> int:
     return (level * 255 + 500) // 1000
 
 
-class EnttecDMXPro:
+class EnttecDMXPro(SerialDevice):
     """A DMX USB Pro widget on ``port`` (see module doc)."""
 
     model = "ENTTEC DMX USB Pro"
+    kind = "DMX widget"
+    _port_errors = (serial.SerialException, OSError)
 
     def __init__(self, port: str, *, timeout_s: float = 1.0, retries: int = 3, serial_number: str | None = None,
                  candidates: str | Callable[[], Iterable[str]] | None = None, reconnect_timeout_s: float = 10.0,
@@ -268,14 +270,6 @@ class EnttecDMXPro:
     def _connect(self, port: str) -> None:
         self._serial = serial.serial_for_url(port, baudrate=57600, timeout=_READ_SLICE_S, write_timeout=self.timeout_s)
 
-    def _drop_port(self) -> None:
-        if self._serial is not None:
-            try:
-                self._serial.close()
-            except (serial.SerialException, OSError):
-                pass
-        self._serial = None
-
     def _probe(self, port: str) -> bool:
         try:
             self._connect(port)
@@ -286,21 +280,3 @@ class EnttecDMXPro:
             return False
         self.port = port
         return True
-
-    def _find(self) -> bool:
-        self._tried = candidate_ports(self.candidates, self.port)
-        return any(self._probe(p) for p in self._tried)
-
-    def _not_found(self, waited_s: float) -> str:
-        who = f"DMX widget {self.serial_number}" if self.serial_number else "DMX widget"
-        after = f" within {waited_s:g} s" if waited_s else ""
-        return f"{who}: not found{after} (ports tried: {', '.join(self._tried) or 'none'})"
-
-    def _reconnect(self) -> None:
-        deadline = time.monotonic() + self.reconnect_timeout_s
-        while not self._find():
-            if time.monotonic() > deadline:
-                raise DeviceError(self._not_found(self.reconnect_timeout_s))
-            time.sleep(0.05)
-        self.reconnects += 1
-        log.warning("%s: reconnected", self.name)
