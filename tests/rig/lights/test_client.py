@@ -78,7 +78,7 @@ def test_set_only_verifies_and_switches_again(sim, lc):
     sim.inject("ack_only")  # OFF is acknowledged but not done: channel 2 stays on
     lc.set_only(6, 600)
     assert sim.levels == {6: 600}
-    sim.inject("ack_only", count=4)
+    sim.inject("ack_only", count=2 * (lc.retries + 1))  # OFF and SET of every try
     with pytest.raises(DeviceError, match=r"after switching only channel 8 to 800 the state is \{6: 600\}"):
         lc.set_only(8, 800)
 
@@ -89,7 +89,7 @@ def test_all_off_verifies_and_switches_off_again(sim, lc):
     lc.all_off()
     assert sim.levels == {}
     lc.set_level(2, 20)
-    sim.inject("ack_only", count=2)
+    sim.inject("ack_only", count=lc.retries + 1)
     with pytest.raises(DeviceError, match=r"state \{2: 20\} after all-off"):
         lc.all_off()
 

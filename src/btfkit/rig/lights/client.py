@@ -228,9 +228,9 @@ class LightController(SerialDevice):
 
     def all_off(self, verify: bool = True) -> None:
         """``OFF``, then (``verify``) check with ``STATE?`` that nothing is on
-        (one more ``OFF`` if something still is)."""
+        (``OFF`` again if something still is, up to ``retries`` more times)."""
         with self._lock:
-            for attempt in range(2):
+            for attempt in range(self._verify_attempts):
                 self._transact("OFF")
                 self._expected.clear()
                 if not verify:
@@ -247,11 +247,12 @@ class LightController(SerialDevice):
 
     def set_only(self, channel: int, level: int) -> None:
         """Exactly this channel on at ``level``, every other off, verified by
-        ``STATE?`` (one more try of the whole switch if the state is wrong)."""
+        ``STATE?`` (the whole switch again if the state is wrong, up to
+        ``retries`` more times)."""
         self._check_channel(channel, level)
         want = {channel: level} if level else {}
         with self._lock:
-            for attempt in range(2):
+            for attempt in range(self._verify_attempts):
                 self._transact("OFF")
                 self._expected.clear()
                 if level:
@@ -262,6 +263,11 @@ class LightController(SerialDevice):
                 log.warning("%s: state %s after switching channel %d to %d; switching again", self.name, got,
                             channel, level)
         raise DeviceError(f"{self.name}: after switching only channel {channel} to {level} the state is {got}")
+
+    @property
+    def _verify_attempts(self) -> int:
+        """Tries of a switch whose ``STATE?`` disagrees (a command acknowledged but not done)."""
+        return max(2, self.retries + 1)
 
     # -- checks -----------------------------------------------------------------
     def _check_channel(self, channel: int, level: int) -> None:
