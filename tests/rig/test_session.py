@@ -117,7 +117,7 @@ def test_full_disk_stops_before_the_light_and_says_how_much(tmp_path):
         run_session(rig, fixed_plan(), tmp_path / "s", cams, lights, progress=progress, free_bytes=lambda p: free["bytes"])
     ds = open_dataset(tmp_path / "s")
     assert ds.manifest["status"] == "stopped"
-    assert ds.verify()[:0] == [] and all("not captured" in p for p in ds.verify())  # nothing damaged, only missing
+    assert ds.verify() and all("not captured" in p for p in ds.verify())  # nothing damaged, only missing
     assert len(ds.pairs_done) == 2
     _, cams2, lights2 = links(rig)
     assert run_session(rig, fixed_plan(), tmp_path / "s", cams2, lights2, resume=True).complete

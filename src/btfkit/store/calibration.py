@@ -141,16 +141,22 @@ def _array(path, where, value, shape):
     return a
 
 
-def read_calibration(path) -> Calibration:
-    path = Path(path)
+def _read_json(path: Path, what: str, fmt: str) -> dict:
+    """The JSON object in ``path`` whose ``format`` is ``fmt`` (one-line DataError otherwise)."""
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise DataError(f"{path}: no such calibration file") from None
+        raise DataError(f"{path}: no such {what} file") from None
     except json.JSONDecodeError as e:
         raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-    if not isinstance(d, dict) or d.get("format") != CALIBRATION_FORMAT:
-        raise DataError(f"{path}: format is not {CALIBRATION_FORMAT!r}")
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        raise DataError(f"{path}: format is not {fmt!r}")
+    return d
+
+
+def read_calibration(path) -> Calibration:
+    path = Path(path)
+    d = _read_json(path, "calibration", CALIBRATION_FORMAT)
     if d.get("version") not in _READABLE_VERSIONS:
         raise DataError(f"{path}: version {d.get('version')!r} not supported")
     try:
@@ -236,14 +242,7 @@ def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
 
 def read_intrinsics(path) -> list[CameraIntrinsics]:
     path = Path(path)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataError(f"{path}: no such intrinsics file") from None
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-    if not isinstance(d, dict) or d.get("format") != INTRINSICS_FORMAT:
-        raise DataError(f"{path}: format is not {INTRINSICS_FORMAT!r}")
+    d = _read_json(path, "intrinsics", INTRINSICS_FORMAT)
     if d.get("version") != INTRINSICS_VERSION:
         raise DataError(f"{path}: version {d.get('version')!r} not supported")
     out = []

@@ -269,16 +269,29 @@ def plane_camera(rows: int, cols: int, pitch_m: float, *, view_theta: float, vie
     d = R / sin(fov/2).  Image "up" is −∂ω/∂θ, the direction towards the
     zenith, which stays defined at θ_v = 0 (it then points away from φ_v).
     """
-    width, height = (int(s) for s in size)
     if not (0.0 <= view_theta < np.pi / 2):
         raise ConfigError(f"view_theta: {view_theta!r} rad, must lie in [0, π/2) (above the sample)")
+    radius = 0.5 * np.hypot(rows, cols) * pitch_m * tiles
+    return orbit_camera(radius, view_theta=view_theta, view_phi=view_phi, size=size, distance=distance,
+                        fov_deg=fov_deg, name="plane-view")
+
+
+def orbit_camera(radius: float, *, view_theta: float, view_phi: float, size=(512, 512), distance=None,
+                 fov_deg: float = 30.0, name: str = "orbit") -> PinholeCamera:
+    """A camera in direction (θ_v, φ_v) from the origin looking at it, far
+    enough (d = radius / sin(fov/2) on the narrower axis) for a sphere of
+    ``radius`` to fill the view; ``fov_deg`` is the vertical field of view,
+    the principal point the image centre; image up is −∂ω/∂θ (towards the
+    zenith), θ_v ∈ [0, π]."""
+    width, height = (int(s) for s in size)
+    if not (0.0 <= view_theta <= np.pi):
+        raise ConfigError(f"view_theta: {view_theta!r} rad, must lie in [0, π]")
     if not (0.0 < fov_deg < 180.0):
         raise ConfigError(f"fov_deg: {fov_deg!r}, must lie in (0, 180)")
     if width < 1 or height < 1:
         raise ConfigError(f"size: {size!r}, must be positive")
     half_v = np.deg2rad(fov_deg) / 2.0
     half_h = np.arctan(np.tan(half_v) * width / height)
-    radius = 0.5 * np.hypot(rows, cols) * pitch_m * tiles
     if distance is None:
         distance = radius / np.sin(min(half_v, half_h))
     if not distance > 0:
@@ -289,7 +302,7 @@ def plane_camera(rows: int, cols: int, pitch_m: float, *, view_theta: float, vie
     R, t = look_at(distance * view, np.zeros(3), up)
     f = (height / 2.0) / np.tan(half_v)
     K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-    return PinholeCamera(K, np.zeros(5), R, t, width, height, name="plane-view")
+    return PinholeCamera(K, np.zeros(5), R, t, width, height, name=name)
 
 
 def world_to_clip(camera: PinholeCamera, near: float, far: float) -> np.ndarray:

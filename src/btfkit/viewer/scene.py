@@ -14,10 +14,10 @@ import moderngl
 import numpy as np
 
 from ..errors import ConfigError, DataError
-from ..geometry import PinholeCamera, look_at, spherical_to_vector
+from ..geometry import PinholeCamera, spherical_to_vector
 from .material import Material, bind_material, material_maps
 from .mesh import Mesh
-from .render import MAX_LIGHTS, _check_size, _gl, _program, world_to_clip
+from .render import MAX_LIGHTS, _check_size, _gl, _program, orbit_camera, world_to_clip  # noqa: F401 (orbit_camera: part of this module's API)
 
 __all__ = ["Light", "orbit_camera", "turntable", "MeshRenderer", "render_mesh"]
 
@@ -47,32 +47,6 @@ def _rgb(x) -> tuple[float, float, float]:
     if not np.isfinite(a).all() or (a < 0).any():
         raise ConfigError(f"light power {x!r}: must be finite and ≥ 0")
     return tuple(float(v) for v in a)
-
-
-def orbit_camera(radius: float, *, view_theta: float, view_phi: float, size=(512, 512), distance=None,
-                 fov_deg: float = 30.0) -> PinholeCamera:
-    """A camera in direction (θ_v, φ_v) from the origin looking at it, far
-    enough (d = radius / sin(fov/2) on the narrower axis) for a sphere of
-    ``radius`` to fill the view; image up is −∂ω/∂θ (towards the zenith),
-    as :func:`btfkit.viewer.render.plane_camera`, with θ_v ∈ [0, π]."""
-    width, height = (int(s) for s in size)
-    if not (0.0 <= view_theta <= np.pi):
-        raise ConfigError(f"view_theta: {view_theta!r} rad, must lie in [0, π]")
-    if not (0.0 < fov_deg < 180.0) or width < 1 or height < 1:
-        raise ConfigError(f"fov_deg {fov_deg!r} / size {size!r} out of range")
-    half_v = np.deg2rad(fov_deg) / 2.0
-    half_h = np.arctan(np.tan(half_v) * width / height)
-    if distance is None:
-        distance = radius / np.sin(min(half_v, half_h))
-    if not distance > 0:
-        raise ConfigError(f"distance: {distance!r} m, must be positive")
-    view = spherical_to_vector(view_theta, view_phi)
-    up = -np.array([np.cos(view_theta) * np.cos(view_phi), np.cos(view_theta) * np.sin(view_phi),
-                    -np.sin(view_theta)])
-    R, t = look_at(distance * view, np.zeros(3), up)
-    f = (height / 2.0) / np.tan(half_v)
-    K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-    return PinholeCamera(K, np.zeros(5), R, t, width, height, name="orbit")
 
 
 def turntable(angle: float) -> np.ndarray:

@@ -78,6 +78,19 @@ class SerialDevice:
     kind = "device"
     _port_errors: tuple = _PORT_ERRORS
 
+    def __init__(self, port: str, *, timeout_s: float, retries: int, serial_number: str | None,
+                 candidates, reconnect_timeout_s: float):
+        self.port = port
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.serial_number = serial_number
+        self.candidates = candidates
+        self.reconnect_timeout_s = reconnect_timeout_s
+        self.identity: P.Identity | None = None
+        self.reconnects = 0
+        self._serial = None
+        self._tried: list[str] = []
+
     def _drop_port(self) -> None:
         if self._serial is not None:
             try:
@@ -129,19 +142,12 @@ class LightController(SerialDevice):
                  candidates: str | Callable[[], Iterable[str]] | None = None,
                  reconnect_timeout_s: float = 10.0, keepalive: bool = True,
                  watchdog_s: float | None = None, guard: bool = True):
-        self.port = port
+        super().__init__(port, timeout_s=timeout_s, retries=retries, serial_number=serial_number,
+                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s)
         self.baudrate = baudrate
-        self.timeout_s = timeout_s
-        self.retries = retries
-        self.serial_number = serial_number
-        self.candidates = candidates
-        self.reconnect_timeout_s = reconnect_timeout_s
         self.keepalive = keepalive
         self.watchdog_s = watchdog_s
-        self.identity: P.Identity | None = None
-        self.reconnects = 0
         self._guard = ExitGuard(self._off_at_exit) if guard else None
-        self._serial: serial.SerialBase | None = None
         self._rx = bytearray()
         self._seq = 0
         self._lock = threading.RLock()
@@ -149,7 +155,6 @@ class LightController(SerialDevice):
         self._last_tx = 0.0
         self._stop = threading.Event()
         self._pinger: threading.Thread | None = None
-        self._tried: list[str] = []
 
     # -- life cycle -------------------------------------------------------
     @property

@@ -123,24 +123,16 @@ class EnttecDMXPro(SerialDevice):
 
     def __init__(self, port: str, *, timeout_s: float = 1.0, retries: int = 3, serial_number: str | None = None,
                  candidates: str | Callable[[], Iterable[str]] | None = None, reconnect_timeout_s: float = 10.0,
-                 channels: int = UNIVERSE, guard: bool = True, **_ignored):
+                 channels: int = UNIVERSE, guard: bool = True):
         if not 24 <= channels <= UNIVERSE:
             raise DeviceError(f"DMX USB Pro: {channels} channels; a packet carries 24 to 512")
-        self.port = port
-        self.timeout_s = timeout_s
-        self.retries = retries
-        self.serial_number = serial_number
-        self.candidates = candidates
-        self.reconnect_timeout_s = reconnect_timeout_s
+        super().__init__(port, timeout_s=timeout_s, retries=retries, serial_number=serial_number,
+                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s)
         self.channels = channels
-        self.identity: P.Identity | None = None
-        self.reconnects = 0
         self._universe = bytearray(channels)
-        self._serial = None
         self._reader = MessageReader()
         self._lock = threading.RLock()
         self._guard = ExitGuard(self._off_at_exit) if guard else None
-        self._tried: list[str] = []
 
     @property
     def name(self) -> str:
