@@ -94,3 +94,49 @@ def test_cli_fit(cube, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "btfkit", "fit", str(c.path), "--out", str(out), "--lobe-type", "auto"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "Traceback" not in bad.stderr and "--lobe-type" in bad.stderr
+
+
+def test_residual_basis_comes_back_in_the_cube_direction_order(tmp_path):
+    """With more directions than the fast passes keep, tiles are read with
+    their columns sorted by direction group; a known separable residual
+    s(x)·H(ω_i, ω_r) added to the cube must come back as the residual basis
+    in the cube's (view, light) order (a permuted H would be uncorrelated)."""
+    from btfkit.store.cube import write_cube
+    from btfkit.fitting.synthetic import render_values
+
+    grid = SampleGrid(4, 6, 1e-4)
+    params, _ = default_material(grid, seed=2)
+    dirs = bonn81().vectors[::3]  # 27 × 27 = 729 pairs > 256 + 256
+    values = render_values(params, dirs, dirs)
+    rng = np.random.default_rng(4)
+    h = rng.normal(size=(len(dirs), len(dirs)))
+    h /= np.linalg.norm(h)
+    s = rng.uniform(0.5, 1.5, values.shape[2:])
+    values = values + 0.2 * np.sqrt(np.mean(values**2)) * np.sqrt(h.size) * s[None, None] * h[:, :, None, None, None]
+    V, L, R, C, _ = values.shape
+    vd = np.broadcast_to(dirs[:, None, None].astype(np.float32), (V, R, C, 3))
+    ld = np.broadcast_to(dirs[:, None, None].astype(np.float32), (L, R, C, 3))
+    cube = write_cube(tmp_path / "c.zarr", values.astype(np.float32), np.zeros((V, L, R, C), np.uint8),
+                      np.ascontiguousarray(vd), np.ascontiguousarray(ld),
+                      {"working_space": "sRGB", "cos_included": True, "source": "synthetic"}, tile=2)
+    res = fit_cube(cube, tmp_path / "fit", FitOptions(mode="fast", residual_rank=1), workers=1, report=False)
+    got = res.residual_h[0].ravel()
+    corr = abs(got @ h.ravel()) / np.linalg.norm(got)
+    assert corr > 0.99, corr
+
+
+def test_a_worker_opens_a_cube_again_when_it_was_written_anew(tmp_path):
+    """Workers keep the opened cube (its direction tables are read whole on
+    opening); a cube written anew at the same path is opened again."""
+    from btfkit.fitting.driver import _worker_cube
+
+    params, _ = default_material(SampleGrid(3, 3, 1e-4), seed=0)
+    path = tmp_path / "c.zarr"
+    render_cube(path, params, bonn81().vectors[::20], bonn81().vectors[::20], tile=3)
+    first = _worker_cube(path)
+    assert _worker_cube(path) is first
+    other = bonn81().vectors[1::20]
+    render_cube(path, params, other, other, tile=3)
+    again = _worker_cube(path)
+    assert again is not first
+    np.testing.assert_allclose(again.view_dirs[:, 0, 0], other, atol=1e-6)

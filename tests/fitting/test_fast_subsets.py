@@ -1,8 +1,10 @@
-"""The fast solver's direction subsets: stratification, its weights, the
-highlight and all-direction passes, the cube tile layout, and the benchmark.
+"""The fast solver's reduced problems: the stratified subset, the direction
+groups and their pseudo-samples, the exact-gradient check and the
+all-direction steps, the cube tile layout sorted by group, and the
+benchmark.
 
 Tiles here have more directions than ``fast_directions`` +
-``fast_highlight_directions``, so the subset passes run (the tests of
+``fast_highlight_directions``, so the reduced passes run (the tests of
 test_modes.py use fewer, where every pass takes all directions).
 """
 
@@ -17,8 +19,9 @@ from scipy import stats
 from btfkit.fitting import FitOptions, FitStatus, fit_tile_samples, tile_samples
 from btfkit.fitting import batched as bt
 from btfkit.fitting import lafortune_fit as lf
+from btfkit.fitting import residual as res
 from btfkit.fitting.driver import tile_samples as cube_to_texel_major
-from btfkit.fitting.samples import cube_tile_samples, stratified_directions
+from btfkit.fitting.samples import cube_tile_samples, direction_groups, stratified_directions
 from btfkit.geometry import bonn81
 from btfkit.reflectance import LafortuneParams, btf_value
 
@@ -69,6 +72,117 @@ def test_stratified_subset_is_seeded_and_its_weights_sum_exactly_per_bin():
     assert stratified_directions(s, 2000, seed=0) is None
 
 
+def _noisy_tile(n_pairs, seed, rows=2, cols=2, valid_frac=0.9):
+    wi, wr = bonn_pairs(n_pairs, seed=seed)
+    truth = two_materials(rows, cols, seed=seed)
+    rng = np.random.default_rng(seed)
+    y = btf_value(truth[:, None], wi[None], wr[None]) + rng.normal(0, 0.01, (rows * cols, n_pairs, 3))
+    valid = rng.random((rows * cols, n_pairs)) < valid_frac
+    return tile_samples(y, wi, wr, valid=valid, shape=(rows, cols))
+
+
+def _random_lobes(t, k, seed, iso=False):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.3, 0.3, (t, k, 3)) + [-0.9, -0.8, 1.0]
+    x = np.concatenate([c, np.log(rng.uniform(3, 60, (t, k, 1)))], axis=2)
+    if iso:
+        x[..., 1] = x[..., 0]
+    return bt._normalise(x)
+
+
+def test_direction_groups_cover_the_directions_and_are_seeded_by_geometry_alone():
+    s = _noisy_tile(3000, seed=11)
+    labels = direction_groups(s, 256)
+    g = int(labels.max()) + 1
+    assert np.array_equal(np.unique(labels), np.arange(g))  # every label used
+    assert 200 <= g <= 320  # about the number asked for (a grid's cell count moves in steps)
+    # the groups are compact in p: a random partition would leave each group
+    # the spread of all directions (ratio ≈ 1); grid cells of a volume split
+    # into G cells have about G^(-1/3) of it (0.16 for 256) where p fills space
+    pm = s.p.mean(axis=0)
+    within = np.mean([pm[labels == j].std(axis=0).max() for j in range(g) if np.sum(labels == j) > 1])
+    assert within < 0.5 * pm.std(axis=0).max()
+    assert direction_groups(s, 3000) is None
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_pseudo_samples_of_single_direction_groups_give_the_exact_cost(k):
+    """One direction per group: the pseudo-samples are the samples (at ≥ 0:
+    at = √at², yt = at·yt/at), so the cost at any x is the exact one, also
+    with some directions taken one by one."""
+    s = _noisy_tile(700, seed=12)
+    opts = FitOptions(mode="fast", n_lobes=k)
+    idx = np.arange(s.n_texels)
+    layout = lf._Layout(k, False)
+    exact, _, _ = bt._texel_batch(s, opts, idx, k, layout)
+    grouped = bt._GroupSums(s, idx, np.arange(s.n_directions))
+    high = np.stack([np.random.default_rng(i).choice(s.n_directions, 50, replace=False) for i in idx])
+    x = _random_lobes(len(idx), k, seed=13)
+    f = exact.cost(x)[0]
+    for h in (None, high):
+        np.testing.assert_allclose(grouped.batch(s, opts, k, layout, h).cost(x)[0], f, rtol=1e-10)
+
+
+def test_pseudo_samples_give_the_exact_cost_where_the_lobe_is_constant_over_groups():
+    """Coarse groups: with a lobe that is 0 at every sample (its base C·p < 0)
+    the model is the diffuse term alone, and the group sums reproduce the cost
+    exactly (the offset keeps Σ yt² of the values a pseudo-sample stands for);
+    with a lobe the difference shrinks as the groups do."""
+    s = _noisy_tile(3000, seed=14)
+    opts = FitOptions(mode="fast")
+    idx = np.arange(s.n_texels)
+    layout = lf._Layout(1, False)
+    exact, _, _ = bt._texel_batch(s, opts, idx, 1, layout)
+    dark = np.tile([[[0.0, 0.0, -1.0, np.log(5.0)]]], (len(idx), 1, 1))
+    x = _random_lobes(len(idx), 1, seed=15)
+    diffs = []
+    for n_groups in (64, 512):
+        grouped = bt._GroupSums(s, idx, direction_groups(s, n_groups))
+        batch = grouped.batch(s, opts, 1, layout)
+        np.testing.assert_allclose(batch.cost(dark)[0], exact.cost(dark)[0], rtol=1e-10)
+        diffs.append(np.abs(batch.cost(x)[0] - exact.cost(x)[0]))
+    assert np.all(diffs[1] < diffs[0])
+
+
+@pytest.mark.parametrize("k,iso", [(1, False), (1, True), (2, False)])
+def test_exact_gradient_pass_is_the_normal_equations_gradient(k, iso):
+    """Jᵀr from the one-pass gradient equals that of the full normal
+    equations (whose gradient test_modes checks against finite differences)
+    wherever the albedos solve the linear part."""
+    s = _noisy_tile(600, seed=16)
+    opts = FitOptions(mode="fast", n_lobes=k)
+    idx = np.arange(s.n_texels)
+    batch, _, _ = bt._texel_batch(s, opts, idx, k, lf._Layout(k, iso))
+    x = _random_lobes(len(idx), k, seed=17, iso=iso)
+    _, rd, al, col, terms = batch.cost(x, keep=True)
+    np.testing.assert_allclose(batch.gradient(x, rd, al, col, terms), batch.step_system(x)[1], rtol=1e-9,
+                               atol=1e-12 * np.abs(batch.step_system(x)[1]).max())
+
+
+def test_cube_tile_samples_sorted_by_group_are_the_cube_columns_permuted():
+    """The reader's sorted columns hold the same samples (``order`` maps them
+    to the cube's directions), the groups are contiguous, and the residual
+    matrix comes back in the cube's direction order."""
+    rng = np.random.default_rng(3)
+    V, L, tr, tc = 9, 8, 2, 3
+    values = rng.uniform(0.01, 1, (V, L, tr, tc, 3)).astype(np.float32)
+    values[1, 2, 0, 1, 0] = np.nan
+    mask = (rng.random((V, L, tr, tc)) < 0.1).astype(np.uint8)
+    v, lt = bonn81().vectors[rng.choice(81, V, replace=False)], bonn81().vectors[rng.choice(81, L, replace=False)]
+    wr = np.broadcast_to(v[:, None, None], (V, tr, tc, 3)) + rng.normal(0, 0.01, (V, tr, tc, 3))
+    wi = np.broadcast_to(lt[:, None, None], (L, tr, tc, 3)) + rng.normal(0, 0.01, (L, tr, tc, 3))
+    wi[3, 1, 2] = np.inf
+    for cos_included in (True, False):
+        plain = cube_tile_samples(values, mask, wi, wr, cos_included=cos_included)
+        srt = cube_tile_samples(values, mask, wi, wr, cos_included=cos_included, n_groups=12)
+        assert sorted(srt.order) == list(range(V * L)) and np.all(np.diff(srt.groups) >= 0)
+        for a, b in [(plain.y, srt.y), (plain.w, srt.w), (plain.a, srt.a), (plain.p, srt.p)]:
+            np.testing.assert_array_equal(a[:, srt.order], b)
+        truth = two_materials(tr, tc, seed=3)
+        np.testing.assert_allclose(res.residual_matrix(truth, srt), res.residual_matrix(truth, plain), rtol=0,
+                                   atol=1e-12)
+
+
 def test_cube_tile_samples_match_the_texel_major_build():
     rng = np.random.default_rng(2)
     V, L, tr, tc = 5, 7, 2, 3
@@ -102,16 +216,19 @@ def test_noise_free_data_is_recovered_through_the_subset_passes():
     np.testing.assert_allclose(fit.params.rho_s, truth.rho_s, rtol=1e-6)
 
 
-@pytest.mark.parametrize("refine", [0, 3])
-def test_noisy_error_through_the_subset_passes_sits_at_the_noise_level(refine):
+@pytest.mark.parametrize("n_pairs,sizes", [(1500, SUBSETS), (81 * 81, {})])
+def test_noisy_error_through_the_reduced_passes_sits_at_the_noise_level(n_pairs, sizes):
     """As in test_modes: Σ r²/σ² of every texel inside the χ² 99.9% interval
-    (12 texels, false alarm ≈ 1.2%), with and without the all-direction pass."""
-    wi, wr = bonn_pairs(1500, seed=4)
+    (12 texels, false alarm ≈ 1.2%).  The strong broad lobe (n = 8, albedo
+    0.3) varies over a group by much more than the noise, so the grouped
+    pass alone ends several standard errors away (χ²/N ≈ 1.2–1.5 here); the
+    exact-gradient check sends those texels to the all-direction steps."""
+    wi, wr = bonn_pairs(n_pairs, seed=4)
     truth = two_materials(3, 4, seed=4)
     y = btf_value(truth[:, None], wi[None], wr[None])
     sigma = 0.01 * np.sqrt(np.mean(y**2))
     yn = y + np.random.default_rng(5).normal(0, sigma, y.shape)
-    opts = FitOptions(mode="fast", fast_refine_iterations=refine, **SUBSETS)
+    opts = FitOptions(mode="fast", **sizes)
     fit = fit_tile_samples(tile_samples(yn, wi, wr, shape=(3, 4)), opts)
     n_obs = y.shape[1] * 3
     chi2 = fit.rmse.astype(float) ** 2 * n_obs / sigma**2

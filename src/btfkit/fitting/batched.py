@@ -46,9 +46,9 @@ import numpy as np
 from ..reflectance import BASE_MIN
 from . import lafortune_fit as lf
 from .options import FitOptions, FitStatus
-from .samples import TileSamples, stratified_directions
+from .samples import TileSamples, direction_groups, stratified_directions
 
-__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched"]
+__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched", "n_direction_groups"]
 
 #: texels per block of the all-direction evaluations (cache-sized temporaries)
 _BLOCK = 32
@@ -63,6 +63,9 @@ _SCREEN_PASS_XTOL = 1e-4
 #: below this fraction of Σ w y² the cost is summed from the residual
 #: (cancellation in the normal-equation form loses ~1e−16 of Σ w y²)
 _EXACT_COST = 1e-6
+#: a texel takes the all-direction steps when one would lower its cost by more
+#: than this many noise variances (see solve_albedos)
+_STEP_CHI2 = 1.0
 #: an accepted step whose cost decrease is below this fraction of the noise
 #: variance (cost / values) ends a texel's iterations
 _CHI2_STOP = 1e-3
@@ -158,6 +161,7 @@ class _Batch:
         # values per texel (the cost's noise scale is cost / n_obs)
         self.n_obs = np.count_nonzero(at, axis=(1, 2)) * (yt.shape[1] // at.shape[1])
         self.unit = np.ones(len(yt))  # the cost of values at rms 1 (round-off test)
+        self.offset = np.zeros(len(yt))  # the cost's part no parameter changes (grouped batches)
 
     @property
     def n_texels(self) -> int:
@@ -165,7 +169,7 @@ class _Batch:
 
     def subset(self, idx) -> "_Batch":
         b = object.__new__(_Batch)
-        for name in ("yt", "at", "pt", "albedo_max", "stat", "s_aa", "s_ay", "s_yy", "n_obs", "unit"):
+        for name in ("yt", "at", "pt", "albedo_max", "stat", "s_aa", "s_ay", "s_yy", "n_obs", "unit", "offset"):
             setattr(b, name, getattr(self, name)[idx])
         b.n_lobes, b.layout = self.n_lobes, self.layout
         return b
@@ -227,8 +231,48 @@ class _Batch:
             i = np.flatnonzero(near)
             r = self.subset(i).residual(s[i], rho_d[i], al[i])
             f[i] = np.einsum("tcd,tcd->t", r, r)
+        f += self.offset
         out = np.where(np.isfinite(f), f, np.inf), rho_d, al, s
         return out + ((v, logb, bm),) if keep else out
+
+    def gauge(self, c):
+        """dx/dz (T, 4K, P): the lobe variables x of the solver's z, the
+        first lobe C₁ = u/m at m = max|u| = 1 (x is kept normalised), so
+        dC/du = I − C e_kᵀ sgn u_k."""
+        t, k = c.shape[:2]
+        nx = 4 * k
+        kmax = np.argmax(np.abs(c[:, 0]), axis=-1)
+        sgn = np.sign(c[np.arange(t), 0, kmax])
+        jac = np.broadcast_to(np.eye(nx), (t, nx, nx)).copy()
+        jac[np.arange(t), :3, kmax] -= c[:, 0, :] * sgn[:, None]
+        return jac @ self.layout.expand_matrix
+
+    def gradient(self, x, rho_d, al, s, terms):
+        """Jᵀr (T, P) in the solver's variables at x whose albedos (ρ_d, α)
+        solve the linear part exactly (then Qᵀr = 0 for the free linear
+        columns, and Kaufman's projection drops out): −Σ_d ∂S_d/∂x h_d with
+        h = Σ_c α_c·at_c·r_c, a pass over the directions without the normal
+        matrix."""
+        v, logb, bm = terms
+        c, n = self.lobes(x)
+        t, k, _ = v.shape
+        at = self.at
+        if at.shape[1] > 1:
+            h = np.einsum("tc,tcd->td", al, self.residual(s, rho_d, al) * at)
+        else:  # Σ_c α_c r_c = Σ_c α_c yt_c − at·(Σ_c α_c ρ_c + Σ_c α_c² S)
+            a0 = at[:, 0]
+            h = (al[:, None, :] @ self.yt)[:, 0]
+            h -= a0 * (np.sum(al * rho_d, axis=1)[:, None] + np.sum(al * al, axis=1)[:, None] * s)
+            h *= a0
+        g1 = (n[:, 0] + 2.0) / _TWO_PI
+        g = np.empty((t, k, 4))
+        for j in range(k):
+            nv = v[:, j] * (g1 * n[:, j])[:, None] * h
+            g[:, j, :3] = (self.pt @ (nv / bm[:, j])[..., None])[..., 0]
+            g[:, j, 3] = np.einsum("td,td->t", nv, logb[:, j])
+        g[:, 0, 3] += n[:, 0] / _TWO_PI * np.einsum("td,td->t", v.sum(axis=1), h)
+        jz = self.gauge(c)
+        return -(np.swapaxes(jz, 1, 2) @ g.reshape(t, 4 * k, 1))[..., 0]
 
     def step_system(self, x, terms=None):
         """(JᵀJ, Jᵀr) (T, P, P), (T, P) in the solver's variables z;
@@ -281,12 +325,7 @@ class _Batch:
         a2 = (al * al)[..., None, None]
         jtj = np.sum(a2 * (a_gg - b_f @ sol[..., :nx]), axis=1)
         jtr = -np.sum(al[..., None] * (g_r - (b_f @ sol[..., nx:])[..., 0]), axis=1)
-        # first lobe: C₁ = u/m at m = 1 (x is kept normalised): dC/du = I − C e_kᵀ sgn u_k
-        kmax = np.argmax(np.abs(c[:, 0]), axis=-1)
-        sgn = np.sign(c[np.arange(t), 0, kmax])
-        jac = np.broadcast_to(np.eye(nx), (t, nx, nx)).copy()
-        jac[np.arange(t), :3, kmax] -= c[:, 0, :] * sgn[:, None]
-        jz = jac @ self.layout.expand_matrix  # dx/dz per texel
+        jz = self.gauge(c)
         jtj = np.swapaxes(jz, 1, 2) @ jtj @ jz
         jtr = (np.swapaxes(jz, 1, 2) @ jtr[..., None])[..., 0]
         return jtj, jtr
@@ -521,37 +560,99 @@ def _highlight_directions(samples: TileSamples, idx, x, n_keep, exclude):
     return out
 
 
-def _strata_weights(valid, bins, chosen_dirs, n_bins, taken=None):
+def _strata_weights(valid, bins, chosen_dirs, n_bins):
     """Per texel (T, n_bins) weights of the chosen directions of each bin:
-    the bin's valid directions (minus those ``taken`` (T, M) elsewhere)
-    over its valid chosen ones, so that the weighted sum over the chosen
-    directions estimates the sum over the bin (stratified sampling)."""
+    the bin's valid directions over its valid chosen ones, so that the
+    weighted sum over the chosen directions estimates the sum over the bin
+    (stratified sampling)."""
     onehot = (bins[:, None] == np.arange(n_bins)).astype(np.float64)  # (D, nb)
     pop = valid.astype(np.float64) @ onehot
-    if taken is not None:
-        hv = np.take_along_axis(valid, taken, axis=1)
-        pop -= np.stack([np.bincount(bins[h][v], minlength=n_bins) for h, v in zip(taken, hv)])
     chosen = valid[:, chosen_dirs].astype(np.float64) @ onehot[chosen_dirs]
-    return np.where(chosen > 0, np.maximum(pop, 0.0) / np.where(chosen > 0, chosen, 1.0), 0.0)
+    return np.where(chosen > 0, pop / np.where(chosen > 0, chosen, 1.0), 0.0)
 
 
-def _refine_on_highlights(samples, options, idx, x, strata, layout):
+class _GroupSums:
+    """Per texel and direction group (``labels`` (D,), G groups) the sums
+    over the group's directions of at² (Cw rows), at·yt (C rows) and
+    w·p (3 rows) with w = Σ_Cw at², formed in one pass over the tile's
+    values (a block of texels at a time; contiguous segments when the
+    columns are sorted by group, as the cube reader leaves them); the
+    totals of a group less some of its directions give the pseudo-samples
+    of :meth:`batch`."""
+
+    def __init__(self, samples: TileSamples, idx, labels):
+        yt, at, pt, scale, _ = samples.weighted
+        yt, at, pt = _rows(yt, idx), _rows(at, idx), _rows(pt, idx)
+        self.idx, self.labels, self.scale = idx, labels, _rows(scale, idx)
+        self.n_groups = g = int(labels.max()) + 1
+        t, self.n_ch, _ = yt.shape
+        self.cw = at.shape[1]
+        self.s_yy = np.einsum("tcd,tcd->t", yt, yt)  # Σ yt² over every direction
+        self.n_obs = np.count_nonzero(at[:, 0], axis=1) * self.n_ch
+        order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
+        starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
+        self.sums = np.empty((t, self.cw + self.n_ch + 3, g))
+        for b0 in range(0, t, _BLOCK):
+            sl = slice(b0, b0 + _BLOCK)
+            q = self.products(yt[sl], at[sl], pt[sl])
+            self.sums[sl] = np.add.reduceat(q if order is None else np.take(q, order, axis=2), starts, axis=2)
+
+    def products(self, yt, at, pt):
+        """(T, Q, M) rows at², at·yt, w·p."""
+        cw, n_ch = self.cw, self.n_ch
+        q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2]))
+        np.multiply(at, at, out=q[:, :cw])
+        np.multiply(at if cw == n_ch else np.broadcast_to(at, yt.shape), yt, out=q[:, cw : cw + n_ch])
+        w = q[:, 0] if cw == 1 else q[:, :cw].sum(axis=1)
+        np.multiply(w[:, None], pt, out=q[:, cw + n_ch :])
+        return q
+
+    def batch(self, samples: TileSamples, options: FitOptions, n_lobes, layout, high=None) -> "_Batch":
+        """The pseudo-samples of every group, less the directions ``high``
+        (T, M) of each texel, which join the batch one by one."""
+        t, g, cw, n_ch = len(self.idx), self.n_groups, self.cw, self.n_ch
+        sums = self.sums
+        parts = []
+        if high is not None and high.shape[1]:
+            yt, at, pt, _, _ = samples.weighted
+            yt, at, pt = _rows(yt, self.idx), _rows(at, self.idx), _rows(pt, self.idx)
+            parts = [np.take_along_axis(q, high[:, None, :], axis=2) for q in (yt, at, pt)]
+            hq = self.products(*parts)  # (T, Q, M)
+            flat = (np.arange(t)[:, None] * g + self.labels[high]).ravel()
+            sums = sums.copy()
+            for j in range(sums.shape[1]):
+                sums[:, j] -= np.bincount(flat, weights=hq[:, j].ravel(), minlength=t * g).reshape(t, g)
+        a2 = sums[:, :cw]
+        wg = a2[:, 0] if cw == 1 else a2.sum(axis=1)
+        wtot = np.sum(self.sums[:, :cw], axis=(1, 2))
+        # a group whose directions were all taken one by one keeps round-off only
+        empty = ~(wg > 1e-9 * wtot[:, None] / g)
+        a_g = np.where(empty[:, None], 0.0, np.sqrt(np.maximum(a2, 0.0)))
+        live = a_g > 0
+        y_g = np.where(live if cw == n_ch else np.broadcast_to(live, (t, n_ch, g)),
+                       sums[:, cw : cw + n_ch] / np.where(live, a_g, 1.0), 0.0)
+        p_g = np.where(empty[:, None], 0.0, sums[:, cw + n_ch :] / np.where(empty, 1.0, wg)[:, None])
+        if parts:
+            y_g, a_g, p_g = (np.concatenate([h, q], axis=2) for h, q in zip(parts, (y_g, a_g, p_g)))
+        batch = _Batch.from_transposed(np.ascontiguousarray(y_g), np.ascontiguousarray(a_g), np.ascontiguousarray(p_g),
+                                       _albedo_bound(options, t), n_lobes, layout)
+        # Σ yt² of the values a pseudo-sample stands for exceeds its own yt²:
+        # the difference is the same for every parameter, kept as an offset
+        batch.offset = np.maximum(self.s_yy - batch.s_yy.sum(axis=1), 0.0)
+        batch.n_obs = self.n_obs
+        batch.unit = self.scale * self.scale
+        return batch
+
+
+def _refine_on_highlights(samples, options, idx, x, grouped: _GroupSums, layout):
     """Second LM pass of texels ``idx`` from x on their highlight directions
-    plus the stratified subset re-weighted for the rest; returns (x, evals,
-    converged)."""
+    one by one plus the pseudo-samples of the other directions; returns
+    (x, cost, evals, converged, the batch)."""
     k = x.shape[1]
-    chosen, bins = strata
-    n_high = min(options.fast_highlight_directions, samples.n_directions - chosen.size)
-    high = _highlight_directions(samples, idx, x, n_high, chosen)
-    valid = samples.valid[idx]
-    wbin = _strata_weights(valid, bins, chosen, int(bins.max()) + 1, taken=high)
-    dir_weight = np.concatenate([np.ones(high.shape), wbin[:, bins[chosen]]], axis=1)
-    dirs = np.concatenate([high, np.broadcast_to(chosen, (len(idx), chosen.size))], axis=1)
-    batch = _gathered_batch(samples, options, idx, dirs, k, layout, dir_weight)
-    # the refinement on every direction follows: this pass need not be tight
-    xtol = options.xtol_rel if not options.fast_refine_iterations else max(options.xtol_rel, _SCREEN_PASS_XTOL)
-    xt, _, ev, conv = _lm(batch, x, options.fast_iterations, xtol)
-    return xt, ev, conv
+    n_high = min(options.fast_highlight_directions, samples.n_directions)
+    high = _highlight_directions(samples, idx, x, n_high, np.zeros(0, np.intp))
+    batch = grouped.batch(samples, options, k, layout, high)
+    return _lm(batch, x, options.fast_iterations, options.xtol_rel) + (batch,)
 
 
 def _texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout):
@@ -566,7 +667,7 @@ def _texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout):
 
 
 def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=False, iterations=0, texels=None,
-                  only=None):
+                  only=None, normal=None):
     """ρ_d, ρ_s (T, C), rmse (T,), cost (T,) for lobe variables x (T, K, 4),
     after at most ``iterations`` LM steps on every direction (then x is
     updated in place, and the LM evaluations and convergence are returned
@@ -578,6 +679,13 @@ def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=Fal
     the whole computation (the others are left 0).  Texels are taken in
     blocks of ``_BLOCK``, each block's arrays formed once, so that the
     iterations of a block run on cache-sized arrays.
+
+    ``normal`` (T, P, P): each texel's JᵀJ at x of an approximation of
+    its problem (the grouped passes').  Then only the texels whose
+    Gauss–Newton step on every direction, δ = −(JᵀJ)⁻¹Jᵀr with the exact
+    gradient, would lower the cost by more than ``_STEP_CHI2`` times the
+    noise variance (cost / values) take the LM steps: for the others x is
+    already within a fraction of a standard error of the exact minimum.
     """
     t, _, n_ch = samples.y.shape
     k = x.shape[1]
@@ -595,29 +703,35 @@ def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=Fal
     for b0 in range(0, idx.size, _BLOCK):
         i = idx[b0 : b0 + _BLOCK]
         batch, scale, uniform = _texel_batch(samples, options, i, k, layout)
-        if k and iterations:
-            m = np.flatnonzero(steer[i])
+        if k == 0:
+            s = np.zeros((len(i), batch.yt.shape[2]))
+            rd, al = nnls2_batched(batch.s_aa, 0.0, 0.0, batch.s_ay, 0.0, 0.0)
+            f0 = None
+        else:
+            f0, rd, al, s, terms = batch.cost(x[i], keep=True)
+            m = steer[i] if iterations else np.zeros(len(i), bool)
+            if normal is not None and m.any():
+                m &= _predicted_decrease(batch, x[i], rd, al, s, terms, normal[i]) > _STEP_CHI2 * f0 / np.maximum(
+                    batch.n_obs, 1)
+            m = np.flatnonzero(m)
             if m.size:
                 sub = batch if m.size == i.size else batch.subset(m)
                 xm, _, ev, cv = _lm(sub, x[i[m]], iterations, options.xtol_rel)
                 x[i[m]], evals[i[m]], conv[i[m]] = xm, ev, cv
-        if k == 0:
-            s = np.zeros((len(i), batch.yt.shape[2]))
-            rd, al = nnls2_batched(batch.s_aa, 0.0, 0.0, batch.s_ay, 0.0, 0.0)
-            n1 = np.zeros(len(i))
+                f0[m], rd[m], al[m], s[m] = sub.cost(xm)
+        n1 = np.exp(x[i, 0, 3]) if k else np.zeros(len(i))
+        if f0 is not None and uniform and np.all(np.isfinite(f0)):
+            ss = f0  # Σ r² from the normal equations (exact where cancellation would cost digits)
         else:
-            v, _, _, _, n = batch.terms(x[i])
-            s = batch.column(v, n)
-            rd, al = batch.albedos(s)
-            n1 = n[:, 0]
-        r = batch.residual(s, rd, al)  # weighted by √w, in the values' units
-        ss = np.einsum("tcd,tcd->t", r, r)
+            r = batch.residual(s, rd, al)  # weighted by √w, in the values' units
+            ss = np.einsum("tcd,tcd->t", r, r)
         cost[i] = ss / (scale * scale)  # values at weighted rms 1, as PreparedFit.cost
         rho_d[i] = rd
         rho_s[i] = al * ((n1 + 2.0) / _TWO_PI)[:, None]
         # rmse: unweighted, over the valid samples (r is 0 at invalid ones)
         nval = np.count_nonzero(samples.valid[i], axis=1) * n_ch
         if not uniform:
+            r = batch.residual(s, rd, al)
             wt = np.swapaxes(np.broadcast_to(_weights(samples, i)[0], samples.y[i].shape), 1, 2)
             r = np.where(wt > 0, r / np.sqrt(np.where(wt > 0, wt, 1.0)), 0.0)
             ss = np.einsum("tcd,tcd->t", r, r)
@@ -635,6 +749,21 @@ def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=Fal
     return rho_d, rho_s, rmse, cost
 
 
+def _predicted_decrease(batch: _Batch, x, rho_d, al, s, terms, jtj):
+    """gᵀ(JᵀJ)⁻¹g (T,): the cost decrease a Gauss–Newton step with the
+    exact gradient g = Jᵀr and the normal matrix ``jtj`` predicts."""
+    g = batch.gradient(x, rho_d, al, s, terms)
+    p = g.shape[1]
+    ridge = 1e-12 * np.einsum("tpp->t", jtj)[:, None, None] * np.eye(p) + 1e-300 * np.eye(p)
+    with np.errstate(all="ignore"):
+        try:
+            d = np.linalg.solve(jtj + ridge, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            d = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(jtj, g)])
+        dec = np.einsum("tp,tp->t", g, d)
+    return np.where(np.isfinite(dec), dec, np.inf)
+
+
 def _has_data(samples: TileSamples):
     return samples.has_data
 
@@ -648,6 +777,15 @@ def eligible(samples: TileSamples, n_lobes: int, isotropic: bool):
     """Texels with enough valid samples for a lobe fit (as ``fit_texel``)."""
     nval = np.count_nonzero(samples.valid, axis=1)
     return _live(samples) & (nval >= 2 + lf._lobe_dof(n_lobes, isotropic))
+
+
+def n_direction_groups(options: FitOptions, n_directions: int) -> int | None:
+    """The direction groups the batched passes of ``options`` use on a tile
+    of ``n_directions``, or None when they take every direction."""
+    if options.mode not in ("fast", "balanced") or (options.mode == "fast" and options.clusters > 0):
+        return None
+    return options.fast_directions if n_directions > options.fast_directions + options.fast_highlight_directions \
+        else None
 
 
 def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None, isotropic=None,
@@ -682,11 +820,17 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
     idx = np.flatnonzero(fit_mask)
     if idx.size:
         layout = lf._Layout(k, iso)
-        strata = None
+        grouped = None
         if directions == "auto" and samples.n_directions > options.fast_directions + options.fast_highlight_directions:
-            strata = stratified_directions(samples, options.fast_directions, options.seed)
-        if strata is not None:
-            chosen, bins = strata
+            grouped = _GroupSums(samples, idx, direction_groups(samples, options.fast_directions))
+        if grouped is not None and k == 1:
+            batch = grouped.batch(samples, options, k, layout)
+            xtol1 = max(options.xtol_rel, _SCREEN_PASS_XTOL)
+        elif grouped is not None:
+            # several lobes: their local minima are many, and a narrow lobe's
+            # peak smeared over a group misleads the first pass; exact samples
+            # stratified by mirror angle keep the peaks
+            chosen, bins = stratified_directions(samples, options.fast_directions, options.seed)
             wbin = _strata_weights(samples.valid[idx], bins, chosen, int(bins.max()) + 1)
             batch = _gathered_batch(samples, options, idx, chosen, k, layout, wbin[:, bins[chosen]])
             xtol1 = max(options.xtol_rel, _SCREEN_PASS_XTOL)
@@ -715,8 +859,9 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
                 keep = fm < f[m]
                 xt[m[keep]], conv[m[keep]] = xm[keep], convm[keep]
                 evals[idx[m]] += evm + 5
-        if strata is not None and options.fast_highlight_directions:
-            xt, ev2, conv = _refine_on_highlights(samples, options, idx, xt, strata, layout)
+        final = batch
+        if grouped is not None:
+            xt, f, ev2, conv, final = _refine_on_highlights(samples, options, idx, xt, grouped, layout)
             evals[idx] += ev2
         x[idx] = xt
         status[idx] = np.where(conv, FitStatus.CONVERGED, FitStatus.MAX_EVALS)
@@ -725,8 +870,15 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
     status[~fit_mask & live] = FitStatus.DIFFUSE_ONLY
     status[has & ~live] = FitStatus.BLACK
     status[~has] = FitStatus.NO_DATA
-    refine = options.fast_refine_iterations if (k and idx.size and strata is not None) else 0
-    out = solve_albedos(samples, x, options, isotropic=iso, iterations=refine, texels=fit_mask, only=solve)
+    refine = options.fast_refine_iterations if (k and idx.size and grouped is not None) else 0
+    normal = None
+    if refine:
+        # the normal matrices of the grouped problem at x tell which texels the steps would move
+        jtj = final.step_system(x[idx])[0]
+        normal = np.zeros((t,) + jtj.shape[1:])
+        normal[idx] = jtj
+    out = solve_albedos(samples, x, options, isotropic=iso, iterations=refine, texels=fit_mask, only=solve,
+                        normal=normal)
     rho_d, rho_s, rmse, cost = out[:4]
     if refine:
         evals += out[4]

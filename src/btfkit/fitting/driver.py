@@ -35,6 +35,7 @@ from ..store.atomic import atomic_path, atomic_write_json
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
 from . import residual as res
+from .batched import n_direction_groups
 from .modes import fit_tile_samples
 from .options import FitOptions, FitStatus
 from .samples import cube_tile_samples
@@ -67,10 +68,32 @@ def tile_samples(values, mask, wi, wr):
     return vals, wi_t.astype(np.float64), wr_t.astype(np.float64), valid
 
 
-def _read_samples(cube: BtfCube, tile):
+#: the cube a worker process last opened: (path, stamp, cube)
+_OPENED: list = []
+
+
+def _worker_cube(path) -> BtfCube:
+    """The cube at ``path``, opened once per process: a worker fits many
+    tiles of one cube, and opening reads its direction tables whole.  It is
+    opened again when its metadata files changed (a cube written anew)."""
+    path = Path(path)
+    stamp = []
+    for name in ("zarr.json", "data/zarr.json", "view_dirs/zarr.json", "light_dirs/zarr.json"):
+        with contextlib.suppress(OSError):
+            st = os.stat(path / name)
+            stamp.append((st.st_ino, st.st_mtime_ns, st.st_size))
+    if not (_OPENED and _OPENED[0] == path and _OPENED[1] == stamp):  # (a missing cube: open_cube says so)
+        _OPENED[:] = [path, stamp, open_cube(path)]
+    return _OPENED[2]
+
+
+def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
+    """The tile's samples; with ``options`` whose passes group directions,
+    their columns sorted by group (see ``samples.cube_tile_samples``)."""
     r0, r1, c0, c1 = tile
     values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
-    return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included)
+    groups = None if options is None else n_direction_groups(options, values.shape[0] * values.shape[1])
+    return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included, n_groups=groups)
 
 
 def _wants_residual(options: FitOptions) -> bool:
@@ -85,8 +108,8 @@ def _sketch_rank(options: FitOptions) -> int:
 def fit_tile(args) -> dict:
     """Pass 1 of one tile: (cube path, (r0, r1, c0, c1), options) → arrays."""
     path, tile, options = args
-    cube = open_cube(path)
-    samples = _read_samples(cube, tile)
+    cube = _worker_cube(path)
+    samples = _read_samples(cube, tile, options)
     fit = fit_tile_samples(samples, options)
     tr, tc = samples.shape
     p = fit.params
@@ -119,7 +142,7 @@ def fit_tile(args) -> dict:
 def _residual_tile(args) -> dict:
     """Pass 2 of one tile: coefficients s on H and the final rmse."""
     path, tile, params, h = args
-    cube = open_cube(path)
+    cube = _worker_cube(path)
     samples = _read_samples(cube, tile)
     r = res.residual_matrix(params, samples)
     valid = samples.valid

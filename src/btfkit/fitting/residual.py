@@ -52,9 +52,15 @@ def model_values(params: LafortuneParams, samples: TileSamples) -> np.ndarray:
 
 
 def residual_matrix(params: LafortuneParams, samples: TileSamples) -> np.ndarray:
-    """R (T·C, D): value − model per (texel, channel) row, 0 where invalid."""
+    """R (T·C, D): value − model per (texel, channel) row, 0 where invalid;
+    columns in the cube's direction order (``samples.order``)."""
     r = (samples.y - model_values(params, samples)) * samples.valid[..., None]
-    return np.ascontiguousarray(np.moveaxis(r, 2, 1).reshape(-1, r.shape[1]))
+    r = np.moveaxis(r, 2, 1).reshape(-1, r.shape[1])
+    if samples.order is None:
+        return np.ascontiguousarray(r)
+    out = np.empty_like(r)
+    out[:, samples.order] = r
+    return out
 
 
 def tile_sketch(r: np.ndarray, sketch_rank: int) -> np.ndarray:

@@ -19,20 +19,29 @@ import numpy as np
 
 from ..errors import FitError
 
-__all__ = ["TileSamples", "tile_samples", "cube_tile_samples", "stratified_directions"]
+__all__ = ["TileSamples", "tile_samples", "cube_tile_samples", "stratified_directions", "grid_groups",
+           "direction_groups", "cube_direction_groups"]
 
 
 @dataclass
 class TileSamples:
     """y (T, D, C) float64, 0 where invalid; w (T, D, 1) or (T, D, C)
     float64, 0 where invalid; a (T, D); p (T, D, 3); shape (rows, cols) of
-    the tile (T = rows·cols, texels row-major)."""
+    the tile (T = rows·cols, texels row-major).
+
+    order (D,): the cube's direction index of each sample column, when the
+    columns are not in the cube's order (None: they are); groups (D,): the
+    direction group of each column (:func:`direction_groups`), when known,
+    non-decreasing when the columns were sorted by it.
+    """
 
     y: np.ndarray
     w: np.ndarray
     a: np.ndarray
     p: np.ndarray
     shape: tuple[int, int]
+    order: np.ndarray | None = None
+    groups: np.ndarray | None = None
 
     @property
     def n_texels(self) -> int:
@@ -119,7 +128,10 @@ class TileSamples:
         t = slice(None) if texels is None else np.asarray(texels)
         d = slice(None) if directions is None else np.asarray(directions)
         shape = self.shape if texels is None else (1, len(np.atleast_1d(t)))
-        return TileSamples(self.y[t][:, d], self.w[t][:, d], self.a[t][:, d], self.p[t][:, d], shape)
+        order, groups = (None if q is None else q[d] for q in (self.order, self.groups))
+        if directions is not None and groups is not None and np.any(np.diff(groups) < 0):
+            groups = None  # no longer sorted: recomputed when needed
+        return TileSamples(self.y[t][:, d], self.w[t][:, d], self.a[t][:, d], self.p[t][:, d], shape, order, groups)
 
     def texel(self, i: int):
         """(y, w, a, p) of texel i's valid samples, as ``lafortune_fit._prepare`` gives."""
@@ -171,42 +183,90 @@ def tile_samples(values, wi, wr, valid=None, weights=None, *, cos_included=True,
     return TileSamples(y, w, a, wi * wr, shape)
 
 
-def cube_tile_samples(values, mask, wi, wr, *, cos_included=True) -> TileSamples:
+def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int | None = None) -> TileSamples:
     """:class:`TileSamples` of one tile as the cube stores it: values
     (V, L, tr, tc, C), mask (V, L, tr, tc) (0 = valid), light directions
     (L, tr, tc, 3), view directions (V, tr, tc, 3).  Texels row-major,
     directions view-major (d = v·L + l).  The same samples as
     :func:`tile_samples` of the rearranged arrays, built with one pass per
     output array: the products p = ω_i ⊙ ω_r and the factor a are formed
-    straight from the per-view and per-light tables."""
+    straight from the per-view and per-light tables.
+
+    ``n_groups``: sort the sample columns by direction group
+    (:func:`cube_direction_groups`; ``order`` and ``groups`` are set), so
+    that each group's samples are contiguous; the sort is done on the
+    cube's layout, where a direction's values are one contiguous block."""
     V, L, tr, tc, n_ch = values.shape
     t, d = tr * tc, V * L
-    ok = np.moveaxis((mask == 0) & np.all(np.isfinite(values), axis=-1), (2, 3), (0, 1))  # (tr, tc, V, L)
-    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)  # (tr, tc, L, 3)
-    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)  # (tr, tc, V, 3)
-    ok &= np.all(np.isfinite(wi_t), axis=-1)[:, :, None, :] & np.all(np.isfinite(wr_t), axis=-1)[:, :, :, None]
-    # channel-first storage (the solvers' layout); y and p are views of it
-    yt = np.empty((tr, tc, n_ch, V, L))
-    yt[...] = np.moveaxis(values, (2, 3, 4), (0, 1, 2))
-    pt = np.empty((tr, tc, 3, V, L))
-    with np.errstate(invalid="ignore", over="ignore"):
-        np.multiply(np.moveaxis(wr_t, 3, 2)[..., None], np.moveaxis(wi_t, 3, 2)[..., None, :], out=pt)
-    if cos_included:
-        a = np.empty((tr, tc, V, L))
-        a[...] = np.maximum(np.nan_to_num(wi_t[..., 2]), 0.0)[:, :, None, :]
+    order = groups = None
+    if n_groups is not None and d > n_groups:
+        labels = cube_direction_groups(wi, wr, n_groups)
+        order = np.argsort(labels, kind="stable")
+        groups = labels[order]
+    if order is None:
+        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)  # (tr, tc, L, 3)
+        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)  # (tr, tc, V, 3)
+        fin_i, fin_r = np.all(np.isfinite(wi_t), axis=-1), np.all(np.isfinite(wr_t), axis=-1)
+        ok = np.moveaxis((mask == 0) & np.all(np.isfinite(values), axis=-1), (2, 3), (0, 1))  # (tr, tc, V, L)
+        ok &= fin_i[:, :, None, :] & fin_r[:, :, :, None]
+        # channel-first storage (the solvers' layout); y and p are views of it
+        yt = np.empty((tr, tc, n_ch, V, L))
+        yt[...] = np.moveaxis(values, (2, 3, 4), (0, 1, 2))
+        pt = np.empty((tr, tc, 3, V, L))
+        with np.errstate(invalid="ignore", over="ignore"):
+            np.multiply(np.moveaxis(wr_t, 3, 2)[..., None], np.moveaxis(wi_t, 3, 2)[..., None, :], out=pt)
+        if cos_included:
+            a = np.empty((tr, tc, V, L))
+            a[...] = np.maximum(np.nan_to_num(wi_t[..., 2]), 0.0)[:, :, None, :]
     else:
+        yt, pt, a, ok = _sorted_columns(values, mask, wi, wr, order)
+    if not cos_included:
         a = ok.astype(np.float64)
     yt, pt, a, ok = yt.reshape(t, n_ch, d), pt.reshape(t, 3, d), a.reshape(t, d), ok.reshape(t, d)
     if not ok.all():
         keep = ok[:, None, :]
         yt, pt, a = np.where(keep, yt, 0.0), np.where(keep, pt, 0.0), np.where(ok, a, 0.0)
     w = ok.astype(np.float64)[..., None]
-    samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc))
+    samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc), order, groups)
     nval = np.count_nonzero(ok, axis=1) * n_ch
     rms = np.sqrt(np.einsum("tcd,tcd->t", yt, yt) / np.maximum(nval, 1))
     # the cached properties, from the arrays just built (weights are 0 or 1)
     samples.__dict__.update(valid=ok, rms=rms, weighted=(yt, a[:, None, :], pt, np.where(rms > 0, rms, 1.0), True))
     return samples
+
+
+#: directions per block of the sorted copy (a block's temporaries stay in cache)
+_COLUMN_BLOCK = 256
+
+
+def _sorted_columns(values, mask, wi, wr, order):
+    """yt (tr, tc, C, D), pt (tr, tc, 3, D), a = max(0, ω_i,z) (tr, tc, D)
+    and the validity (tr, tc, D) with sample column j holding the cube's
+    direction ``order[j]`` (view-major), built a block of directions at a
+    time: each block of values is gathered from the cube's layout, where a
+    direction's values are contiguous, and transposed in cache; p and a
+    are gathered from the per-view and per-light tables."""
+    V, L, tr, tc, n_ch = values.shape
+    d = V * L
+    vflat = np.reshape(values, (d, tr, tc, n_ch))
+    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, -1)  # (tr, tc, 3, L)
+    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, -1)  # (tr, tc, 3, V)
+    fin_i, fin_r = np.all(np.isfinite(wi_t), axis=2), np.all(np.isfinite(wr_t), axis=2)  # (tr, tc, L | V)
+    vi, li = order // L, order % L
+    yt = np.empty((tr, tc, n_ch, d))
+    pt = np.empty((tr, tc, 3, d))
+    for b0 in range(0, d, _COLUMN_BLOCK):
+        sl = slice(b0, b0 + _COLUMN_BLOCK)
+        yt[..., sl] = np.moveaxis(vflat[order[sl]], 0, -1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            np.multiply(np.take(wr_t, vi[sl], axis=3), np.take(wi_t, li[sl], axis=3), out=pt[..., sl])
+    a = np.take(np.maximum(np.nan_to_num(wi_t[:, :, 2]), 0.0), li, axis=2)
+    if np.all(mask == 0) and fin_i.all() and fin_r.all() and np.isfinite(values).all():
+        ok = np.ones((tr, tc, d), bool)
+    else:
+        ok = np.take(np.moveaxis(np.reshape(mask, (d, tr, tc)) == 0, 0, -1), order, axis=2)
+        ok &= np.isfinite(yt).all(axis=2) & np.take(fin_i, li, axis=2) & np.take(fin_r, vi, axis=2)
+    return yt, pt, a, ok
 
 
 def stratified_directions(samples: TileSamples, n_keep: int, seed: int, n_bins: int = 24):
@@ -249,3 +309,55 @@ def stratified_directions(samples: TileSamples, n_keep: int, seed: int, n_bins: 
     rng = np.random.default_rng([seed, d, n_keep])
     chosen = [rng.choice(np.flatnonzero(bins == b), quota[b], replace=False) for b in range(n_bins) if quota[b]]
     return np.sort(np.concatenate(chosen)), bins
+
+
+def grid_groups(pm: np.ndarray, n_groups: int) -> np.ndarray:
+    """Labels (D,) in 0..G−1 of points pm (D, 3) grouped by the cells of a
+    cubic grid, its spacing set (by bisection) so that about ``n_groups``
+    cells are occupied; labels follow the cells' lexicographic order."""
+    pm = np.nan_to_num(np.asarray(pm, np.float64))
+    lo, hi = 1e-4, 4.0
+    best, best_g = None, -1
+    for _ in range(40):
+        h = math.sqrt(lo * hi)
+        cell = np.floor(pm / h).astype(np.int64)
+        cell -= cell.min(axis=0)
+        span = cell.max(axis=0) + 1
+        _, lab = np.unique((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2], return_inverse=True)
+        g = int(lab.max()) + 1
+        if best is None or abs(g - n_groups) < abs(best_g - n_groups):
+            best, best_g = lab.ravel(), g
+        if g == n_groups or hi / lo < 1.01:
+            break
+        lo, hi = (h, hi) if g > n_groups else (lo, h)
+    return best
+
+
+def direction_groups(samples: TileSamples, n_groups: int):
+    """The sample columns grouped by p = ω_i ⊙ ω_r (:func:`grid_groups` of
+    the tile's mean p over valid samples): labels (D,), or None when there
+    are no more than ``n_groups`` directions.  A lobe's value depends on
+    the direction only through p, so over a small group it is nearly
+    constant.  ``samples.groups`` when the samples carry them."""
+    if samples.n_directions <= n_groups:
+        return None
+    if samples.groups is not None:
+        return samples.groups
+    valid = samples.valid
+    count = np.count_nonzero(valid, axis=0)
+    pm = np.einsum("tdk,td->dk", samples.p, valid.astype(np.float64)) / np.maximum(count, 1)[:, None]
+    return grid_groups(pm, n_groups)
+
+
+def cube_direction_groups(wi, wr, n_groups: int) -> np.ndarray:
+    """:func:`grid_groups` labels (V·L,) of a tile's directions, view-major,
+    from its light (L, tr, tc, 3) and view (V, tr, tc, 3) tables: p is
+    ω_r ⊙ ω_i averaged over the tile's texels with finite directions."""
+    wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
+    fi = np.all(np.isfinite(wi), axis=-1)
+    fr = np.all(np.isfinite(wr), axis=-1)
+    wi0 = np.where(fi[..., None], wi, 0.0).reshape(wi.shape[0], -1, 3)
+    wr0 = np.where(fr[..., None], wr, 0.0).reshape(wr.shape[0], -1, 3)
+    s = np.einsum("vtk,ltk->vlk", wr0, wi0)
+    n = np.einsum("vt,lt->vl", fr.reshape(fr.shape[0], -1).astype(np.float64), fi.reshape(fi.shape[0], -1).astype(np.float64))
+    return grid_groups((s / np.maximum(n, 1.0)[..., None]).reshape(-1, 3), n_groups)
