@@ -58,6 +58,10 @@ _TWO_PI = 2.0 * math.pi
 #: the working set of an LM pass is compacted when fewer texels than this
 #: fraction of it are still iterating (a copy costs about one evaluation)
 _COMPACT = 0.6
+#: LM iterations of the first pass when a second follows (it need only find the basin)
+_FIRST_PASS_ITERATIONS = 10
+#: texels from which the starts are screened on a probe subset first (see _screen)
+_PROBE_MIN = 64
 #: loose relative tolerance of the first pass when a refinement pass follows
 _SCREEN_PASS_XTOL = 1e-4
 #: below this fraction of Σ w y² the cost is summed from the residual
@@ -109,11 +113,12 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
         return rd, rs
     finite_max = np.where(np.isfinite(s_max), s_max, 0.0)
     zero = np.zeros_like(rd)
-    cands = [
-        (np.maximum(s_ay, 0.0) * inv_aa, zero),
-        (zero, np.minimum(np.maximum(s_sy, 0.0) * inv_ss, s_max)),
-        (np.maximum(s_ay - finite_max * s_as, 0.0) * inv_aa, finite_max),
-    ]
+    with np.errstate(invalid="ignore", over="ignore"):  # an infinite lobe column (n·log b overflowed): NaN, never taken
+        cands = [
+            (np.maximum(s_ay, 0.0) * inv_aa, zero),
+            (zero, np.minimum(np.maximum(s_sy, 0.0) * inv_ss, s_max)),
+            (np.maximum(s_ay - finite_max * s_as, 0.0) * inv_aa, finite_max),
+        ]
     best_d, best_s = np.zeros_like(rd), np.zeros_like(rd)
     best_q = np.zeros_like(rd)
     for d, s in cands:
@@ -143,23 +148,27 @@ class _Batch:
                    albedo_max, n_lobes, layout)
 
     @classmethod
-    def from_transposed(cls, yt, at, pt, albedo_max, n_lobes, layout) -> "_Batch":
+    def from_transposed(cls, yt, at, pt, albedo_max, n_lobes, layout, sums=None) -> "_Batch":
+        """``sums``: (stat, s_aa, s_ay, s_yy, n_obs) when already formed."""
         b = object.__new__(cls)
-        b._init(yt, at, pt, albedo_max, n_lobes, layout)
+        b._init(yt, at, pt, albedo_max, n_lobes, layout, sums)
         return b
 
-    def _init(self, yt, at, pt, albedo_max, n_lobes, layout):
+    def _init(self, yt, at, pt, albedo_max, n_lobes, layout, sums=None):
         self.yt, self.at, self.pt = yt, at, pt
         self.albedo_max = albedo_max  # (T,)
         self.n_lobes, self.layout = n_lobes, layout
-        at2 = at * at
-        # one product with S gives Σ at² S and Σ at yt S for every channel
-        self.stat = np.concatenate([at2, at * yt], axis=1)  # (T, Cw + C, D)
-        self.s_aa = at2.sum(axis=2)  # (T, Cw)
-        self.s_ay = np.einsum("tcd,tcd->tc", np.broadcast_to(at, yt.shape), yt)
-        self.s_yy = np.einsum("tcd,tcd->tc", yt, yt)
-        # values per texel (the cost's noise scale is cost / n_obs)
-        self.n_obs = np.count_nonzero(at, axis=(1, 2)) * (yt.shape[1] // at.shape[1])
+        if sums is not None:
+            self.stat, self.s_aa, self.s_ay, self.s_yy, self.n_obs = sums
+        else:
+            at2 = at * at
+            # one product with S gives Σ at² S and Σ at yt S for every channel
+            self.stat = np.concatenate([at2, at * yt], axis=1)  # (T, Cw + C, D)
+            self.s_aa = at2.sum(axis=2)  # (T, Cw)
+            self.s_ay = np.einsum("tcd,tcd->tc", np.broadcast_to(at, yt.shape), yt)
+            self.s_yy = np.einsum("tcd,tcd->tc", yt, yt)
+            # values per texel (the cost's noise scale is cost / n_obs)
+            self.n_obs = _n_obs(at, yt.shape[1])
         self.unit = np.ones(len(yt))  # the cost of values at rms 1 (round-off test)
         self.offset = np.zeros(len(yt))  # the cost's part no parameter changes (grouped batches)
 
@@ -331,6 +340,11 @@ class _Batch:
         return jtj, jtr
 
 
+def _n_obs(at, n_ch):
+    """Valid values per texel: nonzero at (T, Cw, D) times the channels per weight."""
+    return np.count_nonzero(at, axis=(1, 2)) * (n_ch // at.shape[1])
+
+
 def _normalise(x):
     """First lobe to max|C| = 1 (the cost depends on it only through C/max|C|)."""
     x = x.copy()
@@ -436,13 +450,22 @@ def _candidates(options: FitOptions, n_lobes, extra=None):
     return base
 
 
-def _screen(batch: _Batch, cands):
-    """Per texel the candidate of least cost: cands (S, K, 4) or (T, S, K, 4)."""
+def _screen(batch: _Batch, cands, probe=None):
+    """Per texel the candidate of least cost: cands (S, K, 4) or (T, S, K, 4).
+
+    ``probe`` (indices of some texels) with shared candidates: the probe
+    texels screen them all, and every texel screens only the candidates
+    some probe texel chose (a tile's materials are piecewise smooth, so a
+    probe every other row and column meets each of them)."""
     t = batch.n_texels
+    if probe is not None and cands.ndim == 3 and 0 < len(probe) < t:
+        pb = batch.subset(probe)
+        cands = cands[np.unique(_screen(pb, cands)[2])]
     if cands.ndim == 3:
         cands = np.broadcast_to(cands, (t,) + cands.shape)
     best_f = np.full(t, np.inf)
     best = cands[:, 0].copy()
+    best_j = np.zeros(t, np.intp)
     layout = batch.layout
     lo, hi = (b.reshape(-1, 4) for b in lf._bounds(batch.n_lobes))
     for s in range(cands.shape[1]):
@@ -453,8 +476,8 @@ def _screen(batch: _Batch, cands):
         xs = _normalise(np.clip(xs, lo, hi))
         f = batch.cost(xs)[0]
         better = f < best_f
-        best[better], best_f[better] = xs[better], f[better]
-    return best, best_f
+        best[better], best_f[better], best_j[better] = xs[better], f[better], s
+    return best, best_f, best_j
 
 
 def _neighbour_candidates(x, shape):
@@ -536,26 +559,25 @@ def _gathered_batch(samples: TileSamples, options: FitOptions, idx, dirs, n_lobe
     return batch
 
 
-def _highlight_directions(samples: TileSamples, idx, x, n_keep, exclude):
+def _highlight_directions(samples: TileSamples, idx, x, n_keep):
     """Per texel the ``n_keep`` directions (T, n_keep) where its lobes at x
-    (T, K, 4) are largest, among the valid ones not in ``exclude``.
+    (T, K, 4) are largest, among the valid ones with a > 0.
 
     For one lobe b^n grows with the base b, so the base ranks the
     directions; several lobes are ranked by the largest n_j·log b_j.
     """
     out = np.empty((len(idx), n_keep), np.intp)
     c, n = _Batch.lobes(x)
+    pt, valid = samples.weighted[2], samples.valid
     for b0 in range(0, len(idx), _BLOCK):
         sl = slice(b0, b0 + _BLOCK)
         i = idx[sl]
-        base = samples.p[i] @ np.swapaxes(c[sl], 1, 2)  # (tb, D, K)
-        if base.shape[2] == 1:
-            key = base[..., 0]
+        base = c[sl] @ _rows(pt, i)  # (tb, K, D)
+        if base.shape[1] == 1:
+            key = base[:, 0]
         else:
-            key = np.max(n[sl, None, :] * np.log(np.maximum(base, BASE_MIN)), axis=2)
-        valid = samples.w[i][..., 0] > 0 if samples.w.shape[2] == 1 else np.all(samples.w[i] > 0, axis=2)
-        key = np.where(valid & (samples.a[i] > 0), key, -np.inf)
-        key[:, exclude] = -np.inf
+            key = np.max(n[sl, :, None] * np.log(np.maximum(base, BASE_MIN)), axis=1)
+        key = np.where(_rows(valid, i) & (_rows(samples.a, i) > 0), key, -np.inf)
         out[sl] = np.argpartition(-key, n_keep - 1, axis=1)[:, :n_keep]
     return out
 
@@ -585,22 +607,35 @@ class _GroupSums:
         yt, at, pt = _rows(yt, idx), _rows(at, idx), _rows(pt, idx)
         self.idx, self.labels, self.scale = idx, labels, _rows(scale, idx)
         self.n_groups = g = int(labels.max()) + 1
-        t, self.n_ch, _ = yt.shape
-        self.cw = at.shape[1]
-        self.s_yy = np.einsum("tcd,tcd->t", yt, yt)  # Σ yt² over every direction
-        self.n_obs = np.count_nonzero(at[:, 0], axis=1) * self.n_ch
+        t, self.n_ch, d = yt.shape
+        self.cw = cw = at.shape[1]
+        self.s_yy_c = np.einsum("tcd,tcd->tc", yt, yt)  # Σ yt² over every direction, per channel
+        self.s_yy = self.s_yy_c.sum(axis=1)
+        self.n_obs = _n_obs(at, self.n_ch)
         order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
         starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
-        self.sums = np.empty((t, self.cw + self.n_ch + 3, g))
+        nq = cw + self.n_ch
+        # at² and at·yt of every direction are kept: the final all-direction solve's products
+        self.stat = np.empty((t, nq, d))
+        self.sums = np.empty((t, nq + 3, g))
+        q = np.empty((min(t, _BLOCK), nq + 3, d))
         for b0 in range(0, t, _BLOCK):
             sl = slice(b0, b0 + _BLOCK)
-            q = self.products(yt[sl], at[sl], pt[sl])
-            self.sums[sl] = np.add.reduceat(q if order is None else np.take(q, order, axis=2), starts, axis=2)
+            qb = self.products(yt[sl], at[sl], pt[sl], out=q[: len(yt[sl])])
+            self.stat[sl] = qb[:, :nq]
+            self.sums[sl] = np.add.reduceat(qb if order is None else np.take(qb, order, axis=2), starts, axis=2)
 
-    def products(self, yt, at, pt):
+    def full_sums(self, pos):
+        """(stat, s_aa, s_ay, s_yy, n_obs) of texels ``self.idx[pos]`` on
+        every direction, as ``_Batch`` forms them, from the kept products."""
+        cw, n_ch = self.cw, self.n_ch
+        tot = self.sums[pos, : cw + n_ch].sum(axis=2)
+        return self.stat[pos], tot[:, :cw], tot[:, cw:], self.s_yy_c[pos], self.n_obs[pos]
+
+    def products(self, yt, at, pt, out=None):
         """(T, Q, M) rows at², at·yt, w·p."""
         cw, n_ch = self.cw, self.n_ch
-        q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2]))
+        q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2])) if out is None else out
         np.multiply(at, at, out=q[:, :cw])
         np.multiply(at if cw == n_ch else np.broadcast_to(at, yt.shape), yt, out=q[:, cw : cw + n_ch])
         w = q[:, 0] if cw == 1 else q[:, :cw].sum(axis=1)
@@ -650,24 +685,31 @@ def _refine_on_highlights(samples, options, idx, x, grouped: _GroupSums, layout)
     (x, cost, evals, converged, the batch)."""
     k = x.shape[1]
     n_high = min(options.fast_highlight_directions, samples.n_directions)
-    high = _highlight_directions(samples, idx, x, n_high, np.zeros(0, np.intp))
+    high = _highlight_directions(samples, idx, x, n_high)
     batch = grouped.batch(samples, options, k, layout, high)
     return _lm(batch, x, options.fast_iterations, options.xtol_rel) + (batch,)
 
 
-def _texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout):
+def _texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout, grouped=None):
     """The batch of texels ``i`` on every direction, in the values' units;
-    returns (batch, scale (T,), uniform) (see ``TileSamples.weighted``)."""
+    returns (batch, scale (T,), uniform) (see ``TileSamples.weighted``).
+    ``grouped``: a :class:`_GroupSums` whose kept products serve, when it
+    holds these texels."""
     yt, at, pt, scale, uniform = samples.weighted
     scale = _rows(scale, i)
+    sums = None
+    if grouped is not None and len(i):
+        pos = np.minimum(np.searchsorted(grouped.idx, i), len(grouped.idx) - 1)
+        if np.array_equal(grouped.idx[pos], i):
+            sums = grouped.full_sums(pos)
     batch = _Batch.from_transposed(_rows(yt, i), _rows(at, i), _rows(pt, i), _albedo_bound(options, len(i)),
-                                   n_lobes, layout)
+                                   n_lobes, layout, sums)
     batch.unit = scale * scale
     return batch, scale, uniform
 
 
 def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=False, iterations=0, texels=None,
-                  only=None, normal=None):
+                  only=None, normal=None, grouped=None):
     """ρ_d, ρ_s (T, C), rmse (T,), cost (T,) for lobe variables x (T, K, 4),
     after at most ``iterations`` LM steps on every direction (then x is
     updated in place, and the LM evaluations and convergence are returned
@@ -702,7 +744,7 @@ def solve_albedos(samples: TileSamples, x, options: FitOptions, *, isotropic=Fal
     steer = np.ones(t, bool) if texels is None else np.asarray(texels, bool)
     for b0 in range(0, idx.size, _BLOCK):
         i = idx[b0 : b0 + _BLOCK]
-        batch, scale, uniform = _texel_batch(samples, options, i, k, layout)
+        batch, scale, uniform = _texel_batch(samples, options, i, k, layout, grouped)
         if k == 0:
             s = np.zeros((len(i), batch.yt.shape[2]))
             rd, al = nnls2_batched(batch.s_aa, 0.0, 0.0, batch.s_ay, 0.0, 0.0)
@@ -818,18 +860,15 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
     if texels is not None:
         fit_mask &= np.asarray(texels, bool)
     idx = np.flatnonzero(fit_mask)
+    grouped = None
     if idx.size:
         layout = lf._Layout(k, iso)
-        grouped = None
         if directions == "auto" and samples.n_directions > options.fast_directions + options.fast_highlight_directions:
             grouped = _GroupSums(samples, idx, direction_groups(samples, options.fast_directions))
-        if grouped is not None and k == 1:
-            batch = grouped.batch(samples, options, k, layout)
-            xtol1 = max(options.xtol_rel, _SCREEN_PASS_XTOL)
-        elif grouped is not None:
-            # several lobes: their local minima are many, and a narrow lobe's
-            # peak smeared over a group misleads the first pass; exact samples
-            # stratified by mirror angle keep the peaks
+        if grouped is not None:
+            # exact samples stratified by mirror angle: the near-mirror bins
+            # are taken whole, so a narrow lobe's peak is seen as it is (over
+            # a group it would be smeared, and mislead the first pass)
             chosen, bins = stratified_directions(samples, options.fast_directions, options.seed)
             wbin = _strata_weights(samples.valid[idx], bins, chosen, int(bins.max()) + 1)
             batch = _gathered_batch(samples, options, idx, chosen, k, layout, wbin[:, bins[chosen]])
@@ -843,19 +882,24 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
             init = np.asarray(init, dtype=np.float64)
             init = init[idx] if init.ndim == 4 else np.broadcast_to(init, (idx.size,) + init.shape)
             cands = np.concatenate([init, np.broadcast_to(cands, (idx.size,) + cands.shape)], axis=1)
-        xt, _ = _screen(batch, cands)
-        xt, f, ev, conv = _lm(batch, xt, options.fast_iterations, xtol1)
+        probe = None
+        if samples.shape[0] * samples.shape[1] == t and idx.size >= _PROBE_MIN:
+            rows, cols = np.divmod(idx, samples.shape[1])
+            probe = np.flatnonzero((rows % 2 == 0) & (cols % 2 == 0))
+        xt = _screen(batch, cands, probe)[0]
+        it1 = options.fast_iterations if grouped is None else min(options.fast_iterations, _FIRST_PASS_ITERATIONS)
+        xt, f, ev, conv = _lm(batch, xt, it1, xtol1)
         evals[idx] += ev + cands.shape[-3]
         if neighbours and samples.shape[0] * samples.shape[1] == t and t > 1:
             full = np.broadcast_to(x_none, (t, k, 4)).copy()
             full[idx] = xt
             nb = _neighbour_candidates(full, samples.shape)[idx]
             # a neighbour outside the fitted set offers the placeholder; harmless
-            x2, _ = _screen(batch, nb)
+            x2 = _screen(batch, nb)[0]
             moved = np.any(x2 != xt, axis=(1, 2))
             if np.any(moved):
                 m = np.flatnonzero(moved)
-                xm, fm, evm, convm = _lm(batch.subset(m), x2[m], options.fast_iterations, xtol1)
+                xm, fm, evm, convm = _lm(batch.subset(m), x2[m], it1, xtol1)
                 keep = fm < f[m]
                 xt[m[keep]], conv[m[keep]] = xm[keep], convm[keep]
                 evals[idx[m]] += evm + 5
@@ -878,7 +922,7 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
         normal = np.zeros((t,) + jtj.shape[1:])
         normal[idx] = jtj
     out = solve_albedos(samples, x, options, isotropic=iso, iterations=refine, texels=fit_mask, only=solve,
-                        normal=normal)
+                        normal=normal, grouped=grouped)
     rho_d, rho_s, rmse, cost = out[:4]
     if refine:
         evals += out[4]

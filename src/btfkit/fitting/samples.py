@@ -230,8 +230,11 @@ def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int 
     samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc), order, groups)
     nval = np.count_nonzero(ok, axis=1) * n_ch
     rms = np.sqrt(np.einsum("tcd,tcd->t", yt, yt) / np.maximum(nval, 1))
-    # the cached properties, from the arrays just built (weights are 0 or 1)
-    samples.__dict__.update(valid=ok, rms=rms, weighted=(yt, a[:, None, :], pt, np.where(rms > 0, rms, 1.0), True))
+    # the cached properties, from the arrays just built (weights are 0 or 1;
+    # y is 0 where invalid, so a positive value is a positive valid value)
+    live = np.any(yt.reshape(t, -1) > 0, axis=1)
+    samples.__dict__.update(valid=ok, rms=rms, live=live, has_data=np.any(ok, axis=1),
+                            weighted=(yt, a[:, None, :], pt, np.where(rms > 0, rms, 1.0), True))
     return samples
 
 
@@ -349,11 +352,25 @@ def direction_groups(samples: TileSamples, n_groups: int):
     return grid_groups(pm, n_groups)
 
 
+#: the last tile's direction tables and their groups (tiles of a cube often share them)
+_LAST_GROUPS: list = []
+
+
 def cube_direction_groups(wi, wr, n_groups: int) -> np.ndarray:
     """:func:`grid_groups` labels (V·L,) of a tile's directions, view-major,
     from its light (L, tr, tc, 3) and view (V, tr, tc, 3) tables: p is
     ω_r ⊙ ω_i averaged over the tile's texels with finite directions."""
     wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
+    if _LAST_GROUPS and _LAST_GROUPS[0] == n_groups and _LAST_GROUPS[1].shape == wi.shape \
+            and _LAST_GROUPS[2].shape == wr.shape and np.array_equal(_LAST_GROUPS[1], wi, equal_nan=True) \
+            and np.array_equal(_LAST_GROUPS[2], wr, equal_nan=True):
+        return _LAST_GROUPS[3]
+    labels = _table_groups(wi, wr, n_groups)
+    _LAST_GROUPS[:] = [n_groups, wi.copy(), wr.copy(), labels]
+    return labels
+
+
+def _table_groups(wi, wr, n_groups):
     fi = np.all(np.isfinite(wi), axis=-1)
     fr = np.all(np.isfinite(wr), axis=-1)
     wi0 = np.where(fi[..., None], wi, 0.0).reshape(wi.shape[0], -1, 3)
