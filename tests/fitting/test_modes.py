@@ -236,6 +236,9 @@ def test_results_do_not_depend_on_the_tile_split_for_per_texel_modes():
     for i in range(3):
         one = fit_tile_samples(tile_samples(y[i : i + 1], wi, wr), FitOptions())
         np.testing.assert_array_equal(one.params.lobe_n[0], whole.params.lobe_n[i])
-        # the tile modes screen the grid starts too: fit_texel given the same starts agrees
+        # the tile modes screen the grid starts too: fit_texel given the same
+        # starts agrees, up to the LM polish the tile modes add, which only
+        # ever lowers the cost (here by moving n within its last digits)
         single = lf.fit_texel(y[i], wi, wr, options=FitOptions(starts=DEFAULT_STARTS + GRID_STARTS))
-        np.testing.assert_allclose(single.params.lobe_n, whole.params.lobe_n[i], rtol=1e-12)
+        np.testing.assert_allclose(single.params.lobe_n, whole.params.lobe_n[i], rtol=1e-6)
+        assert whole.rmse[i] <= single.rmse * (1 + 1e-12)

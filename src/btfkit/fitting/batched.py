@@ -20,16 +20,33 @@ so the long direction axis is reduced once per step.  Steps are clipped to
 the bounds of ``lafortune_fit`` (a projected LM) and the first lobe is
 renormalised to max|C| = 1 after every step, which does not change the cost.
 
-Direction subsets (when the tile has more directions than
-``fast_directions`` + ``fast_highlight_directions``): the starts are
-screened and a first LM pass runs on a stratified subset
-(:func:`samples.stratified_directions`, weighted so that its cost estimates
-the cost over all directions); a second pass refines each texel on the
-``fast_highlight_directions`` directions where its fitted lobes are largest
-(all samples there, weight 1: they carry the lobe shape) plus the
-stratified subset re-weighted to stand for the remaining directions.  ρ, the
-rmse and the cost are then computed on all directions.
+Reduced problems (when the tile has more directions than
+``fast_directions`` + ``fast_highlight_directions``):
 
+1. the starts are screened and a first LM pass runs on a stratified subset
+   of exact samples (:func:`samples.stratified_directions`, weighted so
+   that its cost estimates the cost over all directions; the near-mirror
+   bins are taken whole, so a narrow lobe's peak is seen as it is);
+2. a second pass refines each texel on the ``fast_highlight_directions``
+   directions where its fitted lobes are largest, one by one, plus one
+   pseudo-sample per direction group for all the others
+   (:class:`_GroupSums`).  A group is a cell of p = ω_i ⊙ ω_r, through
+   which alone a lobe depends on the direction; its pseudo-sample has
+   at = √Σat², yt = Σat·yt/at and p the at²-weighted mean, so its cost is
+   the group's cost exactly where the lobe column is constant over the
+   group, and every value counts (a subset would leave out most of them:
+   a broad lobe, determined by all samples alike, then lands several
+   standard errors off);
+3. the exact gradient Jᵀr on every direction (one pass, no normal matrix)
+   and the second pass's JᵀJ predict the cost decrease of a Gauss–Newton
+   step; only texels where it exceeds one noise variance (the step would
+   move them by more than about one standard error: a lobe that varies
+   over a group by more than the noise) take up to
+   ``fast_refine_iterations`` LM steps on every direction.
+
+ρ, the rmse and the cost are then computed on all directions.  The cube
+reader sorts a tile's sample columns by group (``samples.cube_tile_samples``)
+so that each group's sums are contiguous segments.
 Warm starts: every texel begins at the best, by cost, of the options'
 starts (or of given candidates); a second pass then offers each texel its
 four neighbours' solutions, so a texel stuck in a poor basin takes the

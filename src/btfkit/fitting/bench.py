@@ -71,7 +71,7 @@ def default_runs(size: str) -> list[tuple[str, dict]]:
     if size == "smoke":
         return [("accurate", {}), ("balanced", {}), ("fast", {}), ("fast", {"clusters": 3})]
     if size == "full":
-        return [("accurate", {}), ("balanced", {}), ("fast", {}), ("fast", {"fast_refine_iterations": 1}),
+        return [("accurate", {}), ("balanced", {}), ("fast", {}), ("fast", {"fast_refine_iterations": 0}),
                 ("fast", {"clusters": 4})]
     return [
         ("accurate", {}),

@@ -81,21 +81,27 @@ class FitOptions:
     best of the screened starts; "balanced" — the fast solver's result,
     then one nlopt run per texel from it; "fast" — a batched
     Levenberg–Marquardt solver over all texels of a tile at once, on
-    direction subsets and then on every direction (below), warm-started
+    reduced problems and then on every direction (below), warm-started
     from the best start and then from the texel's neighbours; with ``clusters`` > 0
     instead k-means materials per tile, lobes per cluster by nlopt and only
     ρ_d, ρ_s per texel.
-    fast_directions: directions of the stratified subset (by mirror angle,
-    seeded) on which the fast solver screens its starts and takes its first
-    pass; fast_highlight_directions: directions per texel, those where its
-    lobes from the first pass are largest, added to the subset for the
-    second pass (0: no second pass).  With no more directions than the two
-    together, every pass uses all of them; ρ is always solved on all.
-    fast_iterations: Levenberg–Marquardt iterations per pass (at most;
-    a texel stops when its step or cost change is below ``xtol_rel``, or
-    its cost decrease below 10⁻³ of the noise variance cost/values).
-    fast_refine_iterations: when the passes ran on subsets, LM iterations
-    on every direction at the end (0: none; the subsets' shape is kept).
+    fast_directions: size of the fast solver's reduced problems: the
+    stratified subset (by mirror angle, seeded) of exact samples on which it
+    screens its starts and takes its first pass, and the number of
+    direction groups (cells in p = ω_i ⊙ ω_r) whose pseudo-samples stand
+    for every other direction in the second pass;
+    fast_highlight_directions: directions per texel, those where its lobes
+    from the first pass are largest, taken one by one in the second pass.
+    With no more directions than the two together, every pass uses all of
+    them; ρ is always solved on all.
+    fast_iterations: Levenberg–Marquardt iterations per pass (at most; the
+    first pass, when a second follows, at most 10; a texel stops when its
+    step or cost change is below ``xtol_rel``, or its cost decrease below
+    10⁻³ of the noise variance cost/values).
+    fast_refine_iterations: when the passes ran on reduced problems, at
+    most this many LM iterations on every direction for the texels whose
+    Gauss–Newton step with the exact gradient would lower the cost by more
+    than one noise variance (0: none, and no check).
     clusters: materials per tile in the clustered variant of "fast".
 
     Model selection:
