@@ -41,13 +41,22 @@ def values_of(params, wi, wr):
     return btf_value(params[:, None], wi[None], wr[None])
 
 
+#: pairs per texel: fewer than the fast passes' 256 + 256 (every pass takes all
+#: directions), and more (the reduced passes, then the all-direction check)
+PAIRS = [400, 1500]
+
+
 def options(mode, clusters, **kw):
+    """Tight tolerances for noise-free data; the fast mode's all-direction
+    steps (which noise-free data always takes) get room to converge."""
+    kw.setdefault("fast_refine_iterations", 20)
     return FitOptions(mode=mode, clusters=clusters, xtol_rel=1e-10, max_evals=1000, fast_iterations=80, **kw)
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode,clusters", MODES)
-def test_noise_free_data_is_recovered_in_every_mode(mode, clusters):
-    wi, wr = bonn_pairs()
+def test_noise_free_data_is_recovered_in_every_mode(mode, clusters, n_pairs):
+    wi, wr = bonn_pairs(n_pairs)
     truth = two_materials()
     y = values_of(truth, wi, wr)
     fit = fit_tile_samples(tile_samples(y, wi, wr, shape=(3, 4)), options(mode, clusters))
@@ -61,12 +70,13 @@ def test_noise_free_data_is_recovered_in_every_mode(mode, clusters):
     np.testing.assert_allclose(fit.params.rho_d, truth.rho_d, rtol=1e-6)
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode,clusters", MODES)
-def test_noisy_error_sits_at_the_noise_level(mode, clusters):
+def test_noisy_error_sits_at_the_noise_level(mode, clusters, n_pairs):
     """Σ r²/σ² of a least-squares fit is χ² with N − p degrees of freedom:
     every texel must lie inside its two-sided 99.9% interval (12 texels: a
     false alarm has probability ≈ 1.2%)."""
-    wi, wr = bonn_pairs(seed=1)
+    wi, wr = bonn_pairs(n_pairs, seed=1)
     truth = two_materials(seed=1)
     y = values_of(truth, wi, wr)
     sigma = 0.01 * np.sqrt(np.mean(y**2))
@@ -79,9 +89,10 @@ def test_noisy_error_sits_at_the_noise_level(mode, clusters):
     assert np.all(chi2 > lo) and np.all(chi2 < hi), chi2 / dof
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode,clusters", MODES)
-def test_masked_non_finite_black_and_empty_texels(mode, clusters):
-    wi, wr = bonn_pairs(seed=3)
+def test_masked_non_finite_black_and_empty_texels(mode, clusters, n_pairs):
+    wi, wr = bonn_pairs(n_pairs, seed=3)
     truth = two_materials(2, 4, seed=3)
     y = values_of(truth, wi, wr).astype(np.float32)
     valid = np.ones(y.shape[:2], bool)
@@ -101,12 +112,13 @@ def test_masked_non_finite_black_and_empty_texels(mode, clusters):
         assert fit.rel_rmse[i] < 1e-6, (i, fit.rel_rmse[i])
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode", ["fast", "balanced"])
-def test_float16_cube_values(mode):
+def test_float16_cube_values(mode, n_pairs):
     """float16 stores values with relative rounding ≤ 2⁻¹¹ ≈ 4.9e-4: the fit's
     relative rms error cannot be below the rounding's rms (≈ 2⁻¹¹/√3) and
     must not exceed that bound."""
-    wi, wr = bonn_pairs(seed=4)
+    wi, wr = bonn_pairs(n_pairs, seed=4)
     truth = two_materials(2, 2, seed=4)
     y = values_of(truth, wi, wr).astype(np.float16)
     fit = fit_tile_samples(tile_samples(y, wi, wr, shape=(2, 2)), FitOptions(mode=mode))
@@ -115,10 +127,11 @@ def test_float16_cube_values(mode):
     np.testing.assert_allclose(fit.params.lobe_n, truth.lobe_n, rtol=0.02)
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode", ["fast", "balanced", "accurate"])
 @pytest.mark.parametrize("n", [0.5, 1e4])
-def test_exponents_at_the_bounds(mode, n):
-    wi, wr = bonn_pairs(seed=5)
+def test_exponents_at_the_bounds(mode, n, n_pairs):
+    wi, wr = bonn_pairs(n_pairs, seed=5)
     truth = LafortuneParams(np.array([[0.2, 0.1, 0.1]]), np.array([[0.3, 0.25, 0.2]]),
                             np.array([[[-1.0, -1.0, 1.0]]]), np.array([[n]]))
     y = values_of(truth, wi, wr)
@@ -130,12 +143,13 @@ def test_exponents_at_the_bounds(mode, n):
     assert fit.rel_rmse[0] < 1e-6
 
 
+@pytest.mark.parametrize("n_pairs", PAIRS)
 @pytest.mark.parametrize("mode", ["fast", "balanced"])
 @pytest.mark.parametrize("scale", [1e-8, 1e4])
-def test_value_scale_extremes(mode, scale):
+def test_value_scale_extremes(mode, scale, n_pairs):
     """Values of 1e-8 and 1e4 (ρ_s bounded by the lobe albedo: the bound
     scales with the values, so it is lifted here) fit like values of 1."""
-    wi, wr = bonn_pairs(seed=6)
+    wi, wr = bonn_pairs(n_pairs, seed=6)
     truth = two_materials(2, 2, seed=6)
     y = values_of(truth, wi, wr)
     opt = options(mode, 0, max_lobe_albedo=None)
@@ -146,13 +160,14 @@ def test_value_scale_extremes(mode, scale):
     np.testing.assert_allclose(fit.params.rho_d / scale, ref.params.rho_d, rtol=1e-5)
 
 
+@pytest.mark.parametrize("n_dirs", [300, 1500])
 @pytest.mark.parametrize("mode", ["fast", "balanced"])
-def test_grazing_directions(mode):
+def test_grazing_directions(mode, n_dirs):
     """Lights and views up to θ = 89° (cos θ ≈ 0.017)."""
     rng = np.random.default_rng(7)
-    th = np.deg2rad(rng.uniform(0, 89, (300, 2)))
-    th[:40] = np.deg2rad(rng.uniform(85, 89, (40, 2)))
-    ph = rng.uniform(0, 2 * np.pi, (300, 2))
+    th = np.deg2rad(rng.uniform(0, 89, (n_dirs, 2)))
+    th[: n_dirs // 8] = np.deg2rad(rng.uniform(85, 89, (n_dirs // 8, 2)))
+    ph = rng.uniform(0, 2 * np.pi, (n_dirs, 2))
     wi, wr = spherical_to_vector(th[:, 0], ph[:, 0]), spherical_to_vector(th[:, 1], ph[:, 1])
     truth = two_materials(1, 2, seed=7)
     y = values_of(truth, wi, wr)
