@@ -15,7 +15,7 @@ truncated PCA of the cube (texels × values) keeping as many floats per
 texel as one lobe stores (ρ_d, ρ_s, C, n: 10), by a randomised SVD (Halko,
 Martinsson & Tropp, SIAM Review 53, 2011, with two power iterations).
 
-``size="full"`` is the issue's case, 256×256 texels × 81×81 directions;
+``size="full"`` is the target case, 256×256 texels × 81×81 directions;
 the per-texel modes (accurate, balanced) and the baselines then run on a
 stripe of its first rows (the same values: the noise is drawn per stripe of
 tiles), and every error is scored on that stripe so that the ratios
@@ -192,11 +192,14 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, s
     runs = default_runs(size) if runs is None else runs
     say = progress or (lambda msg: None)
     truth, _ = _material(n_rows)
-    dirs = bonn81().vectors[:: cfg["step"]]
+    # the directions as the cube stores them (float32): the fits read those,
+    # and the scipy baseline and the scoring must see the same geometry (a
+    # narrow lobe, n ~ 10³, moves by n·10⁻⁷ of its value with a rounding)
+    dirs = np.asarray(bonn81().vectors[:: cfg["step"]], np.float32).astype(np.float64)
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         say("rendering the cube")
         cubes = Path(cache_dir) if cache_dir is not None else Path(d)
-        name = f"bench_r{n_rows}_s{cfg['step']}_n{noise:g}_seed{seed}_t{tile}"
+        name = f"bench_r{n_rows}_s{cfg['step']}_n{noise:g}_seed{seed}_t{tile}_f32"
         memo = {}
 
         def sigma():  # the noise's σ, the same for the stripe: rendered once, only if a cube is missing
