@@ -65,8 +65,7 @@ from . import lafortune_fit as lf
 from .options import FitOptions, FitStatus
 from .samples import TileSamples, direction_groups, stratified_directions
 
-__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched", "n_direction_groups",
-           "best_neighbour"]
+__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched", "n_direction_groups"]
 
 #: texels per block of the all-direction evaluations (cache-sized temporaries)
 _BLOCK = 32
@@ -505,27 +504,6 @@ def _neighbour_candidates(x, shape):
     pad = np.pad(g, ((1, 1), (1, 1)) + ((0, 0),) * (g.ndim - 2), mode="edge")
     out = [g, pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]
     return np.stack([o.reshape(rows * cols, *x.shape[1:]) for o in out], axis=1)
-
-
-def best_neighbour(samples: TileSamples, options: FitOptions, x, mask, isotropic=False):
-    """x (T, K, 4) where each texel of ``mask`` takes the best, by its cost
-    on every direction, of its four neighbours' lobes (materials are
-    piecewise smooth: a texel stuck in a poor basin finds its neighbours'
-    shape near its own optimum); None unless ``samples.shape`` is the
-    tile's and it has more than one texel."""
-    t, k = x.shape[:2]
-    rows, cols = samples.shape
-    if rows * cols != t or t < 2 or not k:
-        return None
-    nb = _neighbour_candidates(x, samples.shape)[:, 1:]
-    out = x.copy()
-    idx = np.flatnonzero(np.asarray(mask, bool) & _live(samples))
-    layout = lf._Layout(k, isotropic)
-    for b0 in range(0, idx.size, _BLOCK):
-        i = idx[b0 : b0 + _BLOCK]
-        batch, _, _ = _texel_batch(samples, options, i, k, layout)
-        out[i] = _screen(batch, nb[i])[0]
-    return out
 
 
 def _texel_scale(y, w, valid_count):

@@ -44,7 +44,7 @@ __all__ = ["SIZES", "BenchRow", "default_runs", "run_bench", "format_table", "pa
 SIZES = {
     "smoke": dict(rows=6, step=6, stripe=6, scipy_texels=3, tile=6),
     "default": dict(rows=32, step=2, stripe=32, scipy_texels=16, tile=16),
-    "full": dict(rows=256, step=1, stripe=16, scipy_texels=8, tile=16),
+    "full": dict(rows=256, step=1, stripe=16, scipy_texels=32, tile=16),
 }
 
 

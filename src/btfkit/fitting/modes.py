@@ -28,7 +28,7 @@ import numpy as np
 
 from ..reflectance import LafortuneParams
 from . import lafortune_fit as lf
-from .batched import BatchedFit, _Batch, best_neighbour, fit_lobes_batched, solve_albedos
+from .batched import BatchedFit, _Batch, fit_lobes_batched, solve_albedos
 from .clustered import fit_lobes_clustered
 from .options import GRID_STARTS, FitOptions, FitStatus
 from .samples import TileSamples, stratified_directions
@@ -111,26 +111,10 @@ def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, fi
         # nlopt's SLSQP starts from an identity Hessian, so where the
         # gradient is small its first step is too and it can stop near the
         # start; Levenberg–Marquardt steps on every direction (Gauss–Newton
-        # curvature, only decreases taken) finish the job.  The accurate
-        # mode also polishes each texel's best neighbour shape and keeps the
-        # better: a texel whose runs ended in a poorer basin than its
-        # neighbours' takes theirs (the balanced mode's fast pass offered it)
-        tries = [out.x]
-        if first is None:
-            nb = best_neighbour(samples, options, out.x, eligible, iso)
-            if nb is not None:
-                tries.append(nb)
-        best = None
-        for x0 in tries:
-            x = x0.copy()
-            r = solve_albedos(samples, x, options, isotropic=iso, iterations=_POLISH_ITERATIONS, texels=eligible,
-                              only=eligible)
-            if best is None:
-                best, take = (x,) + r, eligible
-            else:
-                take = eligible & (r[3] < best[4])
-                best = tuple(np.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), n, b) for b, n in zip(best, (x,) + r))
-        x, rd, rs, rm, co, ev, _ = best
+        # curvature, only decreases taken) finish the job
+        x = out.x.copy()
+        rd, rs, rm, co, ev, _ = solve_albedos(samples, x, options, isotropic=iso, iterations=_POLISH_ITERATIONS,
+                                              texels=eligible, only=eligible)
         e = eligible
         c, n = _Batch.lobes(x)
         out.x[e], out.lobe_c[e], out.lobe_n[e] = x[e], c[e], n[e]
