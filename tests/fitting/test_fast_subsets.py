@@ -251,3 +251,23 @@ def test_cli_fit_bench_smoke(tmp_path):
     assert acc["rel_rmse"] < 0.01
     assert rows["pca{'floats_per_texel': 10}"]["rel_rmse"] > 2 * acc["rel_rmse"]
     assert plot.stat().st_size > 0 and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_probe_screening_picks_what_screening_every_texel_picks_on_piecewise_materials():
+    """Starts screened on every other row and column, then every texel on the
+    probe's choices only: on a tile of two materials (each patch wider than
+    the probe's stride) every texel ends with the start full screening picks."""
+    wi, wr = bonn_pairs(900, seed=18)
+    truth = two_materials(4, 6, seed=18)
+    y = btf_value(truth[:, None], wi[None], wr[None]) + np.random.default_rng(18).normal(0, 0.005, (24, 900, 3))
+    s = tile_samples(y, wi, wr, shape=(4, 6))
+    opts = FitOptions(mode="fast")
+    idx = np.arange(s.n_texels)
+    batch, _, _ = bt._texel_batch(s, opts, idx, 1, lf._Layout(1, False))
+    cands = bt._candidates(opts, 1)
+    rows, cols = np.divmod(idx, 6)
+    probe = np.flatnonzero((rows % 2 == 0) & (cols % 2 == 0))
+    full = bt._screen(batch, cands)
+    probed = bt._screen(batch, cands, probe)
+    np.testing.assert_array_equal(probed[0], full[0])
+    assert len(np.unique(full[2])) >= 2  # the two materials chose different starts
