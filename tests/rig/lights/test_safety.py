@@ -15,7 +15,10 @@ from btfkit.rig.lights.client import LightController
 from .conftest import TIMEOUT_S
 
 CHILD = textwrap.dedent("""
-    import sys, time
+    import signal, sys, time
+    # Ctrl-C raises KeyboardInterrupt, as in a program started from a
+    # terminal (a process started in the background inherits SIGINT ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from btfkit.rig.lights.client import LightController
     port, how = sys.argv[1], sys.argv[2]
     lc = LightController(port, timeout_s=0.5, keepalive=False)
@@ -85,6 +88,9 @@ def test_sigint_in_process_turns_lights_off_and_restores_handlers(sim):
         raise RuntimeError("the program's own SIGTERM handler")
 
     old_term = signal.signal(signal.SIGTERM, mine)
+    # Ctrl-C raises KeyboardInterrupt, as under a terminal (a test runner
+    # started in the background inherits SIGINT ignored)
+    outer_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     old_int = signal.getsignal(signal.SIGINT)
     try:
         with pytest.raises(KeyboardInterrupt):
@@ -101,3 +107,4 @@ def test_sigint_in_process_turns_lights_off_and_restores_handlers(sim):
         assert sim.levels == {}
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, outer_int)
