@@ -341,7 +341,8 @@ def direction_groups(samples: TileSamples, n_groups: int):
     the tile's mean p over valid samples): labels (D,), or None when there
     are no more than ``n_groups`` directions.  A lobe's value depends on
     the direction only through p, so over a small group it is nearly
-    constant.  ``samples.groups`` when the samples carry them."""
+    constant.  ``samples.groups`` when the samples carry them (the
+    reader's, formed for the options it read the tile for)."""
     if samples.n_directions <= n_groups:
         return None
     if samples.groups is not None:
