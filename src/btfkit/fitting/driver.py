@@ -299,6 +299,7 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
         done[t] = data
         if progress:
             progress(len(done), len(tiles))
+    _OPENED.clear()  # tiles fitted in this process (one worker) leave no cube held
     maps = _assemble(cube, tiles, done, options)
     h = s = None
     sing = np.zeros(0)
@@ -320,6 +321,7 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
                 s[r0:r1, c0:c1] = data["s"]
                 maps["rmse"][r0:r1, c0:c1] = data["rmse"]
                 maps["rel_rmse"][r0:r1, c0:c1] = data["rel_rmse"]
+            _OPENED.clear()
     elapsed = time.perf_counter() - t_start
     result = _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, len(tiles), elapsed)
     write_fit(out, result)
