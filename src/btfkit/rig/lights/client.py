@@ -71,15 +71,17 @@ class SerialDevice:
     Subclasses set ``kind`` (for messages), ``port``, ``serial_number``,
     ``candidates``, ``reconnect_timeout_s`` and ``_serial`` (the open port or
     None), and implement ``_probe(port) -> bool`` (open ``port`` and check
-    the device there is the one wanted) and ``_restore()`` (put back what
-    the host had set, after a reconnect).
+    the device there is the one wanted), ``_restore()`` (put back what
+    the host had set, after a reconnect), ``open()`` and ``close()`` (which
+    ends with :meth:`_release`).  ``guard``: switch everything off when the
+    process exits or is signalled while the device is open.
     """
 
     kind = "device"
     _port_errors: tuple = _PORT_ERRORS
 
     def __init__(self, port: str, *, timeout_s: float, retries: int, serial_number: str | None,
-                 candidates, reconnect_timeout_s: float):
+                 candidates, reconnect_timeout_s: float, guard: bool = True):
         self.port = port
         self.timeout_s = timeout_s
         self.retries = retries
@@ -90,6 +92,25 @@ class SerialDevice:
         self.reconnects = 0
         self._serial = None
         self._tried: list[str] = []
+        self._lock = threading.RLock()
+        self._guard = ExitGuard(self._off_at_exit) if guard else None
+
+    def __enter__(self):
+        if self._serial is None:
+            self.open()
+        return self
+
+    def _off_at_exit(self) -> None:
+        if self.identity is not None:
+            self.close()
+
+    def _release(self) -> None:
+        """The end of ``close``: the exit guard off, the port closed."""
+        if self._guard:
+            self._guard.uninstall()
+        with self._lock:
+            self._drop_port()
+            self.identity = None
 
     def _drop_port(self) -> None:
         if self._serial is not None:
@@ -143,14 +164,12 @@ class LightController(SerialDevice):
                  reconnect_timeout_s: float = 10.0, keepalive: bool = True,
                  watchdog_s: float | None = None, guard: bool = True):
         super().__init__(port, timeout_s=timeout_s, retries=retries, serial_number=serial_number,
-                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s)
+                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s, guard=guard)
         self.baudrate = baudrate
         self.keepalive = keepalive
         self.watchdog_s = watchdog_s
-        self._guard = ExitGuard(self._off_at_exit) if guard else None
         self._rx = bytearray()
         self._seq = 0
-        self._lock = threading.RLock()
         self._expected: dict[int, int] = {}  # what the host last set, re-applied after a reconnect
         self._last_tx = 0.0
         self._stop = threading.Event()
@@ -190,16 +209,7 @@ class LightController(SerialDevice):
             if self._pinger is not None and self._pinger is not threading.current_thread():
                 self._pinger.join(self.timeout_s * (self.retries + 2))
             self._pinger = None
-            if self._guard:
-                self._guard.uninstall()
-            with self._lock:
-                self._drop_port()
-                self.identity = None
-
-    def __enter__(self):
-        if self._serial is None:
-            self.open()
-        return self
+            self._release()
 
     def __exit__(self, exc_type, exc, tb):
         try:
@@ -208,10 +218,6 @@ class LightController(SerialDevice):
             if exc is None:
                 raise
             log.error("%s: all-off on leaving after %s failed: %s", self.name, exc_type.__name__, e)
-
-    def _off_at_exit(self) -> None:
-        if self.identity is not None:
-            self.close()
 
     # -- commands -----------------------------------------------------------
     def identify(self) -> P.Identity:

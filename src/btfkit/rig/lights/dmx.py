@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import logging
 import struct
-import threading
 import time
 from typing import Callable, Iterable
 
@@ -38,7 +37,6 @@ import serial
 from ...errors import DeviceError
 from . import protocol as P
 from .client import SerialDevice
-from .safety import ExitGuard
 
 __all__ = ["EnttecDMXPro", "WrongDeviceError", "pack_message", "MessageReader", "SOM", "EOM",
            "LABEL_GET_PARAMS", "LABEL_SEND_DMX", "LABEL_GET_SERIAL", "bcd_serial", "level_to_dmx"]
@@ -127,12 +125,10 @@ class EnttecDMXPro(SerialDevice):
         if not 24 <= channels <= UNIVERSE:
             raise DeviceError(f"DMX USB Pro: {channels} channels; a packet carries 24 to 512")
         super().__init__(port, timeout_s=timeout_s, retries=retries, serial_number=serial_number,
-                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s)
+                         candidates=candidates, reconnect_timeout_s=reconnect_timeout_s, guard=guard)
         self.channels = channels
         self._universe = bytearray(channels)
         self._reader = MessageReader()
-        self._lock = threading.RLock()
-        self._guard = ExitGuard(self._off_at_exit) if guard else None
 
     @property
     def name(self) -> str:
@@ -153,21 +149,10 @@ class EnttecDMXPro(SerialDevice):
             if self._serial is not None:
                 self.all_off()
         finally:
-            if self._guard:
-                self._guard.uninstall()
-            with self._lock:
-                self._drop_port()
-                self.identity = None
-
-    def __enter__(self):
-        return self.open() if self._serial is None else self
+            self._release()
 
     def __exit__(self, *exc):
         self.close()
-
-    def _off_at_exit(self) -> None:
-        if self.identity is not None:
-            self.close()
 
     # -- the LightController surface -----------------------------------------
     def identify(self) -> P.Identity:
