@@ -23,27 +23,11 @@ from btfkit.fitting import residual as res
 from btfkit.fitting.driver import tile_samples as cube_to_texel_major
 from btfkit.fitting.samples import cube_tile_samples, direction_groups, stratified_directions
 from btfkit.geometry import bonn81
-from btfkit.reflectance import LafortuneParams, btf_value
+from btfkit.reflectance import btf_value
+
+from .test_modes import bonn_pairs, two_materials
 
 SUBSETS = dict(fast_directions=128, fast_highlight_directions=128)
-
-
-def bonn_pairs(n_pairs, seed=0):
-    v = bonn81().vectors
-    idx = np.random.default_rng(seed).choice(81 * 81, n_pairs, replace=False)
-    return v[idx // 81], v[idx % 81]
-
-
-def two_materials(rows, cols, seed=0):
-    """Left half a glossy anisotropic lobe, right half a broad one."""
-    rng = np.random.default_rng(seed)
-    t = rows * cols
-    right = (np.arange(t) % cols) >= cols // 2
-    rho_d = rng.uniform(0.05, 0.3, (t, 1)) * np.array([1.0, 0.8, 0.6])
-    n = np.where(right, 8.0, 120.0)
-    alb = np.where(right, 0.3, 0.7)[:, None] * np.array([1.0, 0.9, 0.8])
-    c = np.where(right[:, None], [-0.9, -0.9, 1.0], [-1.0, -0.6, 1.0])[:, None, :]
-    return LafortuneParams(rho_d, alb * (n[:, None] + 2) / (2 * np.pi), c, n[:, None])
 
 
 def test_stratified_subset_is_seeded_and_its_weights_sum_exactly_per_bin():

@@ -65,7 +65,7 @@ from . import lafortune_fit as lf
 from .options import FitOptions, FitStatus
 from .samples import TileSamples, direction_groups, stratified_directions
 
-__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched", "n_direction_groups"]
+__all__ = ["BatchedFit", "solve_albedos", "fit_lobes_batched", "nnls2_batched", "n_direction_groups", "polish"]
 
 #: texels per block of the all-direction evaluations (cache-sized temporaries)
 _BLOCK = 32
@@ -823,6 +823,23 @@ def _predicted_decrease(batch: _Batch, x, rho_d, al, s, terms, jtj):
     return np.where(np.isfinite(dec), dec, np.inf)
 
 
+#: Levenberg–Marquardt iterations (at most) that polish an nlopt result
+POLISH_ITERATIONS = 10
+
+
+def polish(samples: TileSamples, x, options: FitOptions, mask, isotropic=False):
+    """Up to ``POLISH_ITERATIONS`` LM steps on every direction from x
+    (T, K, 4) for the texels of ``mask`` (x is updated in place); returns
+    (ρ_d, ρ_s, rmse, cost, evals) as :func:`solve_albedos`.
+
+    nlopt's SLSQP starts its quasi-Newton model from an identity Hessian,
+    so where the gradient is small its first step is too and it can stop
+    next to its start; these steps use the Gauss–Newton curvature and take
+    only decreases."""
+    return solve_albedos(samples, x, options, isotropic=isotropic, iterations=POLISH_ITERATIONS, texels=mask,
+                         only=mask)[:5]
+
+
 def _has_data(samples: TileSamples):
     return samples.has_data
 
@@ -847,6 +864,22 @@ def n_direction_groups(options: FitOptions, n_directions: int) -> int | None:
         else None
 
 
+def fit_setup(samples: TileSamples, options: FitOptions, n_lobes, isotropic, texels):
+    """What a tile solver starts from: (K, isotropic, the placeholder lobe
+    variables (K, 4), x (T, K, 4) set to them, the mask (T,) of texels to
+    fit: eligible and in ``texels``)."""
+    k = options.n_lobes if n_lobes is None else n_lobes
+    iso = (not options.aniso) if isotropic is None else bool(isotropic)
+    t = samples.n_texels
+    c_none, n_none = lf._placeholder_lobes(options, k)
+    x_none = np.column_stack([c_none, np.log(n_none)]) if k else np.zeros((0, 4))
+    x = np.broadcast_to(x_none, (t, k, 4)).copy()
+    mask = eligible(samples, k, iso) if k else np.zeros(t, bool)
+    if texels is not None:
+        mask &= np.asarray(texels, bool)
+    return k, iso, x_none, x, mask
+
+
 def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None, isotropic=None,
                       texels=None, init=None, directions="auto", neighbours=True, solve=None) -> BatchedFit:
     """Fit ``n_lobes`` lobes to every texel of a tile with batched LM.
@@ -865,17 +898,10 @@ def fit_lobes_batched(samples: TileSamples, options: FitOptions, *, n_lobes=None
     get the diffuse-only fit and the status :func:`lafortune_fit.fit_texel`
     gives them.
     """
-    k = options.n_lobes if n_lobes is None else n_lobes
-    iso = (not options.aniso) if isotropic is None else bool(isotropic)
+    k, iso, x_none, x, fit_mask = fit_setup(samples, options, n_lobes, isotropic, texels)
     t = samples.n_texels
     status = np.full(t, FitStatus.CONVERGED, np.int8)
     evals = np.zeros(t, np.int32)
-    c_none, n_none = lf._placeholder_lobes(options, k)
-    x_none = np.column_stack([c_none, np.log(n_none)]) if k else np.zeros((0, 4))
-    x = np.broadcast_to(x_none, (t, k, 4)).copy()
-    fit_mask = eligible(samples, k, iso) if k else np.zeros(t, bool)
-    if texels is not None:
-        fit_mask &= np.asarray(texels, bool)
     idx = np.flatnonzero(fit_mask)
     grouped = None
     if idx.size:

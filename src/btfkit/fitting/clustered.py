@@ -22,7 +22,7 @@ import numpy as np
 from scipy.cluster.vq import kmeans2
 
 from . import lafortune_fit as lf
-from .batched import BatchedFit, eligible, solve_albedos
+from .batched import BatchedFit, fit_setup, solve_albedos
 from .options import FitOptions, FitStatus
 from .samples import TileSamples
 
@@ -91,15 +91,8 @@ def fit_lobes_clustered(samples: TileSamples, options: FitOptions, *, n_lobes=No
     its pooled texels).  Returns per-texel results like
     :func:`batched.fit_lobes_batched`.
     """
-    k = options.n_lobes if n_lobes is None else n_lobes
-    iso = (not options.aniso) if isotropic is None else bool(isotropic)
+    k, iso, _, x, mask = fit_setup(samples, options, n_lobes, isotropic, texels)
     t = samples.n_texels
-    c_none, n_none = lf._placeholder_lobes(options, k)
-    x_none = np.column_stack([c_none, np.log(n_none)]) if k else np.zeros((0, 4))
-    x = np.broadcast_to(x_none, (t, k, 4)).copy()
-    mask = eligible(samples, k, iso) if k else np.zeros(t, bool)
-    if texels is not None:
-        mask &= np.asarray(texels, bool)
     idx = np.flatnonzero(mask)
     status = np.full(t, FitStatus.CONVERGED, np.int8)
     evals = np.zeros(t, np.int32)

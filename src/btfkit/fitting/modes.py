@@ -28,7 +28,7 @@ import numpy as np
 
 from ..reflectance import LafortuneParams
 from . import lafortune_fit as lf
-from .batched import BatchedFit, _Batch, fit_lobes_batched, solve_albedos
+from .batched import BatchedFit, _Batch, fit_lobes_batched, polish
 from .clustered import fit_lobes_clustered
 from .options import GRID_STARTS, FitOptions, FitStatus
 from .samples import TileSamples, stratified_directions
@@ -36,8 +36,6 @@ from .selection import ladder, texel_criterion
 
 __all__ = ["TileFit", "fit_tile_samples"]
 
-#: Levenberg–Marquardt iterations (at most) that polish every nlopt result
-_POLISH_ITERATIONS = 10
 #: relative amplitudes |C_j|^n_j tried for a lobe added to a simpler model
 _NEW_LOBE_AMPLITUDES = (0.5, 0.1)
 
@@ -108,13 +106,8 @@ def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, fi
         out.rmse[i], out.cost[i], out.status[i] = f.rmse, f.cost, f.status
         out.n_evals[i] = f.n_evals + (0 if first is None else first.n_evals[i])
     if eligible.any():
-        # nlopt's SLSQP starts from an identity Hessian, so where the
-        # gradient is small its first step is too and it can stop near the
-        # start; Levenberg–Marquardt steps on every direction (Gauss–Newton
-        # curvature, only decreases taken) finish the job
         x = out.x.copy()
-        rd, rs, rm, co, ev, _ = solve_albedos(samples, x, options, isotropic=iso, iterations=_POLISH_ITERATIONS,
-                                              texels=eligible, only=eligible)
+        rd, rs, rm, co, ev = polish(samples, x, options, eligible, iso)
         e = eligible
         c, n = _Batch.lobes(x)
         out.x[e], out.lobe_c[e], out.lobe_n[e] = x[e], c[e], n[e]
