@@ -161,19 +161,17 @@ def test_render_reproduces_cube_at_measured_directions(gl_ctx, fitted):
 def test_missing_source_cube_renders_without_residual(fitted, tmp_path, caplog):
     """A fit without its residual's direction tables (written before they were
     stored) whose cube is gone: rendered without the residual, with a warning."""
-    import shutil
-
     from btfkit.errors import DataError
+    from btfkit.store.fit import FitResult, read_fit, write_fit
 
     _, fit_path = fitted
     copy = tmp_path / "fit"
-    shutil.copytree(fit_path, copy)
-    for name in ("view_dirs", "light_dirs"):
-        shutil.rmtree(copy / "params.zarr" / name)
-    import zarr
-
-    g = zarr.open_group(str(copy / "params.zarr"), mode="r+")
-    g.attrs["source"] = str(tmp_path / "gone.zarr")
+    f = read_fit(fit_path)
+    attrs = {**f.attrs, "source": str(tmp_path / "gone.zarr")}
+    attrs.pop("basis_groups")
+    # the residual as fits stored it before the direction tables travelled with it
+    write_fit(copy, FitResult(f.params, f.rmse, f.rel_rmse, attrs, f.maps, f.residual_h, f.residual_s))
+    assert read_fit(copy).basis is None
     assert load_material(copy).residual is None
     assert "without the residual" in caplog.text
     with pytest.raises(DataError, match="no such cube"):

@@ -19,6 +19,14 @@ A fit is a folder::
                     (n_lobes, isotropic, status; criterion when a selection
                     ran), "residual<i>"
                     (R,G,B of s_i) and "residual_basis" (h<i>, a V × L image)
+                    A tabulated basis (the whole BTF of a factorized or local
+                    fit, the basis of a hybrid; :mod:`btfkit.reflectance.basis`)
+                    is stored as basis_transform (3, 3), basis_cluster (R, C),
+                    basis_h<g> (clusters, k_g, V, L), basis_s<g> (R, C, n_g,
+                    k_g) with view_dirs, light_dirs and attrs.basis_groups;
+                    readers also fill residual_h/residual_s with its RGB form
+                    when it has one cluster.  attrs.model is "lafortune",
+                    "hybrid", "factorized" or "local".
       tiles/        per-tile results of a run, kept so a rerun resumes
       report.md     what was fitted and chosen, with figures (PNG)
 
@@ -33,8 +41,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from ..errors import FormatError
+from ..errors import DataError, FormatError
 from ..reflectance import LafortuneParams
+from ..reflectance.basis import BasisTerm, basis_term
 from .atomic import atomic_directory
 from .exr import write_exr_parts
 
@@ -65,6 +74,22 @@ class FitResult:
     # residual so that a viewer needs no cube
     view_dirs: np.ndarray | None = None
     light_dirs: np.ndarray | None = None
+    #: the tabulated basis in its stored form (groups, transform, clusters);
+    #: with one cluster, residual_h/residual_s hold its RGB form
+    basis: BasisTerm | None = None
+
+    def __post_init__(self):
+        if self.basis is not None and self.residual_h is None and self.basis.n_clusters == 1:
+            s, h = self.basis.rgb_form()
+            self.residual_s, self.residual_h = s, h[0]
+            self.view_dirs, self.light_dirs = self.basis.view_dirs, self.basis.light_dirs
+        elif (self.basis is None and self.residual_h is not None and self.view_dirs is not None
+              and self.light_dirs is not None and np.shape(self.residual_h)[0]):
+            self.basis = basis_term(self.residual_s, self.residual_h, self.view_dirs, self.light_dirs)
+
+    @property
+    def model(self) -> str:
+        return str(self.attrs.get("model", "lafortune"))
 
     @property
     def pitch_m(self) -> float:
@@ -76,6 +101,8 @@ class FitResult:
 
     @property
     def residual_rank(self) -> int:
+        if self.basis is not None:
+            return self.basis.rank
         return 0 if self.residual_h is None else int(self.residual_h.shape[0])
 
 
@@ -99,7 +126,13 @@ def _exr_parts(result: FitResult) -> dict:
         del model["criterion"]  # no selection ran: no criterion to show (NaN everywhere)
     if model:
         parts["model"] = model
-    if result.residual_rank:
+    if result.basis is not None and result.basis.n_clusters > 1:
+        s, h = result.basis.rgb_form()
+        parts["cluster"] = {"cluster": result.basis.cluster.astype(np.float32)}
+        for i in range(s.shape[-1]):
+            parts[f"residual{i}"] = {"R": s[..., 0, i], "G": s[..., 1, i], "B": s[..., 2, i]}
+        parts["residual_basis"] = {f"c{c}h{i}": h[c, i] for c in range(h.shape[0]) for i in range(h.shape[1])}
+    elif result.residual_rank:
         s = result.residual_s
         for i in range(result.residual_rank):
             parts[f"residual{i}"] = {"R": s[..., 0, i], "G": s[..., 1, i], "B": s[..., 2, i]}
@@ -114,7 +147,7 @@ def write_fit(path, result: FitResult) -> None:
     R, C = p.rho_d.shape[:2]
     K = p.n_lobes
     attrs = {"format": FIT_FORMAT, "version": FIT_VERSION, "model": "lafortune", "n_lobes": K,
-             "residual_rank": result.residual_rank, **result.attrs}
+             **result.attrs, "residual_rank": result.residual_rank}
     arrays = [
         ("rho_d", p.rho_d, "float32"),
         ("rho_s", p.rho_s, "float32"),
@@ -124,7 +157,14 @@ def write_fit(path, result: FitResult) -> None:
         ("rel_rmse", result.rel_rmse, "float32"),
     ]
     arrays += [(k, result.maps[k], MAP_DTYPES[k]) for k in MAP_DTYPES if k in result.maps]
-    if result.residual_rank:
+    b = result.basis
+    if b is not None:
+        attrs["basis_groups"] = [list(g) for g in b.groups]
+        arrays += [("basis_transform", b.transform, "float64"), ("basis_cluster", b.cluster, "int32"),
+                   ("view_dirs", b.view_dirs, "float32"), ("light_dirs", b.light_dirs, "float32")]
+        for i, (h, s) in enumerate(zip(b.h, b.s)):
+            arrays += [(f"basis_h{i}", h, "float32"), (f"basis_s{i}", s, "float32")]
+    elif result.residual_rank:
         arrays += [("residual_h", result.residual_h, "float32"), ("residual_s", result.residual_s, "float32")]
         k, V, L = np.shape(result.residual_h)
         for name, dirs, n in (("view_dirs", result.view_dirs, V), ("light_dirs", result.light_dirs, L)):
@@ -143,7 +183,7 @@ def write_fit(path, result: FitResult) -> None:
                 a[...] = arr
     summary = result.attrs.get("summary", {})
     header = {
-        "btfkit_model": "lafortune",
+        "btfkit_model": str(attrs["model"]),
         "btfkit_n_lobes": K,
         "btfkit_pitch_m": float(result.attrs.get("pitch_m", 0.0)),
         "btfkit_residual_rank": result.residual_rank,
@@ -171,8 +211,25 @@ def read_fit(path) -> FitResult:
         names = set(g.array_keys())
         maps = {k: np.asarray(g[k][...]) for k in MAP_DTYPES if k in names}
         rank = int(attrs.get("residual_rank", 0))
-        h = s = vd = ld = None
-        if rank:
+        h = s = vd = ld = basis = None
+        if "basis_groups" in attrs:
+            groups = attrs["basis_groups"]
+            if not isinstance(groups, list) or not all(isinstance(x, list) for x in groups):
+                raise FormatError(f"{zpath}: attrs.basis_groups is {groups!r}, expected a list of channel lists")
+            arr = lambda k, dt=np.float64: np.asarray(g[k][...], dtype=dt)  # noqa: E731
+            try:
+                basis = BasisTerm(arr("basis_transform"), groups, [arr(f"basis_h{i}") for i in range(len(groups))],
+                                  [arr(f"basis_s{i}") for i in range(len(groups))], arr("basis_cluster", np.int32),
+                                  arr("view_dirs"), arr("light_dirs"))
+            except DataError as e:
+                raise FormatError(f"{zpath}: {e}") from None
+            if basis.rank != rank:
+                raise FormatError(f"{zpath}: attrs.residual_rank is {rank}, the stored basis has {basis.rank}")
+            for name, a in (("basis_h", basis.h), ("basis_s", basis.s)):
+                for i, x in enumerate(a):
+                    if not np.isfinite(x).all():
+                        raise FormatError(f"{zpath}: {name}{i} holds non-finite values")
+        elif rank:
             h = np.asarray(g["residual_h"][...], dtype=np.float64)
             s = np.asarray(g["residual_s"][...], dtype=np.float64)
             vd = np.asarray(g["view_dirs"][...], dtype=np.float64) if "view_dirs" in names else None
@@ -186,8 +243,10 @@ def read_fit(path) -> FitResult:
     R, C = arrs["rho_d"].shape[:2]
     if h is not None and (h.shape[0] != rank or s.shape[:2] != (R, C) or s.shape[-1] != rank):
         raise FormatError(f"{zpath}: residual_h {h.shape} / residual_s {s.shape} do not match rank {rank}")
+    if basis is not None and basis.shape != (R, C):
+        raise FormatError(f"{zpath}: basis_cluster is {basis.shape}, the maps are ({R}, {C})")
     params = LafortuneParams(arrs["rho_d"], arrs["rho_s"], arrs["lobe_c"], arrs["lobe_n"])
     for name, dirs, n in (("view_dirs", vd, None if h is None else h.shape[1]), ("light_dirs", ld, None if h is None else h.shape[2])):
         if dirs is not None and dirs.shape != (n, 3):
             raise FormatError(f"{zpath}: {name} is {dirs.shape}, residual_h needs ({n}, 3)")
-    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s, vd, ld)
+    return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s, vd, ld, basis)
