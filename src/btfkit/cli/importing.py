@@ -1,4 +1,5 @@
-"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in, OpenEXR images out."""
+"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in; OpenEXR images (a cube) or a UBO2014 DFMF
+file (a factorized fit) out."""
 
 from __future__ import annotations
 
@@ -39,12 +40,20 @@ def register(sub) -> None:
     i.add_argument("--pitch-mm", type=float, default=None, help="texel pitch for UBO2003 (not in its files)")
     i.set_defaults(run=_cmd_import)
 
-    e = sub.add_parser("export", help="export a cube as one OpenEXR image per (view, light)")
-    e.add_argument("cube", help="cube folder")
-    e.add_argument("--out", required=True, help="output folder")
-    e.add_argument("--views", type=parse_indices, default=None, help="view indices, e.g. 0,3,5-8 (default all)")
-    e.add_argument("--lights", type=parse_indices, default=None, help="light indices (default all)")
-    e.add_argument("--precision", choices=["half", "float"], default="half")
+    e = sub.add_parser(
+        "export", help="export a cube as OpenEXR images per (view, light), or a factorized fit as a UBO2014 DFMF .btf",
+        description="btfkit export CUBE --out DIR [--format exr]  |  btfkit export FIT --out FILE.btf [--format ubo2014]. "
+                    "A fit folder (one with params.zarr) exports as ubo2014 by default, anything else as exr.")
+    e.add_argument("source", metavar="CUBE|FIT", help="cube folder, or fit folder (factorized, one cluster)")
+    e.add_argument("--out", required=True, help="output folder (exr) or .btf file (ubo2014)")
+    e.add_argument("--format", choices=["exr", "ubo2014"], default=None,
+                   help="exr: one OpenEXR image per (view, light) of a cube; ubo2014: a factorized fit as one DFMF "
+                        ".btf file (default: ubo2014 for a fit folder, exr otherwise)")
+    e.add_argument("--views", type=parse_indices, default=None, help="exr: view indices, e.g. 0,3,5-8 (default all)")
+    e.add_argument("--lights", type=parse_indices, default=None, help="exr: light indices (default all)")
+    e.add_argument("--precision", choices=["half", "float"], default=None, help="exr: channel type (default half)")
+    e.add_argument("--scalar", choices=["half", "float"], default=None,
+                   help="ubo2014: stored scalar, half (2 bytes, default) or float (4 bytes)")
     e.set_defaults(run=_cmd_export)
 
 
@@ -70,9 +79,27 @@ def _cmd_import(a) -> int:
 
 
 def _cmd_export(a) -> int:
+    from pathlib import Path
+
+    from ..errors import ConfigError
+
+    fmt = a.format or ("ubo2014" if (Path(a.source) / "params.zarr").exists() else "exr")
+    if fmt == "ubo2014":
+        from ..processing.formats.ubo2014_write import export_fit_ubo2014
+
+        given = [f"--{n}" for n in ("views", "lights", "precision") if getattr(a, n) is not None]
+        if given:
+            raise ConfigError(f"{' and '.join(given)} apply to --format exr; a DFMF file holds every direction "
+                              "(use --scalar for its precision)")
+        out = export_fit_ubo2014(a.source, a.out, scalar=a.scalar or "half")
+        print(f"wrote {out} (UBO2014 DFMF, {a.scalar or 'half'} scalars, {out.stat().st_size} bytes)")
+        return 0
+    if a.scalar is not None:
+        raise ConfigError("--scalar applies to --format ubo2014 (a fit); use --precision for exr images")
     from ..store.export import export_exr
 
     with _progress.progress("export", None) as up:
-        paths = export_exr(a.cube, a.out, views=a.views, lights=a.lights, precision=a.precision, progress=up)
+        paths = export_exr(a.source, a.out, views=a.views, lights=a.lights, precision=a.precision or "half",
+                           progress=up)
     print(f"wrote {len(paths)} EXR images into {a.out}")
     return 0

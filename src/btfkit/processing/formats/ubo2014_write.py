@@ -1,8 +1,11 @@
-"""Write small UBO2014 `.btf` files (DFMF and BDI) with the published layout.
+"""Write UBO2014 `.btf` files (DFMF and BDI) with the published layout.
 
 For round-trip tests and benchmarks of the importer: a file written here
 with known content must import to exactly that content.  The layout is the
 one :mod:`.ubo2014` reads (and documents); header version 4 by default.
+
+:func:`export_fit_ubo2014` writes a factorized fit as a DFMF file (the
+matrices from :func:`btfkit.store.export_fit.dfmf_factors`).
 """
 
 from __future__ import annotations
@@ -12,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ...errors import DataError
 from ...store.atomic import atomic_path
 
-__all__ = ["write_dfmf", "write_bdi", "encode_header"]
+__all__ = ["write_dfmf", "write_bdi", "encode_header", "encode_dfmf", "export_fit_ubo2014"]
 
 
 def _fixed(text: str) -> bytes:
@@ -65,6 +69,17 @@ def write_dfmf(path, U, SxV, views_rad, lights_rad, width: int, height: int, *, 
     U[c] @ SxV[c].T before the colour model.  Scalars are written with
     ``scalar_size`` bytes (2 half, 4 float, 8 double).
     """
+    data = encode_dfmf(U, SxV, views_rad, lights_rad, width, height, scalar_size=scalar_size,
+                       colour_model=colour_model, rotations=rotations, **header)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def encode_dfmf(U, SxV, views_rad, lights_rad, width: int, height: int, *, scalar_size: int = 4,
+                colour_model: int = 0, rotations=None, **header) -> bytes:
+    """The bytes of the ``!DFMF08FCR`` file :func:`write_dfmf` writes."""
     dt = {2: "<f2", 4: "<f4", 8: "<f8"}[scalar_size]
     names = header.pop("channel_names", tuple("RGB"[: len(U)]) if len(U) <= 3 else tuple(f"c{i}" for i in range(len(U))))
     parts = [b"!DFMF08FCR", encode_header(channel_names=names, **header),
@@ -77,10 +92,37 @@ def write_dfmf(path, U, SxV, views_rad, lights_rad, width: int, height: int, *, 
         k = u.shape[1]
         parts.append(struct.pack("<BIII", scalar_size, k, u.shape[0], s.shape[0]))
         parts += [np.ones(k, dt).tobytes(), np.ascontiguousarray(u).tobytes(), np.ascontiguousarray(s).tobytes()]
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(b"".join(parts))
-    return path
+    return b"".join(parts)
+
+
+def export_fit_ubo2014(fit, out, *, scalar: str = "half") -> Path:
+    """Write a factorized fit (a fit folder or a FitResult) as a DFMF `.btf` file at ``out``.
+
+    Colour model 0, channels R, G, B, one U per channel (the fit's basis,
+    the same for each) and S·V its RGB coefficients, stored as ``scalar``
+    ("half", 2 bytes, or "float", 4 bytes); the cosine flag is the fit's
+    ``cos_included`` and pixels per mm 1 mm / ``pitch_m``, so that
+    :func:`.ubo2014.import_ubo2014` gives back the fit's values in the
+    fit's convention at the same texel and directions
+    (:mod:`btfkit.store.export_fit` has the layout).  A fit that DFMF cannot
+    represent (lobes, clusters, values beyond the scalar's range) raises
+    DataError before anything is written; the file is written to a
+    temporary name, its headers validated by the reader, and renamed, so an
+    existing file at ``out`` is replaced only by a complete one.
+    """
+    from ...store.export_fit import dfmf_factors
+    from .ubo2014 import read_ubo2014_layout
+
+    f = dfmf_factors(fit, scalar=scalar)
+    data = encode_dfmf(f.U, f.SxV, f.views_rad, f.lights_rad, f.width, f.height, scalar_size=f.scalar_size,
+                       colour_model=0, **f.header)
+    out = Path(out)
+    if out.is_dir():
+        raise DataError(f"{out}: is a folder; give the .btf file to write")
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(data)
+        read_ubo2014_layout(tmp)  # the reader's own checks, before the name is taken
+    return out
 
 
 def write_bdi(path, abrdfs, views_rad, lights_rad, *, mask=None, scan_lines: int = 4, rotations=None, **header) -> Path:
