@@ -105,3 +105,97 @@ def write_report(folder, result: FitResult) -> Path:
     path = folder / "report.md"
     atomic_write_text(path, "\n".join(lines))
     return path
+
+
+def write_representation_report(folder, result: FitResult) -> Path:
+    """``report.md`` of a representation choice: every candidate tried
+    (floats per texel, basis floats, error on fitted and held-out
+    directions, time), which was chosen and why, with a size/error plot
+    and the error map (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    s = result.attrs.get("summary", {})
+    cands = s.get("candidates", [])
+    choice = result.attrs.get("choice", {})
+    hold = any(np.isfinite(c["rel_hold"]) for c in cands if c["rel_hold"] is not None)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fams = sorted({(c["family"], c["colour"]) for c in cands})
+    for i, (fam, col) in enumerate(fams):
+        pts = sorted((c for c in cands if (c["family"], c["colour"]) == (fam, col)),
+                     key=lambda c: c["floats_per_texel"])
+        x = [c["floats_per_texel"] for c in pts]
+        ax.plot(x, [c["rel_fit"] for c in pts], "o-", color=f"C{i}", label=f"{fam} {col}".strip(), ms=4)
+        if hold:
+            ax.plot(x, [c["rel_hold"] for c in pts], "s--", color=f"C{i}", ms=3, mfc="none")
+    chosen = [c for c in cands if c.get("chosen")]
+    for c in chosen:
+        ax.scatter([c["floats_per_texel"]], [c["rel_hold"] if hold else c["rel_fit"]], s=160, facecolors="none",
+                   edgecolors="k", zorder=5, label="chosen")
+    ax.set_xlabel("floats per texel (shared bases counted per texel)")
+    ax.set_ylabel("relative RMSE" + (" (solid: fitted, dashed: held-out)" if hold else ""))
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    ax.set_title("representations tried")
+    fig.tight_layout()
+    _save(fig, folder / "candidates.png")
+    plt.close(fig)
+
+    panels = [("relative RMSE (fitted)", result.rel_rmse, "magma")]
+    if result.basis is not None and result.basis.n_clusters > 1:
+        panels.append(("cluster", result.basis.cluster, "tab20"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2))
+    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
+        im = ax.imshow(np.asarray(img, dtype=float), cmap=cmap, interpolation="nearest")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    _save(fig, folder / "maps.png")
+    plt.close(fig)
+
+    if choice.get("tolerance") is not None and choice.get("budget") is not None:
+        why = (f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g} within "
+               f"{choice['budget']:g} floats per texel")
+    elif choice.get("tolerance") is not None:
+        why = f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g}"
+    elif choice.get("budget") is not None:
+        why = f"the least error within {choice['budget']:g} floats per texel"
+    else:
+        why = "the least error of the candidates (no tolerance or budget given)"
+    basis = "held-out directions" if hold else "fitted directions"
+    met = [c for c in chosen if choice.get("tolerance") is not None and
+           (c["rel_hold"] if hold else c["rel_fit"]) > choice["tolerance"]]
+    lines = [
+        "# Fit report",
+        "",
+        f"Source: `{result.attrs.get('source', '?')}`  ",
+        f"Chosen: **{s.get('chosen', '?')}** ({result.attrs.get('model')}), {s.get('floats_per_texel', 0):.1f} "
+        f"floats per texel: {why}, on the {basis}.",
+    ]
+    if met:
+        lines += ["", f"No candidate met the tolerance {choice['tolerance']:g}: the one of least error was taken."]
+    if hold:
+        lines += ["", f"Held out: views {s.get('holdout_views')}, lights {s.get('holdout_lights')} "
+                      "(every pair with a held-out view or light), predicted by interpolating between the "
+                      "fitted directions as the viewer does."]
+    lines += [
+        "",
+        "| candidate | floats/texel | per-texel floats | basis floats | rel. RMSE fitted | rel. RMSE held-out "
+        "| s | chosen |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in sorted(cands, key=lambda c: (c["family"], c["colour"], c["floats_per_texel"])):
+        h = f"{c['rel_hold']:.5f}" if c["rel_hold"] is not None and np.isfinite(c["rel_hold"]) else "–"
+        lines.append(f"| {c['label']} | {c['floats_per_texel']:.1f} | {c['texel_floats']:.0f} | {c['basis_floats']} "
+                     f"| {c['rel_fit']:.5f} | {h} | {c['seconds']:.1f} | {'**yes**' if c.get('chosen') else ''} |")
+    lines += ["", "Times are per family (every size of a family is scored in the same passes).", "",
+              "## Candidates", "", "![candidates](candidates.png)", "", "## Maps", "", "![maps](maps.png)", ""]
+    path = folder / "report.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path

@@ -178,7 +178,7 @@ def write_fit(path, result: FitResult) -> None:
         g.attrs.update(attrs)
         for name, arr, dtype in arrays:
             arr = np.asarray(arr, dtype=dtype)
-            a = g.create_array(name, shape=arr.shape, chunks=arr.shape if arr.size else None, dtype=dtype)
+            a = g.create_array(name, shape=arr.shape, chunks=tuple(max(1, n) for n in arr.shape), dtype=dtype)
             if arr.size:
                 a[...] = arr
     summary = result.attrs.get("summary", {})

@@ -1,0 +1,521 @@
+"""Factorized representations of a whole cube, computed out of core.
+
+For each colour group g (:data:`btfkit.reflectance.basis.COLOUR_SPACES`)
+the cube is a matrix Y_g with one row per (texel, decorrelated channel of
+g) and one column per measured (view, light) pair; its best rank-k
+approximation in the least-squares sense is the truncated SVD
+Y ≈ U_k Σ_k V_kᵀ (Eckart & Young, Psychometrika 1, 1936), stored as the
+shared basis H = V_kᵀ and per-texel coefficients s = U_k Σ_k.
+
+The matrix is never held: it is read tile by tile (one chunk per tile,
+local processes or a Dask cluster, as the Lafortune fit) and each pass
+sums the tiles' contributions in tile order, so the result does not
+depend on where tiles run.  H comes from randomized subspace iteration on
+YᵀY (Halko, Martinsson & Tropp, "Finding structure with randomness",
+SIAM Review 53, 2011, Algorithms 4.4 and 5.1):
+
+    Z₀ = orth(Ω), Ω (D × l) Gaussian, l = k + oversample;
+    pass p:  W_p = Σ_t Y_tᵀ (Y_t Z_{p−1}),  Z_p = orth(W_p);
+    last pass: Rayleigh–Ritz, Z_{P−1}ᵀ YᵀY Z_{P−1} = Z_{P−1}ᵀ W_P = U Λ Uᵀ,
+               H = (Z_{P−1} U)ᵀ (top k), σ² = Λ.
+
+Memory: one tile and the D × l subspace per worker.  Each pass reads the
+cube once; a final pass computes the coefficients (least squares on each
+texel's valid samples when some are masked, the orthogonal projection
+otherwise: the same, since H has orthonormal rows) and the errors of every
+candidate rank, on the fitted directions and on held-out ones.
+
+Local bases (Müller, Meseth & Klein, "Compression and real-time rendering
+of measured BTFs using local PCA", VMV 2003): texels are clustered by
+k-means on their global coefficients (``scipy.cluster.vq.kmeans2``,
+seeded), and each cluster gets its own basis by the same passes over its
+rows.  Hybrids subtract a Lafortune fit first, so the basis represents
+what the lobes leave.
+
+Held-out directions (:func:`holdout_split`): a seeded subset of views and
+of lights is left out; every pair with a held-out view or light is
+predicted by interpolating the basis between the fitted directions with
+:mod:`btfkit.geometry.interpolation`, as the viewer does.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..geometry.interpolation import build_lookup, interpolate_basis
+from ..reflectance import LafortuneParams, btf_value
+from ..reflectance.basis import COLOUR_SPACES, BasisTerm
+from ..store.cube import BtfCube, open_cube
+
+__all__ = [
+    "Split",
+    "holdout_split",
+    "mean_directions",
+    "TilePlan",
+    "FactorResult",
+    "factorize_cube",
+    "job_runner",
+]
+
+
+# --- directions ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Split:
+    """Which view and light indices are fitted; pairs with a held-out view
+    or light are held out."""
+
+    n_views: int
+    n_lights: int
+    train_views: tuple
+    train_lights: tuple
+
+    @property
+    def views(self) -> np.ndarray:
+        return np.asarray(self.train_views, dtype=np.int64)
+
+    @property
+    def lights(self) -> np.ndarray:
+        return np.asarray(self.train_lights, dtype=np.int64)
+
+    def train_pairs(self) -> np.ndarray:
+        """(V, L) bool: the fitted pairs."""
+        m = np.zeros((self.n_views, self.n_lights), bool)
+        m[np.ix_(self.views, self.lights)] = True
+        return m
+
+    @property
+    def n_holdout_pairs(self) -> int:
+        return self.n_views * self.n_lights - len(self.train_views) * len(self.train_lights)
+
+
+def holdout_split(n_views: int, n_lights: int, fraction: float = 0.0, seed: int = 0) -> Split:
+    """Hold out round(fraction·V) views and round(fraction·L) lights,
+    chosen by ``seed`` (at least 3 of each stay fitted, so they triangulate).
+
+    A pair whose view and light were both measured is held out only when
+    one of them is: a table-based basis interpolates between *directions*,
+    so a pair of measured directions left out would not test interpolation
+    (the table has no value there to interpolate from).
+    """
+    if not 0.0 <= fraction < 1.0:
+        raise ConfigError(f"holdout fraction {fraction} not in [0, 1)")
+    rng = np.random.default_rng([seed, 7919])
+
+    def pick(n):
+        k = min(int(round(fraction * n)), max(n - 3, 0))
+        out = np.sort(rng.choice(n, size=k, replace=False)) if k else np.zeros(0, np.int64)
+        return tuple(int(i) for i in np.setdiff1d(np.arange(n), out))
+
+    return Split(int(n_views), int(n_lights), pick(n_views), pick(n_lights))
+
+
+def mean_directions(dirs) -> np.ndarray:
+    """Each direction of a per-texel table (N, rows, cols, 3) seen from the
+    sample as a whole: the normalised mean over texels, (N, 3)."""
+    d = np.asarray(dirs, dtype=np.float64)
+    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
+    return m / np.linalg.norm(m, axis=1, keepdims=True)
+
+
+# --- one tile -------------------------------------------------------------------------------
+
+
+@dataclass
+class TilePlan:
+    """What a tile job needs besides the cube: colour transform and groups,
+    the split, the cluster of each texel of the tile (None: one basis) and
+    the Lafortune part to subtract (None: nothing)."""
+
+    transform: np.ndarray
+    groups: tuple
+    split: Split
+    cos_included: bool = True
+    cluster: np.ndarray | None = None  # (tr, tc) int
+    params: LafortuneParams | None = None  # texel shape (tr, tc)
+
+
+def _tile_matrices(cube: BtfCube, tile, plan: TilePlan):
+    """(train, hold): per part (Y per group (T, n_g, D) float32, valid
+    (T, D) bool, rgb values (T, D, 3) float64 after any Lafortune part is
+    subtracted, Σ y² per texel of the values as measured); hold is None
+    without held-out pairs."""
+    r0, r1, c0, c1 = tile
+    values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
+    V, L, tr, tc, C = values.shape
+    y = np.moveaxis(values, (2, 3), (0, 1)).reshape(tr * tc, V, L, C).astype(np.float64)
+    valid = np.moveaxis(mask == 0, (2, 3), (0, 1)).reshape(tr * tc, V, L)
+    valid &= np.isfinite(y).all(-1)
+    y = np.where(valid[..., None], y, 0.0)
+    y_orig = y
+    if plan.params is not None:
+        p = plan.params[(slice(None), slice(None), None, None)]  # (tr, tc, 1, 1)
+        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]  # (tr, tc, 1, L, 3)
+        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]  # (tr, tc, V, 1, 3)
+        model = btf_value(p, wi_t, wr_t, cos_included=plan.cos_included).reshape(tr * tc, V, L, C)
+        y = np.where(valid[..., None], y - model, 0.0)
+    tv, tl = plan.split.views, plan.split.lights
+    train = np.zeros((V, L), bool)
+    train[np.ix_(tv, tl)] = True
+    parts = []
+    for sel in (train, ~train):
+        if not sel.any():
+            parts.append(None)
+            continue
+        ys = y[:, sel]  # (T, D, 3) in (view, light) row-major order of sel
+        vs = valid[:, sel]
+        d = ys @ plan.transform.T  # decorrelated (T, D, 3)
+        mats = [np.ascontiguousarray(np.moveaxis(d[..., list(g)], -1, 1), dtype=np.float32) for g in plan.groups]
+        yo = y_orig[:, sel]
+        parts.append((mats, vs, ys, np.einsum("tdc,tdc->t", yo, yo)))
+    return parts[0], parts[1]
+
+
+def _power_job(args) -> list:
+    """Σ over the tile's rows of Yᵀ(Y Z) and (YZ)ᵀ(YZ), per group and cluster."""
+    from .driver import _worker_cube
+
+    path, tile, plan, z = args
+    cube = _worker_cube(path)
+    (mats, _, _, _), _ = _tile_matrices(cube, tile, plan)
+    cl = np.zeros(mats[0].shape[0], np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
+    out = []
+    for g, m in enumerate(mats):
+        per = {}
+        for c in np.unique(cl):
+            rows = m[cl == c].reshape(-1, m.shape[-1])
+            zc = z[g][c]
+            yz = rows @ zc
+            per[int(c)] = ((rows.T @ yz).astype(np.float64), (yz.T @ yz).astype(np.float64))
+        out.append(per)
+    return [tuple(tile), out]
+
+
+def _coefficients(m, valid, h):
+    """s (T, n, k) of rows m (T, n, D) on orthonormal-row basis h (k, D),
+    least squares over each texel's valid columns."""
+    s = np.einsum("tnd,kd->tnk", m, h, optimize=True)
+    partial = ~valid.all(axis=1)
+    for t in np.flatnonzero(partial):
+        hv = h[:, valid[t]]
+        gram = hv @ hv.T
+        rhs = m[t][:, valid[t]] @ hv.T  # (n, k)
+        s[t] = np.linalg.lstsq(gram, rhs.T, rcond=1e-10)[0].T if hv.size else 0.0
+    return s
+
+
+def _final_job(args) -> dict:
+    """Coefficients of the last candidate and, for every candidate, the
+    squared errors (RGB) on fitted and held-out pairs, per texel."""
+    from .driver import _worker_cube
+
+    path, tile, plan, bases, hold_bases, candidates = args
+    cube = _worker_cube(path)
+    train, hold = _tile_matrices(cube, tile, plan)
+    inv = np.linalg.inv(plan.transform)
+    T = train[1].shape[0]
+    cl = np.zeros(T, np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
+    kmax = [max(c[g] for c in candidates) for g in range(len(plan.groups))]
+    # coefficients at the largest ranks: nested by projection where all
+    # samples are valid; texels with masked samples are solved per candidate
+    s_max = []
+    for g, m in enumerate(train[0]):
+        s = np.zeros((T, m.shape[1], kmax[g]))
+        for c in np.unique(cl):
+            rows = cl == c
+            s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:kmax[g]])
+        s_max.append(s)
+    partial = ~train[1].all(axis=1)
+    err_fit = np.zeros((len(candidates), T))
+    err_hold = np.zeros((len(candidates), T))
+    s_last = None
+    for i, cand in enumerate(candidates):
+        s_c = []
+        for g, m in enumerate(train[0]):
+            s = s_max[g][..., :cand[g]].copy()
+            if partial.any() and cand[g] < kmax[g]:
+                for c in np.unique(cl[partial]):
+                    rows = partial & (cl == c)
+                    s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:cand[g]])
+            s_c.append(s)
+        for part, err, hb in ((train, err_fit, bases), (hold, err_hold, hold_bases)):
+            if part is None or hb is None:
+                continue
+            mats, valid, rgb, _ = part
+            pred_d = np.zeros(rgb.shape)  # (T, D, 3) decorrelated
+            for g, grp in enumerate(plan.groups):
+                pg = np.zeros(rgb.shape[:2] + (len(grp),))
+                for c in np.unique(cl):
+                    rows = cl == c
+                    pg[rows] = np.einsum("tnk,kd->tdn", s_c[g][rows], hb[g][c][:cand[g]], optimize=True)
+                pred_d[..., list(grp)] = pg
+            e = (rgb - pred_d @ inv.T) * valid[..., None]
+            err[i] = np.einsum("tdc,tdc->t", e, e)
+        s_last = s_c
+    out = {"tile": np.array(tile), "err_fit": err_fit, "err_hold": err_hold,
+           "ss_fit": train[3],
+           "n_fit": np.count_nonzero(train[1], axis=1) * 3,
+           "ss_hold": np.zeros(T) if hold is None else hold[3],
+           "n_hold": np.zeros(T, np.int64) if hold is None else np.count_nonzero(hold[1], axis=1) * 3,
+           "s": [s.astype(np.float32) for s in s_last]}
+    return out
+
+
+# --- the cube --------------------------------------------------------------------------------
+
+
+@dataclass
+class FactorResult:
+    """Bases per group and cluster (k_max, D_train), their singular values,
+    the cluster map, and the candidate table: per candidate (ranks per
+    group) the squared errors per texel on fitted and held-out pairs."""
+
+    colour: str
+    transform: np.ndarray
+    groups: tuple
+    split: Split
+    bases: list  # [group][cluster] (k, D_train) float64
+    singular_values: list  # [group][cluster] (k,)
+    cluster: np.ndarray  # (rows, cols) int32
+    candidates: list
+    err_fit: np.ndarray  # (n_candidates, rows, cols)
+    err_hold: np.ndarray
+    ss_fit: np.ndarray  # (rows, cols) Σ y² of the valid measured values at the fitted pairs
+    ss_hold: np.ndarray
+    n_fit: np.ndarray
+    n_hold: np.ndarray
+    s: list  # [group] (rows, cols, n_g, k_g) of the last candidate
+    view_dirs: np.ndarray  # (V_train, 3) table directions
+    light_dirs: np.ndarray
+    seconds: dict = field(default_factory=dict)
+
+    def term(self, ranks=None) -> BasisTerm:
+        """The basis term of the last candidate (its coefficients are in ``s``)."""
+        ranks = ranks or self.candidates[-1]
+        V, L = len(self.view_dirs), len(self.light_dirs)
+        h = []
+        for g, k in enumerate(ranks):
+            h.append(np.stack([b[:k].reshape(k, V, L) for b in self.bases[g]]))
+        s = [si[..., :k] for si, k in zip(self.s, ranks)]
+        return BasisTerm(self.transform, self.groups, h, s, self.cluster, self.view_dirs, self.light_dirs)
+
+
+def _orth(a) -> np.ndarray:
+    q, _ = np.linalg.qr(a)
+    return q
+
+
+def _subspace(cube, tiles, plan_of, z0, passes, run, progress, label):
+    """Subspace iteration: ``passes`` passes from z0 [group][cluster] (D, l);
+    returns (bases [group][cluster] (l, D) by Rayleigh–Ritz, σ)."""
+    z = [[_orth(zc) for zc in zg] for zg in z0]
+    for p in range(passes):
+        jobs = [(str(cube.path), t, plan_of(t), z) for t in tiles]
+        acc_w = [[np.zeros_like(zc) for zc in zg] for zg in z]
+        acc_g = [[np.zeros((zc.shape[1],) * 2) for zc in zg] for zg in z]
+        results = {}
+        for tile, out in run(_power_job, jobs):
+            results[tuple(tile)] = out
+            if progress:
+                progress(f"{label}: pass {p + 1}/{passes}", len(results), len(tiles))
+        for t in tiles:  # a fixed order: the same sums wherever tiles ran
+            for g, per in enumerate(results[tuple(t)]):
+                for c, (w, gram) in per.items():
+                    acc_w[g][c] += w
+                    acc_g[g][c] += gram
+        if p < passes - 1:
+            z = [[_orth(w) for w in wg] for wg in acc_w]
+    bases, sing = [], []
+    for g in range(len(z)):
+        bg, sg = [], []
+        for c in range(len(z[g])):
+            lam, u = np.linalg.eigh((acc_g[g][c] + acc_g[g][c].T) / 2)
+            order = np.argsort(lam)[::-1]
+            h = (z[g][c] @ u[:, order]).T
+            lead = np.argmax(np.abs(h), axis=1)  # signs fixed: the same output on any LAPACK
+            h *= np.sign(h[np.arange(len(h)), lead])[:, None]
+            bg.append(h)
+            sg.append(np.sqrt(np.maximum(lam[order], 0.0)))
+        bases.append(bg)
+        sing.append(sg)
+    return bases, sing
+
+
+@contextlib.contextmanager
+def job_runner(workers: int | None = None, scheduler=None):
+    """A ``run(func, jobs)`` that yields results in job order: on a Dask
+    scheduler, in this process (one worker), or on one pool of local
+    processes kept for every pass (starting processes costs more than a
+    pass over a small cube)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .driver import _run_jobs, _worker_context
+
+    if scheduler is not None:
+        yield lambda func, jobs: _run_jobs(func, jobs, None, scheduler)
+        return
+    workers = workers or os.cpu_count() or 1
+    if workers <= 1:
+        yield lambda func, jobs: map(func, jobs)
+        return
+    with _worker_context() as ctx, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        yield lambda func, jobs: pool.map(func, jobs)
+
+
+def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: int = 1, split: Split | None = None,
+                   params: LafortuneParams | None = None, passes: int = 3, oversample: int = 10,
+                   cluster_rank: int | None = None, seed: int = 0, workers: int | None = None, scheduler=None,
+                   progress=None, run=None) -> FactorResult:
+    """Factorize ``cube`` (path or BtfCube) in colour space ``colour``.
+
+    candidates: rank tuples (one rank per colour group), the last one the
+    representation whose coefficients are returned; errors are computed for
+    all.  clusters > 1: local bases (texels clustered on their global
+    coefficients at ``cluster_rank``, default the largest rank).  split:
+    held-out directions (default none).  params: a Lafortune fit (texel
+    shape (rows, cols)) to subtract first (hybrids).  passes: subspace
+    iterations (each one read of the cube).  ``progress(stage, done, total)``;
+    ``run``: a :func:`job_runner` to share (default: one for this call).
+    """
+    if run is None:
+        with job_runner(workers, scheduler) as own:
+            return factorize_cube(cube, colour=colour, candidates=candidates, clusters=clusters, split=split,
+                                  params=params, passes=passes, oversample=oversample, cluster_rank=cluster_rank,
+                                  seed=seed, progress=progress, run=own)
+    from .driver import _OPENED
+
+    t_start = time.perf_counter()
+    if not isinstance(cube, BtfCube):
+        cube = open_cube(cube)
+    if colour not in COLOUR_SPACES:
+        raise ConfigError(f"colour space {colour!r} is not one of {', '.join(COLOUR_SPACES)}")
+    if cube.data.shape[-1] != 3:
+        raise ConfigError(f"{cube.path}: factorized representations need 3 channels, the cube has {cube.data.shape[-1]}")
+    transform, groups = COLOUR_SPACES[colour]
+    candidates = [tuple(int(k) for k in c) for c in candidates]
+    for c in candidates:
+        if len(c) != len(groups) or min(c) < 0:
+            raise ConfigError(f"ranks {c}: colour space {colour!r} needs {len(groups)} non-negative ranks")
+    split = split or holdout_split(cube.n_views, cube.n_lights, 0.0)
+    D = len(split.train_views) * len(split.train_lights)
+    kmax = [max(c[g] for c in candidates) for g in range(len(groups))]
+    if max(kmax) > D:
+        raise ConfigError(f"rank {max(kmax)} exceeds the {D} fitted directions")
+    tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
+
+    def plan_for(cluster_map):
+        def plan_of(t):
+            r0, r1, c0, c1 = t
+            return TilePlan(transform, groups, split, cube.cos_included,
+                            None if cluster_map is None else cluster_map[r0:r1, c0:c1],
+                            None if params is None else params[r0:r1, c0:c1])
+        return plan_of
+
+    rng = np.random.default_rng([seed, 104729])
+
+    def start(n_clusters, ranks):
+        return [[rng.standard_normal((D, min(D, k + oversample))) for _ in range(n_clusters)] for k in ranks]
+
+    seconds = {}
+    cluster_map = None
+    n_cl = 1
+    if clusters > 1:
+        k_c = cluster_rank or max(kmax)
+        ranks_c = [min(k_c, D)] * len(groups)
+        t0 = time.perf_counter()
+        bases, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), passes, run, progress, "global basis")
+        res = _final(cube, tiles, plan_for(None), bases, None, [tuple(ranks_c)], run, progress, "global coefficients")
+        feats = np.concatenate([s.reshape(cube.rows * cube.cols, -1) for s in res["s"]], axis=1)
+        cluster_map = _kmeans(feats, clusters, seed).reshape(cube.rows, cube.cols)
+        n_cl = int(cluster_map.max()) + 1
+        seconds["clustering"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if max(kmax) == 0:  # only the Lafortune part's errors are wanted
+        bases = [[np.zeros((0, D))] for _ in groups]
+        sing = [[np.zeros(0)] for _ in groups]
+    else:
+        bases, sing = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), passes, run, progress,
+                                "basis")
+    seconds["basis"] = time.perf_counter() - t0
+    view_dirs = mean_directions(cube.view_dirs)[split.views]
+    light_dirs = mean_directions(cube.light_dirs)[split.lights]
+    hold_bases = None
+    if split.n_holdout_pairs:
+        hold_bases = _holdout_bases(bases, split, cube, view_dirs, light_dirs)
+    t0 = time.perf_counter()
+    res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, candidates, run, progress, "coefficients")
+    seconds["coefficients"] = time.perf_counter() - t0
+    _OPENED.clear()
+    seconds["total"] = time.perf_counter() - t_start
+    cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
+    return FactorResult(colour, transform, groups, split, bases, sing, cmap, candidates, res["err_fit"],
+                        res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"], res["s"],
+                        view_dirs, light_dirs, seconds)
+
+
+def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
+    """Each basis interpolated at the held-out pairs, (k, D_hold), in the
+    (view, light) row-major order of the held-out pairs."""
+    lights = build_lookup(light_dirs, name="fitted light directions")
+    views = build_lookup(view_dirs, name="fitted view directions")
+    all_v = mean_directions(cube.view_dirs)
+    all_l = mean_directions(cube.light_dirs)
+    hold = ~split.train_pairs()
+    vi, li = np.nonzero(hold)
+    V, L = len(view_dirs), len(light_dirs)
+    out = []
+    for bg in bases:
+        og = []
+        for b in bg:
+            h = b.reshape(len(b), V, L)
+            og.append(np.moveaxis(interpolate_basis(h, lights, views, all_l[li], all_v[vi]), -1, 0))
+        out.append(og)
+    return out
+
+
+def _final(cube, tiles, plan_of, bases, hold_bases, candidates, run, progress, label) -> dict:
+    R, C = cube.rows, cube.cols
+    jobs = [(str(cube.path), t, plan_of(t), bases, hold_bases, candidates) for t in tiles]
+    n = len(candidates)
+    out = {"err_fit": np.zeros((n, R, C)), "err_hold": np.zeros((n, R, C)), "ss_fit": np.zeros((R, C)),
+           "ss_hold": np.zeros((R, C)), "n_fit": np.zeros((R, C), np.int64), "n_hold": np.zeros((R, C), np.int64)}
+    last = candidates[-1]
+    groups_n = [s for s in plan_of(tiles[0]).groups]
+    out["s"] = [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups_n, last)]
+    done = 0
+    for data in run(_final_job, jobs):
+        r0, r1, c0, c1 = (int(v) for v in data["tile"])
+        tr, tc = r1 - r0, c1 - c0
+        for key in ("err_fit", "err_hold"):
+            out[key][:, r0:r1, c0:c1] = data[key].reshape(n, tr, tc)
+        for key in ("ss_fit", "ss_hold", "n_fit", "n_hold"):
+            out[key][r0:r1, c0:c1] = data[key].reshape(tr, tc)
+        for g, s in enumerate(data["s"]):
+            out["s"][g][r0:r1, c0:c1] = s.reshape(tr, tc, *s.shape[1:])
+        done += 1
+        if progress:
+            progress(label, done, len(tiles))
+    return out
+
+
+def _kmeans(feats, k, seed) -> np.ndarray:
+    """Cluster labels 0..k'−1 (empty clusters dropped, relabelled by size)."""
+    from scipy.cluster.vq import kmeans2
+
+    feats = np.asarray(feats, np.float64)
+    k = min(int(k), len(feats))
+    if k <= 1:
+        return np.zeros(len(feats), np.int32)
+    _, labels = kmeans2(feats, k, minit="++", seed=np.random.default_rng([seed, 15485863]), iter=30)
+    used, counts = np.unique(labels, return_counts=True)
+    order = used[np.argsort(-counts, kind="stable")]
+    remap = np.zeros(labels.max() + 1, np.int32)
+    remap[order] = np.arange(len(order))
+    return remap[labels]
