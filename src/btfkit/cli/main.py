@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _GROUP_MODULES = ("fitting", "viewer", "rig", "schedule", "calibrate", "importing")
+_GROUP_MODULES += ("reconstruct",)  # btfkit reconstruct: cli/reconstruct.py
 
 
 def _cmd_demo(a) -> int:
