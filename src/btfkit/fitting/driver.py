@@ -350,13 +350,14 @@ def _assemble(cube: BtfCube, tiles, done, options: FitOptions) -> dict:
 
 def _tile_params(maps, tile) -> LafortuneParams:
     r0, r1, c0, c1 = tile
+    t = (r1 - r0) * (c1 - c0)  # explicit: with no lobes (k = 0) a -1 could not be inferred
     ch = maps["rho_d"].shape[-1]
     k = maps["lobe_n"].shape[-1]
     return LafortuneParams(
-        maps["rho_d"][r0:r1, c0:c1].reshape(-1, ch),
-        maps["rho_s"][r0:r1, c0:c1].reshape(-1, ch),
-        maps["lobe_c"][r0:r1, c0:c1].reshape(-1, k, 3),
-        maps["lobe_n"][r0:r1, c0:c1].reshape(-1, k),
+        maps["rho_d"][r0:r1, c0:c1].reshape(t, ch),
+        maps["rho_s"][r0:r1, c0:c1].reshape(t, ch),
+        maps["lobe_c"][r0:r1, c0:c1].reshape(t, k, 3),
+        maps["lobe_n"][r0:r1, c0:c1].reshape(t, k),
     )
 
 
