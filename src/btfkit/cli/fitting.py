@@ -28,6 +28,22 @@ def register(sub) -> None:
     f.add_argument("--residual-rank", default="0",
                    help="rank of the residual s·H: an integer, or 'auto' (chosen by the criterion)")
     f.add_argument("--clusters", type=int, default=0, help="fast mode: k-means materials per tile (0: off)")
+    r = f.add_argument_group("representation", "what represents the BTF (docs/fitting.md, Representations)")
+    r.add_argument("--representation", choices=["lafortune", "factorized", "local", "hybrid", "auto"], default=None,
+                   help="lafortune lobes (default), a factorized basis, local bases per texel cluster, lobes + a "
+                        "basis, or auto: every one tried and the smallest meeting --tolerance / best within "
+                        "--budget chosen (the default when --budget is given)")
+    r.add_argument("--budget", type=float, default=None,
+                   help="floats per texel (shared bases counted per texel) the representation may use")
+    r.add_argument("--holdout", type=float, default=0.0,
+                   help="fraction of views and of lights held out of the fit; the error there is reported "
+                        "(and decides the choice)")
+    r.add_argument("--rank", default=None,
+                   help="fixed basis rank: K (rgb) or KY,KC (luma-chroma) instead of a ladder of sizes")
+    r.add_argument("--colour", choices=["rgb", "luma-chroma"], default=None,
+                   help="bases per RGB channel or for luminance and colour differences (default: both tried "
+                        "by auto; luma-chroma otherwise)")
+    r.add_argument("--basis-clusters", type=int, default=8, help="texel clusters of the local representation")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
@@ -88,6 +104,9 @@ def _cmd_fit(a) -> int:
         raise ConfigError("btfkit fit: --out FIT is required")
 
     cube = open_cube(a.cube)
+    rep = a.representation or ("auto" if a.budget is not None else "lafortune")
+    if rep != "lafortune" or a.holdout:
+        return _cmd_represent(a, cube, rep)
     opts = _options(a, cube)
     with _progress.progress("fit (tiles)", None) as up:
         res = fit_cube(cube, a.out, opts, workers=a.workers, scheduler=a.scheduler, progress=up)
@@ -98,4 +117,41 @@ def _cmd_fit(a) -> int:
         chosen = ", ".join(f"{k}: {v}" for k, v in s["chosen_models"].items())
         print(f"fit {a.out}: median relative RMSE {s['median_rel_rmse']:.4f} "
               f"(mode {opts.mode}, models {chosen}, residual rank {s['residual_rank']})")
+    return 0
+
+
+def _cmd_represent(a, cube, rep) -> int:
+    from ..errors import ConfigError
+    from ..fitting.represent import fit_representation
+
+    ranks = None
+    if a.rank is not None:
+        try:
+            ranks = tuple(int(k) for k in str(a.rank).split(","))
+        except ValueError:
+            raise ConfigError(f"--rank: {a.rank!r} is not K or KY,KC") from None
+    if a.select is not None:
+        raise ConfigError(f"--select {a.select}: per-texel lobe selection applies to --representation lafortune")
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        state = {"stage": None, "up": None}
+
+        def progress(stage, done, total):  # one bar (or log) per stage: lobes, each basis pass, coefficients
+            if stage != state["stage"]:
+                stack.close()
+                state["stage"], state["up"] = stage, stack.enter_context(_progress.progress(stage, total))
+            state["up"](done, total)
+
+        res = fit_representation(cube, a.out, representation=rep, lobes=max(a.lobes, 0), colour=a.colour, ranks=ranks,
+                                 clusters=a.basis_clusters, tolerance=a.tolerance, budget=a.budget,
+                                 holdout=a.holdout, seed=a.seed, mode=a.mode, workers=a.workers,
+                                 scheduler=a.scheduler, progress=progress)
+    s = res.attrs["summary"]
+    if a.json:
+        print(json.dumps({"out": str(a.out), **s}))
+    else:
+        hold = f", held-out {s['rel_rmse_holdout']:.4f}" if s["rel_rmse_holdout"] == s["rel_rmse_holdout"] else ""
+        print(f"fit {a.out}: {s['chosen']} ({s['floats_per_texel']:.1f} floats per texel), relative RMSE "
+              f"{s['rel_rmse']:.4f}{hold}; every candidate tried is in {a.out}/report.md")
     return 0

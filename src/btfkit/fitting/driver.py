@@ -92,6 +92,11 @@ def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
     their columns sorted by group (see ``samples.cube_tile_samples``)."""
     r0, r1, c0, c1 = tile
     values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
+    if options is not None and options.holdout:
+        from .factorize import holdout_split
+
+        split = holdout_split(cube.n_views, cube.n_lights, options.holdout, options.holdout_seed)
+        mask = np.where(split.train_pairs()[:, :, None, None], mask, np.maximum(mask, 1 << 7)).astype(np.uint8)
     groups = None if options is None else n_direction_groups(options, values.shape[0] * values.shape[1])
     return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included, n_groups=groups)
 

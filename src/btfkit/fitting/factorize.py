@@ -140,6 +140,7 @@ class TilePlan:
     cos_included: bool = True
     cluster: np.ndarray | None = None  # (tr, tc) int
     params: LafortuneParams | None = None  # texel shape (tr, tc)
+    truth: str | None = None  # a cube of the same shape whose values the errors are also taken against
 
 
 def _tile_matrices(cube: BtfCube, tile, plan: TilePlan):
@@ -211,14 +212,31 @@ def _coefficients(m, valid, h):
     return s
 
 
+def _predict(s_c, bases, cand, groups, cl, shape, inv) -> np.ndarray:
+    """RGB values (T, D, 3) of coefficients s_c [group] (T, n_g, ≥k) on
+    bases [group][cluster] (≥k, D) at ranks ``cand``."""
+    pred_d = np.zeros(shape)
+    for g, grp in enumerate(groups):
+        pg = np.zeros(shape[:2] + (len(grp),))
+        for c in np.unique(cl):
+            rows = cl == c
+            pg[rows] = np.einsum("tnk,kd->tdn", s_c[g][rows][..., :cand[g]], bases[g][c][:cand[g]], optimize=True)
+        pred_d[..., list(grp)] = pg
+    return pred_d @ inv.T
+
+
 def _final_job(args) -> dict:
     """Coefficients of the last candidate and, for every candidate, the
-    squared errors (RGB) on fitted and held-out pairs, per texel."""
+    squared errors (RGB) on fitted and held-out pairs, per texel, against
+    the cube's values and, when the plan names one, a truth cube's."""
     from .driver import _worker_cube
 
     path, tile, plan, bases, hold_bases, candidates = args
     cube = _worker_cube(path)
     train, hold = _tile_matrices(cube, tile, plan)
+    refs = {"": (train, hold)}
+    if plan.truth is not None:
+        refs["truth_"] = _tile_matrices(open_cube(plan.truth), tile, plan)
     inv = np.linalg.inv(plan.transform)
     T = train[1].shape[0]
     cl = np.zeros(T, np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
@@ -233,8 +251,10 @@ def _final_job(args) -> dict:
             s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:kmax[g]])
         s_max.append(s)
     partial = ~train[1].all(axis=1)
-    err_fit = np.zeros((len(candidates), T))
-    err_hold = np.zeros((len(candidates), T))
+    out = {"tile": np.array(tile)}
+    for key in refs:
+        out[key + "err_fit"] = np.zeros((len(candidates), T))
+        out[key + "err_hold"] = np.zeros((len(candidates), T))
     s_last = None
     for i, cand in enumerate(candidates):
         s_c = []
@@ -245,26 +265,22 @@ def _final_job(args) -> dict:
                     rows = partial & (cl == c)
                     s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:cand[g]])
             s_c.append(s)
-        for part, err, hb in ((train, err_fit, bases), (hold, err_hold, hold_bases)):
+        for which, hb in (("fit", bases), ("hold", hold_bases)):
+            part = train if which == "fit" else hold
             if part is None or hb is None:
                 continue
-            mats, valid, rgb, _ = part
-            pred_d = np.zeros(rgb.shape)  # (T, D, 3) decorrelated
-            for g, grp in enumerate(plan.groups):
-                pg = np.zeros(rgb.shape[:2] + (len(grp),))
-                for c in np.unique(cl):
-                    rows = cl == c
-                    pg[rows] = np.einsum("tnk,kd->tdn", s_c[g][rows], hb[g][c][:cand[g]], optimize=True)
-                pred_d[..., list(grp)] = pg
-            e = (rgb - pred_d @ inv.T) * valid[..., None]
-            err[i] = np.einsum("tdc,tdc->t", e, e)
+            pred = _predict(s_c, hb, cand, plan.groups, cl, part[2].shape, inv)
+            for key, (rt, rh) in refs.items():
+                ref = rt if which == "fit" else rh
+                e = (ref[2] - pred) * ref[1][..., None]
+                out[key + "err_" + which][i] = np.einsum("tdc,tdc->t", e, e)
         s_last = s_c
-    out = {"tile": np.array(tile), "err_fit": err_fit, "err_hold": err_hold,
-           "ss_fit": train[3],
-           "n_fit": np.count_nonzero(train[1], axis=1) * 3,
-           "ss_hold": np.zeros(T) if hold is None else hold[3],
-           "n_hold": np.zeros(T, np.int64) if hold is None else np.count_nonzero(hold[1], axis=1) * 3,
-           "s": [s.astype(np.float32) for s in s_last]}
+    for key, (rt, rh) in refs.items():
+        out[key + "ss_fit"] = rt[3]
+        out[key + "n_fit"] = np.count_nonzero(rt[1], axis=1) * 3
+        out[key + "ss_hold"] = np.zeros(T) if rh is None else rh[3]
+        out[key + "n_hold"] = np.zeros(T, np.int64) if rh is None else np.count_nonzero(rh[1], axis=1) * 3
+    out["s"] = [s.astype(np.float32) for s in s_last]
     return out
 
 
@@ -295,6 +311,8 @@ class FactorResult:
     view_dirs: np.ndarray  # (V_train, 3) table directions
     light_dirs: np.ndarray
     seconds: dict = field(default_factory=dict)
+    #: with a truth cube: "err_fit", "err_hold", "ss_fit", "ss_hold", "n_fit", "n_hold" against it
+    truth: dict = field(default_factory=dict)
 
     def term(self, ranks=None) -> BasisTerm:
         """The basis term of the last candidate (its coefficients are in ``s``)."""
@@ -372,7 +390,7 @@ def job_runner(workers: int | None = None, scheduler=None):
 def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: int = 1, split: Split | None = None,
                    params: LafortuneParams | None = None, passes: int = 3, oversample: int = 10,
                    cluster_rank: int | None = None, seed: int = 0, workers: int | None = None, scheduler=None,
-                   progress=None, run=None) -> FactorResult:
+                   progress=None, run=None, truth=None) -> FactorResult:
     """Factorize ``cube`` (path or BtfCube) in colour space ``colour``.
 
     candidates: rank tuples (one rank per colour group), the last one the
@@ -381,14 +399,16 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
     coefficients at ``cluster_rank``, default the largest rank).  split:
     held-out directions (default none).  params: a Lafortune fit (texel
     shape (rows, cols)) to subtract first (hybrids).  passes: subspace
-    iterations (each one read of the cube).  ``progress(stage, done, total)``;
+    iterations (each one read of the cube).  truth: a cube path whose
+    values the errors are also taken against (benchmarks: the noise-free
+    material).  ``progress(stage, done, total)``;
     ``run``: a :func:`job_runner` to share (default: one for this call).
     """
     if run is None:
         with job_runner(workers, scheduler) as own:
             return factorize_cube(cube, colour=colour, candidates=candidates, clusters=clusters, split=split,
                                   params=params, passes=passes, oversample=oversample, cluster_rank=cluster_rank,
-                                  seed=seed, progress=progress, run=own)
+                                  seed=seed, progress=progress, run=own, truth=truth)
     from .driver import _OPENED
 
     t_start = time.perf_counter()
@@ -415,7 +435,8 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
             r0, r1, c0, c1 = t
             return TilePlan(transform, groups, split, cube.cos_included,
                             None if cluster_map is None else cluster_map[r0:r1, c0:c1],
-                            None if params is None else params[r0:r1, c0:c1])
+                            None if params is None else params[r0:r1, c0:c1],
+                            None if truth is None else str(truth))
         return plan_of
 
     rng = np.random.default_rng([seed, 104729])
@@ -457,7 +478,8 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
     cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
     return FactorResult(colour, transform, groups, split, bases, sing, cmap, candidates, res["err_fit"],
                         res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"], res["s"],
-                        view_dirs, light_dirs, seconds)
+                        view_dirs, light_dirs, seconds,
+                        {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_")})
 
 
 def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
@@ -484,19 +506,19 @@ def _final(cube, tiles, plan_of, bases, hold_bases, candidates, run, progress, l
     R, C = cube.rows, cube.cols
     jobs = [(str(cube.path), t, plan_of(t), bases, hold_bases, candidates) for t in tiles]
     n = len(candidates)
-    out = {"err_fit": np.zeros((n, R, C)), "err_hold": np.zeros((n, R, C)), "ss_fit": np.zeros((R, C)),
-           "ss_hold": np.zeros((R, C)), "n_fit": np.zeros((R, C), np.int64), "n_hold": np.zeros((R, C), np.int64)}
     last = candidates[-1]
-    groups_n = [s for s in plan_of(tiles[0]).groups]
-    out["s"] = [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups_n, last)]
+    groups_n = plan_of(tiles[0]).groups
+    out = {"s": [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups_n, last)]}
     done = 0
     for data in run(_final_job, jobs):
         r0, r1, c0, c1 = (int(v) for v in data["tile"])
         tr, tc = r1 - r0, c1 - c0
-        for key in ("err_fit", "err_hold"):
-            out[key][:, r0:r1, c0:c1] = data[key].reshape(n, tr, tc)
-        for key in ("ss_fit", "ss_hold", "n_fit", "n_hold"):
-            out[key][r0:r1, c0:c1] = data[key].reshape(tr, tc)
+        for key, a in data.items():
+            if key in ("tile", "s"):
+                continue
+            if key not in out:
+                out[key] = np.zeros(a.shape[:-1] + (R, C), a.dtype)
+            out[key][..., r0:r1, c0:c1] = a.reshape(a.shape[:-1] + (tr, tc))
         for g, s in enumerate(data["s"]):
             out["s"][g][r0:r1, c0:c1] = s.reshape(tr, tc, *s.shape[1:])
         done += 1

@@ -131,6 +131,11 @@ class FitOptions:
     drawn once from ``seed`` (the same for every texel, whatever the tiling).
     n_refine: how many of the screened starts are refined locally.
 
+    holdout: fraction of view and of light directions left out of the fit
+    (every pair with a held-out view or light is masked; chosen by
+    ``holdout_seed``, see :func:`btfkit.fitting.factorize.holdout_split`),
+    so that the error at them measures interpolation.
+
     seed: every random choice (starts, direction subsets, k-means).
     dtype: output float dtype ("float64" or "float32").
     """
@@ -155,6 +160,8 @@ class FitOptions:
     starts: tuple = DEFAULT_STARTS
     random_starts: int = 0
     n_refine: int = 2
+    holdout: float = 0.0
+    holdout_seed: int = 0
     seed: int = 0
     dtype: str = "float64"
 
@@ -197,6 +204,8 @@ class FitOptions:
             raise FitError(f"FitOptions.n_refine: {self.n_refine} < 1")
         if self.max_lobe_albedo is not None and not self.max_lobe_albedo > 0:
             raise FitError(f"FitOptions.max_lobe_albedo: {self.max_lobe_albedo} is not > 0")
+        if not 0.0 <= self.holdout < 1.0:
+            raise FitError(f"FitOptions.holdout: {self.holdout} not in [0, 1)")
         if self.random_starts < 0:
             raise FitError(f"FitOptions.random_starts: {self.random_starts} < 0")
         if self.dtype not in ("float64", "float32", np.float64, np.float32):

@@ -65,6 +65,9 @@ class Candidate:
     rel_hold: float = math.nan
     seconds: float = 0.0
     chosen: bool = False
+    #: errors against a noise-free truth (benchmarks only)
+    truth_fit: float = math.nan
+    truth_hold: float = math.nan
 
     @property
     def label(self) -> str:
@@ -134,6 +137,10 @@ def _scored(fr: FactorResult, family, lobes, seconds) -> list[Candidate]:
         c = Candidate(family, fr.colour if ranks else "", tuple(ranks), n_cl, lobes, tf, bf, tf + bf / texels,
                       math.sqrt(float(fr.err_fit[i].sum()) / ss_fit) if ss_fit > 0 else 0.0,
                       math.sqrt(float(fr.err_hold[i].sum()) / ss_hold) if ss_hold > 0 else math.nan, seconds)
+        if fr.truth:
+            tf_ss, th_ss = float(fr.truth["ss_fit"].sum()), float(fr.truth["ss_hold"].sum())
+            c.truth_fit = math.sqrt(float(fr.truth["err_fit"][i].sum()) / tf_ss) if tf_ss > 0 else 0.0
+            c.truth_hold = math.sqrt(float(fr.truth["err_hold"][i].sum()) / th_ss) if th_ss > 0 else math.nan
         out.append(c)
     return out
 
@@ -225,7 +232,8 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
                           holdout_seed=seed, seed=seed)
         from .driver import fit_cube
 
-        lobe_fit = fit_cube(cube, out / "lobes", opts, workers=workers, scheduler=scheduler, report=False)
+        lobe_fit = fit_cube(cube, out / "lobes", opts, workers=workers, scheduler=scheduler, report=False,
+                            progress=lambda done, total: say("lafortune lobes", done, total))
         dt = time.perf_counter() - t0
         fr = factorize_cube(cube, colour="rgb", candidates=[(0,)], params=lobe_fit.params, **common)
         fams.append(_Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", lobes, dt)))
