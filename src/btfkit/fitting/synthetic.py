@@ -79,3 +79,56 @@ def cube_rms(params: LafortuneParams, views, lights, *, cos_included: bool = Tru
         total += float(np.sum(v * v))
         count += v.size
     return float(np.sqrt(total / max(count, 1)))
+
+
+def _material_view_blocks(n_views: int, per_view_values: int, block_bytes: int = 128 << 20):
+    step = max(1, block_bytes // max(8 * per_view_values, 1))
+    for v0 in range(0, n_views, step):
+        yield v0, min(v0 + step, n_views)
+
+
+def render_material_cube(path, material, views, lights, *, noise_sigma: float = 0.0, seed: int = 0,
+                         tile: int = 16, pitch_m: float = 1e-4) -> BtfCube:
+    """Write the cube of ``material.values`` (any material of
+    :mod:`btfkit.reflectance.materials`; cos θ_i included) plus
+    N(0, noise_sigma²) noise, one stripe of tile rows at a time, as
+    :func:`render_cube_tiled` does: the noise of stripe i is drawn from
+    ``default_rng([seed, i])`` in C order over the stripe's (V, L, r, cols,
+    3) values.  Within a stripe the material is asked for blocks of views
+    (≤ 128 MB of float64 each) so memory stays one float32 stripe plus a
+    block; the noise stream is the same as for one draw over the stripe."""
+    from ..store.cube import create_cube, open_cube
+
+    views, lights = np.asarray(views, np.float64), np.asarray(lights, np.float64)
+    rows, cols = int(material.rows), int(material.cols)
+    V, L = len(views), len(lights)
+    attrs = {"working_space": "sRGB", "cos_included": True, "pitch_m": pitch_m,
+             "source": f"synthetic:{material.name}"}
+    with create_cube(path, (V, L, rows, cols, 3), tile=tile, attrs=attrs) as w:
+        t = w.tile
+        for i, r0 in enumerate(range(0, rows, t)):
+            r1 = min(r0 + t, rows)
+            stripe = np.empty((V, L, r1 - r0, cols, 3), np.float32)
+            rng = np.random.default_rng([seed, i]) if noise_sigma else None
+            for v0, v1 in _material_view_blocks(V, L * (r1 - r0) * cols * 3):
+                values = material.values(views[v0:v1], lights, rows=slice(r0, r1))
+                if rng is not None:
+                    values += rng.normal(0.0, noise_sigma, values.shape)
+                stripe[v0:v1] = values
+            w.write_tile(r0, 0, stripe, np.zeros(stripe.shape[:4], np.uint8))
+        w.write_directions(views, lights)
+    return open_cube(path)
+
+
+def material_rms(material, views, lights, rows_per_block: int = 16) -> float:
+    """Root mean square of ``material.values`` over the whole cube, a block
+    of rows at a time."""
+    total, count = 0.0, 0
+    for r0 in range(0, int(material.rows), rows_per_block):
+        v = material.values(views, lights, rows=slice(r0, min(r0 + rows_per_block, material.rows)))
+        total += float(np.vdot(v, v))  # no squared copy of a stripe
+        count += v.size
+    return float(np.sqrt(total / max(count, 1)))
+
+
+__all__ += ["render_material_cube", "material_rms"]
