@@ -88,7 +88,7 @@ def run_render(a) -> int:
             paths = render_sequence(ctx, material, mesh, a.output, kind=a.sequence, frames=a.frames,
                                     view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=a.exposure,
                                     ambient=a.ambient, tiling=a.tiling, fmt=a.format)
-            print(f"wrote {len(paths)} frames to {a.output}")
+            print(f"wrote {len(paths)} frames to {a.output} — {material.name}: {material.describe()}")
             if a.video:
                 if a.format != "png":
                     print("video: needs --format png; skipped")
@@ -99,7 +99,7 @@ def run_render(a) -> int:
             img = render_mesh(material, mesh, lights, view_theta=vt, view_phi=vp, size=a.size,
                               ambient=a.ambient, tiling=a.tiling, ctx=ctx)
             save_image(a.output, img, exposure=a.exposure)
-            print(f"wrote {a.output}")
+            print(f"wrote {a.output} — {material.name}: {material.describe()}")
     finally:
         ctx.release()
     return 0

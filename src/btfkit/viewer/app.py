@@ -6,7 +6,8 @@ next light, A adds one, X removes the selected one; T / G double / halve
 the tiling; E / D raise / lower the exposure by one stop; M or 1–9 switch
 materials; C toggles the measured cube beside the render (with ``--cube``:
 the cube's image at the measured view and light nearest to the current
-ones, in the sample frame).  The window title shows frames per second.
+ones, in the sample frame).  The window title shows the material's model
+(:meth:`Material.describe`) and frames per second.
 """
 
 from __future__ import annotations
@@ -129,12 +130,14 @@ def run_viewer(a) -> int:
             if now - self._fps_t >= 0.5:
                 self.fps = self._fps_n / (now - self._fps_t)
                 self._fps_t, self._fps_n = now, 0
-                self.wnd.title = (f"btfkit view — {materials[self.material_index].name} — {self.fps:.1f} FPS — "
+                m = materials[self.material_index]
+                self.wnd.title = (f"btfkit view — {m.name}: {m.describe()} — {self.fps:.1f} FPS — "
                                   f"exposure {self.exposure:g}, tiling {self.tiling:g}")
             if a.frames is not None and self.frames >= a.frames:
                 if a.screenshot:
                     self._screenshot(a.screenshot)
-                print(f"frames {self.frames}, {self.fps:.1f} FPS")
+                print(f"{materials[self.material_index].name}: {materials[self.material_index].describe()}; "
+                      f"frames {self.frames}, {self.fps:.1f} FPS")
                 self.wnd.close()
 
         def _screenshot(self, path):

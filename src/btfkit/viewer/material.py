@@ -1,7 +1,15 @@
-"""A fitted material as the viewer draws it: parameter maps, residual, scale.
+"""A fitted material as the viewer draws it: parameter maps, basis, scale.
+
+Every representation a fit holds is drawn by one shader: the Lafortune
+lobes (none for a factorized or local fit) plus a tabulated basis in its
+RGB form (:meth:`btfkit.reflectance.basis.BasisTerm.rgb_form`) — the
+residual of a ``lafortune`` fit, the basis of a ``hybrid``, the whole BTF
+of a ``factorized`` or ``local`` fit — with a basis per cluster and a
+per-texel cluster map when the fit is clustered.
 
 :func:`material_maps` turns a :class:`Material` into the arrays uploaded as
-textures (float16 parameter maps, float32 direction tables) and
+textures (float16 parameter maps, float32 direction tables, an int32
+cluster map) and
 :func:`bind_material` uploads them and points every sampler of a program
 built on ``shaders/material.glsl`` at its own texture unit (GL forbids two
 sampler types on one unit, so unused samplers get 1 × 1 placeholders).
@@ -20,6 +28,9 @@ from ..errors import DataError
 from ..reflectance import LafortuneParams
 from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup
 
+#: the fit models the viewer draws (``attrs.model`` of a fit)
+MODELS = ("lafortune", "hybrid", "factorized", "local")
+
 __all__ = ["Residual", "Material", "cube_directions", "load_material", "material_maps", "bind_material"]
 
 log = logging.getLogger(__name__)
@@ -27,29 +38,54 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Residual:
-    """s (rows, cols, C, k) per-texel weights, h (k, V, L) the shared basis,
-    and the triangulated light and view direction tables it is indexed by."""
+    """A tabulated basis in RGB form: s (rows, cols, C, k) per-texel
+    coefficients; h (k, V, L) one basis for every texel, or (clusters, k, V,
+    L) a basis per cluster with ``cluster`` (rows, cols) int the texel's
+    cluster; the triangulated light and view direction tables H is over."""
 
     s: np.ndarray
     h: np.ndarray
     lights: DirectionLookup
     views: DirectionLookup
+    cluster: np.ndarray | None = None
 
     @property
     def rank(self) -> int:
-        return int(self.h.shape[0])
+        return int(np.shape(self.h)[-3])
+
+    @property
+    def n_clusters(self) -> int:
+        return 1 if np.ndim(self.h) == 3 else int(np.shape(self.h)[0])
+
+    @property
+    def bases(self) -> np.ndarray:
+        """h as (clusters, k, V, L)."""
+        h = np.asarray(self.h, dtype=np.float64)
+        return h[None] if h.ndim == 3 else h
 
 
 @dataclass
 class Material:
     """params (rows, cols); pitch_m the texel pitch; cos_included as the
-    fitted cube; residual or None; name for display."""
+    fitted cube; residual (the basis) or None; name for display; model the
+    fit's ``attrs.model``."""
 
     params: LafortuneParams
     pitch_m: float
     cos_included: bool = True
     residual: Residual | None = None
     name: str = "material"
+    model: str = "lafortune"
+
+    def describe(self) -> str:
+        """One line: the model and what is drawn of it."""
+        parts = [f"{self.params.n_lobes} lobe{'s' if self.params.n_lobes != 1 else ''}"]
+        if self.residual is not None:
+            r = self.residual
+            parts.append(f"basis rank {r.rank}" + (f" × {r.n_clusters} clusters" if r.n_clusters > 1 else ""))
+        else:
+            parts.append("no basis")
+        return f"{self.model} ({', '.join(parts)})"
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -72,12 +108,16 @@ def cube_directions(cube) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_material(fit_path, cube_path=None) -> Material:
-    """The material of fit folder ``fit_path``.
+    """The material of fit folder ``fit_path``, whatever its model.
 
-    A residual needs the direction tables it is over: the fit's own
-    (``view_dirs``, ``light_dirs``), else those of ``cube_path`` or of the
-    cube the fit names in ``attrs.source``; when none can be had the
-    residual is left out with a warning.
+    A fit's basis (``fit.basis``: residual, hybrid basis, or the whole BTF
+    of a factorized or local fit) is drawn in its RGB form from the
+    direction tables the fit stores with it; a ``cube_path`` given as well
+    must have as many views and lights.  Fits written before the tables
+    travelled with the residual take them from ``cube_path`` or the cube
+    named in ``attrs.source``; when none can be had the residual is left
+    out with a warning.  A basis beyond ``MAX_RESIDUAL_RANK`` is refused
+    with a :class:`DataError` naming the fit.
     """
     from ..store.cube import open_cube
     from ..store.fit import read_fit
@@ -86,11 +126,30 @@ def load_material(fit_path, cube_path=None) -> Material:
     pitch = fit.pitch_m
     if not pitch > 0:
         raise DataError(f"{fit_path}: attrs.pitch_m is {pitch!r}, must be positive")
+    model = fit.model
+    if model not in MODELS:
+        raise DataError(f"{fit_path}: attrs.model is {model!r}, the viewer draws {', '.join(MODELS)}")
+    if model in ("factorized", "local") and fit.basis is None:
+        raise DataError(f"{fit_path}: a {model} fit without a basis (no basis_h0)")
+    if fit.residual_rank > MAX_RESIDUAL_RANK:
+        raise DataError(f"{fit_path}: {model} fit of basis rank {fit.residual_rank} (RGB form), "
+                        f"{fit.residual_rank - MAX_RESIDUAL_RANK} beyond the viewer's {MAX_RESIDUAL_RANK}")
     residual = None
-    if fit.residual_rank and cube_path is None and fit.view_dirs is not None and fit.light_dirs is not None:
-        # the fit carries the direction tables of its residual: no cube needed
-        residual = Residual(fit.residual_s, fit.residual_h, build_lookup(fit.light_dirs, name="light_dirs"),
-                            build_lookup(fit.view_dirs, name="view_dirs"))
+    if fit.basis is not None:
+        b = fit.basis
+        s_rgb, h = b.rgb_form()
+        if cube_path is not None:
+            cube = open_cube(cube_path) if Path(cube_path).exists() else None
+            if cube is None:
+                raise DataError(f"{cube_path}: no such cube")
+            if (cube.n_views, cube.n_lights) != h.shape[2:]:
+                raise DataError(f"{cube.path}: {cube.n_views} views × {cube.n_lights} lights, "
+                                f"the fit's basis has {h.shape[2]} × {h.shape[3]}")
+        lights, views = build_lookup(b.light_dirs, name="light_dirs"), build_lookup(b.view_dirs, name="view_dirs")
+        if b.n_clusters == 1:
+            residual = Residual(s_rgb, h[0], lights, views)
+        else:
+            residual = Residual(s_rgb, h, lights, views, b.cluster)
     elif fit.residual_rank:
         source = cube_path or fit.attrs.get("source")
         cube = None
@@ -108,7 +167,7 @@ def load_material(fit_path, cube_path=None) -> Material:
             lights, views = cube_directions(cube)
             residual = Residual(fit.residual_s, fit.residual_h, build_lookup(lights, name="light_dirs"),
                                 build_lookup(views, name="view_dirs"))
-    return Material(fit.params, pitch, fit.cos_included, residual, name=Path(fit_path).name)
+    return Material(fit.params, pitch, fit.cos_included, residual, name=Path(fit_path).name, model=model)
 
 
 def _float16(name, a) -> np.ndarray:
@@ -118,40 +177,66 @@ def _float16(name, a) -> np.ndarray:
     bad = ~np.isfinite(out)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise DataError(f"{name}[{', '.join(map(str, idx))}] = {a[idx]!r} is not finite in float16 (|x| ≤ 65504)")
+        raise DataError(f"{name}[{', '.join(map(str, idx))}] = {float(a[idx])!r} is not finite in float16 "
+                        "(|x| ≤ 65504)")
     return out
 
 
-def residual_maps(residual: Residual | None, rows: int, cols: int) -> dict[str, np.ndarray]:
-    """Residual textures: ``residual_maps`` (3·G, rows, cols, 4) float16 with
-    layer c·G + g = s[c, 4g..4g+3]; ``residual_basis`` (G, V, L, 4) float32
-    with H_{4g..4g+3}; the two direction tables; ``groups`` G."""
+def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "residual") -> dict[str, np.ndarray]:
+    """Basis textures: ``residual_maps`` (3·G, rows, cols, 4) float16 with
+    layer c·G + g = s[c, 4g..4g+3]; ``residual_basis`` (clusters·G, V, L, 4)
+    float32 with layer q·G + g = H_{q, 4g..4g+3} of cluster q;
+    ``residual_cluster`` (rows, cols) int32 (all 0 with one cluster); the
+    two direction tables; ``groups`` G and ``clusters``.  ``name`` (the
+    material) prefixes the errors."""
     if residual is None:
-        return {"groups": np.asarray(0)}
+        return {"groups": np.asarray(0), "clusters": np.asarray(1)}
     s = np.asarray(residual.s, dtype=np.float64)
-    h = np.asarray(residual.h, dtype=np.float64)
+    h = residual.bases
     k = residual.rank
+    n_cl = residual.n_clusters
     if k > MAX_RESIDUAL_RANK:
-        raise DataError(f"residual_h: rank {k}, the viewer draws at most {MAX_RESIDUAL_RANK}")
+        raise DataError(f"{name}: basis rank {k} (RGB form), {k - MAX_RESIDUAL_RANK} beyond the viewer's "
+                        f"{MAX_RESIDUAL_RANK}")
     if s.shape != (rows, cols, 3, k):
-        raise DataError(f"residual_s: shape {s.shape}, expected ({rows}, {cols}, 3, {k})")
-    V, L = h.shape[1:]
+        raise DataError(f"{name}: residual_s shape {s.shape}, expected ({rows}, {cols}, 3, {k})")
+    V, L = h.shape[2:]
     if (len(residual.views.directions), len(residual.lights.directions)) != (V, L):
-        raise DataError(f"residual_h: {V} × {L} directions, tables have "
+        raise DataError(f"{name}: residual_h has {V} × {L} directions, tables have "
                         f"{len(residual.views.directions)} × {len(residual.lights.directions)}")
     if not np.isfinite(h).all():
-        raise DataError(f"residual_h{list(map(int, np.argwhere(~np.isfinite(h))[0]))} is not finite")
+        idx = list(map(int, np.argwhere(~np.isfinite(h))[0]))
+        raise DataError(f"{name}: basis h{idx if n_cl > 1 else idx[1:]} is not finite")
+    with np.errstate(over="ignore"):
+        h32 = h.astype(np.float32)
+    if not np.isfinite(h32).all():
+        idx = list(map(int, np.argwhere(~np.isfinite(h32))[0]))
+        raise DataError(f"{name}: basis h{idx if n_cl > 1 else idx[1:]} = {float(h[tuple(idx)])!r} overflows float32")
+    if residual.cluster is None:
+        if n_cl != 1:
+            raise DataError(f"{name}: {n_cl} cluster bases but no cluster map")
+        cluster = np.zeros((rows, cols), np.int32)
+    else:
+        cluster = np.asarray(residual.cluster)
+        if cluster.shape != (rows, cols):
+            raise DataError(f"{name}: cluster map shape {cluster.shape}, expected ({rows}, {cols})")
+        if cluster.size and (cluster.min() < 0 or cluster.max() >= n_cl):
+            bad = tuple(int(i) for i in np.argwhere((cluster < 0) | (cluster >= n_cl))[0])
+            raise DataError(f"{name}: cluster{list(bad)} = {cluster[bad]}, outside 0..{n_cl - 1}")
+        cluster = cluster.astype(np.int32)
     g = -(-k // 4)
-    s_pad = np.zeros((rows, cols, 3, 4 * g))
-    s_pad[..., :k] = s
+    s_pad = np.zeros((rows, cols, 3, 4 * g), np.float16)
+    s_pad[..., :k] = _float16(f"{name}: residual_s", s)
     layers = np.moveaxis(s_pad.reshape(rows, cols, 3 * g, 4), 2, 0)  # (c·G + g, rows, cols, 4)
-    h_pad = np.zeros((4 * g, V, L))
-    h_pad[:k] = h
-    basis = np.moveaxis(h_pad.reshape(g, 4, V, L), 1, -1).astype(np.float32)
-    return {"residual_maps": _float16("residual_s", layers), "residual_basis": np.ascontiguousarray(basis),
+    h_pad = np.zeros((n_cl, 4 * g, V, L), np.float32)
+    h_pad[:, :k] = h32
+    basis = np.moveaxis(h_pad.reshape(n_cl * g, 4, V, L), 1, -1)  # (q·G + g, V, L, 4)
+    return {"residual_maps": np.ascontiguousarray(layers), "residual_basis": np.ascontiguousarray(basis),
+            "residual_cluster": np.ascontiguousarray(cluster),
             "light_triangles": residual.lights.table(), "view_triangles": residual.views.table(),
             "light_lookup": residual.lights.grid.astype(np.float32),
-            "view_lookup": residual.views.grid.astype(np.float32), "groups": np.asarray(g)}
+            "view_lookup": residual.views.grid.astype(np.float32), "groups": np.asarray(g),
+            "clusters": np.asarray(n_cl)}
 
 
 def material_maps(material: Material) -> dict[str, np.ndarray]:
@@ -160,13 +245,13 @@ def material_maps(material: Material) -> dict[str, np.ndarray]:
 
     maps = parameter_maps(material.params)
     rows, cols = maps["rho_d"].shape[:2]
-    maps.update(residual_maps(material.residual, rows, cols))
+    maps.update(residual_maps(material.residual, rows, cols, material.name))
     return maps
 
 
 def _texture(ctx, name, a):
     a = np.ascontiguousarray(a)
-    dtype = "f2" if a.dtype == np.float16 else "f4"
+    dtype = {np.dtype(np.float16): "f2", np.dtype(np.int32): "i4"}.get(a.dtype, "f4")
     if name in ("lobes", "residual_maps", "residual_basis"):
         layers, h, w = a.shape[:3]
         return ctx.texture_array((w, h, layers), 4, a.tobytes(), dtype=dtype)
@@ -180,6 +265,7 @@ _SAMPLERS = {  # uniform → (map name, filtered with the material)
     "residual_maps": ("residual_maps", True), "residual_basis": ("residual_basis", False),
     "light_lookup": ("light_lookup", False), "light_triangles": ("light_triangles", False),
     "view_lookup": ("view_lookup", False), "view_triangles": ("view_triangles", False),
+    "residual_cluster": ("residual_cluster", False),  # integer ids: always nearest, read by texelFetch
 }
 
 
@@ -188,6 +274,12 @@ def bind_material(ctx, prog, maps, objects, *, linear: bool, repeat: bool, cos_i
     """Upload ``maps`` and bind them to ``prog``'s samplers; returns the next
     free texture unit.  Textures are appended to ``objects`` for release."""
     unit = first_unit
+    if "residual_basis" in maps:
+        layers = len(maps["residual_basis"])
+        limit = int(ctx.info["GL_MAX_ARRAY_TEXTURE_LAYERS"])
+        if layers > limit:
+            raise DataError(f"basis: {int(maps['clusters'])} clusters × {int(maps['groups'])} groups = {layers} "
+                            f"texture layers, this GL allows {limit} (GL_MAX_ARRAY_TEXTURE_LAYERS)")
     for uniform, (name, filtered) in _SAMPLERS.items():
         if uniform not in prog:
             continue
@@ -195,6 +287,8 @@ def bind_material(ctx, prog, maps, objects, *, linear: bool, repeat: bool, cos_i
             tex = _texture(ctx, name, maps[name])
         elif name in ("lobes", "residual_maps", "residual_basis"):
             tex = ctx.texture_array((1, 1, 1), 4, np.zeros(4, np.float32).tobytes(), dtype="f4")
+        elif name == "residual_cluster":  # an isampler2D needs an integer texture
+            tex = ctx.texture((1, 1), 1, np.zeros(1, np.int32).tobytes(), dtype="i4")
         else:
             tex = ctx.texture((1, 1), 4, np.zeros(4, np.float32).tobytes(), dtype="f4")
         objects.append(tex)
@@ -205,7 +299,9 @@ def bind_material(ctx, prog, maps, objects, *, linear: bool, repeat: bool, cos_i
         prog[uniform].value = unit
         unit += 1
     for uniform, value in (("n_lobes", int(maps["n_lobes"])), ("residual_groups", int(maps["groups"])),
-                           ("residual_layers", 3 * int(maps["groups"])), ("cos_included", bool(cos_included))):
+                           ("residual_layers", 3 * int(maps["groups"])),
+                           ("residual_clusters", int(maps.get("clusters", 1))), ("cos_included", bool(cos_included)),
+                           ("material_linear", bool(linear)), ("material_repeat", bool(repeat))):
         if uniform in prog:
             prog[uniform].value = value
     return unit

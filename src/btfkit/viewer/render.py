@@ -39,6 +39,7 @@ from .residual import MAX_RESIDUAL_RANK, WALK_STEPS, WALK_TOLERANCE
 
 __all__ = [
     "shader_source",
+    "material_program",
     "parameter_maps",
     "evaluate_texels_gl",
     "plane_camera",
@@ -54,23 +55,36 @@ _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 MAX_LIGHTS = 8
 
 
-def viewer_defines() -> str:
-    """``#define`` lines of the viewer's own limits (after the model's)."""
+def viewer_defines(groups: int | None = None, clustered: bool = True) -> str:
+    """``#define`` lines of the viewer's own limits (after the model's).
+
+    ``groups`` RGBA groups of basis functions (⌈K/4⌉) and ``clustered``
+    (several bases and a cluster map) size the program's basis code: by
+    default the most the viewer draws, MAX_RESIDUAL_RANK and clusters;
+    :func:`material_program` compiles just what its material needs, since
+    llvmpipe's compile time grows with the unrolled basis loops.
+    """
+    g = MAX_RESIDUAL_RANK // 4 if groups is None else int(groups)
+    if not 0 <= g <= MAX_RESIDUAL_RANK // 4:
+        raise DataError(f"basis groups {g}: outside 0..{MAX_RESIDUAL_RANK // 4}")
     return "\n".join([
         f"#define VIEWER_MAX_LIGHTS {MAX_LIGHTS}",
-        f"#define VIEWER_MAX_RESIDUAL_GROUPS {MAX_RESIDUAL_RANK // 4}",
-        f"#define VIEWER_MAX_RESIDUAL_LAYERS {3 * (MAX_RESIDUAL_RANK // 4)}",
+        f"#define VIEWER_MAX_RESIDUAL_GROUPS {g}",
+        f"#define VIEWER_MAX_RESIDUAL_LAYERS {max(3 * g, 1)}",  # a GLSL array needs an element
+        f"#define VIEWER_CLUSTERED {int(bool(clustered))}",
         f"#define VIEWER_WALK_STEPS {WALK_STEPS}",
         f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
         f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
         f"#define VIEWER_PI {np.pi:.9e}",
+        "#define VIEWER_TEXEL_CENTRE 0.5",  # texel i covers [i, i + 1): its centre is i + ½
     ])
 
 
-def shader_source(name: str) -> str:
+def shader_source(name: str, *, groups: int | None = None, clustered: bool = True) -> str:
     """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
     replaced (recursively, each file once) by that file from ``shaders/``,
-    and the model's ``#define`` lines, then the viewer's, inserted right
+    and the model's ``#define`` lines, then the viewer's
+    (:func:`viewer_defines` of ``groups``, ``clustered``), inserted right
     after the ``#version`` line (GLSL requires ``#version`` first)."""
     folder = resources.files(__package__) / "shaders"
     seen: set[str] = set()
@@ -86,14 +100,22 @@ def shader_source(name: str) -> str:
     first, _, rest = text.partition("\n")
     if not first.startswith("#version"):
         raise DataError(f"shader {name}: first line must be #version, got {first!r}")
-    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines()}\n{rest}"
+    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered)}\n{rest}"
 
 
-def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None) -> moderngl.Program:
+def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None, *, groups: int | None = None,
+             clustered: bool = True) -> moderngl.Program:
     return ctx.program(
-        vertex_shader=shader_source(f"{vertex or stem}.vert"),
-        fragment_shader=shader_source(f"{stem}.frag"),
+        vertex_shader=shader_source(f"{vertex or stem}.vert", groups=groups, clustered=clustered),
+        fragment_shader=shader_source(f"{stem}.frag", groups=groups, clustered=clustered),
     )
+
+
+def material_program(ctx: moderngl.Context, stem: str, maps: dict, vertex: str | None = None) -> moderngl.Program:
+    """Program ``stem`` compiled for the material of ``maps``
+    (:func:`btfkit.viewer.material.material_maps`): as many basis groups as
+    it has, the cluster code only when it is clustered."""
+    return _program(ctx, stem, vertex, groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1)
 
 
 @contextlib.contextmanager
@@ -209,35 +231,55 @@ def _check_size(ctx, cols: int, rows: int, what: str) -> None:
 
 
 def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = True, *, residual=None,
-                       ctx=None) -> np.ndarray:
+                       uv=None, linear: bool = True, repeat: bool = False, ctx=None) -> np.ndarray:
     """Cube values (rows, cols, 3) float32 computed by the shaders.
 
     One fragment per texel of a cols × rows float32 framebuffer evaluates
     :func:`btfkit.reflectance.btf_value` for the texel's float16 parameters
     and its own directions ``wi``/``wr`` (rows, cols, 3), read as float32,
-    plus, with a :class:`~btfkit.viewer.material.Residual`, the residual
+    plus, with a :class:`~btfkit.viewer.material.Residual`, the basis term
     s·H of :func:`btfkit.viewer.residual.residual_value` (where ω_i,z > 0
-    when ``cos_included``; float16 s, float32 H).
+    when ``cos_included``; float16 s, float32 H, the texel's cluster).
+
+    With ``uv`` (rows, cols, 2) fragment (row, col) reads the material at
+    texture coordinate uv[row, col] instead, through the material's
+    filtering (``linear``, ``repeat``) as a mesh does — for clustered
+    materials the value-blending footprint of shaders/material.glsl.
     ``ctx``: a moderngl context to use; a fresh one by default.
     """
     from .material import Material, bind_material, material_maps
 
     maps = material_maps(Material(params, 1.0, cos_included, residual))
     rows, cols = maps["rho_d"].shape[:2]
-    wi_map = _direction_map("wi", wi, rows, cols)
-    wr_map = _direction_map("wr", wr, rows, cols)
+    wi_map = _direction_map("wi", wi, rows, cols) if uv is None else None
+    wr_map = _direction_map("wr", wr, rows, cols) if uv is None else None
+    size = (cols, rows)
+    if uv is not None:
+        uv = np.asarray(uv, dtype=np.float32)
+        if uv.ndim != 3 or uv.shape[2] != 2 or not np.isfinite(uv).all():
+            raise DataError(f"uv: shape {uv.shape}, expected finite (rows, cols, 2)")
+        size = (uv.shape[1], uv.shape[0])
+        wi_map = _direction_map("wi", wi, uv.shape[0], uv.shape[1])
+        wr_map = _direction_map("wr", wr, uv.shape[0], uv.shape[1])
     with _gl(ctx) as (ctx, objects):
         _check_size(ctx, cols, rows, "parameter maps")
-        prog = _program(ctx, "texels")
+        _check_size(ctx, *size, "texel framebuffer")
+        prog = material_program(ctx, "texels", maps)
         objects.append(prog)
-        unit = bind_material(ctx, prog, maps, objects, linear=False, repeat=False, cos_included=cos_included)
-        for unit, (name, data) in enumerate((("wi_map", wi_map), ("wr_map", wr_map)), start=unit):
-            tex = ctx.texture((cols, rows), 4, data.tobytes(), dtype="f4")
+        unit = bind_material(ctx, prog, maps, objects, linear=uv is not None and linear,
+                             repeat=uv is not None and repeat, cos_included=cos_included)
+        uv_map = np.zeros((size[1], size[0], 4), np.float32)
+        if uv is not None:
+            uv_map[..., :2] = uv
+        for unit, (name, data) in enumerate((("wi_map", wi_map), ("wr_map", wr_map), ("uv_map", uv_map)),
+                                            start=unit):
+            tex = ctx.texture(size, 4, data.tobytes(), dtype="f4")
             objects.append(tex)
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             tex.use(location=unit)
             prog[name].value = unit
-        out = _draw(ctx, objects, prog, (cols, rows), [], moderngl.TRIANGLE_STRIP, vertices=4)
+        prog["at_uv"].value = uv is not None
+        out = _draw(ctx, objects, prog, size, [], moderngl.TRIANGLE_STRIP, vertices=4)
     return out  # framebuffer row y is texel row y: no flip
 
 

@@ -1,5 +1,7 @@
-"""The residual term s(x)·H(ω_i, ω_r) between measured directions, as the
-viewer draws it.
+"""The basis term s(x)·H_c(x)(ω_i, ω_r) between measured directions, as the
+viewer draws it (the residual of a Lafortune fit, the basis of a hybrid,
+the whole BTF of a factorized or local fit; c(x) the texel's cluster), and
+the texel footprint the shaders filter clustered materials with.
 
 The interpolation between measured directions (equal-area triangulation,
 lookup grid, walk, bilinear over light × view triangles) lives in
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import DataError
 from ..geometry.interpolation import (
     LOOKUP_SIZE,
     WALK_STEPS,
@@ -34,14 +37,72 @@ __all__ = [
     "interpolation_weights",
     "interpolate_basis",
     "residual_value",
+    "filter_taps",
 ]
 
-#: Most residual basis functions the shaders evaluate (4 per RGBA layer).
-MAX_RESIDUAL_RANK = 16
+#: Most basis functions the shaders evaluate in RGB form (K = Σ_g k_g of
+#: :meth:`btfkit.reflectance.basis.BasisTerm.rgb_form`; 4 per RGBA layer).
+#: Per fragment and light the basis costs 9·⌈K/4⌉ float32 fetches (3 light
+#: × 3 view vertices per group of four), 72 at K = 32.
+MAX_RESIDUAL_RANK = 32
 
 
-def residual_value(s, h, lights: DirectionLookup, views: DirectionLookup, wi, wr) -> np.ndarray:
-    """Σ_k s_k(x)·H_k(ω_i, ω_r), (..., C) for s (..., C, k) and texel
-    directions (..., 3): the CPU reference of the shaders' residual."""
-    basis = interpolate_basis(h, lights, views, wi, wr)
-    return np.einsum("...ck,...k->...c", np.asarray(s, dtype=np.float64), basis)
+def residual_value(s, h, lights: DirectionLookup, views: DirectionLookup, wi, wr, cluster=None) -> np.ndarray:
+    """Σ_k s_k(x)·H_{c(x),k}(ω_i, ω_r), (..., C) for s (..., C, k) and texel
+    directions (..., 3): the CPU reference of the shaders' residual.
+
+    ``h`` (k, V, L) is one basis for every texel; (clusters, k, V, L) a basis
+    per cluster, with ``cluster`` (...) the texel's cluster index.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    h = np.asarray(h, dtype=np.float64)
+    if h.ndim == 3:
+        basis = interpolate_basis(h, lights, views, wi, wr)
+        return np.einsum("...ck,...k->...c", s, basis)
+    if cluster is None:
+        if h.shape[0] != 1:
+            raise DataError(f"residual_value: {h.shape[0]} clusters need a cluster map")
+        cluster = 0
+    li, lw = interpolation_weights(lights, wi)
+    vi, vw = interpolation_weights(views, wr)
+    cl = np.broadcast_to(np.asarray(cluster, dtype=np.int64), np.shape(wi)[:-1])[..., None]
+    k = np.arange(h.shape[1])
+    basis = np.zeros(np.shape(wi)[:-1] + (h.shape[1],))
+    for a in range(3):
+        for b in range(3):
+            basis += (lw[..., a] * vw[..., b])[..., None] * h[cl, k, vi[..., b, None], li[..., a, None]]
+    return np.einsum("...ck,...k->...c", s, basis)
+
+
+def filter_taps(uv, shape, *, linear: bool, repeat: bool):
+    """(rows (..., 4), cols (..., 4), weights (..., 4)) of the texels a
+    sampler of a ``shape`` = (rows, cols) map reads at texture coordinates
+    ``uv`` (..., 2) (u along columns): GL's LINEAR footprint — p = uv·size − ½,
+    taps ⌊p⌋ + {0, 1}, weights from the fraction of p — or NEAREST (⌊uv·size⌋,
+    weight 1 on the first tap), wrapped (REPEAT, uv reduced to [0, 1) first)
+    or clamped to the edge (OpenGL 4.6 §8.14.2).  The CPU reference of the
+    shaders' own footprint for clustered materials."""
+    uv = np.asarray(uv, dtype=np.float64)
+    size = np.array([shape[1], shape[0]], dtype=np.float64)
+    if repeat:
+        uv = uv - np.floor(uv)
+    if linear:
+        p = uv * size - 0.5
+        f = np.floor(p)
+        a = p - f
+        i0 = f.astype(np.int64)
+        cols = np.stack([i0[..., 0], i0[..., 0] + 1, i0[..., 0], i0[..., 0] + 1], -1)
+        rows = np.stack([i0[..., 1], i0[..., 1], i0[..., 1] + 1, i0[..., 1] + 1], -1)
+        ax, ay = a[..., 0], a[..., 1]
+        w = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], -1)
+    else:
+        i = np.floor(uv * size).astype(np.int64)
+        cols = np.repeat(i[..., 0:1], 4, -1)
+        rows = np.repeat(i[..., 1:2], 4, -1)
+        w = np.zeros(uv.shape[:-1] + (4,))
+        w[..., 0] = 1.0
+    if repeat:
+        cols, rows = cols % shape[1], rows % shape[0]
+    else:
+        cols, rows = np.clip(cols, 0, shape[1] - 1), np.clip(rows, 0, shape[0] - 1)
+    return rows, cols, w

@@ -17,7 +17,7 @@ from ..errors import ConfigError, DataError
 from ..geometry import PinholeCamera, spherical_to_vector
 from .material import Material, bind_material, material_maps
 from .mesh import Mesh
-from .render import MAX_LIGHTS, _check_size, _gl, _program, orbit_camera, world_to_clip  # noqa: F401 (orbit_camera: part of this module's API)
+from .render import MAX_LIGHTS, _check_size, _gl, material_program, orbit_camera, world_to_clip  # noqa: F401 (orbit_camera: part of this module's API)
 
 __all__ = ["Light", "orbit_camera", "turntable", "MeshRenderer", "render_mesh"]
 
@@ -74,7 +74,7 @@ class MeshRenderer:
         maps = material_maps(material)
         rows, cols = maps["rho_d"].shape[:2]
         _check_size(ctx, cols, rows, "parameter maps")
-        self.prog = _program(ctx, shader, vertex="mesh")
+        self.prog = material_program(ctx, shader, maps, vertex="mesh")
         self._objects.append(self.prog)
         bind_material(ctx, self.prog, maps, self._objects, linear=linear_filter, repeat=True,
                       cos_included=material.cos_included)

@@ -1,27 +1,98 @@
 #include "lafortune.glsl"
 #include "residual.glsl"
-// One fitted material: float16 parameter maps (lobes and residual weights
+// One fitted material: float16 parameter maps (lobes and basis coefficients
 // in array textures) and its cube value for given sample-frame directions,
 //
 //   cube = a * f_r + h * s.H,   a = cos_included ? max(0, w_i.z) : 1,
 //   h = cos_included ? (w_i.z > 0) : 1
 //
-// (docs/fitting.md): the residual is in the cube's units and, like the
-// measurement, no light arrives from below the horizon.
+// (docs/fitting.md): the basis term is in the cube's units and, like the
+// measurement, no light arrives from below the horizon.  A factorized or
+// local fit has no lobes and zero rho maps: f_r = 0 exactly and the value
+// is the basis term alone.
+//
+// Clusters (local fits): residual_cluster holds each texel's cluster, an
+// integer texture read with texelFetch only (ids are never interpolated).
+// Filtering coefficients across a cluster border would weigh one
+// cluster's coefficients with another's basis, so a clustered material is
+// filtered by blending *values*: the shader computes the sampler's own
+// footprint (filter_taps on the CPU) and reads the taps' clusters.  When
+// they agree (inside a cluster) the sampler filters the coefficients as
+// for one basis; across a border the taps sharing a cluster are blended
+// by hand (exact, the value is linear in s) and each distinct cluster of
+// the footprint is evaluated once (basis_value), two to four evaluations.
+// VIEWER_CLUSTERED (0 for one basis) leaves that code out of the program.
 
 uniform sampler2D rho_d_map;
 uniform sampler2D rho_s_map;
 uniform sampler2DArray lobe_maps;      // layer j: (C_x, C_y, C_z, n) of lobe j
 uniform sampler2DArray residual_maps;  // s, see residual_value
+#if VIEWER_CLUSTERED
+uniform isampler2D residual_cluster;   // cluster per texel (r), nearest
+#endif
 uniform int n_lobes;
 uniform bool cos_included;
+uniform bool material_linear;  // the material's samplers filter linearly
+uniform bool material_repeat;  // ... and repeat (else clamp to the edge)
 
 struct Texel {
     vec3 rho_d;
     vec3 rho_s;
     vec4 lobes[LAF_MAX_LOBES];
-    vec4 s[VIEWER_MAX_RESIDUAL_LAYERS];
+    vec4 s[VIEWER_MAX_RESIDUAL_LAYERS];  // coefficients on cluster `cluster`'s basis
+    int cluster;
+    // the filter footprint: taps' texels, weights and clusters; taps whose
+    // cluster differs from `cluster` are not in s (see basis_value)
+    ivec4 tap_col;
+    ivec4 tap_row;
+    vec4 tap_weight;
+    ivec4 tap_cluster;
 };
+
+#if VIEWER_CLUSTERED
+// The texels and weights a sampler of the material reads at uv (GL's
+// LINEAR or NEAREST footprint, REPEAT or CLAMP_TO_EDGE).
+void footprint(vec2 uv, out ivec4 col, out ivec4 row, out vec4 weight)
+{
+    ivec2 size = textureSize(residual_cluster, 0);
+    vec2 st = material_repeat ? fract(uv) : uv;
+    if (material_linear) {
+        vec2 p = st * vec2(size) - VIEWER_TEXEL_CENTRE;
+        vec2 f = floor(p);
+        vec2 a = p - f;
+        ivec2 i = ivec2(f);
+        col = ivec4(i.x, i.x + 1, i.x, i.x + 1);
+        row = ivec4(i.y, i.y, i.y + 1, i.y + 1);
+        weight = vec4((1.0 - a.x) * (1.0 - a.y), a.x * (1.0 - a.y), (1.0 - a.x) * a.y, a.x * a.y);
+    } else {
+        ivec2 i = ivec2(floor(st * vec2(size)));
+        col = ivec4(i.x);
+        row = ivec4(i.y);
+        weight = vec4(1.0, 0.0, 0.0, 0.0);
+    }
+    if (material_repeat) {
+        col += size.x * (ivec4(lessThan(col, ivec4(0))) - ivec4(greaterThanEqual(col, ivec4(size.x))));
+        row += size.y * (ivec4(lessThan(row, ivec4(0))) - ivec4(greaterThanEqual(row, ivec4(size.y))));
+    } else {
+        col = clamp(col, ivec4(0), ivec4(size.x - 1));
+        row = clamp(row, ivec4(0), ivec4(size.y - 1));
+    }
+}
+
+// s = sum of the footprint's taps on cluster c, weighted.
+void cluster_coefficients(Texel t, int c, out vec4 s[VIEWER_MAX_RESIDUAL_LAYERS])
+{
+    vec4 w = t.tap_weight * vec4(equal(t.tap_cluster, ivec4(c)));
+    ivec2 t0 = ivec2(t.tap_col.x, t.tap_row.x), t1 = ivec2(t.tap_col.y, t.tap_row.y);
+    ivec2 t2 = ivec2(t.tap_col.z, t.tap_row.z), t3 = ivec2(t.tap_col.w, t.tap_row.w);
+    for (int i = 0; i < VIEWER_MAX_RESIDUAL_LAYERS; ++i) {
+        s[i] = i < residual_layers
+            ? w.x * texelFetch(residual_maps, ivec3(t0, i), 0) + w.y * texelFetch(residual_maps, ivec3(t1, i), 0)
+              + w.z * texelFetch(residual_maps, ivec3(t2, i), 0) + w.w * texelFetch(residual_maps, ivec3(t3, i), 0)
+            : vec4(0.0);
+    }
+}
+#endif
 
 // Filtered parameters at texture coordinate uv (the sampler's filter).
 Texel texel_at_uv(vec2 uv)
@@ -33,6 +104,30 @@ Texel texel_at_uv(vec2 uv)
         // layers past n_lobes may not exist; laf_brdf never reads them
         t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
     }
+    t.cluster = 0;
+    t.tap_col = t.tap_row = t.tap_cluster = ivec4(0);
+    t.tap_weight = vec4(0.0);
+#if VIEWER_CLUSTERED
+    if (residual_clusters > 1) {
+        footprint(uv, t.tap_col, t.tap_row, t.tap_weight);
+        int nearest = 0;
+        for (int a = 0; a < 4; ++a) {
+            t.tap_cluster[a] = texelFetch(residual_cluster, ivec2(t.tap_col[a], t.tap_row[a]), 0).r;
+            if (t.tap_weight[a] > t.tap_weight[nearest]) {
+                nearest = a;
+            }
+        }
+        t.cluster = t.tap_cluster[nearest];
+        if (any(notEqual(t.tap_cluster, ivec4(t.cluster)))) {
+            // across a border: the taps of the nearest texel's cluster here,
+            // the others in basis_value
+            cluster_coefficients(t, t.cluster, t.s);
+            return t;
+        }
+    }
+#endif
+    // one basis for the whole footprint: filtering the coefficients is
+    // filtering the values, and the sampler does it
     for (int i = 0; i < VIEWER_MAX_RESIDUAL_LAYERS; ++i) {
         t.s[i] = i < residual_layers
             ? texture(residual_maps, vec3(uv, float(i))) : vec4(0.0);
@@ -53,7 +148,61 @@ Texel texel_at(ivec2 texel)
         t.s[i] = i < residual_layers
             ? texelFetch(residual_maps, ivec3(texel, i), 0) : vec4(0.0);
     }
+#if VIEWER_CLUSTERED
+    t.cluster = residual_clusters > 1 ? texelFetch(residual_cluster, texel, 0).r : 0;
+#else
+    t.cluster = 0;
+#endif
+    t.tap_col = ivec4(texel.x);
+    t.tap_row = ivec4(texel.y);
+    t.tap_weight = vec4(1.0, 0.0, 0.0, 0.0);
+    t.tap_cluster = ivec4(t.cluster);
     return t;
+}
+
+// s.H of the texel: its own coefficients on its cluster's basis, then, next
+// to a cluster border, the footprint's taps on each other cluster, every
+// distinct cluster evaluated once.
+vec3 basis_value(Texel t, vec3 wi, vec3 wr)
+{
+    BasisWeights w = basis_weights(wi, wr);
+    vec3 total = basis_sum(t.s, t.cluster, w);
+#if VIEWER_CLUSTERED
+    int c = t.cluster;
+    // taps already counted: those on cluster c, and those of weight 0
+    ivec4 done = ivec4(equal(t.tap_cluster, ivec4(c))) | ivec4(equal(t.tap_weight, vec4(0.0)));
+    for (int pass = 1; pass < 4; ++pass) {
+        if (all(bvec4(done))) {
+            break;
+        }
+        // the next cluster in the footprint not evaluated yet
+        bool found = false;
+        for (int a = 0; a < 4; ++a) {
+            if (!found && done[a] == 0) {
+                c = t.tap_cluster[a];
+                found = true;
+            }
+        }
+        done |= ivec4(equal(t.tap_cluster, ivec4(c)));
+        for (int g = 0; g < VIEWER_MAX_RESIDUAL_GROUPS; ++g) {
+            if (g >= residual_groups) {
+                break;
+            }
+            vec4 h = basis_functions(c, g, w);
+            for (int a = 0; a < 4; ++a) {
+                if (t.tap_cluster[a] != c || t.tap_weight[a] == 0.0) {
+                    continue;
+                }
+                ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+                vec3 tap = vec3(dot(texelFetch(residual_maps, ivec3(texel, g), 0), h),
+                                dot(texelFetch(residual_maps, ivec3(texel, residual_groups + g), 0), h),
+                                dot(texelFetch(residual_maps, ivec3(texel, 2 * residual_groups + g), 0), h));
+                total += t.tap_weight[a] * tap;
+            }
+        }
+    }
+#endif
+    return total;
 }
 
 // The cube's value (see above) for directions in the sample frame.
@@ -62,7 +211,7 @@ vec3 material_value(Texel t, vec3 wi, vec3 wr)
     vec3 f_r = laf_brdf(t.rho_d, t.rho_s, t.lobes, n_lobes, wi, wr);
     vec3 value = laf_btf(f_r, wi, cos_included);
     if (residual_groups > 0 && (!cos_included || wi.z > 0.0)) {
-        value += residual_value(t.s, wi, wr);
+        value += basis_value(t, wi, wr);
     }
     return value;
 }

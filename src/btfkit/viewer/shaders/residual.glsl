@@ -1,22 +1,27 @@
-// The residual s(x)·H(w_i, w_r) between measured directions, as
-// btfkit.viewer.residual computes it on the CPU: each direction set is
+// The tabulated basis s(x)·H_c(x)(w_i, w_r) between measured directions,
+// as btfkit.viewer.residual computes it on the CPU: each direction set is
 // triangulated in the Lambert azimuthal equal-area projection
 // q = xy * sqrt(2 / (1 + z)); a lookup grid gives a starting triangle, a
 // short walk finds the containing one, and H is interpolated bilinearly
-// over the (light triangle) x (view triangle) vertex pairs.
+// over the (light triangle) x (view triangle) vertex pairs.  It is the
+// residual of a Lafortune fit, the basis of a hybrid and the whole BTF of
+// a factorized or local fit, always in its RGB form (per-channel
+// coefficients on the concatenated bases, BasisTerm.rgb_form).
 //
 // *_triangles, triangle t: texel (2t, 0) direction index per vertex,
 // (2t + 1, 0) neighbour opposite each vertex (-1 on the hull), (2t, 1) the
 // barycentric transform T row-major, (2t + 1, 1) its origin r.
-// residual_basis layer g, texel (light, view): H_{4g..4g+3}[view][light].
+// residual_basis layer c * residual_groups + g, texel (light, view):
+// H_{c, 4g..4g+3}[view][light] of cluster c (c = 0 without clusters).
 
 uniform sampler2D light_lookup;
 uniform sampler2D light_triangles;
 uniform sampler2D view_lookup;
 uniform sampler2D view_triangles;
 uniform sampler2DArray residual_basis;
-uniform int residual_groups;  // ceil(rank / 4); 0 without a residual
-uniform int residual_layers;  // layers of residual_maps in use: 3 groups
+uniform int residual_groups;    // ceil(rank / 4); 0 without a basis
+uniform int residual_layers;    // layers of residual_maps in use: 3 groups
+uniform int residual_clusters;  // bases in residual_basis (1: one for all texels)
 
 vec2 equal_area(vec3 w)
 {
@@ -56,34 +61,60 @@ void interpolation_weights(sampler2D lookup, sampler2D triangles, vec3 w,
     index = ivec3(texelFetch(triangles, ivec2(2 * t, 0), 0).xyz);
 }
 
-// sum_b wv_b * H_group[view_b][light], four basis functions at once.
-vec4 basis_row(int group, int light, ivec3 views, vec3 wv)
+// The interpolation weights of one (light, view) pair, shared by every
+// cluster's basis.
+struct BasisWeights {
+    ivec3 li;
+    vec3 lw;
+    ivec3 vi;
+    vec3 vw;
+};
+
+BasisWeights basis_weights(vec3 wi, vec3 wr)
 {
-    return wv.x * texelFetch(residual_basis, ivec3(light, views.x, group), 0)
-         + wv.y * texelFetch(residual_basis, ivec3(light, views.y, group), 0)
-         + wv.z * texelFetch(residual_basis, ivec3(light, views.z, group), 0);
+    BasisWeights w;
+    interpolation_weights(light_lookup, light_triangles, wi, w.li, w.lw);
+    interpolation_weights(view_lookup, view_triangles, wr, w.vi, w.vw);
+    return w;
 }
 
-// s: per group g, layers g (R), groups + g (G), 2 groups + g (B).
-vec3 residual_value(vec4 s[VIEWER_MAX_RESIDUAL_LAYERS], vec3 wi, vec3 wr)
+// sum_b wv_b * H[view_b][light] of layer `layer`, four basis functions at once.
+vec4 basis_row(int layer, int light, ivec3 views, vec3 wv)
+{
+    return wv.x * texelFetch(residual_basis, ivec3(light, views.x, layer), 0)
+         + wv.y * texelFetch(residual_basis, ivec3(light, views.y, layer), 0)
+         + wv.z * texelFetch(residual_basis, ivec3(light, views.z, layer), 0);
+}
+
+// H_{4g..4g+3} of cluster c's basis at the weights' directions.
+vec4 basis_functions(int cluster, int g, BasisWeights w)
+{
+    int layer = cluster * residual_groups + g;
+    return w.lw.x * basis_row(layer, w.li.x, w.vi, w.vw)
+         + w.lw.y * basis_row(layer, w.li.y, w.vi, w.vw)
+         + w.lw.z * basis_row(layer, w.li.z, w.vi, w.vw);
+}
+
+// s on cluster c's basis; s: per group g, layers g (R), groups + g (G),
+// 2 groups + g (B).
+vec3 basis_sum(vec4 s[VIEWER_MAX_RESIDUAL_LAYERS], int cluster, BasisWeights w)
 {
     vec3 total = vec3(0.0);
-    if (residual_groups == 0) {
-        return total;
-    }
-    ivec3 li, vi;
-    vec3 lw, vw;
-    interpolation_weights(light_lookup, light_triangles, wi, li, lw);
-    interpolation_weights(view_lookup, view_triangles, wr, vi, vw);
     for (int g = 0; g < VIEWER_MAX_RESIDUAL_GROUPS; ++g) {
         if (g >= residual_groups) {
             break;
         }
-        vec4 h = lw.x * basis_row(g, li.x, vi, vw)
-               + lw.y * basis_row(g, li.y, vi, vw)
-               + lw.z * basis_row(g, li.z, vi, vw);
+        vec4 h = basis_functions(cluster, g, w);
         total += vec3(dot(s[g], h), dot(s[residual_groups + g], h),
                       dot(s[2 * residual_groups + g], h));
     }
     return total;
+}
+
+vec3 residual_value(vec4 s[VIEWER_MAX_RESIDUAL_LAYERS], int cluster, vec3 wi, vec3 wr)
+{
+    if (residual_groups == 0) {
+        return vec3(0.0);
+    }
+    return basis_sum(s, cluster, basis_weights(wi, wr));
 }
