@@ -29,10 +29,12 @@ def register(sub) -> None:
                    help="rank of the residual s·H: an integer, or 'auto' (chosen by the criterion)")
     f.add_argument("--clusters", type=int, default=0, help="fast mode: k-means materials per tile (0: off)")
     r = f.add_argument_group("representation", "what represents the BTF (docs/fitting.md, Representations)")
-    r.add_argument("--representation", choices=["lafortune", "factorized", "local", "hybrid", "auto"], default=None,
+    r.add_argument("--representation", choices=["lafortune", "factorized", "local", "hybrid", "guided", "auto"],
+                   default=None,
                    help="lafortune lobes (default), a factorized basis, local bases per texel cluster, lobes + a "
-                        "basis, or auto: every one tried and the smallest meeting --tolerance / best within "
-                        "--budget chosen (the default when --budget is given)")
+                        "basis of what they leave, a basis whose interpolation lobes guide, or auto: every one "
+                        "tried and the smallest meeting --tolerance / best within --budget chosen (the default "
+                        "when --budget is given)")
     r.add_argument("--budget", type=float, default=None,
                    help="floats per texel (shared bases counted per texel) the representation may use")
     r.add_argument("--holdout", type=float, default=0.0,
@@ -55,7 +57,10 @@ def register(sub) -> None:
     b.add_argument("--rows", type=int, default=None, help="texel rows = columns of the benchmark cube")
     b.add_argument("--step", type=int, default=None, help="every step-th Bonn 81 direction as view and light")
     b.add_argument("--noise", type=float, default=0.01, help="noise, relative to the clean cube's rms")
-    b.add_argument("--plot", default=None, help="write the Pareto plot (PNG) here")
+    b.add_argument("--plot", default=None, help="write the Pareto plot (PNG) here (representations: one per "
+                                                "material beside it, NAME_<material>.png)")
+    b.add_argument("--suite", choices=["all", "modes", "representations"], default="all",
+                   help="the Lafortune fit modes, the representations on foreign materials, or both")
     f.set_defaults(run=_cmd_fit)
 
 
@@ -85,11 +90,32 @@ def _cmd_bench(a) -> int:
 
     size = "smoke" if a.smoke else "full" if a.full else "default"
     say = None if a.json else (lambda m: print(f"... {m}", file=sys.stderr, flush=True))
-    result = run_bench(size, workers=a.workers or 2, noise=a.noise, rows=a.rows, step=a.step, seed=a.seed,
-                       progress=say)
-    print(to_json(result) if a.json else format_table(result))
-    if a.plot:
-        pareto_plot(result, a.plot)
+    out = {}
+    if a.suite in ("all", "modes"):
+        result = run_bench(size, workers=a.workers or 2, noise=a.noise, rows=a.rows, step=a.step, seed=a.seed,
+                           progress=say)
+        if a.json:
+            out["modes"] = json.loads(to_json(result))
+        else:
+            print(format_table(result), flush=True)
+        if a.plot:
+            pareto_plot(result, a.plot)
+    if a.suite in ("all", "representations"):
+        from pathlib import Path
+
+        from ..fitting import bench_representations as br
+
+        result = br.run_bench(size, workers=a.workers or 2, seed=a.seed, progress=say)
+        if a.json:
+            out["representations"] = json.loads(br.to_json(result))
+        else:
+            print(("\n" if a.suite == "all" else "") + br.format_tables(result))
+        if a.plot:
+            plot = Path(a.plot)
+            for p in br.pareto_plots(result, plot.parent):
+                p.rename(plot.parent / f"{plot.stem}_{p.stem.removeprefix('pareto_')}.png")
+    if a.json:
+        print(json.dumps(out))
     return 0
 
 

@@ -31,6 +31,7 @@ the results are identical.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -46,9 +47,8 @@ from ..geometry import bonn81
 from ..geometry.interpolation import build_lookup, interpolate_basis
 from ..reflectance.materials import HeightFieldMaterial, MicrofacetMaterial, lafortune_material
 from ..store.cube import open_cube
-from .factorize import factorize_cube, holdout_split, job_runner, mean_directions
-from .options import FitOptions
-from .represent import Candidate, _scored, candidate_ladder, choose
+from .factorize import factorize_cube, holdout_split, mean_directions
+from .represent import Candidate, choose, fit_representation
 from .synthetic import material_rms, render_material_cube
 
 __all__ = ["SIZES", "MATERIALS", "run_bench", "format_tables", "pareto_plots", "to_json", "peak_rss"]
@@ -192,6 +192,10 @@ def _cube_pair(folder: Path, material, dirs, noise, seed, tile):
 
 
 def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress=None) -> MaterialRun:
+    """Every representation of ``btfkit fit --representation auto`` on one
+    material, scored against its truth, and the baseline."""
+    import shutil
+
     say = progress or (lambda m: None)
     rows = cfg["rows"]
     material = MATERIALS[name](rows, seed)
@@ -201,38 +205,26 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
     noisy, clean = _cube_pair(folder, material, dirs, noise, seed, tile)
     split = holdout_split(noisy.n_views, noisy.n_lights, cfg["holdout"], seed)
     texels = rows * rows
-    D = len(split.train_views) * len(split.train_lights)
-    cap = max(cfg["budgets"])
     run = MaterialRun(name, texels, noisy.n_views * noisy.n_lights)
-    with job_runner(workers) as jobs:
-        common = dict(split=split, seed=seed, run=jobs, truth=str(clean.path))
-        fams = [("factorized", "rgb", 1, 0), ("factorized", "luma-chroma", 1, 0),
-                ("local", "luma-chroma", cfg["clusters"], 0), ("hybrid", "luma-chroma", 1, 1)]
-        lobe_params = None
-        say(f"{name}: lafortune 1 lobe (fast)")
-        with peak_rss() as mem:
-            t0 = time.perf_counter()
-            from .driver import fit_cube
+    out = folder / f"fit_{name}"
+    shutil.rmtree(out, ignore_errors=True)  # timed from scratch, nothing resumed
+    stage = {"last": None}
 
-            opts = FitOptions(n_lobes=1, cos_included=True, mode="fast", holdout=cfg["holdout"], holdout_seed=seed,
-                              seed=seed)
-            lobe_fit = fit_cube(noisy, folder / f"fit_{name}_lobes", opts, workers=workers, report=False)
-            lobe_params = lobe_fit.params
-            lobe_seconds = time.perf_counter() - t0
-            fr = factorize_cube(noisy, candidates=[(0,)], params=lobe_params, **common)
-        run.candidates += _scored(fr, "lafortune", 1, lobe_seconds)
-        run.family_rows.append(("lafortune 1 lobe", lobe_seconds, texels / lobe_seconds, mem.peak))
-        for family, colour, n_cl, lobes in fams:
-            label = f"{family} {colour}" + (f" {n_cl} clusters" if n_cl > 1 else "") + (" +1 lobe" if lobes else "")
-            say(f"{name}: {label}")
-            ladder = candidate_ladder(colour, cap, texels, D, lobes=lobes, clusters=n_cl)
-            with peak_rss() as mem:
-                t0 = time.perf_counter()
-                fr = factorize_cube(noisy, colour=colour, candidates=ladder, clusters=n_cl,
-                                    params=lobe_params if lobes else None, **common)
-                dt = time.perf_counter() - t0
-            run.candidates += _scored(fr, family, lobes, dt + (lobe_seconds if lobes else 0.0))
-            run.family_rows.append((label, dt, texels / dt, mem.peak))
+    def progress_stage(stage_name, done, total):
+        if stage_name != stage["last"]:
+            stage["last"] = stage_name
+            say(f"{name}: {stage_name}")
+
+    res = fit_representation(noisy, out, representation="auto", holdout=cfg["holdout"], seed=seed,
+                             workers=workers, clusters=cfg["clusters"], cap=max(cfg["budgets"]), truth=clean.path,
+                             monitor=peak_rss, progress=progress_stage)
+    run.candidates = [Candidate.from_dict(d) for d in res.attrs["summary"]["candidates"]]
+    seen = {}
+    for c in run.candidates:
+        key = c.family + (f" {c.colour}" if c.colour else "") + (f" {c.clusters} clusters" if c.clusters > 1 else "") \
+            + (f" {c.guide} lobe" if c.guide else " +1 lobe" if c.lobes and c.family != "lafortune" else "")
+        seen.setdefault(key, (c.seconds, c.peak_rss))
+    run.family_rows = [(k, s, texels / s if s else math.nan, m) for k, (s, m) in seen.items()]
     say(f"{name}: numpy SVD baseline")
     run.baseline, base_s, _ = _baseline_svd(noisy, clean, split, cfg["budgets"], texels)
     run.family_rows.append(("baseline numpy.linalg.svd", base_s, texels / base_s, 0))
@@ -245,10 +237,14 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
             continue
         run.choices.append({"budget": b["budget"], "label": c.label, "floats": c.floats_per_texel,
                             "truth_fit": c.truth_fit, "truth_hold": c.truth_hold})
-    c = choose(run.candidates, tolerance=tolerance, budget=None)
+    # the tolerance as `btfkit fit --representation auto --tolerance T` runs it: no hold-out, so a
+    # candidate's score is its error on the fitted directions
+    fitted_only = [dataclasses.replace(c, rel_all=math.nan) for c in run.candidates]
+    c = choose(fitted_only, tolerance=tolerance, budget=None)
     per_family = {}
-    for cand in run.candidates:
-        key = f"{cand.family} {cand.colour}".strip() + (f" {cand.clusters} clusters" if cand.clusters > 1 else "")
+    for cand in fitted_only:
+        key = f"{cand.family} {cand.colour}".strip() + (f" {cand.clusters} clusters" if cand.clusters > 1 else "") \
+            + (f" {cand.guide}" if cand.guide else "")
         if cand.score() <= tolerance:
             per_family[key] = min(per_family.get(key, math.inf), cand.floats_per_texel)
         else:
@@ -256,6 +252,7 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
     run.tolerance = {"tolerance": tolerance, "label": c.label, "floats": c.floats_per_texel, "score": c.score(),
                      "truth_fit": c.truth_fit, "truth_hold": c.truth_hold, "met": c.score() <= tolerance,
                      "per_family": per_family}
+    shutil.rmtree(out, ignore_errors=True)
     return run
 
 
@@ -275,10 +272,10 @@ def _big_run(cfg, *, seed, workers, folder, progress=None) -> dict:
     say(f"big: factorize rgb rank {k} on {workers} local workers")
     with peak_rss() as mem:
         t0 = time.perf_counter()
-        local = factorize_cube(cube, colour="rgb", candidates=[(k,)], workers=workers, seed=seed)
+        local = factorize_cube(cube, colour="rgb", ranks=(k,), workers=workers, seed=seed)
         seconds = time.perf_counter() - t0
     out = {"texels": rows * rows, "directions": 81 * 81, "rank": k, "seconds": seconds, "peak_rss": mem.peak,
-           "rel_rmse": math.sqrt(float(local.err_fit.sum()) / float(local.ss_fit.sum())),
+           "rel_rmse": local.rel_error((k,)),
            "passes": local.seconds}
     return out
 
@@ -288,11 +285,11 @@ def dask_identity(cube_path, *, seed=0, workers=2, ranks=(6, 2), colour="luma-ch
     cluster: max |difference| of bases and coefficients (0 = identical)."""
     from distributed import Client, LocalCluster
 
-    a = factorize_cube(cube_path, colour=colour, candidates=[ranks], workers=workers, seed=seed)
+    a = factorize_cube(cube_path, colour=colour, ranks=ranks, workers=workers, seed=seed)
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as lc, \
             Client(lc) as client:
         t0 = time.perf_counter()
-        b = factorize_cube(cube_path, colour=colour, candidates=[ranks], scheduler=client, seed=seed)
+        b = factorize_cube(cube_path, colour=colour, ranks=ranks, scheduler=client, seed=seed)
         dt = time.perf_counter() - t0
     diff_h = max(float(np.max(np.abs(x - y))) for gx, gy in zip(a.bases, b.bases) for x, y in zip(gx, gy))
     diff_s = max(float(np.max(np.abs(x - y))) for x, y in zip(a.s, b.s))
@@ -345,9 +342,10 @@ def format_tables(result: dict) -> str:
         for c in sorted(run.candidates, key=lambda c: (c.family, c.colour, c.clusters, c.floats_per_texel)):
             lines.append(f"{c.label:<46} {c.floats_per_texel:>7.1f} {c.basis_floats:>9d} {_f(c.truth_fit):>9} "
                          f"{_f(c.truth_hold):>9} {_f(c.rel_fit):>9} {_f(c.rel_hold):>9}")
-        lines += ["", f"{'family':<46} {'s':>8} {'texels/s':>10} {'peak RSS MiB':>13}", "-" * 80]
+        lines += ["", f"{'family (every size of it in the same passes)':<52} {'s':>8} {'texels/s':>10} "
+                      f"{'peak RSS MiB':>13}", "-" * 86]
         for label, sec, tps, peak in run.family_rows:
-            lines.append(f"{label:<46} {sec:>8.2f} {tps:>10.1f} {_f(peak / 2**20 if peak else math.nan, '{:.0f}'):>13}")
+            lines.append(f"{label:<52} {sec:>8.2f} {tps:>10.1f} {_f(peak / 2**20 if peak else math.nan, '{:.0f}'):>13}")
         lines += ["", f"{'budget':>6} {'chosen (by data, held-out)':<46} {'floats':>7} {'fitted':>9} {'held-out':>9} "
                       f"{'SVD rank':>8} {'SVD fit':>9} {'SVD held':>9} {'fit/SVD':>8} {'held/SVD':>9}", "-" * 130]
         for ch, b in zip(run.choices, run.baseline):
@@ -358,9 +356,21 @@ def format_tables(result: dict) -> str:
                          f"{_f(rf, '{:.3f}'):>8} {_f(rh, '{:.3f}'):>9}")
         t = run.tolerance
         fams = ", ".join(f"{k} {_f(v, '{:.1f}')}" for k, v in sorted(t["per_family"].items()))
-        lines += ["", f"--tolerance {t['tolerance']:g}: {t['label']} with {t['floats']:.1f} floats per texel "
-                      f"({'met' if t['met'] else 'NOT met'}: data {t['score']:.5f}; truth fitted {_f(t['truth_fit'])}, "
-                      f"held-out {_f(t['truth_hold'])}); fewest floats meeting it per family: {fams}"]
+        lines += ["", f"--tolerance {t['tolerance']:g} (no hold-out: the fitted error decides): {t['label']} with "
+                      f"{t['floats']:.1f} floats per texel ({'met' if t['met'] else 'NOT met'}: data {t['score']:.5f}; "
+                      f"truth fitted {_f(t['truth_fit'])}); fewest floats meeting it per family: {fams}"]
+    runs = result["materials"]
+    if runs:
+        tol = runs[0].tolerance["tolerance"]
+        fams = sorted({k for r in runs for k in r.tolerance["per_family"]})
+        lines += ["", f"--tolerance {tol:g}, floats per texel to reach it (no hold-out; '-': not within the sizes "
+                      "tried): the choice per material against each family fixed", f"{'family':<40} " +
+                  " ".join(f"{r.name:>12}" for r in runs) + f" {'worst':>8}"]
+        for k in fams:
+            vals = [r.tolerance["per_family"].get(k, math.inf) for r in runs]
+            lines.append(f"{k:<40} " + " ".join(f"{_f(v, '{:.1f}'):>12}" for v in vals) + f" {_f(max(vals), '{:.1f}'):>8}")
+        vals = [r.tolerance["floats"] if r.tolerance["met"] else math.inf for r in runs]
+        lines.append(f"{'chosen per material':<40} " + " ".join(f"{_f(v, '{:.1f}'):>12}" for v in vals))
     if "dask" in result:
         d = result["dask"]
         lines += ["", f"dask: local processes vs a local Dask cluster: bases max |diff| {d['max_abs_diff_bases']:g}, "

@@ -41,6 +41,8 @@ predicted by interpolating the basis between the fitted directions with
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -141,13 +143,15 @@ class TilePlan:
     cluster: np.ndarray | None = None  # (tr, tc) int
     params: LafortuneParams | None = None  # texel shape (tr, tc)
     truth: str | None = None  # a cube of the same shape whose values the errors are also taken against
+    #: lobes guiding the interpolation (model "guided"), by name: texel shape (tr, tc); and the held-out
+    #: pairs' interpolation weights over the fitted pairs (sparse (D_hold, D_train))
+    guides: dict | None = None
+    hold_weights: object = None
 
 
-def _tile_matrices(cube: BtfCube, tile, plan: TilePlan):
-    """(train, hold): per part (Y per group (T, n_g, D) float32, valid
-    (T, D) bool, rgb values (T, D, 3) float64 after any Lafortune part is
-    subtracted, Σ y² per texel of the values as measured); hold is None
-    without held-out pairs."""
+def _read_tile(cube: BtfCube, tile):
+    """(y (T, V, L, 3) float64, 0 where invalid; valid (T, V, L); ω_i (tr,
+    tc, 1, L, 3); ω_r (tr, tc, V, 1, 3)) of one tile."""
     r0, r1, c0, c1 = tile
     values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
     V, L, tr, tc, C = values.shape
@@ -155,16 +159,44 @@ def _tile_matrices(cube: BtfCube, tile, plan: TilePlan):
     valid = np.moveaxis(mask == 0, (2, 3), (0, 1)).reshape(tr * tc, V, L)
     valid &= np.isfinite(y).all(-1)
     y = np.where(valid[..., None], y, 0.0)
+    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
+    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
+    return y, valid, wi_t, wr_t
+
+
+def _lobe_values(params: LafortuneParams, wi_t, wr_t, cos_included) -> np.ndarray:
+    """btf_value of texel params (tr, tc) at the tile's pairs: (T, V, L, 3)."""
+    p = params[(slice(None), slice(None), None, None)]
+    v = btf_value(p, wi_t, wr_t, cos_included=cos_included)
+    return v.reshape(-1, *v.shape[2:])
+
+
+def _tile_matrices(cube: BtfCube, tile, plan: TilePlan, *, guide: LafortuneParams | None = None):
+    """(train, hold): per part (Y per group (T, n_g, D) float32, valid
+    (T, D) bool, rgb values (T, D, 3) float64 after any Lafortune part is
+    subtracted, Σ y² per texel of the values as measured); hold is None
+    without held-out pairs.
+
+    guide: the held-out values less the guide lobes' correction
+    g(ω) − Σ w·g(table) (model "guided": value = s·H interpolated + that
+    correction), so that the held-out error of the guided representation
+    is the factorization's error against these values."""
+    y, valid, wi_t, wr_t = _read_tile(cube, tile)
+    T, V, L, C = y.shape
     y_orig = y
     if plan.params is not None:
-        p = plan.params[(slice(None), slice(None), None, None)]  # (tr, tc, 1, 1)
-        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]  # (tr, tc, 1, L, 3)
-        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]  # (tr, tc, V, 1, 3)
-        model = btf_value(p, wi_t, wr_t, cos_included=plan.cos_included).reshape(tr * tc, V, L, C)
-        y = np.where(valid[..., None], y - model, 0.0)
+        y = np.where(valid[..., None], y - _lobe_values(plan.params, wi_t, wr_t, plan.cos_included), 0.0)
     tv, tl = plan.split.views, plan.split.lights
     train = np.zeros((V, L), bool)
     train[np.ix_(tv, tl)] = True
+    correction = None
+    if guide is not None and (~train).any():
+        g = _lobe_values(guide, wi_t, wr_t, plan.cos_included)  # (T, V, L, 3)
+        gt = g[:, train]  # (T, D_train, 3)
+        w = plan.hold_weights  # sparse (D_hold, D_train), 9 weights a row
+        interp = np.moveaxis(np.asarray(w @ np.moveaxis(gt, 1, 0).reshape(gt.shape[1], -1)).reshape(
+            w.shape[0], T, C), 0, 1)
+        correction = g[:, ~train] - interp
     parts = []
     for sel in (train, ~train):
         if not sel.any():
@@ -172,6 +204,8 @@ def _tile_matrices(cube: BtfCube, tile, plan: TilePlan):
             continue
         ys = y[:, sel]  # (T, D, 3) in (view, light) row-major order of sel
         vs = valid[:, sel]
+        if correction is not None and sel is not train:
+            ys = np.where(vs[..., None], ys - correction, 0.0)
         d = ys @ plan.transform.T  # decorrelated (T, D, 3)
         mats = [np.ascontiguousarray(np.moveaxis(d[..., list(g)], -1, 1), dtype=np.float32) for g in plan.groups]
         yo = y_orig[:, sel]
@@ -212,75 +246,94 @@ def _coefficients(m, valid, h):
     return s
 
 
-def _predict(s_c, bases, cand, groups, cl, shape, inv) -> np.ndarray:
-    """RGB values (T, D, 3) of coefficients s_c [group] (T, n_g, ≥k) on
-    bases [group][cluster] (≥k, D) at ranks ``cand``."""
-    pred_d = np.zeros(shape)
-    for g, grp in enumerate(groups):
-        pg = np.zeros(shape[:2] + (len(grp),))
-        for c in np.unique(cl):
-            rows = cl == c
-            pg[rows] = np.einsum("tnk,kd->tdn", s_c[g][rows][..., :cand[g]], bases[g][c][:cand[g]], optimize=True)
-        pred_d[..., list(grp)] = pg
-    return pred_d @ inv.T
+def _errors_by_rank(y, valid, s, h, explicit, s_of_k):
+    """Squared error per texel of Σ_{i≤k} s_i·h_i against y on its valid
+    columns, for every k = 0..K: (K + 1, T).
+
+    y (T, n, D) (0 where invalid), valid (T, D), s (T, n, K) nested
+    coefficients, h (K, D).  Texels flagged ``explicit`` (masked samples:
+    their least-squares coefficients are not nested) are evaluated rank by
+    rank with ``s_of_k(texels, k)``; the others by the quadratic form
+    ‖y‖² − 2 Σ_{i≤k} s_i·(y h_iᵀ) + Σ_{i,j≤k} s_i G_ij s_j, G = h hᵀ.
+    """
+    T = y.shape[0]
+    K = h.shape[0]
+    out = np.zeros((K + 1, T))
+    yy = np.einsum("tnd,tnd->t", y, y)
+    out[:] = yy
+    if K == 0 or T == 0:
+        return out
+    fast = ~explicit & valid.all(axis=1)
+    if fast.any():
+        sf = s[fast]
+        a = np.einsum("tnd,kd->tnk", y[fast], h, optimize=True)
+        g = h @ h.T
+        cross = np.einsum("tnj,kj->tnk", sf, np.tril(g, -1))
+        inc = np.einsum("tnk,tnk->tk", sf, 2.0 * cross + np.diag(g) * sf) - 2.0 * np.einsum("tnk,tnk->tk", sf, a)
+        out[1:, fast] = yy[fast] + np.cumsum(inc, axis=1).T
+    slow = np.flatnonzero(~fast)
+    if slow.size:
+        for k in range(1, K + 1):
+            pred = np.einsum("tnk,kd->tnd", s_of_k(slow, k), h[:k], optimize=True)
+            e = (y[slow] - pred) * valid[slow][:, None, :]
+            out[k, slow] = np.einsum("tnd,tnd->t", e, e)
+    return out
 
 
 def _final_job(args) -> dict:
-    """Coefficients of the last candidate and, for every candidate, the
-    squared errors (RGB) on fitted and held-out pairs, per texel, against
-    the cube's values and, when the plan names one, a truth cube's."""
+    """Coefficients at the largest ranks and, per colour group and rank
+    k = 0..k_max, the squared errors per texel on fitted and held-out pairs,
+    against the cube's values and, when the plan names one, a truth cube's.
+    The colour transform is orthonormal, so the errors of the groups add."""
     from .driver import _worker_cube
 
-    path, tile, plan, bases, hold_bases, candidates = args
+    path, tile, plan, bases, hold_bases, kmax = args
     cube = _worker_cube(path)
     train, hold = _tile_matrices(cube, tile, plan)
     refs = {"": (train, hold)}
     if plan.truth is not None:
         refs["truth_"] = _tile_matrices(open_cube(plan.truth), tile, plan)
-    inv = np.linalg.inv(plan.transform)
+    for name, g in (plan.guides or {}).items():
+        if hold is None:
+            break
+        refs[f"guided[{name}]_"] = (train, _tile_matrices(cube, tile, plan, guide=g)[1])
+        if plan.truth is not None:
+            refs[f"truth_guided[{name}]_"] = (refs["truth_"][0],
+                                              _tile_matrices(open_cube(plan.truth), tile, plan, guide=g)[1])
     T = train[1].shape[0]
     cl = np.zeros(T, np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
-    kmax = [max(c[g] for c in candidates) for g in range(len(plan.groups))]
-    # coefficients at the largest ranks: nested by projection where all
-    # samples are valid; texels with masked samples are solved per candidate
-    s_max = []
+    partial = ~train[1].all(axis=1)  # texels with masked fitted samples
+    out = {"tile": np.array(tile), "s": []}
+    for key in refs:
+        for which in ("fit", "hold"):
+            out[f"{key}err_{which}"] = [np.zeros((k + 1, T)) for k in kmax]
     for g, m in enumerate(train[0]):
+        m = m.astype(np.float64)
         s = np.zeros((T, m.shape[1], kmax[g]))
         for c in np.unique(cl):
-            rows = cl == c
-            s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:kmax[g]])
-        s_max.append(s)
-    partial = ~train[1].all(axis=1)
-    out = {"tile": np.array(tile)}
-    for key in refs:
-        out[key + "err_fit"] = np.zeros((len(candidates), T))
-        out[key + "err_hold"] = np.zeros((len(candidates), T))
-    s_last = None
-    for i, cand in enumerate(candidates):
-        s_c = []
-        for g, m in enumerate(train[0]):
-            s = s_max[g][..., :cand[g]].copy()
-            if partial.any() and cand[g] < kmax[g]:
-                for c in np.unique(cl[partial]):
-                    rows = partial & (cl == c)
-                    s[rows] = _coefficients(m[rows].astype(np.float64), train[1][rows], bases[g][c][:cand[g]])
-            s_c.append(s)
-        for which, hb in (("fit", bases), ("hold", hold_bases)):
-            part = train if which == "fit" else hold
-            if part is None or hb is None:
-                continue
-            pred = _predict(s_c, hb, cand, plan.groups, cl, part[2].shape, inv)
+            rows = np.flatnonzero(cl == c)
+            h = bases[g][c][:kmax[g]]
+            s[rows] = _coefficients(m[rows], train[1][rows], h)
+
+            def s_of_k(texels, k, rows=rows, h=h):  # least squares at rank k (texels index ``rows``)
+                idx = rows[texels]
+                if not partial[idx].any():
+                    return s[idx][..., :k]
+                return _coefficients(m[idx], train[1][idx], h[:k])
+
             for key, (rt, rh) in refs.items():
-                ref = rt if which == "fit" else rh
-                e = (ref[2] - pred) * ref[1][..., None]
-                out[key + "err_" + which][i] = np.einsum("tdc,tdc->t", e, e)
-        s_last = s_c
+                for which, part, hb in (("fit", rt, bases), ("hold", rh, hold_bases)):
+                    if part is None or hb is None:
+                        continue
+                    y = part[0][g][rows].astype(np.float64)
+                    out[f"{key}err_{which}"][g][:, rows] = _errors_by_rank(
+                        y, part[1][rows], s[rows], hb[g][c][:kmax[g]], partial[rows], s_of_k)
+        out["s"].append(s.astype(np.float32))
     for key, (rt, rh) in refs.items():
         out[key + "ss_fit"] = rt[3]
         out[key + "n_fit"] = np.count_nonzero(rt[1], axis=1) * 3
         out[key + "ss_hold"] = np.zeros(T) if rh is None else rh[3]
         out[key + "n_hold"] = np.zeros(T, np.int64) if rh is None else np.count_nonzero(rh[1], axis=1) * 3
-    out["s"] = [s.astype(np.float32) for s in s_last]
     return out
 
 
@@ -290,33 +343,52 @@ def _final_job(args) -> dict:
 @dataclass
 class FactorResult:
     """Bases per group and cluster (k_max, D_train), their singular values,
-    the cluster map, and the candidate table: per candidate (ranks per
-    group) the squared errors per texel on fitted and held-out pairs."""
+    the cluster map, coefficients at the largest ranks, and per group and
+    rank the squared errors per texel on fitted and held-out pairs; any
+    ranks up to ``ranks`` are scored by :meth:`error` (the groups' errors
+    add: the colour transform is orthonormal)."""
 
     colour: str
     transform: np.ndarray
     groups: tuple
     split: Split
-    bases: list  # [group][cluster] (k, D_train) float64
-    singular_values: list  # [group][cluster] (k,)
+    bases: list  # [group][cluster] (≥ k_max, D_train) float64
+    singular_values: list  # [group][cluster]
     cluster: np.ndarray  # (rows, cols) int32
-    candidates: list
-    err_fit: np.ndarray  # (n_candidates, rows, cols)
-    err_hold: np.ndarray
+    ranks: tuple  # k_max per group
+    err_fit: list  # [group] (k_max + 1, rows, cols)
+    err_hold: list
     ss_fit: np.ndarray  # (rows, cols) Σ y² of the valid measured values at the fitted pairs
     ss_hold: np.ndarray
     n_fit: np.ndarray
     n_hold: np.ndarray
-    s: list  # [group] (rows, cols, n_g, k_g) of the last candidate
+    s: list  # [group] (rows, cols, n_g, k_max_g)
     view_dirs: np.ndarray  # (V_train, 3) table directions
     light_dirs: np.ndarray
     seconds: dict = field(default_factory=dict)
     #: with a truth cube: "err_fit", "err_hold", "ss_fit", "ss_hold", "n_fit", "n_hold" against it
     truth: dict = field(default_factory=dict)
+    #: texels with masked fitted samples (their coefficients at lower ranks need their own solve)
+    partial: bool = False
+    #: per guide name: the same factorization scored as the guided model (held-out errors differ)
+    guided: dict = field(default_factory=dict)
+
+    def error(self, ranks, which: str = "fit", truth: bool = False) -> np.ndarray:
+        """Squared error per texel (rows, cols) at ``ranks``; which: "fit"
+        or "hold"; truth: against the truth cube."""
+        errs = (self.truth if truth else {"err_fit": self.err_fit, "err_hold": self.err_hold})[f"err_{which}"]
+        return sum(e[k] for e, k in zip(errs, ranks))
+
+    def rel_error(self, ranks, which: str = "fit", truth: bool = False) -> float:
+        """‖model − y‖ / ‖y‖ over the material (NaN without such pairs)."""
+        ss = float((self.truth["ss_" + which] if truth else getattr(self, "ss_" + which)).sum())
+        return math.sqrt(float(self.error(ranks, which, truth).sum()) / ss) if ss > 0 else math.nan
 
     def term(self, ranks=None) -> BasisTerm:
-        """The basis term of the last candidate (its coefficients are in ``s``)."""
-        ranks = ranks or self.candidates[-1]
+        """The basis term at ``ranks`` (default the largest), coefficients
+        truncated (exact where no sample is masked: the bases are
+        orthonormal)."""
+        ranks = tuple(ranks or self.ranks)
         V, L = len(self.view_dirs), len(self.light_dirs)
         h = []
         for g, k in enumerate(ranks):
@@ -387,28 +459,30 @@ def job_runner(workers: int | None = None, scheduler=None):
         yield lambda func, jobs: pool.map(func, jobs)
 
 
-def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: int = 1, split: Split | None = None,
+def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, split: Split | None = None,
                    params: LafortuneParams | None = None, passes: int = 3, oversample: int = 10,
                    cluster_rank: int | None = None, seed: int = 0, workers: int | None = None, scheduler=None,
-                   progress=None, run=None, truth=None) -> FactorResult:
+                   progress=None, run=None, truth=None, guides: dict | None = None) -> FactorResult:
     """Factorize ``cube`` (path or BtfCube) in colour space ``colour``.
 
-    candidates: rank tuples (one rank per colour group), the last one the
-    representation whose coefficients are returned; errors are computed for
-    all.  clusters > 1: local bases (texels clustered on their global
-    coefficients at ``cluster_rank``, default the largest rank).  split:
-    held-out directions (default none).  params: a Lafortune fit (texel
-    shape (rows, cols)) to subtract first (hybrids).  passes: subspace
-    iterations (each one read of the cube).  truth: a cube path whose
-    values the errors are also taken against (benchmarks: the noise-free
-    material).  ``progress(stage, done, total)``;
-    ``run``: a :func:`job_runner` to share (default: one for this call).
+    ranks: the largest rank per colour group; every smaller one is scored
+    in the same passes (:meth:`FactorResult.error`).  clusters > 1: local
+    bases (texels clustered on their global coefficients at
+    ``cluster_rank``, default the largest rank).  split: held-out
+    directions (default none).  params: a Lafortune fit (texel shape (rows,
+    cols)) to subtract first (hybrids).  passes: subspace iterations (each
+    one read of the cube).  truth: a cube path whose values the errors are
+    also taken against (benchmarks: the noise-free material).  guides:
+    name → lobes (texel shape (rows, cols)) whose guided held-out errors
+    are scored too (model "guided", :attr:`FactorResult.guided`).
+    ``progress(stage, done, total)``; ``run``: a :func:`job_runner` to
+    share (default: one for this call).
     """
     if run is None:
         with job_runner(workers, scheduler) as own:
-            return factorize_cube(cube, colour=colour, candidates=candidates, clusters=clusters, split=split,
+            return factorize_cube(cube, colour=colour, ranks=ranks, clusters=clusters, split=split,
                                   params=params, passes=passes, oversample=oversample, cluster_rank=cluster_rank,
-                                  seed=seed, progress=progress, run=own, truth=truth)
+                                  seed=seed, progress=progress, run=own, truth=truth, guides=guides)
     from .driver import _OPENED
 
     t_start = time.perf_counter()
@@ -419,30 +493,34 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
     if cube.data.shape[-1] != 3:
         raise ConfigError(f"{cube.path}: factorized representations need 3 channels, the cube has {cube.data.shape[-1]}")
     transform, groups = COLOUR_SPACES[colour]
-    candidates = [tuple(int(k) for k in c) for c in candidates]
-    for c in candidates:
-        if len(c) != len(groups) or min(c) < 0:
-            raise ConfigError(f"ranks {c}: colour space {colour!r} needs {len(groups)} non-negative ranks")
+    kmax = [int(k) for k in ranks]
+    if len(kmax) != len(groups) or min(kmax) < 0:
+        raise ConfigError(f"ranks {tuple(kmax)}: colour space {colour!r} needs {len(groups)} non-negative ranks")
     split = split or holdout_split(cube.n_views, cube.n_lights, 0.0)
     D = len(split.train_views) * len(split.train_lights)
-    kmax = [max(c[g] for c in candidates) for g in range(len(groups))]
     if max(kmax) > D:
         raise ConfigError(f"rank {max(kmax)} exceeds the {D} fitted directions")
     tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
 
-    def plan_for(cluster_map):
+    hold_weights = None
+    if guides and split.n_holdout_pairs:
+        hold_weights = _hold_weights(cube, split)
+
+    def plan_for(cluster_map, with_truth=True):
         def plan_of(t):
             r0, r1, c0, c1 = t
             return TilePlan(transform, groups, split, cube.cos_included,
                             None if cluster_map is None else cluster_map[r0:r1, c0:c1],
                             None if params is None else params[r0:r1, c0:c1],
-                            None if truth is None else str(truth))
+                            None if truth is None or not with_truth else str(truth),
+                            None if not guides or not with_truth else {k: g[r0:r1, c0:c1] for k, g in guides.items()},
+                            hold_weights if with_truth else None)
         return plan_of
 
     rng = np.random.default_rng([seed, 104729])
 
-    def start(n_clusters, ranks):
-        return [[rng.standard_normal((D, min(D, k + oversample))) for _ in range(n_clusters)] for k in ranks]
+    def start(n_clusters, ks):
+        return [[rng.standard_normal((D, min(D, k + oversample))) for _ in range(n_clusters)] for k in ks]
 
     seconds = {}
     cluster_map = None
@@ -452,7 +530,7 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
         ranks_c = [min(k_c, D)] * len(groups)
         t0 = time.perf_counter()
         bases, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), passes, run, progress, "global basis")
-        res = _final(cube, tiles, plan_for(None), bases, None, [tuple(ranks_c)], run, progress, "global coefficients")
+        res = _final(cube, tiles, plan_for(None, False), bases, None, ranks_c, run, progress, "global coefficients")
         feats = np.concatenate([s.reshape(cube.rows * cube.cols, -1) for s in res["s"]], axis=1)
         cluster_map = _kmeans(feats, clusters, seed).reshape(cube.rows, cube.cols)
         n_cl = int(cluster_map.max()) + 1
@@ -471,15 +549,35 @@ def factorize_cube(cube, *, colour: str = "rgb", candidates=((8,),), clusters: i
     if split.n_holdout_pairs:
         hold_bases = _holdout_bases(bases, split, cube, view_dirs, light_dirs)
     t0 = time.perf_counter()
-    res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, candidates, run, progress, "coefficients")
+    res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, kmax, run, progress, "coefficients")
     seconds["coefficients"] = time.perf_counter() - t0
     _OPENED.clear()
     seconds["total"] = time.perf_counter() - t_start
     cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
-    return FactorResult(colour, transform, groups, split, bases, sing, cmap, candidates, res["err_fit"],
-                        res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"], res["s"],
-                        view_dirs, light_dirs, seconds,
-                        {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_")})
+    out = FactorResult(colour, transform, groups, split, bases, sing, cmap, tuple(kmax), res["err_fit"],
+                       res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"], res["s"],
+                       view_dirs, light_dirs, seconds,
+                       {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_") and "guided" not in k},
+                       bool(np.any(res["n_fit"] < 3 * D)))
+    out.guided = {}
+    for name in guides or {}:
+        tag = f"guided[{name}]_"
+        out.guided[name] = dataclasses.replace(
+            out, err_hold=res.get(tag + "err_hold", out.err_hold), guided={},
+            truth={**out.truth, **{k[len("truth_" + tag):]: v for k, v in res.items() if k.startswith("truth_" + tag)}})
+    return out
+
+
+def _hold_weights(cube, split: Split):
+    """Interpolation weights (sparse (D_hold, D_train)) of the held-out
+    pairs over the fitted pairs, in the order of both parts."""
+    from ..geometry.interpolation import pair_weights
+
+    vd, ld = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
+    lights = build_lookup(ld[split.lights], name="fitted light directions")
+    views = build_lookup(vd[split.views], name="fitted view directions")
+    vi, li = np.nonzero(~split.train_pairs())
+    return pair_weights(lights, views, ld[li], vd[vi])
 
 
 def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
@@ -502,28 +600,40 @@ def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
     return out
 
 
-def _final(cube, tiles, plan_of, bases, hold_bases, candidates, run, progress, label) -> dict:
+def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) -> dict:
+    """Every tile's :func:`_final_job`, assembled: "s" [group] (R, C, n_g,
+    k_g); "[truth_]err_fit" / "err_hold" [group] (k_g + 1, R, C); sums of
+    squares and counts (R, C)."""
     R, C = cube.rows, cube.cols
-    jobs = [(str(cube.path), t, plan_of(t), bases, hold_bases, candidates) for t in tiles]
-    n = len(candidates)
-    last = candidates[-1]
+    kmax = [int(k) for k in kmax]
+    jobs = [(str(cube.path), t, plan_of(t), bases, hold_bases, kmax) for t in tiles]
     groups_n = plan_of(tiles[0]).groups
-    out = {"s": [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups_n, last)]}
+    out = {"s": [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups_n, kmax)]}
     done = 0
     for data in run(_final_job, jobs):
         r0, r1, c0, c1 = (int(v) for v in data["tile"])
         tr, tc = r1 - r0, c1 - c0
         for key, a in data.items():
-            if key in ("tile", "s"):
+            if key == "tile":
                 continue
-            if key not in out:
-                out[key] = np.zeros(a.shape[:-1] + (R, C), a.dtype)
-            out[key][..., r0:r1, c0:c1] = a.reshape(a.shape[:-1] + (tr, tc))
-        for g, s in enumerate(data["s"]):
-            out["s"][g][r0:r1, c0:c1] = s.reshape(tr, tc, *s.shape[1:])
+            if key == "s":
+                for g, s in enumerate(a):
+                    out["s"][g][r0:r1, c0:c1] = s.reshape(tr, tc, *s.shape[1:])
+            elif isinstance(a, list):
+                if key not in out:
+                    out[key] = [np.zeros((x.shape[0], R, C)) for x in a]
+                for g, x in enumerate(a):
+                    out[key][g][:, r0:r1, c0:c1] = x.reshape(x.shape[0], tr, tc)
+            else:
+                if key not in out:
+                    out[key] = np.zeros((R, C), a.dtype)
+                out[key][r0:r1, c0:c1] = a.reshape(tr, tc)
         done += 1
         if progress:
             progress(label, done, len(tiles))
+    for key in ("err_fit", "err_hold", "truth_err_fit", "truth_err_hold"):
+        if key not in out and (key == "err_fit" or key == "err_hold"):
+            out[key] = [np.zeros((k + 1, R, C)) for k in kmax]
     return out
 
 

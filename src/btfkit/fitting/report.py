@@ -168,7 +168,8 @@ def write_representation_report(folder, result: FitResult) -> Path:
         why = f"the least error within {choice['budget']:g} floats per texel"
     else:
         why = "the least error of the candidates (no tolerance or budget given)"
-    basis = "held-out directions" if hold else "fitted directions"
+    basis = ("fitted and held-out directions together (each held-out value predicted without it)" if hold
+             else "fitted directions")
     met = [c for c in chosen if choice.get("tolerance") is not None and
            (c["rel_hold"] if hold else c["rel_fit"]) > choice["tolerance"]]
     lines = [
@@ -190,11 +191,23 @@ def write_representation_report(folder, result: FitResult) -> Path:
         "| s | chosen |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for c in sorted(cands, key=lambda c: (c["family"], c["colour"], c["floats_per_texel"])):
+    def front(c):  # no candidate of its family at most as large with a lower score
+        same = [d for d in cands if (d["family"], d["colour"], d["clusters"]) == (c["family"], c["colour"], c["clusters"])]
+        key = "rel_all" if c.get("rel_all") is not None and np.isfinite(c["rel_all"]) else "rel_fit"
+        return not any(d["floats_per_texel"] <= c["floats_per_texel"] and d[key] < c[key] for d in same if d is not c)
+
+    shown = [c for c in cands if c.get("chosen") or front(c)]
+    lines[-2] = lines[-2].replace("| chosen |", "| score | chosen |")
+    lines[-1] = lines[-1] + "---|"
+    for c in sorted(shown, key=lambda c: (c["family"], c["colour"], c["floats_per_texel"])):
         h = f"{c['rel_hold']:.5f}" if c["rel_hold"] is not None and np.isfinite(c["rel_hold"]) else "–"
+        sc = c.get("rel_all")
+        sc = f"{sc:.5f}" if sc is not None and np.isfinite(sc) else f"{c['rel_fit']:.5f}"
         lines.append(f"| {c['label']} | {c['floats_per_texel']:.1f} | {c['texel_floats']:.0f} | {c['basis_floats']} "
-                     f"| {c['rel_fit']:.5f} | {h} | {c['seconds']:.1f} | {'**yes**' if c.get('chosen') else ''} |")
-    lines += ["", "Times are per family (every size of a family is scored in the same passes).", "",
+                     f"| {c['rel_fit']:.5f} | {h} | {c['seconds']:.1f} | {sc} | {'**yes**' if c.get('chosen') else ''} |")
+    lines += ["", f"{len(shown)} of {len(cands)} candidates shown: those no smaller candidate of the same family "
+              "beats (the full list is in params.zarr attrs.summary.candidates).  Times are per family (every "
+              "size of a family is scored in the same passes).", "",
               "## Candidates", "", "![candidates](candidates.png)", "", "## Maps", "", "![maps](maps.png)", ""]
     path = folder / "report.md"
     atomic_write_text(path, "\n".join(lines))

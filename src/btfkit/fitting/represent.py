@@ -9,22 +9,36 @@ smaller size scored in the same final pass):
   shared by R, G, B) or after colour decorrelation (``luma-chroma``: a
   basis for luminance and a smaller one for the two colour differences);
 * ``local``: texels clustered, one basis per cluster;
-* ``hybrid``: lobes, then a luma-chroma basis of what they leave.
+* ``hybrid``: lobes, then a luma-chroma basis of what they leave;
+* ``guided``: a factorization of the data whose interpolation between
+  directions is guided by lobes: value(ω) = g(ω) + Σ w·(s·H − g)(table),
+  with g the texel's lobes and w the viewer's interpolation weights.  At a
+  measured direction it is exactly s·H (the factorization's error); in
+  between, the analytic lobe carries the highlight that bilinear
+  interpolation of a table cannot place (a mirror peak lies between the
+  measured views of a held-out light).
 
 Size is counted in floats per texel with the shared bases counted per
 texel: coefficients (+ 1 cluster index) + lobe parameters + (floats of
 every table H) / texels.  Error is the relative RMSE over the whole
 material, ‖model − y‖ / ‖y‖ over valid values, on the fitted directions
 and, with a hold-out, on the held-out ones (interpolated as the viewer
-does).  The choice: with a ``budget`` the least error (held-out when there
-is a hold-out, else fitted) among candidates within it; with a
-``tolerance`` the fewest floats among candidates meeting it (on the same
-error); with both, the fewest floats meeting the tolerance within the
-budget.
+does).  The choice scores a candidate by its error over *every* measured
+pair, fitted and held-out together (each held-out value predicted by a
+representation that never saw it): the error a render at any measured
+direction would show.  With a ``budget`` the least score among candidates
+within it; with a ``tolerance`` the fewest floats among candidates whose
+score meets it; with both, the fewest floats meeting the tolerance within
+the budget.
+
+Each family is factorized once at its largest ranks; every rank below
+(and, for the two colour groups of ``luma-chroma``, every split between
+them) is scored in the same pass, so the choice sees the whole grid.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -39,14 +53,51 @@ from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner, mean_directions
 from .options import FitOptions
 
-__all__ = ["REPRESENTATIONS", "Candidate", "candidate_ladder", "lobe_floats", "choose", "fit_representation"]
+__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "fit_representation"]
 
-REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "auto")
+REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "guided", "auto")
 
 
 def lobe_floats(n_lobes: int, channels: int = 3) -> int:
     """ρ_d and ρ_s per channel, C (3) and n per lobe; ρ_d alone without lobes."""
     return channels + (channels + 4 * n_lobes if n_lobes else 0)
+
+
+def hybrid_lobe_floats(n_lobes: int) -> int:
+    """A hybrid's lobes: one grey ρ_s, C (3) and n per lobe (the diffuse
+    term and the colour are the basis's)."""
+    return 1 + 4 * n_lobes if n_lobes else 0
+
+
+#: guide variants of the guided family: name → (isotropic lobes, grey ρ_s)
+GUIDES = {"rgb": (False, False), "grey-iso": (True, True)}
+
+
+def guide_floats(n_lobes: int, variant: str = "rgb", channels: int = 3) -> int:
+    """A guided representation's lobes: ρ_s per channel (one grey value for
+    "grey-iso"), C (3; 2 when isotropic, C_x = C_y) and n per lobe."""
+    iso, grey = GUIDES[variant]
+    return ((1 if grey else channels) + (3 if iso else 4) * n_lobes) if n_lobes else 0
+
+
+def guide_lobes(params: LafortuneParams, variant: str = "rgb") -> LafortuneParams:
+    """The lobes that guide a factorization between directions: the fit's
+    lobes with ρ_d = 0 (a smooth diffuse term interpolates well; the basis
+    holds it at the measured directions), ρ_s grey for "grey-iso"."""
+    rho_s = np.asarray(params.rho_s, np.float64)
+    if GUIDES[variant][1]:
+        rho_s = np.broadcast_to(rho_s.mean(axis=-1, keepdims=True), rho_s.shape).copy()
+    return LafortuneParams(np.zeros_like(params.rho_d), rho_s, params.lobe_c, params.lobe_n)
+
+
+def hybrid_lobes(params: LafortuneParams) -> LafortuneParams:
+    """The lobes a hybrid keeps of a Lafortune fit: ρ_d = 0 and ρ_s grey
+    (the mean of the channels).  The basis then represents the diffuse
+    term, the colour and whatever the lobes miss, so the texel pays 1 + 4
+    floats per lobe instead of 6 + 4."""
+    grey = np.mean(np.asarray(params.rho_s, np.float64), axis=-1, keepdims=True)
+    return LafortuneParams(np.zeros_like(params.rho_d), np.broadcast_to(grey, np.shape(params.rho_s)).copy(),
+                           params.lobe_c, params.lobe_n)
 
 
 @dataclass
@@ -65,15 +116,33 @@ class Candidate:
     rel_hold: float = math.nan
     seconds: float = 0.0
     chosen: bool = False
+    #: the score of the choice: error over fitted and held-out pairs together
+    rel_all: float = math.nan
     #: errors against a noise-free truth (benchmarks only)
     truth_fit: float = math.nan
     truth_hold: float = math.nan
+    #: the ranks of the factorization the candidate uses ((0, …) for lobes alone)
+    grid_ranks: tuple = ()
+    #: the guide variant of a guided candidate (:data:`GUIDES`)
+    guide: str = ""
+    #: peak resident memory of the process tree while its family ran (benchmarks)
+    peak_rss: int = 0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Candidate":
+        names = {f.name for f in dataclasses.fields(cls)}
+        c = cls(**{k: v for k, v in d.items() if k in names})
+        c.ranks, c.grid_ranks = tuple(c.ranks), tuple(c.grid_ranks)
+        for k in ("rel_fit", "rel_hold", "rel_all", "truth_fit", "truth_hold"):
+            if getattr(c, k) is None:
+                setattr(c, k, math.nan)
+        return c
 
     @property
     def label(self) -> str:
         parts = [self.family]
         if self.lobes:
-            parts.append(f"{self.lobes} lobe{'s' if self.lobes > 1 else ''}")
+            parts.append(f"{self.lobes} {self.guide + ' ' if self.guide else ''}lobe{'s' if self.lobes > 1 else ''}")
         if self.ranks:
             parts.append(f"{self.colour} rank {'+'.join(map(str, self.ranks))}")
         if self.clusters > 1:
@@ -81,72 +150,97 @@ class Candidate:
         return " ".join(parts)
 
     def score(self) -> float:
-        """The error the choice uses: held-out when measured, else fitted."""
-        return self.rel_hold if np.isfinite(self.rel_hold) else self.rel_fit
+        """The error the choice uses: over fitted and held-out pairs together."""
+        return self.rel_all if np.isfinite(self.rel_all) else self.rel_fit
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["ranks"] = list(self.ranks)
+        d["grid_ranks"] = list(self.grid_ranks)
         d["label"] = self.label
         return d
 
 
-def candidate_ladder(colour: str, max_floats: float, texels: int, directions: int, *, lobes: int = 0,
-                     clusters: int = 1) -> list[tuple]:
-    """Rank tuples whose size reaches up to ``max_floats`` per texel, small
-    to large: rgb k = 1, 2, …; luma-chroma (k_Y, k_C) with k_C ≈ k_Y / 4
-    (colour differences vary less with direction), hybrids likewise."""
-    per_comp = directions * clusters / texels
-    base = lobe_floats(lobes) + (1 if clusters > 1 else 0)
-    out = []
-    for k in range(1, directions + 1):
-        if colour == "rgb":
-            ranks = (k,)
-            floats = base + 3 * k + k * per_comp
-        else:
-            kc = max(1, int(round(k / 4)))
-            ranks = (k, kc)
-            floats = base + k + 2 * kc + (k + kc) * per_comp
-        if floats > max_floats and out:
-            break
-        out.append(ranks)
-        if floats > max_floats:
-            break
-    return out
+def max_ranks(colour: str, max_floats: float, texels: int, directions: int, *, lobe_fl: int = 0,
+              clusters: int = 1) -> tuple:
+    """The largest ranks per colour group worth computing for a size of
+    ``max_floats`` per texel (the colour differences at most half of it)."""
+    per = directions * clusters / texels
+    room = max_floats - lobe_fl - (1 if clusters > 1 else 0)
+    if colour == "rgb":
+        return (max(1, int(room // (3 + per))),)
+    return (max(1, int(room // (1 + per))), max(1, int((room / 2) // (2 + per))))
 
 
-def _floats(colour, ranks, clusters, lobes, texels, directions) -> tuple[float, int]:
+def rank_grid(ranks: tuple) -> list[tuple]:
+    """Every rank tuple up to ``ranks`` (each group from 1; the colour
+    differences also from 0)."""
+    if len(ranks) == 1:
+        return [(k,) for k in range(1, ranks[0] + 1)]
+    return [(ky, kc) for ky in range(1, ranks[0] + 1) for kc in range(0, ranks[1] + 1)]
+
+
+def _floats(colour, ranks, clusters, lobe_fl, texels, directions) -> tuple[float, int]:
     groups = ((0, 1, 2),) if colour == "rgb" else ((0,), (1, 2))
-    tf = lobe_floats(lobes) + sum(len(g) * k for g, k in zip(groups, ranks)) + (1 if clusters > 1 else 0)
+    tf = lobe_fl + sum(len(g) * k for g, k in zip(groups, ranks)) + (1 if clusters > 1 else 0)
     bf = int(sum(ranks) * clusters * directions)
     return float(tf), bf
 
 
-def _scored(fr: FactorResult, family, lobes, seconds) -> list[Candidate]:
+def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = "", cap: float = math.inf
+            ) -> list[Candidate]:
+    """Candidates of one factorization: every rank tuple of ``grid``
+    (default :func:`rank_grid` of its ranks; the Lafortune family: rank 0)
+    of at most ``cap`` floats per texel."""
     texels = fr.cluster.size
     D = len(fr.view_dirs) * len(fr.light_dirs)
-    out = []
-    ss_fit, ss_hold = float(fr.ss_fit.sum()), float(fr.ss_hold.sum())
     n_cl = int(fr.cluster.max()) + 1
-    for i, ranks in enumerate(fr.candidates):
+    if family == "lafortune":
+        grid = [tuple(0 for _ in fr.ranks)]
+    out = []
+    for ranks in grid or rank_grid(fr.ranks):
         if family == "lafortune":
-            tf, bf = float(lobe_floats(lobes)), 0
-            ranks = ()
+            tf, bf, label_ranks, colour = float(lobe_floats(lobes)), 0, (), ""
         else:
-            tf, bf = _floats(fr.colour, ranks, n_cl, lobes, texels, D)
-        c = Candidate(family, fr.colour if ranks else "", tuple(ranks), n_cl, lobes, tf, bf, tf + bf / texels,
-                      math.sqrt(float(fr.err_fit[i].sum()) / ss_fit) if ss_fit > 0 else 0.0,
-                      math.sqrt(float(fr.err_hold[i].sum()) / ss_hold) if ss_hold > 0 else math.nan, seconds)
+            lobe_fl = guide_floats(lobes, guide) if family == "guided" else hybrid_lobe_floats(lobes)
+            tf, bf = _floats(fr.colour, ranks, n_cl, lobe_fl, texels, D)
+            label_ranks, colour = tuple(ranks), fr.colour
+        c = Candidate(family, colour, label_ranks, n_cl, lobes, tf, bf, tf + bf / texels,
+                      fr.rel_error(ranks, "fit"), fr.rel_error(ranks, "hold"), seconds)
+        c.rel_all = _combined(fr, ranks)
         if fr.truth:
-            tf_ss, th_ss = float(fr.truth["ss_fit"].sum()), float(fr.truth["ss_hold"].sum())
-            c.truth_fit = math.sqrt(float(fr.truth["err_fit"][i].sum()) / tf_ss) if tf_ss > 0 else 0.0
-            c.truth_hold = math.sqrt(float(fr.truth["err_hold"][i].sum()) / th_ss) if th_ss > 0 else math.nan
-        out.append(c)
+            c.truth_fit = fr.rel_error(ranks, "fit", True)
+            c.truth_hold = fr.rel_error(ranks, "hold", True)
+        c.grid_ranks = tuple(ranks)
+        c.guide = guide
+        if c.floats_per_texel <= cap + 1e-9 or family == "lafortune":
+            out.append(c)
     return out
 
 
+def _combined(fr: FactorResult, ranks) -> float:
+    """Relative error over fitted and held-out pairs together."""
+    ss = float(fr.ss_fit.sum() + fr.ss_hold.sum())
+    e = float(fr.error(ranks, "fit").sum()) + (float(fr.error(ranks, "hold").sum()) if fr.split.n_holdout_pairs else 0)
+    return math.sqrt(e / ss) if ss > 0 else 0.0
+
+
+#: scores within this relative margin of the best count as equal: a hold-out
+#: of a few directions does not resolve smaller differences, and among them
+#: the error on the fitted directions (where a render shows the table
+#: exactly) decides
+SCORE_MARGIN = 0.01
+
+
 def choose(candidates: list[Candidate], *, tolerance: float | None = None, budget: float | None = None) -> Candidate:
-    """The candidate picked by the rule of the module doc (ties: fewer floats)."""
+    """The candidate picked by the rule of the module doc.
+
+    Budget (or no target): among the candidates within the budget whose
+    score is within :data:`SCORE_MARGIN` of the least, the one of least
+    error on the fitted directions (then fewest floats).  Tolerance: the
+    fewest floats whose score meets it (then the lower score); when none
+    does, as without a target.
+    """
     pool = [c for c in candidates if budget is None or c.floats_per_texel <= budget + 1e-9]
     if not pool:
         smallest = min(candidates, key=lambda c: c.floats_per_texel)
@@ -156,7 +250,9 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
         ok = [c for c in pool if c.score() <= tolerance]
         if ok:
             return min(ok, key=lambda c: (c.floats_per_texel, c.score()))
-    return min(pool, key=lambda c: (c.score(), c.floats_per_texel))
+    best = min(c.score() for c in pool)
+    near = [c for c in pool if c.score() <= best * (1 + SCORE_MARGIN) + 1e-300]
+    return min(near, key=lambda c: (c.rel_fit, c.floats_per_texel))
 
 
 @dataclass
@@ -171,7 +267,8 @@ class _Family:
 def fit_representation(cube, out_path, *, representation: str = "auto", lobes: int = 1, colour: str | None = None,
                        ranks=None, clusters: int = 8, tolerance: float | None = None, budget: float | None = None,
                        holdout: float = 0.0, seed: int = 0, mode: str = "fast", workers: int | None = None,
-                       scheduler=None, progress=None, report: bool = True, families=None) -> FitResult:
+                       scheduler=None, progress=None, report: bool = True, families=None, cap: float | None = None,
+                       truth=None, monitor=None) -> FitResult:
     """Fit ``cube`` with one representation or choose among them.
 
     representation: one of :data:`REPRESENTATIONS` ("auto": every family);
@@ -181,7 +278,11 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
     a budget of 60 floats per texel bounds the ladders); holdout: fraction of
     views and lights held out; mode: of the lobe fits.  Writes the chosen
     representation to ``out_path`` with ``report.md`` listing every
-    candidate; ``progress(stage, done, total)``.
+    candidate; ``progress(stage, done, total)``.  Benchmarks: ``cap``
+    bounds the sizes tried (default the budget, else 60 floats per texel);
+    ``truth`` a noise-free cube the candidates are also scored against;
+    ``monitor()`` a context manager with ``.peak`` (bytes) around each
+    family, stored in the candidates.
     """
     t_start = time.perf_counter()
     if representation not in REPRESENTATIONS:
@@ -196,66 +297,107 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
     split = holdout_split(cube.n_views, cube.n_lights, holdout, seed)
     texels = cube.rows * cube.cols
     D = len(split.train_views) * len(split.train_lights)
-    cap = budget if budget is not None else 60.0
+    cap = cap if cap is not None else budget if budget is not None else 60.0
     say = progress or (lambda *a: None)
     with job_runner(workers, scheduler) as run:
-        common = dict(split=split, seed=seed, progress=progress, run=run)
+        common = dict(split=split, seed=seed, progress=progress, run=run, truth=None if truth is None else str(truth))
         return _fit_families(cube, out, representation, wanted_families=families, lobes=lobes, colour=colour,
                              ranks=ranks, clusters=clusters, tolerance=tolerance, budget=budget, holdout=holdout,
                              seed=seed, mode=mode, workers=workers, scheduler=scheduler, report=report,
-                             split=split, texels=texels, D=D, cap=cap, say=say, common=common, t_start=t_start)
+                             split=split, texels=texels, D=D, cap=cap, say=say, common=common, t_start=t_start,
+                             monitor=monitor)
 
 
 def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, ranks, clusters, tolerance, budget,
-                  holdout, seed, mode, workers, scheduler, report, split, texels, D, cap, say, common, t_start):
+                  holdout, seed, mode, workers, scheduler, report, split, texels, D, cap, say, common, t_start,
+                  monitor=None):
     families = wanted_families
-    wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid")}.get(
+    wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid", "guided")}.get(
         representation, (representation,))
     if colour is not None and colour not in ("rgb", "luma-chroma"):
         raise ConfigError(f"--colour {colour!r} is not rgb or luma-chroma")
 
-    def ladder(col, n_cl=1, n_lobes=0):
+    def top(col, n_cl=1, n_lobes=0, lobe_fl=0):
+        """(ranks to factorize at, grid of candidates or None for all)."""
         if ranks is not None:
             r = tuple(int(k) for k in ranks)
             need = 1 if col == "rgb" else 2
             if len(r) != need:
                 raise ConfigError(f"--rank {','.join(map(str, r))}: colour {col} needs {need} rank(s)")
-            return [r]
-        return candidate_ladder(col, cap, texels, D, lobes=n_lobes, clusters=n_cl)
+            return r, [r]
+        return max_ranks(col, cap, texels, D, lobe_fl=lobe_fl, clusters=n_cl), None
 
     fams: list[_Family] = []
     lobe_fit = None
-    if {"lafortune", "hybrid"} & set(wanted):
-        say("lafortune lobes", 0, 1)
-        t0 = time.perf_counter()
-        opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode=mode, holdout=holdout,
-                          holdout_seed=seed, seed=seed)
+    lobe_fits = {}
+    if {"lafortune", "hybrid", "guided"} & set(wanted):
         from .driver import fit_cube
 
-        lobe_fit = fit_cube(cube, out / "lobes", opts, workers=workers, scheduler=scheduler, report=False,
-                            progress=lambda done, total: say("lafortune lobes", done, total))
-        dt = time.perf_counter() - t0
-        fr = factorize_cube(cube, colour="rgb", candidates=[(0,)], params=lobe_fit.params, **common)
+        for iso in ((False, True) if "guided" in wanted else (False,)):
+            tag = "isotropic lobes" if iso else "lafortune lobes"
+            say(tag, 0, 1)
+            t0 = time.perf_counter()
+            opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode=mode, holdout=holdout,
+                              holdout_seed=seed, seed=seed, isotropic=iso)
+            lobe_fits[iso] = (fit_cube(cube, out / ("lobes-iso" if iso else "lobes"), opts, workers=workers,
+                                       scheduler=scheduler, report=False,
+                                       progress=lambda done, total, tag=tag: say(tag, done, total)),
+                              time.perf_counter() - t0)
+        lobe_fit, dt = lobe_fits[False]
+        fr = factorize_cube(cube, colour="rgb", ranks=(0,), params=lobe_fit.params, **common)
         fams.append(_Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", lobes, dt)))
+    guides = {}
+    if "guided" in wanted:
+        guides = {v: guide_lobes(lobe_fits[GUIDES[v][0]][0].params, v) for v in GUIDES}
     for name in wanted:
-        t0 = time.perf_counter()
-        if name in ("factorized", "factorized-rgb"):
-            col = colour or ("rgb" if name == "factorized-rgb" else "luma-chroma")
-            if name == "factorized-rgb" and colour is not None:
+        n_before = len(fams)
+        mon = monitor() if monitor is not None else None
+        if mon is not None:
+            mon.__enter__()
+        try:
+            t0 = time.perf_counter()
+            grid = None
+            if name in ("factorized", "factorized-rgb", "guided"):
+                if name == "guided" and "factorized" in wanted:
+                    continue  # scored with the factorized family's factorization
+                col = colour or ("rgb" if name == "factorized-rgb" else "luma-chroma")
+                if name == "factorized-rgb" and colour is not None:
+                    continue
+                top_ranks, grid = top(col)
+                use = guides if name != "factorized-rgb" else {}
+                fr = factorize_cube(cube, colour=col, ranks=top_ranks, guides=use, **common)
+                dt = time.perf_counter() - t0
+                if name != "guided":
+                    fams.append(_Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=cap)))
+                for v, g in use.items():  # the same factorization, its interpolation guided by lobes
+                    top_g = top(col, 1, lobes, guide_floats(lobes, v))[0] if ranks is None else top_ranks
+                    grid_g = grid or [r for r in rank_grid(top_ranks) if all(a <= b for a, b in zip(r, top_g))]
+                    fams.append(_Family("guided", fr.guided[v], g, lobe_fits[GUIDES[v][0]][0],
+                                        _scored(fr.guided[v], "guided", lobes, dt + lobe_fits[GUIDES[v][0]][1], grid_g,
+                                                guide=v, cap=cap)))
                 continue
-            fr = factorize_cube(cube, colour=col, candidates=ladder(col), **common)
-            fams.append(_Family("factorized", fr, None, None))
-        elif name == "local":
-            col = colour or "luma-chroma"
-            fr = factorize_cube(cube, colour=col, candidates=ladder(col, clusters), clusters=clusters, **common)
-            fams.append(_Family("local", fr, None, None))
-        elif name == "hybrid":
-            col = colour or "luma-chroma"
-            fr = factorize_cube(cube, colour=col, candidates=ladder(col, 1, lobes), params=lobe_fit.params, **common)
-            fams.append(_Family("hybrid", fr, lobe_fit.params, lobe_fit))
-        else:
-            continue
-        fams[-1].candidates = _scored(fr, fams[-1].name, lobes if name == "hybrid" else 0, time.perf_counter() - t0)
+            if name == "local":
+                col = colour or "luma-chroma"
+                top_ranks, grid = top(col, clusters)
+                fr = factorize_cube(cube, colour=col, ranks=top_ranks, clusters=clusters, **common)
+                fams.append(_Family("local", fr, None, None))
+            elif name == "hybrid":
+                col = colour or "luma-chroma"
+                top_ranks, grid = top(col, 1, lobes, hybrid_lobe_floats(lobes))
+                kept = hybrid_lobes(lobe_fit.params)
+                fr = factorize_cube(cube, colour=col, ranks=top_ranks, params=kept, **common)
+                fams.append(_Family("hybrid", fr, kept, lobe_fit))
+            else:
+                continue
+            fams[-1].candidates = _scored(fams[-1].fr, fams[-1].name, lobes if name == "hybrid" else 0,
+                                          time.perf_counter() - t0, grid, cap=cap)
+        finally:
+            if mon is not None:
+                mon.__exit__(None, None, None)
+                for f in fams[n_before:]:
+                    for c in f.candidates:
+                        c.peak_rss = mon.peak
+
     everything = [c for f in fams for c in f.candidates]
     best = choose(everything, tolerance=tolerance, budget=budget)
     best.chosen = True
@@ -274,14 +416,13 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
 def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, common, elapsed) -> FitResult:
     R, C = cube.rows, cube.cols
     fr = fam.fr
+    ranks = best.grid_ranks
+    term = None
     if best.ranks:
-        if tuple(best.ranks) != tuple(fr.candidates[-1]):  # the chosen size's own coefficients
+        if fr.partial and tuple(ranks) != tuple(fr.ranks):  # masked texels: their own least squares at these ranks
             fr = _refit(cube, fr, best, fam, common)
-        term = fr.term(best.ranks)
-    else:
-        term = None
-    i = fr.candidates.index(tuple(best.ranks)) if best.ranks else 0
-    err = fr.err_fit[i]
+        term = fr.term(ranks)
+    err = fr.error(ranks, "fit")
     n = np.maximum(fr.n_fit, 1)
     rmse = np.sqrt(err / n)
     rel = np.where(fr.ss_fit > 0, np.sqrt(err / np.where(fr.ss_fit > 0, fr.ss_fit, 1.0)), 0.0)
@@ -291,10 +432,10 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     else:
         params = LafortuneParams(np.zeros((R, C, 3)), np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)), np.zeros((R, C, 0)))
         maps = {"n_lobes": np.zeros((R, C), np.int8)}
-    model = {"lafortune": "lafortune", "factorized": "factorized", "local": "local", "hybrid": "hybrid"}[best.family]
+    model = best.family
     hold_rel = None
     if split.n_holdout_pairs:
-        e = fr.err_hold[i]
+        e = fr.error(ranks, "hold")
         hold_rel = np.where(fr.ss_hold > 0, np.sqrt(e / np.where(fr.ss_hold > 0, fr.ss_hold, 1.0)), 0.0)
     summary = {
         "median_rel_rmse": float(np.median(rel)),
@@ -319,6 +460,7 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
         "working_space": cube.attrs.get("working_space", "sRGB"),
         "model": model,
         "representation": best.label,
+        "guide": best.guide,
         "mode": choice["mode"] if fam.params is not None else "svd",
         "solver": "randomized-subspace-svd" if term is not None else "lafortune",
         "criterion": (f"tolerance {choice['tolerance']:g}" if choice["tolerance"] is not None else
@@ -330,10 +472,10 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     extra = {k: v for k, v in maps.items() if k in ("n_lobes", "isotropic", "status", "criterion", "n_valid")}
     result = FitResult(params, rmse, rel, attrs, extra, basis=term)
     write_fit(out, result)
-    if (out / "lobes").exists():  # the lobe fit's own folder: its maps are in the result now
-        import shutil
+    import shutil
 
-        shutil.rmtree(out / "lobes", ignore_errors=True)
+    for name in ("lobes", "lobes-iso"):  # the lobe fits' own folders: what is kept is in the result now
+        shutil.rmtree(out / name, ignore_errors=True)
     return result
 
 
@@ -341,25 +483,30 @@ def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common) -> Fac
     """The coefficients of a smaller size than the family's largest: one
     more pass on the same bases (least squares on masked texels)."""
     from .driver import _OPENED
-    from .factorize import TilePlan, _final, _holdout_bases
+    from .factorize import TilePlan, _final, _hold_weights, _holdout_bases
 
     tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
     split = fr.split
 
+    guided = fam.name == "guided"
+    weights = _hold_weights(cube, split) if guided and split.n_holdout_pairs else None
+
     def plan_of(t):
         r0, r1, c0, c1 = t
+        lobes = None if fam.params is None else fam.params[r0:r1, c0:c1]
         return TilePlan(fr.transform, fr.groups, split, cube.cos_included,
                         fr.cluster[r0:r1, c0:c1] if best.clusters > 1 else None,
-                        None if fam.params is None else fam.params[r0:r1, c0:c1])
+                        None if guided else lobes, None, {"g": lobes} if guided else None, weights)
 
-    bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, best.ranks)]
+    ranks = tuple(best.grid_ranks)
+    bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, ranks)]
     hold = _holdout_bases(bases, split, cube, fr.view_dirs, fr.light_dirs) if split.n_holdout_pairs else None
-    res = _final(cube, tiles, plan_of, bases, hold, [tuple(best.ranks)], common["run"], common.get("progress"),
-                 "coefficients")
+    res = _final(cube, tiles, plan_of, bases, hold, ranks, common["run"], common.get("progress"), "coefficients")
     _OPENED.clear()
-    return FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster,
-                        [tuple(best.ranks)], res["err_fit"], res["err_hold"], res["ss_fit"], res["ss_hold"],
-                        res["n_fit"], res["n_hold"], res["s"], fr.view_dirs, fr.light_dirs, fr.seconds)
+    return FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster, ranks,
+                        res["err_fit"], res.get("guided[g]_err_hold", res["err_hold"]) if guided else res["err_hold"],
+                        res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
+                        res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
 
 
 def table_directions(cube) -> tuple[np.ndarray, np.ndarray]:

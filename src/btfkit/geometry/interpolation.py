@@ -47,6 +47,7 @@ __all__ = [
     "build_lookup",
     "interpolation_weights",
     "interpolate_basis",
+    "pair_weights",
 ]
 
 LOOKUP_SIZE = 64
@@ -165,3 +166,20 @@ def interpolate_basis(h, lights: DirectionLookup, views: DirectionLookup, wi, wr
         for b in range(3):
             out += (lw[..., a] * vw[..., b])[..., None] * np.moveaxis(h[:, vi[..., b], li[..., a]], 0, -1)
     return out
+
+
+def pair_weights(lights: DirectionLookup, views: DirectionLookup, wi, wr):
+    """The interpolation of a (view, light) table at N direction pairs as a
+    sparse matrix (N, V·L) (scipy CSR, 9 weights a row): column v·L + l
+    weighs table entry [v, l].  ``interpolate_basis`` is ``W @ h.reshape(k,
+    V·L).T``; any other table over the same directions (a per-texel lobe
+    evaluated there, say) interpolates the same way."""
+    from scipy import sparse
+
+    li, lw = interpolation_weights(lights, np.reshape(wi, (-1, 3)))
+    vi, vw = interpolation_weights(views, np.reshape(wr, (-1, 3)))
+    n_l = len(lights.directions)
+    rows = np.repeat(np.arange(len(li)), 9)
+    cols = (vi[:, None, :] * n_l + li[:, :, None]).reshape(-1)  # [pair, a (light), b (view)]
+    vals = (lw[:, :, None] * vw[:, None, :]).reshape(-1)
+    return sparse.csr_matrix((vals, (rows, cols)), shape=(len(li), len(views.directions) * n_l))

@@ -11,7 +11,8 @@ identity for per-channel bases), channel j of group g is
 with c(x) the texel's cluster (0 for a single, global basis: Müller et
 al., "Compression and real-time rendering of measured BTFs using local
 PCA", VMV 2003, for clusters; the Bonn group's DFMF, which keeps one basis
-per decorrelated channel, for groups).  H is tabulated at the measured
+per decorrelated channel, for groups; btfkit's own colour spaces use an
+orthonormal transform).  H is tabulated at the measured
 view × light directions (``view_dirs``, ``light_dirs``) and evaluated
 between them by :mod:`btfkit.geometry.interpolation`, as the shaders do.
 
@@ -44,15 +45,20 @@ __all__ = [
 #: per-channel bases: no colour decorrelation
 IDENTITY = np.eye(3)
 
-#: Rec. 709 / sRGB luminance Y (ITU-R BT.709-6, Table 3 item 3.2) and two
-#: colour differences B − Y and R − Y (the YCbCr construction of BT.709,
-#: unscaled): rgb → (Y, B − Y, R − Y).  Most of a material's directional
-#: variation is in Y; the differences need fewer basis functions.
+#: An orthonormal opponent colour transform: an achromatic channel
+#: (R + G + B)/√3 and two colour differences (R − G)/√2 and
+#: (R + G − 2B)/√6 (the opponent axes of Ohta, Kanade & Sakai, "Color
+#: information for region segmentation", CGIP 13, 1980, normalised).  Most
+#: of a material's directional variation is achromatic, so the differences
+#: need fewer basis functions; and because the transform is orthonormal,
+#: the squared RGB error of a representation is the sum of its groups'
+#: errors, so every split of ranks between the groups is scored exactly
+#: from one factorization per group.
 LUMA_CHROMA = np.array([
-    [0.2126, 0.7152, 0.0722],
-    [-0.2126, -0.7152, 0.9278],
-    [0.7874, -0.7152, -0.0722],
-])
+    [1.0, 1.0, 1.0],
+    [1.0, -1.0, 0.0],
+    [1.0, 1.0, -2.0],
+]) / np.sqrt([[3.0], [2.0], [6.0]])
 
 #: colour space name → (transform, groups of decorrelated channels)
 COLOUR_SPACES = {
