@@ -213,24 +213,47 @@ def _tile_matrices(cube: BtfCube, tile, plan: TilePlan, *, guide: LafortuneParam
     return parts[0], parts[1]
 
 
+def _impute(m, valid, z) -> np.ndarray:
+    """Rows m (T, n, D) with each texel's masked columns filled from the
+    subspace z (D, l): the least-squares fit of its valid columns,
+    evaluated at the masked ones (one EM step for a low-rank fit with
+    missing data: Srebro & Jaakkola, "Weighted low-rank approximations",
+    ICML 2003).  Texels with too few valid columns keep zeros."""
+    partial = np.flatnonzero(~valid.all(axis=1))
+    if not partial.size:
+        return m
+    m = m.copy()
+    for t in partial:
+        ok = valid[t]
+        if ok.sum() < z.shape[1]:
+            continue
+        s = np.linalg.lstsq(z[ok], m[t][:, ok].T, rcond=None)[0]  # (l, n)
+        m[t][:, ~ok] = (z[~ok] @ s).T
+    return m
+
+
 def _power_job(args) -> list:
-    """Σ over the tile's rows of Yᵀ(Y Z) and (YZ)ᵀ(YZ), per group and cluster."""
+    """Σ over the tile's rows of Yᵀ(Y Z) and (YZ)ᵀ(YZ), per group and cluster
+    (masked samples imputed from ``fill``, the previous pass's leading Ritz
+    vectors, after the first pass)."""
     from .driver import _worker_cube
 
-    path, tile, plan, z = args
+    path, tile, plan, z, fill = args
     cube = _worker_cube(path)
-    (mats, _, _, _), _ = _tile_matrices(cube, tile, plan)
+    (mats, valid, _, _), _ = _tile_matrices(cube, tile, plan)
     cl = np.zeros(mats[0].shape[0], np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
     out = []
     for g, m in enumerate(mats):
         per = {}
         for c in np.unique(cl):
-            rows = m[cl == c].reshape(-1, m.shape[-1])
+            rows = cl == c
             zc = z[g][c]
-            yz = rows @ zc
-            per[int(c)] = ((rows.T @ yz).astype(np.float64), (yz.T @ yz).astype(np.float64))
+            mc = m[rows] if fill is None else _impute(m[rows], valid[rows], fill[g][c].astype(np.float32))
+            rows_m = mc.reshape(-1, m.shape[-1])
+            yz = rows_m @ zc.astype(np.float32)
+            per[int(c)] = ((rows_m.T @ yz).astype(np.float64), (yz.T @ yz).astype(np.float64))
         out.append(per)
-    return [tuple(tile), out]
+    return [tuple(tile), out, int(np.count_nonzero(~valid.all(axis=1)))]
 
 
 def _coefficients(m, valid, h):
@@ -270,7 +293,8 @@ def _errors_by_rank(y, valid, s, h, explicit, s_of_k):
         g = h @ h.T
         cross = np.einsum("tnj,kj->tnk", sf, np.tril(g, -1))
         inc = np.einsum("tnk,tnk->tk", sf, 2.0 * cross + np.diag(g) * sf) - 2.0 * np.einsum("tnk,tnk->tk", sf, a)
-        out[1:, fast] = yy[fast] + np.cumsum(inc, axis=1).T
+        # (cancellation leaves at most ~1e-16·‖y‖² of rounding: an error below it is 0)
+        out[1:, fast] = np.maximum(yy[fast] + np.cumsum(inc, axis=1).T, 0.0)
     slow = np.flatnonzero(~fast)
     if slow.size:
         for k in range(1, K + 1):
@@ -402,39 +426,60 @@ def _orth(a) -> np.ndarray:
     return q
 
 
-def _subspace(cube, tiles, plan_of, z0, passes, run, progress, label):
+#: passes of the subspace iteration when some samples are masked (each one
+#: EM step filling them; measured on a rank-2 cube with 10 % of its samples
+#: masked: the error at them falls from 9 % of the peak after 3 passes to
+#: 0.3 % after 6 and 0.02 % after 10)
+MASKED_PASSES = 6
+
+
+def _ritz(z, gram):
+    """Rayleigh–Ritz on the subspace z (D, l) with zᵀ YᵀY z = gram: (Ritz
+    vectors as rows (l, D), largest first, signs fixed so that equal inputs
+    give equal outputs on any LAPACK; singular values)."""
+    lam, u = np.linalg.eigh((gram + gram.T) / 2)
+    order = np.argsort(lam)[::-1]
+    h = (z @ u[:, order]).T
+    lead = np.argmax(np.abs(h), axis=1)
+    h *= np.sign(h[np.arange(len(h)), lead])[:, None]
+    return h, np.sqrt(np.maximum(lam[order], 0.0))
+
+
+def _subspace(cube, tiles, plan_of, z0, ks, passes, run, progress, label):
     """Subspace iteration: ``passes`` passes from z0 [group][cluster] (D, l);
-    returns (bases [group][cluster] (l, D) by Rayleigh–Ritz, σ)."""
+    returns (bases [group][cluster] (l, D) by Rayleigh–Ritz, σ).  From the
+    second pass on, masked samples are imputed from the previous pass's k
+    leading Ritz vectors (``ks`` per group): an EM step per pass."""
     z = [[_orth(zc) for zc in zg] for zg in z0]
-    for p in range(passes):
-        jobs = [(str(cube.path), t, plan_of(t), z) for t in tiles]
+    fill = None
+    p = 0
+    while p < passes:
+        jobs = [(str(cube.path), t, plan_of(t), z, fill) for t in tiles]
         acc_w = [[np.zeros_like(zc) for zc in zg] for zg in z]
         acc_g = [[np.zeros((zc.shape[1],) * 2) for zc in zg] for zg in z]
         results = {}
-        for tile, out in run(_power_job, jobs):
+        partial = 0
+        for tile, out, n_partial in run(_power_job, jobs):
             results[tuple(tile)] = out
+            partial += n_partial
             if progress:
                 progress(f"{label}: pass {p + 1}/{passes}", len(results), len(tiles))
+        if p == 0 and partial:  # masked samples: EM needs more passes to fill them (linear convergence)
+            passes = max(passes, MASKED_PASSES)
         for t in tiles:  # a fixed order: the same sums wherever tiles ran
             for g, per in enumerate(results[tuple(t)]):
                 for c, (w, gram) in per.items():
                     acc_w[g][c] += w
                     acc_g[g][c] += gram
         if p < passes - 1:
+            fill = [[_ritz(zc, gc)[0][:max(k, 1)].T for zc, gc in zip(zg, gg)] for zg, gg, k in zip(z, acc_g, ks)]
             z = [[_orth(w) for w in wg] for wg in acc_w]
+        p += 1
     bases, sing = [], []
-    for g in range(len(z)):
-        bg, sg = [], []
-        for c in range(len(z[g])):
-            lam, u = np.linalg.eigh((acc_g[g][c] + acc_g[g][c].T) / 2)
-            order = np.argsort(lam)[::-1]
-            h = (z[g][c] @ u[:, order]).T
-            lead = np.argmax(np.abs(h), axis=1)  # signs fixed: the same output on any LAPACK
-            h *= np.sign(h[np.arange(len(h)), lead])[:, None]
-            bg.append(h)
-            sg.append(np.sqrt(np.maximum(lam[order], 0.0)))
-        bases.append(bg)
-        sing.append(sg)
+    for zg, gg in zip(z, acc_g):
+        pairs = [_ritz(zc, gc) for zc, gc in zip(zg, gg)]
+        bases.append([h for h, _ in pairs])
+        sing.append([s for _, s in pairs])
     return bases, sing
 
 
@@ -468,7 +513,7 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
     ranks: the largest rank per colour group; every smaller one is scored
     in the same passes (:meth:`FactorResult.error`).  clusters > 1: local
     bases (texels clustered on their global coefficients at
-    ``cluster_rank``, default the largest rank).  split: held-out
+    ``cluster_rank``, default max(4, twice the largest rank)).  split: held-out
     directions (default none).  params: a Lafortune fit (texel shape (rows,
     cols)) to subtract first (hybrids).  passes: subspace iterations (each
     one read of the cube).  truth: a cube path whose values the errors are
@@ -526,10 +571,11 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
     cluster_map = None
     n_cl = 1
     if clusters > 1:
-        k_c = cluster_rank or max(kmax)
+        k_c = cluster_rank or max(4, 2 * max(kmax))  # clusters found in a richer global basis than each keeps
         ranks_c = [min(k_c, D)] * len(groups)
         t0 = time.perf_counter()
-        bases, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), passes, run, progress, "global basis")
+        bases, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), ranks_c, passes, run, progress,
+                             "global basis")
         res = _final(cube, tiles, plan_for(None, False), bases, None, ranks_c, run, progress, "global coefficients")
         feats = np.concatenate([s.reshape(cube.rows * cube.cols, -1) for s in res["s"]], axis=1)
         cluster_map = _kmeans(feats, clusters, seed).reshape(cube.rows, cube.cols)
@@ -540,8 +586,8 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
         bases = [[np.zeros((0, D))] for _ in groups]
         sing = [[np.zeros(0)] for _ in groups]
     else:
-        bases, sing = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), passes, run, progress,
-                                "basis")
+        bases, sing = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), kmax, passes, run,
+                                progress, "basis")
     seconds["basis"] = time.perf_counter() - t0
     view_dirs = mean_directions(cube.view_dirs)[split.views]
     light_dirs = mean_directions(cube.light_dirs)[split.lights]

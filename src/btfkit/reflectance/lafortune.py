@@ -157,7 +157,7 @@ def _lobe_sum(params: LafortuneParams, wi, wr):
         v = lobe_value(params.lobe_c[..., j, :], params.lobe_n[..., j], wi, wr)
         out = v if out is None else out + v
     if out is None:
-        shape = np.broadcast_shapes(np.shape(wi)[:-1], np.shape(params.rho_d)[:-1])
+        shape = np.broadcast_shapes(np.shape(wi)[:-1], np.shape(wr)[:-1], np.shape(params.rho_d)[:-1])
         out = np.zeros(shape, dtype=np.result_type(wi, params.rho_d))
     return out
 

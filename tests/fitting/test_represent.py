@@ -1,0 +1,167 @@
+"""Choosing a representation: the known-best candidate on constructed cubes,
+the rules of the choice, the fit folder and report it writes, the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from btfkit.errors import ConfigError
+from btfkit.fitting.represent import Candidate, choose, fit_representation, max_ranks, rank_grid
+from btfkit.fitting.synthetic import render_cube
+from btfkit.geometry import bonn81
+from btfkit.reflectance import LafortuneParams
+from btfkit.store.cube import write_cube
+from btfkit.store.fit import read_fit
+
+DIRS = bonn81().vectors[::4]
+R, C = 8, 6
+
+
+def _cube(path, values):
+    V, L = values.shape[:2]
+    vd = np.broadcast_to(np.asarray(DIRS, np.float32)[:, None, None], (V, R, C, 3))
+    ld = np.broadcast_to(np.asarray(DIRS, np.float32)[:, None, None], (L, R, C, 3))
+    attrs = {"working_space": "sRGB", "cos_included": True, "pitch_m": 1e-4, "source": "test"}
+    return write_cube(path, values.astype(np.float32), np.zeros(values.shape[:4], np.uint8),
+                      np.ascontiguousarray(vd), np.ascontiguousarray(ld), attrs, tile=4)
+
+
+def test_rank_grid_and_max_ranks():
+    assert rank_grid((3,)) == [(1,), (2,), (3,)]
+    assert (2, 0) in rank_grid((2, 1)) and (1, 1) in rank_grid((2, 1)) and len(rank_grid((2, 1))) == 4
+    # rgb: 3 coefficients and D/T basis floats per rank
+    assert max_ranks("rgb", 30, texels=100, directions=100) == (7,)
+    ky, kc = max_ranks("luma-chroma", 30, texels=100, directions=100)
+    assert ky == 15 and kc == 5  # the colour differences get at most half the budget
+
+
+def test_choose_rules():
+    a = Candidate("factorized", "rgb", (2,), floats_per_texel=10, rel_fit=0.02, rel_all=0.10)
+    b = Candidate("guided", "luma-chroma", (2, 1), lobes=1, floats_per_texel=20, rel_fit=0.01, rel_all=0.0500)
+    c = Candidate("guided", "luma-chroma", (4, 1), lobes=1, floats_per_texel=25, rel_fit=0.001, rel_all=0.0502)
+    d = Candidate("lafortune", lobes=1, floats_per_texel=10, rel_fit=0.2, rel_all=0.2)
+    cands = [a, b, c, d]
+    assert choose(cands, budget=12) is a  # the least score within the budget
+    # scores within 1 % of the best: the lower fitted error decides
+    assert choose(cands, budget=30) is c
+    assert choose(cands, tolerance=0.06) is b  # fewest floats meeting the tolerance
+    assert choose(cands, tolerance=1e-9, budget=12) is a  # nothing meets it: as without a target
+    with pytest.raises(ConfigError, match="no representation fits in 5"):
+        choose(cands, budget=5)
+
+
+def test_exact_low_rank_cube_chooses_the_smallest_exact_factorization(tmp_path):
+    """A cube that is exactly rank 2 per channel with grey bases: the
+    tolerance picks the fewest floats that reproduce it, a factorization
+    of total rank 2, not a bigger one and not lobes."""
+    rng = np.random.default_rng(0)
+    V = L = len(DIRS)
+    h = np.abs(rng.normal(size=(2, V, L)))
+    s = rng.uniform(0.2, 1.0, size=(R, C, 3, 2))
+    values = np.einsum("rcnk,kvl->vlrcn", s, h)
+    cube = _cube(tmp_path / "c.zarr", values)
+    res = fit_representation(cube, tmp_path / "fit", representation="auto", tolerance=1e-4, workers=1,
+                             clusters=2)
+    s_ = res.attrs["summary"]
+    assert res.model == "factorized"
+    assert sum(res.basis.ranks) == 2
+    assert s_["rel_rmse"] <= 1e-4
+    # nothing smaller met it
+    smaller = [c for c in s_["candidates"] if c["floats_per_texel"] < s_["floats_per_texel"]]
+    assert smaller and all(c["rel_fit"] > 1e-4 for c in smaller)
+    report = (tmp_path / "fit" / "report.md").read_text()
+    assert "Chosen: **factorized" in report and "candidates.png" in report
+    assert (tmp_path / "fit" / "candidates.png").stat().st_size > 0
+    back = read_fit(tmp_path / "fit")
+    assert back.model == "factorized" and back.basis.rank == 2
+
+
+def test_lafortune_cube_chooses_lobes_with_a_budget(tmp_path):
+    """Few texels make every shared basis expensive per texel, and the cube
+    is one lobe exactly: within 12 floats per texel the lobes win."""
+    rng = np.random.default_rng(1)
+    n = rng.uniform(5, 40, (R, C, 1))
+    # lobe albedo a = ρ_s·2π/(n + 2) within the fit's energy bound (a ≤ 1)
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (R, C, 3)), rng.uniform(0.2, 0.8, (R, C, 3)) * (n + 2) / (2 * np.pi),
+                        np.broadcast_to([-1.0, -1.0, 1.0], (R, C, 1, 3)).copy(), n)
+    cube = render_cube(tmp_path / "c.zarr", p, DIRS, DIRS, noise_rel=0.001, tile=4)
+    res = fit_representation(cube, tmp_path / "fit", representation="auto", budget=12, holdout=0.15, workers=1,
+                             clusters=2)
+    assert res.model == "lafortune"
+    assert res.attrs["summary"]["floats_per_texel"] == 10
+    assert res.attrs["summary"]["rel_rmse"] < 0.01
+    assert res.attrs["summary"]["holdout_views"]  # the hold-out is recorded
+
+
+def test_local_cube_chooses_local_bases(tmp_path):
+    """Two texel populations, each exactly rank 1 on its own basis: two
+    local bases of rank 1 reproduce it with fewer floats than a global
+    basis of rank 2 when the texels outnumber the directions."""
+    rng = np.random.default_rng(2)
+    V = L = len(DIRS)
+    h = np.abs(rng.normal(size=(2, V, L)))
+    s = rng.uniform(0.5, 1.5, size=(R, C, 3))
+    left = (np.arange(C) < C // 2)[None, :, None]
+    vals = np.where(left[..., None, None], s[..., None, None] * h[0], s[..., None, None] * h[1])
+    values = np.moveaxis(vals, (0, 1, 2), (2, 3, 4))
+    cube = _cube(tmp_path / "c.zarr", values)
+    res = fit_representation(cube, tmp_path / "fit", representation="local", colour="rgb", ranks=(1,), clusters=2,
+                             workers=1)
+    assert res.model == "local" and res.basis.n_clusters == 2
+    assert res.attrs["summary"]["rel_rmse"] < 1e-4
+
+
+def test_no_lobes_everywhere(tmp_path):
+    """--lobes 0: lobe fits are diffuse only, hybrids and guides carry no
+    lobe, and every family still runs."""
+    rng = np.random.default_rng(3)
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (R, C, 3)), np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)),
+                        np.zeros((R, C, 0)))
+    cube = render_cube(tmp_path / "c.zarr", p, DIRS, DIRS, noise_rel=0.001, tile=4)
+    res = fit_representation(cube, tmp_path / "fit", representation="auto", lobes=0, budget=20, holdout=0.1,
+                             workers=1, clusters=2)
+    fams = {c["family"] for c in res.attrs["summary"]["candidates"]}
+    assert {"lafortune", "factorized", "local", "hybrid", "guided"} <= fams
+    assert read_fit(tmp_path / "fit").params.n_lobes == 0
+
+
+def _btfkit(*args):
+    return subprocess.run([sys.executable, "-m", "btfkit", *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_cli_budget_holdout_and_errors(tmp_path):
+    rng = np.random.default_rng(4)
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (R, C, 3)), rng.uniform(0.5, 2.0, (R, C, 3)),
+                        np.broadcast_to([-1.0, -1.0, 1.0], (R, C, 1, 3)).copy(), rng.uniform(5, 40, (R, C, 1)))
+    cube = tmp_path / "c.zarr"
+    render_cube(cube, p, DIRS, DIRS, noise_rel=0.01, tile=4)
+    r = _btfkit("--quiet", "fit", cube, "--out", tmp_path / "f", "--budget", "40", "--holdout", "0.1",
+                "--workers", "1", "--basis-clusters", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert s["floats_per_texel"] <= 40 and s["chosen"] and s["candidates"]
+    r = _btfkit("fit", cube, "--out", tmp_path / "g", "--representation", "factorized", "--colour", "luma-chroma",
+                "--rank", "3", "--workers", "1")
+    assert r.returncode != 0 and "needs 2 rank(s)" in r.stderr and "Traceback" not in r.stderr
+    r = _btfkit("fit", cube, "--out", tmp_path / "g", "--budget", "1", "--workers", "1")
+    assert r.returncode != 0 and "no representation fits in 1 floats per texel" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_lobe_fit_holdout_masks_exactly_the_held_out_pairs(tmp_path):
+    from btfkit.fitting.driver import fit_cube
+    from btfkit.fitting.factorize import holdout_split
+    from btfkit.fitting.options import FitOptions
+
+    rng = np.random.default_rng(5)
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (R, C, 3)), rng.uniform(0.5, 2.0, (R, C, 3)),
+                        np.broadcast_to([-1.0, -1.0, 1.0], (R, C, 1, 3)).copy(), rng.uniform(5, 40, (R, C, 1)))
+    cube = render_cube(tmp_path / "c.zarr", p, DIRS, DIRS, tile=4)
+    res = fit_cube(cube, tmp_path / "f", FitOptions(mode="fast", holdout=0.2, holdout_seed=3), workers=1,
+                   report=False)
+    split = holdout_split(len(DIRS), len(DIRS), 0.2, 3)
+    assert np.all(res.maps["n_valid"] == len(split.train_views) * len(split.train_lights))
