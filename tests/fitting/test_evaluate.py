@@ -13,7 +13,9 @@ import zarr
 from btfkit.cli.main import main
 from btfkit.errors import DataError
 from btfkit.fitting import FitOptions, fit_cube
-from btfkit.fitting.evaluate import Evaluator, evaluate, evaluate_at_table, reconstruct, table_directions
+from btfkit.fitting.evaluate import (
+    Evaluator, directions_named, evaluate, evaluate_at_table, reconstruct, table_directions,
+)
 from btfkit.fitting.synthetic import render_cube
 from btfkit.geometry import bonn81, spherical_to_vector
 from btfkit.reflectance import LafortuneParams, btf_value
@@ -265,3 +267,169 @@ def test_a_residual_stored_without_tables_takes_the_source_cubes(tmp_path):
     (tmp_path / "cube.zarr").rename(tmp_path / "gone.zarr")
     with pytest.raises(DataError, match="no direction tables"):
         evaluate_at_table(fit)
+
+
+# --- guided: the lobes guide the interpolation of a factorization of the data ---------------
+
+
+def guide_params(rng, rho_s=None):
+    """One lobe C = (−1, −1, 1), n = 50 (a mirror peak narrower than the
+    table's spacing), ρ_d = 0 as the guided fits store it."""
+    c = np.broadcast_to(np.array([-1.0, -1.0, 1.0]), (R, C, 1, 3)).copy()
+    rho_s = rng.uniform(0.2, 1.0, (R, C, 3)) if rho_s is None else rho_s
+    return LafortuneParams(np.zeros((R, C, 3)), rho_s, c, np.full((R, C, 1), 50.0))
+
+
+@pytest.fixture
+def guided(tmp_path):
+    rng = np.random.default_rng(13)
+    return stored(tmp_path / "guided", guide_params(rng), factorized_basis(rng, 1, ranks=(3, 2)), "guided")
+
+
+def guided_by_loop(fit, views, lights):
+    """The guided value from its formula, one texel and one direction pair
+    at a time: g(ω) + Σ_a Σ_b w_a(ω_i) w_b(ω_r) [(s·H)[v_b, l_a] − g(L_a, V_b)],
+    0 for a light below the horizon when the cube includes cos θ_i."""
+    from btfkit.geometry.interpolation import build_lookup, interpolation_weights
+
+    b = fit.basis
+    table = table_values(b)  # (V, L, R, C, 3): (s·H) at the table pairs
+    light_lookup, view_lookup = build_lookup(b.light_dirs), build_lookup(b.view_dirs)
+    out = np.zeros((len(views), len(lights), R, C, 3))
+    for j, wi in enumerate(lights):
+        li, lw = interpolation_weights(light_lookup, wi)
+        for i, wr in enumerate(views):
+            vi, vw = interpolation_weights(view_lookup, wr)
+            for r in range(R):
+                for c in range(C):
+                    p = fit.params[r, c]
+                    value = btf_value(p, wi, wr, cos_included=fit.cos_included)
+                    for a in range(3):
+                        for q in range(3):
+                            la, vb = b.light_dirs[li[a]], b.view_dirs[vi[q]]
+                            g_table = btf_value(p, la, vb, cos_included=fit.cos_included)
+                            value = value + lw[a] * vw[q] * (table[vi[q], li[a], r, c] - g_table)
+                    out[i, j, r, c] = value if (wi[2] > 0 or not fit.cos_included) else 0.0
+    return out
+
+
+def test_guided_at_the_table_is_the_table(guided, tmp_path):
+    fit = guided
+    assert fit.model == "guided" and fit.params.n_lobes == 1 and not fit.params.rho_d.any()
+    np.testing.assert_array_equal(evaluate_at_table(fit), table_values(fit.basis))
+    np.testing.assert_array_equal(evaluate(fit, VIEWS, LIGHTS), table_values(fit.basis))  # float64 directions
+    # the lobes are really there (they cancel only at the table)
+    assert np.abs(lobes(fit, fit.basis.view_dirs, fit.basis.light_dirs)).max() > 0.1
+    vi, li = [5, 0, 20], [26, 3]
+    np.testing.assert_array_equal(evaluate(fit, VIEWS[vi], LIGHTS[li]), table_values(fit.basis, views=vi, lights=li))
+
+
+def test_guided_between_the_table_is_its_formula(guided):
+    fit = guided
+    views, lights = off_table(4, 21), off_table(5, 22)
+    # mirror pairs, where the lobe peaks, and table directions on one axis
+    mirror = lights[:2] * np.array([-1.0, -1.0, 1.0])
+    # (as stored, float32: the loop's g(ω) and g(table) then see the same directions)
+    views = np.concatenate([views, mirror, fit.basis.view_dirs[[0, 7]]])
+    lights = np.concatenate([lights, fit.basis.light_dirs[[2]], [[0.6, 0.0, -0.8]]])  # and one below the horizon
+    got = evaluate(fit, views, lights)
+    want = guided_by_loop(fit, views, lights)
+    # table pairs inside the mixed request are the table (the formula's weights there are (1, 0, 0) up to the
+    # rounding of the stored directions, as evaluate matches them: MATCH_TOLERANCE)
+    np.testing.assert_array_equal(got[-2:, -2], table_values(fit.basis, views=[0, 7], lights=[2])[:, 0])
+    np.testing.assert_allclose(got[-2:, -2], want[-2:, -2], rtol=1e-6, atol=1e-6)
+    between = np.ones(got.shape[:2], bool)
+    between[-2:, -2] = False
+    np.testing.assert_allclose(got[between], want[between], rtol=1e-12, atol=1e-13)
+    assert not got[:, -1].any()  # below the horizon: nothing, as for the basis term
+    # not the hybrid's sum: the correction is really applied
+    plain = lobes(fit, views, lights) + interpolated_values(fit.basis, views, lights)
+    assert np.abs(got - plain)[:, :-1].max() > 0.1
+    # blocks of rows and a subset of texels give the same
+    ev = Evaluator(fit, views, lights, block_bytes=1)
+    assert ev.block_rows(C) == 1
+    np.testing.assert_array_equal(ev(slice(1, 4), slice(2, 5)), got[:, :, 1:4, 2:5])
+
+
+def test_guided_without_cos_included_is_its_formula_below_the_horizon(guided, tmp_path):
+    fit = stored(tmp_path / "nocos", guided.params, guided.basis, "guided", cos_included=False)
+    views, lights = off_table(3, 23), np.array([[0.6, 0.0, -0.8], [0.0, 0.28, 0.96]])
+    got = evaluate(fit, views, lights)
+    np.testing.assert_allclose(got, guided_by_loop(fit, views, lights), rtol=1e-12, atol=1e-13)
+    assert np.abs(got[:, 0]).max() > 0
+
+
+def test_guided_reproduces_the_peak_that_plain_interpolation_misses(tmp_path):
+    """A BTF that is a narrow lobe plus a diffuse term, tabulated at the
+    fit's directions as an exact rank-2 basis (the lobe's shape and cos θ_i,
+    per-channel coefficients ρ_s and ρ_d).  Between table directions a
+    factorized fit of it interpolates the table and misses the mirror peak;
+    guided by the lobe, only the smooth diffuse term is interpolated."""
+    from btfkit.reflectance.basis import IDENTITY
+
+    rng = np.random.default_rng(17)
+    rho_s = rng.uniform(0.5, 1.0, (R, C, 3))
+    rho_d = rng.uniform(0.05, 0.2, (R, C, 3))
+    g = guide_params(rng, rho_s)
+    unit = LafortuneParams(np.zeros(3), np.ones(3), g.lobe_c[0, 0], g.lobe_n[0, 0])
+    shape = btf_value(unit, LIGHTS[None], VIEWS[:, None])[..., 0]  # (V, L): the lobe with ρ_s = 1, cos θ_i
+    cos_i = np.broadcast_to(LIGHTS[None, :, 2], shape.shape)
+    h = [np.stack([shape, cos_i])[None]]  # (1 cluster, 2, V, L)
+    s = [np.stack([rho_s, rho_d], axis=-1)]  # (R, C, 3, 2)
+    basis = BasisTerm(IDENTITY, ((0, 1, 2),), h, s, np.zeros((R, C), np.int32), VIEWS, LIGHTS)
+    guided = stored(tmp_path / "guided", g, basis, "guided")
+    plain = stored(tmp_path / "factorized", zero_params(), basis, "factorized")
+
+    def truth(views, lights):  # (V', L', R, C, 3): the lobe and the diffuse term, cos θ_i included
+        diffuse = FitResult(LafortuneParams(rho_d, np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)), np.zeros((R, C, 0))),
+                            None, None, ATTRS)
+        return lobes(guided, views, lights) + lobes(diffuse, views, lights)
+
+    # the table is the truth at the table
+    np.testing.assert_allclose(evaluate_at_table(guided), truth(guided.basis.view_dirs, guided.basis.light_dirs),
+                               rtol=2e-5, atol=1e-7)  # (H and the directions stored as float32, n = 50)
+    lights = spherical_to_vector(np.deg2rad([22.0, 37.0, 52.0]), np.deg2rad([10.0, 200.0, 100.0]))
+    views = lights * np.array([-1.0, -1.0, 1.0])  # the mirror directions: the lobe's peak
+    peak = truth(views, lights)
+    diag = (np.arange(3), np.arange(3))
+    want, got_g, got_p = peak[diag], evaluate(guided, views, lights)[diag], evaluate(plain, views, lights)[diag]
+    top = want.max()
+    assert np.all(np.abs(got_g - want) < 0.05 * want)  # the peak, up to the diffuse term's interpolation
+    assert np.abs(got_p - want).max() > 0.3 * top  # the table's interpolation misses it
+    assert np.median(np.abs(got_p - want) / np.maximum(np.abs(got_g - want), 1e-12)) > 10
+
+
+def test_a_guided_fit_evaluates_to_the_errors_the_fitting_reported(tmp_path):
+    """fit_representation's guided candidate with held-out directions: the
+    fit it writes, evaluated here at every cube direction, has the error
+    the engine reported at the fitted pairs (the table) and at the
+    held-out ones (the guided interpolation of the fitted table)."""
+    from btfkit.fitting.represent import fit_representation
+
+    rows = cols = 6
+    rng = np.random.default_rng(4)
+    # two lobes, the second retro-reflective: one lobe cannot fit it, the guided factorization can
+    c = np.broadcast_to(np.array([[-1.0, -1.0, 1.0], [0.8, 0.8, 0.8]]), (rows, cols, 2, 3)).copy()
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (rows, cols, 3)), rng.uniform(0.5, 2.0, (rows, cols, 3)), c,
+                        np.stack([rng.uniform(20, 60, (rows, cols)), np.full((rows, cols), 3.0)], -1))
+    dirs = bonn81().vectors[::3]
+    cube = render_cube(tmp_path / "c.zarr", p, dirs, dirs, tile=3)
+    res = fit_representation(cube, tmp_path / "fit", representation="guided", ranks=(4, 2), holdout=0.2,
+                             workers=1, report=False, budget=1e4, cap=1e4)
+    assert res.model == "guided"
+    chosen = next(c for c in res.attrs["summary"]["candidates"] if c["chosen"])
+    fit = read_fit(tmp_path / "fit")
+    assert fit.model == "guided" and len(fit.basis.view_dirs) < len(dirs)  # the table: the fitted directions
+    views, lights = directions_named(fit, str(cube.path))  # every direction of the cube, as the engine sees them
+    value = evaluate(fit, views, lights)
+    y = np.asarray(cube.data[...], np.float64)
+    hold = np.zeros((len(views), len(lights)), bool)
+    hold[res.attrs["summary"]["holdout_views"], :] = True
+    hold[:, res.attrs["summary"]["holdout_lights"]] = True
+
+    def rel(sel):
+        return np.sqrt(np.sum((value[sel] - y[sel]) ** 2) / np.sum(y[sel] ** 2))
+
+    assert chosen["rel_hold"] > 5 * chosen["rel_fit"] > 0  # the two differ: each is really checked
+    np.testing.assert_allclose(rel(~hold), chosen["rel_fit"], rtol=1e-4)
+    np.testing.assert_allclose(rel(hold), chosen["rel_hold"], rtol=1e-4)

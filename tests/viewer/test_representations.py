@@ -1,16 +1,19 @@
 """Every representation a fit holds, drawn by the shaders: factorized and
-local (clustered) bases without lobes, hybrids of lobes and a basis, the
+local (clustered) bases without lobes, hybrids of lobes and a basis,
+guided fits (a factorization whose interpolation the lobes guide), the
 rank limit, and refusal of bases the GPU cannot hold.
 
 Fits are built by hand (8 × 8 texels, every 6th Bonn 81 direction as views
 and lights, the luma-chroma transform with groups (Y), (B − Y, R − Y)),
 written with ``write_fit`` and loaded with ``load_material``; the CPU
 reference is :func:`btfkit.reflectance.basis.interpolated_values` of the
-basis as stored.
+basis as stored; for a guided fit :func:`btfkit.fitting.evaluate.evaluate`
+and its per-texel form in ``btfkit.viewer.residual``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -21,6 +24,7 @@ import numpy as np
 import pytest
 
 from btfkit.errors import DataError, FormatError
+from btfkit.fitting.evaluate import evaluate
 from btfkit.geometry import bonn81, spherical_to_vector
 from btfkit.reflectance import LafortuneParams, btf_value
 from btfkit.reflectance.basis import LUMA_CHROMA, BasisTerm, basis_term, interpolated_values, table_values
@@ -29,7 +33,8 @@ from btfkit.viewer.material import Material, Residual, load_material
 from btfkit.viewer.mesh import plane_mesh
 from btfkit.viewer.render import evaluate_texels_gl
 from btfkit.viewer.residual import (
-    MAX_RESIDUAL_RANK, WALK_TOLERANCE, equal_area, filter_taps, residual_value,
+    MAX_RESIDUAL_RANK, WALK_TOLERANCE, equal_area, filter_taps, guide_table_value, interpolation_weights,
+    residual_value,
 )
 from btfkit.viewer.scene import Light, render_mesh
 
@@ -80,7 +85,10 @@ def lobes(seed: int, k: int) -> LafortuneParams:
 def write(path, model: str, term: BasisTerm, n_lobes: int = 0, cos_included: bool = True, seed: int = 0):
     z = np.zeros((ROWS, COLS))
     attrs = {"model": model, "pitch_m": 1e-3, "cos_included": cos_included, "n_lobes": n_lobes}
-    write_fit(path, FitResult(lobes(seed, n_lobes), z, z.copy(), attrs, basis=term))
+    p = lobes(seed, n_lobes)
+    if model == "guided":  # the guide lobes: ρ_d = 0 (the basis holds the data itself)
+        p = LafortuneParams(np.zeros_like(p.rho_d), p.rho_s, p.lobe_c, p.lobe_n)
+    write_fit(path, FitResult(p, z, z.copy(), attrs, basis=term))
     return path
 
 
@@ -91,6 +99,7 @@ def fits(tmp_path_factory):
         "factorized": write(root / "factorized", "factorized", make_term(1, 1, (4, 3))),
         "local": write(root / "local", "local", make_term(2, 3, (3, 2))),
         "hybrid": write(root / "hybrid", "hybrid", make_term(3, 2, (2, 2)), n_lobes=1, seed=3),
+        "guided": write(root / "guided", "guided", make_term(4, 1, (3, 2)), n_lobes=1, seed=4),
     }
 
 
@@ -145,7 +154,7 @@ def _grid(material: Material, views, lights):
     p = material.params
     big = LafortuneParams(tiled(p.rho_d), tiled(p.rho_s), tiled(p.lobe_c), tiled(p.lobe_n))
     r = material.residual
-    big_res = Residual(tiled(r.s), r.h, r.lights, r.views, None if r.cluster is None else tiled(r.cluster))
+    big_res = dataclasses.replace(r, s=tiled(r.s), cluster=None if r.cluster is None else tiled(r.cluster))
     wi = np.broadcast_to(lights[None, :, None, None], (V, L, ROWS, COLS, 3))
     wr = np.broadcast_to(views[:, None, None, None], (V, L, ROWS, COLS, 3))
     return big, big_res, to_map(wi), to_map(wr), to_map
@@ -276,6 +285,107 @@ def test_linear_filter_blends_values_not_coefficients_across_clusters(gl_ctx, fi
     np.testing.assert_allclose(wrong[~mixed], ref[~mixed], rtol=1e-9, atol=1e-12)
 
 
+# --- guided fits: lobes guide the interpolation of the basis ---------------------------
+
+
+def guide_bound(material: Material, big: LafortuneParams, wi, wr):
+    """|GL − CPU| of Σ_a Σ_b w_a w_b g(L_a, V_b), per channel: each of the 9
+    lobe values within shader_error_bound (float16 parameters, the float32
+    table directions the shader reads), the float32 weights (the basis's
+    _weight_error on both axes) against max|g| over the whole table (a
+    vertex of another triangle on an edge or at a table direction has a
+    weight of about 0 but any value), and 2 products and 2 sums per axis:
+    γ(8) of Σ w|g|."""
+    res = material.residual
+    ld, vd = res.table_directions()
+    li, lw = interpolation_weights(res.lights, wi)
+    vi, vw = interpolation_weights(res.views, wr)
+    err = np.zeros(wi.shape[:-1] + (3,))
+    total = np.zeros_like(err)
+    for a in range(3):
+        for b in range(3):
+            w = (lw[..., a] * vw[..., b])[..., None]
+            la, vb = ld[li[..., a]], vd[vi[..., b]]
+            err += w * shader_error_bound(big, la, vb)
+            total += w * np.abs(btf_value(big, la, vb))
+    p = material.params[:, :, None, None]
+    g_table = np.abs(btf_value(p, ld[None], vd[:, None])).max(axis=(2, 3))  # (R, C, 3) max over the table
+    n_v, n_l = wi.shape[0] // ROWS, wi.shape[1] // COLS
+    g_max = np.tile(g_table, (n_v, n_l, 1))
+    dw = _weight_error(res.lights, wi) + _weight_error(res.views, wr)
+    return err + dw[..., None] * g_max + gamma(8) * total
+
+
+@pytest.mark.parametrize("where", ["measured", "between"])
+def test_gl_draws_guided_fits_as_evaluate(gl_ctx, fits, where):
+    """value = g(ω) + s·H(ω) − Σ w·g(table): GL within the bound of the
+    fitting's own evaluation (at the table: the table itself), the viewer's
+    per-texel CPU form equal to it, and the hybrid's sum (no correction) far
+    outside the bound."""
+    path = fits["guided"]
+    fit = read_fit(path)
+    term = fit.basis
+    material = load_material(path)
+    res = material.residual
+    assert material.model == "guided" and res.guided and res.n_clusters == 1
+    assert material.describe() == f"guided (1 lobe, basis rank {term.rank})"
+    np.testing.assert_array_equal(res.table_directions()[0], term.light_dirs)  # as stored, not renormalised
+    if where == "measured":
+        views, lights = term.view_dirs, term.light_dirs  # float32 values, as stored
+    else:
+        rng = np.random.default_rng(12)
+        lights = _hemisphere(rng, 9, max_deg=70.0)
+        views = np.concatenate([_hemisphere(rng, 5), lights[:4] * [-1.0, -1.0, 1.0]])  # 4 mirror pairs: the peaks
+    big, big_res, wi, wr, to_map = _grid(material, views, lights)
+    assert big_res.guided
+    gl = evaluate_texels_gl(big, wi, wr, residual=big_res, ctx=gl_ctx)
+    ref = to_map(evaluate(fit, views, lights))
+    g = btf_value(big, wi, wr)
+    basis = residual_value(big_res.s, big_res.h, big_res.lights, big_res.views, wi, wr)
+    corr = guide_table_value(big, big_res.lights, big_res.views, wi, wr, light_dirs=term.light_dirs,
+                             view_dirs=term.view_dirs)
+    if where == "measured":
+        np.testing.assert_array_equal(ref, to_map(table_values(term)))
+        # the formula's weights are (1, 0, 0) up to the rounding of the stored directions
+        np.testing.assert_allclose(g + basis - corr, ref, rtol=0, atol=1e-6)
+    else:
+        np.testing.assert_allclose(g + basis - corr, ref, rtol=1e-12, atol=1e-12)
+    cl = np.zeros(wi.shape[:2], np.int64)
+    bound = (shader_error_bound(big, wi, wr) + basis_bound(big_res, big_res.s, cl, wi, wr)
+             + guide_bound(material, big, wi, wr) + gamma(2) * (np.abs(g) + np.abs(basis) + np.abs(corr))
+             + np.abs(g + basis - corr - ref))  # at the table: evaluate snaps to it (≤ 1e-6, above)
+    assert np.isfinite(gl).all()
+    excess = np.abs(gl - ref) / bound
+    worst = np.unravel_index(np.argmax(excess), excess.shape)
+    assert excess.max() <= 1.0, f"texel {worst[:2]}: GL {gl[worst]!r}, CPU {ref[worst]!r}, bound {bound[worst]!r}"
+    assert np.median(np.abs(ref) / bound) > 50
+    # the correction is drawn: lobes + interpolated basis (a hybrid's value) is far off
+    off = np.abs(g + basis - ref) / bound
+    assert (off > 50).mean() > 0.05
+    if where == "between":  # at the mirror pairs the lobe and its interpolated table differ most
+        peaks = np.stack([off[(5 + k) * ROWS:(6 + k) * ROWS, k * COLS:(k + 1) * COLS] for k in range(4)])
+        assert (peaks > 50).mean() > 0.25  # (texels of high n and |C| < 1 have hardly any lobe)
+
+
+def test_guided_fit_draws_nothing_below_the_horizon_and_renders_on_a_mesh(gl_ctx, fits):
+    material = load_material(fits["guided"])
+    rng = np.random.default_rng(3)
+    views, lights = _hemisphere(rng, 3), np.array([spherical_to_vector(np.deg2rad(95.0), 0.4)])
+    big, big_res, wi, wr, _ = _grid(material, views, lights)
+    assert np.all(evaluate_texels_gl(big, wi, wr, residual=big_res, ctx=gl_ctx) == 0.0)
+    img = render_mesh(material, plane_mesh(*material.tile_size_m), [Light.distant(0.5, 1.0)], view_theta=0.6,
+                      view_phi=0.2, size=(32, 32), ctx=gl_ctx)
+    assert np.isfinite(img).all() and img.max() > 0
+
+
+def test_guided_fit_without_a_basis_is_refused(tmp_path):
+    z = np.zeros((ROWS, COLS))
+    path = tmp_path / "nobasis"
+    write_fit(path, FitResult(lobes(0, 1), z, z.copy(), {"model": "guided", "pitch_m": 1e-3, "cos_included": True}))
+    with pytest.raises(DataError, match="nobasis: a guided fit without a basis"):
+        load_material(path)
+
+
 # --- factorized fits: no lobes --------------------------------------------------------
 
 
@@ -390,7 +500,7 @@ def test_non_finite_basis_is_refused(gl_ctx, tmp_path):
 # --- the commands -------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("model", ["factorized", "local", "hybrid"])
+@pytest.mark.parametrize("model", ["factorized", "local", "hybrid", "guided"])
 def test_render_command_draws_and_names_every_model(fits, tmp_path, model, capsys):
     import argparse
 
@@ -404,13 +514,13 @@ def test_render_command_draws_and_names_every_model(fits, tmp_path, model, capsy
     assert a.run(a) == 0
     printed = capsys.readouterr().out
     assert f"{model} (" in printed and "basis rank" in printed
-    assert ("clusters" in printed) == (model != "factorized")
+    assert ("clusters" in printed) == (model in ("local", "hybrid"))
     png = cv2.imread(str(out))
     assert png.shape == (24, 32, 3) and png.max() > 0
 
 
 @pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="Xvfb is not installed")
-@pytest.mark.parametrize("model", ["factorized", "local", "hybrid"])
+@pytest.mark.parametrize("model", ["factorized", "local", "hybrid", "guided"])
 def test_view_command_under_xvfb(fits, tmp_path, model):
     shot = tmp_path / "shot.png"
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}

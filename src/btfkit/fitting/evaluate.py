@@ -13,6 +13,21 @@ h = [ω_i,z > 0] when ``cos_included`` and h = 1 otherwise: the rule of the
 viewer's shader (``viewer/shaders/material.glsl``), so that a
 reconstruction and a render agree.
 
+A ``guided`` fit is the one exception: its basis is a factorization of
+the data itself, and the texel's lobes g = btf_value(params) (ρ_d = 0)
+guide its interpolation between table directions::
+
+    BTF(x, ω_i, ω_r) = g_x(ω_i, ω_r) + h(ω_i) · Σ_a Σ_b w_a(ω_i) w_b(ω_r) [(s·H)_x[v_b, l_a] − g_x(L_a, V_b)]
+
+with w_a, l_a the light-triangle weights and indices of ω_i over the
+basis's light directions, w_b, v_b the view ones (the weights that
+interpolate H), and L_a, V_b those table directions as the fit stores
+them.  At a table pair the weights are (1, 0, 0) and the value is the
+table entry (s·H)[v, l] itself; in between the analytic lobe places the
+highlight that the interpolation of a table cannot.  The fitting scores
+its held-out directions with the same correction
+(:func:`btfkit.fitting.factorize._tile_matrices` with ``guide``).
+
 H is known at its table directions; where a requested direction equals a
 table direction (to :data:`MATCH_TOLERANCE`, the float32 resolution the
 tables are stored at) the table entry is used as it is, elsewhere it is
@@ -32,7 +47,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, DataError, FormatError
 from ..geometry import bonn81
-from ..geometry.interpolation import build_lookup, interpolate_basis
+from ..geometry.interpolation import build_lookup, interpolate_basis, interpolation_weights
 from ..reflectance import btf_value
 from ..reflectance.basis import BasisTerm, basis_term, table_values
 from ..store.fit import FitResult, read_fit
@@ -155,6 +170,21 @@ def _interpolated(term: BasisTerm, views: np.ndarray, lights: np.ndarray, lookup
     return BasisTerm(term.transform, term.groups, hs, term.s, term.cluster, views, lights)
 
 
+def _interpolate_table(table: np.ndarray, weights) -> np.ndarray:
+    """A per-texel table (r, c, V, L, 3) at requested directions: (V', L',
+    r, c, 3) = Σ_a Σ_b w_a·w_b·table[:, :, v_b, l_a] for ``weights`` = (light
+    indices (L', 3), light weights, view indices (V', 3), view weights) —
+    the interpolation H gets, applied to another table over its directions."""
+    li, lw, vi, vw = weights
+    out = np.zeros((len(vi), len(li)) + table.shape[:2] + table.shape[4:])
+    for a in range(3):
+        for b in range(3):
+            w = lw[None, :, a] * vw[:, None, b]  # (V', L')
+            at = np.moveaxis(table[:, :, vi[:, None, b], li[None, :, a]], (2, 3), (0, 1))  # (V', L', r, c, 3)
+            out += w[:, :, None, None, None] * at
+    return out
+
+
 def _whole(i: np.ndarray, n: int):
     """None (the whole table, in its order) when ``i`` is 0..n−1, else ``i``."""
     return None if np.array_equal(i, np.arange(n)) else i
@@ -166,7 +196,8 @@ class Evaluator:
 
     ``cube``: where a residual stored without direction tables takes them
     (default: the fit's source cube); ``block_bytes``: working memory of a
-    block of rows.
+    block of rows.  A ``guided`` fit's lobes guide the interpolation of its
+    basis (module doc).
     """
 
     def __init__(self, fit, view_dirs, light_dirs, *, cube=None, block_bytes: int = BLOCK_BYTES):
@@ -180,6 +211,9 @@ class Evaluator:
         # the lobes contribute unless there are none and ρ_d is zero everywhere
         self._lobes = bool(p.n_lobes > 0 and np.any(p.rho_s)) or bool(np.any(p.rho_d))
         basis = fit_basis(self.fit, cube)
+        self.guided = self.fit.model == "guided"
+        if self.guided and (basis is None or not basis.rank):
+            raise DataError("a guided fit without a basis (no basis_h0): the lobes only guide a basis")
         self.basis, self._pieces = None, []
         if basis is not None and basis.rank:
             if basis.shape != (self.rows, self.cols):
@@ -191,23 +225,29 @@ class Evaluator:
         self._light_gate = (self.light_dirs[:, 2] > 0.0) if self.cos_included else None
 
     def _basis_pieces(self, basis: BasisTerm, vi: np.ndarray, li: np.ndarray) -> list:
-        """(requested views, requested lights, term, table views, table lights)
-        covering views × lights: the pairs whose view and light both lie on
-        the table read it (table_values with indices), the rest from the
-        basis interpolated there (one triangulation of each table)."""
+        """(requested views, requested lights, term, table views, table
+        lights, weights) covering views × lights: the pairs whose view and
+        light both lie on the table read it (table_values with indices), the
+        rest from the basis interpolated there (one triangulation of each
+        table); for a guided fit ``weights`` are those interpolation weights
+        (:func:`_interpolate_table`), which the table lobes get too."""
         on_v, on_l = np.flatnonzero(vi >= 0), np.flatnonzero(li >= 0)
         off_v, off_l = np.flatnonzero(vi < 0), np.flatnonzero(li < 0)
         V, L = len(self.view_dirs), len(self.light_dirs)
         pieces = []
         if len(on_v) and len(on_l):
             pieces.append((_whole(on_v, V), _whole(on_l, L), basis,
-                           _whole(vi[on_v], len(basis.view_dirs)), _whole(li[on_l], len(basis.light_dirs))))
+                           _whole(vi[on_v], len(basis.view_dirs)), _whole(li[on_l], len(basis.light_dirs)), None))
         if len(off_v) or len(off_l):
             lookups = (build_lookup(basis.light_dirs, name="light_dirs"), build_lookup(basis.view_dirs, name="view_dirs"))
             for pv, pl in ((on_v, off_l), (off_v, np.arange(L))):
                 if len(pv) and len(pl):
                     term = _interpolated(basis, self.view_dirs[pv], self.light_dirs[pl], lookups)
-                    pieces.append((_whole(pv, V), _whole(pl, L), term, None, None))
+                    weights = None
+                    if self.guided:
+                        weights = (*interpolation_weights(lookups[0], self.light_dirs[pl]),
+                                   *interpolation_weights(lookups[1], self.view_dirs[pv]))
+                    pieces.append((_whole(pv, V), _whole(pl, L), term, None, None, weights))
         return pieces
 
     @property
@@ -217,7 +257,10 @@ class Evaluator:
 
     def block_rows(self, n_cols: int) -> int:
         """Texel rows per block so a block's intermediates fit block_bytes."""
-        per_row = max(1, n_cols) * len(self.view_dirs) * len(self.light_dirs) * 3 * 8 * 4
+        per_texel = len(self.view_dirs) * len(self.light_dirs) * 4
+        if self.guided:  # the texel's lobes at every table pair
+            per_texel += len(self.basis.view_dirs) * len(self.basis.light_dirs)
+        per_row = max(1, n_cols) * per_texel * 3 * 8
         return max(1, self.block_bytes // per_row)
 
     def __call__(self, rows=slice(None), cols=slice(None)) -> np.ndarray:
@@ -243,15 +286,30 @@ class Evaluator:
             f = btf_value(p, self.light_dirs[None, :, :], self.view_dirs[:, None, :], cos_included=self.cos_included)
             values += np.moveaxis(f, (0, 1), (2, 3))  # (r, c, V', L', 3) → (V', L', r, c, 3)
         gate = self._light_gate
-        for pv, pl, term, tv, tl in self._pieces:
+        table_lobes = None
+        for pv, pl, term, tv, tl, weights in self._pieces:
             b = table_values(term[r, cols], views=tv, lights=tl)  # (|pv|, |pl|, r, c, 3)
+            on_table = self.guided and weights is None  # g(ω) − g(table) = 0: the table entry itself
+            if self.guided and weights is not None and self._lobes:
+                if table_lobes is None:
+                    table_lobes = self._table_lobes(r, cols)
+                b = b - _interpolate_table(table_lobes, weights)
             if gate is not None:
                 b = b * (gate if pl is None else gate[pl])[None, :, None, None, None]
-            if pv is None and pl is None:
-                values += b
+            at = (...,) if pv is None and pl is None else \
+                np.ix_(np.arange(V) if pv is None else pv, np.arange(L) if pl is None else pl)
+            if on_table:
+                values[at] = b
             else:
-                values[np.ix_(np.arange(V) if pv is None else pv, np.arange(L) if pl is None else pl)] += b
+                values[at] += b
         return values
+
+    def _table_lobes(self, r, cols) -> np.ndarray:
+        """g_x(L, V) of a guided fit: the texels' lobes at every table pair
+        of the basis, (r, c, V, L, 3), at the directions as stored."""
+        p = self.fit.params[r, cols][:, :, None, None]
+        return btf_value(p, self.basis.light_dirs[None, :, :], self.basis.view_dirs[:, None, :],
+                         cos_included=self.cos_included)
 
 
 def evaluate(fit, view_dirs, light_dirs, rows=slice(None), *, cols=slice(None), cube=None,

@@ -5,7 +5,12 @@ lobes (none for a factorized or local fit) plus a tabulated basis in its
 RGB form (:meth:`btfkit.reflectance.basis.BasisTerm.rgb_form`) — the
 residual of a ``lafortune`` fit, the basis of a ``hybrid``, the whole BTF
 of a ``factorized`` or ``local`` fit — with a basis per cluster and a
-per-texel cluster map when the fit is clustered.
+per-texel cluster map when the fit is clustered.  A ``guided`` fit's basis
+is a factorization of the data whose interpolation between directions the
+texel's lobes guide: value = g(ω) + Σ w·(s·H − g)(table), the shader
+subtracting the lobes at the 9 table pairs it interpolates H over
+(:attr:`Residual.guided`; the table directions as a small float32
+texture, ``table_directions``).
 
 :func:`material_maps` turns a :class:`Material` into the arrays uploaded as
 textures (float16 parameter maps, float32 direction tables, an int32
@@ -29,7 +34,7 @@ from ..reflectance import LafortuneParams
 from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup
 
 #: the fit models the viewer draws (``attrs.model`` of a fit)
-MODELS = ("lafortune", "hybrid", "factorized", "local")
+MODELS = ("lafortune", "hybrid", "factorized", "local", "guided")
 
 __all__ = ["Residual", "Material", "cube_directions", "load_material", "material_maps", "bind_material"]
 
@@ -41,13 +46,21 @@ class Residual:
     """A tabulated basis in RGB form: s (rows, cols, C, k) per-texel
     coefficients; h (k, V, L) one basis for every texel, or (clusters, k, V,
     L) a basis per cluster with ``cluster`` (rows, cols) int the texel's
-    cluster; the triangulated light and view direction tables H is over."""
+    cluster; the triangulated light and view direction tables H is over.
+
+    ``guided``: the texel's lobes g guide the interpolation (model
+    "guided"): the value is g(ω) + s·H(ω) − Σ w·g(table), with g evaluated
+    at ``light_dirs`` (L, 3) / ``view_dirs`` (V, 3), the table directions as
+    the fit stores them (default: the lookups' normalised ones)."""
 
     s: np.ndarray
     h: np.ndarray
     lights: DirectionLookup
     views: DirectionLookup
     cluster: np.ndarray | None = None
+    guided: bool = False
+    light_dirs: np.ndarray | None = None
+    view_dirs: np.ndarray | None = None
 
     @property
     def rank(self) -> int:
@@ -62,6 +75,12 @@ class Residual:
         """h as (clusters, k, V, L)."""
         h = np.asarray(self.h, dtype=np.float64)
         return h[None] if h.ndim == 3 else h
+
+    def table_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lights (L, 3), views (V, 3)) where a guided texel's lobes are
+        evaluated: ``light_dirs``/``view_dirs``, else the lookups'."""
+        return (self.lights.directions if self.light_dirs is None else np.asarray(self.light_dirs, np.float64),
+                self.views.directions if self.view_dirs is None else np.asarray(self.view_dirs, np.float64))
 
 
 @dataclass
@@ -110,9 +129,10 @@ def cube_directions(cube) -> tuple[np.ndarray, np.ndarray]:
 def load_material(fit_path, cube_path=None) -> Material:
     """The material of fit folder ``fit_path``, whatever its model.
 
-    A fit's basis (``fit.basis``: residual, hybrid basis, or the whole BTF
-    of a factorized or local fit) is drawn in its RGB form from the
-    direction tables the fit stores with it; a ``cube_path`` given as well
+    A fit's basis (``fit.basis``: residual, hybrid basis, the whole BTF
+    of a factorized or local fit, the lobe-guided factorization of a guided
+    fit) is drawn in its RGB form from the direction tables the fit stores
+    with it; a ``cube_path`` given as well
     must have as many views and lights.  Fits written before the tables
     travelled with the residual take them from ``cube_path`` or the cube
     named in ``attrs.source``; when none can be had the residual is left
@@ -129,7 +149,7 @@ def load_material(fit_path, cube_path=None) -> Material:
     model = fit.model
     if model not in MODELS:
         raise DataError(f"{fit_path}: attrs.model is {model!r}, the viewer draws {', '.join(MODELS)}")
-    if model in ("factorized", "local") and fit.basis is None:
+    if model in ("factorized", "local", "guided") and (fit.basis is None or not fit.basis.rank):
         raise DataError(f"{fit_path}: a {model} fit without a basis (no basis_h0)")
     if fit.residual_rank > MAX_RESIDUAL_RANK:
         raise DataError(f"{fit_path}: {model} fit of basis rank {fit.residual_rank} (RGB form), "
@@ -146,10 +166,11 @@ def load_material(fit_path, cube_path=None) -> Material:
                 raise DataError(f"{cube.path}: {cube.n_views} views × {cube.n_lights} lights, "
                                 f"the fit's basis has {h.shape[2]} × {h.shape[3]}")
         lights, views = build_lookup(b.light_dirs, name="light_dirs"), build_lookup(b.view_dirs, name="view_dirs")
+        guide = dict(guided=model == "guided", light_dirs=b.light_dirs, view_dirs=b.view_dirs)
         if b.n_clusters == 1:
-            residual = Residual(s_rgb, h[0], lights, views)
+            residual = Residual(s_rgb, h[0], lights, views, **guide)
         else:
-            residual = Residual(s_rgb, h, lights, views, b.cluster)
+            residual = Residual(s_rgb, h, lights, views, b.cluster, **guide)
     elif fit.residual_rank:
         source = cube_path or fit.attrs.get("source")
         cube = None
@@ -187,8 +208,10 @@ def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "
     layer c·G + g = s[c, 4g..4g+3]; ``residual_basis`` (clusters·G, V, L, 4)
     float32 with layer q·G + g = H_{q, 4g..4g+3} of cluster q;
     ``residual_cluster`` (rows, cols) int32 (all 0 with one cluster); the
-    two direction tables; ``groups`` G and ``clusters``.  ``name`` (the
-    material) prefixes the errors."""
+    two direction tables; ``groups`` G and ``clusters``; for a guided basis
+    ``guided`` and ``table_directions`` (2, max(L, V), 4) float32, row 0
+    the light directions, row 1 the view directions, by index.  ``name``
+    (the material) prefixes the errors."""
     if residual is None:
         return {"groups": np.asarray(0), "clusters": np.asarray(1)}
     s = np.asarray(residual.s, dtype=np.float64)
@@ -231,12 +254,21 @@ def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "
     h_pad = np.zeros((n_cl, 4 * g, V, L), np.float32)
     h_pad[:, :k] = h32
     basis = np.moveaxis(h_pad.reshape(n_cl * g, 4, V, L), 1, -1)  # (q·G + g, V, L, 4)
-    return {"residual_maps": np.ascontiguousarray(layers), "residual_basis": np.ascontiguousarray(basis),
+    maps = {"residual_maps": np.ascontiguousarray(layers), "residual_basis": np.ascontiguousarray(basis),
             "residual_cluster": np.ascontiguousarray(cluster),
             "light_triangles": residual.lights.table(), "view_triangles": residual.views.table(),
             "light_lookup": residual.lights.grid.astype(np.float32),
             "view_lookup": residual.views.grid.astype(np.float32), "groups": np.asarray(g),
-            "clusters": np.asarray(n_cl)}
+            "clusters": np.asarray(n_cl), "guided": np.asarray(bool(residual.guided))}
+    if residual.guided:
+        ld, vd = residual.table_directions()
+        if ld.shape != (L, 3) or vd.shape != (V, 3) or not (np.isfinite(ld).all() and np.isfinite(vd).all()):
+            raise DataError(f"{name}: guide table directions {ld.shape} / {vd.shape}, expected finite "
+                            f"({L}, 3) / ({V}, 3)")
+        table = np.zeros((2, max(L, V), 4), np.float32)
+        table[0, :L, :3], table[1, :V, :3] = ld, vd
+        maps["table_directions"] = table
+    return maps
 
 
 def material_maps(material: Material) -> dict[str, np.ndarray]:
@@ -266,6 +298,7 @@ _SAMPLERS = {  # uniform → (map name, filtered with the material)
     "light_lookup": ("light_lookup", False), "light_triangles": ("light_triangles", False),
     "view_lookup": ("view_lookup", False), "view_triangles": ("view_triangles", False),
     "residual_cluster": ("residual_cluster", False),  # integer ids: always nearest, read by texelFetch
+    "table_directions": ("table_directions", False),  # guided only
 }
 
 

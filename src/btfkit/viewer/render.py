@@ -55,7 +55,7 @@ _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 MAX_LIGHTS = 8
 
 
-def viewer_defines(groups: int | None = None, clustered: bool = True) -> str:
+def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bool = False) -> str:
     """``#define`` lines of the viewer's own limits (after the model's).
 
     ``groups`` RGBA groups of basis functions (⌈K/4⌉) and ``clustered``
@@ -63,6 +63,8 @@ def viewer_defines(groups: int | None = None, clustered: bool = True) -> str:
     default the most the viewer draws, MAX_RESIDUAL_RANK and clusters;
     :func:`material_program` compiles just what its material needs, since
     llvmpipe's compile time grows with the unrolled basis loops.
+    ``guided`` compiles in the lobe-guided interpolation of a ``guided``
+    fit (the lobes at the 9 table pairs, ``VIEWER_GUIDED``).
     """
     g = MAX_RESIDUAL_RANK // 4 if groups is None else int(groups)
     if not 0 <= g <= MAX_RESIDUAL_RANK // 4:
@@ -72,6 +74,7 @@ def viewer_defines(groups: int | None = None, clustered: bool = True) -> str:
         f"#define VIEWER_MAX_RESIDUAL_GROUPS {g}",
         f"#define VIEWER_MAX_RESIDUAL_LAYERS {max(3 * g, 1)}",  # a GLSL array needs an element
         f"#define VIEWER_CLUSTERED {int(bool(clustered))}",
+        f"#define VIEWER_GUIDED {int(bool(guided))}",
         f"#define VIEWER_WALK_STEPS {WALK_STEPS}",
         f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
         f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
@@ -80,12 +83,13 @@ def viewer_defines(groups: int | None = None, clustered: bool = True) -> str:
     ])
 
 
-def shader_source(name: str, *, groups: int | None = None, clustered: bool = True) -> str:
+def shader_source(name: str, *, groups: int | None = None, clustered: bool = True, guided: bool = False) -> str:
     """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
     replaced (recursively, each file once) by that file from ``shaders/``,
     and the model's ``#define`` lines, then the viewer's
-    (:func:`viewer_defines` of ``groups``, ``clustered``), inserted right
-    after the ``#version`` line (GLSL requires ``#version`` first)."""
+    (:func:`viewer_defines` of ``groups``, ``clustered``, ``guided``),
+    inserted right after the ``#version`` line (GLSL requires ``#version``
+    first)."""
     folder = resources.files(__package__) / "shaders"
     seen: set[str] = set()
 
@@ -100,22 +104,25 @@ def shader_source(name: str, *, groups: int | None = None, clustered: bool = Tru
     first, _, rest = text.partition("\n")
     if not first.startswith("#version"):
         raise DataError(f"shader {name}: first line must be #version, got {first!r}")
-    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered)}\n{rest}"
+    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered, guided)}\n{rest}"
 
 
 def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None, *, groups: int | None = None,
-             clustered: bool = True) -> moderngl.Program:
+             clustered: bool = True, guided: bool = False) -> moderngl.Program:
+    options = dict(groups=groups, clustered=clustered, guided=guided)
     return ctx.program(
-        vertex_shader=shader_source(f"{vertex or stem}.vert", groups=groups, clustered=clustered),
-        fragment_shader=shader_source(f"{stem}.frag", groups=groups, clustered=clustered),
+        vertex_shader=shader_source(f"{vertex or stem}.vert", **options),
+        fragment_shader=shader_source(f"{stem}.frag", **options),
     )
 
 
 def material_program(ctx: moderngl.Context, stem: str, maps: dict, vertex: str | None = None) -> moderngl.Program:
     """Program ``stem`` compiled for the material of ``maps``
     (:func:`btfkit.viewer.material.material_maps`): as many basis groups as
-    it has, the cluster code only when it is clustered."""
-    return _program(ctx, stem, vertex, groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1)
+    it has, the cluster code only when it is clustered, the lobe-guided
+    interpolation only for a guided material."""
+    return _program(ctx, stem, vertex, groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1,
+                    guided=bool(maps.get("guided", False)))
 
 
 @contextlib.contextmanager
@@ -239,7 +246,8 @@ def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = Tru
     and its own directions ``wi``/``wr`` (rows, cols, 3), read as float32,
     plus, with a :class:`~btfkit.viewer.material.Residual`, the basis term
     s·H of :func:`btfkit.viewer.residual.residual_value` (where ω_i,z > 0
-    when ``cos_included``; float16 s, float32 H, the texel's cluster).
+    when ``cos_included``; float16 s, float32 H, the texel's cluster), less
+    :func:`btfkit.viewer.residual.guide_table_value` for a guided one.
 
     With ``uv`` (rows, cols, 2) fragment (row, col) reads the material at
     texture coordinate uv[row, col] instead, through the material's

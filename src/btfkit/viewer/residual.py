@@ -1,7 +1,8 @@
 """The basis term s(x)·H_c(x)(ω_i, ω_r) between measured directions, as the
 viewer draws it (the residual of a Lafortune fit, the basis of a hybrid,
-the whole BTF of a factorized or local fit; c(x) the texel's cluster), and
-the texel footprint the shaders filter clustered materials with.
+the whole BTF of a factorized or local fit; c(x) the texel's cluster), the
+lobes at the table directions that a guided fit's value subtracts, and the
+texel footprint the shaders filter clustered materials with.
 
 The interpolation between measured directions (equal-area triangulation,
 lookup grid, walk, bilinear over light × view triangles) lives in
@@ -25,6 +26,7 @@ from ..geometry.interpolation import (
     interpolate_basis,
     interpolation_weights,
 )
+from ..reflectance import LafortuneParams, btf_value
 
 __all__ = [
     "LOOKUP_SIZE",
@@ -37,6 +39,7 @@ __all__ = [
     "interpolation_weights",
     "interpolate_basis",
     "residual_value",
+    "guide_table_value",
     "filter_taps",
 ]
 
@@ -72,6 +75,28 @@ def residual_value(s, h, lights: DirectionLookup, views: DirectionLookup, wi, wr
         for b in range(3):
             basis += (lw[..., a] * vw[..., b])[..., None] * h[cl, k, vi[..., b, None], li[..., a, None]]
     return np.einsum("...ck,...k->...c", s, basis)
+
+
+def guide_table_value(params: LafortuneParams, lights: DirectionLookup, views: DirectionLookup, wi, wr, *,
+                      cos_included: bool = True, light_dirs=None, view_dirs=None) -> np.ndarray:
+    """Σ_a Σ_b w_a(ω_i)·w_b(ω_r)·g(L_a, V_b), (..., 3): the texel's lobes
+    g = btf_value(params) at the 9 (light vertex, view vertex) table pairs
+    of its directions, weighted as the basis is interpolated — what the
+    value of a guided fit, g(ω) + s·H − this (docs/viewer.md), subtracts.
+    ``params`` texel shape (...) as ``wi``/``wr`` (..., 3); ``light_dirs``
+    (L, 3), ``view_dirs`` (V, 3): the table directions as the shader gets
+    them (the fit's own, default the lookups').  The CPU reference of the
+    shaders' ``guide_at_table``."""
+    ld = lights.directions if light_dirs is None else np.asarray(light_dirs, np.float64)
+    vd = views.directions if view_dirs is None else np.asarray(view_dirs, np.float64)
+    li, lw = interpolation_weights(lights, wi)
+    vi, vw = interpolation_weights(views, wr)
+    out = np.zeros(np.shape(wi)[:-1] + (3,))
+    for a in range(3):
+        for b in range(3):
+            g = btf_value(params, ld[li[..., a]], vd[vi[..., b]], cos_included=cos_included)
+            out += (lw[..., a] * vw[..., b])[..., None] * g
+    return out
 
 
 def filter_taps(uv, shape, *, linear: bool, repeat: bool):

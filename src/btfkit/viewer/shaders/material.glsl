@@ -11,6 +11,15 @@
 // local fit has no lobes and zero rho maps: f_r = 0 exactly and the value
 // is the basis term alone.
 //
+// Guided fits (VIEWER_GUIDED): the basis is a factorization of the data and
+// the texel's lobes g = a * f_r guide its interpolation,
+//
+//   cube = g(w_i, w_r) + h * sum_a sum_b w_a w_b [s.H[v_b][l_a] - g(L_a, V_b)],
+//
+// the same 3 x 3 (light vertex, view vertex) pairs and weights as H; L_a,
+// V_b the table directions (table_directions).  At a table pair it is the
+// table entry; cos_included and w_i.z <= 0 give 0 (g is 0 there too).
+//
 // Clusters (local fits): residual_cluster holds each texel's cluster, an
 // integer texture read with texelFetch only (ids are never interpolated).
 // Filtering coefficients across a cluster border would weigh one
@@ -27,6 +36,9 @@ uniform sampler2D rho_d_map;
 uniform sampler2D rho_s_map;
 uniform sampler2DArray lobe_maps;      // layer j: (C_x, C_y, C_z, n) of lobe j
 uniform sampler2DArray residual_maps;  // s, see residual_value
+#if VIEWER_GUIDED
+uniform sampler2D table_directions;    // texel (d, 0): light direction d; (d, 1): view direction d
+#endif
 #if VIEWER_CLUSTERED
 uniform isampler2D residual_cluster;   // cluster per texel (r), nearest
 #endif
@@ -160,12 +172,11 @@ Texel texel_at(ivec2 texel)
     return t;
 }
 
-// s.H of the texel: its own coefficients on its cluster's basis, then, next
-// to a cluster border, the footprint's taps on each other cluster, every
-// distinct cluster evaluated once.
-vec3 basis_value(Texel t, vec3 wi, vec3 wr)
+// s.H of the texel at the weights' directions: its own coefficients on its
+// cluster's basis, then, next to a cluster border, the footprint's taps on
+// each other cluster, every distinct cluster evaluated once.
+vec3 basis_value(Texel t, BasisWeights w)
 {
-    BasisWeights w = basis_weights(wi, wr);
     vec3 total = basis_sum(t.s, t.cluster, w);
 #if VIEWER_CLUSTERED
     int c = t.cluster;
@@ -205,13 +216,48 @@ vec3 basis_value(Texel t, vec3 wi, vec3 wr)
     return total;
 }
 
+#if VIEWER_GUIDED
+// w * g(l, V_view) of one table pair; a pair of weight 0 is skipped (at a
+// table direction one light and one view vertex remain).
+vec3 guide_pair(Texel t, vec3 l, int view, float weight)
+{
+    if (weight == 0.0) {
+        return vec3(0.0);
+    }
+    vec3 v = texelFetch(table_directions, ivec2(view, 1), 0).xyz;
+    return weight * laf_btf(laf_brdf(t.rho_d, t.rho_s, t.lobes, n_lobes, l, v), l, cos_included);
+}
+
+// w_l * sum_b w_b g(L_light, V_b), the view vertices of the weights.
+vec3 guide_row(Texel t, BasisWeights w, int light, float weight)
+{
+    if (weight == 0.0) {
+        return vec3(0.0);
+    }
+    vec3 l = texelFetch(table_directions, ivec2(light, 0), 0).xyz;
+    return weight * (guide_pair(t, l, w.vi.x, w.vw.x) + guide_pair(t, l, w.vi.y, w.vw.y)
+                     + guide_pair(t, l, w.vi.z, w.vw.z));
+}
+
+// sum_a sum_b w_a w_b g(L_a, V_b): the texel's lobes at the 9 table pairs
+// the basis is interpolated over, weighted alike.
+vec3 guide_at_table(Texel t, BasisWeights w)
+{
+    return guide_row(t, w, w.li.x, w.lw.x) + guide_row(t, w, w.li.y, w.lw.y) + guide_row(t, w, w.li.z, w.lw.z);
+}
+#endif
+
 // The cube's value (see above) for directions in the sample frame.
 vec3 material_value(Texel t, vec3 wi, vec3 wr)
 {
     vec3 f_r = laf_brdf(t.rho_d, t.rho_s, t.lobes, n_lobes, wi, wr);
     vec3 value = laf_btf(f_r, wi, cos_included);
     if (residual_groups > 0 && (!cos_included || wi.z > 0.0)) {
-        value += basis_value(t, wi, wr);
+        BasisWeights w = basis_weights(wi, wr);
+        value += basis_value(t, w);
+#if VIEWER_GUIDED
+        value -= guide_at_table(t, w);
+#endif
     }
     return value;
 }
