@@ -225,7 +225,13 @@ def test_cli_fit_bench_smoke(tmp_path):
     p = subprocess.run([sys.executable, "-m", "btfkit", "fit", "bench", "--smoke", "--workers", "1", "--json",
                         "--plot", str(plot)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    out = json.loads(p.stdout.strip().splitlines()[-1])
+    both = json.loads(p.stdout.strip().splitlines()[-1])
+    out = both["modes"]
+    # the representations suite ran too: every material, a Pareto plot each
+    mats = both["representations"]["materials"]
+    assert [m["name"] for m in mats] == ["lafortune", "microfacet", "heightfield"]
+    for m in mats:
+        assert m["candidates"] and m["baseline"] and (tmp_path / f"pareto_{m['name']}.png").stat().st_size > 0
     rows = {r["method"] + str(r["knobs"]): r for r in out["rows"]}
     acc = rows["accurate{}"]
     for r in out["rows"]:
