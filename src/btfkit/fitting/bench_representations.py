@@ -399,10 +399,22 @@ def to_json(result: dict) -> str:
     return json.dumps(out, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x))
 
 
+def _front(points, attr):
+    """The lower envelope: points (sorted by size) better than every smaller one."""
+    out, best = [], math.inf
+    for c in points:
+        v = getattr(c, attr)
+        if math.isfinite(v) and v < best:
+            out.append(c)
+            best = v
+    return out
+
+
 def pareto_plots(result: dict, folder) -> list[Path]:
     """One PNG per material: floats per texel against the error against the
-    truth, per family (solid: fitted directions, dashed: held-out), the
-    numpy SVD baseline in black, the choice per budget circled."""
+    truth, per family the best size up to each size (solid: fitted
+    directions, dashed: held-out), the numpy SVD baseline in black, the
+    choice per budget circled."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -413,14 +425,15 @@ def pareto_plots(result: dict, folder) -> list[Path]:
     paths = []
     for run in result["materials"]:
         fig, ax = plt.subplots(figsize=(7, 4.6))
-        keys = sorted({(c.family, c.colour, c.clusters) for c in run.candidates})
+        keys = sorted({(c.family, c.colour, c.clusters, c.guide) for c in run.candidates})
         for i, key in enumerate(keys):
-            pts = sorted((c for c in run.candidates if (c.family, c.colour, c.clusters) == key),
+            pts = sorted((c for c in run.candidates if (c.family, c.colour, c.clusters, c.guide) == key),
                          key=lambda c: c.floats_per_texel)
-            x = [c.floats_per_texel for c in pts]
-            label = " ".join(str(k) for k in key[:2] if k) + (f" {key[2]} clusters" if key[2] > 1 else "")
-            ax.plot(x, [c.truth_fit for c in pts], "o-", color=f"C{i}", ms=4, label=label)
-            ax.plot(x, [c.truth_hold for c in pts], "s--", color=f"C{i}", ms=3, mfc="none")
+            label = " ".join(str(k) for k in (key[0], key[3], key[1]) if k) + (f" {key[2]} clusters" if key[2] > 1 else "")
+            for attr, style, kw in (("truth_fit", "o-", {"label": label}), ("truth_hold", "s--", {"mfc": "none"})):
+                front = _front(pts, attr)
+                ax.plot([c.floats_per_texel for c in front], [getattr(c, attr) for c in front], style,
+                        color=f"C{i % 10}", ms=4 if attr == "truth_fit" else 3, **kw)
         b = [r for r in run.baseline if r["rank"]]
         ax.plot([r["floats"] for r in b], [r["truth_fit"] for r in b], "k^-", ms=5, label="numpy SVD baseline")
         ax.plot([r["floats"] for r in b], [r["truth_hold"] for r in b], "k^--", ms=4, mfc="none")

@@ -124,14 +124,27 @@ def write_representation_report(folder, result: FitResult) -> Path:
     hold = any(np.isfinite(c["rel_hold"]) for c in cands if c["rel_hold"] is not None)
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    fams = sorted({(c["family"], c["colour"]) for c in cands})
-    for i, (fam, col) in enumerate(fams):
-        pts = sorted((c for c in cands if (c["family"], c["colour"]) == (fam, col)),
+    fams = sorted({(c["family"], c["colour"], c.get("guide", "")) for c in cands})
+
+    def front(pts, key):  # the best of each size or smaller: the envelope the choice sees
+        out, best = [], float("inf")
+        for c in pts:
+            v = c[key]
+            if v is not None and np.isfinite(v) and v < best:
+                out.append(c)
+                best = v
+        return out
+
+    for i, (fam, col, guide) in enumerate(fams):
+        pts = sorted((c for c in cands if (c["family"], c["colour"], c.get("guide", "")) == (fam, col, guide)),
                      key=lambda c: c["floats_per_texel"])
-        x = [c["floats_per_texel"] for c in pts]
-        ax.plot(x, [c["rel_fit"] for c in pts], "o-", color=f"C{i}", label=f"{fam} {col}".strip(), ms=4)
+        f = front(pts, "rel_fit")
+        ax.plot([c["floats_per_texel"] for c in f], [c["rel_fit"] for c in f], "o-", color=f"C{i % 10}",
+                label=" ".join(x for x in (fam, guide, col) if x), ms=4)
         if hold:
-            ax.plot(x, [c["rel_hold"] for c in pts], "s--", color=f"C{i}", ms=3, mfc="none")
+            f = front(pts, "rel_hold")
+            ax.plot([c["floats_per_texel"] for c in f], [c["rel_hold"] for c in f], "s--", color=f"C{i % 10}", ms=3,
+                    mfc="none")
     chosen = [c for c in cands if c.get("chosen")]
     for c in chosen:
         ax.scatter([c["floats_per_texel"]], [c["rel_hold"] if hold else c["rel_fit"]], s=160, facecolors="none",
