@@ -165,3 +165,31 @@ def test_lobe_fit_holdout_masks_exactly_the_held_out_pairs(tmp_path):
                    report=False)
     split = holdout_split(len(DIRS), len(DIRS), 0.2, 3)
     assert np.all(res.maps["n_valid"] == len(split.train_views) * len(split.train_lights))
+
+
+def test_subtract_basis_lets_lobes_fit_what_the_basis_leaves(tmp_path):
+    """A cube of lobes plus a known tabulated term: with that term
+    subtracted the lobe fit is exact again (the hybrid's alternation)."""
+    from btfkit.fitting.driver import fit_cube
+    from btfkit.fitting.options import FitOptions
+    from btfkit.reflectance.basis import basis_term, table_values
+    from btfkit.store.fit import FitResult, write_fit
+
+    rng = np.random.default_rng(6)
+    n = rng.uniform(5, 40, (R, C, 1))
+    p = LafortuneParams(rng.uniform(0.05, 0.2, (R, C, 3)), rng.uniform(0.2, 0.8, (R, C, 3)) * (n + 2) / (2 * np.pi),
+                        np.broadcast_to([-1.0, -1.0, 1.0], (R, C, 1, 3)).copy(), n)
+    V = L = len(DIRS)
+    term = basis_term(rng.uniform(0, 0.05, (R, C, 3, 2)), np.abs(rng.normal(size=(2, V, L))), DIRS, DIRS)
+    from btfkit.fitting.synthetic import render_values
+
+    values = render_values(p, DIRS, DIRS) + table_values(term)
+    cube = _cube(tmp_path / "c.zarr", values)
+    zero = LafortuneParams(np.zeros((R, C, 3)), np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)), np.zeros((R, C, 0)))
+    write_fit(tmp_path / "b", FitResult(zero, np.zeros((R, C)), np.zeros((R, C)),
+                                        {"cos_included": True, "pitch_m": 0.0}, basis=term))
+    plain = fit_cube(cube, tmp_path / "f0", FitOptions(mode="fast"), workers=1, report=False)
+    sub = fit_cube(cube, tmp_path / "f1", FitOptions(mode="fast", subtract_basis=str(tmp_path / "b")), workers=1,
+                   report=False)
+    assert np.median(sub.rel_rmse) < 1e-4 < np.median(plain.rel_rmse)
+    np.testing.assert_allclose(sub.params.lobe_n, n, rtol=1e-3)

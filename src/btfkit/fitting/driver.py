@@ -97,8 +97,39 @@ def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
 
         split = holdout_split(cube.n_views, cube.n_lights, options.holdout, options.holdout_seed)
         mask = np.where(split.train_pairs()[:, :, None, None], mask, np.maximum(mask, 1 << 7)).astype(np.uint8)
+    if options is not None and options.subtract_basis:
+        values = values - _basis_table(options, cube, tile)
     groups = None if options is None else n_direction_groups(options, values.shape[0] * values.shape[1])
     return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included, n_groups=groups)
+
+
+#: the basis a worker last read for ``FitOptions.subtract_basis``: (path, stamp, basis)
+_SUBTRACT: list = []
+
+
+def _basis_table(options: FitOptions, cube: BtfCube, tile) -> np.ndarray:
+    """The basis of ``options.subtract_basis`` at the tile's fitted pairs,
+    (V, L, tr, tc, C) with zeros at held-out pairs (masked in the fit)."""
+    from ..reflectance.basis import table_values
+    from ..store.fit import read_fit
+    from .factorize import holdout_split
+
+    path = Path(options.subtract_basis)
+    stamp = os.stat(path / "params.zarr" / "zarr.json").st_mtime_ns
+    if not (_SUBTRACT and _SUBTRACT[0] == path and _SUBTRACT[1] == stamp):
+        basis = read_fit(path).basis
+        if basis is None:
+            raise ConfigError(f"{path}: FitOptions.subtract_basis names a fit without a basis")
+        _SUBTRACT[:] = [path, stamp, basis]
+    basis = _SUBTRACT[2]
+    split = holdout_split(cube.n_views, cube.n_lights, options.holdout, options.holdout_seed)
+    if basis.h[0].shape[2:] != (len(split.train_views), len(split.train_lights)):
+        raise ConfigError(f"{path}: its basis is over {basis.h[0].shape[2:]} directions, the fitted pairs of "
+                          f"{cube.path} are {len(split.train_views)} × {len(split.train_lights)}")
+    r0, r1, c0, c1 = tile
+    out = np.zeros((cube.n_views, cube.n_lights, r1 - r0, c1 - c0, cube.data.shape[-1]), np.float32)
+    out[np.ix_(split.views, split.lights)] = table_values(basis[r0:r1, c0:c1])
+    return out
 
 
 def _wants_residual(options: FitOptions) -> bool:

@@ -135,6 +135,9 @@ class FitOptions:
     (every pair with a held-out view or light is masked; chosen by
     ``holdout_seed``, see :func:`btfkit.fitting.factorize.holdout_split`),
     so that the error at them measures interpolation.
+    subtract_basis: a fit folder whose basis (tabulated at the fitted pairs)
+    is subtracted from the values before the lobes are fitted: the lobes of
+    a hybrid refitted to what its basis leaves.
 
     seed: every random choice (starts, direction subsets, k-means).
     dtype: output float dtype ("float64" or "float32").
@@ -162,6 +165,7 @@ class FitOptions:
     n_refine: int = 2
     holdout: float = 0.0
     holdout_seed: int = 0
+    subtract_basis: str | None = None
     seed: int = 0
     dtype: str = "float64"
 

@@ -127,6 +127,8 @@ class Candidate:
     guide: str = ""
     #: peak resident memory of the process tree while its family ran (benchmarks)
     peak_rss: int = 0
+    #: hybrids: how often lobes and basis were refitted to what the other leaves
+    alternations: int = 0
 
     @classmethod
     def from_dict(cls, d: dict) -> "Candidate":
@@ -147,6 +149,8 @@ class Candidate:
             parts.append(f"{self.colour} rank {'+'.join(map(str, self.ranks))}")
         if self.clusters > 1:
             parts.append(f"{self.clusters} clusters")
+        if self.alternations:
+            parts.append("alternated")
         return " ".join(parts)
 
     def score(self) -> float:
@@ -268,7 +272,7 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
                        ranks=None, clusters: int = 8, tolerance: float | None = None, budget: float | None = None,
                        holdout: float = 0.0, seed: int = 0, mode: str = "fast", workers: int | None = None,
                        scheduler=None, progress=None, report: bool = True, families=None, cap: float | None = None,
-                       truth=None, monitor=None) -> FitResult:
+                       truth=None, monitor=None, alternate: bool = True) -> FitResult:
     """Fit ``cube`` with one representation or choose among them.
 
     representation: one of :data:`REPRESENTATIONS` ("auto": every family);
@@ -305,12 +309,12 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
                              ranks=ranks, clusters=clusters, tolerance=tolerance, budget=budget, holdout=holdout,
                              seed=seed, mode=mode, workers=workers, scheduler=scheduler, report=report,
                              split=split, texels=texels, D=D, cap=cap, say=say, common=common, t_start=t_start,
-                             monitor=monitor)
+                             monitor=monitor, alternate=alternate)
 
 
 def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, ranks, clusters, tolerance, budget,
                   holdout, seed, mode, workers, scheduler, report, split, texels, D, cap, say, common, t_start,
-                  monitor=None):
+                  monitor=None, alternate=True):
     families = wanted_families
     wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid", "guided")}.get(
         representation, (representation,))
@@ -387,6 +391,17 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
                 kept = hybrid_lobes(lobe_fit.params)
                 fr = factorize_cube(cube, colour=col, ranks=top_ranks, params=kept, **common)
                 fams.append(_Family("hybrid", fr, kept, lobe_fit))
+                if lobes and alternate:
+                    fams[-1].candidates = _scored(fr, "hybrid", lobes, time.perf_counter() - t0, grid, cap=cap)
+                    # alternate once: the lobes refitted to what the basis leaves, the basis to what they leave
+                    say("hybrid: lobes refitted to what the basis leaves", 0, 1)
+                    lf2, kept2, fr2 = _alternate(cube, out, fr, top_ranks, col, lobes, mode, holdout, seed, workers,
+                                                 scheduler, common, say)
+                    fams.append(_Family("hybrid", fr2, kept2, lf2))
+                    for c in _scored(fr2, "hybrid", lobes, time.perf_counter() - t0, grid, cap=cap):
+                        c.alternations = 1
+                        fams[-1].candidates.append(c)
+                    continue
             else:
                 continue
             fams[-1].candidates = _scored(fams[-1].fr, fams[-1].name, lobes if name == "hybrid" else 0,
@@ -411,6 +426,27 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
 
         write_representation_report(out, result)
     return result
+
+
+def _alternate(cube, out, fr, top_ranks, col, lobes, mode, holdout, seed, workers, scheduler, common, say):
+    """One alternation of a hybrid: lobes refitted to the data less the
+    basis (at its largest ranks), then the basis refitted to the data less
+    those lobes.  Returns (lobe fit, the lobes kept, factorization)."""
+    from .driver import fit_cube
+
+    R, C = cube.rows, cube.cols
+    zero = LafortuneParams(np.zeros((R, C, 3)), np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)), np.zeros((R, C, 0)))
+    tmp = out / "hybrid-basis"
+    write_fit(tmp, FitResult(zero, np.zeros((R, C)), np.zeros((R, C)),
+                             {"cos_included": cube.cos_included, "pitch_m": 0.0, "model": "factorized"},
+                             basis=fr.term(top_ranks)))
+    opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode=mode, holdout=holdout, holdout_seed=seed,
+                      seed=seed, subtract_basis=str(tmp))
+    lf2 = fit_cube(cube, out / "lobes-alt", opts, workers=workers, scheduler=scheduler, report=False,
+                   progress=lambda done, total: say("hybrid: lobes refitted to what the basis leaves", done, total))
+    kept2 = hybrid_lobes(lf2.params)
+    fr2 = factorize_cube(cube, colour=col, ranks=top_ranks, params=kept2, **common)
+    return lf2, kept2, fr2
 
 
 def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, common, elapsed) -> FitResult:
@@ -474,7 +510,7 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     write_fit(out, result)
     import shutil
 
-    for name in ("lobes", "lobes-iso"):  # the lobe fits' own folders: what is kept is in the result now
+    for name in ("lobes", "lobes-iso", "lobes-alt", "hybrid-basis"):  # what is kept is in the result now
         shutil.rmtree(out / name, ignore_errors=True)
     return result
 
