@@ -1,6 +1,6 @@
 """Speed vs accuracy of the fitting modes on a cube with known ground truth.
 
-The cube is the simulator's material (:func:`btfkit.rig.sim.material.
+The cube is the simulator's material (:func:`btfkit.reflectance.materials.
 default_material`) rendered straight into a cube (no cameras,
 :mod:`synthetic`) on every ``step``-th Bonn 81 direction as view and light,
 with seeded Gaussian noise of ``noise`` times the clean cube's rms.  Each
@@ -273,7 +273,7 @@ def _cached_cube(path, truth, dirs, sigma, seed, tile):
 
 
 def _material(rows):
-    from ..rig.sim.material import default_material
+    from ..reflectance.materials import default_material
 
     return default_material(SampleGrid(rows, rows, 1e-4), seed=0)
 
