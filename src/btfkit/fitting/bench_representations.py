@@ -276,16 +276,17 @@ def _big_run(cfg, *, seed, workers, folder, progress=None) -> dict:
         seconds = time.perf_counter() - t0
     out = {"texels": rows * rows, "directions": 81 * 81, "rank": k, "seconds": seconds, "peak_rss": mem.peak,
            "rel_rmse": local.rel_error((k,)),
-           "passes": local.seconds}
+           "passes": local.seconds, "_local": local}
     return out
 
 
-def dask_identity(cube_path, *, seed=0, workers=2, ranks=(6, 2), colour="luma-chroma") -> dict:
-    """The same factorization on local processes and on a local Dask
-    cluster: max |difference| of bases and coefficients (0 = identical)."""
+def dask_identity(cube_path, *, seed=0, workers=2, ranks=(6, 2), colour="luma-chroma", local=None) -> dict:
+    """The same factorization on local processes (or ``local``, its result
+    already computed) and on a local Dask cluster: max |difference| of bases
+    and coefficients (0 = identical)."""
     from distributed import Client, LocalCluster
 
-    a = factorize_cube(cube_path, colour=colour, ranks=ranks, workers=workers, seed=seed)
+    a = local or factorize_cube(cube_path, colour=colour, ranks=ranks, workers=workers, seed=seed)
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as lc, \
             Client(lc) as client:
         t0 = time.perf_counter()
@@ -317,10 +318,11 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.003, 
             extra["dask"] = dask_identity(path, seed=seed, workers=workers)
         if cfg["big"]:
             extra["big"] = _big_run(cfg, seed=seed, workers=workers, folder=folder, progress=say)
+            local = extra["big"].pop("_local")
             if dask:
                 say("dask: the big factorization on a local Dask cluster")
                 extra["big_dask"] = dask_identity(next(folder.glob("big_*.zarr")), seed=seed, workers=workers,
-                                                  ranks=(14,), colour="rgb")
+                                                  ranks=(14,), colour="rgb", local=local)
     setup = {"size": size, "rows": cfg["rows"], "step": cfg["step"], "holdout": cfg["holdout"], "noise": noise,
              "workers": workers, "seed": seed, "tolerance": tolerance}
     return {"setup": setup, "materials": runs, **extra}

@@ -232,28 +232,111 @@ def _impute(m, valid, z) -> np.ndarray:
     return m
 
 
+def _train_mats(cube: BtfCube, tile, plan: TilePlan):
+    """The fitted part of a tile as the passes need it, in float32 with one
+    copy per group: (Y per group (T, n_g, D_train), valid (T, D_train), Σ y²
+    per texel and group).  The same columns, in the same order, as
+    :func:`_tile_matrices`."""
+    r0, r1, c0, c1 = tile
+    values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
+    V, L, tr, tc, C = values.shape
+    valid = (mask == 0) & np.isfinite(values).all(axis=-1)
+    y = np.where(valid[..., None], values, np.float32(0.0))
+    if plan.params is not None:
+        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
+        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
+        model = np.moveaxis(_lobe_values(plan.params, wi_t, wr_t, plan.cos_included).reshape(tr, tc, V, L, C),
+                            (0, 1), (2, 3))
+        y = np.where(valid[..., None], y - model.astype(np.float32), np.float32(0.0))
+    if plan.split.n_holdout_pairs:
+        sel = np.ix_(plan.split.views, plan.split.lights)
+        y, valid = y[sel], valid[sel]
+    Vt, Lt = y.shape[:2]
+    if not np.array_equal(plan.transform, np.eye(3)):
+        y = y @ plan.transform.T.astype(np.float32)
+    mats = [np.ascontiguousarray(np.transpose(y[..., list(g)], (2, 3, 4, 0, 1))).reshape(tr * tc, len(g), Vt * Lt)
+            for g in plan.groups]
+    valid_t = np.ascontiguousarray(np.transpose(valid, (2, 3, 0, 1))).reshape(tr * tc, Vt * Lt)
+    yy = [np.einsum("tnd,tnd->t", m, m, dtype=np.float64) for m in mats]
+    return mats, valid_t, yy
+
+
+def _dir_major(cube: BtfCube, tile, plan: TilePlan):
+    """The fitted part of a tile whose samples are all valid, without
+    reordering it: per group A_g = Yᵀ (D_train, T·n_g) float32, direction
+    major as the cube stores it (so Y Z = A_gᵀ Z and Yᵀ(Y Z) = A_g (Y Z)
+    need no transposed copy); None when a sample is masked or not finite."""
+    r0, r1, c0, c1 = tile
+    values, mask, wi, wr = cube.read_tile(r0, r1, c0, c1)
+    if mask.any() or not np.isfinite(values.sum(dtype=np.float64)):
+        return None
+    V, L, tr, tc, C = values.shape
+    y = values
+    if plan.params is not None:
+        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
+        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
+        model = np.moveaxis(_lobe_values(plan.params, wi_t, wr_t, plan.cos_included).reshape(tr, tc, V, L, C),
+                            (0, 1), (2, 3))
+        y = y - model.astype(np.float32)
+    if plan.split.n_holdout_pairs:
+        y = y[np.ix_(plan.split.views, plan.split.lights)]
+    D = y.shape[0] * y.shape[1]
+    m = plan.transform.astype(np.float32)
+    out = []
+    for g in plan.groups:
+        a = y if list(g) == [0, 1, 2] and np.array_equal(plan.transform, np.eye(3)) else y @ m[list(g)].T
+        out.append(np.ascontiguousarray(a, dtype=np.float32).reshape(D, -1))
+    return out
+
+
+def _power_dir_major(tile, mats, z, keep) -> list:
+    """:func:`_power_job` of a tile from :func:`_dir_major`."""
+    T = (tile[1] - tile[0]) * (tile[3] - tile[2])
+    out, kept, yy = [], [], []
+    for g, a in enumerate(mats):
+        n = a.shape[1] // T  # the group's channels; columns are (texel, channel), channel fastest
+        yz = a.T @ z[g][0].astype(np.float32)  # (T·n, l)
+        out.append({0: ((a @ yz).astype(np.float64), (yz.T @ yz).astype(np.float64))})
+        if keep:  # in float64: the errors are ‖y‖² less what s captures, a difference of near equals
+            kept.append((a.T.astype(np.float64) @ z[g][0]).reshape(T, n, -1))
+            yy.append(np.einsum("dr,dr->r", a, a, dtype=np.float64).reshape(T, n).sum(axis=1))
+    return [tuple(tile), out, 0, (kept, yy) if keep else None]
+
+
 def _power_job(args) -> list:
     """Σ over the tile's rows of Yᵀ(Y Z) and (YZ)ᵀ(YZ), per group and cluster
     (masked samples imputed from ``fill``, the previous pass's leading Ritz
-    vectors, after the first pass)."""
+    vectors, after the first pass); with ``keep``, also Y Z per texel and
+    Σ y² (the last pass of a cube without masks or held-out pairs: the
+    coefficients and every rank's error follow without another read)."""
     from .driver import _worker_cube
 
-    path, tile, plan, z, fill = args
+    path, tile, plan, z, fill, keep = args
     cube = _worker_cube(path)
-    (mats, valid, _, _), _ = _tile_matrices(cube, tile, plan)
+    if plan.cluster is None:
+        fast = _dir_major(cube, tile, plan)
+        if fast is not None:
+            return _power_dir_major(tile, fast, z, keep)
+    mats, valid, yy = _train_mats(cube, tile, plan)
     cl = np.zeros(mats[0].shape[0], np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
     out = []
+    kept = []
     for g, m in enumerate(mats):
         per = {}
+        yz_g = np.zeros((m.shape[0], m.shape[1], z[g][0].shape[1])) if keep else None
         for c in np.unique(cl):
             rows = cl == c
-            zc = z[g][c]
+            zc = z[g][c].astype(np.float32)
             mc = m[rows] if fill is None else _impute(m[rows], valid[rows], fill[g][c].astype(np.float32))
             rows_m = mc.reshape(-1, m.shape[-1])
-            yz = rows_m @ zc.astype(np.float32)
+            yz = rows_m @ zc
             per[int(c)] = ((rows_m.T @ yz).astype(np.float64), (yz.T @ yz).astype(np.float64))
+            if keep:  # in float64: the errors are ‖y‖² less what s captures, a difference of near equals
+                yz_g[rows] = (mc.astype(np.float64).reshape(-1, m.shape[-1]) @ z[g][c]).reshape(
+                    int(rows.sum()), m.shape[1], -1)
         out.append(per)
-    return [tuple(tile), out, int(np.count_nonzero(~valid.all(axis=1)))]
+        kept.append(yz_g)
+    return [tuple(tile), out, int(np.count_nonzero(~valid.all(axis=1))), (kept, yy) if keep else None]
 
 
 def _coefficients(m, valid, h):
@@ -433,38 +516,50 @@ def _orth(a) -> np.ndarray:
 MASKED_PASSES = 6
 
 
-def _ritz(z, gram):
+def _ritz(z, gram, with_u=False):
     """Rayleigh–Ritz on the subspace z (D, l) with zᵀ YᵀY z = gram: (Ritz
     vectors as rows (l, D), largest first, signs fixed so that equal inputs
-    give equal outputs on any LAPACK; singular values)."""
+    give equal outputs on any LAPACK; singular values; with ``with_u`` the
+    rotation u (l, l), signs included, with rows = (z u)ᵀ)."""
     lam, u = np.linalg.eigh((gram + gram.T) / 2)
     order = np.argsort(lam)[::-1]
-    h = (z @ u[:, order]).T
+    u = u[:, order]
+    h = (z @ u).T
     lead = np.argmax(np.abs(h), axis=1)
-    h *= np.sign(h[np.arange(len(h)), lead])[:, None]
-    return h, np.sqrt(np.maximum(lam[order], 0.0))
+    sign = np.sign(h[np.arange(len(h)), lead])
+    h *= sign[:, None]
+    out = (h, np.sqrt(np.maximum(lam[order], 0.0)))
+    return out + (u * sign[None, :],) if with_u else out
 
 
-def _subspace(cube, tiles, plan_of, z0, ks, passes, run, progress, label):
+def _subspace(cube, tiles, plan_of, z0, ks, passes, run, progress, label, keep_last=False):
     """Subspace iteration: ``passes`` passes from z0 [group][cluster] (D, l);
-    returns (bases [group][cluster] (l, D) by Rayleigh–Ritz, σ).  From the
-    second pass on, masked samples are imputed from the previous pass's k
-    leading Ritz vectors (``ks`` per group): an EM step per pass."""
+    returns (bases [group][cluster] (l, D) by Rayleigh–Ritz, σ, kept).  From
+    the second pass on, masked samples are imputed from the previous pass's
+    k leading Ritz vectors (``ks`` per group): an EM step per pass.  With
+    ``keep_last`` and no masked sample, kept = {tile: (Y Z per group, Σ y²)}
+    of the last pass (whose Z the bases rotate), else None."""
     z = [[_orth(zc) for zc in zg] for zg in z0]
     fill = None
     p = 0
+    masked = False
     while p < passes:
-        jobs = [(str(cube.path), t, plan_of(t), z, fill) for t in tiles]
+        last = p == passes - 1
+        jobs = [(str(cube.path), t, plan_of(t), z, fill, keep_last and last and not masked) for t in tiles]
         acc_w = [[np.zeros_like(zc) for zc in zg] for zg in z]
         acc_g = [[np.zeros((zc.shape[1],) * 2) for zc in zg] for zg in z]
         results = {}
+        kept = {}
         partial = 0
-        for tile, out, n_partial in run(_power_job, jobs):
+        for tile, out, n_partial, extra in run(_power_job, jobs):
             results[tuple(tile)] = out
             partial += n_partial
+            if extra is not None:
+                kept[tuple(tile)] = extra
             if progress:
                 progress(f"{label}: pass {p + 1}/{passes}", len(results), len(tiles))
         if p == 0 and partial:  # masked samples: EM needs more passes to fill them (linear convergence)
+            masked = True
             passes = max(passes, MASKED_PASSES)
         for t in tiles:  # a fixed order: the same sums wherever tiles ran
             for g, per in enumerate(results[tuple(t)]):
@@ -475,12 +570,13 @@ def _subspace(cube, tiles, plan_of, z0, ks, passes, run, progress, label):
             fill = [[_ritz(zc, gc)[0][:max(k, 1)].T for zc, gc in zip(zg, gg)] for zg, gg, k in zip(z, acc_g, ks)]
             z = [[_orth(w) for w in wg] for wg in acc_w]
         p += 1
-    bases, sing = [], []
+    bases, sing, rotations = [], [], []
     for zg, gg in zip(z, acc_g):
-        pairs = [_ritz(zc, gc) for zc, gc in zip(zg, gg)]
-        bases.append([h for h, _ in pairs])
-        sing.append([s for _, s in pairs])
-    return bases, sing
+        pairs = [_ritz(zc, gc, with_u=True) for zc, gc in zip(zg, gg)]
+        bases.append([h for h, _, _ in pairs])
+        sing.append([s for _, s, _ in pairs])
+        rotations.append([u for _, _, u in pairs])
+    return bases, sing, ((kept, rotations) if kept and len(kept) == len(tiles) else None)
 
 
 @contextlib.contextmanager
@@ -574,20 +670,23 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
         k_c = cluster_rank or max(4, 2 * max(kmax))  # clusters found in a richer global basis than each keeps
         ranks_c = [min(k_c, D)] * len(groups)
         t0 = time.perf_counter()
-        bases, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), ranks_c, passes, run, progress,
-                             "global basis")
+        bases, _, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), ranks_c, passes, run, progress,
+                                "global basis")
         res = _final(cube, tiles, plan_for(None, False), bases, None, ranks_c, run, progress, "global coefficients")
         feats = np.concatenate([s.reshape(cube.rows * cube.cols, -1) for s in res["s"]], axis=1)
         cluster_map = _kmeans(feats, clusters, seed).reshape(cube.rows, cube.cols)
         n_cl = int(cluster_map.max()) + 1
         seconds["clustering"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    fused = None
     if max(kmax) == 0:  # only the Lafortune part's errors are wanted
         bases = [[np.zeros((0, D))] for _ in groups]
         sing = [[np.zeros(0)] for _ in groups]
     else:
-        bases, sing = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), kmax, passes, run,
-                                progress, "basis")
+        # without held-out pairs, a truth, guides or clusters, the last pass's Y Z are the coefficients
+        can_fuse = not split.n_holdout_pairs and truth is None and not guides and cluster_map is None
+        bases, sing, fused = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), kmax, passes, run,
+                                       progress, "basis", keep_last=can_fuse)
     seconds["basis"] = time.perf_counter() - t0
     view_dirs = mean_directions(cube.view_dirs)[split.views]
     light_dirs = mean_directions(cube.light_dirs)[split.lights]
@@ -595,7 +694,10 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
     if split.n_holdout_pairs:
         hold_bases = _holdout_bases(bases, split, cube, view_dirs, light_dirs)
     t0 = time.perf_counter()
-    res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, kmax, run, progress, "coefficients")
+    if fused is not None:
+        res = _fused_final(cube, tiles, fused, kmax, groups)
+    else:
+        res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, kmax, run, progress, "coefficients")
     seconds["coefficients"] = time.perf_counter() - t0
     _OPENED.clear()
     seconds["total"] = time.perf_counter() - t_start
@@ -680,6 +782,32 @@ def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) 
     for key in ("err_fit", "err_hold", "truth_err_fit", "truth_err_hold"):
         if key not in out and (key == "err_fit" or key == "err_hold"):
             out[key] = [np.zeros((k + 1, R, C)) for k in kmax]
+    return out
+
+
+def _fused_final(cube, tiles, fused, kmax, groups) -> dict:
+    """What :func:`_final` computes, from the last pass's Y Z of a cube with
+    every sample valid: s = (Y Z)·U (the Ritz rotation), and the error at
+    rank k, ‖y‖² − Σ_{i≤k} ‖s_i‖² (the bases are orthonormal)."""
+    kept, rotations = fused
+    R, C = cube.rows, cube.cols
+    out = {"s": [np.zeros((R, C, len(g), k), np.float32) for g, k in zip(groups, kmax)],
+           "err_fit": [np.zeros((k + 1, R, C)) for k in kmax], "err_hold": [np.zeros((k + 1, R, C)) for k in kmax],
+           "ss_fit": np.zeros((R, C)), "ss_hold": np.zeros((R, C)), "n_fit": np.zeros((R, C), np.int64),
+           "n_hold": np.zeros((R, C), np.int64)}
+    D = cube.n_views * cube.n_lights
+    for t in tiles:
+        r0, r1, c0, c1 = t
+        tr, tc = r1 - r0, c1 - c0
+        yz, yy = kept[tuple(t)]
+        out["ss_fit"][r0:r1, c0:c1] = sum(yy).reshape(tr, tc)
+        out["n_fit"][r0:r1, c0:c1] = 3 * D
+        for g, k in enumerate(kmax):
+            s = yz[g] @ rotations[g][0][:, :k]  # (T, n, k)
+            out["s"][g][r0:r1, c0:c1] = s.reshape(tr, tc, *s.shape[1:])
+            captured = np.concatenate([np.zeros((s.shape[0], 1)), np.cumsum(np.einsum("tnk,tnk->tk", s, s), 1)], 1)
+            err = np.maximum(yy[g][:, None] - captured, 0.0)  # below ~1e-16·‖y‖² it is rounding: 0
+            out["err_fit"][g][:, r0:r1, c0:c1] = err.T.reshape(k + 1, tr, tc)
     return out
 
 
