@@ -24,7 +24,8 @@ def register(sub) -> None:
     f.add_argument("--select", choices=["bic", "tolerance"], default=None,
                    help="choose lobes per texel by BIC or by --tolerance")
     f.add_argument("--tolerance", type=float, default=None,
-                   help="relative RMSE target (implies --select tolerance)")
+                   help="relative RMSE target: of each texel's lobes with the lafortune representation "
+                        "(implies --select tolerance), of the whole material with another representation")
     f.add_argument("--residual-rank", default="0",
                    help="rank of the residual s·H: an integer, or 'auto' (chosen by the criterion)")
     f.add_argument("--clusters", type=int, default=0, help="fast mode: k-means materials per tile (0: off)")
@@ -39,7 +40,7 @@ def register(sub) -> None:
                    help="floats per texel (shared bases counted per texel) the representation may use")
     r.add_argument("--holdout", type=float, default=0.0,
                    help="fraction of views and of lights held out of the fit; the error there is reported "
-                        "(and decides the choice)")
+                        "(and counts in the choice of a representation)")
     r.add_argument("--rank", default=None,
                    help="fixed basis rank: K (rgb) or KY,KC (luma-chroma) instead of a ladder of sizes")
     r.add_argument("--colour", choices=["rgb", "luma-chroma"], default=None,
@@ -56,7 +57,8 @@ def register(sub) -> None:
     size.add_argument("--full", action="store_true", help="256x256 texels x 81x81 directions (many minutes)")
     b.add_argument("--rows", type=int, default=None, help="texel rows = columns of the benchmark cube")
     b.add_argument("--step", type=int, default=None, help="every step-th Bonn 81 direction as view and light")
-    b.add_argument("--noise", type=float, default=0.01, help="noise, relative to the clean cube's rms")
+    b.add_argument("--noise", type=float, default=0.01, help="noise of the modes suite, relative to the clean "
+                                                          "cube's rms (the representations suite uses 0.003)")
     b.add_argument("--plot", default=None, help="write the Pareto plot (PNG) here (representations: one per "
                                                 "material beside it, NAME_<material>.png)")
     b.add_argument("--suite", choices=["all", "modes", "representations"], default="all",
