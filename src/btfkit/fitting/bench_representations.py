@@ -235,8 +235,13 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
             run.choices.append({"budget": b["budget"], "label": "-", "floats": math.nan, "truth_fit": math.nan,
                                 "truth_hold": math.nan})
             continue
+        # is there a candidate within the budget meeting both targets against the baseline (truth known)?
+        both = [d for d in run.candidates if d.floats_per_texel <= b["budget"] + 1e-9 and b["rank"]
+                and d.truth_fit <= b["truth_fit"] and d.truth_hold <= 0.8 * b["truth_hold"]]
+        best_both = min(both, key=lambda d: d.truth_fit) if both else None
         run.choices.append({"budget": b["budget"], "label": c.label, "floats": c.floats_per_texel,
-                            "truth_fit": c.truth_fit, "truth_hold": c.truth_hold})
+                            "truth_fit": c.truth_fit, "truth_hold": c.truth_hold,
+                            "both": None if best_both is None else best_both.label})
     # the tolerance as `btfkit fit --representation auto --tolerance T` runs it: no hold-out, so a
     # candidate's score is its error on the fitted directions
     fitted_only = [dataclasses.replace(c, rel_all=math.nan) for c in run.candidates]
@@ -349,13 +354,14 @@ def format_tables(result: dict) -> str:
         for label, sec, tps, peak in run.family_rows:
             lines.append(f"{label:<52} {sec:>8.2f} {tps:>10.1f} {_f(peak / 2**20 if peak else math.nan, '{:.0f}'):>13}")
         lines += ["", f"{'budget':>6} {'chosen (by data, held-out)':<46} {'floats':>7} {'fitted':>9} {'held-out':>9} "
-                      f"{'SVD rank':>8} {'SVD fit':>9} {'SVD held':>9} {'fit/SVD':>8} {'held/SVD':>9}", "-" * 130]
+                      f"{'SVD rank':>8} {'SVD fit':>9} {'SVD held':>9} {'fit/SVD':>8} {'held/SVD':>9}  "
+                      "a candidate with fit ≤ SVD and held-out ≤ 0.8 SVD (truth)", "-" * 160]
         for ch, b in zip(run.choices, run.baseline):
             rf = ch["truth_fit"] / b["truth_fit"] if b["rank"] else math.nan
             rh = ch["truth_hold"] / b["truth_hold"] if b["rank"] else math.nan
             lines.append(f"{b['budget']:>6g} {ch['label']:<46} {_f(ch['floats'], '{:.1f}'):>7} {_f(ch['truth_fit']):>9} "
                          f"{_f(ch['truth_hold']):>9} {b['rank']:>8d} {_f(b['truth_fit']):>9} {_f(b['truth_hold']):>9} "
-                         f"{_f(rf, '{:.3f}'):>8} {_f(rh, '{:.3f}'):>9}")
+                         f"{_f(rf, '{:.3f}'):>8} {_f(rh, '{:.3f}'):>9}  {ch.get('both') or '-'}")
         t = run.tolerance
         fams = ", ".join(f"{k} {_f(v, '{:.1f}')}" for k, v in sorted(t["per_family"].items()))
         lines += ["", f"--tolerance {t['tolerance']:g} (no hold-out: the fitted error decides): {t['label']} with "

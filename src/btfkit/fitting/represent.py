@@ -69,21 +69,39 @@ def hybrid_lobe_floats(n_lobes: int) -> int:
     return 1 + 4 * n_lobes if n_lobes else 0
 
 
-#: guide variants of the guided family: name → (isotropic lobes, grey ρ_s)
-GUIDES = {"rgb": (False, False), "grey-iso": (True, True)}
+#: guide variants of the guided family: name → (isotropic lobes, grey ρ_s,
+#: lobe shapes shared by the texels of a material: the fast mode's k-means
+#: clusters per tile, ``SHARED_GUIDE_CLUSTERS`` of them)
+GUIDES = {"rgb": (False, False, False), "grey-iso": (True, True, False), "grey-shared": (False, True, True)}
+SHARED_GUIDE_CLUSTERS = 4
 
 
-def guide_floats(n_lobes: int, variant: str = "rgb", channels: int = 3) -> int:
-    """A guided representation's lobes: ρ_s per channel (one grey value for
-    "grey-iso"), C (3; 2 when isotropic, C_x = C_y) and n per lobe."""
-    iso, grey = GUIDES[variant]
-    return ((1 if grey else channels) + (3 if iso else 4) * n_lobes) if n_lobes else 0
+def guide_floats(n_lobes: int, variant: str = "rgb", channels: int = 3, *, shapes: int = 0, texels: int = 1) -> float:
+    """A guided representation's lobes per texel: ρ_s per channel (one grey
+    value for the grey variants), and C (3; 2 when isotropic, C_x = C_y)
+    and n per lobe, or, with shared shapes, a shape index per texel and the
+    ``shapes`` distinct (C, n) counted per texel."""
+    iso, grey, shared = GUIDES[variant]
+    if not n_lobes:
+        return 0
+    amp = 1 if grey else channels
+    if shared:
+        return amp + 1 + shapes * 4 * n_lobes / max(texels, 1)
+    return amp + (3 if iso else 4) * n_lobes
+
+
+def distinct_shapes(params: LafortuneParams) -> int:
+    """How many distinct lobe shapes (C, n of every lobe) the texels use."""
+    c = np.asarray(params.lobe_c, np.float64)
+    n = np.asarray(params.lobe_n, np.float64)
+    rows = np.concatenate([c.reshape(c.shape[0], c.shape[1], -1), n], axis=-1).reshape(-1, c.shape[-2] * 4)
+    return int(len(np.unique(rows, axis=0)))
 
 
 def guide_lobes(params: LafortuneParams, variant: str = "rgb") -> LafortuneParams:
     """The lobes that guide a factorization between directions: the fit's
     lobes with ρ_d = 0 (a smooth diffuse term interpolates well; the basis
-    holds it at the measured directions), ρ_s grey for "grey-iso"."""
+    holds it at the measured directions), ρ_s grey for the grey variants."""
     rho_s = np.asarray(params.rho_s, np.float64)
     if GUIDES[variant][1]:
         rho_s = np.broadcast_to(rho_s.mean(axis=-1, keepdims=True), rho_s.shape).copy()
@@ -191,8 +209,8 @@ def _floats(colour, ranks, clusters, lobe_fl, texels, directions) -> tuple[float
     return float(tf), bf
 
 
-def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = "", cap: float = math.inf
-            ) -> list[Candidate]:
+def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = "", cap: float = math.inf,
+            guide_fl: float | None = None) -> list[Candidate]:
     """Candidates of one factorization: every rank tuple of ``grid``
     (default :func:`rank_grid` of its ranks; the Lafortune family: rank 0)
     of at most ``cap`` floats per texel."""
@@ -206,7 +224,8 @@ def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = ""
         if family == "lafortune":
             tf, bf, label_ranks, colour = float(lobe_floats(lobes)), 0, (), ""
         else:
-            lobe_fl = guide_floats(lobes, guide) if family == "guided" else hybrid_lobe_floats(lobes)
+            lobe_fl = (guide_fl if guide_fl is not None else guide_floats(lobes, guide)) if family == "guided" \
+                else hybrid_lobe_floats(lobes)
             tf, bf = _floats(fr.colour, ranks, n_cl, lobe_fl, texels, D)
             label_ranks, colour = tuple(ranks), fr.colour
         c = Candidate(family, colour, label_ranks, n_cl, lobes, tf, bf, tf + bf / texels,
@@ -337,22 +356,29 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
     if {"lafortune", "hybrid", "guided"} & set(wanted):
         from .driver import fit_cube
 
-        for iso in ((False, True) if "guided" in wanted else (False,)):
-            tag = "isotropic lobes" if iso else "lafortune lobes"
+        kinds = {(False, False)} | ({(iso, shared) for iso, _, shared in GUIDES.values()} if "guided" in wanted
+                                    else set())
+        for iso, shared in sorted(kinds):
+            tag = "lobes shared per material" if shared else "isotropic lobes" if iso else "lafortune lobes"
             say(tag, 0, 1)
             t0 = time.perf_counter()
-            opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode=mode, holdout=holdout,
-                              holdout_seed=seed, seed=seed, isotropic=iso)
-            lobe_fits[iso] = (fit_cube(cube, out / ("lobes-iso" if iso else "lobes"), opts, workers=workers,
-                                       scheduler=scheduler, report=False,
-                                       progress=lambda done, total, tag=tag: say(tag, done, total)),
-                              time.perf_counter() - t0)
-        lobe_fit, dt = lobe_fits[False]
+            opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode="fast" if shared else mode,
+                              holdout=holdout, holdout_seed=seed, seed=seed, isotropic=iso,
+                              clusters=SHARED_GUIDE_CLUSTERS if shared else 0)
+            folder = out / ("lobes-shared" if shared else "lobes-iso" if iso else "lobes")
+            lobe_fits[(iso, shared)] = (fit_cube(cube, folder, opts, workers=workers, scheduler=scheduler,
+                                                 report=False,
+                                                 progress=lambda done, total, tag=tag: say(tag, done, total)),
+                                        time.perf_counter() - t0)
+        lobe_fit, dt = lobe_fits[(False, False)]
         fr = factorize_cube(cube, colour="rgb", ranks=(0,), params=lobe_fit.params, **common)
         fams.append(_Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", lobes, dt)))
-    guides = {}
+    guides, guide_fits, guide_fl = {}, {}, {}
     if "guided" in wanted:
-        guides = {v: guide_lobes(lobe_fits[GUIDES[v][0]][0].params, v) for v in GUIDES}
+        for v, (iso, _, shared) in GUIDES.items():
+            guide_fits[v] = lobe_fits[(iso, shared)]
+            guides[v] = guide_lobes(guide_fits[v][0].params, v)
+            guide_fl[v] = guide_floats(lobes, v, shapes=distinct_shapes(guides[v]) if shared else 0, texels=texels)
     for name in wanted:
         n_before = len(fams)
         mon = monitor() if monitor is not None else None
@@ -374,11 +400,11 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
                 if name != "guided":
                     fams.append(_Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=cap)))
                 for v, g in use.items():  # the same factorization, its interpolation guided by lobes
-                    top_g = top(col, 1, lobes, guide_floats(lobes, v))[0] if ranks is None else top_ranks
+                    top_g = top(col, 1, lobes, guide_fl[v])[0] if ranks is None else top_ranks
                     grid_g = grid or [r for r in rank_grid(top_ranks) if all(a <= b for a, b in zip(r, top_g))]
-                    fams.append(_Family("guided", fr.guided[v], g, lobe_fits[GUIDES[v][0]][0],
-                                        _scored(fr.guided[v], "guided", lobes, dt + lobe_fits[GUIDES[v][0]][1], grid_g,
-                                                guide=v, cap=cap)))
+                    fams.append(_Family("guided", fr.guided[v], g, guide_fits[v][0],
+                                        _scored(fr.guided[v], "guided", lobes, dt + guide_fits[v][1], grid_g,
+                                                guide=v, cap=cap, guide_fl=guide_fl[v])))
                 continue
             if name == "local":
                 col = colour or "luma-chroma"
@@ -510,7 +536,7 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     write_fit(out, result)
     import shutil
 
-    for name in ("lobes", "lobes-iso", "lobes-alt", "hybrid-basis"):  # what is kept is in the result now
+    for name in ("lobes", "lobes-iso", "lobes-shared", "lobes-alt", "hybrid-basis"):  # kept in the result now
         shutil.rmtree(out / name, ignore_errors=True)
     return result
 
