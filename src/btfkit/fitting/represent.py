@@ -92,6 +92,8 @@ def guide_floats(n_lobes: int, variant: str = "rgb", channels: int = 3, *, shape
 
 def distinct_shapes(params: LafortuneParams) -> int:
     """How many distinct lobe shapes (C, n of every lobe) the texels use."""
+    if params.n_lobes == 0:
+        return 0
     c = np.asarray(params.lobe_c, np.float64)
     n = np.asarray(params.lobe_n, np.float64)
     rows = np.concatenate([c.reshape(c.shape[0], c.shape[1], -1), n], axis=-1).reshape(-1, c.shape[-2] * 4)
