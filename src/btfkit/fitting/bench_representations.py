@@ -313,21 +313,22 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.003, 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(cache_dir) if cache_dir is not None else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        runs = [run_material(n, cfg, noise=noise, seed=seed, workers=workers, folder=folder, tolerance=tolerance,
-                             progress=say) for n in names]
         extra = {}
-        if dask and size != "smoke":
-            say("dask: the same factorization on a local Dask cluster")
-            tag = f"{names[-1]}_r{cfg['rows']}"
-            path = next(folder.glob(f"{tag}_*_n{noise:g}.zarr"))
-            extra["dask"] = dask_identity(path, seed=seed, workers=workers)
-        if cfg["big"]:
+        if cfg["big"]:  # first, while this process holds nothing else (its memory counts in the peak)
             extra["big"] = _big_run(cfg, seed=seed, workers=workers, folder=folder, progress=say)
             local = extra["big"].pop("_local")
             if dask:
                 say("dask: the big factorization on a local Dask cluster")
                 extra["big_dask"] = dask_identity(next(folder.glob("big_*.zarr")), seed=seed, workers=workers,
                                                   ranks=(14,), colour="rgb", local=local)
+            del local
+        runs = [run_material(n, cfg, noise=noise, seed=seed, workers=workers, folder=folder, tolerance=tolerance,
+                             progress=say) for n in names]
+        if dask and size != "smoke":
+            say("dask: the same factorization on a local Dask cluster")
+            tag = f"{names[-1]}_r{cfg['rows']}"
+            path = next(folder.glob(f"{tag}_*_n{noise:g}.zarr"))
+            extra["dask"] = dask_identity(path, seed=seed, workers=workers)
     setup = {"size": size, "rows": cfg["rows"], "step": cfg["step"], "holdout": cfg["holdout"], "noise": noise,
              "workers": workers, "seed": seed, "tolerance": tolerance}
     return {"setup": setup, "materials": runs, **extra}
