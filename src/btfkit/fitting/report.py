@@ -24,6 +24,23 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=90)
 
 
+def _map_figure(panels, path: Path, size) -> None:
+    """One row of per-texel maps, (title, image, colormap) each, nearest
+    sampled with a colour bar."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(size[0] * len(panels), size[1]))
+    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
+        im = ax.imshow(np.asarray(img, dtype=float), cmap=cmap, interpolation="nearest")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
 def write_report(folder, result: FitResult) -> Path:
     """Write ``report.md`` and its figures into the fit folder; return its path."""
     import matplotlib
@@ -51,17 +68,7 @@ def write_report(folder, result: FitResult) -> Path:
     maps = result.maps
     panels = [("lobes", maps.get("n_lobes"), "viridis"), ("isotropic", maps.get("isotropic"), "gray"),
               ("relative RMSE", result.rel_rmse, "magma"), ("status", maps.get("status"), "tab10")]
-    panels = [p for p in panels if p[1] is not None]
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3))
-    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
-        im = ax.imshow(np.asarray(img, dtype=float), cmap=cmap, interpolation="nearest")
-        ax.set_title(title)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    _save(fig, folder / "maps.png")
-    plt.close(fig)
+    _map_figure([p for p in panels if p[1] is not None], folder / "maps.png", (3.2, 3))
     figs.append(("Maps", "maps.png"))
 
     sing = s.get("residual_singular_values", [])
@@ -161,16 +168,7 @@ def write_representation_report(folder, result: FitResult) -> Path:
     panels = [("relative RMSE (fitted)", result.rel_rmse, "magma")]
     if result.basis is not None and result.basis.n_clusters > 1:
         panels.append(("cluster", result.basis.cluster, "tab20"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2))
-    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
-        im = ax.imshow(np.asarray(img, dtype=float), cmap=cmap, interpolation="nearest")
-        ax.set_title(title)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    _save(fig, folder / "maps.png")
-    plt.close(fig)
+    _map_figure(panels, folder / "maps.png", (3.6, 3.2))
 
     if choice.get("tolerance") is not None and choice.get("budget") is not None:
         why = (f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g} within "
