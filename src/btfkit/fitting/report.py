@@ -176,11 +176,13 @@ def write_representation_report(folder, result: FitResult) -> Path:
     elif choice.get("tolerance") is not None:
         why = f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g}"
     elif choice.get("budget") is not None:
-        why = f"the least error within {choice['budget']:g} floats per texel"
+        why = (f"within {choice['budget']:g} floats per texel, of the candidates whose score is within 1 % of the "
+               "least, the one of least error on the fitted directions")
     else:
-        why = "the least error of the candidates (no tolerance or budget given)"
-    basis = ("fitted and held-out directions together (each held-out value predicted without it)" if hold
-             else "fitted directions")
+        why = ("of the candidates whose score is within 1 % of the least, the one of least error on the fitted "
+               "directions (no tolerance or budget given)")
+    basis = ("score: the error over the fitted and held-out directions together, each held-out value predicted "
+             "without it" if hold else "score: the error on the fitted directions")
     met = [c for c in chosen if choice.get("tolerance") is not None and
            (c["rel_hold"] if hold else c["rel_fit"]) > choice["tolerance"]]
     lines = [
@@ -188,7 +190,7 @@ def write_representation_report(folder, result: FitResult) -> Path:
         "",
         f"Source: `{result.attrs.get('source', '?')}`  ",
         f"Chosen: **{s.get('chosen', '?')}** ({result.attrs.get('model')}), {s.get('floats_per_texel', 0):.1f} "
-        f"floats per texel: {why}, on the {basis}.",
+        f"floats per texel: {why} ({basis}).",
     ]
     if met:
         lines += ["", f"No candidate met the tolerance {choice['tolerance']:g}: the one of least error was taken."]
