@@ -219,9 +219,15 @@ def write_representation_report(folder, result: FitResult) -> Path:
         lines.append(f"| {c['label']} | {c['floats_per_texel']:.1f} | {c['texel_floats']:.0f} | {c['basis_floats']} "
                      f"| {c['rel_fit']:.5f} | {h} | {c['seconds']:.1f} | {sc} | {'**yes**' if c.get('chosen') else ''} |")
     lines += ["", f"{len(shown)} of {len(cands)} candidates shown: those no smaller candidate of the same family "
-              "beats (the full list is in params.zarr attrs.summary.candidates).  Times are per family (every "
-              "size of a family is scored in the same passes).", "",
-              "## Candidates", "", "![candidates](candidates.png)", "", "## Maps", "", "![maps](maps.png)", ""]
+              "beats; every candidate tried is listed at the end (and in params.zarr attrs.summary.candidates). "
+              "Times are per family (every size of a family is scored in the same passes).", "",
+              "## Candidates", "", "![candidates](candidates.png)", "", "## Maps", "", "![maps](maps.png)", "",
+              "## Every candidate tried", "", "| candidate | floats/texel | rel. RMSE fitted | rel. RMSE held-out |",
+              "|---|---|---|---|"]
+    for c in sorted(cands, key=lambda c: (c["family"], c["colour"], c.get("guide", ""), c["floats_per_texel"])):
+        h = f"{c['rel_hold']:.5f}" if c["rel_hold"] is not None and np.isfinite(c["rel_hold"]) else "–"
+        lines.append(f"| {c['label']} | {c['floats_per_texel']:.1f} | {c['rel_fit']:.5f} | {h} |")
+    lines.append("")
     path = folder / "report.md"
     atomic_write_text(path, "\n".join(lines))
     return path
