@@ -318,6 +318,8 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
         raise ConfigError(f"--budget {budget}: must be a positive number of floats per texel")
     if tolerance is not None and not tolerance > 0:
         raise ConfigError(f"--tolerance {tolerance}: must be a positive relative RMSE")
+    if representation in ("local", "auto") and int(clusters) < 2:
+        raise ConfigError(f"--basis-clusters {clusters}: local bases need at least 2 texel clusters")
     out = Path(out_path)
     split = holdout_split(cube.n_views, cube.n_lights, holdout, seed)
     texels = cube.rows * cube.cols
