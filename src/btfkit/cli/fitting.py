@@ -54,7 +54,8 @@ def register(sub) -> None:
     b = f.add_argument_group("bench", "options of 'btfkit fit bench' (docs/fitting.md, Speed and accuracy)")
     size = b.add_mutually_exclusive_group()
     size.add_argument("--smoke", action="store_true", help="a tiny cube (seconds)")
-    size.add_argument("--full", action="store_true", help="256x256 texels x 81x81 directions (many minutes)")
+    size.add_argument("--full", action="store_true", help="modes: 256x256 texels x 81x81 directions; "
+                      "representations: 64x64 per material and a 256x256 factorization (many minutes)")
     b.add_argument("--rows", type=int, default=None, help="texel rows = columns of the benchmark cube")
     b.add_argument("--step", type=int, default=None, help="every step-th Bonn 81 direction as view and light")
     b.add_argument("--noise", type=float, default=0.01, help="noise of the modes suite, relative to the clean "
