@@ -48,6 +48,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..reflectance import LafortuneParams
+from ..reflectance.basis import MAX_RANK
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner, mean_directions
@@ -188,12 +189,14 @@ class Candidate:
 def max_ranks(colour: str, max_floats: float, texels: int, directions: int, *, lobe_fl: int = 0,
               clusters: int = 1) -> tuple:
     """The largest ranks per colour group worth computing for a size of
-    ``max_floats`` per texel (the colour differences at most half of it)."""
+    ``max_floats`` per texel (the colour differences at most half of it),
+    at most :data:`~btfkit.reflectance.basis.MAX_RANK` in all."""
     per = directions * clusters / texels
     room = max_floats - lobe_fl - (1 if clusters > 1 else 0)
     if colour == "rgb":
-        return (max(1, int(room // (3 + per))),)
-    return (max(1, int(room // (1 + per))), max(1, int((room / 2) // (2 + per))))
+        return (min(MAX_RANK, max(1, int(room // (3 + per)))),)
+    kc = min(MAX_RANK // 4, max(1, int((room / 2) // (2 + per))))  # the viewer draws k_Y + k_C ≤ MAX_RANK
+    return (min(MAX_RANK - kc, max(1, int(room // (1 + per)))), kc)
 
 
 def rank_grid(ranks: tuple) -> list[tuple]:

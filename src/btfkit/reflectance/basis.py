@@ -33,6 +33,7 @@ from ..errors import DataError
 from ..geometry.interpolation import build_lookup, interpolate_basis
 
 __all__ = [
+    "MAX_RANK",
     "IDENTITY",
     "LUMA_CHROMA",
     "COLOUR_SPACES",
@@ -41,6 +42,11 @@ __all__ = [
     "table_values",
     "interpolated_values",
 ]
+
+#: Most basis functions (of the RGB form, every group's together) a
+#: representation may have: what the viewer's shaders draw (4 per RGBA
+#: texture layer, 8 layers), so the fitting never chooses what cannot be drawn.
+MAX_RANK = 32
 
 #: per-channel bases: no colour decorrelation
 IDENTITY = np.eye(3)

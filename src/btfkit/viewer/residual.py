@@ -27,6 +27,7 @@ from ..geometry.interpolation import (
     interpolation_weights,
 )
 from ..reflectance import LafortuneParams, btf_value
+from ..reflectance.basis import MAX_RANK
 
 __all__ = [
     "LOOKUP_SIZE",
@@ -44,10 +45,12 @@ __all__ = [
 ]
 
 #: Most basis functions the shaders evaluate in RGB form (K = Σ_g k_g of
-#: :meth:`btfkit.reflectance.basis.BasisTerm.rgb_form`; 4 per RGBA layer).
-#: Per fragment and light the basis costs 9·⌈K/4⌉ float32 fetches (3 light
-#: × 3 view vertices per group of four), 72 at K = 32.
-MAX_RESIDUAL_RANK = 32
+#: :meth:`btfkit.reflectance.basis.BasisTerm.rgb_form`; 4 per RGBA layer):
+#: the representations' own limit (``reflectance.basis.MAX_RANK``), so that
+#: every fit can be drawn.  Per fragment and light the basis costs
+#: 9·⌈K/4⌉ float32 fetches (3 light × 3 view vertices per group of four),
+#: 72 at K = 32.
+MAX_RESIDUAL_RANK = MAX_RANK
 
 
 def residual_value(s, h, lights: DirectionLookup, views: DirectionLookup, wi, wr, cluster=None) -> np.ndarray:
