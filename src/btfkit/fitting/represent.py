@@ -344,6 +344,10 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
     families = wanted_families
     wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid", "guided")}.get(
         representation, (representation,))
+    if representation == "auto" and not split.n_holdout_pairs:
+        # at the fitted directions a guided fit is its factorization, at a cost: without held-out
+        # directions there is nothing to judge its guide by
+        wanted = tuple(w for w in wanted if w != "guided")
     if colour is not None and colour not in ("rgb", "luma-chroma"):
         raise ConfigError(f"--colour {colour!r} is not rgb or luma-chroma")
 
