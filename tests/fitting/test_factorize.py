@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from btfkit.errors import ConfigError
-from btfkit.fitting.factorize import factorize_cube, holdout_split, mean_directions
-from btfkit.geometry import bonn81
+from btfkit.fitting.factorize import factorize_cube, holdout_split
+from btfkit.geometry import bonn81, mean_directions
 from btfkit.geometry.interpolation import build_lookup, pair_weights
 from btfkit.reflectance import LafortuneParams, btf_value
 from btfkit.reflectance.basis import interpolated_values, table_values
@@ -104,8 +104,8 @@ def test_error_by_rank_equals_explicit_reconstruction_luma_chroma_and_masks(tmp_
         rec = table_values(fr_k.term(ranks))
         explicit = float(np.sum(((rec - values) * valid) ** 2))
         assert np.isclose(float(fr_k.error(ranks).sum()), explicit, rtol=1e-6, atol=1e-9)
-        # without masks the scored error of the truncation is the same number
-        assert np.isclose(float(fr.error(ranks).sum()), explicit, rtol=2e-2)
+        # the largest factorization scored every rank in its own pass, masked texels solved at each rank
+        assert np.isclose(float(fr.error(ranks).sum()), explicit, rtol=1e-6, atol=1e-9)
 
 
 def test_exact_rank_is_recovered_at_masked_samples(tmp_path):
@@ -141,7 +141,7 @@ def test_holdout_split_seeded_disjoint_and_complete():
     expect[:, held_l] = True
     np.testing.assert_array_equal(~train, expect)  # held out: every pair with a held-out view or light
     assert a.n_holdout_pairs == int((~train).sum())
-    assert holdout_split(4, 4, 0.9).train_views == (0, 1, 2) or len(holdout_split(4, 4, 0.9).train_views) == 3
+    assert len(holdout_split(4, 4, 0.9).train_views) == 3  # at least 3 stay, so they triangulate
     with pytest.raises(ConfigError):
         holdout_split(10, 10, 1.0)
 

@@ -43,11 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import bonn81
+from ..geometry import bonn81, mean_directions
 from ..geometry.interpolation import build_lookup, interpolate_basis
 from ..reflectance.materials import HeightFieldMaterial, MicrofacetMaterial, lafortune_material
 from ..store.cube import open_cube
-from .factorize import factorize_cube, holdout_split, mean_directions
+from .factorize import factorize_cube, holdout_split
 from .represent import Candidate, choose, fit_representation
 from .synthetic import material_rms, render_material_cube
 

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..geometry import mean_directions
 from ..reflectance import LafortuneParams
 from ..store.atomic import atomic_path, atomic_write_json
 from ..store.cube import BtfCube, open_cube
@@ -441,11 +442,6 @@ def _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, n_tiles, e
         # the residual's direction tables travel with it (a viewer needs no cube):
         # each direction seen from the sample as a whole, the normalised mean
         # of its per-texel directions
-        view_dirs, light_dirs = (_mean_direction(cube.view_dirs), _mean_direction(cube.light_dirs))
+        view_dirs, light_dirs = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
     return FitResult(params, maps["rmse"], maps["rel_rmse"], attrs, extra, h, s, view_dirs, light_dirs)
 
-
-def _mean_direction(dirs) -> np.ndarray:
-    d = np.asarray(dirs, dtype=np.float64)
-    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
-    return m / np.linalg.norm(m, axis=1, keepdims=True)

@@ -46,7 +46,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, DataError, FormatError
-from ..geometry import bonn81
+from ..geometry import bonn81, mean_directions
 from ..geometry.interpolation import build_lookup, interpolate_basis, interpolation_weights
 from ..reflectance import btf_value
 from ..reflectance.basis import BasisTerm, basis_term, table_values
@@ -79,14 +79,6 @@ def load_fit(fit) -> FitResult:
     return fit if isinstance(fit, FitResult) else read_fit(fit)
 
 
-def _mean_directions(dirs) -> np.ndarray:
-    """(N, 3): each cube direction seen from the sample as a whole, the
-    normalised mean of its per-texel directions (as the driver stores them)."""
-    d = np.asarray(dirs, dtype=np.float64)
-    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
-    return m / np.linalg.norm(m, axis=1, keepdims=True)
-
-
 def _source_cube(fit: FitResult):
     """The cube the fit names in attrs.source, opened, or None."""
     from ..store.cube import open_cube
@@ -114,7 +106,7 @@ def fit_basis(fit: FitResult, cube=None) -> BasisTerm | None:
     k, V, L = np.shape(fit.residual_h)
     if (cube.n_views, cube.n_lights) != (V, L):
         raise DataError(f"{cube.path}: {cube.n_views} views × {cube.n_lights} lights, the fit's residual_h has {V} × {L}")
-    return basis_term(fit.residual_s, fit.residual_h, _mean_directions(cube.view_dirs), _mean_directions(cube.light_dirs))
+    return basis_term(fit.residual_s, fit.residual_h, mean_directions(cube.view_dirs), mean_directions(cube.light_dirs))
 
 
 def table_directions(fit, cube=None) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +121,7 @@ def table_directions(fit, cube=None) -> tuple[np.ndarray, np.ndarray]:
         return b.view_dirs, b.light_dirs
     cube = cube if cube is not None else _source_cube(fit)
     if cube is not None:
-        return _mean_directions(cube.view_dirs), _mean_directions(cube.light_dirs)
+        return mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
     d = bonn81().vectors
     return d, d
 
@@ -344,7 +336,7 @@ def directions_named(fit, spec: str, cube=None) -> tuple[np.ndarray, np.ndarray]
     if not Path(spec).exists():
         raise ConfigError(f"--directions {spec!r}: expected 'fit', 'bonn81' or an existing cube folder")
     other = open_cube(spec)
-    return _mean_directions(other.view_dirs), _mean_directions(other.light_dirs)
+    return mean_directions(other.view_dirs), mean_directions(other.light_dirs)
 
 
 def reconstruct(fit, out, directions: str = "fit", *, tile: int = 32, progress=None, source: str | None = None,

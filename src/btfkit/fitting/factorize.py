@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError
+from ..geometry import mean_directions
 from ..geometry.interpolation import build_lookup, interpolate_basis
 from ..reflectance import LafortuneParams, btf_value
 from ..reflectance.basis import COLOUR_SPACES, BasisTerm
@@ -58,7 +59,6 @@ from ..store.cube import BtfCube, open_cube
 __all__ = [
     "Split",
     "holdout_split",
-    "mean_directions",
     "TilePlan",
     "FactorResult",
     "factorize_cube",
@@ -119,14 +119,6 @@ def holdout_split(n_views: int, n_lights: int, fraction: float = 0.0, seed: int 
     return Split(int(n_views), int(n_lights), pick(n_views), pick(n_lights))
 
 
-def mean_directions(dirs) -> np.ndarray:
-    """Each direction of a per-texel table (N, rows, cols, 3) seen from the
-    sample as a whole: the normalised mean over texels, (N, 3)."""
-    d = np.asarray(dirs, dtype=np.float64)
-    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
-    return m / np.linalg.norm(m, axis=1, keepdims=True)
-
-
 # --- one tile -------------------------------------------------------------------------------
 
 
@@ -149,6 +141,14 @@ class TilePlan:
     hold_weights: object = None
 
 
+def _tile_dirs(wi, wr):
+    """A tile's directions shaped to broadcast against texel params (tr,
+    tc, 1, 1): ω_i (tr, tc, 1, L, 3), ω_r (tr, tc, V, 1, 3), float64."""
+    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
+    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
+    return wi_t, wr_t
+
+
 def _read_tile(cube: BtfCube, tile):
     """(y (T, V, L, 3) float64, 0 where invalid; valid (T, V, L); ω_i (tr,
     tc, 1, L, 3); ω_r (tr, tc, V, 1, 3)) of one tile."""
@@ -159,9 +159,7 @@ def _read_tile(cube: BtfCube, tile):
     valid = np.moveaxis(mask == 0, (2, 3), (0, 1)).reshape(tr * tc, V, L)
     valid &= np.isfinite(y).all(-1)
     y = np.where(valid[..., None], y, 0.0)
-    wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
-    wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
-    return y, valid, wi_t, wr_t
+    return (y, valid) + _tile_dirs(wi, wr)
 
 
 def _lobe_values(params: LafortuneParams, wi_t, wr_t, cos_included) -> np.ndarray:
@@ -171,46 +169,53 @@ def _lobe_values(params: LafortuneParams, wi_t, wr_t, cos_included) -> np.ndarra
     return v.reshape(-1, *v.shape[2:])
 
 
-def _tile_matrices(cube: BtfCube, tile, plan: TilePlan, *, guide: LafortuneParams | None = None):
-    """(train, hold): per part (Y per group (T, n_g, D) float32, valid
-    (T, D) bool, rgb values (T, D, 3) float64 after any Lafortune part is
-    subtracted, Σ y² per texel of the values as measured); hold is None
-    without held-out pairs.
+def _lobes_as_stored(params: LafortuneParams, wi, wr, cos_included, shape) -> np.ndarray:
+    """:func:`_lobe_values` in the cube's layout (V, L, tr, tc, C), float32."""
+    V, L, tr, tc, C = shape
+    v = _lobe_values(params, *_tile_dirs(wi, wr), cos_included).reshape(tr, tc, V, L, C)
+    return np.moveaxis(v, (0, 1), (2, 3)).astype(np.float32)
 
-    guide: the held-out values less the guide lobes' correction
-    g(ω) − Σ w·g(table) (model "guided": value = s·H interpolated + that
+
+def _tile_matrices(data, plan: TilePlan, guides=None):
+    """(train, hold, guided) of a tile read by :func:`_read_tile`: per part
+    (Y per group (T, n_g, D) float32, valid (T, D) bool, rgb values (T, D,
+    3) float64 after any Lafortune part is subtracted, Σ y² per texel of the
+    values as measured); hold is None without held-out pairs.
+
+    guided: per name of ``guides`` (lobes, texel shape (tr, tc)) the
+    held-out part with the values less the guide's correction g(ω) −
+    Σ w·g(table) (model "guided": value = s·H interpolated + that
     correction), so that the held-out error of the guided representation
     is the factorization's error against these values."""
-    y, valid, wi_t, wr_t = _read_tile(cube, tile)
+    y, valid, wi_t, wr_t = data
     T, V, L, C = y.shape
     y_orig = y
     if plan.params is not None:
         y = np.where(valid[..., None], y - _lobe_values(plan.params, wi_t, wr_t, plan.cos_included), 0.0)
-    tv, tl = plan.split.views, plan.split.lights
-    train = np.zeros((V, L), bool)
-    train[np.ix_(tv, tl)] = True
-    correction = None
-    if guide is not None and (~train).any():
-        g = _lobe_values(guide, wi_t, wr_t, plan.cos_included)  # (T, V, L, 3)
-        gt = g[:, train]  # (T, D_train, 3)
-        w = plan.hold_weights  # sparse (D_hold, D_train), 9 weights a row
-        interp = np.moveaxis(np.asarray(w @ np.moveaxis(gt, 1, 0).reshape(gt.shape[1], -1)).reshape(
-            w.shape[0], T, C), 0, 1)
-        correction = g[:, ~train] - interp
-    parts = []
-    for sel in (train, ~train):
-        if not sel.any():
-            parts.append(None)
-            continue
+    train = plan.split.train_pairs()
+
+    def part(sel, correction=None):
         ys = y[:, sel]  # (T, D, 3) in (view, light) row-major order of sel
         vs = valid[:, sel]
-        if correction is not None and sel is not train:
+        if correction is not None:
             ys = np.where(vs[..., None], ys - correction, 0.0)
         d = ys @ plan.transform.T  # decorrelated (T, D, 3)
         mats = [np.ascontiguousarray(np.moveaxis(d[..., list(g)], -1, 1), dtype=np.float32) for g in plan.groups]
         yo = y_orig[:, sel]
-        parts.append((mats, vs, ys, np.einsum("tdc,tdc->t", yo, yo)))
-    return parts[0], parts[1]
+        return mats, vs, ys, np.einsum("tdc,tdc->t", yo, yo)
+
+    hold = part(~train) if (~train).any() else None
+    guided = {}
+    for name, lobes in (guides or {}).items():
+        if hold is None:
+            break
+        g = _lobe_values(lobes, wi_t, wr_t, plan.cos_included)  # (T, V, L, 3)
+        gt = g[:, train]  # (T, D_train, 3)
+        w = plan.hold_weights  # sparse (D_hold, D_train), 9 weights a row
+        interp = np.moveaxis(np.asarray(w @ np.moveaxis(gt, 1, 0).reshape(gt.shape[1], -1)).reshape(
+            w.shape[0], T, C), 0, 1)
+        guided[name] = part(~train, g[:, ~train] - interp)
+    return part(train), hold, guided
 
 
 def _impute(m, valid, z) -> np.ndarray:
@@ -243,11 +248,8 @@ def _train_mats(cube: BtfCube, tile, plan: TilePlan):
     valid = (mask == 0) & np.isfinite(values).all(axis=-1)
     y = np.where(valid[..., None], values, np.float32(0.0))
     if plan.params is not None:
-        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
-        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
-        model = np.moveaxis(_lobe_values(plan.params, wi_t, wr_t, plan.cos_included).reshape(tr, tc, V, L, C),
-                            (0, 1), (2, 3))
-        y = np.where(valid[..., None], y - model.astype(np.float32), np.float32(0.0))
+        model = _lobes_as_stored(plan.params, wi, wr, plan.cos_included, values.shape)
+        y = np.where(valid[..., None], y - model, np.float32(0.0))
     if plan.split.n_holdout_pairs:
         sel = np.ix_(plan.split.views, plan.split.lights)
         y, valid = y[sel], valid[sel]
@@ -273,11 +275,7 @@ def _dir_major(cube: BtfCube, tile, plan: TilePlan):
     V, L, tr, tc, C = values.shape
     y = values
     if plan.params is not None:
-        wi_t = np.moveaxis(np.asarray(wi, np.float64), 0, 2)[:, :, None]
-        wr_t = np.moveaxis(np.asarray(wr, np.float64), 0, 2)[:, :, :, None]
-        model = np.moveaxis(_lobe_values(plan.params, wi_t, wr_t, plan.cos_included).reshape(tr, tc, V, L, C),
-                            (0, 1), (2, 3))
-        y = y - model.astype(np.float32)
+        y = y - _lobes_as_stored(plan.params, wi, wr, plan.cos_included, values.shape)
     if plan.split.n_holdout_pairs:
         y = y[np.ix_(plan.split.views, plan.split.lights)]
     D = y.shape[0] * y.shape[1]
@@ -396,17 +394,13 @@ def _final_job(args) -> dict:
 
     path, tile, plan, bases, hold_bases, kmax = args
     cube = _worker_cube(path)
-    train, hold = _tile_matrices(cube, tile, plan)
+    train, hold, guided = _tile_matrices(_read_tile(cube, tile), plan, plan.guides)
     refs = {"": (train, hold)}
-    if plan.truth is not None:
-        refs["truth_"] = _tile_matrices(open_cube(plan.truth), tile, plan)
-    for name, g in (plan.guides or {}).items():
-        if hold is None:
-            break
-        refs[f"guided[{name}]_"] = (train, _tile_matrices(cube, tile, plan, guide=g)[1])
-        if plan.truth is not None:
-            refs[f"truth_guided[{name}]_"] = (refs["truth_"][0],
-                                              _tile_matrices(open_cube(plan.truth), tile, plan, guide=g)[1])
+    refs.update({f"guided[{name}]_": (train, h) for name, h in guided.items()})
+    if plan.truth is not None:  # the same parts of the noise-free cube, read once too
+        t_train, t_hold, t_guided = _tile_matrices(_read_tile(open_cube(plan.truth), tile), plan, plan.guides)
+        refs["truth_"] = (t_train, t_hold)
+        refs.update({f"truth_guided[{name}]_": (t_train, h) for name, h in t_guided.items()})
     T = train[1].shape[0]
     cl = np.zeros(T, np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
     partial = ~train[1].all(axis=1)  # texels with masked fitted samples
@@ -779,9 +773,8 @@ def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) 
         done += 1
         if progress:
             progress(label, done, len(tiles))
-    for key in ("err_fit", "err_hold", "truth_err_fit", "truth_err_hold"):
-        if key not in out and (key == "err_fit" or key == "err_hold"):
-            out[key] = [np.zeros((k + 1, R, C)) for k in kmax]
+    for key in ("err_fit", "err_hold"):  # a cube with no held-out pairs still has (zero) held-out errors
+        out.setdefault(key, [np.zeros((k + 1, R, C)) for k in kmax])
     return out
 
 

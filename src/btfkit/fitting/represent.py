@@ -51,7 +51,7 @@ from ..reflectance import LafortuneParams
 from ..reflectance.basis import MAX_RANK
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
-from .factorize import FactorResult, factorize_cube, holdout_split, job_runner, mean_directions
+from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
 from .options import FitOptions
 
 __all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "fit_representation"]
@@ -580,8 +580,3 @@ def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common) -> Fac
                         res["err_fit"], res.get("guided[g]_err_hold", res["err_hold"]) if guided else res["err_hold"],
                         res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
                         res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
-
-
-def table_directions(cube) -> tuple[np.ndarray, np.ndarray]:
-    """(views (V, 3), lights (L, 3)) as a basis tabulates them."""
-    return mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)

@@ -4,6 +4,7 @@ from .directions import (
     DirectionSet,
     bonn81,
     dome_rings,
+    mean_directions,
     spherical_to_vector,
     vector_to_spherical,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "DirectionSet",
     "bonn81",
     "dome_rings",
+    "mean_directions",
     "spherical_to_vector",
     "vector_to_spherical",
     "PinholeCamera",

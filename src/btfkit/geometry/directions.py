@@ -17,6 +17,7 @@ __all__ = [
     "dome_rings",
     "bonn81",
     "BONN81_RINGS",
+    "mean_directions",
 ]
 
 
@@ -107,3 +108,12 @@ BONN81_RINGS = ((0.0, 1), (15.0, 6), (30.0, 12), (45.0, 18), (60.0, 20), (75.0, 
 def bonn81() -> DirectionSet:
     """The 81-direction Bonn sampling used by the UBO2003 database."""
     return dome_rings("bonn81", BONN81_RINGS)
+
+
+def mean_directions(dirs) -> np.ndarray:
+    """Each direction of a per-texel table (N, rows, cols, 3), as a cube
+    stores them, seen from the sample as a whole: the normalised mean over
+    texels, (N, 3)."""
+    d = np.asarray(dirs, dtype=np.float64)
+    m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
+    return m / np.linalg.norm(m, axis=1, keepdims=True)

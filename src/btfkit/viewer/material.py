@@ -30,6 +30,7 @@ import moderngl
 import numpy as np
 
 from ..errors import DataError
+from ..geometry import mean_directions
 from ..reflectance import LafortuneParams
 from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup
 
@@ -120,10 +121,7 @@ class Material:
 def cube_directions(cube) -> tuple[np.ndarray, np.ndarray]:
     """(lights (L, 3), views (V, 3)): each cube direction seen from the
     sample as a whole, the normalised mean of its per-texel directions."""
-    def mean(d):
-        m = np.asarray(d, dtype=np.float64).reshape(d.shape[0], -1, 3).mean(axis=1)
-        return m / np.linalg.norm(m, axis=1, keepdims=True)
-    return mean(cube.light_dirs), mean(cube.view_dirs)
+    return mean_directions(cube.light_dirs), mean_directions(cube.view_dirs)
 
 
 def load_material(fit_path, cube_path=None) -> Material:
