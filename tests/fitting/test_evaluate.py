@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-import zarr
 
 from btfkit.cli.main import main
 from btfkit.errors import DataError
@@ -27,22 +26,6 @@ R, C = 5, 7
 VIEWS = bonn81().vectors[::4]  # 21
 LIGHTS = bonn81().vectors[::3]  # 27
 ATTRS = {"cos_included": True, "pitch_m": 1e-4, "working_space": "sRGB", "source": "synthetic"}
-
-
-@pytest.fixture(autouse=True)
-def zero_size_arrays(monkeypatch):
-    """store.fit.write_fit passes chunks=None for the empty lobe_c, lobe_n of
-    a fit without lobes, which zarr 3.1 rejects; give them a chunk shape
-    until write_fit does (a no-op then).  As in tests/store/test_export_fit.py."""
-    create = zarr.Group.create_array
-
-    def create_array(self, name, *, shape, chunks=None, **kw):
-        if chunks is None and 0 in tuple(shape):
-            chunks = tuple(max(1, int(n)) for n in shape)
-        return create(self, name, shape=shape, chunks=chunks, **kw) if chunks is not None else \
-            create(self, name, shape=shape, **kw)
-
-    monkeypatch.setattr(zarr.Group, "create_array", create_array)
 
 
 def zero_params(k=0):

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-import zarr
 
 from btfkit import progress
 from btfkit.cli.main import main
@@ -38,22 +37,6 @@ def make_fit(*, model="factorized", clusters=1, ranks=(3, 2), scale=1.0, lobes=0
                         np.full((R, C, lobes), 10.0))
     attrs = {"model": model, "pitch_m": 2.5e-4, "cos_included": cos_included, "working_space": "sRGB"}
     return FitResult(p, np.zeros((R, C)), np.zeros((R, C)), attrs, basis=basis)
-
-
-@pytest.fixture(autouse=True)
-def zero_size_arrays(monkeypatch):
-    """store.fit.write_fit passes chunks=None for empty arrays (lobe_c, lobe_n of a
-    fit without lobes), which zarr 3.1 rejects; give them a chunk shape until
-    write_fit does (a no-op then)."""
-    create = zarr.Group.create_array
-
-    def create_array(self, name, *, shape, chunks=None, **kw):
-        if chunks is None and 0 in tuple(shape):
-            chunks = tuple(max(1, int(n)) for n in shape)
-        return create(self, name, shape=shape, chunks=chunks, **kw) if chunks is not None else \
-            create(self, name, shape=shape, **kw)
-
-    monkeypatch.setattr(zarr.Group, "create_array", create_array)
 
 
 @pytest.fixture
