@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 _GROUP_MODULES = ("fitting", "viewer", "rig", "schedule", "calibrate", "importing")
 _GROUP_MODULES += ("reconstruct",)  # btfkit reconstruct: cli/reconstruct.py
+_GROUP_MODULES += ("run", "info")  # btfkit run: cli/run.py; btfkit info: cli/info.py
 
 
 def _cmd_demo(a) -> int:

@@ -52,6 +52,7 @@ __all__ = [
     "MASK_DARK",
     "MASK_REASONS",
     "mask_reasons",
+    "mask_statistics",
     "cube_metadata",
     "BtfCube",
     "CubeWriter",
@@ -79,6 +80,31 @@ DEFAULT_BLOCK_BYTES = 256 << 20
 def mask_reasons(bits: int) -> list[str]:
     """The names of the reasons set in a mask value, e.g. 5 → ["saturated", "unseen"]."""
     return [name for bit, name in MASK_REASONS.items() if int(bits) & bit]
+
+
+def mask_statistics(cube: "BtfCube", progress=None) -> dict:
+    """Mask counts of a cube, read tile by tile (bounded memory).
+
+    Returns ``{"samples": N, "valid": n, "valid_fraction": f, "reasons":
+    {name: {"count": n, "fraction": f}}}`` over every (view, light, texel)
+    sample; a sample with several reasons counts under each of them.
+    ``progress(done, total)`` is called per tile.
+    """
+    counts = {name: 0 for name in MASK_REASONS.values()}
+    valid = 0
+    tiles = list(cube.tiles())
+    for i, (r0, r1, c0, c1) in enumerate(tiles):
+        m = np.asarray(cube.mask[:, :, r0:r1, c0:c1])
+        valid += int(np.count_nonzero(m == 0))
+        for bit, name in MASK_REASONS.items():
+            counts[name] += int(np.count_nonzero(m & bit))
+        if progress is not None:
+            progress(i + 1, len(tiles))
+    V, L, R, C, _ = cube.shape
+    n = V * L * R * C
+    frac = (lambda k: k / n) if n else (lambda k: 0.0)
+    return {"samples": n, "valid": valid, "valid_fraction": frac(valid),
+            "reasons": {name: {"count": k, "fraction": frac(k)} for name, k in counts.items()}}
 
 
 def cube_metadata(n_channels: int, attrs: dict) -> dict:
