@@ -34,14 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from ..geometry import PinholeCamera, SampleGrid
 from .atomic import atomic_write_json
 
 __all__ = [
     "CALIBRATION_FORMAT", "CameraCalibration", "LightCalibration", "Calibration", "write_calibration", "read_calibration",
     "INTRINSICS_FORMAT", "CameraIntrinsics", "write_intrinsics", "read_intrinsics",
+    "SESSION_CALIBRATION", "session_calibration_path",
 ]
+
+SESSION_CALIBRATION = "calibration.json"  # the rig's calibration, copied into a dataset at capture start
 
 CALIBRATION_FORMAT = "btfkit-calibration"
 CALIBRATION_VERSION = 2
@@ -258,3 +261,27 @@ def read_intrinsics(path) -> list[CameraIntrinsics]:
     except KeyError as e:
         raise DataError(f"{path}: missing key {e}") from None
     return out
+
+
+# -- the calibration a session is processed with ------------------------------
+
+
+def session_calibration_path(session_dir, override=None) -> Path:
+    """The calibration file to process ``session_dir`` with.
+
+    ``override`` (the ``--calibration`` flag) wins when given; otherwise the
+    copy of the rig's current calibration the session took at capture start
+    (``SESSION/calibration.json``).  Either missing is a one-line
+    :class:`~btfkit.errors.ConfigError` saying how to provide one.
+    """
+    if override is not None:
+        path = Path(override)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such calibration file (given with --calibration)")
+        return path
+    path = Path(session_dir) / SESSION_CALIBRATION
+    if not path.is_file():
+        raise ConfigError(
+            f"{Path(session_dir)}: the session holds no {SESSION_CALIBRATION}: name the rig's current calibration "
+            f"in the rig file (calibration = \"FILE\") before capturing, or pass --calibration FILE")
+    return path
