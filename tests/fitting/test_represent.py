@@ -21,7 +21,7 @@ R, C = 8, 6
 
 
 def _cube(path, values):
-    V, L = values.shape[:2]
+    V, L, R, C = values.shape[:4]
     vd = np.broadcast_to(np.asarray(DIRS, np.float32)[:, None, None], (V, R, C, 3))
     ld = np.broadcast_to(np.asarray(DIRS, np.float32)[:, None, None], (L, R, C, 3))
     attrs = {"working_space": "sRGB", "cos_included": True, "pitch_m": 1e-4, "source": "test"}
@@ -193,3 +193,44 @@ def test_subtract_basis_lets_lobes_fit_what_the_basis_leaves(tmp_path):
                    report=False)
     assert np.median(sub.rel_rmse) < 1e-4 < np.median(plain.rel_rmse)
     np.testing.assert_allclose(sub.params.lobe_n, n, rtol=1e-3)
+
+
+def test_local_sizes_per_cluster(tmp_path):
+    """Two texel populations, one exactly rank 1 and one exactly rank 3 on
+    bases of their own: with a tolerance each cluster gets the fewest
+    functions that reproduce it (1 and 3), fewer floats than the same rank
+    everywhere; the written fit reproduces the cube, and a budget of that
+    size finds the same split greedily."""
+    from btfkit.fitting.evaluate import evaluate
+    from btfkit.fitting.factorize import factorize_cube
+    from btfkit.fitting.represent import allocate_cluster_ranks
+    from btfkit.store.cube import open_cube
+
+    rng = np.random.default_rng(5)
+    V = L = len(DIRS)
+    R, C = 24, 24  # texels enough that a cluster's basis costs less than its coefficients
+    h = np.abs(rng.normal(size=(4, V, L)))
+    s1 = rng.uniform(0.5, 1.5, size=(R, C, 3))
+    s3 = rng.uniform(0.2, 1.0, size=(R, C, 3, 3))
+    left = (np.arange(C) < C // 2)[None, :, None, None, None]
+    vals = np.where(left, s1[..., None, None] * h[0], np.einsum("rcnk,kvl->rcnvl", s3, h[1:]))
+    values = np.moveaxis(vals, (0, 1, 2), (2, 3, 4))
+    cube = _cube(tmp_path / "c.zarr", values)
+    res = fit_representation(cube, tmp_path / "fit", representation="local", colour="rgb", clusters=2,
+                             tolerance=1e-4, workers=1, cap=40)
+    s_ = res.attrs["summary"]
+    chosen = next(c for c in s_["candidates"] if c["chosen"])
+    assert sorted(map(list, chosen["cluster_ranks"])) == [[1], [3]], chosen["label"]
+    uniform = [c for c in s_["candidates"] if not c["cluster_ranks"] and c["rel_fit"] <= 1e-4]
+    assert uniform and chosen["floats_per_texel"] < min(c["floats_per_texel"] for c in uniform)
+    # the stored fit: zero functions above each cluster's rank, and it reproduces the cube
+    back = read_fit(tmp_path / "fit")
+    cube = open_cube(tmp_path / "c.zarr")
+    pred = evaluate(back, np.asarray(DIRS), np.asarray(DIRS))  # (V, L, R, C, 3)
+    rel = np.linalg.norm(pred - values) / np.linalg.norm(values)
+    assert rel <= 1e-4 and abs(rel - s_["rel_rmse"]) <= 1e-5
+    # a budget of exactly that size: the greedy allocation finds the same split
+    fr = factorize_cube(cube, colour="rgb", ranks=(4,), clusters=2, workers=1)
+    by_budget = allocate_cluster_ranks(fr, budget=chosen["floats_per_texel"])
+    assert sorted(by_budget[:, 0].tolist()) == [1, 3]
+    assert allocate_cluster_ranks(fr, budget=0.5) is None  # not even rank 1 everywhere fits

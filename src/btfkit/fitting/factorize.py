@@ -474,11 +474,41 @@ class FactorResult:
     #: per guide name: the same factorization scored as the guided model (held-out errors differ)
     guided: dict = field(default_factory=dict)
 
+    def texel_ranks(self, ranks) -> list:
+        """Per colour group, the rank of every texel: ``ranks`` is one rank
+        per group (all clusters alike: ints) or one row per cluster
+        (n_clusters, n_groups) (rank maps (rows, cols))."""
+        r = np.asarray(ranks, np.int64)
+        if r.ndim == 1:
+            return [int(k) for k in r]
+        if r.shape != (self.n_clusters, len(self.groups)):
+            raise ValueError(f"cluster ranks of shape {r.shape}, expected ({self.n_clusters}, {len(self.groups)})")
+        return [r[self.cluster, g] for g in range(len(self.groups))]
+
+    @property
+    def n_clusters(self) -> int:
+        return len(self.bases[0]) if self.bases else 1
+
     def error(self, ranks, which: str = "fit", truth: bool = False) -> np.ndarray:
-        """Squared error per texel (rows, cols) at ``ranks``; which: "fit"
-        or "hold"; truth: against the truth cube."""
+        """Squared error per texel (rows, cols) at ``ranks`` (one per group,
+        or one row per cluster: :meth:`texel_ranks`); which: "fit" or
+        "hold"; truth: against the truth cube."""
         errs = (self.truth if truth else {"err_fit": self.err_fit, "err_hold": self.err_hold})[f"err_{which}"]
-        return sum(e[k] for e, k in zip(errs, ranks))
+        total = 0.0
+        for e, k in zip(errs, self.texel_ranks(ranks)):
+            total = total + (e[k] if np.ndim(k) == 0 else np.take_along_axis(e, k[None], axis=0)[0])
+        return total
+
+    def cluster_errors(self, which: str = "fit") -> list:
+        """Per group, the squared error summed over each cluster's texels at
+        every rank: (n_clusters, k_max + 1)."""
+        errs = {"fit": self.err_fit, "hold": self.err_hold}[which]
+        cl = self.cluster.ravel()
+        out = []
+        for e in errs:
+            flat = e.reshape(e.shape[0], -1)
+            out.append(np.stack([np.bincount(cl, weights=row, minlength=self.n_clusters) for row in flat], axis=1))
+        return out
 
     def rel_error(self, ranks, which: str = "fit", truth: bool = False) -> float:
         """‖model − y‖ / ‖y‖ over the material (NaN without such pairs)."""
@@ -486,11 +516,25 @@ class FactorResult:
         return math.sqrt(float(self.error(ranks, which, truth).sum()) / ss) if ss > 0 else math.nan
 
     def term(self, ranks=None) -> BasisTerm:
-        """The basis term at ``ranks`` (default the largest), coefficients
+        """The basis term at ``ranks`` (default the largest; or one row per
+        cluster, the functions above a cluster's ranks zero), coefficients
         truncated (exact where no sample is masked: the bases are
         orthonormal)."""
-        ranks = tuple(ranks or self.ranks)
         V, L = len(self.view_dirs), len(self.light_dirs)
+        if ranks is not None and np.ndim(ranks) == 2:  # a rank per cluster: zero functions above each cluster's
+            r = np.asarray(ranks, np.int64)
+            h, s = [], []
+            for g in range(len(self.groups)):
+                k = int(r[:, g].max())
+                hg = np.stack([b[:k].reshape(k, V, L) for b in self.bases[g]]).copy()
+                for c in range(self.n_clusters):
+                    hg[c, r[c, g]:] = 0.0
+                sg = self.s[g][..., :k].copy()
+                sg *= (np.arange(k) < r[self.cluster, g][..., None])[:, :, None, :]
+                h.append(hg)
+                s.append(sg)
+            return BasisTerm(self.transform, self.groups, h, s, self.cluster, self.view_dirs, self.light_dirs)
+        ranks = tuple(ranks or self.ranks)
         h = []
         for g, k in enumerate(ranks):
             h.append(np.stack([b[:k].reshape(k, V, L) for b in self.bases[g]]))

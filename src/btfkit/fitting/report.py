@@ -194,6 +194,11 @@ def write_representation_report(folder, result: FitResult) -> Path:
     ]
     if met:
         lines += ["", f"No candidate met the tolerance {choice['tolerance']:g}: the one of least error was taken."]
+    for c in chosen:
+        if c.get("cluster_ranks") and result.basis is not None:
+            counts = np.bincount(np.asarray(result.basis.cluster).ravel(), minlength=len(c["cluster_ranks"]))
+            lines += ["", "Ranks per cluster (texels): " + ", ".join(
+                f"{i}: {'+'.join(map(str, r))} ({n})" for i, (r, n) in enumerate(zip(c["cluster_ranks"], counts)))]
     if hold:
         lines += ["", f"Held out: views {s.get('holdout_views')}, lights {s.get('holdout_lights')} "
                       "(every pair with a held-out view or light), predicted by interpolating between the "

@@ -54,7 +54,7 @@ from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
 from .options import FitOptions
 
-__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "fit_representation"]
+__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "allocate_cluster_ranks", "fit_representation"]
 
 REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "guided", "auto")
 
@@ -150,12 +150,15 @@ class Candidate:
     peak_rss: int = 0
     #: hybrids: how often lobes and basis were refitted to what the other leaves
     alternations: int = 0
+    #: local bases with a size per cluster: one rank tuple per cluster (else empty)
+    cluster_ranks: tuple = ()
 
     @classmethod
     def from_dict(cls, d: dict) -> "Candidate":
         names = {f.name for f in dataclasses.fields(cls)}
         c = cls(**{k: v for k, v in d.items() if k in names})
         c.ranks, c.grid_ranks = tuple(c.ranks), tuple(c.grid_ranks)
+        c.cluster_ranks = tuple(tuple(int(k) for k in r) for r in c.cluster_ranks)
         for k in ("rel_fit", "rel_hold", "rel_all", "truth_fit", "truth_hold"):
             if getattr(c, k) is None:
                 setattr(c, k, math.nan)
@@ -167,12 +170,20 @@ class Candidate:
         if self.lobes:
             parts.append(f"{self.lobes} {self.guide + ' ' if self.guide else ''}lobe{'s' if self.lobes > 1 else ''}")
         if self.ranks:
-            parts.append(f"{self.colour} rank {'+'.join(map(str, self.ranks))}")
+            parts.append(f"{self.colour} rank {'≤' if self.cluster_ranks else ''}{'+'.join(map(str, self.ranks))}")
         if self.clusters > 1:
             parts.append(f"{self.clusters} clusters")
+        if self.cluster_ranks:
+            parts.append("ranks per cluster")
         if self.alternations:
             parts.append("alternated")
         return " ".join(parts)
+
+    @property
+    def rank_spec(self):
+        """The ranks :class:`~btfkit.fitting.factorize.FactorResult` takes:
+        one per group, or one row per cluster."""
+        return np.asarray(self.cluster_ranks, np.int64) if self.cluster_ranks else tuple(self.grid_ranks)
 
     def score(self) -> float:
         """The error the choice uses: over fitted and held-out pairs together."""
@@ -242,6 +253,109 @@ def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = ""
         c.grid_ranks = tuple(ranks)
         c.guide = guide
         if c.floats_per_texel <= cap + 1e-9 or family == "lafortune":
+            out.append(c)
+    return out
+
+
+def allocate_cluster_ranks(fr: FactorResult, *, budget: float | None = None, tolerance: float | None = None,
+                           lobe_fl: float = 0.0) -> np.ndarray | None:
+    """Ranks per cluster (n_clusters, n_groups) of a local factorization.
+
+    Each cluster's error at every rank is known from the final pass
+    (:meth:`FactorResult.cluster_errors`), on fitted and held-out pairs, so
+    the sizes are chosen from it without another read of the cube.
+    ``tolerance``: every cluster the fewest floats whose relative error
+    (fitted and held-out together) meets it, else its least error — then
+    the material meets it too (the squared errors and norms add).
+    ``budget`` (floats per texel): greedily, the rank step (one or two
+    functions of one group of one cluster) of the largest error decrease
+    per float, while the size stays within the budget; None when even the
+    smallest sizes exceed it.  The first group (RGB or luminance) keeps at
+    least one function per cluster.
+    """
+    n_cl, G = fr.n_clusters, len(fr.groups)
+    sizes = [len(g) for g in fr.groups]
+    kmax = [int(k) for k in fr.ranks]
+    counts = np.bincount(fr.cluster.ravel(), minlength=n_cl).astype(np.float64)
+    T = float(counts.sum())
+    D = len(fr.view_dirs) * len(fr.light_dirs)
+    err = [a + b for a, b in zip(fr.cluster_errors("fit"), fr.cluster_errors("hold"))]
+    cost = np.array([[(counts[c] * sizes[g] + D) / T for g in range(G)] for c in range(n_cl)])
+    lo = np.array([1] + [0] * (G - 1), np.int64)
+    r = np.tile(lo, (n_cl, 1))
+    if tolerance is not None:
+        import itertools
+
+        ss = np.bincount(fr.cluster.ravel(), weights=(fr.ss_fit + fr.ss_hold).ravel(), minlength=n_cl)
+        grid = np.array(list(itertools.product(*[range(lo[g], kmax[g] + 1) for g in range(G)])), np.int64)
+        for c in range(n_cl):
+            e = sum(err[g][c, grid[:, g]] for g in range(G))
+            fl = grid @ cost[c]
+            ok = np.flatnonzero(e <= tolerance ** 2 * ss[c])
+            pick = ok[np.lexsort((e[ok], fl[ok]))[0]] if ok.size else int(np.argmin(e))
+            r[c] = grid[pick]
+        return r
+    floats = lobe_fl + (1.0 if n_cl > 1 else 0.0) + float((r * cost).sum())
+    if budget is None or floats > budget + 1e-9:
+        return None
+    while True:
+        best = None
+        for c in range(n_cl):
+            for g in range(G):
+                for step in (1, 2):  # two at once: past a step that alone gains nothing
+                    k = r[c, g] + step
+                    dc = step * cost[c, g]
+                    if k > kmax[g] or floats + dc > budget + 1e-9:
+                        break
+                    gain = (err[g][c, r[c, g]] - err[g][c, k]) / dc
+                    if gain > 0 and (best is None or gain > best[0]):
+                        best = (gain, c, g, step, dc)
+        if best is None:
+            return r
+        _, c, g, step, dc = best
+        r[c, g] += step
+        floats += dc
+
+
+#: the floats-per-texel ladder of sizes per cluster offered without a budget
+CLUSTER_LADDER_STEP = 2.5
+
+
+def _per_cluster(fr: FactorResult, seconds: float, cap: float, budget, tolerance) -> list[Candidate]:
+    """Local candidates with a size per cluster: at the budget (without one,
+    a ladder of sizes up to ``cap``) and, with a tolerance, the fewest
+    floats per cluster meeting it."""
+    if fr.n_clusters < 2:
+        return []
+    specs = []
+    for b in ([budget] if budget is not None else
+              list(np.arange(CLUSTER_LADDER_STEP, cap + 1e-9, CLUSTER_LADDER_STEP)) + [cap]):
+        r = allocate_cluster_ranks(fr, budget=float(b))
+        if r is not None:
+            specs.append(r)
+    if tolerance is not None:
+        specs.append(allocate_cluster_ranks(fr, tolerance=tolerance))
+    texels = fr.cluster.size
+    D = len(fr.view_dirs) * len(fr.light_dirs)
+    counts = np.bincount(fr.cluster.ravel(), minlength=fr.n_clusters)
+    sizes = np.array([len(g) for g in fr.groups])
+    out, seen = [], set()
+    for r in specs:
+        key = r.tobytes()
+        if key in seen or len({tuple(row) for row in r}) == 1:  # the same size everywhere is a grid candidate
+            continue
+        seen.add(key)
+        tf = 1.0 + float(counts @ (r @ sizes)) / texels
+        bf = int(r.sum() * D)
+        c = Candidate("local", fr.colour, tuple(int(k) for k in r.max(axis=0)), fr.n_clusters, 0, tf, bf,
+                      tf + bf / texels, fr.rel_error(r, "fit"), fr.rel_error(r, "hold"), seconds)
+        c.rel_all = _combined(fr, r)
+        if fr.truth:
+            c.truth_fit = fr.rel_error(r, "fit", True)
+            c.truth_hold = fr.rel_error(r, "hold", True)
+        c.grid_ranks = c.ranks
+        c.cluster_ranks = tuple(tuple(int(k) for k in row) for row in r)
+        if c.floats_per_texel <= cap + 1e-9:
             out.append(c)
     return out
 
@@ -443,6 +557,8 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
                 continue
             fams[-1].candidates = _scored(fams[-1].fr, fams[-1].name, lobes if name == "hybrid" else 0,
                                           time.perf_counter() - t0, grid, cap=cap)
+            if name == "local" and ranks is None:
+                fams[-1].candidates += _per_cluster(fams[-1].fr, time.perf_counter() - t0, cap, budget, tolerance)
         finally:
             if mon is not None:
                 mon.__exit__(None, None, None)
@@ -489,11 +605,11 @@ def _alternate(cube, out, fr, top_ranks, col, lobes, mode, holdout, seed, worker
 def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, common, elapsed) -> FitResult:
     R, C = cube.rows, cube.cols
     fr = fam.fr
-    ranks = best.grid_ranks
+    ranks = best.rank_spec
     term = None
     if best.ranks:
-        if fr.partial and tuple(ranks) != tuple(fr.ranks):  # masked texels: their own least squares at these ranks
-            fr = _refit(cube, fr, best, fam, common)
+        if fr.partial and (best.cluster_ranks or tuple(ranks) != tuple(fr.ranks)):
+            fr = _refit(cube, fr, best, fam, common)  # masked texels: their own least squares at these ranks
         term = fr.term(ranks)
     err = fr.error(ranks, "fit")
     n = np.maximum(fr.n_fit, 1)
@@ -573,6 +689,10 @@ def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common) -> Fac
 
     ranks = tuple(best.grid_ranks)
     bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, ranks)]
+    if best.cluster_ranks:  # the functions above a cluster's ranks are zero (their coefficients come out zero)
+        cr = np.asarray(best.cluster_ranks)
+        bases = [[np.concatenate([b[:cr[c, g]], np.zeros_like(b[cr[c, g]:])]) for c, b in enumerate(bg)]
+                 for g, bg in enumerate(bases)]
     hold = _holdout_bases(bases, split, cube, fr.view_dirs, fr.light_dirs) if split.n_holdout_pairs else None
     res = _final(cube, tiles, plan_of, bases, hold, ranks, common["run"], common.get("progress"), "coefficients")
     _OPENED.clear()
