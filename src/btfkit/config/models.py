@@ -13,17 +13,25 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 Vec3 = tuple[float, float, float]
 PositiveFloat = Annotated[float, Field(gt=0)]
+# Waits a device or a person could mean: beyond a day is a typo (and overflows
+# the waits of threading and of sockets).
+Timeout = Annotated[float, Field(gt=0, le=86400)]
+# An exposure a camera can make: PTP's ExposureTime counts 0.1 ms in a u32
+# (at most 429 496 s); timed exposures of real cameras end far below an hour.
+ExposureSeconds = Annotated[float, Field(gt=0, le=3600)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and ±inf are refused in every float field (TOML has literals for
+    # them; no setting means them, and they crash JSON writes and waits).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class IntrinsicsPrior(_Model):
     """Nominal intrinsics of a camera (the calibration refines them)."""
 
-    width: int = Field(gt=0, description="sensor width in pixels")
-    height: int = Field(gt=0, description="sensor height in pixels")
+    width: int = Field(gt=0, le=65535, description="sensor width in pixels")
+    height: int = Field(gt=0, le=65535, description="sensor height in pixels")
     focal_px: PositiveFloat
     cx: float | None = Field(default=None, description="principal point x; centre if omitted")
     cy: float | None = None
@@ -85,13 +93,13 @@ class LightControllerConfig(_Model):
         default="btfkit", description="the controller's protocol: docs/light-protocol.md, or an ENTTEC DMX USB Pro")
     port: str = Field(default="sim", description="serial port, a pyserial URL, or 'sim'")
     baudrate: int = Field(default=115200, gt=0)
-    timeout_s: PositiveFloat = 1.0
+    timeout_s: Timeout = 1.0
     serial_number: str | None = Field(
         default=None, description="the controller to use; a device with another number is refused")
     candidates: str | None = Field(
         default=None, description="glob of ports to search when the controller re-enumerates, e.g. /dev/ttyUSB*")
     retries: int = Field(default=3, ge=0, le=20)
-    watchdog_s: PositiveFloat | None = Field(
+    watchdog_s: Timeout | None = Field(
         default=10.0, description="device watchdog: all off after this long without a frame (None: keep the device's)")
     level: int = Field(default=1000, ge=1, le=1000, description="level of a light that is on, per mille")
 
@@ -148,6 +156,13 @@ class SensorSimConfig(_Model):
         description="electrons per second per unit radiance, per channel",
     )
 
+    @field_validator("sensitivity")
+    @classmethod
+    def _sensitivity_positive(cls, v):
+        if any(not (x > 0) for x in v):
+            raise ValueError("all components must be > 0")
+        return v
+
     @model_validator(mode="after")
     def _levels(self):
         if self.white_level <= self.black_level:
@@ -158,7 +173,7 @@ class SensorSimConfig(_Model):
 class SimTimingConfig(_Model):
     """How long the simulated cameras take (exposure time is added by the camera)."""
 
-    readout_s: float = Field(default=0.1, ge=0, description="sensor readout and file write, per frame")
+    readout_s: float = Field(default=0.1, ge=0, le=60, description="sensor readout and file write, per frame")
     usb_bus_MBps: PositiveFloat = Field(default=35.0, description="bulk throughput of one USB bus, shared by its cameras")
     cameras_per_bus: int = Field(default=4, ge=1, description="cameras behind one host controller / hub")
 
@@ -221,10 +236,10 @@ class ExposureConfig(_Model):
     """
 
     mode: Literal["fixed", "auto"] = "auto"
-    brackets_s: list[PositiveFloat] = Field(default=[1.0 / 30.0], min_length=1)
-    step_stops: PositiveFloat = 4.0
+    brackets_s: list[ExposureSeconds] = Field(default=[1.0 / 30.0], min_length=1)
+    step_stops: PositiveFloat = Field(default=4.0, le=20)
     max_brackets: int = Field(default=3, ge=1, le=9)
-    iso: int = Field(default=100, gt=0)
+    iso: int = Field(default=100, gt=0, le=65535, description="PTP's ExposureIndex is a u16")
 
 
 class FaultPolicy(_Model):
@@ -233,13 +248,13 @@ class FaultPolicy(_Model):
     capture_retries: int = Field(default=2, ge=0, le=20, description="re-triggers after a capture that produced no object")
     reconnect_retries: int = Field(default=3, ge=0, le=20, description="reconnects (found again by serial number) per frame")
     corrupt_retries: int = Field(default=2, ge=0, le=20, description="downloads again of a frame that fails the check")
-    reconnect_backoff_s: float = Field(default=0.5, ge=0, description="first wait before a reconnect; doubles")
+    reconnect_backoff_s: float = Field(default=0.5, ge=0, le=600, description="first wait before a reconnect; doubles")
     pair_retries: int = Field(default=1, ge=0, le=10,
                               description="passes over the (camera, light) pairs that failed, after the others")
     max_light_failures: int = Field(default=3, ge=1,
                                     description="stop the session after this many lights in a row failed to switch")
-    operation_timeout_s: PositiveFloat = 20.0
-    capture_timeout_s: PositiveFloat = 100.0
+    operation_timeout_s: Timeout = 20.0
+    capture_timeout_s: Timeout = 100.0
     disk_margin: float = Field(default=1.5, ge=1.0, description="free space needed = this × the next light's estimate")
 
 
@@ -265,6 +280,19 @@ class ProcessingConfig(_Model):
     colour_matrix: Literal["dng", "identity"] | tuple[Vec3, Vec3, Vec3] = Field(
         default="dng", description="camera RGB → XYZ: the raw file's matrices, the identity, or a 3×3 (rows)")
     chromatic_adaptation: Literal["Bradford", "CAT02"] = "Bradford"
+
+    @field_validator("colour_matrix")
+    @classmethod
+    def _invertible(cls, v):
+        if isinstance(v, tuple):
+            import numpy as np
+
+            m = np.asarray(v, dtype=np.float64)
+            scale = float(np.abs(m).max())
+            # singular (e.g. all zeros): every colour would map to black or a line
+            if scale == 0 or abs(float(np.linalg.det(m))) <= 1e-9 * scale**3:
+                raise ValueError("the 3×3 matrix is singular (it must map camera RGB onto all of XYZ)")
+        return v
     dark_frames: dict[str, list[str]] = Field(
         default_factory=dict, description="camera id → dark raw files (relative to the dataset folder)")
     flat_fields: dict[str, list[str]] = Field(
@@ -272,7 +300,7 @@ class ProcessingConfig(_Model):
     exposure_ratio: Literal["estimate", "warn", "exif"] = Field(
         default="estimate", description="HDR: bracket ratios measured from the pixels, only checked, or as the files say")
     exposure_ratio_tolerance: PositiveFloat = 0.01
-    reference_iso: PositiveFloat = 100.0
+    reference_iso: PositiveFloat = Field(default=100.0, le=1e7)
     resample_to: Literal["none", "bonn81"] = "none"
     resample_interpolation: Literal["barycentric", "nearest"] = "barycentric"
     resample_max_angle_deg: PositiveFloat = 10.0
