@@ -11,30 +11,45 @@ rank, and solves each tile's coefficients s.  The maps are then assembled
 and written with :func:`btfkit.store.fit.write_fit`, with a report.
 
 A job is (cube path, tile, options) and depends on nothing else, so local
-processes and Dask workers compute the same numbers: the results do not
-depend on where or in which order tiles run.  Dask workers must see the
-cube under the same path (a shared file system).
+processes and Dask workers (processes or threads) compute the same numbers:
+the results do not depend on where or in which order tiles run.  Dask
+workers must see the cube under the same path (a shared file system).
+
+One writer, known inputs.  The fit folder is locked for the whole run
+(:func:`btfkit.store.atomic.exclusive_lock`): a second fit into it is
+refused.  ``tiles/manifest.json`` records the full options and the cube's
+identity (path, shape, creation id, a hash of its attributes and
+direction tables); each tile file records the manifest's hash and a hash
+of the cube chunks (stored bytes) it was fitted from.  A resumed run
+reuses a tile only when both match, so a cube rebuilt at the same path,
+a chunk rewritten in place, or other options refit (and say so), never mix.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
+import itertools
 import json
-import multiprocessing
 import os
 import shutil
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from ..geometry import mean_directions
 from ..reflectance import LafortuneParams
-from ..store.atomic import atomic_path, atomic_write_json
+from ..progress import log
+from ..store.atomic import atomic_path, atomic_write_json, exclusive_lock
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
+from ..workers import process_pool, worker_context
 from . import residual as res
 from .batched import n_direction_groups
 from .modes import fit_tile_samples
@@ -69,23 +84,34 @@ def tile_samples(values, mask, wi, wr):
     return vals, wi_t.astype(np.float64), wr_t.astype(np.float64), valid
 
 
-#: the cube a worker process last opened: (path, stamp, cube)
-_OPENED: list = []
+#: the cubes a worker opened: (path, stamp) → cube; a worker's threads share it
+_OPENED: dict = {}
+_OPENED_LOCK = threading.Lock()
+#: cubes kept open per worker (the fits of a few cubes may share a threaded worker)
+_OPENED_MAX = 4
 
 
 def _worker_cube(path) -> BtfCube:
     """The cube at ``path``, opened once per process: a worker fits many
     tiles of one cube, and opening reads its direction tables whole.  It is
-    opened again when its metadata files changed (a cube written anew)."""
+    opened again when its metadata files changed (a cube written anew).
+    Safe from several threads: each gets the cube its path names."""
     path = Path(path)
     stamp = []
     for name in ("zarr.json", "data/zarr.json", "view_dirs/zarr.json", "light_dirs/zarr.json"):
         with contextlib.suppress(OSError):
             st = os.stat(path / name)
             stamp.append((st.st_ino, st.st_mtime_ns, st.st_size))
-    if not (_OPENED and _OPENED[0] == path and _OPENED[1] == stamp):  # (a missing cube: open_cube says so)
-        _OPENED[:] = [path, stamp, open_cube(path)]
-    return _OPENED[2]
+    key = (str(path), tuple(stamp))
+    with _OPENED_LOCK:
+        cube = _OPENED.get(key)
+    if cube is None:
+        cube = open_cube(path)  # (a missing cube: open_cube says so)
+        with _OPENED_LOCK:
+            for k in [k for k in _OPENED if k[0] == key[0]] + list(_OPENED)[:max(0, len(_OPENED) + 1 - _OPENED_MAX)]:
+                _OPENED.pop(k, None)
+            _OPENED[key] = cube
+    return cube
 
 
 def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
@@ -105,7 +131,7 @@ def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
 
 
 #: the basis a worker last read for ``FitOptions.subtract_basis``: (path, stamp, basis)
-_SUBTRACT: list = []
+_SUBTRACT: list = [None]
 
 
 def _basis_table(options: FitOptions, cube: BtfCube, tile) -> np.ndarray:
@@ -116,13 +142,16 @@ def _basis_table(options: FitOptions, cube: BtfCube, tile) -> np.ndarray:
     from .factorize import holdout_split
 
     path = Path(options.subtract_basis)
-    stamp = os.stat(path / "params.zarr" / "zarr.json").st_mtime_ns
-    if not (_SUBTRACT and _SUBTRACT[0] == path and _SUBTRACT[1] == stamp):
+    st = os.stat(path / "params.zarr" / "zarr.json")
+    stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+    held = _SUBTRACT[0]  # one read of the slot: threads replace it whole
+    if held is not None and held[0] == path and held[1] == stamp:
+        basis = held[2]
+    else:
         basis = read_fit(path).basis
         if basis is None:
             raise ConfigError(f"{path}: FitOptions.subtract_basis names a fit without a basis")
-        _SUBTRACT[:] = [path, stamp, basis]
-    basis = _SUBTRACT[2]
+        _SUBTRACT[0] = (path, stamp, basis)
     split = holdout_split(cube.n_views, cube.n_lights, options.holdout, options.holdout_seed)
     if basis.h[0].shape[2:] != (len(split.train_views), len(split.train_lights)):
         raise ConfigError(f"{path}: its basis is over {basis.h[0].shape[2:]} directions, the fitted pairs of "
@@ -146,12 +175,14 @@ def fit_tile(args) -> dict:
     """Pass 1 of one tile: (cube path, (r0, r1, c0, c1), options) → arrays."""
     path, tile, options = args
     cube = _worker_cube(path)
+    source = tile_source(cube, tile)  # before the read: what is fitted is no older than this
     samples = _read_samples(cube, tile, options)
     fit = fit_tile_samples(samples, options)
     tr, tc = samples.shape
     p = fit.params
     out = {
         "tile": np.array(tile),
+        "source": np.array(source),
         "rho_d": p.rho_d.reshape(tr, tc, -1),
         "rho_s": p.rho_s.reshape(tr, tc, -1),
         "lobe_c": p.lobe_c.reshape(tr, tc, -1, 3),
@@ -196,29 +227,132 @@ def _residual_tile(args) -> dict:
 
 # --- resumable tile store ----------------------------------------------------------
 
+#: the tile store's layout; other versions are not resumed
+_STORE_VERSION = 2
+#: what a tile file must hold (besides the residual's, when one is wanted)
+_TILE_KEYS = ("tile", "source", "manifest", "sum_sq", "n_values") + _MAP_KEYS
+
+
+def _digest() -> "hashlib.blake2b":
+    return hashlib.blake2b(digest_size=16)
+
+
+def _chunk_file(cube: BtfCube, name: str, coords) -> Path:
+    array = getattr(cube, name)
+    return Path(cube.path) / name / array.metadata.encode_chunk_key(tuple(int(c) for c in coords))
+
+
+def tile_source(cube: BtfCube, tile) -> str:
+    """A hash of the stored bytes of the ``data`` and ``mask`` chunks that
+    hold ``tile``: equal only when the tile's values and mask are the same
+    bytes (a chunk not stored, all fill value, hashes as absent)."""
+    r0, r1, c0, c1 = tile
+    h = _digest()
+    for name in ("data", "mask"):
+        array = getattr(cube, name)
+        grid = [range(-(-n // c)) for n, c in zip(array.shape, array.chunks)]
+        t_r, t_c = array.chunks[2], array.chunks[3]
+        grid[2], grid[3] = range(r0 // t_r, -(-r1 // t_r)), range(c0 // t_c, -(-c1 // t_c))
+        for coords in itertools.product(*grid):
+            path = _chunk_file(cube, name, coords)
+            h.update(f"{name}{coords}".encode())
+            try:
+                h.update(path.read_bytes())
+            except FileNotFoundError:
+                h.update(b"absent")
+            except OSError as e:
+                raise DataError(f"{path}: cannot read a chunk of {cube.path} ({e.strerror})") from None
+    return h.hexdigest()
+
+
+def cube_identity(cube: BtfCube) -> dict:
+    """What makes a cube this cube for a fit, besides its chunks: path,
+    shape, tile, creation id, and hashes of its attributes and direction
+    tables."""
+    attrs = _digest()
+    attrs.update(json.dumps(cube.attrs, sort_keys=True, default=str).encode())
+    dirs = _digest()
+    for d in (cube.view_dirs, cube.light_dirs):
+        dirs.update(np.ascontiguousarray(d, np.float32).data)
+    return {"path": str(Path(cube.path).resolve()), "shape": list(cube.shape), "tile": cube.tile,
+            "creation_id": cube.attrs.get("creation_id"), "attrs": attrs.hexdigest(), "directions": dirs.hexdigest()}
+
+
+def _basis_identity(options: FitOptions):
+    if not options.subtract_basis:
+        return None
+    h = _digest()
+    h.update((Path(options.subtract_basis) / "params.zarr" / "zarr.json").read_bytes())
+    return h.hexdigest()
+
 
 def _tile_file(folder: Path, tile) -> Path:
     return folder / f"tile_r{tile[0]}_c{tile[2]}.npz"
 
 
-def _open_tile_store(out: Path, cube: BtfCube, options: FitOptions) -> Path:
-    """``FIT/tiles/`` for this cube and these options; stale tiles (other
-    options or another cube) cannot be resumed and are removed."""
+def _why_other(old: dict, new: dict) -> str:
+    """Why a tile store made for ``old`` cannot be resumed for ``new``."""
+    if old.get("version") != new["version"]:
+        return f"tile store version {old.get('version')!r}"
+    oc, nc = old.get("cube") or {}, new["cube"]
+    if oc.get("path") != nc["path"]:
+        return f"made from another cube ({oc.get('path')})"
+    if oc.get("creation_id") != nc["creation_id"]:
+        return f"the cube was rebuilt since (creation id {oc.get('creation_id')} → {nc['creation_id']})"
+    if oc != nc:
+        changed = [k for k in nc if oc.get(k) != nc[k]]
+        return f"the cube changed since ({', '.join(changed)})"
+    oo, no = old.get("options") or {}, new["options"]
+    if oo != no:
+        changed = [f"{k} {oo.get(k)!r} → {no[k]!r}" for k in no if oo.get(k) != no[k]]
+        return "made with other options (" + ", ".join(changed[:4]) + (", …" if len(changed) > 4 else "") + ")"
+    return "made for another basis"
+
+
+def _remove_temporaries(folder: Path) -> int:
+    """Remove the unfinished temporary files and folders (``.*.tmp``) in
+    ``folder``, left by a killed run (the caller holds the fit's lock)."""
+    n = 0
+    if folder.is_dir():
+        for p in folder.glob(".*.tmp"):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            n += 1
+    return n
+
+
+def _open_tile_store(out: Path, cube: BtfCube, options: FitOptions, say=log) -> tuple[Path, str]:
+    """``FIT/tiles/`` for this cube and these options, and its manifest's
+    hash (which every tile saved into it records); a store made for other
+    options or another cube is removed, and ``say`` tells why."""
     folder = out / TILES_DIR
-    ident = {"fingerprint": options.fingerprint(), "cube": str(Path(cube.path).resolve()),
-             "shape": list(cube.shape), "tile": cube.tile}
+    ident = {"version": _STORE_VERSION, "fingerprint": options.fingerprint(), "options": options.to_dict(),
+             "cube": cube_identity(cube), "subtract_basis": _basis_identity(options)}
+    ident = json.loads(json.dumps(ident))  # as it reads back (tuples as lists)
     manifest = folder / "manifest.json"
     if folder.exists():
         try:
-            same = json.loads(manifest.read_text()) == ident
-        except (OSError, ValueError):
-            same = False
-        if not same:
+            old = json.loads(manifest.read_text())
+        except FileNotFoundError:
+            old = None
+        except (OSError, ValueError) as e:
+            old = {"version": f"unreadable ({e})"}
+        if old != ident:
+            if old is not None and any(folder.glob("tile_*.npz")):
+                say(f"btfkit: {folder}: {_why_other(old, ident) if isinstance(old, dict) else 'not a tile manifest'}: "
+                    "refitting every tile")
             shutil.rmtree(folder)
+    if _remove_temporaries(folder):
+        say(f"btfkit: {folder}: removed unfinished tile files of an interrupted run")
     folder.mkdir(parents=True, exist_ok=True)
     if not manifest.exists():
         atomic_write_json(manifest, ident)
-    return folder
+    h = _digest()
+    h.update(json.dumps(ident, sort_keys=True).encode())
+    return folder, h.hexdigest()
 
 
 def _save_tile(folder: Path, data: dict) -> None:
@@ -227,15 +361,44 @@ def _save_tile(folder: Path, data: dict) -> None:
             np.savez(f, **data)
 
 
-def _load_tile(folder: Path, tile) -> dict | None:
+def _load_tile(folder: Path, tile, manifest: str | None = None, source: str | None = None, *,
+               residual: bool = False, say=log) -> dict | None:
+    """The saved tile, or None when there is none to reuse: absent (silent);
+    unreadable or incomplete, or saved from other inputs (``manifest`` /
+    ``source`` hashes differ; one line through ``say`` naming the tile and
+    why).  An error that is not about the file's own bytes (permissions,
+    I/O, memory) is raised."""
     path = _tile_file(folder, tile)
-    if not path.exists():
-        return None
     try:
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
-    except Exception:  # a damaged tile file is refitted
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
         return None
+    except PermissionError as e:
+        raise DataError(f"{path}: cannot read the saved tile ({e.strerror})") from None
+    except (zipfile.BadZipFile, EOFError, ValueError, KeyError, zlib.error) as e:
+        say(f"btfkit: {path}: damaged ({type(e).__name__}: {e}): refitting the tile")
+        return None
+    except OSError as e:
+        if e.errno == errno.EIO:
+            raise DataError(f"{path}: cannot read the saved tile ({e.strerror})") from None
+        say(f"btfkit: {path}: damaged ({type(e).__name__}: {e}): refitting the tile")
+        return None
+    need = _TILE_KEYS + (("rss0", "sketch") if residual else ())
+    missing = [k for k in need if k not in data]
+    if missing:
+        say(f"btfkit: {path}: incomplete (no {', '.join(missing)}): refitting the tile")
+        return None
+    if [int(v) for v in data["tile"]] != [int(v) for v in tile]:
+        say(f"btfkit: {path}: holds tile {data['tile'].tolist()}, not {list(tile)}: refitting the tile")
+        return None
+    if manifest is not None and str(data["manifest"]) != manifest:
+        say(f"btfkit: {path}: saved for other options or another cube: refitting the tile")
+        return None
+    if source is not None and str(data["source"]) != source:
+        say(f"btfkit: {path}: the cube's chunks of this tile changed since it was fitted: refitting the tile")
+        return None
+    return data
 
 
 # --- schedulers -------------------------------------------------------------------------
@@ -246,19 +409,12 @@ def _load_tile(folder: Path, tile) -> dict | None:
 _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-@contextlib.contextmanager
 def _worker_context():
     """The multiprocessing context of local workers, with ``_WORKER_ENV``
     set while they start (the forkserver inherits the environment when it
-    starts) and the caller's environment restored afterwards."""
-    saved = {k: os.environ.get(k) for k in _WORKER_ENV}
-    os.environ.update({k: v for k, v in _WORKER_ENV.items() if saved[k] is None})
-    try:
-        yield multiprocessing.get_context("forkserver")
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
+    starts) and the caller's environment restored afterwards; its workers
+    end with the process that started them (:mod:`btfkit.workers`)."""
+    return worker_context(_WORKER_ENV)
 
 
 def _run_jobs(func, jobs, workers, scheduler):
@@ -287,10 +443,15 @@ def _run_jobs(func, jobs, workers, scheduler):
         return
     workers = workers or os.cpu_count() or 1
     if workers > 1 and len(jobs) > 1:
-        with _worker_context() as ctx, ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        with process_pool(min(workers, len(jobs)), _WORKER_ENV) as pool:
             yield from pool.map(func, jobs)
     else:
         yield from map(func, jobs)
+
+
+def _disk_full(out: Path, exc: OSError):
+    return DataError(f"{out}: cannot write the fit: {exc.strerror}; free some space and run the same command "
+                     "again (finished tiles are kept)")
 
 
 # --- the cube --------------------------------------------------------------------------
@@ -319,19 +480,35 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
             f"FitOptions.cos_included={options.cos_included} but cube {cube.path} has cos_included={cube.cos_included}"
         )
     out = Path(out_path)
-    folder = _open_tile_store(out, cube, options)
+    try:
+        with exclusive_lock(out, "fit"):
+            return _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise _disk_full(out, e) from None
+        raise
+
+
+def _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start) -> FitResult:
+    if _remove_temporaries(out):
+        log(f"btfkit: {out}: removed unfinished files of an interrupted run")
+    folder, manifest = _open_tile_store(out, cube, options)
     tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
     done: dict = {}
-    for t in tiles:
-        data = _load_tile(folder, t)
-        if data is not None:
-            done[t] = data
+    wants = _wants_residual(options)
+    if any(folder.glob("tile_*.npz")):
+        for t in tiles:
+            if _tile_file(folder, t).exists():
+                data = _load_tile(folder, t, manifest, tile_source(cube, t), residual=wants)
+                if data is not None:
+                    done[t] = data
     resumed = len(done)
     if progress:
         progress(len(done), len(tiles))
     jobs = [(str(cube.path), t, options) for t in tiles if t not in done]
     for data in _run_jobs(fit_tile, jobs, workers, scheduler):
         t = tuple(int(v) for v in data["tile"])
+        data["manifest"] = np.array(manifest)
         _save_tile(folder, data)
         done[t] = data
         if progress:

@@ -353,21 +353,26 @@ def direction_groups(samples: TileSamples, n_groups: int):
     return grid_groups(pm, n_groups)
 
 
-#: the last tile's direction tables and their groups (tiles of a cube often share them)
-_LAST_GROUPS: list = []
+#: the last tile's direction tables and their groups (tiles of a cube often
+#: share them): one immutable tuple (n_groups, wi, wr, labels), replaced
+#: whole, so that a thread reads one entry, never parts of two
+_LAST_GROUPS: list = [None]
 
 
 def cube_direction_groups(wi, wr, n_groups: int) -> np.ndarray:
     """:func:`grid_groups` labels (V·L,) of a tile's directions, view-major,
     from its light (L, tr, tc, 3) and view (V, tr, tc, 3) tables: p is
-    ω_r ⊙ ω_i averaged over the tile's texels with finite directions."""
+    ω_r ⊙ ω_i averaged over the tile's texels with finite directions.
+    The result (read-only) depends on the tables only, not on what other
+    threads ask for at the same time."""
     wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
-    if _LAST_GROUPS and _LAST_GROUPS[0] == n_groups and _LAST_GROUPS[1].shape == wi.shape \
-            and _LAST_GROUPS[2].shape == wr.shape and np.array_equal(_LAST_GROUPS[1], wi, equal_nan=True) \
-            and np.array_equal(_LAST_GROUPS[2], wr, equal_nan=True):
-        return _LAST_GROUPS[3]
+    last = _LAST_GROUPS[0]
+    if last is not None and last[0] == n_groups and last[1].shape == wi.shape and last[2].shape == wr.shape \
+            and np.array_equal(last[1], wi, equal_nan=True) and np.array_equal(last[2], wr, equal_nan=True):
+        return last[3]
     labels = _table_groups(wi, wr, n_groups)
-    _LAST_GROUPS[:] = [n_groups, wi.copy(), wr.copy(), labels]
+    labels.setflags(write=False)  # shared by every caller with these tables
+    _LAST_GROUPS[0] = (n_groups, wi.copy(), wr.copy(), labels)
     return labels
 
 

@@ -1,17 +1,32 @@
-"""Atomic file and folder writes: temp name beside the target, fsync, rename.
+"""Atomic file and folder writes: temp name beside the target, fsync, rename;
+one writer per output folder.
 
 A reader (or a crash) never sees a half-written file under the final name,
 and an existing file is replaced only once the new one is complete.
+
+:func:`exclusive_lock` holds an advisory lock (``flock``) on a lock file
+beside an output folder for as long as it is written: a second writer is
+refused with a one-line error naming the holder.  The kernel releases the
+lock when its holder dies, however it dies, so a lock never goes stale; and
+temporary folders and files beside the output that the lock's previous
+holders left behind (killed mid-write) are removed by the next holder.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import shutil
+import socket
+import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
+
+from ..errors import DataError
 
 # mkstemp creates files 0600; a finished file gets what open() would give it.
 # The umask is read once, at import (reading it means setting it).
@@ -19,7 +34,8 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 _FILE_MODE = 0o666 & ~_UMASK
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_directory", "fsync_dir"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_directory", "fsync_dir",
+           "LockedError", "exclusive_lock", "lock_path", "stale_temporaries"]
 
 
 def fsync_dir(path) -> None:
@@ -102,3 +118,123 @@ def atomic_directory(path):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+# --- one writer per output ---------------------------------------------------------
+
+
+class LockedError(DataError):
+    """Another process (or thread) is writing the same output."""
+
+
+def lock_path(path) -> Path:
+    """The lock file of output ``path``: ``.NAME.lock`` beside it (beside,
+    not inside: a cube folder is replaced whole by its rename)."""
+    path = Path(path)
+    return path.parent / f".{path.name}.lock"
+
+
+def stale_temporaries(path) -> list[Path]:
+    """Temporary files and folders of ``path`` (:func:`atomic_path`,
+    :func:`atomic_directory`) beside it: only meaningful while holding its
+    lock, when whoever made them is gone."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    prefix = f".{path.name}."
+    return sorted(p for p in path.parent.iterdir()
+                  if p.name.startswith(prefix) and (p.name.endswith(".tmp") or p.name[len(prefix):].startswith("old-")))
+
+
+#: locks this process holds: lock file → [fd, depth, thread ident]
+_HELD: dict[str, list] = {}
+_HELD_GUARD = threading.Lock()
+
+
+def _holder(lock: Path) -> str:
+    try:
+        info = json.loads(lock.read_text())
+        cmd = " ".join(str(info.get("command", "?")).split())
+        return f"pid {info.get('pid', '?')} on {info.get('host', '?')} ({info.get('what', '?')}, `{cmd[:200]}`)"
+    except (OSError, ValueError, AttributeError):
+        return "a process that has not yet said who it is"
+
+
+def _acquire(lock: Path, folder: Path, what: str) -> int:
+    """An fd holding the flock of ``lock`` (which still names that file)."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise LockedError(f"{folder}: is being written by {_holder(lock)}; wait for it to finish "
+                              f"(lock {lock})") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # the holder before us removes the file as it lets go: make sure we
+        # locked the file that the name still gives, or try again
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(lock))
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def exclusive_lock(path, what: str, *, log=None):
+    """Hold the exclusive lock of output ``path`` (a folder or file) while
+    the block runs; ``what`` says what is written (in the error a second
+    writer gets).  Raises :class:`LockedError` at once when another process
+    or thread holds it; the same thread may nest.  Stale temporaries beside
+    ``path`` are removed and reported through ``log(message)`` (default:
+    :func:`btfkit.progress.log`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = lock_path(path)
+    key = str(lock.resolve())
+    me = threading.get_ident()
+    with _HELD_GUARD:
+        held = _HELD.get(key)
+        if held is not None:
+            if held[2] != me:
+                raise LockedError(f"{path}: is being written by another thread of this process (pid {os.getpid()}, "
+                                  f"{what})")
+            held[1] += 1
+    if held is not None:
+        try:
+            yield path
+        finally:
+            with _HELD_GUARD:
+                held[1] -= 1
+        return
+    fd = _acquire(lock, path, what)
+    try:
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what,
+                "command": " ".join(sys.argv) or sys.executable, "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        with _HELD_GUARD:
+            _HELD[key] = [fd, 1, me]
+        stale = stale_temporaries(path)
+        if stale:
+            for p in stale:
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+            if log is None:
+                from ..progress import log
+            log(f"btfkit: removed {len(stale)} unfinished temporary item(s) of {path} left by an interrupted run: "
+                + ", ".join(p.name for p in stale[:3]) + (" …" if len(stale) > 3 else ""))
+        yield path
+    finally:
+        with _HELD_GUARD:
+            _HELD.pop(key, None)
+        with contextlib.suppress(OSError):
+            os.unlink(lock)  # while still locked (see _acquire)
+        os.close(fd)

@@ -1,0 +1,170 @@
+"""Local worker processes that never outlive the run that started them.
+
+Processing and fitting run their jobs in pools of forkserver processes.
+Left alone, such a worker outlives its parent: killed with SIGKILL (or
+SIGTERM, whose default action ends only the process it is sent to), the
+parent leaves its idle workers blocked on their job queue for ever.  Two
+guards stop that:
+
+* every worker started through :func:`worker_context` watches the process
+  that started it and exits within ``WATCH_INTERVAL_S`` of its death,
+  however it died;
+* while a :func:`worker_context` is open in the main thread, SIGTERM and
+  SIGINT first stop its workers, then act as before (SIGTERM by default
+  becomes ``SystemExit(143)``, so ``with`` blocks clean up on the way out);
+  :func:`process_pool` stops them too when its block ends by an exception,
+  instead of waiting for the jobs still queued.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import multiprocessing.context
+import os
+import signal
+import threading
+import time
+import weakref
+from concurrent.futures import ProcessPoolExecutor
+
+__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers"]
+
+#: how often a worker checks that the process that started it is alive
+WATCH_INTERVAL_S = 0.5
+
+#: the live workers this process started (only the starting process fills it)
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+def _watch(parent: int, forkserver: int) -> None:
+    while True:
+        time.sleep(WATCH_INTERVAL_S)
+        # the forkserver (our parent) exits when the starting process dies,
+        # and the starting process may linger as a zombie: either says so
+        if os.getppid() != forkserver:
+            os._exit(1)
+        try:
+            os.kill(parent, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except PermissionError:  # pragma: no cover - pid reused by another user's process
+            os._exit(1)
+
+
+class _GuardedProcess(multiprocessing.context.ForkServerProcess):
+    """A forkserver process that exits when the process that started it dies."""
+
+    def start(self):
+        self._starter = os.getpid()
+        super().start()
+        _LIVE.add(self)
+
+    def run(self):
+        threading.Thread(target=_watch, args=(self._starter, os.getppid()), daemon=True,
+                         name="btfkit-parent-watch").start()
+        super().run()
+
+
+class _GuardedContext(multiprocessing.context.ForkServerContext):
+    Process = _GuardedProcess
+
+
+_CONTEXT = _GuardedContext()
+
+
+def stop_workers(grace_s: float = 2.0) -> int:
+    """Terminate every live worker this process started through
+    :func:`worker_context` (SIGTERM, then SIGKILL after ``grace_s``);
+    returns how many there were."""
+    procs = [p for p in list(_LIVE) if p.is_alive()]
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+    return len(procs)
+
+
+_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+_depth = 0
+_previous: dict = {}
+_state = threading.Lock()
+
+
+def _on_signal(signum, frame):
+    stop_workers(grace_s=0.5)
+    prev = _previous.get(signum, signal.SIG_DFL)
+    if prev == signal.SIG_IGN:
+        return
+    if callable(prev):
+        prev(signum, frame)  # e.g. signal.default_int_handler raises KeyboardInterrupt
+        return
+    raise SystemExit(128 + signum)
+
+
+@contextlib.contextmanager
+def _signals_stop_workers():
+    global _depth
+    main = threading.current_thread() is threading.main_thread()
+    with _state:
+        if main and _depth == 0:
+            for s in _SIGNALS:
+                _previous[s] = signal.getsignal(s)
+                signal.signal(s, _on_signal)
+        _depth += main
+    try:
+        yield
+    finally:
+        with _state:
+            _depth -= main
+            if main and _depth == 0:
+                for s, prev in _previous.items():
+                    if signal.getsignal(s) is _on_signal:  # someone installed theirs on top: leave it
+                        signal.signal(s, prev if prev is not None else signal.SIG_DFL)
+                _previous.clear()
+
+
+@contextlib.contextmanager
+def worker_context(env: dict | None = None):
+    """The multiprocessing context for local workers (forkserver, guarded:
+    see the module docstring).  ``env``: variables set while the block runs
+    where the caller has not set them (the forkserver, started with the
+    first worker, inherits the environment then); the caller's environment
+    is restored afterwards."""
+    env = env or {}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update({k: v for k, v in env.items() if saved[k] is None})
+    try:
+        with _signals_stop_workers():
+            yield _CONTEXT
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+@contextlib.contextmanager
+def process_pool(workers: int, env: dict | None = None):
+    """A ``ProcessPoolExecutor`` of ``workers`` guarded processes; an
+    exception (Ctrl-C, SIGTERM, a failed job) ends the block with its
+    workers terminated rather than the queued jobs run."""
+    with worker_context(env) as ctx:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        try:
+            yield pool
+        except BaseException:
+            # the pool's own processes (the stdlib keeps them by pid); their jobs are abandoned
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                with contextlib.suppress(Exception):
+                    p.terminate()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
