@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -92,6 +93,7 @@ class PTPCameraLink:
         self._exposure_units: int | None = None  # what the camera is set to, as read back
         self._iso: int | None = None
         self._exposure_range: tuple[int, int] | None = None
+        self._cancel = threading.Event()  # set by cancel(): waits on the camera give up
 
     @property
     def name(self) -> str:
@@ -131,7 +133,7 @@ class PTPCameraLink:
             transport = open_transport(self.url, timeout=self.connect_timeout_s, **self.transport_options)
         except (PTPConnectionError, PTPTimeoutError) as exc:
             raise type(exc)(f"cannot connect: {exc}") from None
-        camera = PTPCamera(transport, timeout=self.timeout_s)
+        camera = PTPCamera(transport, timeout=self.timeout_s, cancel=self._cancel)
         try:
             info = camera.get_device_info()
             if info.serial_number != self.serial:
@@ -147,6 +149,10 @@ class PTPCameraLink:
         self._exposure_units = int(desc.current)
         self._iso = None
         return self
+
+    def cancel(self) -> None:
+        """Give up a capture in progress (from another thread): the process is stopping."""
+        self._cancel.set()
 
     def close(self) -> None:
         if self._camera is not None:

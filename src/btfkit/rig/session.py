@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import errno
 import shutil
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -182,6 +183,8 @@ def run_session(
             ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
         taken: list[float] = []
         for t in times:
+            if stopping.is_set():
+                raise DeviceError(f"camera {cid}: the session is stopping")
             shot = cam.capture(t, exp.iso)
             if taken and shot.exposure_s >= taken[-1]:
                 break  # the camera cannot go shorter: this frame adds nothing
@@ -201,6 +204,14 @@ def run_session(
                     break  # auto: this light needs no shorter exposure on this camera
         ds.mark_pair_done(cid, lid, len(taken))
         return len(taken)
+
+    stopping = threading.Event()
+
+    def stop_cameras() -> None:
+        """SIGTERM or Ctrl-C: no further exposures, and captures in progress are given up."""
+        stopping.set()
+        for cam in cameras.values():
+            getattr(cam, "cancel", lambda: None)()
 
     def run_light(lid: str, cids: list[str], pool) -> list[Failure]:
         need = int(_frame_bytes_estimate(rig, ds) * len(cids) * len(times) * policy.disk_margin)
@@ -225,6 +236,8 @@ def run_session(
                 continue
             except BaseException as exc:  # a full disk, Ctrl-C, a bug: stop after the others
                 fatal = fatal or exc
+                if not isinstance(exc, Exception):
+                    stop_cameras()
                 continue
             report.brackets_per_light.setdefault(lid, {})[cid] = n
             report.frames += n
@@ -271,6 +284,7 @@ def run_session(
     except BaseException as exc:
         report.status = "interrupted"
         report.stop_reason = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
+        stop_cameras()
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

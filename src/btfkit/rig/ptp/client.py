@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from typing import Iterable, Sequence
 
 from ...errors import DeviceError
 from .codes import DataType, DevicePropCode, EventCode, ObjectFormat, OperationCode as Op, ResponseCode
 from .container import DatasetReader, DatasetWriter, DeviceInfo, DevicePropDesc, ObjectInfo, StorageInfo, decode_value, encode_value
-from .errors import DeviceBusyError, NoCaptureError, ObjectSizeError, PTPConnectionError, PTPTimeoutError, SessionAlreadyOpenError, StoreFullError, error_for_response
+from .errors import (DeviceBusyError, NoCaptureError, ObjectSizeError, PTPConnectionError, PTPTimeoutError, SessionAlreadyOpenError,
+                     StoreFullError, WaitCancelledError, error_for_response)
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink
 
 __all__ = [
@@ -42,6 +44,7 @@ PROP_TYPES = {
     DevicePropCode.FNUMBER: DataType.UINT16,
 }
 ALL_STORAGES = 0xFFFFFFFF
+CANCEL_POLL_S = 0.2  # how often an event wait looks at ``PTPCamera.cancel`` (a timed-out event read consumes nothing)
 
 
 def exposure_to_ptp(seconds: float) -> int:
@@ -77,10 +80,16 @@ class PTPCamera:
 
     ``busy_retries`` DeviceBusy answers are retried per operation, the k-th
     after ``busy_backoff_s · 2**k`` seconds (capped at ``busy_backoff_max_s``).
+    ``cancel``: once set, a wait for an event (a capture: up to the exposure
+    plus ``capture``'s timeout) gives up within :data:`CANCEL_POLL_S` with
+    :class:`~.errors.WaitCancelledError`, so that a stopping process does
+    not wait out a long exposure.
     """
 
     def __init__(self, transport: Transport, *, timeout: float = DEFAULT_TIMEOUT_S, busy_retries: int = 8,
-                 busy_backoff_s: float = 0.05, busy_backoff_max_s: float = 2.0):
+                 busy_backoff_s: float = 0.05, busy_backoff_max_s: float = 2.0,
+                 cancel: threading.Event | None = None):
+        self.cancel = cancel if cancel is not None else threading.Event()
         self.transport = transport
         self.timeout = timeout
         self.busy_retries = busy_retries
@@ -262,8 +271,12 @@ class PTPCamera:
         timeout = self.timeout if timeout is None else timeout
         deadline = time.monotonic() + timeout
         while True:
+            if self.cancel.is_set():
+                raise WaitCancelledError("PTP: wait for an event cancelled (stopping)")
             remaining = deadline - time.monotonic()
-            event = self.transport.read_event(max(remaining, 0.0)) if remaining > 0 else None
+            event = self.transport.read_event(min(remaining, CANCEL_POLL_S)) if remaining > 0 else None
+            if event is None and time.monotonic() < deadline:
+                continue
             if event is None:
                 names = "any" if wanted is None else ", ".join(f"0x{c:04x}" for c in sorted(wanted))
                 raise PTPTimeoutError(f"PTP: no event ({names}) within {timeout:g} s")

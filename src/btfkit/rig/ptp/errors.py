@@ -14,6 +14,7 @@ __all__ = [
     "PTPError",
     "PTPTimeoutError",
     "PTPConnectionError",
+    "WaitCancelledError",
     "NoCaptureError",
     "CameraNotFoundError",
     "ObjectSizeError",
@@ -42,6 +43,10 @@ class PTPTimeoutError(PTPError):
 
 class PTPConnectionError(PTPError):
     """The wire failed: peer closed, reset, or framed garbage."""
+
+
+class WaitCancelledError(PTPError):
+    """A wait for the camera was given up because the caller is stopping (SIGTERM, Ctrl-C)."""
 
 
 class CameraNotFoundError(PTPConnectionError):
