@@ -45,6 +45,7 @@ from ..errors import DataError, FormatError
 from ..reflectance import LafortuneParams
 from ..reflectance.basis import BasisTerm, basis_term
 from .atomic import atomic_directory
+from .chunks import CheckedArray, check_chunk_files, open_store, record_of
 from .exr import write_exr_parts
 
 __all__ = ["FIT_FORMAT", "FIT_VERSION", "MAP_DTYPES", "FitResult", "write_fit", "read_fit"]
@@ -174,13 +175,15 @@ def write_fit(path, result: FitResult) -> None:
                 arrays.append((name, dirs, "float32"))
     path.mkdir(parents=True, exist_ok=True)
     with atomic_directory(path / "params.zarr") as tmp:
-        g = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+        store = open_store(tmp, writing=True)  # records every chunk it stores
+        g = zarr.open_group(store=store, mode="w", zarr_format=3)
         g.attrs.update(attrs)
         for name, arr, dtype in arrays:
             arr = np.asarray(arr, dtype=dtype)
             a = g.create_array(name, shape=arr.shape, chunks=tuple(max(1, n) for n in arr.shape), dtype=dtype)
             if arr.size:
                 a[...] = arr
+        store.write_records(g)
     summary = result.attrs.get("summary", {})
     header = {
         "btfkit_model": str(attrs["model"]),
@@ -196,57 +199,112 @@ def write_fit(path, result: FitResult) -> None:
     write_exr_parts(path / "params.exr", _exr_parts(result), precision="float", attributes=header)
 
 
+def _check_attrs(where, attrs: dict) -> None:
+    """The attributes readers use, with their types (before anything reads them)."""
+    if "cos_included" not in attrs or not isinstance(attrs["cos_included"], bool):
+        raise FormatError(f"{where}: attrs.cos_included is {attrs.get('cos_included', 'missing')!r}, expected true or false")
+    pitch = attrs.get("pitch_m")
+    if isinstance(pitch, bool) or not isinstance(pitch, (int, float)) or not np.isfinite(pitch) or pitch < 0:
+        raise FormatError(f"{where}: attrs.pitch_m is {attrs.get('pitch_m', 'missing')!r}, expected a finite length ≥ 0 in metres")
+    for key, kind, what in (("model", str, "a representation name"), ("working_space", str, "a colour space name"),
+                            ("mode", str, "a fit mode"), ("summary", dict, "a mapping"), ("source", str, "a path")):
+        if key in attrs and not isinstance(attrs[key], kind):
+            raise FormatError(f"{where}: attrs.{key} is {attrs[key]!r}, expected {what}")
+    for key in ("n_lobes", "residual_rank"):
+        v = attrs.get(key, 0)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise FormatError(f"{where}: attrs.{key} is {v!r}, expected a count ≥ 0")
+
+
 def read_fit(path) -> FitResult:
-    """Read a fit folder's ``params.zarr``; maps and residual when stored."""
+    """Read a fit folder's ``params.zarr``; maps and residual when stored.
+
+    Before anything is used: ``format`` and ``version``; every array's
+    presence, dtype and shape; the attributes readers use; every recorded
+    chunk present (see :mod:`btfkit.store.chunks`), each chunk's bytes
+    checked as it is read.  Anything else is a :class:`FormatError`.
+    """
     path = Path(path)
     zpath = path / "params.zarr"
     if not zpath.exists():
         raise FormatError(f"{path}: not a fit (no params.zarr inside)")
+    store = open_store(zpath)
     try:
-        g = zarr.open_group(store=str(zpath), mode="r")
+        g = zarr.open_group(store=store, mode="r")
         attrs = dict(g.attrs)
-        if attrs.get("format") != FIT_FORMAT:
-            raise FormatError(f"{zpath}: attrs.format is {attrs.get('format')!r}, expected {FIT_FORMAT!r}")
-        arrs = {k: np.asarray(g[k][...], dtype=np.float64) for k in ("rho_d", "rho_s", "lobe_c", "lobe_n", "rmse", "rel_rmse")}
         names = set(g.array_keys())
-        maps = {k: np.asarray(g[k][...]) for k in MAP_DTYPES if k in names}
-        rank = int(attrs.get("residual_rank", 0))
-        h = s = vd = ld = basis = None
-        if "basis_groups" in attrs:
-            groups = attrs["basis_groups"]
-            if not isinstance(groups, list) or not all(isinstance(x, list) for x in groups):
-                raise FormatError(f"{zpath}: attrs.basis_groups is {groups!r}, expected a list of channel lists")
-            arr = lambda k, dt=np.float64: np.asarray(g[k][...], dtype=dt)  # noqa: E731
-            try:
-                basis = BasisTerm(arr("basis_transform"), groups, [arr(f"basis_h{i}") for i in range(len(groups))],
-                                  [arr(f"basis_s{i}") for i in range(len(groups))], arr("basis_cluster", np.int32),
-                                  arr("view_dirs"), arr("light_dirs"))
-            except DataError as e:
-                raise FormatError(f"{zpath}: {e}") from None
-            if basis.rank != rank:
-                raise FormatError(f"{zpath}: attrs.residual_rank is {rank}, the stored basis has {basis.rank}")
-            for name, a in (("basis_h", basis.h), ("basis_s", basis.s)):
-                for i, x in enumerate(a):
-                    if not np.isfinite(x).all():
-                        raise FormatError(f"{zpath}: {name}{i} holds non-finite values")
-        elif rank:
-            h = np.asarray(g["residual_h"][...], dtype=np.float64)
-            s = np.asarray(g["residual_s"][...], dtype=np.float64)
-            vd = np.asarray(g["view_dirs"][...], dtype=np.float64) if "view_dirs" in names else None
-            ld = np.asarray(g["light_dirs"][...], dtype=np.float64) if "light_dirs" in names else None
-    except FormatError:
-        raise
-    except KeyError as e:
-        raise FormatError(f"{zpath}: missing array {e}") from None
     except Exception as e:
-        raise FormatError(f"{zpath}: unreadable ({e})") from None
-    R, C = arrs["rho_d"].shape[:2]
-    if h is not None and (h.shape[0] != rank or s.shape[:2] != (R, C) or s.shape[-1] != rank):
-        raise FormatError(f"{zpath}: residual_h {h.shape} / residual_s {s.shape} do not match rank {rank}")
-    if basis is not None and basis.shape != (R, C):
-        raise FormatError(f"{zpath}: basis_cluster is {basis.shape}, the maps are ({R}, {C})")
+        raise FormatError(f"{zpath}: not a zarr group ({e.__class__.__name__}: {e})") from None
+    if attrs.get("format") != FIT_FORMAT:
+        raise FormatError(f"{zpath}: attrs.format is {attrs.get('format')!r}, expected {FIT_FORMAT!r}")
+    if attrs.get("version") != FIT_VERSION:
+        raise FormatError(f"{zpath}: fit version {attrs.get('version')!r} is not supported (expected {FIT_VERSION})")
+    _check_attrs(zpath, attrs)
+
+    def array(name, dtype, ndim):
+        if name not in names:
+            raise FormatError(f"{zpath}: missing array {name!r}")
+        try:
+            a = g[name]
+        except Exception as e:
+            raise FormatError(f"{zpath}/{name}: unreadable array metadata ({e.__class__.__name__}: {e})") from None
+        if str(a.dtype) != dtype or a.ndim != ndim:
+            raise FormatError(f"{zpath}/{name}: {a.dtype} {tuple(a.shape)}, expected {dtype} with {ndim} axes")
+        check_chunk_files(zpath, name, record_of(store, name, a))
+        return a
+
+    def shaped(name, dtype, shape):
+        a = array(name, dtype, len(shape))
+        if tuple(a.shape) != tuple(shape):
+            raise FormatError(f"{zpath}/{name}: shape {tuple(a.shape)}, expected {tuple(shape)}")
+        return a
+
+    def read(a, name, dtype=np.float64):
+        return np.asarray(CheckedArray(a, zpath / name)[...], dtype=dtype)
+
+    rho_d = array("rho_d", "float32", 3)
+    R, C, CH = rho_d.shape
+    lobe_c = array("lobe_c", "float32", 4)
+    K = lobe_c.shape[2]
+    expect = {"rho_d": (R, C, CH), "rho_s": (R, C, CH), "lobe_c": (R, C, K, 3), "lobe_n": (R, C, K),
+              "rmse": (R, C), "rel_rmse": (R, C)}
+    arrs = {k: read(shaped(k, "float32", shape), k) for k, shape in expect.items()}
+    maps = {k: read(shaped(k, dt, (R, C)), k, dt) for k, dt in MAP_DTYPES.items() if k in names}
+    rank = int(attrs.get("residual_rank", 0))
+    h = s = vd = ld = basis = None
+    if "basis_groups" in attrs:
+        groups = attrs["basis_groups"]
+        if not isinstance(groups, list) or not all(isinstance(x, list) for x in groups):
+            raise FormatError(f"{zpath}: attrs.basis_groups is {groups!r}, expected a list of channel lists")
+        vdir, ldir = array("view_dirs", "float32", 2), array("light_dirs", "float32", 2)
+        V, L = vdir.shape[0], ldir.shape[0]
+        parts = {"basis_transform": array("basis_transform", "float64", 2), "basis_cluster": shaped("basis_cluster", "int32", (R, C))}
+        for i in range(len(groups)):
+            hi, si = array(f"basis_h{i}", "float32", 4), array(f"basis_s{i}", "float32", 4)
+            if tuple(hi.shape[2:]) != (V, L) or tuple(si.shape[:2]) != (R, C):
+                raise FormatError(f"{zpath}: basis_h{i} {tuple(hi.shape)} / basis_s{i} {tuple(si.shape)} do not match "
+                                  f"({V}, {L}) directions and ({R}, {C}) texels")
+            parts[f"basis_h{i}"], parts[f"basis_s{i}"] = hi, si
+        try:
+            basis = BasisTerm(read(parts["basis_transform"], "basis_transform"), groups,
+                              [read(parts[f"basis_h{i}"], f"basis_h{i}") for i in range(len(groups))],
+                              [read(parts[f"basis_s{i}"], f"basis_s{i}") for i in range(len(groups))],
+                              read(parts["basis_cluster"], "basis_cluster", np.int32),
+                              read(vdir, "view_dirs"), read(ldir, "light_dirs"))
+        except DataError as e:
+            raise FormatError(f"{zpath}: {e}") from None
+        if basis.rank != rank:
+            raise FormatError(f"{zpath}: attrs.residual_rank is {rank}, the stored basis has {basis.rank}")
+        for name, a in (("basis_h", basis.h), ("basis_s", basis.s)):
+            for i, x in enumerate(a):
+                if not np.isfinite(x).all():
+                    raise FormatError(f"{zpath}: {name}{i} holds non-finite values")
+    elif rank:
+        ha = array("residual_h", "float32", 3)
+        _, V, L = ha.shape
+        h = read(shaped("residual_h", "float32", (rank, V, L)), "residual_h")
+        s = read(shaped("residual_s", "float32", (R, C, CH, rank)), "residual_s")
+        vd = read(shaped("view_dirs", "float32", (V, 3)), "view_dirs") if "view_dirs" in names else None
+        ld = read(shaped("light_dirs", "float32", (L, 3)), "light_dirs") if "light_dirs" in names else None
     params = LafortuneParams(arrs["rho_d"], arrs["rho_s"], arrs["lobe_c"], arrs["lobe_n"])
-    for name, dirs, n in (("view_dirs", vd, None if h is None else h.shape[1]), ("light_dirs", ld, None if h is None else h.shape[2])):
-        if dirs is not None and dirs.shape != (n, 3):
-            raise FormatError(f"{zpath}: {name} is {dirs.shape}, residual_h needs ({n}, 3)")
     return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s, vd, ld, basis)
