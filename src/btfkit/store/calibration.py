@@ -132,16 +132,97 @@ def write_calibration(path, cal: Calibration) -> None:
     atomic_write_json(path, cal.to_dict())
 
 
+#: The largest sample grid a calibration may declare (as the rig file's ``[sample]``).
+MAX_GRID_SIDE = 8192
+#: The largest sensor side a calibration may declare, in pixels.
+MAX_IMAGE_SIDE = 65535
+
+
+def _fail(path, where, what) -> DataError:
+    return DataError(f"{path}: {where}: {what}")
+
+
 def _array(path, where, value, shape):
+    """``value`` as float64 of ``shape`` (None: any 1-D length), every entry a finite JSON number."""
+    if isinstance(value, (str, bytes, dict)) or value is None or isinstance(value, bool):
+        raise _fail(path, where, f"expected numbers, got {type(value).__name__}")
     try:
-        a = np.asarray(value, dtype=np.float64)
+        a = np.asarray(value)
     except (TypeError, ValueError):
-        raise DataError(f"{path}: {where}: not numbers") from None
+        raise _fail(path, where, "not numbers (ragged or nested wrongly)") from None
+    if a.dtype.kind not in "iuf":
+        raise _fail(path, where, "not numbers" + (" (ragged or nested wrongly)" if a.dtype == object else ""))
+    if shape is None and a.ndim != 1:
+        raise _fail(path, where, f"shape {a.shape}, expected a list of numbers")
     if shape is not None and a.shape != shape:
-        raise DataError(f"{path}: {where}: shape {a.shape}, expected {shape}")
+        raise _fail(path, where, f"shape {a.shape}, expected {shape}")
+    a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
-        raise DataError(f"{path}: {where}: contains NaN or inf")
+        raise _fail(path, where, "contains NaN or inf")
     return a
+
+
+def _positive(path, where, a):
+    if not np.all(a > 0):
+        raise _fail(path, where, f"every entry must be > 0, got {a.tolist()}")
+    return a
+
+
+def _int(path, where, value, lo, hi) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, where, f"expected an integer, got {value!r}"[:200])
+    if not lo <= value <= hi:
+        raise _fail(path, where, f"{value} is outside {lo} … {hi}")
+    return value
+
+
+def _str(path, where, value) -> str:
+    if not isinstance(value, str):
+        raise _fail(path, where, f"expected a string, got {type(value).__name__}")
+    return value
+
+
+def _obj(path, where, value) -> dict:
+    if not isinstance(value, dict):
+        raise _fail(path, where, f"expected an object, got {type(value).__name__}")
+    return value
+
+
+def _list(path, where, value) -> list:
+    if not isinstance(value, list):
+        raise _fail(path, where, f"expected a list, got {type(value).__name__}")
+    return value
+
+
+def _key(path, where, d: dict, key):
+    if key not in d:
+        raise DataError(f"{path}: {where}: missing key {key!r}")
+    return d[key]
+
+
+def _camera_matrix(path, where, value) -> np.ndarray:
+    """K of a pinhole camera: fx, fy > 0, zero bottom row but the 1, finite."""
+    K = _array(path, where, value, (3, 3))
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise _fail(path, where, f"focal lengths must be > 0, got fx {K[0, 0]:g}, fy {K[1, 1]:g}")
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise _fail(path, where, "not a camera matrix (expected rows [fx s cx], [0 fy cy], [0 0 1])")
+    return K
+
+
+def _rotation(path, where, value) -> np.ndarray:
+    R = _array(path, where, value, (3, 3))
+    # calibrations write R from Rodrigues vectors: orthonormal to rounding
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise _fail(path, where, "not a rotation matrix (R·Rᵀ ≠ I or det < 0)")
+    return R
+
+
+def _covariance(path, where, value, n) -> np.ndarray:
+    C = _array(path, where, value, (n, n))
+    if np.any(np.diag(C) < 0):
+        raise _fail(path, where, "negative variances on the diagonal")
+    return C
 
 
 def _read_json(path: Path, what: str, fmt: str) -> dict:
@@ -150,55 +231,78 @@ def _read_json(path: Path, what: str, fmt: str) -> dict:
         d = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise DataError(f"{path}: no such {what} file") from None
+    except IsADirectoryError:
+        raise DataError(f"{path}: is a directory, expected a {what} file") from None
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read: {e.strerror}") from None
     except json.JSONDecodeError as e:
         raise DataError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except RecursionError:
+        raise DataError(f"{path}: invalid JSON: nested too deeply") from None
     if not isinstance(d, dict) or d.get("format") != fmt:
         raise DataError(f"{path}: format is not {fmt!r}")
     return d
 
 
 def read_calibration(path) -> Calibration:
+    """Read a calibration file; any missing key, wrong type or value no
+    camera can have (K with focal lengths ≤ 0, R not a rotation, radiometric
+    or intensity ≤ 0, a grid larger than :data:`MAX_GRID_SIDE`) is a
+    one-line :class:`DataError` naming the file and the field."""
     path = Path(path)
     d = _read_json(path, "calibration", CALIBRATION_FORMAT)
-    if d.get("version") not in _READABLE_VERSIONS:
+    if d.get("version") not in _READABLE_VERSIONS or isinstance(d.get("version"), bool):
         raise DataError(f"{path}: version {d.get('version')!r} not supported")
-    try:
-        s = d["sample"]
-        grid = SampleGrid(int(s["rows"]), int(s["cols"]), float(s["pitch_m"]))
-        cams = []
-        for i, c in enumerate(d["cameras"]):
-            w = f"cameras[{i}]"
-            cam = PinholeCamera(
-                _array(path, f"{w}.K", c["K"], (3, 3)),
-                _array(path, f"{w}.dist", c["dist"], None),
-                _array(path, f"{w}.R", c["R"], (3, 3)),
-                _array(path, f"{w}.t", c["t"], (3,)),
-                int(c["width"]),
-                int(c["height"]),
-                name=str(c["id"]),
-            )
-            cc = CameraCalibration(str(c["id"]), str(c.get("serial", "")), cam, _array(path, f"{w}.radiometric", c["radiometric"], (3,)))
-            if "stats" in c:
-                if not isinstance(c["stats"], dict):
-                    raise DataError(f"{path}: {w}.stats: not an object")
-                cc.stats = dict(c["stats"])
-            if "covariance" in c:
-                names = [str(n) for n in c["covariance"]["params"]]
-                cc.covariance_params = names
-                cc.covariance = _array(path, f"{w}.covariance.matrix", c["covariance"]["matrix"], (len(names), len(names)))
-            cams.append(cc)
-        lights = [
-            LightCalibration(
-                str(l["id"]),
-                _array(path, f"lights[{i}].position", l["position"], (3,)),
-                _array(path, f"lights[{i}].intensity", l["intensity"], (3,)),
-                _array(path, f"lights[{i}].covariance", l["covariance"], (3, 3)) if "covariance" in l else None,
-            )
-            for i, l in enumerate(d["lights"])
-        ]
-    except KeyError as e:
-        raise DataError(f"{path}: missing key {e}") from None
-    return Calibration(cams, lights, grid, str(d.get("source", "")), d.get("extra", {}))
+    s = _obj(path, "sample", _key(path, "(top level)", d, "sample"))
+    pitch = _array(path, "sample.pitch_m", [_key(path, "sample", s, "pitch_m")], (1,))[0]
+    if not pitch > 0:
+        raise _fail(path, "sample.pitch_m", f"must be > 0, got {pitch:g}")
+    grid = SampleGrid(_int(path, "sample.rows", _key(path, "sample", s, "rows"), 1, MAX_GRID_SIDE),
+                      _int(path, "sample.cols", _key(path, "sample", s, "cols"), 1, MAX_GRID_SIDE), float(pitch))
+    cams = []
+    for i, c in enumerate(_list(path, "cameras", _key(path, "(top level)", d, "cameras"))):
+        w = f"cameras[{i}]"
+        c = _obj(path, w, c)
+        cid = _str(path, f"{w}.id", _key(path, w, c, "id"))
+        dist = _array(path, f"{w}.dist", _key(path, w, c, "dist"), None)
+        if dist.size not in (4, 5, 8, 12, 14):
+            raise _fail(path, f"{w}.dist", f"{dist.size} coefficients (OpenCV's models have 4, 5, 8, 12 or 14)")
+        cam = PinholeCamera(
+            _camera_matrix(path, f"{w}.K", _key(path, w, c, "K")),
+            dist,
+            _rotation(path, f"{w}.R", _key(path, w, c, "R")),
+            _array(path, f"{w}.t", _key(path, w, c, "t"), (3,)),
+            _int(path, f"{w}.width", _key(path, w, c, "width"), 1, MAX_IMAGE_SIDE),
+            _int(path, f"{w}.height", _key(path, w, c, "height"), 1, MAX_IMAGE_SIDE),
+            name=cid,
+        )
+        radiometric = _positive(path, f"{w}.radiometric",
+                                _array(path, f"{w}.radiometric", _key(path, w, c, "radiometric"), (3,)))
+        cc = CameraCalibration(cid, _str(path, f"{w}.serial", c.get("serial", "")), cam, radiometric)
+        if "stats" in c:
+            cc.stats = dict(_obj(path, f"{w}.stats", c["stats"]))
+        if "covariance" in c:
+            cov = _obj(path, f"{w}.covariance", c["covariance"])
+            names = [_str(path, f"{w}.covariance.params[{k}]", n)
+                     for k, n in enumerate(_list(path, f"{w}.covariance.params", _key(path, f"{w}.covariance", cov, "params")))]
+            cc.covariance_params = names
+            cc.covariance = _covariance(path, f"{w}.covariance.matrix", _key(path, f"{w}.covariance", cov, "matrix"),
+                                        len(names))
+        cams.append(cc)
+    lights = []
+    for i, l in enumerate(_list(path, "lights", _key(path, "(top level)", d, "lights"))):
+        w = f"lights[{i}]"
+        l = _obj(path, w, l)
+        lights.append(LightCalibration(
+            _str(path, f"{w}.id", _key(path, w, l, "id")),
+            _array(path, f"{w}.position", _key(path, w, l, "position"), (3,)),
+            _positive(path, f"{w}.intensity", _array(path, f"{w}.intensity", _key(path, w, l, "intensity"), (3,))),
+            _covariance(path, f"{w}.covariance", l["covariance"], 3) if "covariance" in l else None,
+        ))
+    extra = d.get("extra", {})
+    return Calibration(cams, lights, grid, _str(path, "source", d.get("source", "")), _obj(path, "extra", extra))
 
 
 # -- intrinsics files -------------------------------------------------------
@@ -249,17 +353,19 @@ def read_intrinsics(path) -> list[CameraIntrinsics]:
     if d.get("version") != INTRINSICS_VERSION:
         raise DataError(f"{path}: version {d.get('version')!r} not supported")
     out = []
-    try:
-        for i, c in enumerate(d["cameras"]):
-            w = f"cameras[{i}]"
-            names = [str(n) for n in c["params"]]
-            out.append(CameraIntrinsics(
-                str(c["id"]), int(c["width"]), int(c["height"]), _array(path, f"{w}.K", c["K"], (3, 3)),
-                _array(path, f"{w}.dist", c["dist"], (5,)), str(c["model"]), names,
-                _array(path, f"{w}.covariance", c["covariance"], (len(names), len(names))), dict(c.get("stats", {})),
-            ))
-    except KeyError as e:
-        raise DataError(f"{path}: missing key {e}") from None
+    for i, c in enumerate(_list(path, "cameras", _key(path, "(top level)", d, "cameras"))):
+        w = f"cameras[{i}]"
+        c = _obj(path, w, c)
+        names = [_str(path, f"{w}.params[{k}]", n) for k, n in enumerate(_list(path, f"{w}.params", _key(path, w, c, "params")))]
+        out.append(CameraIntrinsics(
+            _str(path, f"{w}.id", _key(path, w, c, "id")),
+            _int(path, f"{w}.width", _key(path, w, c, "width"), 1, MAX_IMAGE_SIDE),
+            _int(path, f"{w}.height", _key(path, w, c, "height"), 1, MAX_IMAGE_SIDE),
+            _camera_matrix(path, f"{w}.K", _key(path, w, c, "K")),
+            _array(path, f"{w}.dist", _key(path, w, c, "dist"), (5,)), _str(path, f"{w}.model", _key(path, w, c, "model")),
+            names, _covariance(path, f"{w}.covariance", _key(path, w, c, "covariance"), len(names)),
+            dict(_obj(path, f"{w}.stats", c.get("stats", {}))),
+        ))
     return out
 
 
