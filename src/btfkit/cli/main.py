@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     cfs = cf.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     ck = cfs.add_parser("check", help="validate a config file")
     ck.add_argument("file")
-    ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting"], default="rig")
+    ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting", "run"], default="rig")
 
     # Command groups that live in their own modules: each ``register(sub)``
     # adds its parsers and sets ``run`` (a function of the parsed args -> exit code).
@@ -143,7 +143,10 @@ def _cmd_dataset(a) -> int:
 def _cmd_config(a) -> int:
     from ..config import FittingConfig, ProcessingConfig, RigConfig, SessionPlan, load_toml
 
-    model = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig}[a.kind]
+    from ..config import RunConfig
+
+    model = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig,
+             "run": RunConfig}[a.kind]
     load_toml(a.file, model)
     print(f"{a.file}: valid {a.kind} config")
     return 0

@@ -20,6 +20,7 @@ from .models import (
     SimConfig,
     SimTimingConfig,
 )
+from .run import RunConfig, RunFitConfig, RunRenderConfig
 
 __all__ = [
     "BoardConfig",
@@ -34,6 +35,9 @@ __all__ = [
     "PosePrior",
     "ProcessingConfig",
     "RigConfig",
+    "RunConfig",
+    "RunFitConfig",
+    "RunRenderConfig",
     "SampleConfig",
     "SensorSimConfig",
     "SessionPlan",

@@ -182,8 +182,53 @@ def _nominal_deg(vectors) -> list:
     return np.rad2deg(np.stack([th, ph], -1)).round(6).tolist()
 
 
-def _results(jobs, workers: int):
-    """process_pair over ``jobs``, as they finish, at most 2 × workers in flight."""
+def _dask_results(jobs, scheduler):
+    """process_pair over ``jobs`` on a Dask cluster (an address or a
+    ``distributed.Client``), as they finish, at most 2 × its threads in
+    flight.  Each pair is computed by the same function from the same job,
+    so the cube does not depend on where pairs ran; workers must see the
+    dataset under the same paths (a shared file system)."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - a dependency
+        raise DataError("processing: a Dask scheduler needs dask.distributed installed") from None
+    own = not isinstance(scheduler, Client)
+    if own:
+        try:
+            client = Client(str(scheduler), timeout="30s")
+        except Exception as e:
+            raise DataError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
+    else:
+        client = scheduler
+    try:
+        slots = max(1, 2 * sum(client.nthreads().values()))
+        it = iter(jobs)
+        pending = as_completed([client.submit(process_pair, job, pure=False) for job in _take(it, slots)])
+        for fut in pending:
+            yield fut.result()
+            fut.release()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.add(client.submit(process_pair, nxt, pure=False))
+    finally:
+        if own:
+            client.close()
+
+
+def _take(it, n):
+    for _ in range(n):
+        job = next(it, None)
+        if job is None:
+            return
+        yield job
+
+
+def _results(jobs, workers: int, scheduler=None):
+    """process_pair over ``jobs``, as they finish, at most 2 × workers in
+    flight (on the Dask cluster ``scheduler`` when given)."""
+    if scheduler is not None:
+        yield from _dask_results(jobs, scheduler)
+        return
     if workers == 1:
         yield from map(process_pair, jobs)
         return
@@ -219,6 +264,7 @@ def build_cube(
     workers: int | None = None,
     progress=None,
     on_warning=None,
+    scheduler=None,
 ):
     """Build the cube for every (camera, light) with frames in ``dataset``,
     streaming it to ``out_path`` (memory bound in the module docstring).
@@ -226,7 +272,9 @@ def build_cube(
     ``config``: a ProcessingConfig or :class:`ProcessingOptions`;
     ``progress(done, total)`` after each pair and each rechunked block;
     ``on_warning(message)`` for each warning (exposure ratios; default:
-    :func:`warnings.warn`).  Returns the opened cube.
+    :func:`warnings.warn`); ``scheduler``: a Dask scheduler address
+    ("tcp://host:8786") or a ``distributed.Client`` on which the pairs run
+    instead of local processes (the same cube).  Returns the opened cube.
     """
     opt = ProcessingOptions.from_config(config)
     if not opt.cos_included:
@@ -280,7 +328,7 @@ def build_cube(
                             block_bytes=opt.memory_bytes) if resampling else writer.staging
         total = len(jobs) + len(sink.blocks)
         done = 0
-        for res in _results(jobs, workers):
+        for res in _results(jobs, workers, scheduler):
             sink.write_image(res.camera_index, res.light_index, res.values, res.mask)
             colour_sources.setdefault(cams[res.camera_index], res.colour_source)
             for msg in res.warnings:
