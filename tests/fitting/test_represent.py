@@ -234,3 +234,14 @@ def test_local_sizes_per_cluster(tmp_path):
     by_budget = allocate_cluster_ranks(fr, budget=chosen["floats_per_texel"])
     assert sorted(by_budget[:, 0].tolist()) == [1, 3]
     assert allocate_cluster_ranks(fr, budget=0.5) is None  # not even rank 1 everywhere fits
+
+
+def test_choose_prefers_the_smaller_model_at_the_noise_floor():
+    """Two candidates whose scores and fitted errors differ by less than the
+    margin (a bigger model fitting the noise slightly better): the smaller
+    wins; a fitted error lower by more than the margin still decides."""
+    small = Candidate("lafortune", lobes=1, floats_per_texel=10, rel_fit=0.00300, rel_all=0.00301)
+    big = Candidate("guided", "luma-chroma", (14, 6), lobes=1, floats_per_texel=59, rel_fit=0.00298, rel_all=0.00300)
+    assert choose([small, big], budget=60) is small
+    better = Candidate("factorized", "rgb", (12,), floats_per_texel=50, rel_fit=0.0020, rel_all=0.00300)
+    assert choose([small, big, better], budget=60) is better

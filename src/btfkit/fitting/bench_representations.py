@@ -226,8 +226,9 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
         seen.setdefault(key, (c.seconds, c.peak_rss))
     run.family_rows = [(k, s, texels / s if s else math.nan, m) for k, (s, m) in seen.items()]
     say(f"{name}: numpy SVD baseline")
-    run.baseline, base_s, _ = _baseline_svd(noisy, clean, split, cfg["budgets"], texels)
-    run.family_rows.append(("baseline numpy.linalg.svd", base_s, texels / base_s, 0))
+    with peak_rss() as mem:
+        run.baseline, base_s, _ = _baseline_svd(noisy, clean, split, cfg["budgets"], texels)
+    run.family_rows.append(("baseline numpy.linalg.svd", base_s, texels / base_s, mem.peak))
     for b in run.baseline:
         try:
             c = choose(run.candidates, budget=b["budget"])

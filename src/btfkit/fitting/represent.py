@@ -370,7 +370,11 @@ def _combined(fr: FactorResult, ranks) -> float:
 #: scores within this relative margin of the best count as equal: a hold-out
 #: of a few directions does not resolve smaller differences, and among them
 #: the error on the fitted directions (where a render shows the table
-#: exactly) decides
+#: exactly) decides; fitted errors within the margin of the least count as
+#: equal too (a larger model fits the noise a little better, which is no
+#: gain), and then the fewest floats win — the one-standard-error habit of
+#: model selection (Breiman et al. 1984; Hastie, Tibshirani & Friedman,
+#: *Elements of Statistical Learning*, 7.10)
 SCORE_MARGIN = 0.01
 
 
@@ -378,10 +382,10 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
     """The candidate picked by the rule of the module doc.
 
     Budget (or no target): among the candidates within the budget whose
-    score is within :data:`SCORE_MARGIN` of the least, the one of least
-    error on the fitted directions (then fewest floats).  Tolerance: the
-    fewest floats whose score meets it (then the lower score); when none
-    does, as without a target.
+    score is within :data:`SCORE_MARGIN` of the least, those whose error on
+    the fitted directions is within the margin of the least of them, and of
+    those the fewest floats.  Tolerance: the fewest floats whose score
+    meets it (then the lower score); when none does, as without a target.
     """
     pool = [c for c in candidates if budget is None or c.floats_per_texel <= budget + 1e-9]
     if not pool:
@@ -394,7 +398,9 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
             return min(ok, key=lambda c: (c.floats_per_texel, c.score()))
     best = min(c.score() for c in pool)
     near = [c for c in pool if c.score() <= best * (1 + SCORE_MARGIN) + 1e-300]
-    return min(near, key=lambda c: (c.rel_fit, c.floats_per_texel))
+    least_fit = min(c.rel_fit for c in near)
+    near = [c for c in near if c.rel_fit <= least_fit * (1 + SCORE_MARGIN) + 1e-300]
+    return min(near, key=lambda c: (c.floats_per_texel, c.rel_fit))
 
 
 @dataclass
