@@ -367,23 +367,18 @@ def _load_tile(folder: Path, tile, manifest: str | None = None, source: str | No
     unreadable or incomplete, or saved from other inputs (``manifest`` /
     ``source`` hashes differ; one line through ``say`` naming the tile and
     why).  An error that is not about the file's own bytes (permissions,
-    I/O, memory) is raised."""
+    I/O, memory) is raised (OSError as a one-line :class:`DataError`)."""
     path = _tile_file(folder, tile)
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         return None
-    except PermissionError as e:
-        raise DataError(f"{path}: cannot read the saved tile ({e.strerror})") from None
-    except (zipfile.BadZipFile, EOFError, ValueError, KeyError, zlib.error) as e:
+    except (zipfile.BadZipFile, EOFError, ValueError, KeyError, zlib.error) as e:  # its bytes: truncated, garbled
         say(f"btfkit: {path}: damaged ({type(e).__name__}: {e}): refitting the tile")
         return None
-    except OSError as e:
-        if e.errno == errno.EIO:
-            raise DataError(f"{path}: cannot read the saved tile ({e.strerror})") from None
-        say(f"btfkit: {path}: damaged ({type(e).__name__}: {e}): refitting the tile")
-        return None
+    except OSError as e:  # not its bytes but reading them (permissions, a folder, I/O): not for a refit to hide
+        raise DataError(f"{path}: cannot read the saved tile ({e.strerror or e})") from None
     need = _TILE_KEYS + (("rss0", "sketch") if residual else ())
     missing = [k for k in need if k not in data]
     if missing:
