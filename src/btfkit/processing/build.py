@@ -37,10 +37,12 @@ cube's uncompressed size) until the end.
 
 from __future__ import annotations
 
-import multiprocessing
+import errno
+import functools
 import os
+import threading
 import warnings
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,7 +54,8 @@ from ..geometry import bonn81, vector_to_spherical
 from ..store.calibration import Calibration
 from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, ImageStaging,
                           create_cube)
-from ..store.dataset import Dataset
+from ..store.dataset import Dataset, file_problem
+from ..workers import process_pool
 from .calframes import CalibrationFrames, load_calibration_frames
 from .colour import apply_colour_matrix, colour_transform_for
 from .hdr import merge_brackets
@@ -88,6 +91,7 @@ class PairJob:
     options: ProcessingOptions = ProcessingOptions()
     dark_frames: tuple[str, ...] = ()
     flat_fields: tuple[str, ...] = ()
+    listed: tuple[tuple[int, str], ...] = ()  # (size, sha256) of each file as the manifest lists it
 
 
 @dataclass
@@ -108,14 +112,18 @@ class PairResult:
 
 
 _FRAMES_CACHE: dict[tuple, CalibrationFrames] = {}
+_FRAMES_LOCK = threading.Lock()  # a worker's threads may ask for different cameras' frames at once
 
 
 def _calibration_frames(job: PairJob) -> CalibrationFrames:
     key = (job.camera_id, job.dark_frames, job.flat_fields)
-    if key not in _FRAMES_CACHE:
-        _FRAMES_CACHE.clear()  # one camera's frames at a time per worker
-        _FRAMES_CACHE[key] = load_calibration_frames(job.dark_frames, job.flat_fields, source=f"camera {job.camera_id}")
-    return _FRAMES_CACHE[key]
+    with _FRAMES_LOCK:
+        frames = _FRAMES_CACHE.get(key)
+        if frames is None:
+            frames = load_calibration_frames(job.dark_frames, job.flat_fields, source=f"camera {job.camera_id}")
+            _FRAMES_CACHE.clear()  # one camera's frames at a time per worker
+            _FRAMES_CACHE[key] = frames
+    return frames
 
 
 def process_pair(job: PairJob) -> PairResult:
@@ -124,6 +132,10 @@ def process_pair(job: PairJob) -> PairResult:
     cal = job.calibration
     cc = cal.camera(job.camera_id)
     lc = cal.light(job.light_id)
+    for f, (size, sha256) in zip(job.files, job.listed):
+        problem = file_problem(f, size, sha256)
+        if problem:  # the pixels would be processed as if intact
+            raise DataError(f"{f}: {problem}; see `btfkit dataset verify`")
     raws = [decode_raw(f, saturation_fraction=opt.saturation_margin) for f in job.files]
     for r, f in zip(raws, job.files):
         if r.rgb.shape[:2] != (cc.camera.height // 2, cc.camera.width // 2):
@@ -232,8 +244,7 @@ def _results(jobs, workers: int, scheduler=None):
     if workers == 1:
         yield from map(process_pair, jobs)
         return
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
-    try:
+    with process_pool(workers) as pool:  # its workers end with this process, or when this stops
         pending = set()
         it = iter(jobs)
         for job in it:
@@ -247,10 +258,23 @@ def _results(jobs, workers: int, scheduler=None):
                 nxt = next(it, None)
                 if nxt is not None:
                     pending.add(pool.submit(process_pair, nxt))
-    finally:
-        pool.shutdown(cancel_futures=True)
 
 
+def _disk_full_is_one_line(build):
+    """A full disk (or a file-size limit) while building is the one-line error, not a traceback."""
+    @functools.wraps(build)
+    def wrapper(dataset, calibration, out_path, *args, **kwargs):
+        try:
+            return build(dataset, calibration, out_path, *args, **kwargs)
+        except OSError as e:
+            if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+                raise DataError(f"{out_path}: cannot write the cube: {e.strerror} (nothing was written there; free "
+                                "some space and run the same command again)") from None
+            raise
+    return wrapper
+
+
+@_disk_full_is_one_line
 def build_cube(
     dataset: Dataset,
     calibration: Calibration,
@@ -303,6 +327,7 @@ def build_cube(
                 v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
                 calibration, cid, lid, gain_e_per_dn, read_noise_dn, opt,
                 _paths(dataset, opt.dark_frames.get(cid, ())), _paths(dataset, opt.flat_fields.get(cid, ())),
+                tuple((f.size, f.sha256) for f in frames),
             ))
     V, L = len(cams), len(lts)
     warn = on_warning or (lambda msg: warnings.warn(msg, stacklevel=3))
