@@ -16,7 +16,7 @@ import numpy as np
 from .progress import log, progress
 from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_toml
 from .errors import BtfkitError, DataError
-from .store.atomic import atomic_write_json, atomic_write_text
+from .store.atomic import atomic_write_json, atomic_write_text, exclusive_lock
 
 __all__ = ["load_rig", "capture_session", "pre_session_check", "run_demo", "format_summary", "demo_plan"]
 
@@ -64,7 +64,8 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
 
     if resume:
         rig, plan = plan_of_dataset(open_dataset(out))
-    with connect_rig(rig, wire=wire, seed=seed, dome=dome, link_options=link_options(plan), sim_faults=sim_faults) as links:
+    with exclusive_lock(out, "capture session"), \
+            connect_rig(rig, wire=wire, seed=seed, dome=dome, link_options=link_options(plan), sim_faults=sim_faults) as links:
         def on_end(report):
             # also after a failure or Ctrl-C: the report says what there is and how to resume
             report.link_stats = {cid: link.stats for cid, link in links.cameras.items()}

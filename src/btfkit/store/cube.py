@@ -30,8 +30,10 @@ beside the target, fsynced and renamed into place only when complete.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +41,7 @@ import numpy as np
 import zarr
 
 from ..errors import FormatError
-from .atomic import atomic_directory
+from .atomic import atomic_directory, exclusive_lock
 
 __all__ = [
     "CUBE_FORMAT",
@@ -282,8 +284,14 @@ class CubeWriter:
         self.shape = (V, L, R, C, CH)
         self.tile = t = _tile_edge(tile, R, C)
         self.block_bytes = int(block_bytes)
-        self._ctx = atomic_directory(self.path)
-        self.folder = Path(self._ctx.__enter__())
+        self._lock = contextlib.ExitStack()  # one writer per cube path, until the commit or abort
+        self._lock.enter_context(exclusive_lock(self.path, "cube"))
+        try:
+            self._ctx = atomic_directory(self.path)
+            self.folder = Path(self._ctx.__enter__())
+        except BaseException:
+            self._lock.close()
+            raise
         self._open = True
         try:
             self.group = zarr.open_group(store=str(self.folder), mode="w", zarr_format=3)
@@ -400,13 +408,18 @@ class CubeWriter:
                     raise RuntimeError(f"{kind} directions {np.flatnonzero(~done).tolist()[:5]} never written")
             if not self._attrs_written:
                 raise RuntimeError("cube attributes never written")
+            # a cube rebuilt at the same path is another cube: what was derived from it can tell
+            self.group.attrs["creation_id"] = uuid.uuid4().hex
             for p in self.folder.glob(".scratch-*"):
                 shutil.rmtree(p, ignore_errors=True)
         except BaseException as e:
             self.abort(e)
             raise
         self._open = False
-        self._ctx.__exit__(None, None, None)
+        try:
+            self._ctx.__exit__(None, None, None)
+        finally:
+            self._lock.close()
         return open_cube(self.path)
 
     def abort(self, exc: BaseException | None = None) -> None:
@@ -417,7 +430,10 @@ class CubeWriter:
         if self._staging is not None:
             self._staging.close()
         exc = exc or RuntimeError("cube writer aborted")
-        self._ctx.__exit__(type(exc), exc, exc.__traceback__)
+        try:
+            self._ctx.__exit__(type(exc), exc, exc.__traceback__)
+        finally:
+            self._lock.close()
 
     def __enter__(self):
         return self
