@@ -40,6 +40,8 @@ import tifffile
 
 from btfkit.errors import DataError
 
+from ..rig.frame_check import raw_pixels_digest, stored_raw_digest
+
 __all__ = ["RawImage", "decode_raw"]
 
 _CHANNELS = {"R": 0, "G": 1, "B": 2}
@@ -208,6 +210,10 @@ def _half_size(raw, path: Path, saturation_fraction: float = 1.0, floor_dn: int 
     if cam_white is not None:  # entries LibRaw does not know are 0
         cam_white = np.asarray(cam_white, dtype=np.float64)
         white = np.where(cam_white > 0, cam_white, white)
+    for index in {int(i) for i in block.ravel()}:
+        if not black[index] < white[index]:
+            raise DataError(f"{path}: BlackLevel {black[index]:g} is not below WhiteLevel {white[index]:g} "
+                            f"({desc[index] if index < len(desc) else index} photosites): no range for a signal")
     rgb = np.zeros((h2, w2, 3), dtype=np.float32)
     saturated = np.zeros((h2, w2), dtype=bool)
     clipped = np.zeros((h2, w2), dtype=bool)
@@ -250,11 +256,14 @@ def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> 
     problem = layout.problem
     if problem and layout.is_dng:
         raise DataError(f"{p}: corrupt DNG: {problem}")
+    digest = stored_raw_digest(p, str(p), DataError) if layout.is_dng else None
     if layout.is_tiff and not problem and not (layout.is_dng or layout.has_make):
         # LibRaw, like dcraw, would read any grey TIFF as a Bayer mosaic.
         raise DataError(f"{p}: a plain TIFF image (no DNGVersion, no camera Make), not a camera raw")
     try:
         with rawpy.imread(str(p)) as raw:
+            if digest is not None and raw_pixels_digest(raw.raw_image) != digest:
+                raise DataError(f"{p}: raw pixels do not match the file's NewRawImageDigest (corrupt)")
             rgb, saturated, white_dn, pattern, desc, clipped = _half_size(raw, p, saturation_fraction, floor_dn)
             table = np.asarray(raw.rgb_xyz_matrix, dtype=np.float64)
             rows = [desc.index(ch) for ch in "RGB"]
@@ -274,6 +283,11 @@ def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> 
             raise DataError(f"{p}: unreadable DNG colour tags: {e}") from None
     elif np.any(table[rows] != 0):
         matrix = table[rows]
+    if matrix is not None:
+        scale = float(np.abs(matrix).max()) if np.all(np.isfinite(matrix)) else np.nan
+        if not scale > 0 or abs(float(np.linalg.det(matrix))) <= 1e-9 * scale**3:
+            raise DataError(f"{p}: the file's colour matrix (XYZ → camera) is singular or not finite: "
+                            "no colour could be recovered")
     return RawImage(
         rgb=rgb,
         saturated=saturated,

@@ -25,7 +25,8 @@ import rawpy
 
 from ..errors import DeviceError
 
-__all__ = ["FrameCheck", "CorruptFrameError", "check_raw_frame", "raw_levels", "raw_preview", "NEW_RAW_IMAGE_DIGEST"]
+__all__ = ["FrameCheck", "CorruptFrameError", "check_raw_frame", "raw_levels", "raw_preview", "NEW_RAW_IMAGE_DIGEST",
+           "stored_raw_digest", "raw_pixels_digest"]
 
 NEW_RAW_IMAGE_DIGEST = 51111
 
@@ -40,33 +41,43 @@ class FrameCheck:
     digest_checked: bool  # False: the file carries no digest (only the decode vouches for it)
 
 
-def _stored_digest(data: bytes, source: str) -> bytes | None:
-    if data[:4] not in (b"II*\0", b"MM\0*"):
-        return None  # not TIFF-based (e.g. CR3, RAF): no DNG digest to check
+def stored_raw_digest(data, source: str, error: type[Exception] = CorruptFrameError) -> bytes | None:
+    """The NewRawImageDigest a TIFF-based raw carries (``data``: its bytes or
+    its path), None when it has none; a damaged IFD chain raises ``error``."""
     import tifffile
 
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        if bytes(data[:4]) not in (b"II*\0", b"MM\0*"):
+            return None  # not TIFF-based (e.g. CR3, RAF): no DNG digest to check
+        data = io.BytesIO(data)
     try:
-        with tifffile.TiffFile(io.BytesIO(data)) as tif:
+        with tifffile.TiffFile(data) as tif:
             for page in tif.pages:
                 tag = page.tags.get(NEW_RAW_IMAGE_DIGEST)
                 if tag is not None:
-                    return bytes(tag.value)
+                    value = tag.value
+                    return bytes(value) if not isinstance(value, (str, int)) else None
     except Exception as exc:  # tifffile raises many types on a damaged IFD chain
-        raise CorruptFrameError(f"{source}: the raw file's TIFF structure is damaged ({exc.__class__.__name__})") from None
+        raise error(f"{source}: the raw file's TIFF structure is damaged ({exc.__class__.__name__})") from None
     return None
+
+
+def raw_pixels_digest(raw_image) -> bytes:
+    """MD5 of LibRaw's raw pixels in row-scan order, 16-bit little-endian
+    (what DNG 1.4's NewRawImageDigest covers for an uncompressed mosaic)."""
+    return hashlib.md5(np.ascontiguousarray(raw_image, dtype="<u2").tobytes()).digest()
 
 
 def check_raw_frame(data: bytes, *, source: str = "frame", margin: float = 0.98) -> FrameCheck:
     """Decode ``data`` as a camera raw, check its digest, measure saturation (see module doc)."""
-    digest = _stored_digest(data, source)
+    digest = stored_raw_digest(data, source)
     try:
         with rawpy.imread(io.BytesIO(data)) as r:
             raw = r.raw_image
             visible = r.raw_image_visible
             white = float(r.white_level)
             if digest is not None:
-                actual = hashlib.md5(np.ascontiguousarray(raw, dtype="<u2").tobytes()).digest()
-                if actual != digest:
+                if raw_pixels_digest(raw) != digest:
                     raise CorruptFrameError(f"{source}: raw pixels do not match the file's NewRawImageDigest (corrupt)")
             saturated = float(np.count_nonzero(visible >= margin * white)) / visible.size
     except (rawpy.LibRawError, OSError, ValueError) as exc:

@@ -21,16 +21,19 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
+import re
 import threading
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from ..errors import DataError
 from .atomic import atomic_write_bytes, atomic_write_json
 
-__all__ = ["DATASET_FORMAT", "DATASET_VERSION", "Frame", "Dataset", "create_dataset", "open_dataset", "sha256_file"]
+__all__ = ["DATASET_FORMAT", "DATASET_VERSION", "Frame", "Dataset", "create_dataset", "open_dataset", "sha256_file",
+           "file_problem"]
 
 DATASET_FORMAT = "btfkit-dataset"
 DATASET_VERSION = 1
@@ -46,6 +49,23 @@ def sha256_file(path, bufsize: int = 1 << 20) -> str:
         while chunk := f.read(bufsize):
             h.update(chunk)
     return h.hexdigest()
+
+
+def file_problem(path, size: int, sha256: str) -> str | None:
+    """Why the file at ``path`` is not the one a manifest lists with ``size``
+    bytes and ``sha256`` (missing, another size, other bytes); None if it is."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            return "missing"
+        actual = path.stat().st_size
+        if actual != size:
+            return f"size {actual} bytes, manifest says {size}"
+        if sha256_file(path) != sha256:
+            return "sha256 differs from the manifest (corrupt)"
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
+    return None
 
 
 @dataclass(frozen=True)
@@ -67,6 +87,41 @@ class Frame:
 
 
 _FRAME_FIELDS = {f for f in Frame.__dataclass_fields__}
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _relative_file(v) -> str | None:
+    """Why ``v`` is not a file path inside the dataset (None if it is)."""
+    if not isinstance(v, str) or not v:
+        return "expected a non-empty string"
+    if "\0" in v or "\\" in v:
+        return "a NUL or backslash in the path"
+    p = PurePosixPath(v)
+    if p.is_absolute() or re.match(r"^[A-Za-z]:", v):
+        return "an absolute path (frames are named relative to the dataset folder)"
+    if ".." in p.parts:
+        return "a '..' path leads outside the dataset folder"
+    return None
+
+
+_FRAME_CHECKS = {
+    "file": _relative_file,
+    "sha256": lambda v: None if isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) else "expected 64 hex digits",
+    "size": lambda v: None if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 1 << 48 else
+    "expected a byte count",
+    "camera": lambda v: None if isinstance(v, str) and v else "expected a non-empty string",
+    "serial": lambda v: None if isinstance(v, str) else "expected a string",
+    "light": lambda v: None if isinstance(v, str) and v else "expected a non-empty string",
+    "exposure_s": lambda v: None if _number(v) and math.isfinite(v) and 0 < v <= 1e6 else
+    "expected a finite exposure time > 0 s",
+    "iso": lambda v: None if _number(v) and math.isfinite(v) and 0 < v <= 1e7 else "expected a finite ISO > 0",
+    "bracket": lambda v: None if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 1000 else
+    "expected an integer bracket index 0 … 999",
+    "captured_at": lambda v: None if isinstance(v, str) else "expected a string",
+}
 
 
 class Dataset:
@@ -91,7 +146,8 @@ class Dataset:
             self._put(self._frame(i, f), duplicates=self._duplicates)
         self._pairs_done: dict[tuple[str, str], int] = {}
         for i, entry in enumerate(manifest.get("pairs_done", [])):
-            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[2], int)):
+            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], str)
+                    and isinstance(entry[1], str) and isinstance(entry[2], int) and not isinstance(entry[2], bool)):
                 raise DataError(f"{self.path / 'manifest.json'}: pairs_done[{i}]: expected [camera, light, brackets]")
             self._pairs_done[(entry[0], entry[1])] = entry[2]
 
@@ -108,13 +164,18 @@ class Dataset:
         return list(self._frames.values())
 
     def _frame(self, i, f) -> Frame:
-        if not isinstance(f, dict) or not _FRAME_FIELDS - {"captured_at"} <= f.keys():
-            missing = sorted(_FRAME_FIELDS - {"captured_at"} - (f.keys() if isinstance(f, dict) else set()))
-            raise DataError(f"{self.path / 'manifest.json'}: frames[{i}]: missing {', '.join(missing)}")
-        try:
-            return Frame(**{k: f[k] for k in _FRAME_FIELDS if k in f})
-        except TypeError as e:
-            raise DataError(f"{self.path / 'manifest.json'}: frames[{i}]: {e}") from None
+        where = f"{self.path / 'manifest.json'}: frames[{i}]"
+        if not isinstance(f, dict):
+            raise DataError(f"{where}: expected an object, got {type(f).__name__}")
+        if not _FRAME_FIELDS - {"captured_at"} <= f.keys():
+            missing = sorted(_FRAME_FIELDS - {"captured_at"} - f.keys())
+            raise DataError(f"{where}: missing {', '.join(missing)}")
+        for key in _FRAME_FIELDS:
+            if key in f:
+                problem = _FRAME_CHECKS[key](f[key])
+                if problem:
+                    raise DataError(f"{where}.{key}: {problem} (got {f[key]!r})"[:400])
+        return Frame(**{k: f[k] for k in _FRAME_FIELDS if k in f})
 
     # -- reading -----------------------------------------------------------
     @property
@@ -139,16 +200,9 @@ class Dataset:
             f"{f.file}: duplicate frame for camera {f.camera}, light {f.light}, bracket {f.bracket}" for f in self._duplicates
         ]
         for f in self.frames:
-            p = self.frame_path(f)
-            if not p.is_file():
-                problems.append(f"{f.file}: missing")
-                continue
-            size = p.stat().st_size
-            if size != f.size:
-                problems.append(f"{f.file}: size {size} bytes, manifest says {f.size}")
-                continue
-            if sha256_file(p) != f.sha256:
-                problems.append(f"{f.file}: sha256 differs from the manifest (corrupt)")
+            problem = file_problem(self.frame_path(f), f.size, f.sha256)
+            if problem:
+                problems.append(f"{f.file}: {problem}")
         for camera, light in self.planned_pairs():
             if (camera, light) not in self._pairs_done:
                 have = len(self._by_pair.get((camera, light), {}))
@@ -376,4 +430,8 @@ def open_dataset(path) -> Dataset:
     for key in ("session_id", "frames"):
         if key not in manifest:
             raise DataError(f"{mpath}: missing key {key!r}")
+    for key, kind in (("session_id", str), ("frames", list), ("pairs_done", list), ("rig", dict)):
+        if key in manifest and not isinstance(manifest[key], kind):
+            raise DataError(f"{mpath}: {key}: expected {'a string' if kind is str else 'a list' if kind is list else 'an object'}, "
+                            f"got {type(manifest[key]).__name__}")
     return Dataset(path, manifest)
