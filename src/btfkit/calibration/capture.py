@@ -4,9 +4,10 @@ The board lies on the sample holder in its reference placement
 (:func:`.board.board_to_sample_reference`, e.g. in the holder's jig).
 
 * A simulated camera (``transport = "sim"``) renders it through its exact
-  model (:func:`btfkit.rig.sim.board.render_board`); the simulated dome's
-  cameras are the ground truth, so moving one there is what a knocked
-  camera looks like to the check.
+  model: the caller passes the simulated dome, whose
+  ``reference_board_images`` gives the frames; the simulated dome's cameras
+  are the ground truth, so moving one there is what a knocked camera looks
+  like to the check.
 * A real camera takes a frame through its link under one light
   (:func:`board_light`).  The raw file is checked and measured by
   :func:`btfkit.rig.frame_check.raw_levels` (a frame that is saturated or dark
@@ -29,10 +30,9 @@ import numpy as np
 from ..config import RigConfig
 from ..errors import ConfigError, DataError
 from ..store.calibration import Calibration
-from .board import board_to_sample_reference
 from .detect import BoardDetection, detect_board
 
-__all__ = ["board_light", "simulated_board_images", "board_detections", "raw_to_grey"]
+__all__ = ["board_light", "board_detections", "raw_to_grey"]
 
 #: Fraction of saturated pixels, and 99th percentile as a fraction of the
 #: white level, outside which a frame is taken again at a scaled exposure.
@@ -58,24 +58,6 @@ def board_light(rig: RigConfig) -> str:
         if s > score:
             best, score = light.id, s
     return best if best is not None else rig.lights[0].id
-
-
-def simulated_board_images(dome, board, camera_ids=None, *, seed: int | None = None, blur_sigma_px: float = 0.7) -> dict[str, np.ndarray]:
-    """8-bit images {camera: (H, W)} of the board in its reference placement
-    rendered through the simulated dome's cameras; camera k's noise is
-    seeded by (seed (default the dome's), k)."""
-    from ..rig.sim.board import render_board
-
-    R, t = board_to_sample_reference(board)
-    base = dome.seed if seed is None else int(seed)
-    ids = list(dome.cameras) if camera_ids is None else list(camera_ids)
-    out = {}
-    for cid in ids:
-        k = list(dome.cameras).index(cid)
-        s = int(np.random.SeedSequence([base, k, 0xB0A2D]).generate_state(1)[0])
-        out[cid] = render_board(dome.cameras[cid], board, R, t, supersample=dome.supersample,
-                                blur_sigma_px=blur_sigma_px, seed=s).image
-    return out
 
 
 def raw_to_grey(path) -> np.ndarray:
@@ -124,8 +106,8 @@ def board_detections(
 ) -> dict[str, BoardDetection]:
     """Board detections {camera: detection} of every rig camera that the
     reference calibrates (module docstring).  ``dome``: the simulated dome
-    that simulated cameras render through (default: ``links``' simulator,
-    else a new one for ``rig``); ``links``: the open rig
+    that simulated cameras render through (default: ``links``' simulator);
+    ``links``: the open rig
     (:class:`btfkit.rig.connect.RigLinks`) that real cameras capture through;
     ``out_dir``: where the raw frames are kept (else a temporary folder)."""
     board = rig.board
@@ -139,10 +121,9 @@ def board_detections(
         if dome is None:
             dome = getattr(getattr(links, "sim", None), "dome", None)
         if dome is None:
-            from ..rig.sim.dome import SimDome
-
-            dome = SimDome(rig)
-        for cid, img in simulated_board_images(dome, board, sim_ids).items():
+            raise ConfigError(f"rig: camera {sim_ids[0]!r} is simulated: the check needs the simulated dome "
+                              "(or the open rig's links) to render it")
+        for cid, img in dome.reference_board_images(board, sim_ids).items():
             cam = reference.camera(cid).camera
             dets[cid] = detect_board(img, board, K=cam.K, dist=cam.dist, source=cid)
     if not real_ids:

@@ -1,6 +1,6 @@
-"""The calibration steps as the command line runs them: from image files, or
-from images rendered on the simulated dome (the views a technician would
-take), to results.
+"""The calibration steps as the command line runs them: from image files or
+images in memory (e.g. the simulated dome's, :mod:`btfkit.rig.sim.calibration_scenes`)
+to results.
 
 Image folders:
 
@@ -27,7 +27,7 @@ from .lights import LightResult, highlight_centroid, locate_light
 
 __all__ = [
     "read_grey", "dome_detections_from_folder", "highlights_from_folder",
-    "simulated_intrinsics", "simulated_dome_detections", "simulated_highlights", "refine_lights",
+    "intrinsics_from_images", "dome_detections", "highlights_from_images", "refine_lights",
 ]
 
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".exr", ".dng"}
@@ -93,48 +93,29 @@ def highlights_from_folder(folder) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def simulated_intrinsics(dome, board: BoardConfig, camera_id: str, n_views: int = 8, *, seed: int = 0,
-                         model: str = "auto") -> IntrinsicsResult:
-    """Intrinsics of a simulated camera from ``n_views`` rendered views of the
-    board waved in front of it (:func:`btfkit.rig.sim.board.board_poses_facing`)."""
-    from ..rig.sim.board import board_poses_facing, render_board
-
-    cam = dome.cameras[camera_id]
-    k = list(dome.cameras).index(camera_id)
-    poses = board_poses_facing(cam, board, n_views, seed=int(np.random.SeedSequence([seed, k]).generate_state(1)[0]))
-    dets = []
-    for i, (R, t) in enumerate(poses):
-        s = int(np.random.SeedSequence([seed, k, i, 1]).generate_state(1)[0])
-        img = render_board(cam, board, R, t, supersample=dome.supersample, blur_sigma_px=0.7, seed=s).image
-        dets.append(detect_board(img, board, source=f"{camera_id}/view{i}"))
-    return calibrate_intrinsics(dets, model=model, name=camera_id)
+def intrinsics_from_images(images, board: BoardConfig, *, model: str = "auto", name: str = "camera",
+                           on_skip=None) -> IntrinsicsResult:
+    """Intrinsics of one camera from ``images`` [(source, grey image)] of the
+    board; ``on_skip(message)`` for each image the board is not found in."""
+    dets = [detect_board(img, board, source=src) for src, img in images]
+    for d in dets:
+        if not d.ok and on_skip is not None:
+            on_skip(d.message)
+    return calibrate_intrinsics(dets, model=model, name=name)
 
 
-def simulated_dome_detections(dome, board: BoardConfig, intrinsics: dict[str, IntrinsicsResult], *, seed: int = 0, poses=None):
-    """Detections {camera: {frame: detection}} of the board on the holder in
-    each of ``poses`` (default :data:`btfkit.rig.sim.board.DOME_BOARD_POSES`,
-    frame 0 the reference placement) rendered by every simulated camera."""
-    from ..rig.sim.board import DOME_BOARD_POSES, render_dome_frames
-
-    views = render_dome_frames(dome.cameras, board, poses or DOME_BOARD_POSES, seed=seed, supersample=dome.supersample, blur_sigma_px=0.7)
-    return {c: {f: detect_board(v.image, board, K=intrinsics[c].K, dist=intrinsics[c].dist, source=f"{c}/{f}") for f, v in per.items()}
-            for c, per in views.items()}
+def dome_detections(images, board: BoardConfig, intrinsics: dict[str, IntrinsicsResult]) -> dict[str, dict[int, BoardDetection]]:
+    """Detections {camera: {frame: detection}} of ``images`` {camera: {frame:
+    grey image}} (frame 0 the board in its reference placement)."""
+    return {c: {f: detect_board(img, board, K=intrinsics[c].K, dist=intrinsics[c].dist, source=f"{c}/{f}")
+                for f, img in per.items()}
+            for c, per in images.items()}
 
 
-def simulated_highlights(dome, light_ids, centre, radius: float, *, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
-    """Highlight centroids {light: {camera: pixel}} of a mirror sphere
-    (``centre``, ``radius``) under each light of the simulated dome, at its
-    true position, seen by every camera."""
-    from ..rig.sim.mirror_sphere import render_mirror_sphere
-
-    out: dict[str, dict[str, np.ndarray]] = {}
-    for li, lid in enumerate(light_ids):
-        pos = np.asarray(dome.lights[lid].position, float)
-        for ci, (cid, cam) in enumerate(dome.cameras.items()):
-            s = int(np.random.SeedSequence([seed, li, ci, 2]).generate_state(1)[0])
-            view = render_mirror_sphere(cam, centre, radius, pos, supersample=3, seed=s)
-            out.setdefault(lid, {})[cid] = highlight_centroid(view.image)
-    return out
+def highlights_from_images(images) -> dict[str, dict[str, np.ndarray]]:
+    """Highlight centroids {light: {camera: pixel (2,)}} of linear images
+    {light: {camera: image}} of the mirror sphere."""
+    return {lid: {cid: highlight_centroid(img) for cid, img in per.items()} for lid, per in images.items()}
 
 
 def refine_lights(

@@ -108,7 +108,7 @@ def _cmd_intrinsics(a) -> int:
     from ..calibration.detect import detect_board
     from ..calibration.intrinsics import calibrate_intrinsics
     from ..calibration.output import intrinsics_record
-    from ..calibration.workflow import read_grey, simulated_intrinsics
+    from ..calibration.workflow import intrinsics_from_images, read_grey
     from ..errors import ConfigError
     from ..store.calibration import read_intrinsics, write_intrinsics
 
@@ -117,6 +117,7 @@ def _cmd_intrinsics(a) -> int:
     if a.sim:
         if a.images:
             raise ConfigError("calibrate intrinsics: give images or --sim, not both")
+        from ..rig.sim.calibration_scenes import intrinsics_views
         from ..rig.sim.dome import SimDome
 
         dome = SimDome(rig)
@@ -124,7 +125,8 @@ def _cmd_intrinsics(a) -> int:
         for cid in ids:
             if cid not in dome.cameras:
                 raise ConfigError(f"--camera {cid!r}: the rig has cameras {', '.join(dome.cameras)}")
-            results[cid] = simulated_intrinsics(dome, rig.board, cid, a.views, seed=a.seed, model=a.model)
+            results[cid] = intrinsics_from_images(intrinsics_views(dome, rig.board, cid, a.views, seed=a.seed),
+                                                  rig.board, model=a.model, name=cid)
     else:
         if not a.images:
             raise ConfigError("calibrate intrinsics: give board images or --sim")
@@ -152,7 +154,7 @@ def _load_intrinsics(paths) -> dict:
 def _cmd_dome(a) -> int:
     from ..calibration.extrinsics import calibrate_dome, texel_grid_points
     from ..calibration.output import calibration_from_results, nominal_lights
-    from ..calibration.workflow import dome_detections_from_folder, simulated_dome_detections, simulated_intrinsics
+    from ..calibration.workflow import dome_detections, dome_detections_from_folder, intrinsics_from_images
     from ..errors import ConfigError
     from ..geometry import SampleGrid
     from ..store.calibration import write_calibration
@@ -164,14 +166,16 @@ def _cmd_dome(a) -> int:
     if a.sim:
         if a.folder:
             raise ConfigError("calibrate dome: give a folder or --sim, not both")
+        from ..rig.sim.calibration_scenes import dome_board_views, intrinsics_views
         from ..rig.sim.dome import SimDome
 
         dome = SimDome(rig)
         for cid in dome.cameras:
             if cid not in intr:
-                intr[cid] = simulated_intrinsics(dome, rig.board, cid, a.views, seed=a.seed)
+                intr[cid] = intrinsics_from_images(intrinsics_views(dome, rig.board, cid, a.views, seed=a.seed),
+                                                   rig.board, name=cid)
                 print(_intrinsics_line(cid, intr[cid]))
-        dets = simulated_dome_detections(dome, rig.board, intr, seed=a.seed)
+        dets = dome_detections(dome_board_views(dome, rig.board, seed=a.seed), rig.board, intr)
     else:
         if not a.folder:
             raise ConfigError("calibrate dome: give the image folder or --sim")
@@ -205,7 +209,7 @@ def _cmd_dome(a) -> int:
 def _cmd_lights(a) -> int:
     import numpy as np
 
-    from ..calibration.workflow import highlights_from_folder, refine_lights, simulated_highlights
+    from ..calibration.workflow import highlights_from_folder, highlights_from_images, refine_lights
     from ..errors import ConfigError
     from ..store.calibration import read_calibration, write_calibration
 
@@ -225,7 +229,9 @@ def _cmd_lights(a) -> int:
         for lid in ids:
             if lid not in dome.lights:
                 raise ConfigError(f"--lights: the rig has no light {lid!r}")
-        highlights = simulated_highlights(dome, ids, centre, radius, seed=a.seed)
+        from ..rig.sim.calibration_scenes import mirror_sphere_views
+
+        highlights = highlights_from_images(mirror_sphere_views(dome, ids, centre, radius, seed=a.seed))
     else:
         if not a.folder:
             raise ConfigError("calibrate lights: give the image folder or --sim")

@@ -69,6 +69,14 @@ class SimDome:
         self.light_state: Callable[[], dict[str, float]] = lambda: {} if self.light_on is None else {self.light_on: 1.0}
 
     # -- ground truth ------------------------------------------------------
+    def reference_board_images(self, board, camera_ids=None, *, seed: int | None = None,
+                               blur_sigma_px: float = 0.7) -> dict:
+        """{camera: 8-bit image} of the calibration board in its reference
+        placement (:func:`.calibration_scenes.reference_board_images`)."""
+        from .calibration_scenes import reference_board_images
+
+        return reference_board_images(self, board, camera_ids, seed=seed, blur_sigma_px=blur_sigma_px)
+
     def sensor(self, camera_id: str) -> SensorModel:
         cam = self.cameras[camera_id]
         sc = self.sensor_cfg
