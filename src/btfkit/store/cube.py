@@ -42,6 +42,7 @@ import zarr
 
 from ..errors import FormatError
 from .atomic import atomic_directory, exclusive_lock
+from .chunks import CheckedArray, check_chunk_files, open_store, record_of
 
 __all__ = [
     "CUBE_FORMAT",
@@ -293,8 +294,10 @@ class CubeWriter:
             self._lock.close()
             raise
         self._open = True
+        self._staging: ImageStaging | None = None
         try:
-            self.group = zarr.open_group(store=str(self.folder), mode="w", zarr_format=3)
+            self._store = open_store(self.folder, writing=True)  # records every chunk it stores
+            self.group = zarr.open_group(store=self._store, mode="w", zarr_format=3)
             self.data = self.group.create_array("data", shape=self.shape, chunks=(V, L, t, t, CH), dtype="float32", fill_value=0.0)
             self.mask = self.group.create_array("mask", shape=(V, L, R, C), chunks=(V, L, t, t), dtype="uint8", fill_value=0)
             self.view_dirs = self.group.create_array("view_dirs", shape=(V, R, C, 3), chunks=(1, R, C, 3), dtype="float32", fill_value=0.0)
@@ -412,6 +415,7 @@ class CubeWriter:
             self.group.attrs["creation_id"] = uuid.uuid4().hex
             for p in self.folder.glob(".scratch-*"):
                 shutil.rmtree(p, ignore_errors=True)
+            self._store.write_records(self.group)
         except BaseException as e:
             self.abort(e)
             raise
@@ -481,31 +485,74 @@ def write_cube(
     return open_cube(path)
 
 
+#: the arrays of a cube with their stored dtypes
+CUBE_ARRAYS = {"data": "float32", "mask": "uint8", "view_dirs": "float32", "light_dirs": "float32"}
+
+
+def _check_attrs(where, attrs: dict, n_channels: int) -> None:
+    """The attributes readers use, with their types (before anything reads them)."""
+    for key, kind, what in (("cos_included", bool, "true or false"), ("working_space", str, "a colour space name")):
+        if key not in attrs:
+            raise FormatError(f"{where}: attrs.{key} is missing")
+        if not isinstance(attrs[key], kind):
+            raise FormatError(f"{where}: attrs.{key} is {attrs[key]!r}, expected {what}")
+    pitch = attrs.get("pitch_m")
+    if pitch is not None and (isinstance(pitch, bool) or not isinstance(pitch, (int, float))
+                              or not np.isfinite(pitch) or pitch < 0):
+        raise FormatError(f"{where}: attrs.pitch_m is {pitch!r}, expected a finite length ≥ 0 in metres")
+    channels = attrs.get("channels")
+    if channels is not None and (not isinstance(channels, list) or len(channels) != n_channels
+                                 or not all(isinstance(c, str) for c in channels)):
+        raise FormatError(f"{where}: attrs.channels is {channels!r}, expected {n_channels} channel names")
+
+
 def open_cube(path) -> BtfCube:
-    """Open a cube written by :func:`write_cube`; validate format and shapes."""
+    """Open a cube written by :func:`write_cube` or :func:`create_cube`.
+
+    Before anything is used: ``format`` and ``version``; every array's
+    presence, dtype and shape; the attributes readers use; every recorded
+    chunk present (a listing, see :mod:`btfkit.store.chunks`).  Reads then
+    check each chunk's bytes, so a chunk deleted or damaged later is a
+    :class:`FormatError` naming it, never the fill value.
+    """
     path = Path(path)
     if not path.exists():
         raise FormatError(f"{path}: no such cube")
+    store = open_store(path)
     try:
-        g = zarr.open_group(store=str(path), mode="r")
+        g = zarr.open_group(store=store, mode="r")
+        attrs = dict(g.attrs)
+        names = set(g.array_keys())
     except Exception as e:
         raise FormatError(f"{path}: not a zarr group ({e.__class__.__name__}: {e})") from None
-    attrs = dict(g.attrs)
     if attrs.get("format") != CUBE_FORMAT:
         raise FormatError(f"{path}: attrs.format is {attrs.get('format')!r}, expected {CUBE_FORMAT!r}")
     if attrs.get("version") != CUBE_VERSION:
         raise FormatError(f"{path}: cube version {attrs.get('version')!r} is not supported (expected {CUBE_VERSION})")
-    try:
-        data, mask = g["data"], g["mask"]
-        view_dirs = np.asarray(g["view_dirs"][...], dtype=np.float32)
-        light_dirs = np.asarray(g["light_dirs"][...], dtype=np.float32)
-    except KeyError as e:
-        raise FormatError(f"{path}: missing array {e}") from None
-    except Exception as e:
-        raise FormatError(f"{path}: unreadable array ({e})") from None
-    V, L, R, C, _ = data.shape
-    if tuple(mask.shape) != (V, L, R, C):
-        raise FormatError(f"{path}: mask shape {mask.shape} does not match data {data.shape}")
-    if view_dirs.shape != (V, R, C, 3) or light_dirs.shape != (L, R, C, 3):
-        raise FormatError(f"{path}: direction maps do not match data {data.shape}")
-    return BtfCube(path, data, mask, view_dirs, light_dirs, attrs)
+    arrays = {}
+    for name, dtype in CUBE_ARRAYS.items():
+        if name not in names:
+            raise FormatError(f"{path}: missing array {name!r}")
+        try:
+            a = g[name]
+        except Exception as e:
+            raise FormatError(f"{path}/{name}: unreadable array metadata ({e.__class__.__name__}: {e})") from None
+        if str(a.dtype) != dtype:
+            raise FormatError(f"{path}/{name}: dtype {a.dtype}, expected {dtype}")
+        check_chunk_files(path, name, record_of(store, name, a))
+        arrays[name] = a
+    data, mask = arrays["data"], arrays["mask"]
+    if data.ndim != 5 or min(data.shape) < 1:
+        raise FormatError(f"{path}/data: shape {data.shape}, expected (view, light, row, col, channel), none empty")
+    V, L, R, C, CH = data.shape
+    expect = {"mask": (V, L, R, C), "view_dirs": (V, R, C, 3), "light_dirs": (L, R, C, 3)}
+    for name, shape in expect.items():
+        if tuple(arrays[name].shape) != shape:
+            raise FormatError(f"{path}/{name}: shape {arrays[name].shape} does not match data {data.shape} (expected {shape})")
+    t = data.chunks[2]
+    if data.chunks[3] != t or tuple(mask.chunks[2:]) != (t, t):
+        raise FormatError(f"{path}: data chunks {data.chunks} and mask chunks {mask.chunks} are not the same square texel tiles")
+    _check_attrs(path, attrs, CH)
+    view_dirs = np.asarray(CheckedArray(arrays["view_dirs"], path / "view_dirs")[...], dtype=np.float32)
+    light_dirs = np.asarray(CheckedArray(arrays["light_dirs"], path / "light_dirs")[...], dtype=np.float32)
+    return BtfCube(path, CheckedArray(data, path / "data"), CheckedArray(mask, path / "mask"), view_dirs, light_dirs, attrs)
