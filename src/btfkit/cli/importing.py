@@ -38,6 +38,9 @@ def register(sub) -> None:
     i.add_argument("--format", choices=["auto", "ubo2003", "ubo2014"], default="auto")
     i.add_argument("--tile", type=int, default=None, help="texel tile of a cube chunk (default 32 UBO2003, 16 UBO2014)")
     i.add_argument("--pitch-mm", type=float, default=None, help="texel pitch for UBO2003 (not in its files)")
+    i.add_argument("--memory-mb", type=float, default=None,
+                   help="memory bound: UBO2014 refuses a header whose one tile needs more (default 1024), UBO2003 "
+                        "rechunks in blocks of this size (default 256)")
     i.set_defaults(run=_cmd_import)
 
     e = sub.add_parser(
@@ -71,6 +74,10 @@ def _cmd_import(a) -> int:
         if fmt != "ubo2003" or not a.pitch_mm > 0:
             raise ConfigError("--pitch-mm takes a positive value and applies to UBO2003 only")
         kwargs["pitch_m"] = a.pitch_mm * 1e-3
+    if a.memory_mb is not None:
+        if not (a.memory_mb >= 1 and a.memory_mb < 1 << 30):
+            raise ConfigError(f"--memory-mb must be at least 1, got {a.memory_mb}")
+        kwargs["memory_bytes"] = int(a.memory_mb * 2**20)
     with _progress.progress(f"import {fmt}", None) as up:
         cube = import_source(a.source, a.out, format=fmt, progress=up, **kwargs)
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels "

@@ -10,10 +10,11 @@
 
 from __future__ import annotations
 
+import errno
 import zipfile
 from pathlib import Path
 
-from ...errors import FormatError
+from ...errors import DataError, FormatError
 from .ubo2003 import import_ubo2003
 from .ubo2014 import SIGNATURES, import_ubo2014
 
@@ -41,10 +42,22 @@ def detect_format(source) -> str:
 
 def import_source(source, out, *, format: str = "auto", **kwargs):
     """Import ``source`` into a cube at ``out`` with the importer of
-    ``format`` (``auto`` detects it); keyword arguments go to the importer."""
+    ``format`` (``auto`` detects it); keyword arguments go to the importer.
+
+    A full disk, another write error or exhausted memory is a one-line
+    :class:`DataError`; the cube writer has removed its temporary folder
+    by then, so nothing is left at ``out``."""
     fmt = detect_format(source) if format == "auto" else format
-    if fmt == "ubo2003":
-        return import_ubo2003(source, out, **kwargs)
-    if fmt == "ubo2014":
-        return import_ubo2014(source, out, **kwargs)
-    raise FormatError(f"unknown import format {format!r} (choose auto, {', '.join(FORMATS)})")
+    importer = {"ubo2003": import_ubo2003, "ubo2014": import_ubo2014}.get(fmt)
+    if importer is None:
+        raise FormatError(f"unknown import format {format!r} (choose auto, {', '.join(FORMATS)})")
+    try:
+        return importer(source, out, **kwargs)
+    except MemoryError:
+        raise DataError(f"{out}: out of memory importing {source} (nothing was written; try a smaller --tile)") from None
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise DataError(f"{out}: cannot write the cube: {e.strerror} (nothing was written there; free some "
+                            "space and run the same command again)") from None
+        raise DataError(f"importing {source} into {out} failed: {e.strerror or e}"
+                        + (f" ({e.filename})" if e.filename else "")) from None

@@ -27,7 +27,9 @@ with ``spherical_to_vector``.  Directions are the same for every texel
 
 from __future__ import annotations
 
+import os
 import re
+import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -45,8 +47,9 @@ __all__ = ["parse_ubo2003_name", "scan_ubo2003", "import_ubo2003", "write_ubo200
 
 #: Larger entries are refused before they are read (a 256² JPEG is ~50 kB).
 MAX_IMAGE_BYTES = 64 << 20
-#: Larger frame headers are refused before decoding.
-MAX_IMAGE_PIXELS = 8192 * 8192
+#: Larger frame headers are refused before decoding (UBO2003 images are 256²;
+#: decoding takes 15 bytes a pixel: 3 codes and 3 float32 values).
+MAX_IMAGE_PIXELS = 4096 * 4096
 
 _JPEG_SUFFIXES = (".jpg", ".jpeg")
 
@@ -76,11 +79,17 @@ def srgb_to_linear_lut() -> np.ndarray:
 
 
 _SOF_MARKERS = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_ARITHMETIC_SOF = {0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 def jpeg_size(data: bytes, name: str) -> tuple[int, int, int, int]:
     """(height, width, components, bits) from a JPEG's frame header, read
     without decoding (ITU-T T.81 B.2: markers, then the SOFn segment)."""
+    return _jpeg_frame(data, name)[:4]
+
+
+def _jpeg_frame(data: bytes, name: str) -> tuple[int, int, int, int, int]:
+    """:func:`jpeg_size` and the SOFn marker (0xC0 baseline, 0xC2 progressive, …)."""
     if data[:2] != b"\xff\xd8":
         raise FormatError(f"{name}: not a JPEG file (no SOI marker at byte 0)")
     i, n = 2, len(data)
@@ -101,7 +110,7 @@ def jpeg_size(data: bytes, name: str) -> tuple[int, int, int, int]:
             bits = data[i + 4]
             h = int.from_bytes(data[i + 5:i + 7], "big")
             w = int.from_bytes(data[i + 7:i + 9], "big")
-            return h, w, data[i + 9], bits
+            return h, w, data[i + 9], bits, m
         if m in (0xDA, 0xD9):  # scan data or end of image before a frame header
             break
         i += 2 + seg
@@ -239,35 +248,94 @@ def scan_ubo2003(src: _Source) -> Ubo2003Layout:
     return Ubo2003Layout(src.path, views, lights, by_pair)
 
 
-def _decode(src: _Source, img: _Image, lut: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+def min_jpeg_bytes(height: int, width: int) -> int:
+    """The fewest bytes a Huffman-coded JPEG of height × width can have:
+    every 8×8 block of the luma component codes at least its DC difference,
+    one bit or more (ITU-T T.81 F.1.2.1; progressive DC scans too), so the
+    scan data holds at least one bit per block."""
+    return -(-height // 8) * -(-width // 8) // 8
+
+
+class _LibjpegMessages:
+    """libjpeg(-turbo) reports recoverable damage ("Corrupt JPEG data: …",
+    "Premature end of JPEG file") only by printing to the C stderr, and
+    OpenCV's decoder returns the damaged image as if whole.  This captures
+    file descriptor 2 around a decode so the warnings can be acted on;
+    anything else written there meanwhile is passed on."""
+
+    _PATTERNS = ("Corrupt JPEG", "Premature end", "Bogus", "Invalid", "Inconsistent", "Huffman", "JPEG")
+
+    def __init__(self):
+        self._file = tempfile.TemporaryFile()
+
+    def decode(self, fn):
+        """``fn()`` with stderr captured; returns (its result, libjpeg's messages)."""
+        import sys
+
+        sys.stderr.flush()
+        self._file.seek(0)
+        self._file.truncate()
+        saved = os.dup(2)
+        try:
+            os.dup2(self._file.fileno(), 2)
+            result = fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        self._file.seek(0)
+        text = self._file.read(1 << 16).decode("utf-8", "replace")
+        ours, others = [], []
+        for line in text.splitlines(keepends=True):
+            (ours if any(p in line for p in self._PATTERNS) else others).append(line)
+        if others:
+            os.write(2, "".join(others).encode())
+        return result, "; ".join(line.strip() for line in ours)
+
+    def close(self):
+        self._file.close()
+
+
+def _decode(src: _Source, img: _Image, lut: np.ndarray, shape, *, max_pixels: int = MAX_IMAGE_PIXELS,
+            messages: "_LibjpegMessages | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """One image → (linear RGB float32 (H, W, 3), saturated (H, W) bool or
-    None when no pixel reached code 255)."""
+    None when no pixel reached code 255).  The frame header is checked
+    before decoding: its size against the first image's, ``max_pixels``
+    and what the file's length can hold; damage libjpeg
+    reports while decoding refuses the image."""
     import cv2
 
     data = src.read(img)
-    h, w, ncomp, bits = jpeg_size(data, img.name)
+    h, w, ncomp, bits, sof = _jpeg_frame(data, img.name)
     if bits != 8:
         raise FormatError(f"{img.name}: {bits}-bit JPEG (UBO2003 images are 8-bit)")
+    if sof in _ARITHMETIC_SOF:
+        raise FormatError(f"{img.name}: arithmetic-coded JPEG (SOF 0x{sof:02X}; UBO2003 images are Huffman-coded)")
     if shape is not None and (h, w) != shape:
         raise FormatError(f"{img.name}: image is {w}×{h}, the first image was {shape[1]}×{shape[0]}")
-    if h * w > MAX_IMAGE_PIXELS or h == 0 or w == 0:
-        raise FormatError(f"{img.name}: frame header claims {w}×{h} pixels (refused)")
-    codes = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
+    if h * w > max_pixels or h == 0 or w == 0:
+        raise FormatError(f"{img.name}: frame header claims {w}×{h} pixels (refused; the limit is {max_pixels})")
+    if len(data) < min_jpeg_bytes(h, w):
+        raise FormatError(f"{img.name}: frame header claims {w}×{h} pixels, which take at least "
+                          f"{min_jpeg_bytes(h, w)} bytes of JPEG data; the file has {len(data)} (corrupt header)")
+    decode = lambda: cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
+    codes, warning = messages.decode(decode) if messages is not None else (decode(), "")
     if codes is None or codes.shape[:2] != (h, w):
         raise FormatError(f"{img.name}: corrupt JPEG (OpenCV could not decode it)")
+    if warning:
+        raise FormatError(f"{img.name}: corrupt JPEG data (libjpeg: {warning[:200]}); refused, not imported")
     if codes.max() < 255:  # the common case, without the per-pixel test
         return lut[codes], None
     return lut[codes], (codes[..., 0] == 255) | (codes[..., 1] == 255) | (codes[..., 2] == 255)
 
 
-def _stage_images(src, layout, lut, writer, progress, total) -> None:
+def _stage_images(src, layout, lut, writer, progress, total, messages=None) -> None:
     """Decode every image, one at a time, into the writer's staging file."""
     V, L, H, W, _ = writer.shape
     no_mask = np.zeros((H, W), dtype=np.uint8)
     done = 0
     for v in range(V):
         for l in range(L):
-            rgb, sat = _decode(src, layout.images[(v, l)], lut, (H, W))
+            rgb, sat = _decode(src, layout.images[(v, l)], lut, (H, W), messages=messages)
             mask = no_mask
             if sat is not None:  # masked values are stored as 0 (docs/formats.md)
                 rgb[sat] = 0.0
@@ -303,6 +371,7 @@ def import_ubo2003(
     pitch_m: float | None = None,
     memory_bytes: int = 256 << 20,
     progress=None,
+    max_image_pixels: int = MAX_IMAGE_PIXELS,
 ):
     """Import a UBO2003 zip file or folder into a cube at ``out``; return it opened.
 
@@ -312,15 +381,19 @@ def import_ubo2003(
     at least one tile of every direction) and removed.  ``pitch_m`` is
     recorded as the texel pitch (UBO2003 does not state one; default
     0.1 mm).  ``progress(done, total)`` counts images and then blocks.
+    An image whose frame header declares more than ``max_image_pixels`` or
+    more than its file can hold is refused before it is decoded; one libjpeg reports damage in is refused.
+    A refused import leaves nothing at ``out``.
     """
     if pitch_m is not None and not pitch_m > 0:
         raise ConfigError(f"texel pitch must be positive, got {pitch_m!r} m")
     src = _Source(source)
+    messages = _LibjpegMessages()
     try:
         layout = scan_ubo2003(src)
         V, L = len(layout.views_deg), len(layout.lights_deg)
         lut = srgb_to_linear_lut()
-        first, _ = _decode(src, layout.images[(0, 0)], lut, None)
+        first, _ = _decode(src, layout.images[(0, 0)], lut, None, max_pixels=max_image_pixels, messages=messages)
         H, W = first.shape[:2]
         vdeg, ldeg = np.deg2rad(layout.views_deg), np.deg2rad(layout.lights_deg)
         vvec = spherical_to_vector(vdeg[:, 0], vdeg[:, 1])
@@ -328,10 +401,11 @@ def import_ubo2003(
         attrs = _cube_attrs(layout, vvec, lvec, pitch_m)
         with create_cube(out, (V, L, H, W, 3), tile=tile, attrs=attrs, block_bytes=memory_bytes) as w:
             total = V * L + len(w.staging.blocks)
-            _stage_images(src, layout, lut, w, progress, total)
+            _stage_images(src, layout, lut, w, progress, total, messages)
             w.write_directions(vvec, lvec)
             return w.commit((lambda d, _t: progress(V * L + d, total)) if progress else None)
     finally:
+        messages.close()
         src.close()
 
 

@@ -312,6 +312,8 @@ def _read_bdi(r: BoundedReader, lay: Ubo2014Layout) -> None:
     C = lay.n_channels
     abrdf_bytes = len(lay.views) * len(lay.lights) * C * 2
     stored = int(mask.sum())
+    if stored == 0:
+        r.fail("texel mask", "stores no texel (every ABRDF is missing)", off["mask"])
     per_chunk = W * lines
     n_chunks = -(-stored // per_chunk)
     r.need(stored * abrdf_bytes + 4 * n_chunks, f"{stored} ABRDFs of {abrdf_bytes} bytes in {n_chunks} chunks")
@@ -437,17 +439,38 @@ def _write_checked(writer, r0, c0, vals, mask):
     writer.write_tile(r0, c0, vals, mask)
 
 
-def import_ubo2014(source, out, *, tile: int = 16, progress=None):
+#: Default bound on the memory one tile of every direction may take while importing.
+DEFAULT_MEMORY_BYTES = 1 << 30
+
+
+def tile_memory_bytes(lay: Ubo2014Layout, tile: int) -> int:
+    """About how much memory decoding one ``tile``² tile of ``lay`` takes:
+    the tile of every direction in float64 (DFMF) or float32 (BDI), and the
+    copies masking and writing it make (four in all)."""
+    t = min(tile, lay.height) * min(tile, lay.width)
+    return 4 * t * len(lay.views) * len(lay.lights) * lay.n_channels * (8 if lay.variant == "DFMF" else 4)
+
+
+def import_ubo2014(source, out, *, tile: int = 16, progress=None, memory_bytes: int = DEFAULT_MEMORY_BYTES):
     """Import a UBO2014 `.btf` file (DFMF or BDI) into a cube at ``out``; return it opened.
 
     Every header is validated first (:func:`read_ubo2014_layout`); then the
     cube is written one tile at a time (:func:`btfkit.store.cube.create_cube`).  Memory: U of every channel
     (nV·nL·k doubles) and one tile of every direction in float64 (DFMF), or
     one tile of ABRDFs (BDI): at the default ``tile`` = 16 and 151 × 151
-    directions a few copies of 140 MB, about 0.5 GB.
+    directions a few copies of 140 MB, about 0.5 GB.  A header whose
+    direction counts would need more than ``memory_bytes`` for one tile
+    (:func:`tile_memory_bytes`) is refused before anything is allocated or
+    written.
     """
     lay = read_ubo2014_layout(source)
     nV, nL = len(lay.views), len(lay.lights)
+    need = tile_memory_bytes(lay, tile)
+    if need > memory_bytes:
+        raise FormatError(
+            f"{lay.path}: the header declares {nV} views × {nL} lights × {lay.n_channels} channels: one "
+            f"{tile}×{tile}-texel tile needs about {need / 2**20:.0f} MiB, over the {memory_bytes / 2**20:.0f} MiB "
+            "limit (import with a smaller --tile or a larger --memory-mb)")
     shape = (nV, nL, lay.height, lay.width, lay.n_channels)
     vvec = spherical_to_vector(lay.views[:, 0], lay.views[:, 1])
     lvec = spherical_to_vector(lay.lights[:, 0], lay.lights[:, 1])
