@@ -76,14 +76,11 @@ def load_run_config(config) -> RunConfig:
 
 
 def session_calibration(session, override=None) -> Path:
-    """The calibration file ``btfkit run`` processes ``session`` with."""
-    try:
-        from .store.calibration import session_calibration_path
-    except ImportError:  # older stores: the dataset's own calibration.json
-        path = Path(override) if override is not None else Path(session) / "calibration.json"
-        if not path.is_file():
-            raise DataError(f"{path}: no such calibration file (give one with --calibration)")
-        return path
+    """The calibration file ``btfkit run`` processes ``session`` with: the
+    one given (``--calibration``), else the copy the session took at capture
+    start (:func:`btfkit.store.calibration.session_calibration_path`)."""
+    from .store.calibration import session_calibration_path
+
     return Path(session_calibration_path(session, override=override))
 
 
