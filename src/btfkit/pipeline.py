@@ -22,16 +22,18 @@ __all__ = ["load_rig", "capture_session", "pre_session_check", "run_demo", "form
 
 
 def load_rig(path=None) -> RigConfig:
-    return default_rig() if path is None else load_toml(path, RigConfig)
+    """A rig file (default: the embedded simulated dome), its relative paths taken from its folder."""
+    return default_rig() if path is None else load_toml(path, RigConfig).with_base(Path(path).parent)
 
 
 def demo_plan() -> SessionPlan:
     """Every camera and light; auto exposure: a 1/60 s preview, then brackets
-    4 stops apart (at most 3) wherever the frame saturates."""
+    4 stops apart while more than 0.1 % of the sample is saturated, down to
+    the cameras' shortest exposure."""
     return SessionPlan(
         sample_id="sim-demo",
         notes="btfkit demo on the embedded simulated dome",
-        exposure=ExposureConfig(mode="auto", brackets_s=[1.0 / 60.0], step_stops=4.0, max_brackets=3),
+        exposure=ExposureConfig(mode="auto", brackets_s=[1.0 / 60.0], step_stops=4.0),
     )
 
 
@@ -47,8 +49,13 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
                     wire=None, free_bytes=None, sim_faults=None):
     """Run ``plan`` on the devices of ``rig`` through their wires (PTP over USB
     or PTP/IP, lights over a serial port) into the dataset ``out``;
-    simulated devices are started for entries marked ``sim``, and then the
-    simulator's exact calibration is written into the dataset too.
+    simulated devices are started for entries marked ``sim``.
+
+    At the start the rig's current calibration is copied into the dataset
+    (``calibration.json``); on a simulated dome the simulator's exact
+    calibration goes to ``sim-truth/calibration.json``, for scoring, and
+    stands in as the current one only where the rig names ``"sim-truth"`` or
+    no calibration (see :func:`btfkit.rig.session.install_calibration`).
 
     ``resume``: continue the unfinished session at ``out`` with the rig and
     plan it was started with (``rig`` and ``plan`` may be None).  The
@@ -72,11 +79,15 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
             write_session_report(report)
             log(format_report(report_dict(report)))
 
+        truth = None
+        if links.sim is not None:
+            def truth(path):
+                write_calibration(path, links.sim.dome.true_calibration())
+
         with progress("capture (camera, light) pairs") as up:
             report = run_session(rig, plan, out, links.cameras, links.lights, resume=resume,
-                                 progress=lambda d, t, _l: up(d, t), free_bytes=free_bytes, on_end=on_end)
-        if links.sim is not None and not (Path(out) / "calibration.json").exists():
-            write_calibration(Path(out) / "calibration.json", links.sim.dome.true_calibration())
+                                 progress=lambda d, t, _l: up(d, t), free_bytes=free_bytes, on_end=on_end,
+                                 write_sim_truth=truth)
     return report
 
 
@@ -104,7 +115,9 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
     out = Path(report_dir) if report_dir is not None else reference.parent / "checks"
     try:
         if all(c.transport == "sim" for c in rig.cameras):
-            result = check_rig(rig, reference, out_dir=out)  # the simulator renders the board
+            from .rig.sim.dome import SimDome
+
+            result = check_rig(rig, reference, out_dir=out, dome=SimDome(rig))  # the simulator renders the board
         else:
             with connect_rig(rig) as links:
                 result = check_rig(rig, reference, out_dir=out, links=links)
@@ -154,7 +167,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     from .reflectance import btf_value
     from .rig.sim.dome import SimDome
     from .rig.sim.material import REGIONS, material_region_interior
-    from .store.calibration import read_calibration
+    from .store.calibration import read_calibration, session_calibration_path
     from .store.dataset import open_dataset
     from .viewer.render import render_plane, save_png
 
@@ -184,7 +197,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     t = time.perf_counter()
     log("processing raw frames into the BTF cube ...")
     ds = open_dataset(out / "session")
-    cal = read_calibration(out / "session" / "calibration.json")
+    cal = read_calibration(session_calibration_path(out / "session"))
     gain, read_noise = noise_model_from_rig(ds.rig)
     with progress("process (camera, light)") as up:
         cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain, on_warning=log,

@@ -112,18 +112,32 @@ def _cmd_process(a) -> int:
 
     from ..config import ProcessingConfig, load_toml
     from ..processing.build import build_cube, noise_model_from_rig
-    from ..store.calibration import read_calibration
+    from ..store.calibration import read_calibration, session_calibration_path
+    from ..store.cube import mask_statistics
     from ..store.dataset import open_dataset
 
     ds = open_dataset(a.session)
-    cal = read_calibration(a.calibration or Path(a.session) / "calibration.json")
+    cal = read_calibration(session_calibration_path(a.session, a.calibration))
     cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
     gain, read_noise = noise_model_from_rig(ds.rig)
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers,
                           progress=up, on_warning=lambda msg: _progress.log(f"btfkit: warning: {msg}"))
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")
+    stats = mask_statistics(cube)
+    print(f"  valid samples  {100 * stats['valid_fraction']:.3f} % of {stats['samples']}")
+    for reason, r in stats["reasons"].items():
+        if r["count"]:
+            print(f"  {reason:<14} {100 * r['fraction']:.3f} % ({r['count']} samples)")
+    for reason, limit in MASK_WARN_FRACTION.items():
+        frac = stats["reasons"].get(reason, {}).get("fraction", 0.0)
+        if frac > limit:
+            print(f"btfkit: warning: {100 * frac:.2f} % of the cube's samples are {reason} (more than {100 * limit:g} %)"
+                  + ("; the session's report.txt lists the pairs" if reason == "saturated" else ""), file=sys.stderr)
     return 0
+
+
+MASK_WARN_FRACTION = {"saturated": 0.001}  # process warns when more of a cube's samples are masked for this reason
 
 
 def _cmd_dataset(a) -> int:
@@ -133,6 +147,8 @@ def _cmd_dataset(a) -> int:
     problems = ds.verify()
     for line in problems:
         print(line)
+    for line in ds.warnings():
+        print(f"warning: {line}")
     if problems:
         print(f"{a.session}: {len(problems)} problem(s) in {len(ds.frames)} frames", file=sys.stderr)
         return 1

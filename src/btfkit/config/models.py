@@ -189,6 +189,9 @@ class SimConfig(_Model):
     timing: SimTimingConfig = SimTimingConfig()
 
 
+SIM_TRUTH_CALIBRATION = "sim-truth"  # RigConfig.calibration: the simulator's exact calibration
+
+
 class RigConfig(_Model):
     name: str = "rig"
     cameras: list[CameraConfig] = Field(min_length=1)
@@ -198,6 +201,10 @@ class RigConfig(_Model):
     board: BoardConfig | None = None
     check: CalibrationCheckConfig = CalibrationCheckConfig()
     sim: SimConfig | None = None
+    calibration: str | None = Field(
+        default=None,
+        description="the rig's current calibration file (relative to the rig file), copied into every session at "
+                    f"capture start; {SIM_TRUTH_CALIBRATION!r}: the simulated dome's exact calibration")
 
     @model_validator(mode="after")
     def _unique(self):
@@ -226,19 +233,34 @@ class RigConfig(_Model):
                 return l
         raise KeyError(light_id)
 
+    def with_base(self, folder) -> "RigConfig":
+        """This rig with its relative ``calibration`` path taken from ``folder`` (the rig file's)."""
+        from pathlib import Path
+
+        cal = self.calibration
+        if cal is None or cal == SIM_TRUTH_CALIBRATION or Path(cal).is_absolute():
+            return self
+        return self.model_copy(update={"calibration": str((Path(folder) / cal).resolve())})
+
 
 class ExposureConfig(_Model):
     """Exposure settings of a session plan.
 
     ``fixed``: every light gets ``brackets_s``.  ``auto``: a preview at
-    ``brackets_s[0]`` per light; while some sample pixel saturates, shorter
-    exposures ``step_stops`` apart are added, up to ``max_brackets``.
+    ``brackets_s[0]`` per (camera, light); while more than
+    ``max_saturated_fraction`` of the camera's sample region is saturated,
+    shorter exposures ``step_stops`` apart are added, until the camera's
+    shortest exposure (or ``max_brackets``, if set).  Pairs left above the
+    fraction are listed in the session report and by ``dataset verify``.
     """
 
     mode: Literal["fixed", "auto"] = "auto"
     brackets_s: list[ExposureSeconds] = Field(default=[1.0 / 30.0], min_length=1)
     step_stops: PositiveFloat = Field(default=4.0, le=20)
-    max_brackets: int = Field(default=3, ge=1, le=9)
+    max_brackets: int | None = Field(
+        default=None, ge=1, le=16, description="cap on auto brackets per pair (default: none, the camera's limit)")
+    max_saturated_fraction: float = Field(
+        default=0.001, ge=0, lt=1, description="auto: add brackets while more of the sample region is saturated")
     iso: int = Field(default=100, gt=0, le=65535, description="PTP's ExposureIndex is a u16")
 
 
@@ -258,6 +280,15 @@ class FaultPolicy(_Model):
     disk_margin: float = Field(default=1.5, ge=1.0, description="free space needed = this × the next light's estimate")
 
 
+class PostConfig(_Model):
+    """What the scheduler does after a capture that completed (plan table ``[post]``)."""
+
+    run: bool = Field(default=False, description="run `btfkit run` on the session (process, fit, renders, report)")
+    out: str | None = Field(default=None, description="its output folder (default: SESSION-run beside the session)")
+    config: str | None = Field(default=None, description="its run TOML (`btfkit run --config`)")
+    scheduler: str | None = Field(default=None, description="Dask scheduler address (`btfkit run --scheduler`)")
+
+
 class SessionPlan(_Model):
     sample_id: str = Field(min_length=1)
     notes: str = ""
@@ -268,6 +299,7 @@ class SessionPlan(_Model):
     faults: FaultPolicy = FaultPolicy()
     reference_calibration: str | None = Field(
         default=None, description="calibration file to check the rig against before the session (scheduler hook)")
+    post: PostConfig = PostConfig()
 
 
 class ProcessingConfig(_Model):

@@ -3,9 +3,17 @@
 For each light of the plan: check there is room on disk for it, switch it
 on (the controller confirms), then on every camera at once (one thread per
 camera) take the exposures the plan asks for — ``auto``: a preview at the
-base exposure, then shorter brackets while the frame has saturated pixels —
+base exposure, then shorter brackets while more than the plan's
+``max_saturated_fraction`` of the camera's sample region is saturated,
+down to the camera's shortest exposure (see :mod:`.exposure`) —
 write every frame atomically into the dataset and journal it, journal the
-(camera, light) pair as done, switch the light off, rewrite the manifest.
+(camera, light) pair as done (with what stayed saturated), switch the light
+off, rewrite the manifest.
+
+Calibration: at the start the rig's current calibration (``calibration``
+in the rig file) is copied into the dataset as ``calibration.json`` and
+recorded in the manifest (source path, its date, sha256); see
+:func:`install_calibration`.
 
 Faults (see docs/sessions.md): the camera links retry, re-trigger and
 reconnect by serial number on their own; a (camera, light) pair that still
@@ -29,6 +37,7 @@ hardware.
 
 from __future__ import annotations
 
+import datetime as _dt
 import errno
 import shutil
 import threading
@@ -39,13 +48,19 @@ from pathlib import Path
 from typing import Callable, Protocol
 
 from ..config import RigConfig, SessionPlan
+from ..config.models import SIM_TRUTH_CALIBRATION
 from ..errors import ConfigError, DataError, DeviceError
-from ..store.dataset import Dataset, create_dataset, open_dataset
+from ..store.atomic import atomic_write_bytes
+from ..store.calibration import SESSION_CALIBRATION, read_calibration
+from ..store.dataset import Dataset, create_dataset, open_dataset, sha256_file
 from .camera_link import Shot
-from .exposure import next_brackets
-from .frame_check import check_raw_frame
+from .exposure import (SHORTEST_EXPOSURE_S, STOP_CAP, STOP_FIXED, STOP_SHORTEST, STOP_TARGET, PairExposure,
+                       estimated_brackets, region_saturated_fraction, sample_region)
 
-__all__ = ["CameraLink", "LightLink", "SessionReport", "Failure", "DiskFullError", "run_session", "plan_of_dataset"]
+__all__ = ["CameraLink", "LightLink", "SessionReport", "Failure", "DiskFullError", "run_session", "plan_of_dataset",
+           "install_calibration", "SIM_TRUTH_DIR"]
+
+SIM_TRUTH_DIR = "sim-truth"  # SESSION/sim-truth/calibration.json: the simulator's exact calibration, for scoring
 
 
 class CameraLink(Protocol):
@@ -91,6 +106,13 @@ class SessionReport:
     pairs_total: int = 0
     pairs_done: int = 0
     link_stats: dict = field(default_factory=dict)  # camera id → LinkStats, where the links keep them
+    exposure: dict = field(default_factory=dict)  # (camera, light) → PairExposure, for the pairs this run took
+    max_saturated_fraction: float = 0.0  # the plan's target
+
+    @property
+    def saturated(self) -> dict:
+        """(camera, light) → PairExposure of the pairs left above the plan's saturated fraction."""
+        return {k: v for k, v in self.exposure.items() if v.saturated_fraction > self.max_saturated_fraction}
 
     @property
     def complete(self) -> bool:
@@ -114,6 +136,73 @@ def plan_of_dataset(ds: Dataset) -> tuple[RigConfig, SessionPlan]:
         raise DataError(f"{ds.path / 'manifest.json'}: rig or plan not usable: {str(exc).splitlines()[0]}") from None
 
 
+def _resolve_calibration(rig: RigConfig) -> Path | None:
+    """The rig's current calibration file, checked (None: none named, or the simulator's)."""
+    if rig.calibration == SIM_TRUTH_CALIBRATION and any(c.transport != "sim" for c in rig.cameras):
+        raise ConfigError(f"rig file: calibration = {SIM_TRUTH_CALIBRATION!r} is the simulator's exact calibration, "
+                          "and this rig has real cameras: name a calibration file (`btfkit calibrate dome`)")
+    if rig.calibration is None or rig.calibration == SIM_TRUTH_CALIBRATION:
+        return None
+    path = Path(rig.calibration)
+    if not path.is_file():
+        raise ConfigError(f"rig file: calibration: {path}: no such file (run `btfkit calibrate dome`, "
+                          "or name an existing calibration)")
+    read_calibration(path)  # a broken one stops the session before the first frame, not the processing after it
+    return path
+
+
+def install_calibration(ds: Dataset, rig: RigConfig, write_sim_truth: Callable[[Path], None] | None = None) -> dict:
+    """Copy the rig's current calibration into ``ds`` as ``calibration.json``;
+    record where it came from in the manifest (``calibration``) and return that record.
+
+    ``write_sim_truth(path)``: on a simulated dome, writes the simulator's
+    exact calibration; it goes to ``sim-truth/calibration.json`` (for
+    scoring).  It also becomes the session's calibration when the rig names
+    ``"sim-truth"``, or names none on a simulated dome — the record says so.
+    A real rig that names none gets no calibration.json: processing then
+    needs ``--calibration``.
+    """
+    truth = None
+    if write_sim_truth is not None:
+        truth = ds.path / SIM_TRUTH_DIR / SESSION_CALIBRATION
+        truth.parent.mkdir(exist_ok=True)
+        write_sim_truth(truth)
+    source = _resolve_calibration(rig)
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    if source is not None:
+        origin = "the rig's calibration"
+    elif truth is not None:
+        source = truth
+        origin = ("simulator ground truth: the rig names 'sim-truth'" if rig.calibration == SIM_TRUTH_CALIBRATION
+                  else "simulator ground truth: the rig names no calibration")
+    else:
+        record = {"file": None, "origin": "none: the rig names no calibration (process needs --calibration)",
+                  "installed": now}
+        ds.commit(calibration=record)
+        return record
+    data = source.read_bytes()
+    atomic_write_bytes(ds.path / SESSION_CALIBRATION, data)
+    try:
+        import json
+
+        created = json.loads(data).get("created")
+    except (ValueError, AttributeError):
+        created = None
+    record = {
+        "file": SESSION_CALIBRATION,
+        "origin": origin,
+        "source_path": str(source.resolve()),
+        "source_created": created,
+        "source_modified": _dt.datetime.fromtimestamp(source.stat().st_mtime, _dt.timezone.utc).isoformat(timespec="seconds"),
+        "sha256": sha256_file(ds.path / SESSION_CALIBRATION),
+        "installed": now,
+        **({"sim_truth": f"{SIM_TRUTH_DIR}/{SESSION_CALIBRATION}"} if truth is not None else {}),
+    }
+    ds.commit(calibration=record)
+    ds.journal("calibration", **record)
+    return record
+
+
 def _frame_bytes_estimate(rig: RigConfig, ds: Dataset) -> int:
     if ds.max_frame_size:
         return ds.max_frame_size
@@ -134,13 +223,15 @@ def run_session(
     max_parallel: int = 128,
     free_bytes: Callable[[Path], int] | None = None,
     on_end: Callable[[SessionReport], None] | None = None,
+    write_sim_truth: Callable[[Path], None] | None = None,
 ) -> SessionReport:
     """Run ``plan`` on the given links into the dataset at ``out_path`` (see module doc).
 
     ``progress(done_pairs, total_pairs, light)`` after each light;
     ``free_bytes(path)`` the free space on the dataset's disk (default
     :func:`shutil.disk_usage`); ``on_end(report)`` however the run ends,
-    after the manifest is final (e.g. to write the session report).
+    after the manifest is final (e.g. to write the session report);
+    ``write_sim_truth``: see :func:`install_calibration`.
     """
     t0 = time.perf_counter()
     policy = plan.faults
@@ -153,12 +244,17 @@ def run_session(
     if resume:
         ds = open_dataset(out_path)
         recovered = ds.recover()
+        if "calibration" not in ds.manifest:  # the start was cut short before the copy
+            install_calibration(ds, rig, write_sim_truth)
     else:
+        _resolve_calibration(rig)  # a calibration named but missing stops here, before the dataset exists
         session_id = session_id or f"{plan.sample_id}-{time.strftime('%Y%m%dT%H%M%S')}"
         ds = create_dataset(out_path, session_id=session_id, sample_id=plan.sample_id,
                             rig=rig.model_dump(mode="json"), plan=plan.model_dump(mode="json"), notes=plan.notes)
         recovered = []
-    report = SessionReport(ds, recovered=recovered, resumed=resume)
+        install_calibration(ds, rig, write_sim_truth)
+    report = SessionReport(ds, recovered=recovered, resumed=resume,
+                           max_saturated_fraction=plan.exposure.max_saturated_fraction)
     done = ds.pairs_done
     todo = [(lid, [cid for cid in cam_ids if (cid, lid) not in done]) for lid in light_ids]
     todo = [(lid, cids) for lid, cids in todo if cids]
@@ -168,9 +264,26 @@ def run_session(
                repaired=recovered)
     exp = plan.exposure
     if exp.mode == "fixed":
-        times = list(exp.brackets_s)
+        n_times = len(exp.brackets_s)
     else:
-        times = next_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
+        n_times = estimated_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
+    regions = {c.id: sample_region(c, rig.sample) for c in rig.cameras if c.id in cam_ids}
+
+    def saturated_fraction(cid: str, shot: Shot) -> float:
+        if shot.check is not None and shot.check.saturated_fraction == 0.0:
+            return 0.0  # nothing saturated anywhere in the frame
+        return region_saturated_fraction(shot.data, regions[cid], source=f"camera {cid}")
+
+    def exposures(cid: str):
+        """The exposure times to ask camera ``cid`` for, longest first (auto: without end, down to the floor)."""
+        if exp.mode == "fixed":
+            for t in exp.brackets_s:
+                yield t
+            return
+        t = exp.brackets_s[0]
+        while True:
+            yield max(t, SHORTEST_EXPOSURE_S)
+            t = t / 2.0 ** exp.step_stops
 
     def disk_full_message(need: int, free: int) -> str:
         return (f"{ds.path}: disk full: {free / 1e6:.0f} MB free, the next light needs about {need / 1e6:.0f} MB; "
@@ -182,27 +295,44 @@ def run_session(
         if ds.frames_for(cid, lid) or (resume and any((ds.path / "raw" / cid).glob(f"{lid}_b*"))):
             ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
         taken: list[float] = []
-        for t in times:
+        stop, frac = STOP_FIXED, 0.0
+        for t in exposures(cid):
             if stopping.is_set():
                 raise DeviceError(f"camera {cid}: the session is stopping")
             shot = cam.capture(t, exp.iso)
             if taken and shot.exposure_s >= taken[-1]:
+                stop = STOP_SHORTEST if exp.mode == "auto" else stop
                 break  # the camera cannot go shorter: this frame adds nothing
             try:
                 ds.add_frame(shot.data, camera=cid, serial=cam.serial, light=lid, exposure_s=shot.exposure_s,
                              iso=shot.iso, bracket=len(taken))
             except OSError as exc:
                 if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                    raise DiskFullError(disk_full_message(len(shot.data) * len(cam_ids) * len(times),
+                    raise DiskFullError(disk_full_message(len(shot.data) * len(cam_ids) * n_times,
                                                           free_bytes(ds.path))) from None
                 raise DataError(f"{ds.path}: cannot write a frame of camera {cid}: {exc.strerror}") from None
             taken.append(shot.exposure_s)
-            if exp.mode == "auto":
-                saturated = shot.check.saturated_fraction if shot.check is not None else \
-                    check_raw_frame(shot.data, source=f"camera {cid}").saturated_fraction
-                if saturated == 0.0:
-                    break  # auto: this light needs no shorter exposure on this camera
-        ds.mark_pair_done(cid, lid, len(taken))
+            if exp.mode == "fixed":
+                if shot.exposure_s <= min(taken):
+                    shortest = shot
+                continue
+            frac = saturated_fraction(cid, shot)
+            if frac <= exp.max_saturated_fraction:
+                stop = STOP_TARGET  # this light needs no shorter exposure on this camera
+                break
+            if t <= SHORTEST_EXPOSURE_S:  # no PTP camera goes shorter (one that stops earlier is caught above)
+                stop = STOP_SHORTEST
+                break
+            if exp.max_brackets is not None and len(taken) >= exp.max_brackets:
+                stop = STOP_CAP
+                break
+        if exp.mode == "fixed":
+            frac = saturated_fraction(cid, shortest)
+        pe = PairExposure(len(taken), min(taken), frac, stop)
+        report.exposure[(cid, lid)] = pe
+        left = {"fraction": frac, "shortest_s": pe.shortest_s, "stop": stop} \
+            if frac > exp.max_saturated_fraction else None
+        ds.mark_pair_done(cid, lid, len(taken), saturated=left)
         return len(taken)
 
     stopping = threading.Event()
@@ -214,7 +344,7 @@ def run_session(
             getattr(cam, "cancel", lambda: None)()
 
     def run_light(lid: str, cids: list[str], pool) -> list[Failure]:
-        need = int(_frame_bytes_estimate(rig, ds) * len(cids) * len(times) * policy.disk_margin)
+        need = int(_frame_bytes_estimate(rig, ds) * len(cids) * n_times * policy.disk_margin)
         free = free_bytes(ds.path)
         if free < need:
             raise DiskFullError(disk_full_message(need, free))

@@ -3,7 +3,9 @@
 Written into the dataset folder at the end of every run (complete or not):
 
 * ``report.json`` — status, counts, failures and retries, per-light and per-camera
-  timings and link statistics;
+  timings and link statistics, the calibration the session carries, and the
+  (camera, light) pairs whose shortest exposure left more of the sample
+  saturated than the plan allows (``saturated``);
 * ``report.txt`` — the same for people, with the command that resumes an
   unfinished session;
 * ``contact_sheet.png`` — one frame per camera (the longest exposure under
@@ -50,6 +52,11 @@ def report_dict(report) -> dict:
         "failures": [asdict(f) for f in report.failures],
         "retried": [asdict(f) for f in report.retried],
         "links": stats,
+        "calibration": ds.manifest.get("calibration"),
+        "max_saturated_fraction": report.max_saturated_fraction,
+        # every finished pair left saturated, this run's and earlier runs' (from the dataset)
+        "saturated": [{"camera": c, "light": l, **{k: v for k, v in e.items() if k not in ("camera", "light")}}
+                      for (c, l), e in ds.saturated_pairs.items()],
     }
 
 
@@ -74,6 +81,20 @@ def format_report(d: dict) -> str:
     if d["retried"]:
         lines.append(f"  retried        {len(d['retried'])} pair(s) failed once and were tried again:")
         lines += [f"    camera {f['camera']} / light {f['light']}: {f['reason']}" for f in d["retried"]]
+    cal = d.get("calibration")
+    if cal:
+        if cal.get("file"):
+            lines.append(f"  calibration    {cal['file']}: {cal['origin']}, from {cal['source_path']}"
+                         + (f" ({cal['source_created']})" if cal.get("source_created") else "")
+                         + f", sha256 {cal['sha256'][:12]}…")
+        else:
+            lines.append(f"  calibration    {cal['origin']}")
+    sat = d.get("saturated") or []
+    if sat:
+        lines.append(f"  SATURATED      {len(sat)} pair(s) keep more than {100 * d['max_saturated_fraction']:.2g} % "
+                     "of the sample saturated at their shortest exposure (masked in the cube):")
+        lines += [f"    camera {e['camera']} / light {e['light']}: {100 * e['fraction']:.2f} % at "
+                  f"{1e3 * e['shortest_s']:.2f} ms ({e['stop']})" for e in sat]
     if d["failures"]:
         lines.append(f"  FAILED         {len(d['failures'])} pair(s) not captured:")
         lines += [f"    camera {f['camera']} / light {f['light']}: {f['reason']}" for f in d["failures"]]

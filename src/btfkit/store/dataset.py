@@ -7,13 +7,20 @@
       journal.jsonl    append-only log of events, one JSON object per line (fsynced):
                        frame, pair_done (a camera has every bracket under a light),
                        pair_reset, light_on/light_off, session_start/resume/end …
-      calibration.json the calibration the session was taken with (optional)
+      calibration.json the rig's current calibration, copied at capture start (optional;
+                       the manifest's ``calibration`` says where it came from)
+      sim-truth/calibration.json  the simulator's exact calibration (simulated rigs only;
+                       for scoring against the truth, never for processing)
       raw/<camera>/<light>_b<k>.dng
 
 Each frame in the manifest records its file (relative, POSIX), sha256, size
 in bytes, camera id and serial number, light id, exposure time (s), ISO and
 bracket index.  A frame is listed only after its file is complete on disk,
 so a manifest never names a file that is missing or partial.
+
+``saturated_pairs`` lists the (camera, light) pairs whose shortest exposure
+still left more of the sample region saturated than the plan allows
+(camera, light, fraction, shortest_s, stop): :meth:`Dataset.warnings`.
 """
 
 from __future__ import annotations
@@ -144,6 +151,9 @@ class Dataset:
         self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
         for i, f in enumerate(manifest.get("frames", [])):
             self._put(self._frame(i, f), duplicates=self._duplicates)
+        self._saturated: dict[tuple[str, str], dict] = {
+            (e["camera"], e["light"]): dict(e) for e in manifest.get("saturated_pairs", [])
+            if isinstance(e, dict) and {"camera", "light"} <= e.keys()}
         self._pairs_done: dict[tuple[str, str], int] = {}
         for i, entry in enumerate(manifest.get("pairs_done", [])):
             if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], str)
@@ -209,6 +219,23 @@ class Dataset:
                 problems.append(f"camera {camera} under light {light}: not captured"
                                 + (f" completely ({have} frame(s) of an unfinished bracket set)" if have else ""))
         return problems
+
+    @property
+    def saturated_pairs(self) -> dict[tuple[str, str], dict]:
+        """{(camera, light): {fraction, shortest_s, stop}} of the finished pairs left saturated."""
+        return {k: v for k, v in self._saturated.items() if k in self._pairs_done}
+
+    def warnings(self) -> list[str]:
+        """One line per finished pair whose shortest exposure left the sample region saturated."""
+        out = []
+        for (camera, light), e in self.saturated_pairs.items():
+            frac, t = e.get("fraction"), e.get("shortest_s")
+            out.append(f"camera {camera} under light {light}: "
+                       + (f"{100 * frac:.2f} % of the sample region saturated" if isinstance(frac, (int, float))
+                          else "sample region saturated")
+                       + (f" at the shortest exposure taken, {1e3 * t:.2f} ms" if isinstance(t, (int, float)) else "")
+                       + (f" ({e['stop']})" if e.get("stop") else ""))
+        return out
 
     def planned_pairs(self) -> list[tuple[str, str]]:
         """(camera, light) pairs the session's plan asks for, light by light (empty without a plan)."""
@@ -285,11 +312,19 @@ class Dataset:
         return frame
 
     # -- pairs and resume ---------------------------------------------------
-    def mark_pair_done(self, camera: str, light: str, brackets: int) -> None:
-        """Journal that (camera, light) has all its frames; :meth:`commit` lists it."""
+    def mark_pair_done(self, camera: str, light: str, brackets: int, *, saturated: dict | None = None) -> None:
+        """Journal that (camera, light) has all its frames; :meth:`commit` lists it.
+
+        ``saturated``: {fraction, shortest_s, stop} when its shortest
+        exposure left too much of the sample saturated (``saturated_pairs``)."""
         with self._lock:
             self._pairs_done[(camera, light)] = int(brackets)
-        self.journal("pair_done", camera=camera, light=light, brackets=int(brackets))
+            if saturated is not None:
+                self._saturated[(camera, light)] = {"camera": camera, "light": light, **saturated}
+            else:
+                self._saturated.pop((camera, light), None)
+        self.journal("pair_done", camera=camera, light=light, brackets=int(brackets),
+                     **({"saturated": saturated} if saturated is not None else {}))
 
     @property
     def pairs_done(self) -> dict[tuple[str, str], int]:
@@ -346,6 +381,11 @@ class Dataset:
                     self._put(self._frame(0, {k: e[k] for k in _FRAME_FIELDS if k in e}))
                 elif kind == "pair_done":
                     self._pairs_done[(e["camera"], e["light"])] = int(e["brackets"])
+                    if isinstance(e.get("saturated"), dict):
+                        self._saturated[(e["camera"], e["light"])] = {"camera": e["camera"], "light": e["light"],
+                                                                      **e["saturated"]}
+                    else:
+                        self._saturated.pop((e["camera"], e["light"]), None)
                 elif kind == "pair_reset":
                     self._pairs_done.pop((e["camera"], e["light"]), None)
                     for frame in self._by_pair.pop((e["camera"], e["light"]), {}).values():
@@ -381,6 +421,7 @@ class Dataset:
                 self.manifest.update(manifest_fields)
                 self.manifest["frames"] = [asdict(f) for f in self.frames]
                 self.manifest["pairs_done"] = [[c, l, n] for (c, l), n in self._pairs_done.items()]
+                self.manifest["saturated_pairs"] = [dict(v) for k, v in self._saturated.items() if k in self._pairs_done]
                 self.manifest["updated"] = _now()
                 snapshot = dict(self.manifest)
             atomic_write_json(self.path / "manifest.json", snapshot)
