@@ -23,7 +23,7 @@ from ...errors import DeviceError
 from .codes import DataType, DevicePropCode, EventCode, ObjectFormat, OperationCode as Op, ResponseCode
 from .container import DatasetReader, DatasetWriter, DeviceInfo, DevicePropDesc, ObjectInfo, StorageInfo, decode_value, encode_value
 from .errors import (DeviceBusyError, NoCaptureError, ObjectSizeError, PTPConnectionError, PTPTimeoutError, SessionAlreadyOpenError,
-                     StoreFullError, WaitCancelledError, error_for_response)
+                     StoreFullError, WaitCancelledError, DataPhaseTooLargeError, error_for_response)
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink
 
 __all__ = [
@@ -44,6 +44,11 @@ PROP_TYPES = {
     DevicePropCode.FNUMBER: DataType.UINT16,
 }
 ALL_STORAGES = 0xFFFFFFFF
+#: Datasets (DeviceInfo, ObjectInfo, property descriptions, handle lists) are small:
+#: a data phase announcing more is refused before it is read.
+MAX_DATASET_BYTES = 16 << 20
+#: The largest object GetObject brings when ObjectInfo cannot say (all ones: 4 GiB or more).
+MAX_OBJECT_BYTES = 2 << 30
 CANCEL_POLL_S = 0.2  # how often an event wait looks at ``PTPCamera.cancel`` (a timed-out event read consumes nothing)
 
 
@@ -83,13 +88,19 @@ class PTPCamera:
     ``cancel``: once set, a wait for an event (a capture: up to the exposure
     plus ``capture``'s timeout) gives up within :data:`CANCEL_POLL_S` with
     :class:`~.errors.WaitCancelledError`, so that a stopping process does
-    not wait out a long exposure.
+    not wait out a long exposure.  A data phase is capped before it is read:
+    at ``max_dataset_bytes`` for datasets, at the object's size from
+    ObjectInfo (or ``max_object_bytes``) for GetObject
+    (:class:`~.errors.DataPhaseTooLargeError`).
     """
 
     def __init__(self, transport: Transport, *, timeout: float = DEFAULT_TIMEOUT_S, busy_retries: int = 8,
                  busy_backoff_s: float = 0.05, busy_backoff_max_s: float = 2.0,
-                 cancel: threading.Event | None = None):
+                 cancel: threading.Event | None = None, max_object_bytes: int = MAX_OBJECT_BYTES,
+                 max_dataset_bytes: int = MAX_DATASET_BYTES):
         self.cancel = cancel if cancel is not None else threading.Event()
+        self.max_object_bytes = max_object_bytes
+        self.max_dataset_bytes = max_dataset_bytes
         self.transport = transport
         self.timeout = timeout
         self.busy_retries = busy_retries
@@ -107,20 +118,22 @@ class PTPCamera:
         self._next_tid = tid + 1 if tid < 0xFFFFFFFE else 1
         return tid
 
-    def _once(self, code: int, params: Sequence[int], data_out, data_in, timeout, tid=None) -> Response:
+    def _once(self, code: int, params: Sequence[int], data_out, data_in, timeout, tid=None, data_limit=None) -> Response:
         tid = self._tid() if tid is None else tid
-        response = self.transport.transact(code, tid, params, data_out=data_out, data_in=data_in, timeout=timeout)
+        response = self.transport.transact(code, tid, params, data_out=data_out, data_in=data_in, timeout=timeout,
+                                           data_limit=self.max_dataset_bytes if data_limit is None else data_limit)
         if response.code != ResponseCode.OK:
             raise error_for_response(response.code, code)
         return response
 
     def transact(self, code: int, params: Sequence[int] = (), *, data_out: bytes | None = None,
-                 data_in: DataSink = None, timeout: float | None = None) -> Response:
-        """Run one operation, retrying DeviceBusy; raise on any response but OK."""
+                 data_in: DataSink = None, timeout: float | None = None, data_limit: int | None = None) -> Response:
+        """Run one operation, retrying DeviceBusy; raise on any response but OK.
+        ``data_limit``: the most bytes its data phase may bring (default: ``max_dataset_bytes``)."""
         timeout = self.timeout if timeout is None else timeout
         for attempt in range(self.busy_retries + 1):
             try:
-                return self._once(code, params, data_out, data_in, timeout)
+                return self._once(code, params, data_out, data_in, timeout, data_limit=data_limit)
             except DeviceBusyError as exc:
                 if attempt == self.busy_retries:
                     raise DeviceBusyError(f"{exc} (still busy after {self.busy_retries} retries)", exc.code, code) from None
@@ -212,7 +225,11 @@ class PTPCamera:
             count += len(piece)
             write(piece)
 
-        self.transact(Op.GET_OBJECT, (handle,), data_in=counted, timeout=timeout)
+        limit = self.max_object_bytes if expected_size is None else expected_size
+        if limit > self.max_object_bytes:
+            raise DataPhaseTooLargeError(f"GetObject 0x{handle:08x}: ObjectInfo says {expected_size} bytes, more than "
+                                         f"the {self.max_object_bytes}-byte limit")
+        self.transact(Op.GET_OBJECT, (handle,), data_in=counted, timeout=timeout, data_limit=limit)
         if expected_size is not None and count != expected_size:
             raise ObjectSizeError(f"GetObject 0x{handle:08x}: received {count} bytes, ObjectInfo says {expected_size}")
         return count if sink is not None else b"".join(parts)

@@ -15,6 +15,7 @@ __all__ = [
     "PTPTimeoutError",
     "PTPConnectionError",
     "WaitCancelledError",
+    "DataPhaseTooLargeError",
     "NoCaptureError",
     "CameraNotFoundError",
     "ObjectSizeError",
@@ -43,6 +44,11 @@ class PTPTimeoutError(PTPError):
 
 class PTPConnectionError(PTPError):
     """The wire failed: peer closed, reset, or framed garbage."""
+
+
+class DataPhaseTooLargeError(PTPConnectionError):
+    """A data phase announced more bytes than the operation may bring (ObjectInfo's size or a configured
+    maximum): refused before it is read, and the wire is given up (it cannot be brought back in step)."""
 
 
 class WaitCancelledError(PTPError):

@@ -21,7 +21,7 @@ import uuid
 from enum import IntEnum
 from typing import Iterator, Sequence
 
-from .errors import PTPConnectionError, PTPError, PTPTimeoutError
+from .errors import DataPhaseTooLargeError, PTPConnectionError, PTPError, PTPTimeoutError
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink, parse_ptpip_url, register_scheme
 
 __all__ = [
@@ -172,15 +172,20 @@ def send_data_phase(stream: PacketStream, tid: int, data: bytes, deadline: float
     stream.send(pack_packet(PacketType.END_DATA, struct.pack("<I", tid) + bytes(view)), deadline)
 
 
-def receive_data_phase(stream: PacketStream, start_body: bytes, deadline: float, sink) -> int:
+def receive_data_phase(stream: PacketStream, start_body: bytes, deadline: float, sink, limit: int | None = None) -> int:
     """Read Data… EndData after a StartData body; feed payload to ``sink``; return the count.
 
     The total announced by StartData must equal the bytes that arrive: a
-    short or long data phase raises :class:`PTPConnectionError`.
+    short or long data phase raises :class:`PTPConnectionError`; one that
+    announces more than ``limit`` bytes, :class:`DataPhaseTooLargeError`
+    before any is read.
     """
     if len(start_body) < 12:
         raise PTPConnectionError(f"PTP/IP StartData: {len(start_body) + 8} bytes, needs 20")
     tid, total = struct.unpack_from("<IQ", start_body)
+    if limit is not None and total > limit and total != 0xFFFFFFFFFFFFFFFF:
+        raise DataPhaseTooLargeError(f"PTP/IP data phase of transaction {tid}: announces {total} bytes, "
+                                     f"more than the {limit} this operation may bring")
     got = 0
     while True:
         ptype, n = stream.read_header(deadline)
@@ -193,6 +198,9 @@ def receive_data_phase(stream: PacketStream, start_body: bytes, deadline: float,
             got += len(piece)
             if got > total:
                 raise PTPConnectionError(f"PTP/IP data phase of transaction {tid}: more than the announced {total} bytes")
+            if limit is not None and got > limit:  # StartData said "unknown length" (all ones)
+                raise DataPhaseTooLargeError(f"PTP/IP data phase of transaction {tid}: more than the {limit} bytes "
+                                             "this operation may bring")
             if sink is not None:
                 sink(piece)
         if ptype == PacketType.END_DATA:
@@ -265,7 +273,7 @@ class PTPIPTransport(Transport):
             raise PTPConnectionError("PTP/IP transport is closed (after close() or an earlier wire error)")
 
     def transact(self, code: int, transaction_id: int, params: Sequence[int] = (), *, data_out: bytes | None = None,
-                 data_in: DataSink = None, timeout: float = DEFAULT_TIMEOUT_S) -> Response:
+                 data_in: DataSink = None, timeout: float = DEFAULT_TIMEOUT_S, data_limit: int | None = None) -> Response:
         self._require_open()
         if len(params) > 5:
             raise PTPError(f"PTP operation 0x{code:04x}: {len(params)} params, at most 5")
@@ -280,15 +288,16 @@ class PTPIPTransport(Transport):
             while True:
                 ptype, body = self._cmd.read_packet(deadline)
                 if ptype == PacketType.START_DATA:
-                    receive_data_phase(self._cmd, body, deadline, sink)
+                    receive_data_phase(self._cmd, body, deadline, sink, data_limit)
                 elif ptype == PacketType.OPERATION_RESPONSE:
                     return self._response(body, transaction_id)
                 elif ptype == PacketType.PING:
                     self._cmd.send(pack_packet(PacketType.PONG), deadline)
                 else:
                     raise PTPConnectionError(f"PTP/IP: unexpected packet type {ptype} during transaction {transaction_id}")
-        except (PTPConnectionError, PTPTimeoutError):
-            # Whatever the camera sends later would be out of step with the next
+        except BaseException:
+            # A failed wire, a timeout or a failing sink leaves the stream mid-packet:
+            # whatever the camera sends later would be out of step with the next
             # transaction, so the wire is given up; the caller reconnects.
             self.close()
             raise

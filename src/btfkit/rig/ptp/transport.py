@@ -76,6 +76,7 @@ class Transport(ABC):
         data_out: bytes | None = None,
         data_in: DataSink = None,
         timeout: float = DEFAULT_TIMEOUT_S,
+        data_limit: int | None = None,
     ) -> Response:
         """Run one transaction and return the camera's response.
 
@@ -84,6 +85,9 @@ class Transport(ABC):
         sink it is read and dropped.  The whole transaction must complete
         within ``timeout`` seconds, else :class:`PTPTimeoutError`; a failed
         wire raises :class:`PTPConnectionError` and the transport is closed.
+        A data phase from the camera that announces more than ``data_limit``
+        bytes raises :class:`DataPhaseTooLargeError` before any of it is read
+        (and closes the transport).
         """
 
     @abstractmethod

@@ -47,7 +47,7 @@ import usb.util
 from ...errors import DeviceError
 from .codes import ContainerType
 from .container import CONTAINER_HEADER, pack_container, unpack_container
-from .errors import CameraNotFoundError, PTPConnectionError, PTPError, PTPTimeoutError
+from .errors import CameraNotFoundError, DataPhaseTooLargeError, PTPConnectionError, PTPError, PTPTimeoutError
 from .transport import DEFAULT_TIMEOUT_S, DataSink, Event, Response, Transport, as_sink, register_scheme
 
 __all__ = [
@@ -268,7 +268,7 @@ class USBTransport(Transport):
     # -- transactions ----------------------------------------------------------------
 
     def transact(self, code: int, transaction_id: int, params: Sequence[int] = (), *, data_out: bytes | None = None,
-                 data_in: DataSink = None, timeout: float = DEFAULT_TIMEOUT_S) -> Response:
+                 data_in: DataSink = None, timeout: float = DEFAULT_TIMEOUT_S, data_limit: int | None = None) -> Response:
         self._require_open()
         if len(params) > 5:
             raise PTPError(f"PTP operation 0x{code:04x}: {len(params)} params, at most 5")
@@ -280,7 +280,7 @@ class USBTransport(Transport):
                             f"sending operation 0x{code:04x}")
                 if data_out is not None:
                     self._send_data(code, transaction_id, bytes(data_out), deadline)
-                return self._receive(code, transaction_id, sink, deadline)
+                return self._receive(code, transaction_id, sink, deadline, data_limit)
             except BaseException:
                 # A failed wire, a timeout or a failing sink leaves the pipes mid-container:
                 # whatever arrives later is out of step, so the transport is given up.
@@ -306,7 +306,7 @@ class USBTransport(Transport):
                 return chunk
             log.debug("%s: skipped a leftover zero-length packet", self.what)
 
-    def _receive(self, code: int, tid: int, sink, deadline: float) -> Response:
+    def _receive(self, code: int, tid: int, sink, deadline: float, limit: int | None = None) -> Response:
         doing = f"waiting for the answer to 0x{code:04x} (transaction {tid})"
         while True:
             first = self._next_transfer(deadline, doing)
@@ -315,20 +315,23 @@ class USBTransport(Transport):
                                          f"header ({doing})")
             length, ctype, ccode, ctid = CONTAINER_HEADER.unpack_from(first)
             if ctype == ContainerType.DATA:
-                self._receive_data(first, length, ccode, ctid, code, tid, sink, deadline)
+                self._receive_data(first, length, ccode, ctid, code, tid, sink, deadline, limit)
             elif ctype == ContainerType.RESPONSE:
                 return self._response(first, tid)
             else:
                 raise PTPConnectionError(f"{self.what}: container type {ctype} (code 0x{ccode:04x}) {doing}")
 
     def _receive_data(self, first: bytes, length: int, ccode: int, ctid: int, code: int, tid: int, sink,
-                      deadline: float) -> None:
+                      deadline: float, limit: int | None = None) -> None:
         if ctid != tid or ccode != code:
             raise PTPConnectionError(f"{self.what}: data container for 0x{ccode:04x} transaction {ctid}, "
                                      f"expected 0x{code:04x} transaction {tid}")
         if length < CONTAINER_HEADER.size:
             raise PTPConnectionError(f"{self.what}: data container header says length {length}")
         total = length - CONTAINER_HEADER.size
+        if limit is not None and total > limit and length != 0xFFFFFFFF:
+            raise DataPhaseTooLargeError(f"{self.what}: data phase of transaction {tid} announces {total} bytes, "
+                                         f"more than the {limit} this operation may bring")
         body = first[CONTAINER_HEADER.size : length]
         self._pending = first[length:]  # only if the camera ran containers together
         got = len(body)
@@ -349,6 +352,9 @@ class USBTransport(Transport):
             if len(piece) > len(use):
                 self._pending = piece[len(use):]
             got += len(use)
+            if limit is not None and got > limit:  # a length of all ones: "4 GiB or more"
+                raise DataPhaseTooLargeError(f"{self.what}: data phase of transaction {tid}: more than the {limit} "
+                                             "bytes this operation may bring")
             if use and sink is not None:
                 sink(use)
         if length % self.packet_size == 0 and last == asked and not self._pending:
