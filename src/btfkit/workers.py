@@ -7,8 +7,8 @@ parent leaves its idle workers blocked on their job queue for ever.  Two
 guards stop that:
 
 * every worker started through :func:`worker_context` watches the process
-  that started it and exits within ``WATCH_INTERVAL_S`` of its death,
-  however it died;
+  that started it (the parent sentinel multiprocessing gives every child)
+  and exits as soon as it is gone, however it died;
 * while a :func:`worker_context` is open in the main thread, SIGTERM and
   SIGINT first stop its workers, then act as before (SIGTERM by default
   becomes ``SystemExit(143)``, so ``with`` blocks clean up on the way out);
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import multiprocessing.connection
 import multiprocessing.context
 import os
 import signal
@@ -37,18 +38,21 @@ WATCH_INTERVAL_S = 0.5
 _LIVE: weakref.WeakSet = weakref.WeakSet()
 
 
-def _watch(parent: int, forkserver: int) -> None:
-    while True:
+def _watch(starter: int) -> None:
+    """Exit this worker when the process that started it is gone."""
+    parent = multiprocessing.parent_process()
+    sentinel = getattr(parent, "sentinel", None)
+    if sentinel is not None:
+        # the read end of a pipe whose write end only the starting process
+        # holds: ready when it exits, however (a zombie not yet reaped
+        # included, which a signal 0 would still find)
+        multiprocessing.connection.wait([sentinel])
+        os._exit(1)
+    while True:  # pragma: no cover - every start method of this module gives a sentinel
         time.sleep(WATCH_INTERVAL_S)
-        # the forkserver (our parent) exits when the starting process dies,
-        # and the starting process may linger as a zombie: either says so
-        if os.getppid() != forkserver:
-            os._exit(1)
         try:
-            os.kill(parent, 0)
-        except ProcessLookupError:
-            os._exit(1)
-        except PermissionError:  # pragma: no cover - pid reused by another user's process
+            os.kill(starter, 0)
+        except OSError:
             os._exit(1)
 
 
@@ -61,8 +65,7 @@ class _GuardedProcess(multiprocessing.context.ForkServerProcess):
         _LIVE.add(self)
 
     def run(self):
-        threading.Thread(target=_watch, args=(self._starter, os.getppid()), daemon=True,
-                         name="btfkit-parent-watch").start()
+        threading.Thread(target=_watch, args=(self._starter,), daemon=True, name="btfkit-parent-watch").start()
         super().run()
 
 
