@@ -6,10 +6,10 @@ stores an empty one), and a chunk whose bytes changed either fails deep in
 the codec pipeline (a Zstd error) or decodes silently to other values.  So
 btfkit's writers record what they stored, and its readers check it:
 
-- Writing goes through a :class:`ChunkStore` that notes the size and CRC-32
-  of every chunk as it is stored (the compressed bytes the store receives,
+- Writing goes through a :class:`ChunkStore` that notes the size and checksum
+  (CRC-32C) of every chunk as it is stored (the compressed bytes the store receives,
   so nothing is read back).  At the commit each array gets the record in its
-  attributes: ``chunks_crc32 = {"c/0/0/1/2/0": [bytes, crc32], …}``; a chunk
+  attributes: ``chunks_crc32c = {"c/0/0/1/2/0": [bytes, crc32c], …}``; a chunk
   zarr left out because it held only the fill value is simply not listed.
 - Opening compares each array's record with the store's listing of its
   chunk files (:func:`check_chunk_files`: a directory walk, no chunk read),
@@ -29,10 +29,10 @@ from __future__ import annotations
 
 import os
 import re
-import zlib
 from pathlib import Path
 from typing import Any
 
+import google_crc32c  # a dependency of zarr: its crc32c codec
 import numpy as np
 from zarr.storage import LocalStore, WrapperStore
 
@@ -41,7 +41,7 @@ from ..errors import BtfkitError, FormatError
 __all__ = ["RECORD_ATTR", "ChunkStore", "CheckedArray", "open_store", "check_chunk_files", "record_of"]
 
 #: the array attribute that holds the chunk record
-RECORD_ATTR = "chunks_crc32"
+RECORD_ATTR = "chunks_crc32c"
 
 # zarr 3's default chunk key encoding: "<array>/c/<i>/<j>/…" ("<array>/c" for 0-d)
 _CHUNK_KEY = re.compile(r"^(?P<array>[^/]+)/(?P<chunk>c(?:/\d+)*)$")
@@ -53,15 +53,16 @@ def _split(key: str) -> tuple[str, str] | None:
 
 
 def _crc(buf) -> tuple[int, int]:
-    b = np.asarray(buf.as_numpy_array()).reshape(-1).view(np.uint8)
-    return int(b.size), zlib.crc32(b) & 0xFFFFFFFF
+    """(bytes, CRC-32C) of a chunk as stored (hardware CRC-32C: a few GB/s)."""
+    b = np.ascontiguousarray(buf.as_numpy_array()).reshape(-1).view(np.uint8)
+    return int(b.size), int(google_crc32c.value(memoryview(b)))
 
 
 class ChunkStore(WrapperStore):
     """A local zarr store that records chunks as they are written
     (``writing=True``) or checks them against ``records`` when read.
 
-    ``records``: array name → {chunk key: [bytes, crc32]}, or None for an
+    ``records``: array name → {chunk key: [bytes, crc32c]}, or None for an
     array read unchecked.  ``root`` names the group in error messages.
     """
 
@@ -97,8 +98,8 @@ class ChunkStore(WrapperStore):
         if whole:
             n, crc = _crc(buf)
             if (n, crc) != (entry[0], entry[1]):
-                raise FormatError(f"{where}: chunk corrupt ({n} bytes, CRC-32 {crc:08x}; "
-                                  f"written as {entry[0]} bytes, CRC-32 {entry[1]:08x})")
+                raise FormatError(f"{where}: chunk corrupt ({n} bytes, CRC-32C {crc:08x}; "
+                                  f"written as {entry[0]} bytes, CRC-32C {entry[1]:08x})")
         return buf
 
     async def get(self, key, prototype, byte_range=None):
@@ -163,7 +164,7 @@ def record_of(store: ChunkStore, name: str, array) -> dict | None:
     for key, entry in record.items():
         if (not _CHUNK_KEY.match(f"{name}/{key}") or not isinstance(entry, list) or len(entry) != 2
                 or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in entry)):
-            raise FormatError(f"{where}[{key!r}] is {entry!r}, expected [bytes, crc32] of a chunk key 'c/…'")
+            raise FormatError(f"{where}[{key!r}] is {entry!r}, expected [bytes, crc32c] of a chunk key 'c/…'")
     store.records[name] = record
     return record
 

@@ -145,26 +145,28 @@ def cube_value_ranges(cube: BtfCube, progress=None) -> dict:
     tiles = list(cube.tiles())
     for i, (r0, r1, c0, c1) in enumerate(tiles):
         values, mask, _wi, _wr = cube.read_tile(r0, r1, c0, c1)
-        valid = mask == 0
-        pair_valid += np.count_nonzero(valid, axis=(2, 3))
-        for ch in range(CH):
-            x = values[..., ch]
-            finite = np.isfinite(x)
-            non_finite[ch] += int(np.count_nonzero(valid & ~finite))
-            ok = valid & finite
-            pair_max = np.maximum(pair_max, np.where(ok, x, -np.inf).max(axis=(2, 3)))
-            v = x[ok].astype(np.float64)
-            if not v.size:
-                continue
-            lo[ch] = min(lo[ch], v.min())
-            hi[ch] = max(hi[ch], v.max())
-            total[ch] += v.sum()
-            count[ch] += v.size
-            negative[ch] += int(np.count_nonzero(v < 0))
-            with np.errstate(divide="ignore"):
-                e = np.floor((np.log10(np.where(v > 0, v, 1e-300)) - _DECADES[0]) * _PER_DECADE)
-            idx = np.clip(e, -1, n_bins).astype(np.int64) + 1
-            hist[ch] += np.bincount(idx, minlength=n_bins + 2)
+        for v in range(V):  # a view at a time: temporaries of L × tile texels, not the whole tile
+            valid = mask[v] == 0
+            pair_valid[v] += np.count_nonzero(valid, axis=(1, 2))
+            for ch in range(CH):
+                x = values[v, ..., ch]
+                finite = np.isfinite(x)
+                ok = valid & finite
+                non_finite[ch] += int(np.count_nonzero(valid) - np.count_nonzero(ok))
+                pair_max[v] = np.maximum(pair_max[v], np.where(ok, x, -np.inf).max(axis=(1, 2)))
+                x = x[ok]
+                if not x.size:
+                    continue
+                lo[ch] = min(lo[ch], float(x.min()))
+                hi[ch] = max(hi[ch], float(x.max()))
+                total[ch] += float(x.sum(dtype=np.float64))
+                count[ch] += x.size
+                negative[ch] += int(np.count_nonzero(x < 0))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    e = (np.log10(np.maximum(x, np.float32(1e-30))) - _DECADES[0]) * _PER_DECADE
+                idx = np.clip(np.floor(e), -1, n_bins).astype(np.int64) + 1
+                hist[ch] += np.bincount(idx, minlength=n_bins + 2)
+        del values, mask  # before the next tile is read
         if progress is not None:
             progress(i + 1, len(tiles))
     names = list(cube.attrs.get("channels") or [f"c{i}" for i in range(CH)])
@@ -324,7 +326,7 @@ def describe_fit(path) -> dict:
         "maps": maps,
         "summary": {k: v for k, v in summary.items() if k != "candidates"},
         "candidates": len(summary.get("candidates") or []),
-        "attributes": {k: v for k, v in fit.attrs.items() if k not in ("summary", "chunks_crc32")},
+        "attributes": {k: v for k, v in fit.attrs.items() if k != "summary"},
     }
 
 
