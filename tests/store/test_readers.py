@@ -4,6 +4,7 @@ every chunk (a deleted chunk is an error, never the fill value; damaged
 bytes are a one-line error naming the chunk)."""
 
 import json
+import pickle
 import shutil
 
 import numpy as np
@@ -77,10 +78,12 @@ def test_deleted_cube_chunk_stops_the_fit(tmp_path, capsys):
 
 def test_chunk_deleted_after_open_is_not_read_as_zeros(tmp_path):
     cube, _ = _cube(tmp_path / "c.zarr")
+    sent = pickle.loads(pickle.dumps(cube))  # as a worker process receives it
     (tmp_path / "c.zarr" / "data" / "c" / "0" / "0" / "0" / "1" / "0").unlink()
     np.asarray(cube.read_tile(0, 4, 0, 4)[0])  # another tile reads as before
-    with pytest.raises(FormatError, match=r"data/c/0/0/0/1/0: chunk missing"):
-        cube.read_tile(0, 4, 4, 8)
+    for c in (cube, sent):
+        with pytest.raises(FormatError, match=r"data/c/0/0/0/1/0: chunk missing"):
+            c.read_tile(0, 4, 4, 8)
     (tmp_path / "c.zarr" / "mask" / "c" / "0" / "0" / "0" / "0").unlink()
     with pytest.raises(FormatError, match=r"mask/c/0/0/0/0: chunk missing"):
         cube.read_tile(0, 4, 0, 4)
@@ -176,3 +179,16 @@ def test_fit_attributes_dtypes_shapes_and_corruption_checked(tmp_path):
     chunk.write_bytes(bytes(b))
     with pytest.raises(FormatError, match=r"rho_d/c/0/0/0: chunk corrupt"):
         read_fit(tmp_path / "fit")
+
+
+def test_corrupt_chunk_stops_fit_and_export_at_their_tile_reads(tmp_path, capsys):
+    _cube(tmp_path / "c.zarr")
+    chunk = tmp_path / "c.zarr" / "data" / "c" / "0" / "0" / "1" / "0" / "0"
+    b = bytearray(chunk.read_bytes())
+    b[7] ^= 0x01  # one bit: the file is there (the listing passes), its bytes are not what was written
+    chunk.write_bytes(bytes(b))
+    assert main(["--quiet", "fit", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "fit"), "--workers", "1"]) != 0
+    _one_line(capsys, "data/c/0/0/1/0/0", "chunk corrupt")
+    assert not (tmp_path / "fit" / "params.zarr").exists()
+    assert main(["--quiet", "export", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "exr")]) != 0
+    _one_line(capsys, "data/c/0/0/1/0/0", "chunk corrupt")

@@ -229,6 +229,8 @@ class CheckedArray:
         self._where = str(where)
 
     def __getattr__(self, name: str) -> Any:
+        if name in ("_array", "_where") or name.startswith("__"):  # unpickling: not set yet
+            raise AttributeError(name)
         return getattr(self._array, name)
 
     def __repr__(self) -> str:
