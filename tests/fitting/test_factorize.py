@@ -111,19 +111,22 @@ def test_error_by_rank_equals_explicit_reconstruction_luma_chroma_and_masks(tmp_
 def test_exact_rank_is_recovered_at_masked_samples(tmp_path):
     """Masked samples are imputed from the current subspace each pass (EM):
     a cube of exact rank with garbage at its masked samples is reproduced
-    there too, the error shrinking pass by pass (linear convergence)."""
+    there too, the error shrinking pass by pass until float32 rounding: the
+    coefficients are stored as float32, so the reconstruction of a
+    2-term value carries a few units of its rounding (bound: 8 ε₃₂ of the
+    largest value)."""
     values = _low_rank(2, seed=4)
     rng = np.random.default_rng(5)
     mask = (rng.random(values.shape[:4]) < 0.1).astype(np.uint8) * MASK_SATURATED
     damaged = np.where(mask[..., None] > 0, 1e3, values).astype(np.float32)  # garbage where masked
     cube = _cube(tmp_path / "c.zarr", damaged, mask)
     errs = []
-    for passes in (4, 7, 10):
+    for passes in (7, 10, 16, 25):
         fr = factorize_cube(cube, ranks=(2,), workers=1, passes=passes)
         rec = table_values(fr.term((2,)))
         errs.append(float(np.max(np.abs(rec - values)[mask > 0]) / np.max(np.abs(values))))
-    assert errs[0] > errs[1] > errs[2]
-    assert errs[2] < 1e-3
+    assert errs[0] > errs[1] > errs[2] >= errs[3]
+    assert errs[3] <= 8 * np.finfo(np.float32).eps
     assert fr.rel_error((2,)) <= FLOAT32_REL  # on the valid samples: exact
 
 
