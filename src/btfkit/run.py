@@ -372,7 +372,10 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
                              fitted=fitted, rendered=rendered, records=records.data, say=say)
                 return {"bytes": paths["report"].stat().st_size}
 
-            report_inputs = {**base, "check": _sha256(check) if check else None, "cube": cube_id, "fit": fit_id,
+            facts = check.parent / "check.json" if check else None
+            report_inputs = {**base, "check": _sha256(check) if check else None,
+                             "check_json": _sha256(facts) if facts and facts.is_file() else None, "cube": cube_id,
+                             "fit": fit_id,
                              "renders": render_id}
             stage("report", report_inputs, [paths["report"]], report_work)
     finally:

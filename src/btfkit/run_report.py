@@ -201,6 +201,10 @@ def _pair_figure(meas, fitted, mask, title) -> tuple[bytes, float]:
         ax.loglog(ml_[pos], fl_[pos], ".", ms=2, alpha=0.5)
         lo, hi = float(min(ml_[pos].min(), fl_[pos].min())), float(max(ml_[pos].max(), fl_[pos].max()))
         ax.loglog([lo, hi], [lo, hi], "k-", lw=0.6)
+    from matplotlib.ticker import NullFormatter
+
+    for axis in (ax.xaxis, ax.yaxis):  # decades only: minor labels of a short log axis overlap
+        axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("measured luminance", fontsize=8)
     ax.set_ylabel("fitted", fontsize=8)
     ax.set_title("per texel", fontsize=9)
@@ -299,7 +303,7 @@ th{background:#f0f0f2}td.n{text-align:right;font-variant-numeric:tabular-nums}
 img{max-width:100%;height:auto}figure{margin:10px 0}figcaption{font-size:0.88em;color:#555}
 .grid{display:flex;flex-wrap:wrap;gap:6px}.grid figure{margin:0}.grid img{width:180px}
 .ok{color:#186b1e;font-weight:600}.bad{color:#b00020;font-weight:600}.muted{color:#666}
-iframe{width:100%;height:720px;border:1px solid #ccc}code{font-size:0.9em}
+iframe{width:100%;height:960px;border:1px solid #ccc}code{font-size:0.9em}
 nav a{margin-right:12px}
 """
 
@@ -440,6 +444,17 @@ def _calibration_section(calibration: Path, check: Path | None) -> str:
     parts.append("<h3>Calibration check</h3>")
     if check is not None:
         parts.append(f"<p class=muted>the pre-session check's report in the dataset: {html.escape(str(check))}</p>")
+        facts = check.parent / "check.json"
+        if facts.is_file():
+            try:
+                c = json.loads(facts.read_text())
+            except (OSError, ValueError):
+                c = {}
+            ref = c.get("reference") or {}
+            verdict = {True: _Raw('<span class="ok">passed</span>'), False: _Raw('<span class="bad">FAILED</span>')}
+            parts.append(_kv([("check", verdict.get(c.get("passed"), "—")), ("reference", ref.get("path")),
+                              ("reference created", ref.get("created")),
+                              ("reference sha256", _Raw(f"<code>{html.escape(str(ref.get('sha256', '')))}</code>"))]))
         parts.append(_inline_check(check))
     else:
         parts.append("<p class=muted>no calibration check report in the dataset (the session was not checked "
