@@ -18,7 +18,8 @@ from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_to
 from .errors import BtfkitError, DataError
 from .store.atomic import atomic_write_json, atomic_write_text, exclusive_lock
 
-__all__ = ["load_rig", "capture_session", "pre_session_check", "run_demo", "format_summary", "demo_plan"]
+__all__ = ["load_rig", "capture_session", "pre_session_check", "post_session_run", "run_demo", "format_summary",
+           "demo_plan"]
 
 
 def load_rig(path=None) -> RigConfig:
@@ -101,6 +102,12 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
     it with the reference by what it projects; the session proceeds only if
     every camera passes, and is held otherwise, with the failing cameras
     named and the HTML report's path.
+
+    ``report_dir`` (the scheduler passes ``SESSION/checks``; default
+    ``<reference dir>/checks``) receives the self-contained HTML report
+    (``index.html``: the reference's path, date and sha256, the limits, a
+    row per camera, the figures embedded) and ``check.json`` (the same
+    facts for programs).
     """
     from .rig.schedule import Verdict
 
@@ -123,12 +130,35 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
                 result = check_rig(rig, reference, out_dir=out, links=links)
     except BtfkitError as exc:
         return Verdict(False, f"calibration check could not run: {exc}")
+    from .calibration.check import reference_facts
+
+    def num(x):  # a camera that saw too few corners has no numbers (NaN): null in JSON
+        return float(x) if np.isfinite(x) else None
+
+    atomic_write_json(out / "check.json", {
+        "passed": result.passed, "reference": reference_facts(reference), "limits": rig.check.model_dump(mode="json"),
+        "cameras": [{"id": c.id, "passed": c.passed, "texel_max_px": num(c.texel_max_px),
+                     "texel_rms_px": num(c.texel_rms_px), "corner_rms_px": num(c.corner_rms_px),
+                     "rotation_deg": num(c.rotation_deg), "translation_mm": num(c.translation_mm),
+                     "corners": c.n_corners, "reasons": c.reasons}
+                    for c in result.cameras]})
     failed = [c.id for c in result.cameras if not c.passed]
     report = str(out / "index.html") if (out / "index.html").exists() else None
     if failed:
         return Verdict(False, f"calibration check failed for camera(s) {', '.join(failed)}"
                        + (f" (report: {report})" if report else ""), report)
     return Verdict(True, f"calibration check passed for {len(result.cameras)} cameras", report)
+
+
+def post_session_run(session_dir, *, out_dir, config=None, scheduler=None) -> dict:
+    """What a plan's ``[post] run = true`` does after its capture completed:
+    :func:`btfkit.run.run_pipeline` on the session (process, fit, renders,
+    report) into ``out_dir``; returns its summary."""
+    from .run import run_pipeline
+
+    log(f"btfkit run {session_dir} --out {out_dir}" + (f" --config {config}" if config else "")
+        + (f" --scheduler {scheduler}" if scheduler else ""))
+    return run_pipeline(session_dir, out_dir, config=config, scheduler=scheduler)
 
 
 def _rel_rmse(a, b, valid):

@@ -71,7 +71,14 @@ def test_check_flags_moved_camera_and_passes_the_others(tmp_path, small_dome, bo
     assert by["c0"].passed and by["c2"].passed, res.lines()
     assert by["c0"].texel_max_px < 0.2 and by["c2"].texel_max_px < 0.2
     page = write_check_report(res, reference, tmp_path / "report")
-    assert "FAILED" in page.read_text() and (tmp_path / "report" / "displacement_c1.png").stat().st_size > 1000
+    text = page.read_text()
+    assert "FAILED" in text and 'alt="texel displacement of c1"' in text
+    assert list((tmp_path / "report").iterdir()) == [page]  # one file: the figures are data: URIs
+    import base64
+    import re
+
+    pngs = [base64.b64decode(m) for m in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)]
+    assert len(pngs) == 1 + len(res.cameras) and all(p[:8] == b"\x89PNG\r\n\x1a\n" and len(p) > 1000 for p in pngs)
 
     same = {c: detect_board(render_board(cam, board, R, t, blur_sigma_px=0.7, seed=10 + i).image, board)
             for i, (c, cam) in enumerate(small_dome.items())}

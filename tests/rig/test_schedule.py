@@ -1,4 +1,5 @@
-"""Queued sessions: add, list, run when due, hold on a failed pre-session check, resume after a dead runner."""
+"""Queued sessions: add, list (progress, ETA), run when due, hold on a failed pre-session check (its
+report in the dataset), retry, resume after a dead runner, a held queue under a timer, [post] run."""
 
 import datetime as dt
 import subprocess
@@ -8,7 +9,7 @@ import pytest
 
 from btfkit.errors import ConfigError
 from btfkit.pipeline import capture_session, pre_session_check
-from btfkit.rig.schedule import Queue, Verdict, parse_when, run_due
+from btfkit.rig.schedule import Queue, QueueHeld, Verdict, format_entries, parse_when, run_due
 from btfkit.store.dataset import open_dataset
 
 PLAN = 'sample_id = "{sid}"\ncameras = ["cam0"]\nlights = ["L00", "L01"]\n{extra}\n[exposure]\nmode = "fixed"\nbrackets_s = [0.01]\n'
@@ -92,10 +93,10 @@ def test_a_dead_runner_s_session_is_resumed(tmp_path):
         return capture_session(rig, plan, out, free_bytes=free_bytes)
 
     with pytest.raises(KeyboardInterrupt):
-        run_due(q, lambda rig, plan: Verdict(True), interrupted)
+        run_due(q, lambda rig, plan, **_: Verdict(True), interrupted)
     assert q.get(e.id).status == "running"
     assert len(open_dataset(tmp_path / "r").pairs_done) == 1
-    ran = run_due(q, lambda rig, plan: Verdict(True), interrupted)
+    ran = run_due(q, lambda rig, plan, **_: Verdict(True), interrupted)
     assert calls == [False, True]
     assert ran[0].status == "complete"
     assert open_dataset(tmp_path / "r").verify() == []
@@ -116,3 +117,170 @@ def test_cli_add_list_run_once(tmp_path):
     assert "complete" in btfkit("list").stdout
     p = btfkit("add", str(plan_file(tmp_path, "x")), "--at", "yesterday-ish", "--out", str(tmp_path / "x"))
     assert p.returncode == 2 and p.stderr.startswith("btfkit: error: --at 'yesterday-ish'")
+
+
+def btfkit_schedule(tmp_path, *args):
+    return subprocess.run([sys.executable, "-m", "btfkit", "--quiet", "schedule", "--queue", str(tmp_path / "q"), *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_once_on_a_held_queue_exits_0_and_says_so(tmp_path):
+    """Under a systemd timer a tick during a long session must not mark the unit failed."""
+    q = Queue(tmp_path / "q")
+    e = q.add(plan_file(tmp_path), at="now", out=tmp_path / "s")
+    with q.lock():
+        p = btfkit_schedule(tmp_path, "run", "--once")
+        assert p.returncode == 0, p.stderr
+        assert "another `btfkit schedule run` holds this queue" in p.stdout and "nothing run" in p.stdout
+        assert f"(pid {__import__('os').getpid()})" in p.stdout
+        with pytest.raises(QueueHeld):
+            run_due(q, pre_session_check, capture_session)
+    assert q.get(e.id).status == "pending"  # untouched
+
+
+def test_list_shows_pairs_done_stage_and_eta_while_running(tmp_path):
+    q = Queue(tmp_path / "q")
+    e = q.add(plan_file(tmp_path, "p"), at="now", out=tmp_path / "p")
+    seen = []
+
+    def capture(rig, plan, out, resume=False):
+        looks = []
+
+        def free_bytes(path):  # asked before each light: look at the queue before the second
+            looks.append(path)
+            if len(looks) == 2:
+                seen.append(format_entries(q.entries()))
+            return 10**12
+
+        return capture_session(rig, plan, out, free_bytes=free_bytes)
+
+    run_due(q, lambda rig, plan, **_: Verdict(True), capture)
+    header, row = seen[0].splitlines()
+    assert header.split()[:5] == ["id", "at", "status", "stage", "pairs"]
+    assert row.split()[2:5] == ["running", "capture", "1/2"]
+    assert " ETA " in row and " min)" in row
+    header, row = format_entries(q.entries()).splitlines()
+    assert row.split()[2:5] == ["complete", "-", "2/2"] and "ETA" not in row
+    assert q.get(e.id).stage == ""
+
+
+def test_retry_requeues_a_held_session_and_refuses_others(tmp_path):
+    q = Queue(tmp_path / "q")
+    e = q.add(plan_file(tmp_path, "h", extra=f'reference_calibration = "{tmp_path / "later.json"}"'), at="now",
+              out=tmp_path / "h")
+    run_due(q, pre_session_check, capture_session)
+    assert q.get(e.id).status == "held"
+    p = btfkit_schedule(tmp_path, "retry", e.id[-6:] + "x")
+    assert p.returncode == 2 and "no queued session" in p.stderr
+    p = btfkit_schedule(tmp_path, "retry", e.id)
+    assert p.returncode == 0 and p.stdout.startswith(f"requeued {e.id}")
+    assert q.get(e.id).status == "pending" and "requeued after held" in q.get(e.id).message
+    ran = run_due(q, lambda rig, plan, **_: Verdict(True), capture_session)  # the reference is back
+    assert [r.status for r in ran] == ["complete"]
+    p = btfkit_schedule(tmp_path, "retry", e.id)
+    assert p.returncode == 2 and "is complete; only a held, failed or incomplete one can be retried" in p.stderr
+
+
+def test_a_failed_session_retried_resumes_its_dataset(tmp_path):
+    q = Queue(tmp_path / "q")
+    e = q.add(plan_file(tmp_path, "f"), at="now", out=tmp_path / "f")
+    from btfkit.errors import DeviceError
+
+    def failing(rig, plan, out, resume=False):
+        looks = []
+
+        def free_bytes(path):
+            looks.append(path)
+            if len(looks) == 2:
+                raise DeviceError("the light controller stopped answering")
+            return 10**12
+
+        return capture_session(rig, plan, out, free_bytes=free_bytes)
+
+    run_due(q, lambda rig, plan, **_: Verdict(True), failing)
+    assert q.get(e.id).status == "failed"
+    assert q.retry(e.id).resume
+    ran = run_due(q, lambda rig, plan, **_: Verdict(True), capture_session)
+    assert ran[0].status == "complete" and "resuming" in ran[0].history[-2]["message"]
+    assert open_dataset(tmp_path / "f").verify() == []
+
+
+def test_the_pre_session_check_report_goes_into_the_dataset(tmp_path):
+    """Self-contained (figures as data: URIs), naming the reference (path,
+    date, sha256) and the limits."""
+    import base64
+    import json
+    import re
+
+    from btfkit.config import default_rig
+    from btfkit.config.loading import dump_toml
+    from btfkit.rig.sim.dome import SimDome
+    from btfkit.store.calibration import write_calibration
+    from btfkit.store.dataset import sha256_file
+
+    rig = default_rig()
+    rig = rig.model_copy(update={"cameras": rig.cameras[:2], "lights": rig.lights[:2]})
+    (tmp_path / "rig.toml").write_text(dump_toml(rig))
+    ref = tmp_path / "reference.json"
+    write_calibration(ref, SimDome(rig).true_calibration())
+    q = Queue(tmp_path / "q")
+    e = q.add(plan_file(tmp_path, "c", extra=f'reference_calibration = "{ref}"'), at="now", out=tmp_path / "c",
+              rig_path=tmp_path / "rig.toml")
+    ran = run_due(q, pre_session_check, capture_session)
+    assert ran[0].status == "complete", ran[0].message
+    checks = tmp_path / "c" / "checks"
+    assert sorted(p.name for p in checks.iterdir()) == ["check.json", "index.html"]
+    assert q.get(e.id).check_report == str(checks / "index.html")
+    page = (checks / "index.html").read_text()
+    assert "PASSED" in page and str(ref.resolve()) in page and sha256_file(ref) in page
+    assert json.loads(ref.read_text())["created"] in page
+    assert "Limits" in page and "0.5 px" in page  # the rig's [check] limits
+    srcs = re.findall(r'src="([^"]*)"', page)
+    assert len(srcs) == 1 + len(rig.cameras) and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert all(base64.b64decode(s.split(",", 1)[1])[:4] == b"\x89PNG" for s in srcs)
+    facts = json.loads((checks / "check.json").read_text())
+    assert facts["passed"] and facts["reference"]["sha256"] == sha256_file(ref)
+    assert facts["limits"]["max_texel_displacement_px"] == 0.5
+    assert open_dataset(tmp_path / "c").verify() == []
+
+
+def test_post_run_options_parse_and_resolve_from_the_plans_folder(tmp_path):
+    from btfkit.rig.schedule import _post_options
+
+    (tmp_path / "plans").mkdir()
+    p = plan_file(tmp_path / "plans", "o", extra='[post]\nrun = true\nout = "results/o-run"\nconfig = "run.toml"\n'
+                                              'scheduler = "tcp://127.0.0.1:8786"')
+    q = Queue(tmp_path / "q")
+    e = q.add(p, out=tmp_path / "o")
+    from btfkit.config import SessionPlan, load_toml
+
+    plan = load_toml(e.plan_file, SessionPlan)  # the queue's copy, which lives elsewhere
+    assert plan.post.run and plan.post.scheduler == "tcp://127.0.0.1:8786"
+    assert _post_options(e, plan) == {"out_dir": str(tmp_path / "plans" / "results" / "o-run"),
+                                      "config": str(tmp_path / "plans" / "run.toml"),
+                                      "scheduler": "tcp://127.0.0.1:8786"}
+    plain = load_toml(plan_file(tmp_path, "d", extra="[post]\nrun = true"), SessionPlan)
+    assert _post_options(e, plain)["out_dir"] == str(tmp_path / "o-run")  # beside the session
+
+
+@pytest.mark.slow
+def test_post_run_after_a_complete_capture(tmp_path):
+    """[post] run = true: the scheduler runs `btfkit run` on the session it captured."""
+    run = pytest.importorskip("btfkit.run", reason="btfkit.run (the `btfkit run` pipeline) is not available")
+    import json
+
+    from btfkit.pipeline import post_session_run
+
+    p = tmp_path / "plan.toml"
+    p.write_text('sample_id = "p"\ncameras = ["cam0", "cam1"]\nlights = ["L00", "L01", "L02", "L03"]\n'
+                 '[exposure]\nmode = "fixed"\nbrackets_s = [0.01]\n[post]\nrun = true\nout = "results/p-run"\n')
+    q = Queue(tmp_path / "q")
+    e = q.add(p, out=tmp_path / "s")
+    ran = run_due(q, pre_session_check, capture_session, post=post_session_run)
+    out = tmp_path / "results" / "p-run"
+    assert ran[0].status == "complete" and ran[0].message == f"8 of 8 pairs; run → {out}"
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "report.html").is_file() and summary
+    assert [h["status"] for h in q.get(e.id).history][-2:] == ["running", "complete"]
+    stages = json.loads((out / "stages.json").read_text())
+    assert set(run.STAGES) <= set(stages.get("stages", stages))  # every stage of `btfkit run` ran

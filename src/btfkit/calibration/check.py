@@ -218,13 +218,47 @@ def check_rig(
     dets = board_detections(rig, reference, links=links, dome=dome, out_dir=out_dir, exposure_s=exposure_s, iso=iso, light=light)
     result = check_calibration(reference, dets, rig.board, rig.check)
     if out_dir is not None:
-        write_check_report(result, reference, out_dir, reference_name=str(reference_path))
+        write_check_report(result, reference, out_dir, reference_name=str(reference_path), reference_path=reference_path,
+                           limits=rig.check)
     return result
 
 
-def write_check_report(result: CheckResult, reference: Calibration, folder, *, reference_name: str | None = None) -> Path:
-    """An HTML report (``folder/index.html``) with a texel displacement map
-    per camera and the drift of every camera (matplotlib PNGs beside it)."""
+def _png_data_uri(fig) -> str:
+    """A matplotlib figure as a ``data:`` URI (the report is one file)."""
+    import base64
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=100, format="png")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def reference_facts(path) -> dict:
+    """What names a reference calibration file: its path, date (its own
+    ``created``, and the file's modification time) and sha256."""
+    import datetime as _dt
+    import hashlib
+    import json
+
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        created = json.loads(data).get("created")
+    except (ValueError, AttributeError):
+        created = None
+    return {"path": str(path.resolve()), "created": created,
+            "modified": _dt.datetime.fromtimestamp(path.stat().st_mtime, _dt.timezone.utc).isoformat(timespec="seconds"),
+            "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def write_check_report(result: CheckResult, reference: Calibration, folder, *, reference_name: str | None = None,
+                       reference_path=None, limits: CalibrationCheckConfig | None = None) -> Path:
+    """A self-contained HTML report (``folder/index.html``, its figures
+    embedded as ``data:`` URIs): the verdict, the reference (path, date and
+    sha256 when ``reference_path`` is given), the limits judged against
+    (``limits``: the rig's ``[check]``), a row per camera, the drift of every
+    camera and a texel displacement map per camera."""
+    import datetime as _dt
     import html
 
     import matplotlib
@@ -244,7 +278,7 @@ def write_check_report(result: CheckResult, reference: Calibration, folder, *, r
     ax2.bar(ids, [c.translation_mm for c in result.cameras])
     ax2.set_ylabel("camera translation (mm)")
     fig.tight_layout()
-    fig.savefig(folder / "drift.png", dpi=100)
+    drift = _png_data_uri(fig)
     rows, imgs = [], []
     for c in result.cameras:
         if c.texel_displacement is not None:
@@ -258,18 +292,44 @@ def write_check_report(result: CheckResult, reference: Calibration, folder, *, r
             a.set_title(f"{c.id}: texel displacement (px)")
             f.colorbar(sc, ax=a)
             f.tight_layout()
-            f.savefig(folder / f"displacement_{c.id}.png", dpi=100)
-            imgs.append(f'<img src="displacement_{html.escape(c.id)}.png" alt="{html.escape(c.id)}">')
+            imgs.append(f'<img src="{_png_data_uri(f)}" alt="texel displacement of {html.escape(c.id)}">')
         rows.append(f"<tr><td>{html.escape(c.id)}</td><td>{'PASS' if c.passed else 'FAIL'}</td><td>{c.texel_max_px:.3f}</td>"
                     f"<td>{c.corner_rms_px:.3f}</td><td>{c.rotation_deg:.4f}</td><td>{c.translation_mm:.3f}</td>"
                     f"<td>{c.n_corners}</td><td>{html.escape('; '.join(c.reasons))}</td></tr>")
+    esc = html.escape
+    if reference_path is not None:
+        ref = reference_facts(reference_path)
+        ref_html = (f"<tr><th>path</th><td>{esc(ref['path'])}</td></tr>"
+                    f"<tr><th>created</th><td>{esc(str(ref['created'] or 'not recorded'))}</td></tr>"
+                    f"<tr><th>file modified</th><td>{esc(ref['modified'])}</td></tr>"
+                    f"<tr><th>sha256</th><td><code>{esc(ref['sha256'])}</code></td></tr>")
+    else:
+        ref_html = ""
+    ref_html = (f"<tr><th>reference</th><td>{esc(reference_name or reference.source or 'calibration')}</td></tr>"
+                f"<tr><th>source</th><td>{esc(reference.source or '-')}</td></tr>" + ref_html)
+
+    def lim(v, unit):
+        return f"{v:g} {unit}" if v is not None else "reported, not judged"
+
+    th = limits or CalibrationCheckConfig()
+    limits_html = "".join(f"<tr><th>{what}</th><td>{value}</td></tr>" for what, value in (
+        ("texel displacement, max", lim(th.max_texel_displacement_px, "px")),
+        ("board corner residual, RMS", lim(th.max_corner_rms_px, "px")),
+        ("camera rotation", lim(th.max_rotation_deg, "°")),
+        ("camera translation", lim(th.max_translation_mm, "mm")),
+        ("corners seen, at least", str(th.min_corners)),
+    ))
+    when = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Calibration check</title></head><body>
 <h1>Calibration check: {'PASSED' if result.passed else 'FAILED'}</h1>
-<p>Reference: {html.escape(reference_name or reference.source or 'calibration')}</p>
+<p>Checked {esc(when)}.</p>
+<h2>Reference calibration</h2><table border="1" cellpadding="4">{ref_html}</table>
+<h2>Limits</h2><table border="1" cellpadding="4">{limits_html}</table>
+<h2>Cameras</h2>
 <table border="1" cellpadding="4"><tr><th>camera</th><th>result</th><th>texel max (px)</th><th>corner RMS (px)</th>
 <th>rotation (°)</th><th>translation (mm)</th><th>corners</th><th>why</th></tr>
 {''.join(rows)}</table>
-<h2>Drift per camera</h2><img src="drift.png" alt="drift">
+<h2>Drift per camera</h2><img src="{drift}" alt="drift per camera">
 <h2>Displacement of the texel grid</h2>{''.join(imgs)}
 </body></html>"""
     path = folder / "index.html"

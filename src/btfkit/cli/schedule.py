@@ -1,4 +1,4 @@
-"""``btfkit schedule add|list|remove|run``: queued capture sessions."""
+"""``btfkit schedule add|list|remove|retry|run``: queued capture sessions."""
 
 from __future__ import annotations
 
@@ -19,12 +19,17 @@ def register(sub) -> None:
     a.add_argument("--out", default=None, help="dataset folder (default: the plan's output)")
     a.set_defaults(run=_cmd_add)
 
-    ls = ss.add_parser("list", help="show the queue")
+    ls = ss.add_parser("list", help="show the queue: status, stage, pairs done of the total, ETA of a running session")
     ls.set_defaults(run=_cmd_list)
 
     rm = ss.add_parser("remove", help="take a session off the queue")
     rm.add_argument("id")
     rm.set_defaults(run=_cmd_remove)
+
+    rt = ss.add_parser("retry", help="queue a held, failed or incomplete session again (its dataset is resumed)")
+    rt.add_argument("id")
+    rt.add_argument("--at", default="now", help="when (as for add; default now)")
+    rt.set_defaults(run=_cmd_retry)
 
     r = ss.add_parser("run", help="run due sessions: keep running (default) or --once (for cron / systemd timers)")
     r.add_argument("--once", action="store_true", help="run what is due now, then exit")
@@ -59,11 +64,24 @@ def _cmd_remove(a) -> int:
     return 0
 
 
-def _cmd_run(a) -> int:
-    from ..pipeline import capture_session, pre_session_check
-    from ..rig.schedule import run_due
+def _cmd_retry(a) -> int:
+    e = _queue(a).retry(a.id, at=a.at)
+    print(f"requeued {e.id}: {e.sample_id} at {e.at} → {e.out}" + (" (resumes its dataset)" if e.resume else ""))
+    return 0
 
-    ran = run_due(_queue(a), pre_session_check, capture_session, once=a.once, poll_s=a.poll)
+
+def _cmd_run(a) -> int:
+    from ..pipeline import capture_session, post_session_run, pre_session_check
+    from ..rig.schedule import QueueHeld, run_due
+
+    try:
+        ran = run_due(_queue(a), pre_session_check, capture_session, once=a.once, poll_s=a.poll, post=post_session_run)
+    except QueueHeld as exc:
+        if not a.once:
+            raise
+        # a timer tick during a long session: not a failure, nothing to do
+        print(f"{exc}: nothing run this time")
+        return 0
     for e in ran:
         print(f"{e.id}: {e.status}: {e.message}")
     bad = [e for e in ran if e.status != "complete"]
