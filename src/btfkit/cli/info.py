@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 from .. import progress as _progress
 
@@ -38,9 +39,20 @@ def _cmd_info(a) -> int:
         with _progress.progress("sheet (tiles)", None) as up:
             info["sheet"] = write_sheet(a.path, a.sheet, max_views=a.views, max_lights=a.lights, progress=up)
     if a.json:
-        print(json.dumps(info, indent=2, default=str, allow_nan=False))
+        print(json.dumps(_finite(info), indent=2, default=str, allow_nan=False))
     else:
         print(format_info(info))
         if a.sheet:
             print(f"  sheet          {a.sheet}")
     return 0
+
+
+def _finite(x):
+    """``x`` with NaN and ±inf (from attributes written elsewhere) as null: strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
