@@ -71,7 +71,7 @@ def detect(path) -> tuple[str, Path]:
                 return "cube", path
             if attrs_fmt == FIT_FORMAT:
                 return "fit", path.parent
-            raise FormatError(f"{path}: a zarr group whose attrs.format is {attrs_fmt or fmt!r}, "
+            raise FormatError(f"{path}: a zarr folder whose attrs.format is {attrs_fmt or fmt!r}, "
                               f"not {CUBE_FORMAT!r} or {FIT_FORMAT!r} (expected {_EXPECTED})")
         raise FormatError(f"{path}: a folder with no manifest.json, params.zarr or zarr.json (expected {_EXPECTED})")
     fmt = _json_format(path)
