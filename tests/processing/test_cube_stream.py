@@ -52,6 +52,8 @@ def test_write_cube_and_tiles_agree(tmp_path):
     b = open_cube(tmp_path / "b.zarr")
     np.testing.assert_array_equal(a.data[...], b.data[...])
     np.testing.assert_array_equal(a.mask[...], b.mask[...])
+    # the same attributes, but each cube is its own: its creation id
+    assert a.attrs.pop("creation_id") != b.attrs.pop("creation_id")
     assert a.attrs == b.attrs
 
 
