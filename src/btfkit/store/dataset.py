@@ -450,6 +450,30 @@ def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: di
     return ds
 
 
+def _check_plan_and_rig(mpath: Path, manifest: dict) -> None:
+    """The parts of ``plan``, ``rig`` and ``saturated_pairs`` the dataset reads
+    (ids of cameras and lights) have the types it reads them as."""
+    def ids(where, items):
+        if not isinstance(items, list) or not all(isinstance(x, dict) and isinstance(x.get("id"), str) for x in items):
+            raise DataError(f"{mpath}: {where}: expected a list of objects with a string 'id'")
+
+    rig = manifest.get("rig") or {}
+    for key in ("cameras", "lights"):
+        if key in rig:
+            ids(f"rig.{key}", rig[key])
+    plan = manifest.get("plan")
+    if plan is not None and not isinstance(plan, dict):
+        raise DataError(f"{mpath}: plan: expected an object, got {type(plan).__name__}")
+    for key in ("cameras", "lights"):
+        value = (plan or {}).get(key, "all")
+        if value != "all" and not (isinstance(value, list) and all(isinstance(x, str) for x in value)):
+            raise DataError(f"{mpath}: plan.{key}: expected \"all\" or a list of ids")
+    sat = manifest.get("saturated_pairs", [])
+    if not isinstance(sat, list) or not all(
+            isinstance(e, dict) and isinstance(e.get("camera"), str) and isinstance(e.get("light"), str) for e in sat):
+        raise DataError(f"{mpath}: saturated_pairs: expected a list of objects with string 'camera' and 'light'")
+
+
 def open_dataset(path) -> Dataset:
     """Open a dataset folder and validate its manifest."""
     path = Path(path)
@@ -475,4 +499,5 @@ def open_dataset(path) -> Dataset:
         if key in manifest and not isinstance(manifest[key], kind):
             raise DataError(f"{mpath}: {key}: expected {'a string' if kind is str else 'a list' if kind is list else 'an object'}, "
                             f"got {type(manifest[key]).__name__}")
+    _check_plan_and_rig(mpath, manifest)
     return Dataset(path, manifest)

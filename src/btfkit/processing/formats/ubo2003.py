@@ -54,6 +54,11 @@ MAX_IMAGE_PIXELS = 4096 * 4096
 _JPEG_SUFFIXES = (".jpg", ".jpeg")
 
 
+def shown_name(name: str) -> str:
+    """``name`` as it can appear in a one-line message (control characters escaped)."""
+    return name if name.isprintable() else ascii(name)[1:-1]
+
+
 def parse_ubo2003_name(name: str) -> tuple[float, float, float, float]:
     """(θ_l, φ_l, θ_v, φ_v) in degrees from the end of a UBO2003 file name.
 
@@ -62,11 +67,11 @@ def parse_ubo2003_name(name: str) -> tuple[float, float, float, float]:
     """
     angles = parse_direction_name(name)
     if angles is None or PurePosixPath(name).suffix.lower() not in _JPEG_SUFFIXES:
-        raise FormatError(f"{name}: not a UBO2003 image name (expected it to end like 'tl015 pl060 tv000 pv000.jpg')")
+        raise FormatError(f"{shown_name(name)}: not a UBO2003 image name (expected it to end like 'tl015 pl060 tv000 pv000.jpg')")
     tl, pl, tv, pv = angles
     for label, v, hi in (("tl", tl, 90.0), ("pl", pl, 360.0), ("tv", tv, 90.0), ("pv", pv, 360.0)):
         if v > hi:
-            raise FormatError(f"{name}: angle {label}{v:g} is out of range (0–{hi:g}°)")
+            raise FormatError(f"{shown_name(name)}: angle {label}{v:g} is out of range (0–{hi:g}°)")
     return tl, pl % 360.0, tv, pv % 360.0
 
 
@@ -150,12 +155,12 @@ class _Source:
                 continue
             real = p.resolve()
             if root not in real.parents:
-                raise FormatError(f"{p}: links outside {self.path} (refused)")
+                raise FormatError(f"{shown_name(str(p))}: links outside {self.path} (refused)")
             try:
                 size = real.stat().st_size
             except OSError as e:
-                raise FormatError(f"{p}: unreadable ({e.strerror})") from None
-            out.append((str(p), p, size))
+                raise FormatError(f"{shown_name(str(p))}: unreadable ({e.strerror})") from None
+            out.append((shown_name(str(p)), p, size))
         return out
 
     def _zip_entries(self):
@@ -167,7 +172,7 @@ class _Source:
             parts = PurePosixPath(name.replace("\\", "/")).parts
             if name.startswith(("/", "\\")) or ".." in parts or re.match(r"^[A-Za-z]:", name):
                 raise FormatError(f"{self.path}: member {name!r} has an absolute or '..' path (refused)")
-            out.append((f"{self.path}:{name}", name, info.file_size))
+            out.append((shown_name(f"{self.path}:{name}"), name, info.file_size))
         return out
 
     def read(self, img: _Image) -> bytes:

@@ -121,7 +121,9 @@ class PacketStream:
         """(type, body) of the next non-Data packet, whole or not at all."""
         self._fill(HEADER.size, deadline)
         length, ptype = HEADER.unpack_from(self.buf)
-        if length < HEADER.size or length > MAX_CONTROL_PACKET and ptype != PacketType.DATA and ptype != PacketType.END_DATA:
+        # Data packets are read by read_header and read_chunks; one here is out of
+        # step, and it must not be buffered whole first (its length is 32 bits)
+        if length < HEADER.size or length > MAX_CONTROL_PACKET:
             raise PTPConnectionError(f"PTP/IP {self.what}: packet header says length {length} (type {ptype})")
         self._fill(length, deadline)
         self._take(HEADER.size)
