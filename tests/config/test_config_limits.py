@@ -98,3 +98,9 @@ def test_config_check_cli_refuses_huge_exposure(tmp_path, capsys):
     path.write_text('sample_id = "x"\n[exposure]\nmode = "fixed"\nbrackets_s = [1e30]\n')
     assert main(["config", "check", "--kind", "plan", str(path)]) != 0
     assert "exposure.brackets_s[0]" in capsys.readouterr().err
+
+
+def test_a_huge_wrong_value_is_shown_shortened():
+    with pytest.raises(ConfigError) as e:
+        parse_toml('sample_id = "x"\n[exposure]\nmode = "' + "z" * 100_000 + '"\n', SessionPlan, "plan.toml")
+    assert str(e.value).startswith("plan.toml: exposure.mode") and len(str(e.value)) < 400

@@ -40,7 +40,8 @@ def format_validation_error(source: str, err: ValidationError) -> str:
     if first["type"] not in ("missing",) and "input" in first:
         inp = first["input"]
         if not isinstance(inp, (dict, list)):
-            got = f" (got {inp!r})"
+            shown = repr(inp)
+            got = f" (got {shown if len(shown) <= 80 else shown[:77] + '...'})"
     more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
     return f"{source}: {_key_path(first['loc'])}: {msg}{got}{more}"
 
