@@ -419,6 +419,7 @@ def describe_session(path) -> dict:
         "rig": rig.get("name") if isinstance(rig.get("name"), str) else None,
         "frames": len(ds.frames),
         "bytes": int(sum(f.size for f in ds.frames)),
+        "captured": [min(times), max(times)] if (times := [f.captured_at for f in ds.frames if f.captured_at]) else None,
         "pairs": {"planned": len(planned), "done": len(done),
                   "missing": sorted(f"{c}/{l}" for c, l in planned if (c, l) not in done)[:20]},
         "cameras": finish(cams, "camera", "light"),
@@ -611,7 +612,7 @@ def _text_session(d: dict) -> str:
     lines = [f"session {d['path']}",
              f"  id             {d['session_id']} (sample {d['sample_id']}), rig {d['rig'] or '?'}, created {d['created']}",
              f"  frames         {d['frames']} ({_bytes(d['bytes'])}); (camera, light) pairs {p['done']} of "
-             f"{p['planned']} planned done"]
+             f"{p['planned']} planned done" + (f"; captured {d['captured'][0]} … {d['captured'][1]}" if d.get("captured") else "")]
     if p["missing"]:
         lines.append(f"  not done       {', '.join(p['missing'])}" + (" …" if p["planned"] - p["done"] > 20 else ""))
     j = d["journal"]
