@@ -251,7 +251,11 @@ def _fit(cube_path: Path, fit_path: Path, cfg: RunConfig, workers, scheduler, sa
                                  clusters=f.basis_clusters, tolerance=f.tolerance, budget=f.budget,
                                  holdout=f.holdout, seed=f.seed, mode=f.mode, workers=workers, scheduler=scheduler,
                                  progress=lambda stage, d, t: say(f"fit: {stage}", d, t))
-    return {"model": res.model, "representation": rep, "summary": res.attrs.get("summary", {})}
+    summary = dict(res.attrs.get("summary", {}))
+    tried = summary.pop("candidates", None)  # every size of every family: the fit's report.md lists them
+    if tried is not None:
+        summary["candidates_tried"] = len(tried)
+    return {"model": res.model, "representation": rep, "summary": summary}
 
 
 def _stage_fit(resume: bool, fit_path: Path) -> None:

@@ -34,6 +34,8 @@ from .store.atomic import atomic_write_text
 __all__ = ["tone_map", "png_bytes", "choose_pairs", "render_stage", "write_report"]
 
 _MAGENTA = np.array([200, 0, 200], np.uint8)
+#: above this fraction of saturated samples the report marks the count (as ``btfkit process`` warns)
+SATURATED_WARN_FRACTION = 0.001
 
 
 # --- images ------------------------------------------------------------------------------
@@ -100,11 +102,13 @@ def _deg(v) -> tuple[float, float]:
     return round(float(np.rad2deg(th)), 1), round(float(np.rad2deg(ph)) % 360.0, 1)
 
 
-def choose_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int) -> list[tuple[int, int]]:
+def choose_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int, held=None) -> list[tuple[int, int]]:
     """``n`` (view, light) pairs from the most specular (view nearest the
     light's mirror direction) to the least, evenly spread over the pairs
     sorted by that angle; pairs seen or lit within 10° of the horizon are
-    left out (their texels are mostly masked)."""
+    left out (their texels are mostly masked).  ``held`` (V, L) bool: the
+    pairs a fit held out; the most specular of them replaces the last pick
+    when none was picked (a held-out pair shows how the fit interpolates)."""
     if n <= 0:
         return []
     mirror = light_dirs * np.array([-1.0, -1.0, 1.0])
@@ -115,7 +119,12 @@ def choose_pairs(view_dirs: np.ndarray, light_dirs: np.ndarray, n: int) -> list[
         cand = [(float(-cosang[v, l]), v, l) for v in range(len(view_dirs)) for l in range(len(light_dirs))]
     cand.sort()
     picks = np.unique(np.round(np.linspace(0, len(cand) - 1, min(n, len(cand)))).astype(int))
-    return [(int(cand[i][1]), int(cand[i][2])) for i in picks]
+    out = [(int(cand[i][1]), int(cand[i][2])) for i in picks]
+    if held is not None and np.any(held) and not any(held[v, l] for v, l in out):
+        first = next(((int(v), int(l)) for _, v, l in cand if held[v, l]), None)
+        if first is not None:
+            out[-1] = first
+    return out
 
 
 def _pair_images(cube, fit_path: Path, pairs):
@@ -269,21 +278,27 @@ def render_stage(cube_path: Path, fit_path: Path, out: Path, rcfg, say) -> dict:
         from .geometry import mean_directions
 
         mv0, ml0 = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
-        pairs = choose_pairs(mv0, ml0, rcfg.pairs)
+        from .store.fit import read_fit
+
+        fs = read_fit(fit_path).attrs.get("summary") or {}
+        held = np.zeros((cube.n_views, cube.n_lights), bool)
+        held[list(fs.get("holdout_views") or []), :] = True
+        held[:, list(fs.get("holdout_lights") or [])] = True
+        pairs = choose_pairs(mv0, ml0, rcfg.pairs, held)
         meas, fitted, mask, mv, ml = _pair_images(cube, fit_path, pairs)
         vids = cube.attrs.get("view_ids") or [str(i) for i in range(cube.n_views)]
         lids = cube.attrs.get("light_ids") or [str(i) for i in range(cube.n_lights)]
         for i, (v, l) in enumerate(pairs):
             vdeg, ldeg = _deg(mv[v]), _deg(ml[l])
             title = (f"view {vids[v]} (θ {vdeg[0]:.0f}°, φ {vdeg[1]:.0f}°), light {lids[l]} "
-                     f"(θ {ldeg[0]:.0f}°, φ {ldeg[1]:.0f}°)")
+                     f"(θ {ldeg[0]:.0f}°, φ {ldeg[1]:.0f}°)" + (", held out of the fit" if held[v, l] else ""))
             png, rel = _pair_figure(meas[i], fitted[i], mask[i], title)
             name = f"pairs/pair_{i:02d}_v{v}_l{l}.png"
             (out / "pairs").mkdir(exist_ok=True)
             (out / name).write_bytes(png)
             pairs_info.append({"file": name, "view": vids[v], "light": lids[l], "view_deg": list(vdeg),
                                "light_deg": list(ldeg), "rel_rmse": None if rel != rel else rel,
-                               "valid_fraction": float(np.mean(mask[i] == 0))})
+                               "valid_fraction": float(np.mean(mask[i] == 0)), "held_out": bool(held[v, l])})
             done += 1
             say("render", done, total)
     info["pairs"] = pairs_info
@@ -420,16 +435,30 @@ def _inline_check(check: Path) -> str:
             f'<iframe title="calibration check" sandbox srcdoc="{html.escape(page, quote=True)}"></iframe>')
 
 
-def _calibration_section(calibration: Path, check: Path | None) -> str:
+def _calibration_section(calibration: Path, check: Path | None, session: Path) -> str:
     from .store.calibration import read_calibration
     from .store.dataset import sha256_file
 
+    try:
+        manifest = json.loads((session / "manifest.json").read_text())
+    except (OSError, ValueError):
+        manifest = {}
     cal = read_calibration(calibration)
     raw = json.loads(calibration.read_text())
-    rows = [("file", str(calibration)), ("sha256", _Raw(f"<code>{sha256_file(calibration)}</code>")),
-            ("source", cal.source), ("created", raw.get("created")),
-            ("sample grid", f"{cal.grid.rows} × {cal.grid.cols} texels of {cal.grid.pitch * 1e3:.3g} mm"),
-            ("lights", len(cal.lights))]
+    sha = sha256_file(calibration)
+    rows = [("file", str(calibration)), ("sha256", _Raw(f"<code>{sha}</code>")),
+            ("source", cal.source), ("created", raw.get("created"))]
+    copy = manifest.get("calibration") if isinstance(manifest.get("calibration"), dict) else None
+    if copy and Path(calibration).resolve() == (session / str(copy.get("file", ""))).resolve():
+        same = copy.get("sha256") == sha
+        rows += [("taken by the session", f"{copy.get('installed', '?')} from {copy.get('source_path', '?')}"
+                  + (f" ({copy['origin']})" if copy.get("origin") else "")),
+                 ("matches the copy taken", _Raw('<span class="ok">yes (sha256)</span>') if same else
+                  _Raw('<span class="bad">NO: the file changed since the session took it</span>'))]
+    elif copy:
+        rows.append(("the session's own", f"{copy.get('file')} (not used: another calibration was given)"))
+    rows += [("sample grid", f"{cal.grid.rows} × {cal.grid.cols} texels of {cal.grid.pitch * 1e3:.3g} mm"),
+             ("lights", len(cal.lights))]
     cam_rows = []
     for c in cal.cameras:
         K = c.camera.K
@@ -462,7 +491,7 @@ def _calibration_section(calibration: Path, check: Path | None) -> str:
     return "\n".join(parts)
 
 
-def _mask_section(cube, processed) -> str:
+def _mask_section(cube, processed, session: Path) -> str:
     from .store.cube import MASK_REASONS
 
     s = processed["mask_statistics"]
@@ -473,7 +502,10 @@ def _mask_section(cube, processed) -> str:
                "unsampled": "outside the measured directions (resampling)", "dark": "at the ADC floor in every bracket"}
     for name in MASK_REASONS.values():
         r = s["reasons"].get(name, {"count": 0, "fraction": 0.0})
-        rows.append((f"{name} ({meaning.get(name, '')})", f"{r['count']:,}", f"{100 * r['fraction']:.3f} %"))
+        frac = f"{100 * r['fraction']:.3f} %"
+        if name == "saturated" and r["fraction"] > SATURATED_WARN_FRACTION:  # highlights the fit cannot see
+            frac = _Raw(f'<span class="bad">{frac}</span>')
+        rows.append((f"{name} ({meaning.get(name, '')})", f"{r['count']:,}", frac))
     parts = ["<h2 id=cube>Cube and mask statistics</h2>",
              _kv([("cube", str(cube.path)), ("shape", f"{V} views × {L} lights × {R}×{C} texels × {CH} channels"),
                   ("working space", cube.attrs.get("working_space")),
@@ -481,6 +513,19 @@ def _mask_section(cube, processed) -> str:
              f"<p>{s['samples']:,} samples (view, light, texel); a sample masked for several reasons counts under "
              f"each.</p>",
              _table(["", "samples", "fraction"], rows, numeric=(1, 2))]
+    try:
+        saturated = json.loads((session / "manifest.json").read_text()).get("saturated_pairs") or []
+    except (OSError, ValueError):
+        saturated = []
+    if saturated:
+        top = sorted(saturated, key=lambda r: -float(r.get("fraction", 0)))[:12]
+        parts.append(f"<p>{len(saturated)} (camera, light) pair(s) stayed saturated after the capture's last "
+                     "bracket (the session's record; the most saturated first):</p>"
+                     + _table(["camera", "light", "saturated fraction of the sample region", "shortest exposure",
+                               "why no further bracket"],
+                              [(r.get("camera"), r.get("light"), f"{100 * float(r.get('fraction', 0)):.2f} %",
+                                f"{1e3 * float(r.get('shortest_s', 0)):.3g} ms", r.get("stop", "")) for r in top],
+                              numeric=(2, 3)))
     if processed.get("n_warnings"):
         parts.append(f"<p>{processed['n_warnings']} processing warning(s):</p><ul>"
                      + "".join(f"<li>{html.escape(w)}</li>" for w in processed["warnings"][:12]) + "</ul>")
@@ -516,6 +561,35 @@ def _fit_maps_png(fit) -> bytes:
     return _figure_png(fig)
 
 
+def _candidates_table(cands: list) -> str:
+    """The chosen representation and, per family, its best candidate at most
+    as large (what the choice weighed it against); the fit's report.md lists all."""
+    chosen = next((c for c in cands if c.get("chosen")), None)
+    limit = chosen.get("floats_per_texel", np.inf) if chosen else np.inf
+
+    def score(c):
+        v = c.get("rel_all")
+        return v if isinstance(v, (int, float)) and v == v else np.inf
+
+    best: dict = {}
+    for c in cands:
+        if c.get("floats_per_texel", np.inf) <= limit + 1e-9:
+            key = (c.get("family"), c.get("colour"), c.get("guide"))
+            if key not in best or score(c) < score(best[key]):
+                best[key] = c
+    rows = sorted(best.values(), key=lambda c: (not c.get("chosen"), c.get("floats_per_texel", 0)))
+    if chosen is not None and chosen not in rows:
+        rows.insert(0, chosen)
+    body = [(_Raw(f"<b>{html.escape(str(c.get('label', c.get('family'))))}</b>") if c.get("chosen")
+             else c.get("label", c.get("family")), _fmt(c.get("floats_per_texel", float("nan"))),
+             _fmt(c.get("rel_fit", float("nan"))), _fmt(c.get("rel_hold", float("nan"))),
+             _fmt(c.get("rel_all", float("nan"))), "chosen" if c.get("chosen") else "") for c in rows]
+    return (f"<p>{len(cands)} candidates tried (every one in the fit's report.md); the chosen one and each "
+            "family's best at most as large, by the error over every measured pair:</p>"
+            + _table(["representation", "floats per texel", "relative RMSE, fitted", "held out", "all pairs", ""],
+                     body, numeric=(1, 2, 3, 4)))
+
+
 def _fit_section(fit_path: Path, fitted: dict) -> str:
     from .store.fit import read_fit
 
@@ -533,12 +607,9 @@ def _fit_section(fit_path: Path, fitted: dict) -> str:
                      + _table(["model", "texels"], list(s["chosen_models"].items()), numeric=(1,)))
     if s.get("status"):
         parts.append(_table(["fit status", "texels"], list(s["status"].items()), numeric=(1,)))
-    cands = fit.attrs.get("candidates") or s.get("candidates")
+    cands = (fit.attrs.get("summary") or {}).get("candidates")
     if isinstance(cands, list) and cands and isinstance(cands[0], dict):
-        keys = [k for k in ("family", "colour", "ranks", "clusters", "lobes", "floats_per_texel", "rel_fit",
-                            "rel_hold", "score", "chosen") if any(k in c for c in cands)]
-        parts.append("<p>every candidate representation tried:</p>"
-                     + _table(keys, [[_fmt(c.get(k, "")) for k in keys] for c in cands[:40]]))
+        parts.append(_candidates_table(cands))
     parts.append(_img(_fit_maps_png(fit), "fit maps", "parameter maps and the fit's error per texel"))
     for name, caption in (("candidates.png", "size and error of every candidate"),
                           ("chosen_models.png", "chosen models"), ("residual.png", "residual singular values")):
@@ -558,7 +629,8 @@ def _renders_section(renders: Path, rendered: dict) -> str:
     for p in rendered.get("pairs", []):
         rel = p.get("rel_rmse")
         parts.append(_img((renders / p["file"]).read_bytes(), f"pair {p['view']} {p['light']}",
-                          f"view {p['view']}, light {p['light']}: relative RMSE "
+                          f"view {p['view']}, light {p['light']}{' (held out of the fit)' if p.get('held_out') else ''}: "
+                          "relative RMSE "
                           f"{_fmt(rel) if rel is not None else '—'}, valid texels {100 * p['valid_fraction']:.1f} %"))
     parts.append("<h2 id=renders>Renders</h2>")
     pv = rendered.get("preview")
@@ -598,8 +670,8 @@ def write_report(path: Path, *, session, calibration, check, cube, fit, renders,
 
     c = open_cube(cube)
     sections = [("session", lambda: _session_section(Path(session), say)),
-                ("calibration", lambda: _calibration_section(Path(calibration), check)),
-                ("cube", lambda: _mask_section(c, processed)),
+                ("calibration", lambda: _calibration_section(Path(calibration), check, Path(session))),
+                ("cube", lambda: _mask_section(c, processed, Path(session))),
                 ("fit", lambda: _fit_section(Path(fit), fitted)),
                 ("renders", lambda: _renders_section(Path(renders), rendered))]
     body = []
