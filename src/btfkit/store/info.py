@@ -261,14 +261,24 @@ def describe_cube(cube: BtfCube, *, progress=None) -> dict:
 
 # -- fits --------------------------------------------------------------------
 def _floats_per_texel(fit) -> float:
-    """Numbers stored per texel by the fit's representation (maps of errors
-    and model selection excluded; shared tables divided over the texels)."""
+    """Floats per texel as the representation choice counts them, for a fit
+    that did not record its own: coefficients (+ 1 cluster index) + lobe
+    parameters + the floats of every shared table H spread over the texels.
+    Lobes: ρ_d and ρ_s per channel, C (3) and n per lobe (ρ_d alone without
+    lobes; a hybrid's one grey ρ_s, C and n per lobe; none for a factorized
+    or local basis)."""
     p = fit.params
-    R, C = p.rho_d.shape[:2]
-    n = p.rho_d[0, 0].size + p.rho_s[0, 0].size + (np.asarray(p.lobe_c)[0, 0].size + np.asarray(p.lobe_n)[0, 0].size)
+    R, C, CH = p.rho_d.shape
+    K = p.n_lobes
+    model = fit.model
+    if model in ("factorized", "local"):
+        n = 0.0
+    elif model == "hybrid":
+        n = float(1 + 4 * K if K else 0)
+    else:
+        n = float(CH + (CH + 4 * K if K else 0))
     if fit.basis is not None:
-        n += sum(int(np.prod(s.shape[2:])) for s in fit.basis.s)
-        n += sum(int(h.size) for h in fit.basis.h) / max(R * C, 1)
+        n += fit.basis.floats_per_texel() + fit.basis.basis_floats() / max(R * C, 1)
     elif fit.residual_s is not None:
         n += int(np.prod(fit.residual_s.shape[2:])) + fit.residual_h.size / max(R * C, 1)
     return float(n)
@@ -307,7 +317,7 @@ def describe_fit(path) -> dict:
         "kind": "fit",
         "path": str(path),
         "model": fit.model,
-        "representation": summary.get("chosen", fit.model),
+        "representation": fit.attrs.get("representation") or summary.get("chosen") or fit.model,
         "mode": fit.attrs.get("mode"),
         "solver": fit.attrs.get("solver"),
         "criterion": fit.attrs.get("criterion"),
@@ -838,7 +848,9 @@ def _cube_sheet(cube: BtfCube, out, max_views, max_lights, thumb, progress) -> d
 def _fit_panels(fit) -> list[tuple[str, np.ndarray, str]]:
     """(title, image, how): RGB maps are tone mapped, scalar maps coloured."""
     p = fit.params
-    panels = [("ρ_d (diffuse)", np.asarray(p.rho_d), "rgb"), ("ρ_s (specular)", np.asarray(p.rho_s), "rgb")]
+    # a factorized or local fit stores zero lobes: no ρ maps to show
+    panels = [(t, a, "rgb") for t, a in (("ρ_d (diffuse)", np.asarray(p.rho_d)), ("ρ_s (specular)", np.asarray(p.rho_s)))
+              if np.any(a != 0)]
     lc, ln = np.asarray(p.lobe_c), np.asarray(p.lobe_n)
     for j in range(p.n_lobes):
         panels.append((f"lobe {j}: exponent n", ln[..., j], "log"))
