@@ -185,3 +185,20 @@ def test_detect_accepts_the_inner_zarr_of_a_fit(tmp_path):
     write_fit(tmp_path / "fit", FitResult(p, rng.random((2, 2)), rng.random((2, 2)), {"pitch_m": 1e-3, "cos_included": True}))
     assert detect(tmp_path / "fit" / "params.zarr") == ("fit", tmp_path / "fit")
     assert detect(tmp_path / "fit") == ("fit", tmp_path / "fit")
+
+
+def test_floats_per_texel_of_a_basis_fit_without_a_summary(tmp_path):
+    rng = np.random.default_rng(5)
+    Rr, Cc, k, Vv, Ll = 4, 4, 2, 4, 3
+    zero = LafortuneParams(np.zeros((Rr, Cc, 3)), np.zeros((Rr, Cc, 3)), np.zeros((Rr, Cc, 0, 3)), np.zeros((Rr, Cc, 0)))
+    d = rng.normal(size=(7, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.5
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    write_fit(tmp_path / "fit", FitResult(zero, np.zeros((Rr, Cc)), np.zeros((Rr, Cc)),
+                                          {"model": "factorized", "pitch_m": 1e-3, "cos_included": True},
+                                          residual_h=rng.normal(size=(k, Vv, Ll)), residual_s=rng.normal(size=(Rr, Cc, 3, k)),
+                                          view_dirs=d[:Vv], light_dirs=d[Vv:]))
+    f = describe(tmp_path / "fit")
+    # 3 channels × 2 coefficients per texel, no lobes, the table H (2 × 4 × 3) spread over 16 texels
+    assert f["floats_per_texel"] == pytest.approx(3 * k + k * Vv * Ll / (Rr * Cc))
+    assert f["basis"]["rank"] == k and f["residual_rank"] == k
