@@ -9,9 +9,10 @@ guards stop that:
 * every worker started through :func:`worker_context` watches the process
   that started it (the parent sentinel multiprocessing gives every child)
   and exits as soon as it is gone, however it died;
-* while a :func:`worker_context` is open in the main thread, SIGTERM and
-  SIGINT first stop its workers, then act as before (SIGTERM by default
-  becomes ``SystemExit(143)``, so ``with`` blocks clean up on the way out);
+* while a :func:`worker_context` or :func:`stop_on_signals` is open in the
+  main thread, SIGTERM and SIGINT first stop its workers, then act as
+  before (SIGTERM by default becomes ``SystemExit(143)``, so ``with``
+  blocks clean up on the way out: temporary folders are removed);
   :func:`process_pool` stops them too when its block ends by an exception,
   instead of waiting for the jobs still queued.
 """
@@ -29,7 +30,7 @@ import time
 import weakref
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers"]
+__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers", "stop_on_signals"]
 
 #: how often a worker checks that the process that started it is alive
 WATCH_INTERVAL_S = 0.5
@@ -112,7 +113,11 @@ def _on_signal(signum, frame):
 
 
 @contextlib.contextmanager
-def _signals_stop_workers():
+def stop_on_signals():
+    """While open in the main thread: SIGTERM and SIGINT first stop this
+    process's workers, then act as before (SIGTERM by default raises
+    ``SystemExit(143)``, so ``with`` blocks clean up on the way out).
+    Nests; elsewhere than in the main thread it does nothing."""
     global _depth
     main = threading.current_thread() is threading.main_thread()
     with _state:
@@ -144,7 +149,7 @@ def worker_context(env: dict | None = None):
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update({k: v for k, v in env.items() if saved[k] is None})
     try:
-        with _signals_stop_workers():
+        with stop_on_signals():
             yield _CONTEXT
     finally:
         for k, v in saved.items():

@@ -49,7 +49,7 @@ from ..progress import log
 from ..store.atomic import atomic_path, atomic_write_json, exclusive_lock
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
-from ..workers import process_pool, worker_context
+from ..workers import process_pool, stop_on_signals, worker_context
 from . import residual as res
 from .batched import n_direction_groups
 from .modes import fit_tile_samples
@@ -476,7 +476,7 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
         )
     out = Path(out_path)
     try:
-        with exclusive_lock(out, "fit"):
+        with exclusive_lock(out, "fit"), stop_on_signals():
             return _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):

@@ -55,7 +55,7 @@ from ..store.calibration import Calibration
 from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, ImageStaging,
                           create_cube)
 from ..store.dataset import Dataset, file_problem
-from ..workers import process_pool
+from ..workers import process_pool, stop_on_signals
 from .calframes import CalibrationFrames, load_calibration_frames
 from .colour import apply_colour_matrix, colour_transform_for
 from .hdr import merge_brackets
@@ -261,11 +261,14 @@ def _results(jobs, workers: int, scheduler=None):
 
 
 def _disk_full_is_one_line(build):
-    """A full disk (or a file-size limit) while building is the one-line error, not a traceback."""
+    """A full disk (or a file-size limit) while building is the one-line
+    error, not a traceback; SIGTERM ends the build as an exception does
+    (its temporary folder removed, its workers stopped)."""
     @functools.wraps(build)
     def wrapper(dataset, calibration, out_path, *args, **kwargs):
         try:
-            return build(dataset, calibration, out_path, *args, **kwargs)
+            with stop_on_signals():
+                return build(dataset, calibration, out_path, *args, **kwargs)
         except OSError as e:
             if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
                 raise DataError(f"{out_path}: cannot write the cube: {e.strerror} (nothing was written there; free "
