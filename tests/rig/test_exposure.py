@@ -121,6 +121,14 @@ def test_unreachable_target_lists_the_saturated_pairs(tmp_path):
     stats = mask_statistics(open_cube(tmp_path / "cube.zarr"))
     assert f"{100 * stats['reasons']['saturated']['fraction']:.3f} %" in p.stdout
     assert stats["reasons"]["saturated"]["fraction"] > 0.001
+    # a kill before the manifest caught up: the journal brings the saturated pair back on resume
+    m = json.loads((tmp_path / "s" / "manifest.json").read_text())
+    m["saturated_pairs"], m["pairs_done"] = [], []
+    (tmp_path / "s" / "manifest.json").write_text(json.dumps(m))
+    ds = open_dataset(tmp_path / "s")
+    assert ds.warnings() == []
+    ds.recover()
+    assert ds.warnings() == open_dataset(tmp_path / "s").warnings() and len(ds.warnings()) == 1
 
 
 def test_max_brackets_caps_and_says_so(tmp_path):
