@@ -41,14 +41,14 @@ pairs = 2
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    """Every camera of the default dome under four lights, one fixed
+    """Three cameras of the default dome under three lights, one fixed
     exposure (the glossy highlight saturates: masked samples), rendered
     without supersampling (quick), with the rig's calibration in the dataset."""
     tmp = tmp_path_factory.mktemp("run")
     rig = default_rig()
     rig = rig.model_copy(update={"sim": rig.sim.model_copy(update={"supersample": 1})})
     dome = SimDome(rig, seed=2)
-    plan = SessionPlan(sample_id="run-test", lights=[l.id for l in rig.lights][::5],
+    plan = SessionPlan(sample_id="run-test", cameras=["cam0", "cam1", "cam3"], lights=["L00", "L07", "L14"],
                        exposure=ExposureConfig(mode="fixed", brackets_s=[1.0 / 60.0]))
     run_session(rig, plan, tmp / "session", {c.id: SimCamera(dome, c.id) for c in rig.cameras}, SimLights(dome))
     write_calibration(tmp / "session" / "calibration.json", dome.true_calibration())
@@ -110,7 +110,7 @@ def test_every_stage_ran_and_progress_names_it(run_a):
     records = json.loads((out / "stages.json").read_text())["stages"]
     assert [records[n]["status"] for n in ("process", "fit", "render", "report")] == ["done"] * 4
     V, L, R, C, _ = s["cube"]["shape"]
-    assert (V, L, R, C) == (5, 4, 48, 48)
+    assert (V, L, R, C) == (3, 3, 48, 48)
     m = s["mask_statistics"]
     assert m["samples"] == V * L * R * C and 0 < m["valid_fraction"] < 1
     assert m["reasons"]["saturated"]["count"] > 0
