@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("process", help="build a BTF cube from a capture dataset")
     pr.add_argument("session", help="dataset folder")
     pr.add_argument("--out", required=True, help="cube folder (zarr)")
-    pr.add_argument("--calibration", default=None, help="calibration JSON (default: SESSION/calibration.json)")
+    pr.add_argument("--calibration", default=None,
+                    help="calibration JSON (default: SESSION/calibration.json, the rig's, copied at capture start)")
     pr.add_argument("--config", default=None, help="processing TOML")
     pr.add_argument("--workers", type=int, default=None)
 
@@ -101,8 +102,10 @@ def _cmd_capture(a) -> int:
             raise ConfigError(f"{a.plan}: no output folder: give --out or set 'output' in the plan")
         report = capture_session(load_rig(a.rig), plan, out, sim_faults=faults)
     ds = report.dataset
+    saturated = len(ds.saturated_pairs)
     print(f"{ds.path}: {report.status}: {report.pairs_done} of {report.pairs_total} (camera, light) pairs, "
-          f"{len(ds.frames)} frames; report in {ds.path / 'report.txt'}")
+          f"{len(ds.frames)} frames" + (f", {saturated} pair(s) left saturated" if saturated else "")
+          + f"; report in {ds.path / 'report.txt'}")
     # 0 complete; 3 incomplete (some pairs failed and were skipped) or stopped by the fault policy
     return 0 if report.complete else 3
 
