@@ -22,6 +22,7 @@ docs/ptp.md for what the client does about each.
 from __future__ import annotations
 
 import datetime
+import logging
 import queue
 import random
 import threading
@@ -33,6 +34,8 @@ from ..ptp.container import DatasetReader, DatasetWriter, DeviceInfo, DeviceProp
 from ..ptp.transport import Event
 from ...errors import DeviceError
 from .timing import TimingModel
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["PTPResponder", "Reply", "Faults", "ConnectionDropped", "STORAGE_ID"]
 
@@ -315,7 +318,11 @@ class PTPResponder:
         try:
             blob = bytes(self.render(exposure_s, iso))
         except BaseException as exc:  # a broken render must not kill the wire
+            # ...but it is said, as a camera whose write failed ends the capture with no object
             self.render_errors.append(exc)
+            _log.error("simulated camera %s: rendering the frame failed (%s: %s); the capture made no object",
+                       self.serial, type(exc).__name__, exc)
+            self.queue_event(EventCode.CAPTURE_COMPLETE, tid)
             return
         with self._lock:
             handle = self._next_handle
