@@ -147,7 +147,9 @@ def test_manifest_with_wrong_types_or_paths_is_one_line(dot_session, tmp_path, k
 
 
 @pytest.mark.parametrize("key, value", [("frames", {"a": 1}), ("frames", [17]), ("pairs_done", [[1, 2, 3]]),
-                                        ("session_id", 5), ("rig", [])])
+                                        ("session_id", 5), ("rig", []), ("rig", {"cameras": [{"serial": "x"}]}),
+                                        ("plan", {"cameras": [0, 1]}), ("plan", "all"),
+                                        ("saturated_pairs", [{"camera": ["cam0"], "light": "L00"}])])
 def test_manifest_top_level_types(dot_session, tmp_path, key, value):
     _, session = dot_session
     manifest = json.loads((session / "manifest.json").read_text())
