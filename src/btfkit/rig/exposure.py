@@ -22,7 +22,7 @@ import numpy as np
 
 from ..geometry import PinholeCamera, look_at
 
-__all__ = ["SHORTEST_EXPOSURE_S", "PairExposure", "next_brackets", "estimated_brackets", "sample_region",
+__all__ = ["SHORTEST_EXPOSURE_S", "PairExposure", "estimated_brackets", "sample_region",
            "region_saturated_fraction", "STOP_TARGET", "STOP_SHORTEST", "STOP_CAP", "STOP_FIXED"]
 
 SHORTEST_EXPOSURE_S = 1e-4  # PTP's ExposureTime unit: no PTP camera can be asked for less
@@ -47,11 +47,6 @@ class PairExposure:
     def as_dict(self) -> dict:
         return {"brackets": self.brackets, "shortest_s": self.shortest_s,
                 "saturated_fraction": self.saturated_fraction, "stop": self.stop}
-
-
-def next_brackets(base_s: float, step_stops: float, max_brackets: int) -> list[float]:
-    """Exposure times base, base/2^step, base/2^(2·step), … (longest first)."""
-    return [base_s / 2.0 ** (step_stops * k) for k in range(max_brackets)]
 
 
 def estimated_brackets(base_s: float, step_stops: float, max_brackets: int | None,

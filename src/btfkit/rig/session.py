@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import errno
+import json
 import shutil
 import threading
 import time
@@ -176,15 +177,14 @@ def install_calibration(ds: Dataset, rig: RigConfig, write_sim_truth: Callable[[
         origin = ("simulator ground truth: the rig names 'sim-truth'" if rig.calibration == SIM_TRUTH_CALIBRATION
                   else "simulator ground truth: the rig names no calibration")
     else:
-        record = {"file": None, "origin": "none: the rig names no calibration (process needs --calibration)",
-                  "installed": now}
+        why = ("the rig names 'sim-truth' and no simulator gave its truth" if rig.calibration == SIM_TRUTH_CALIBRATION
+               else "the rig names no calibration")
+        record = {"file": None, "origin": f"none: {why} (process needs --calibration)", "installed": now}
         ds.commit(calibration=record)
         return record
     data = source.read_bytes()
     atomic_write_bytes(ds.path / SESSION_CALIBRATION, data)
     try:
-        import json
-
         created = json.loads(data).get("created")
     except (ValueError, AttributeError):
         created = None
