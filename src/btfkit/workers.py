@@ -169,10 +169,9 @@ def process_pool(workers: int, env: dict | None = None):
         except BaseException:
             # the pool's own processes (the stdlib keeps them by pid); their jobs are abandoned
             procs = list((getattr(pool, "_processes", None) or {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 with contextlib.suppress(Exception):
                     p.terminate()
-            raise
+            raise  # the shutdown below then finds the pool broken: nothing left waits
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
