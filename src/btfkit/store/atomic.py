@@ -163,7 +163,10 @@ def _holder(lock: Path) -> str:
 def _acquire(lock: Path, folder: Path, what: str) -> int:
     """An fd holding the flock of ``lock`` (which still names that file)."""
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        except OSError as e:
+            raise DataError(f"{folder}: cannot create its lock file {lock} ({e.strerror})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -215,8 +218,9 @@ def exclusive_lock(path, what: str, *, log=None):
     try:
         info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what,
                 "command": " ".join(sys.argv) or sys.executable, "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        with contextlib.suppress(OSError):  # who holds it is for the message only: a full disk does not stop us
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         with _HELD_GUARD:
             _HELD[key] = [fd, 1, me]
         stale = stale_temporaries(path)
