@@ -34,20 +34,25 @@ def _dataset_seed(folder):
 _MANIFEST = None
 
 
-def _manifest_case(text: bytes, folder):
-    (folder / "manifest.json").write_bytes(text)
-    ds = open_dataset(folder)
+def _manifest_case(text: bytes, seed, folder):
+    import shutil
+
+    case = folder / "manifest-case"
+    shutil.rmtree(case, ignore_errors=True)
+    shutil.copytree(seed, case)
+    (case / "manifest.json").write_bytes(text)
+    ds = open_dataset(case)
     return len(ds.frames), ds.verify(), ds.pairs_done, [ds.frame_path(f) for f in ds.frames]
 
 
 @fuzz_settings(400)
 @given(st.data())
-def test_manifest_json(tmp_path_factory, data):
+def test_manifest_json(tmp_path_factory, fuzz_dir, data):
     global _MANIFEST
     if _MANIFEST is None:
         _MANIFEST = _dataset_seed(tmp_path_factory.mktemp("manifest"))
     folder, seed = _MANIFEST
-    run_case("manifest JSON", _manifest_case, data.draw(json_mutated(seed)), folder)
+    run_case("manifest JSON", _manifest_case, data.draw(json_mutated(seed)), folder, fuzz_dir)
 
 
 # ---------------------------------------------------------------- calibration
@@ -135,3 +140,42 @@ def _toml_case(text: bytes, kind: str, folder):
 def test_toml_configs(fuzz_dir, case):
     kind, text = case
     run_case("TOML configs", _toml_case, text, kind, fuzz_dir)
+
+
+# ---------------------------------------------------------------- journal (replayed by capture resume)
+
+
+@st.composite
+def journal_mutated(draw, lines: list[bytes]):
+    lines = list(lines)
+    k = draw(st.integers(0, len(lines) - 1))
+    if draw(st.booleans()):
+        lines[k] = draw(json_mutated(json.loads(lines[k])))
+    else:
+        lines[k] = draw(mutated(lines[k], max_ops=3)).replace(b"\n", b" ")
+    return b"\n".join(lines) + (b"\n" if draw(st.integers(0, 4)) else b"")
+
+
+def _journal_case(journal: bytes, seed, folder):
+    import shutil
+
+    case = folder / "journal-case"
+    shutil.rmtree(case, ignore_errors=True)
+    shutil.copytree(seed, case)
+    (case / "journal.jsonl").write_bytes(journal)
+    ds = open_dataset(case)
+    try:
+        return ds.recover(), len(ds.frames), ds.pairs_done
+    finally:
+        ds.close()
+
+
+@fuzz_settings(250)
+@given(st.data())
+def test_journal_lines(tmp_path_factory, fuzz_dir, data):
+    global _MANIFEST
+    if _MANIFEST is None:
+        _MANIFEST = _dataset_seed(tmp_path_factory.mktemp("manifest"))
+    folder, _ = _MANIFEST
+    lines = (folder / "journal.jsonl").read_bytes().splitlines()
+    run_case("journal lines", _journal_case, data.draw(journal_mutated(lines)), folder, fuzz_dir)

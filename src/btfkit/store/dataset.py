@@ -173,8 +173,8 @@ class Dataset:
         """Every frame, in the order first written."""
         return list(self._frames.values())
 
-    def _frame(self, i, f) -> Frame:
-        where = f"{self.path / 'manifest.json'}: frames[{i}]"
+    def _frame(self, i, f, where: str | None = None) -> Frame:
+        where = where or f"{self.path / 'manifest.json'}: frames[{i}]"
         if not isinstance(f, dict):
             raise DataError(f"{where}: expected an object, got {type(f).__name__}")
         if not _FRAME_FIELDS - {"captured_at"} <= f.keys():
@@ -371,14 +371,16 @@ class Dataset:
                     os.fsync(f.fileno())
             for n, line in enumerate(raw[:end].splitlines(), 1):
                 try:
-                    entries.append(json.loads(line))
-                except (json.JSONDecodeError, UnicodeDecodeError):
+                    e = json.loads(line)
+                except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
                     raise DataError(f"{jpath}: line {n} is not JSON (the journal is damaged)") from None
+                _check_journal_entry(jpath, n, e)
+                entries.append((n, e))
         with self._lock:
-            for e in entries:
+            for n, e in entries:
                 kind = e.get("event")
                 if kind == "frame":
-                    self._put(self._frame(0, {k: e[k] for k in _FRAME_FIELDS if k in e}))
+                    self._put(self._frame(0, {k: e[k] for k in _FRAME_FIELDS if k in e}, f"{jpath}: line {n}"))
                 elif kind == "pair_done":
                     self._pairs_done[(e["camera"], e["light"])] = int(e["brackets"])
                     if isinstance(e.get("saturated"), dict):
@@ -448,6 +450,20 @@ def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: di
     ds.commit()
     ds.journal("created", session_id=session_id)
     return ds
+
+
+def _check_journal_entry(jpath: Path, n: int, e) -> None:
+    """A journal line has the fields its event is replayed from, of their types."""
+    if not isinstance(e, dict):
+        raise DataError(f"{jpath}: line {n}: expected an object, got {type(e).__name__}")
+    if e.get("event") in ("pair_done", "pair_reset"):
+        for key in ("camera", "light"):
+            if not isinstance(e.get(key), str):
+                raise DataError(f"{jpath}: line {n}: {key}: expected a string, got {e.get(key)!r}"[:300])
+    if e.get("event") == "pair_done":
+        b = e.get("brackets")
+        if isinstance(b, bool) or not isinstance(b, int) or not 0 <= b < 1000:
+            raise DataError(f"{jpath}: line {n}: brackets: expected an integer 0 … 999, got {b!r}"[:300])
 
 
 def _check_plan_and_rig(mpath: Path, manifest: dict) -> None:
