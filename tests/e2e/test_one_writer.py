@@ -73,3 +73,57 @@ def test_two_capture_resumes_at_once_the_second_is_refused_and_nothing_is_taken_
     # each pair's frames were taken by one run: the refused run took none
     events = [json.loads(line) for line in (out / "journal.jsonl").read_text().splitlines() if line.strip()]
     assert sum(e.get("event") == "session_resume" for e in events) == 1
+
+
+_HOLDER = """
+import sys
+from btfkit.store.atomic import exclusive_lock
+with exclusive_lock(sys.argv[1], "cube"):
+    print("held", flush=True)
+    sys.stdin.read()
+"""
+
+
+def _small_cube(path, value):
+    import numpy as np
+
+    from btfkit.store.cube import write_cube
+
+    V, L, R, C = 2, 2, 4, 4
+    dirs = np.tile(np.float32([0, 0, 1]), (V, R, C, 1))
+    return write_cube(path, np.full((V, L, R, C, 3), value, np.float32), np.zeros((V, L, R, C), np.uint8), dirs,
+                      dirs.copy(), {"working_space": "sRGB", "cos_included": True}, tile=2)
+
+
+def test_a_second_cube_writer_is_refused_and_the_cube_is_untouched(tmp_path):
+    import numpy as np
+
+    from btfkit.store.atomic import LockedError
+    from btfkit.store.cube import open_cube
+
+    path = tmp_path / "cube.zarr"
+    first = _small_cube(path, 1.0)
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, str(path)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline() == b"held\n"
+        with pytest.raises(LockedError, match=rf"cube.zarr: is being written by pid {holder.pid} on .*\(cube, "):
+            _small_cube(path, 2.0)
+    finally:
+        holder.stdin.close()
+        holder.wait(10)
+    again = open_cube(path)
+    assert again.attrs["creation_id"] == first.attrs["creation_id"]
+    np.testing.assert_array_equal(np.asarray(again.data[...]), 1.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cube.zarr"]
+
+
+def test_temporaries_of_a_killed_build_are_removed_by_the_next_and_said(tmp_path, capsys):
+    path = tmp_path / "cube.zarr"
+    (tmp_path / ".cube.zarr.k1ll3d.tmp" / ".staging").mkdir(parents=True)  # what a SIGKILLed build leaves
+    (tmp_path / ".cube.zarr.k1ll3d.tmp" / ".staging" / "values.f32").write_bytes(b"\0" * 4096)
+    (tmp_path / ".other.zarr.x.tmp").mkdir()  # another output's: not ours to remove
+    _small_cube(path, 1.0)
+    err = capsys.readouterr().err
+    assert "removed 1 unfinished temporary item(s) of" in err and ".cube.zarr.k1ll3d.tmp" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.zarr.x.tmp", "cube.zarr"]
