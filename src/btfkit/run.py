@@ -50,7 +50,7 @@ STAGES = ("process", "fit", "render", "report")
 RUN_FORMAT = "btfkit-run"
 RUN_VERSION = 1
 #: bumped when a stage's code changes what it writes for the same inputs
-_STAGE_VERSIONS = {"process": 1, "fit": 1, "render": 1, "report": 1}
+_STAGE_VERSIONS = {"process": 1, "fit": 1, "render": 2, "report": 2}
 #: processing options that change how much memory it uses, not what it writes
 _NOT_IN_KEY = ("memory_bytes",)
 
@@ -295,11 +295,11 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
         raise DataError(f"{out}: exists and is not a folder")
     if out.exists() and any(p.name not in (".run.lock",) for p in out.iterdir()) and not (out / "stages.json").exists():
         raise DataError(f"{out}: exists and is not a btfkit run folder (no stages.json); refusing to write into it")
-    out.mkdir(parents=True, exist_ok=True)
     cal_path = session_calibration(session, calibration)
     from .store.calibration import read_calibration
 
     read_calibration(cal_path)  # a bad calibration stops the run before anything is written
+    out.mkdir(parents=True, exist_ok=True)
 
     client, own_client = scheduler, False
     if scheduler is not None and isinstance(scheduler, str):
