@@ -284,8 +284,8 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
     summary (also written to ``DIR/summary.json``).
     """
     t_start = time.perf_counter()
-    session = Path(session_dir)
-    out = Path(out_dir)
+    session = Path(session_dir).absolute()
+    out = Path(out_dir).absolute()  # the fit names its cube by path: the same wherever the run is started from
     cfg = load_run_config(config)
     workers = workers or cfg.workers
     say = progress or (lambda stage, done, total: None)
