@@ -208,7 +208,7 @@ def test_processing_and_fitting_through_kills_full_disks_corrupt_chunks_and_conc
     # the largest file each stage writes (processing: its staging file, the cube uncompressed)
     from btfkit.store.cube import open_cube
 
-    largest = {"process": 5 * int(np.prod(open_cube(work / "ref.zarr").shape)),
+    largest = {"process": 4 * int(np.prod(open_cube(work / "ref.zarr").shape)),  # float32 values
                "fit": max(p.stat().st_size for p in (work / "ref-fit").rglob("*") if p.is_file())}
     for r in range(RUNS):
         rng = random.Random(SEED * 7919 + r)
