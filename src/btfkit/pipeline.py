@@ -65,6 +65,7 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
     :class:`~btfkit.rig.sim.faults.FaultInjector`).
     """
     from .rig.connect import connect_rig
+    from .rig.sim.devices import start_simulator
     from .rig.session import plan_of_dataset, run_session
     from .rig.session_report import format_report, report_dict, write_session_report
     from .store.calibration import write_calibration
@@ -73,7 +74,8 @@ def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, res
     if resume:
         rig, plan = plan_of_dataset(open_dataset(out))
     with exclusive_lock(out, "capture session"), \
-            connect_rig(rig, wire=wire, seed=seed, dome=dome, link_options=link_options(plan), sim_faults=sim_faults) as links:
+            connect_rig(rig, wire=wire, seed=seed, dome=dome, link_options=link_options(plan), sim_faults=sim_faults,
+                        simulator=start_simulator) as links:
         def on_end(report):
             # also after a failure or Ctrl-C: the report says what there is and how to resume
             report.link_stats = {cid: link.stats for cid, link in links.cameras.items()}
@@ -118,6 +120,7 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
         return Verdict(False, f"reference calibration {reference} not found")
     from .calibration.check import check_rig
     from .rig.connect import connect_rig
+    from .rig.sim.devices import start_simulator
 
     out = Path(report_dir) if report_dir is not None else reference.parent / "checks"
     try:
@@ -126,7 +129,7 @@ def pre_session_check(rig: RigConfig, plan: SessionPlan, *, report_dir=None):
 
             result = check_rig(rig, reference, out_dir=out, dome=SimDome(rig))  # the simulator renders the board
         else:
-            with connect_rig(rig) as links:
+            with connect_rig(rig, simulator=start_simulator) as links:
                 result = check_rig(rig, reference, out_dir=out, links=links)
     except BtfkitError as exc:
         return Verdict(False, f"calibration check could not run: {exc}")

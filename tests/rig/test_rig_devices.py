@@ -13,6 +13,7 @@ import rawpy
 
 from btfkit.config import ExposureConfig, SessionPlan, default_rig
 from btfkit.rig.connect import connect_rig
+from btfkit.rig.sim.devices import start_simulator
 from btfkit.rig.inventory import list_rig, selftest
 from btfkit.rig.ptp.client import exposure_from_ptp, exposure_to_ptp
 from btfkit.rig.session import run_session
@@ -38,7 +39,7 @@ def raw_pixels(data: bytes) -> np.ndarray:
 def test_session_through_the_wires_gives_the_simulator_frames(tmp_path, wire):
     rig = small_rig()
     plan = SessionPlan(sample_id="wired", exposure=ExposureConfig(mode="fixed", brackets_s=[1 / 60, 1 / 250]))
-    with connect_rig(rig, wire=wire) as links:
+    with connect_rig(rig, wire=wire, simulator=start_simulator) as links:
         report = run_session(rig, plan, tmp_path / "s", links.cameras, links.lights)
         assert links.sim.controller.levels == {}  # all off after the session
     assert report.frames == 2 * 3 * 2
@@ -56,7 +57,7 @@ def test_session_through_the_wires_gives_the_simulator_frames(tmp_path, wire):
 
 def test_lights_of_the_controller_light_the_scene():
     rig = small_rig()
-    with connect_rig(rig, wire="ptpip") as links:
+    with connect_rig(rig, wire="ptpip", simulator=start_simulator) as links:
         cam = links.cameras[rig.cameras[0].id]
         links.lights.set_light(None)
         dark = raw_pixels(cam.capture(1 / 60, 100).data).astype(float)
@@ -78,7 +79,7 @@ def test_lights_of_the_controller_light_the_scene():
 @pytest.mark.parametrize("wire", WIRES)
 def test_rig_list_reports_every_device(wire):
     rig = small_rig()
-    rows = list_rig(rig, wire=wire)
+    rows = list_rig(rig, wire=wire, simulator=start_simulator)
     assert [r.kind for r in rows] == ["lights", "camera", "camera"]
     assert all(r.ok for r in rows)
     assert [r.serial for r in rows[1:]] == [c.serial for c in rig.cameras]
@@ -88,7 +89,7 @@ def test_rig_list_reports_every_device(wire):
 
 def test_selftest_passes_on_the_simulated_dome(tmp_path):
     rig = small_rig()
-    result = selftest(rig, out=tmp_path)
+    result = selftest(rig, out=tmp_path, simulator=start_simulator)
     assert result.passed, result.format()
     assert len(result.lines) == len(rig.lights) + len(rig.cameras)
     assert sorted(p.name for p in tmp_path.iterdir())[:2] == [f"{rig.cameras[0].id}_dark.dng", f"{rig.cameras[0].id}_lit_{rig.lights[0].id}.dng"]
@@ -106,7 +107,7 @@ def test_selftest_fails_a_dead_light(tmp_path, monkeypatch):
         self.dome.light_state = lambda: {}  # the controller switches, the LEDs stay dark
 
     monkeypatch.setattr(devices.SimDevices, "_start_lights", broken_lights)
-    result = selftest(rig)
+    result = selftest(rig, simulator=start_simulator)
     assert not result.passed
     failed = [d for d, ok, _ in result.lines if not ok]
     assert failed == [f"camera {c.id}" for c in rig.cameras]

@@ -279,7 +279,9 @@ def _cmd_check(a) -> int:
         from ..rig.connect import connect_rig
 
         read_calibration(a.reference)  # a bad reference fails before the rig is opened
-        with connect_rig(rig) as links:
+        from ..rig.sim.devices import start_simulator
+
+        with connect_rig(rig, simulator=start_simulator) as links:
             res = check_rig(rig, a.reference, out_dir=a.report, links=links)
     for line in res.lines():
         print(line)

@@ -80,7 +80,9 @@ def _cmd_list(a) -> int:
     from ..pipeline import load_rig
     from ..rig.inventory import format_rows, list_rig, scan_usb
 
-    rows = list_rig(load_rig(a.rig), wire=a.wire)
+    from ..rig.sim.devices import start_simulator
+
+    rows = list_rig(load_rig(a.rig), wire=a.wire, simulator=start_simulator)
     if a.usb:
         rows += scan_usb()
     print(format_rows(rows))
@@ -94,9 +96,11 @@ def _cmd_list(a) -> int:
 def _cmd_selftest(a) -> int:
     from ..pipeline import load_rig
     from ..rig.inventory import selftest
+    from ..rig.sim.devices import start_simulator
 
     rig = load_rig(a.rig)
     with _progress.progress("selftest", len(rig.lights) + len(rig.cameras)) as up:
-        result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up)
+        result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up,
+                          simulator=start_simulator)
     print(result.format())
     return 0 if result.passed else 1

@@ -2,10 +2,10 @@
 
 ``connect_rig(rig)`` reads the rig file's addresses: a camera with
 ``transport = "usb"`` is ``usb:SERIAL`` on the host's libusb, ``"ptpip"``
-is its ``address``, ``"sim"`` is a simulated camera started here
-(:class:`~btfkit.rig.sim.devices.SimDevices`, over the simulated USB bus
-or PTP/IP on loopback); a light controller on ``port = "sim"`` is the
-simulated one on a pty.  Whatever the wire, the session gets the same
+is its ``address``, ``"sim"`` is a simulated camera that the caller's
+simulator started (:func:`btfkit.rig.sim.devices.start_simulator`: over
+the simulated USB bus or PTP/IP on loopback); a light controller on
+``port = "sim"`` is the simulated one on a pty.  Whatever the wire, the session gets the same
 :class:`~btfkit.rig.camera_link.PTPCameraLink` and
 :class:`~btfkit.rig.lights.link.DomeLights`.
 """
@@ -89,28 +89,30 @@ def _light_controller(rig: RigConfig, sim):
 @contextlib.contextmanager
 def connect_rig(rig: RigConfig, *, wire: str | None = None, seed: int | None = None, dome=None,
                 cameras: bool = True, lights: bool = True, strict: bool = True,
-                link_options: dict | None = None, sim_faults: dict | None = None) -> Iterator[RigLinks]:
-    """Open every camera and the light controller of ``rig`` (simulated ones started here).
+                link_options: dict | None = None, sim_faults: dict | None = None,
+                simulator=None) -> Iterator[RigLinks]:
+    """Open every camera and the light controller of ``rig``.
 
     ``strict=False`` keeps going when a device does not open and lists it in
     ``problems`` (for ``rig list`` / ``rig selftest``); otherwise the first
-    failure raises.  ``sim_faults``: arguments of a
-    :class:`~btfkit.rig.sim.faults.FaultInjector` for the simulated devices
-    (a rehearsal of a bad day).  On leaving, the lights go all off and
+    failure raises.  A rig that names simulated devices (transport or port
+    ``"sim"``) needs ``simulator``, which starts them: a callable
+    ``(rig, *, wire, seed, dome, faults) -> (devices, fault injector or
+    None)``, :func:`btfkit.rig.sim.devices.start_simulator` — the simulator
+    is hardware, handed in by the command line, the demo and tests, never
+    reached from here.  ``sim_faults``: arguments of its fault injector (a
+    rehearsal of a bad day).  On leaving, the lights go all off and
     everything closes.
     """
-    sim = None
+    sim = injector = None
     if needs_sim(rig):
-        from .sim.devices import SimDevices
-
-        sim = SimDevices(rig, wire=wire, seed=seed, dome=dome).start()
+        if simulator is None:
+            names = [c.id for c in rig.cameras if c.transport == "sim"] or ["light controller"]
+            raise ConfigError(f"rig: {names[0]} is simulated (transport/port 'sim'): it needs the simulator "
+                              "(run it from the btfkit command line, or pass simulator=start_simulator)")
+        sim, injector = simulator(rig, wire=wire, seed=seed, dome=dome, faults=sim_faults)
     elif sim_faults:
         raise ConfigError("fault injection needs simulated devices (transport/port 'sim' in the rig file)")
-    injector = None
-    if sim is not None and sim_faults:
-        from .sim.faults import FaultInjector
-
-        injector = FaultInjector(sim, **sim_faults)
     links = RigLinks(rig, {}, None, None, sim, injector)
     try:
         if lights:

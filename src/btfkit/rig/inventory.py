@@ -58,10 +58,11 @@ def _camera_row(cid: str, link) -> DeviceRow:
     return DeviceRow("camera", cid, f"{info.manufacturer} {info.model}", info.serial_number, link.url, state)
 
 
-def list_rig(rig: RigConfig, *, wire: str | None = None) -> list[DeviceRow]:
-    """One row per device of ``rig``; devices that do not answer get ``ok=False`` and the reason."""
+def list_rig(rig: RigConfig, *, wire: str | None = None, simulator=None) -> list[DeviceRow]:
+    """One row per device of ``rig``; devices that do not answer get ``ok=False`` and the reason.
+    ``simulator``: starts simulated devices (:func:`btfkit.rig.connect.connect_rig`)."""
     rows: list[DeviceRow] = []
-    with connect_rig(rig, wire=wire, strict=False) as links:
+    with connect_rig(rig, wire=wire, strict=False, simulator=simulator) as links:
         ctl = links.controller
         if ctl is not None:
             ident = ctl.identity
@@ -126,13 +127,14 @@ def _frame_stats(data: bytes, folder: Path, name: str):
 
 
 def selftest(rig: RigConfig, *, wire: str | None = None, exposure_s: float = 1 / 60, iso: int = 100,
-             out: str | Path | None = None, progress=None) -> SelftestResult:
-    """Toggle every light and take a dark and a lit frame on every camera (see module doc)."""
+             out: str | Path | None = None, progress=None, simulator=None) -> SelftestResult:
+    """Toggle every light and take a dark and a lit frame on every camera (see module doc);
+    ``simulator`` as :func:`list_rig`'s."""
     result = SelftestResult()
     with tempfile.TemporaryDirectory(prefix="btfkit-selftest-") as tmp:
         folder = Path(out) if out is not None else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        with connect_rig(rig, wire=wire, strict=False) as links:
+        with connect_rig(rig, wire=wire, strict=False, simulator=simulator) as links:
             for problem in links.problems:
                 result.add(problem.split(":")[0], False, problem.split(":", 1)[1].strip())
             lights = links.lights

@@ -72,6 +72,7 @@ def test_session_on_dmx_lights(tmp_path):
     """The simulated dome with its lights on a DMX widget: the frames see the light the widget switched."""
     from btfkit.config import ExposureConfig, SessionPlan, default_rig
     from btfkit.rig.connect import connect_rig
+    from btfkit.rig.sim.devices import start_simulator
     from btfkit.rig.session import run_session
 
     rig = default_rig()
@@ -80,7 +81,7 @@ def test_session_on_dmx_lights(tmp_path):
         "light_controller": rig.light_controller.model_copy(update={"protocol": "enttec-dmx-pro"}),
     })
     plan = SessionPlan(sample_id="dmx", exposure=ExposureConfig(mode="fixed", brackets_s=[1 / 60]))
-    with connect_rig(rig, wire="ptpip") as links:
+    with connect_rig(rig, wire="ptpip", simulator=start_simulator) as links:
         assert links.controller.identity.model == "ENTTEC DMX USB Pro"
         report = run_session(rig, plan, tmp_path / "s", links.cameras, links.lights)
         assert links.sim.controller.levels == {}

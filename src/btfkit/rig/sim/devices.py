@@ -23,7 +23,7 @@ from .dome import SimDome
 from .light_controller import SimLightController
 from .ptp_responder import PTPResponder
 
-__all__ = ["SimDevices", "WIRES", "LIGHT_CONTROLLER_SERIAL", "DMX_WIDGET_SERIAL"]
+__all__ = ["SimDevices", "start_simulator", "WIRES", "LIGHT_CONTROLLER_SERIAL", "DMX_WIDGET_SERIAL"]
 
 WIRES = ("usb", "ptpip")
 LIGHT_CONTROLLER_SERIAL = "SIM-LC-0001"
@@ -147,6 +147,24 @@ class SimDevices:
     def light_candidates(self) -> str:
         """A glob that finds the controller again after it re-enumerates (like /dev/ttyUSB*)."""
         return self.light_glob
+
+
+def start_simulator(rig: RigConfig, *, wire: str | None = None, seed: int | None = None, dome=None,
+                    faults: dict | None = None):
+    """The simulated devices of ``rig`` started on their wires, and a
+    :class:`~.faults.FaultInjector` with ``faults`` (its keyword arguments)
+    or None: the ``simulator`` that :func:`btfkit.rig.connect.connect_rig`
+    takes."""
+    sim = SimDevices(rig, wire=wire, seed=seed, dome=dome).start()
+    if not faults:
+        return sim, None
+    from .faults import FaultInjector
+
+    try:
+        return sim, FaultInjector(sim, **faults)
+    except BaseException:
+        sim.stop()
+        raise
 
 
 def timing_from_rig(rig: RigConfig):
