@@ -11,10 +11,12 @@ subprocesses, each timed by its wall clock:
   statistics, the measured-vs-fitted pairs and the HTML report);
 * ``btfkit run`` again on the finished folder (every stage up to date).
 
-The table gives the wall times and two ratios: run ÷ the separate
-commands' sum (target ≤ 1.1×) and rerun ÷ run (target < 0.1×).  Each
+The table gives wall and CPU times (the command and every process it
+starts) and two ratios: run ÷ the separate commands' sum (target ≤ 1.1×)
+and rerun ÷ run (target < 0.1×).  On a machine shared with other work the
+wall time follows the others' load; the CPU time much less.  Each
 measurement is repeated ``--repeats`` times, the order alternating, and
-the median is shown.
+the median is shown, with each repeat's wall-time ratio.
 
     python benchmarks/bench_run.py              # 10 lights, 48² texels (about 2 minutes on 2 cores)
     python benchmarks/bench_run.py --smoke      # 2 lights, no supersampling (seconds)
@@ -23,6 +25,7 @@ the median is shown.
 from __future__ import annotations
 
 import argparse
+import resource
 import shutil
 import statistics
 import subprocess
@@ -52,13 +55,16 @@ def capture(folder: Path, n_lights: int, supersample: int) -> Path:
     return session
 
 
-def timed(argv) -> float:
+def timed(argv) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the command and every process it started)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(argv, capture_output=True, text=True)
     dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed:\n{p.stderr[-3000:]}")
-    return dt
+    return dt, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def separate(session: Path, out: Path, a) -> dict:
@@ -124,19 +130,26 @@ def main(argv=None) -> int:
                     rows["run"].append(timed(argv))
                     rows["rerun"].append(timed(argv))
     med = statistics.median
-    stages = {k: med(r[k] for r in rows["separate"]) for k in rows["separate"][0]}
-    total = med(sum(r.values()) for r in rows["separate"])
-    run, rerun = med(rows["run"]), med(rows["rerun"])
+
+    def both(values):  # [(wall, cpu)] → (median wall, median cpu)
+        return med(v[0] for v in values), med(v[1] for v in values)
+
+    stages = {k: both([r[k] for r in rows["separate"]]) for k in rows["separate"][0]}
+    sums = [(sum(v[0] for v in r.values()), sum(v[1] for v in r.values())) for r in rows["separate"]]
+    total, run, rerun = both(sums), both(rows["run"]), both(rows["rerun"])
+    ratios = [r[0] / s_[0] for r, s_ in zip(rows["run"], sums)]
     print(f"btfkit run vs separate commands: 5 cameras × {a.lights} lights, 48×48 texels, fit mode {a.mode}, "
           f"{a.workers} workers, renders {a.size}², {a.frames} turntable frames; median of {a.repeats}")
-    print(f"{'what':<44} {'wall s':>8} {'ratio':>8}")
-    print("-" * 62)
-    for k, v in stages.items():
-        print(f"  btfkit {k:<36} {v:>8.2f}")
-    print(f"{'separate commands, sum':<44} {total:>8.2f} {1.0:>8.2f}")
-    print(f"{'btfkit run (+ mask statistics, pairs, report)':<44} {run:>8.2f} {run / total:>8.2f}   target ≤ 1.1")
-    print(f"{'btfkit run again (every stage up to date)':<44} {rerun:>8.2f} {rerun / run:>8.3f}   of the run, "
-          f"target < 0.1")
+    print(f"{'what':<46} {'wall s':>7} {'ratio':>6} {'CPU s':>7} {'ratio':>6}")
+    print("-" * 76)
+    for k, (w, c) in stages.items():
+        print(f"  btfkit {k:<38} {w:>7.2f} {'':>6} {c:>7.2f}")
+    print(f"{'separate commands, sum':<46} {total[0]:>7.2f} {1.0:>6.2f} {total[1]:>7.2f} {1.0:>6.2f}")
+    print(f"{'btfkit run (+ mask statistics, pairs, report)':<46} {run[0]:>7.2f} {run[0] / total[0]:>6.2f} "
+          f"{run[1]:>7.2f} {run[1] / total[1]:>6.2f}   target ≤ 1.1")
+    print(f"{'btfkit run again (every stage up to date)':<46} {rerun[0]:>7.2f} {rerun[0] / run[0]:>6.3f} "
+          f"{rerun[1]:>7.2f} {rerun[1] / run[1]:>6.3f}   of the run, target < 0.1")
+    print(f"wall-time ratio of each repeat (run ÷ separate): {', '.join(f'{r:.2f}' for r in ratios)}")
     return 0
 
 

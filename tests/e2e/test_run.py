@@ -190,7 +190,10 @@ def killed_at_random(session, run_a, tmp_path_factory):
     """A run SIGKILLed at a seeded random moment of its first run's span, then run again."""
     sess, cfg = session
     out = tmp_path_factory.mktemp("killed") / "out"
-    span = run_a[1]["seconds"] + 1.0  # the subprocess also starts an interpreter
+    # the command's span: its start-up (timed on the finished reference, where it does nothing else) + the work
+    t0 = time.monotonic()
+    subprocess.run(_argv(sess, run_a[0], cfg), check=True, capture_output=True, timeout=300)
+    span = time.monotonic() - t0 + run_a[1]["seconds"]
     delay = random.Random(14).uniform(0.1, 0.9) * span
     killed = _kill_at(_argv(sess, out, cfg), out, delay=delay)
     after_kill = json.loads((out / "stages.json").read_text())["stages"] if (out / "stages.json").exists() else {}
