@@ -76,3 +76,29 @@ def test_corrupt_dng_in_dataset(tmp_path):
     assert not (tmp_path / "c.zarr").exists()
     p = run("dataset", "verify", str(tmp_path / "s"))
     assert p.returncode == 1 and "L00_b0.dng" in p.stdout
+
+
+def test_version_and_output_options_anywhere(tmp_path):
+    """--version prints the package's version; --quiet, -v and --log-level
+    are accepted before and after the command (and after a group's action),
+    and a bad level is a usage error."""
+    import btfkit
+    from btfkit.cli.main import build_parser
+
+    p = run("--version")
+    assert p.returncode == 0 and p.stdout.strip() == f"btfkit {btfkit.__version__}"
+    parser = build_parser()
+    a = parser.parse_args(["config", "check", "x.toml", "--quiet"])
+    assert a.quiet is True and a.verbose == 0 and a.log_level is None
+    a = parser.parse_args(["--quiet", "config", "check", "x.toml"])
+    assert a.quiet is True  # the top-level value is not reset by the subcommand's copy
+    a = parser.parse_args(["dataset", "verify", "S", "-v", "--log-level", "debug"])
+    assert a.verbose == 1 and a.log_level == "debug"
+    bad = run("dataset", "verify", str(tmp_path), "--log-level", "loud")
+    assert bad.returncode == 2 and "invalid choice" in bad.stderr
+    rig = tmp_path / "r.toml"
+    from importlib import resources
+
+    rig.write_text(resources.files("btfkit.config").joinpath("default_rig.toml").read_text())
+    q = run("config", "check", str(rig), "--quiet")
+    assert q.returncode == 0 and q.stderr == ""

@@ -12,9 +12,58 @@ from .. import progress as _progress
 __all__ = ["main", "build_parser"]
 
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def _add_output_options(parser: argparse.ArgumentParser, top: bool) -> None:
+    """--quiet, -v/--verbose and --log-level, accepted before or after the
+    command (a subcommand's copy leaves the value of the one before it
+    alone unless given)."""
+    have = {o for a in parser._actions for o in a.option_strings}
+    default = (lambda v: v) if top else (lambda v: argparse.SUPPRESS)
+    if "--quiet" not in have:
+        parser.add_argument("-q", "--quiet", action="store_true", default=default(False),
+                            help="no progress or log lines (errors still go to stderr)")
+    if "--verbose" not in have:
+        parser.add_argument("-v", "--verbose", action="count", default=default(0),
+                            help="more log lines: -v the devices' and libraries' INFO lines, -vv DEBUG")
+    if "--log-level" not in have:
+        parser.add_argument("--log-level", choices=LOG_LEVELS, default=default(None),
+                            help="level of the log lines of btfkit and its libraries (default warning)")
+
+
+def _add_everywhere(parser: argparse.ArgumentParser) -> None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _add_output_options(sub, top=False)
+                _add_everywhere(sub)
+
+
+def configure_logging(quiet: bool = False, verbose: int = 0, level: str | None = None) -> int:
+    """The level of Python's log lines (btfkit's device modules, dask,
+    distributed, …): ``level`` if given, else ERROR with ``quiet``, INFO with
+    -v, DEBUG with -vv, WARNING otherwise.  Returns the level."""
+    import logging
+
+    if level is not None:
+        lvl = getattr(logging, level.upper())
+    elif quiet:
+        lvl = logging.ERROR
+    else:
+        lvl = {0: logging.WARNING, 1: logging.INFO}.get(verbose, logging.DEBUG)
+    logging.basicConfig(level=lvl, format="%(name)s: %(levelname)s: %(message)s", stream=sys.stderr, force=True)
+    for name in ("distributed", "dask", "tornado", "asyncio", "fsspec", "numcodecs", "zarr", "matplotlib", "PIL"):
+        logging.getLogger(name).setLevel(lvl)  # libraries that set their own levels follow ours
+    return lvl
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
     p = argparse.ArgumentParser(prog="btfkit", description="Run a BTF measurement lab end to end.")
-    p.add_argument("--quiet", action="store_true", help="no progress or log lines")
+    p.add_argument("--version", action="version", version=f"btfkit {__version__}")
+    _add_output_options(p, top=True)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="simulate a dome session, process, fit and render it")
@@ -60,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name in _GROUP_MODULES:
         importlib.import_module(f"{__package__}.{name}").register(sub)
+    _add_everywhere(p)
     return p
 
 
@@ -183,6 +233,7 @@ _COMMANDS = {
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _progress.set_quiet(args.quiet)
+    configure_logging(args.quiet, args.verbose, args.log_level)
     try:
         run = getattr(args, "run", None) or _COMMANDS[args.command]
         return run(args)
