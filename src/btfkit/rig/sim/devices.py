@@ -13,6 +13,7 @@ a real dome: PTP framing, the light protocol, serial ports, timeouts.
 from __future__ import annotations
 
 import tempfile
+import time
 from functools import partial
 from pathlib import Path
 
@@ -72,8 +73,9 @@ class SimDevices:
         self.servers.clear()
         if self.backend is not None and hasattr(self.backend, "close"):
             self.backend.close()
+        deadline = time.monotonic() + 1.0  # one second for all cameras' exposures in progress, not one each
         for responder in self.responders.values():
-            responder.wait_idle(1.0)
+            responder.wait_idle(max(0.0, deadline - time.monotonic()))
         if self.controller is not None:
             self.controller.stop()
             self.controller = None
