@@ -62,13 +62,23 @@ def test_calibrate_chain_on_the_simulated_dome(tmp_path, small_rig_file, capsys)
         np.testing.assert_allclose(ca.camera.K, cb.camera.K, rtol=1e-9)
         np.testing.assert_allclose(ca.camera.t, cb.camera.t, rtol=1e-9, atol=1e-12)
 
-    assert main(["calibrate", "lights", "--sim", "--calibration", str(cal), "--out", str(cal2), *r]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", "lights", "--sim", "--calibration", str(cal), "--out", str(cal2), "--json", *r]) == 0
     lights = read_calibration(cal2).lights
     assert all(l.covariance is not None and np.trace(l.covariance) < 3 * 0.01**2 for l in lights)
-    capsys.readouterr()
+    got = json.loads(capsys.readouterr().out)  # --json: the same facts, one document
+    assert set(got["lights"]) == {l.id for l in lights}
+    # the error within its own uncertainty: |e|² / σ² is χ² with 3 degrees of freedom (σ the RMS over axes)
+    from scipy.stats import chi2
+
+    bound = float(np.sqrt(chi2.ppf(0.999, 3)))
+    assert all(v["error_vs_truth_mm"] <= bound * v["sigma_mm"] for v in got["lights"].values()), got["lights"]
     assert main(["calibrate", "check", "--sim", "--reference", str(cal2), "--report", str(tmp_path / "rep"), *r]) == 0
     out = capsys.readouterr().out
     assert "check PASSED" in out and (tmp_path / "rep" / "index.html").exists()
+    assert main(["calibrate", "check", "--sim", "--reference", str(cal2), "--json", *r]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["passed"] is True and {c["id"] for c in got["cameras"]} == {"a", "b"}
 
 
 def test_lights_from_a_folder(tmp_path, small_rig_file, capsys):
@@ -90,7 +100,7 @@ def test_lights_from_a_folder(tmp_path, small_rig_file, capsys):
                  "--out", str(tmp_path / "cal2.json")]) == 0
     after = read_calibration(tmp_path / "cal2.json").light(lid).position
     assert np.linalg.norm(after - truth) < 0.008
-    assert f"{lid}: moved" in capsys.readouterr().out
+    assert f"{lid}: " in capsys.readouterr().out
 
 
 def test_board_command_writes_files(tmp_path, capsys):

@@ -7,6 +7,8 @@ calibration, report) and prints a short summary.
 
 from __future__ import annotations
 
+from .output import add_json, emit
+
 __all__ = ["register"]
 
 
@@ -17,7 +19,8 @@ def register(sub) -> None:
     b = cs.add_parser("board", help="write the rig's ChArUco board as PNG and PDF at exact scale")
     b.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     b.add_argument("--out", required=True, help="output path without extension")
-    b.add_argument("--dpi", type=int, default=600)
+    b.add_argument("--dpi", type=int, default=600, help="resolution of the PNG (default 600)")
+    add_json(b, "the files written and the board's size")
     b.set_defaults(run=_cmd_board)
 
     i = cs.add_parser("intrinsics", help="calibrate a camera from board images (or --sim) into an intrinsics file")
@@ -26,9 +29,11 @@ def register(sub) -> None:
     i.add_argument("--out", required=True, help="intrinsics JSON; an existing file keeps its other cameras")
     i.add_argument("--sim", action="store_true", help="render board views on the simulated dome instead")
     i.add_argument("--views", type=int, default=8, help="with --sim: board views per camera")
-    i.add_argument("--seed", type=int, default=0)
-    i.add_argument("--rig", default=None)
-    i.add_argument("--model", default="auto")
+    i.add_argument("--seed", type=int, default=0, help="with --sim: seed of the views and their noise")
+    i.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    i.add_argument("--model", default="auto", help="lens model: auto (chosen by held-out views), pinhole, "
+                                                   "radial, rational …; see docs/calibration.md")
+    add_json(i, "each camera's intrinsics record")
     i.set_defaults(run=_cmd_intrinsics)
 
     d = cs.add_parser("dome", help="camera poses in the dome frame from board frames on the holder")
@@ -37,31 +42,40 @@ def register(sub) -> None:
     d.add_argument("--out", required=True, help="calibration JSON")
     d.add_argument("--sim", action="store_true", help="render the frames on the simulated dome instead")
     d.add_argument("--views", type=int, default=8, help="with --sim and no intrinsics: board views per camera")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--rig", default=None)
+    d.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames and their noise")
+    d.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    add_json(d, "each camera's pose fit and its uncertainty")
     d.set_defaults(run=_cmd_dome)
 
     l = cs.add_parser("lights", help="refine light positions from mirror-sphere highlights")
     l.add_argument("folder", nargs="?", help="FOLDER/<light>/<camera>.<ext>")
     l.add_argument("--calibration", required=True, help="calibration JSON whose lights are refined")
     l.add_argument("--out", required=True, help="calibration JSON written with the refined lights")
-    l.add_argument("--sphere-radius-m", type=float, default=0.012)
+    l.add_argument("--sphere-radius-m", type=float, default=0.012, help="mirror sphere radius, metres (default 0.012)")
     l.add_argument("--sphere-centre-m", type=_vec3, default=None, help="X,Y,Z (default: resting on the sample centre)")
     l.add_argument("--prior-sigma-m", type=float, default=0.01, help="1-σ of the calibration's positions")
     l.add_argument("--pixel-sigma", type=float, default=0.1, help="1-σ of a highlight centroid, pixels")
     l.add_argument("--sim", action="store_true", help="render the sphere on the simulated dome instead")
     l.add_argument("--lights", default=None, help="with --sim: comma-separated light ids (default: all)")
-    l.add_argument("--seed", type=int, default=0)
-    l.add_argument("--rig", default=None)
+    l.add_argument("--seed", type=int, default=0, help="with --sim: seed of the highlights' noise")
+    l.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    add_json(l, "each light's refined position and its uncertainty")
     l.set_defaults(run=_cmd_lights)
 
     k = cs.add_parser("check", help="compare a reference calibration with the rig now; exit 0 only on pass")
     k.add_argument("--reference", required=True, help="calibration JSON")
     k.add_argument("images", nargs="*", help="CAMERA=IMAGE pairs, one per camera (default: capture on the rig)")
     k.add_argument("--sim", action="store_true", help="render the board on the simulated dome instead")
-    k.add_argument("--rig", default=None)
+    k.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     k.add_argument("--report", default=None, help="folder for the HTML report")
+    add_json(k, "the verdict and every camera's figures")
     k.set_defaults(run=_cmd_check)
+
+
+def _log(msg: str) -> None:
+    from ..progress import log
+
+    log(msg)
 
 
 def _vec3(text: str):
@@ -98,7 +112,8 @@ def _cmd_board(a) -> int:
     rig = _rig(a.rig)
     png = write_board_png(a.out + ".png", rig.board, dpi=a.dpi)
     pdf = write_board_pdf(a.out + ".pdf", rig.board)
-    print(f"wrote {png} ({a.dpi} dpi) and {pdf}: print at 100 %")
+    emit(a, {"png": png, "pdf": pdf, "dpi": a.dpi, "board": rig.board.model_dump()},
+         f"wrote {png} ({a.dpi} dpi) and {pdf}: print at 100 %")
     return 0
 
 
@@ -133,14 +148,14 @@ def _cmd_intrinsics(a) -> int:
         dets = [detect_board(read_grey(p), rig.board, source=str(p)) for p in a.images]
         for d in dets:
             if not d.ok:
-                print(f"skipped {d.message}")
+                (_log if a.json else print)(f"skipped {d.message}")
         cid = a.camera or "camera"
         results[cid] = calibrate_intrinsics(dets, model=a.model, name=cid)
     keep = [c for c in read_intrinsics(a.out) if c.id not in results] if Path(a.out).exists() else []
-    write_intrinsics(a.out, keep + [intrinsics_record(r, cid) for cid, r in results.items()])
-    for cid, r in results.items():
-        print(_intrinsics_line(cid, r))
-    print(f"wrote {a.out}")
+    records = [intrinsics_record(r, cid) for cid, r in results.items()]
+    write_intrinsics(a.out, keep + records)
+    emit(a, {"out": a.out, "cameras": records},
+         "\n".join([_intrinsics_line(cid, r) for cid, r in results.items()] + [f"wrote {a.out}"]))
     return 0
 
 
@@ -174,7 +189,7 @@ def _cmd_dome(a) -> int:
             if cid not in intr:
                 intr[cid] = intrinsics_from_images(intrinsics_views(dome, rig.board, cid, a.views, seed=a.seed),
                                                    rig.board, name=cid)
-                print(_intrinsics_line(cid, intr[cid]))
+                (_log if a.json else print)(_intrinsics_line(cid, intr[cid]))
         dets = dome_detections(dome_board_views(dome, rig.board, seed=a.seed), rig.board, intr)
     else:
         if not a.folder:
@@ -185,7 +200,7 @@ def _cmd_dome(a) -> int:
     for per in dets.values():
         for d in per.values():
             if not d.ok:
-                print(f"skipped {d.message}")
+                (_log if a.json else print)(f"skipped {d.message}")
     res = calibrate_dome(dets, intr, rig.board, grid)
     serials = {c.id: c.serial for c in rig.cameras}
     cal = calibration_from_results(res, grid, nominal_lights(rig), serials=serials,
@@ -193,16 +208,21 @@ def _cmd_dome(a) -> int:
                                    source="btfkit calibrate dome" + (" --sim" if a.sim else ""))
     write_calibration(a.out, cal)
     pts = texel_grid_points(grid)
+    lines, rows = [], {}
     for cid, r in res.cameras.items():
+        rows[cid] = {"frames": r.n_frames, "rms_px": r.rms_px, "texel_sigma_max_px": r.projection_sigma_max_px,
+                     "centre_sigma_mm": r.centre_sigma_mm, "rotation_sigma_deg": r.rotation_sigma_deg}
         line = (f"{cid}: {r.n_frames} frames, RMS {r.rms_px:.3f} px, texel grid 1σ {r.projection_sigma_max_px:.3f} px max, "
                 f"centre 1σ {r.centre_sigma_mm:.3f} mm, orientation 1σ {r.rotation_sigma_deg:.4f}°")
         if dome is not None:
             import numpy as np
 
             err = np.linalg.norm(r.camera.project(pts) - dome.cameras[cid].project(pts), axis=1).max()
+            rows[cid]["texel_error_vs_truth_px"] = float(err)
             line += f", texel error vs truth {err:.3f} px"
-        print(line)
-    print(f"wrote {a.out} (lights: the rig's nominal positions; refine them with `btfkit calibrate lights`)")
+        lines.append(line)
+    lines.append(f"wrote {a.out} (lights: the rig's nominal positions; refine them with `btfkit calibrate lights`)")
+    emit(a, {"out": a.out, "cameras": rows}, "\n".join(lines))
     return 0
 
 
@@ -239,13 +259,20 @@ def _cmd_lights(a) -> int:
     before = {l.id: l.position for l in cal.lights}
     new, results = refine_lights(cal, highlights, centre, radius, prior_sigma_m=a.prior_sigma_m, pixel_sigma=a.pixel_sigma)
     write_calibration(a.out, new)
+    lines, rows = [], {}
     for lid, r in results.items():
-        line = (f"{lid}: moved {1000 * np.linalg.norm(r.position - before[lid]):.2f} mm, 1σ {r.sigma_mm:.2f} mm, "
+        shift = 1000 * float(np.linalg.norm(r.position - before[lid]))
+        rows[lid] = {"position_m": r.position, "sigma_mm": r.sigma_mm, "shift_mm": shift,
+                     "highlights": r.n_observations, "rms_px": r.rms_px}
+        line = (f"{lid}: {shift:.2f} mm from the input calibration's position, 1σ {r.sigma_mm:.2f} mm, "
                 f"{r.n_observations} highlights, RMS {r.rms_px:.3f} px")
         if dome is not None:
-            line += f", error vs truth {1000 * np.linalg.norm(r.position - np.asarray(dome.lights[lid].position)):.2f} mm"
-        print(line)
-    print(f"wrote {a.out}")
+            err = 1000 * float(np.linalg.norm(r.position - np.asarray(dome.lights[lid].position)))
+            rows[lid]["error_vs_truth_mm"] = err
+            line += f", remaining error vs truth {err:.2f} mm"
+        lines.append(line)
+    lines.append(f"wrote {a.out}")
+    emit(a, {"out": a.out, "lights": rows}, "\n".join(lines))
     return 0
 
 
@@ -283,8 +310,8 @@ def _cmd_check(a) -> int:
 
         with connect_rig(rig, simulator=start_simulator) as links:
             res = check_rig(rig, a.reference, out_dir=a.report, links=links)
-    for line in res.lines():
-        print(line)
-    if a.report:
-        print(f"report {a.report}/index.html")
+    text = res.lines() + ([f"report {a.report}/index.html"] if a.report else [])
+    cams = [{k: v for k, v in vars(c).items() if k != "texel_displacement"} for c in res.cameras]
+    emit(a, {"passed": res.passed, "cameras": cams, "report": f"{a.report}/index.html" if a.report else None},
+         "\n".join(text))
     return 0 if res.passed else 1

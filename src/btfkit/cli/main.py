@@ -8,6 +8,7 @@ import sys
 
 from ..errors import BtfkitError
 from .. import progress as _progress
+from .output import add_json, emit
 
 __all__ = ["main", "build_parser"]
 
@@ -71,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=None, help="simulator seed (default: the rig's)")
     d.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     d.add_argument("--json", action="store_true", help="print the summary as JSON")
-    d.add_argument("--workers", type=int, default=None)
+    d.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
 
     c = sub.add_parser("capture", help="run a session plan now, or resume an unfinished session",
                        description="btfkit capture PLAN --out SESSION [--rig RIG]  |  btfkit capture resume SESSION")
@@ -83,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rehearsal: inject random faults into the simulated devices, RATE per operation (e.g. 0.05)")
     c.add_argument("--sim-fault-seed", type=int, default=0, help="seed of the injected faults")
     c.add_argument("--sim-fault-log", default=None, help="append each injected fault to this file")
+    add_json(c, "the session's summary")
 
     pr = sub.add_parser("process", help="build a BTF cube from a capture dataset")
     pr.add_argument("session", help="dataset folder")
@@ -90,17 +92,20 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--calibration", default=None,
                     help="calibration JSON (default: SESSION/calibration.json, the rig's, copied at capture start)")
     pr.add_argument("--config", default=None, help="processing TOML")
-    pr.add_argument("--workers", type=int, default=None)
+    pr.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
+    add_json(pr, "the cube's shape and mask statistics")
 
     ds = sub.add_parser("dataset", help="capture dataset tools")
     dss = ds.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     v = dss.add_parser("verify", help="check every file against the manifest")
-    v.add_argument("session")
+    v.add_argument("session", help="dataset folder")
+    add_json(v, "the problems and warnings found")
 
     cf = sub.add_parser("config", help="configuration tools")
     cfs = cf.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     ck = cfs.add_parser("check", help="validate a config file")
-    ck.add_argument("file")
+    ck.add_argument("file", help="TOML file")
+    add_json(ck, "the verdict")
     ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting", "run"], default="rig")
 
     # Command groups that live in their own modules: each ``register(sub)``
@@ -153,9 +158,12 @@ def _cmd_capture(a) -> int:
         report = capture_session(load_rig(a.rig), plan, out, sim_faults=faults)
     ds = report.dataset
     saturated = len(ds.saturated_pairs)
-    print(f"{ds.path}: {report.status}: {report.pairs_done} of {report.pairs_total} (camera, light) pairs, "
-          f"{len(ds.frames)} frames" + (f", {saturated} pair(s) left saturated" if saturated else "")
-          + f"; report in {ds.path / 'report.txt'}")
+    emit(a, {"session": ds.path, "status": report.status, "complete": report.complete,
+             "pairs_done": report.pairs_done, "pairs_total": report.pairs_total, "frames": len(ds.frames),
+             "saturated_pairs": ds.saturated_pairs, "report": ds.path / "report.txt"},
+         f"{ds.path}: {report.status}: {report.pairs_done} of {report.pairs_total} (camera, light) pairs, "
+         f"{len(ds.frames)} frames" + (f", {saturated} pair(s) left saturated" if saturated else "")
+         + f"; report in {ds.path / 'report.txt'}")
     # 0 complete; 3 incomplete (some pairs failed and were skipped) or stopped by the fault policy
     return 0 if report.complete else 3
 
@@ -176,12 +184,13 @@ def _cmd_process(a) -> int:
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers,
                           progress=up, on_warning=lambda msg: _progress.log(f"btfkit: warning: {msg}"))
-    print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels")
     stats = mask_statistics(cube)
-    print(f"  valid samples  {100 * stats['valid_fraction']:.3f} % of {stats['samples']}")
+    lines = [f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels",
+             f"  valid samples  {100 * stats['valid_fraction']:.3f} % of {stats['samples']}"]
     for reason, r in stats["reasons"].items():
         if r["count"]:
-            print(f"  {reason:<14} {100 * r['fraction']:.3f} % ({r['count']} samples)")
+            lines.append(f"  {reason:<14} {100 * r['fraction']:.3f} % ({r['count']} samples)")
+    emit(a, {"cube": a.out, "shape": list(cube.shape), "mask": stats}, "\n".join(lines))
     for reason, limit in MASK_WARN_FRACTION.items():
         frac = stats["reasons"].get(reason, {}).get("fraction", 0.0)
         if frac > limit:
@@ -198,14 +207,15 @@ def _cmd_dataset(a) -> int:
 
     ds = open_dataset(a.session)
     problems = ds.verify()
-    for line in problems:
-        print(line)
-    for line in ds.warnings():
-        print(f"warning: {line}")
+    warnings = ds.warnings()
+    lines = problems + [f"warning: {w}" for w in warnings]
+    if not problems:
+        lines.append(f"{a.session}: all {len(ds.frames)} frames present and intact")
+    emit(a, {"session": a.session, "frames": len(ds.frames), "intact": not problems, "problems": problems,
+             "warnings": warnings}, "\n".join(lines))
     if problems:
         print(f"{a.session}: {len(problems)} problem(s) in {len(ds.frames)} frames", file=sys.stderr)
         return 1
-    print(f"{a.session}: all {len(ds.frames)} frames present and intact")
     return 0
 
 
@@ -217,7 +227,7 @@ def _cmd_config(a) -> int:
     model = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig,
              "run": RunConfig}[a.kind]
     load_toml(a.file, model)
-    print(f"{a.file}: valid {a.kind} config")
+    emit(a, {"file": a.file, "kind": a.kind, "valid": True}, f"{a.file}: valid {a.kind} config")
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from .. import progress as _progress
+from .output import add_json, emit
 
 __all__ = ["register"]
 
@@ -15,7 +16,7 @@ def register(sub) -> None:
 
     s = rs.add_parser("sim", help="serve the simulated dome's devices (PTP/IP cameras, light controller on a pty) until Ctrl-C")
     s.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
-    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--seed", type=int, default=None, help="simulator seed (default: the rig's)")
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
     s.set_defaults(run=_cmd_sim)
 
@@ -23,6 +24,7 @@ def register(sub) -> None:
     ls.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     ls.add_argument("--wire", choices=["usb", "ptpip"], default=None, help="wire of simulated cameras (default: the rig's)")
     ls.add_argument("--usb", action="store_true", help="also scan the host's USB buses for PTP cameras")
+    add_json(ls, "one object per device")
     ls.set_defaults(run=_cmd_list)
 
     st = rs.add_parser("selftest", help="toggle each light and take a dark and a lit frame per camera")
@@ -30,14 +32,15 @@ def register(sub) -> None:
     st.add_argument("--wire", choices=["usb", "ptpip"], default=None, help="wire of simulated cameras (default: the rig's)")
     st.add_argument("--exposure", type=float, default=1 / 60, help="exposure time in seconds (default 1/60)")
     st.add_argument("--out", default=None, help="keep the test frames in this folder")
+    add_json(st, "every check and the verdict")
     st.set_defaults(run=_cmd_selftest)
 
     cp = rs.add_parser("campaign", help="fault-injection campaign on the simulated dome: faults, kill -9, resume, audit")
-    cp.add_argument("--runs", type=int, default=3)
+    cp.add_argument("--runs", type=int, default=3, help="sessions to run (default 3)")
     cp.add_argument("--kills", type=int, default=2, help="SIGKILLs per run, each followed by a resume")
     cp.add_argument("--rate", type=float, default=0.05, help="fault probability per PTP operation")
-    cp.add_argument("--seed", type=int, default=0)
-    cp.add_argument("--wire", choices=["usb", "ptpip"], default="usb")
+    cp.add_argument("--seed", type=int, default=0, help="seed of the faults and kills (default 0)")
+    cp.add_argument("--wire", choices=["usb", "ptpip"], default="usb", help="wire of the simulated cameras (default usb)")
     cp.add_argument("--out", default=None, help="keep the runs' datasets here (default: a temporary folder)")
     cp.set_defaults(run=_cmd_campaign)
 
@@ -85,7 +88,7 @@ def _cmd_list(a) -> int:
     rows = list_rig(load_rig(a.rig), wire=a.wire, simulator=start_simulator)
     if a.usb:
         rows += scan_usb()
-    print(format_rows(rows))
+    emit(a, {"devices": rows, "ok": all(r.ok for r in rows)}, format_rows(rows))
     bad = [r for r in rows if not r.ok]
     if bad:
         print(f"btfkit: {len(bad)} device(s) did not answer", file=sys.stderr)
@@ -102,5 +105,6 @@ def _cmd_selftest(a) -> int:
     with _progress.progress("selftest", len(rig.lights) + len(rig.cameras)) as up:
         result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up,
                           simulator=start_simulator)
-    print(result.format())
+    emit(a, {"passed": result.passed, "checks": [{"device": d, "passed": ok, "detail": t} for d, ok, t in result.lines]},
+         result.format())
     return 0 if result.passed else 1

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
+
+from .output import add_json, emit
 
 __all__ = ["register"]
 
@@ -35,6 +38,9 @@ def register(sub) -> None:
     r.add_argument("--once", action="store_true", help="run what is due now, then exit")
     r.add_argument("--poll", type=float, default=30.0, help="seconds between looks at the queue (default 30)")
     r.set_defaults(run=_cmd_run)
+    for action in (a, ls, rm, rt, r):  # --queue before or after the action, --json on each
+        action.add_argument("--queue", default=argparse.SUPPRESS, help="queue folder (as before the action)")
+        add_json(action, "the queue entries concerned")
 
 
 def _queue(a):
@@ -45,7 +51,7 @@ def _queue(a):
 
 def _cmd_add(a) -> int:
     e = _queue(a).add(a.plan, at=a.at, rig_path=a.rig, out=a.out)
-    print(f"queued {e.id}: {e.sample_id} at {e.at} → {e.out}")
+    emit(a, e, f"queued {e.id}: {e.sample_id} at {e.at} → {e.out}")
     return 0
 
 
@@ -54,19 +60,19 @@ def _cmd_list(a) -> int:
 
     q = _queue(a)
     entries = q.entries()
-    print(format_entries(entries) if entries else f"{q.path}: no queued sessions")
+    emit(a, {"queue": q.path, "entries": entries}, format_entries(entries) if entries else f"{q.path}: no queued sessions")
     return 0
 
 
 def _cmd_remove(a) -> int:
     e = _queue(a).remove(a.id)
-    print(f"removed {e.id} ({e.sample_id}, {e.status})")
+    emit(a, e, f"removed {e.id} ({e.sample_id}, {e.status})")
     return 0
 
 
 def _cmd_retry(a) -> int:
     e = _queue(a).retry(a.id, at=a.at)
-    print(f"requeued {e.id}: {e.sample_id} at {e.at} → {e.out}" + (" (resumes its dataset)" if e.resume else ""))
+    emit(a, e, f"requeued {e.id}: {e.sample_id} at {e.at} → {e.out}" + (" (resumes its dataset)" if e.resume else ""))
     return 0
 
 
@@ -80,10 +86,9 @@ def _cmd_run(a) -> int:
         if not a.once:
             raise
         # a timer tick during a long session: not a failure, nothing to do
-        print(f"{exc}: nothing run this time")
+        emit(a, {"held": str(exc), "ran": []}, f"{exc}: nothing run this time")
         return 0
-    for e in ran:
-        print(f"{e.id}: {e.status}: {e.message}")
+    emit(a, {"held": None, "ran": ran}, "\n".join(f"{e.id}: {e.status}: {e.message}" for e in ran) or None)
     bad = [e for e in ran if e.status != "complete"]
     if bad:
         print(f"btfkit: {len(bad)} of {len(ran)} session(s) did not complete", file=sys.stderr)
