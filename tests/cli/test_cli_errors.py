@@ -102,3 +102,41 @@ def test_version_and_output_options_anywhere(tmp_path):
     rig.write_text(resources.files("btfkit.config").joinpath("default_rig.toml").read_text())
     q = run("config", "check", str(rig), "--quiet")
     assert q.returncode == 0 and q.stderr == ""
+
+
+def test_config_check_infers_the_kind_lists_every_problem_and_checks_plan_ids(tmp_path):
+    plan = tmp_path / "plan.toml"
+    plan.write_text('sample_id = "x"\nlights = ["L00"]\n')
+    ok = run("config", "check", str(plan))
+    assert ok.returncode == 0 and "valid plan config" in ok.stdout  # not judged as a rig file
+    plan.write_text('sample_id = "x"\nlights = ["L00", "L99"]\n')
+    _one_line_error(run("config", "check", str(plan)), "'L99' is not a light of the rig")
+    plan.write_text('sample_id = "x"\n[exposure]\nmode = "fixed"\nbrackets_s = [-1.0]\nfoo = 1\n')
+    p = run("config", "check", str(plan))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "exposure.brackets_s[0]" in p.stdout and "exposure.foo: unknown key" in p.stdout
+    assert p.stderr.strip() == f"btfkit: error: {plan}: 2 problems in this plan config (listed above)"
+    import json
+
+    j = run("config", "check", str(plan), "--json")
+    got = json.loads(j.stdout)
+    assert j.returncode == 2 and got["kind"] == "plan" and len(got["problems"]) == 2 and got["valid"] is False
+
+
+def test_every_option_has_help():
+    import argparse
+
+    from btfkit.cli.main import build_parser
+
+    missing = []
+
+    def walk(parser, path):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sp in a.choices.items():
+                    walk(sp, path + [name])
+            elif not a.help and a.dest != "help":
+                missing.append(f"{' '.join(path)} {'/'.join(a.option_strings) or a.dest}")
+
+    walk(build_parser(), ["btfkit"])
+    assert not missing, missing

@@ -47,7 +47,7 @@ def register(sub) -> None:
                    help="bases per RGB channel or for luminance and colour differences (default: both tried "
                         "by auto; luma-chroma otherwise)")
     r.add_argument("--basis-clusters", type=int, default=8, help="texel clusters of the local representation")
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--seed", type=int, default=0, help="seed of the starts, clusters and hold-out (default 0)")
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
     f.add_argument("--json", action="store_true", help="print the summary (bench: the rows) as JSON")

@@ -35,7 +35,8 @@ def register(sub) -> None:
     i = sub.add_parser("import", help="import a Bonn BTF dataset (UBO2003 zip/folder, UBO2014 .btf) as a cube")
     i.add_argument("source", help="UBO2003 zip file or folder, or UBO2014 .btf file")
     i.add_argument("--out", required=True, help="cube folder (zarr)")
-    i.add_argument("--format", choices=["auto", "ubo2003", "ubo2014"], default="auto")
+    i.add_argument("--format", choices=["auto", "ubo2003", "ubo2014"], default="auto",
+                   help="the source's format (default: from its name and contents)")
     i.add_argument("--tile", type=int, default=None, help="texel tile of a cube chunk (default 32 UBO2003, 16 UBO2014)")
     i.add_argument("--pitch-mm", type=float, default=None, help="texel pitch for UBO2003 (not in its files)")
     i.add_argument("--memory-mb", type=float, default=None,

@@ -106,7 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     ck = cfs.add_parser("check", help="validate a config file")
     ck.add_argument("file", help="TOML file")
     add_json(ck, "the verdict")
-    ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting", "run"], default="rig")
+    ck.add_argument("--kind", choices=["rig", "plan", "processing", "fitting", "run"], default=None,
+                    help="what the file is (default: inferred from its keys)")
+    ck.add_argument("--rig", default=None, help="with a plan: the rig its camera and light ids must name "
+                                                "(default: the embedded simulated dome)")
 
     # Command groups that live in their own modules: each ``register(sub)``
     # adds its parsers and sets ``run`` (a function of the parsed args -> exit code).
@@ -220,14 +223,29 @@ def _cmd_dataset(a) -> int:
 
 
 def _cmd_config(a) -> int:
-    from ..config import FittingConfig, ProcessingConfig, RigConfig, SessionPlan, load_toml
+    from ..config import FittingConfig, ProcessingConfig, RigConfig, RunConfig, SessionPlan
+    from ..config.loading import check_toml
+    from ..errors import ConfigError
 
-    from ..config import RunConfig
+    models = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig,
+              "run": RunConfig}
+    kind, model, problems = check_toml(a.file, models, a.kind)
+    if kind == "plan" and model is not None:
+        from ..pipeline import load_rig
 
-    model = {"rig": RigConfig, "plan": SessionPlan, "processing": ProcessingConfig, "fitting": FittingConfig,
-             "run": RunConfig}[a.kind]
-    load_toml(a.file, model)
-    emit(a, {"file": a.file, "kind": a.kind, "valid": True}, f"{a.file}: valid {a.kind} config")
+        rig = load_rig(a.rig)
+        for what, ids, have in (("cameras", model.cameras, [c.id for c in rig.cameras]),
+                                ("lights", model.lights, [l.id for l in rig.lights])):
+            if ids != "all":
+                problems += [f"{a.file}: {what}: {i!r} is not a {what[:-1]} of the rig "
+                             f"{a.rig or '<embedded default rig>'}" for i in ids if i not in have]
+    if len(problems) == 1 and not a.json:  # one problem: the one-line error says it all
+        raise ConfigError(problems[0])
+    emit(a, {"file": a.file, "kind": kind, "valid": not problems, "problems": problems},
+         "\n".join(problems) if problems else f"{a.file}: valid {kind} config")
+    if problems:
+        raise ConfigError(f"{a.file}: {len(problems)} problems in this {kind} config"
+                          + ("" if a.json else " (listed above)"))
     return 0
 
 

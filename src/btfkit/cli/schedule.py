@@ -26,11 +26,11 @@ def register(sub) -> None:
     ls.set_defaults(run=_cmd_list)
 
     rm = ss.add_parser("remove", help="take a session off the queue")
-    rm.add_argument("id")
+    rm.add_argument("id", help="queue entry id (see schedule list)")
     rm.set_defaults(run=_cmd_remove)
 
     rt = ss.add_parser("retry", help="queue a held, failed or incomplete session again (its dataset is resumed)")
-    rt.add_argument("id")
+    rt.add_argument("id", help="queue entry id (see schedule list)")
     rt.add_argument("--at", default="now", help="when (as for add; default now)")
     rt.set_defaults(run=_cmd_retry)
 

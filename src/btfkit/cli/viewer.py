@@ -35,7 +35,7 @@ def _common(p) -> None:
     p.add_argument("--light", type=parse_angles, action="append", default=None, metavar="THETA,PHI",
                    help="a distant light in degrees, repeatable (default: 30,180)")
     p.add_argument("--view", type=parse_angles, default=(30.0, 0.0), metavar="THETA,PHI", help="view in degrees")
-    p.add_argument("--exposure", type=float, default=1.0)
+    p.add_argument("--exposure", type=float, default=1.0, help="linear scale applied before display (default 1)")
     p.add_argument("--ambient", type=float, default=0.0, help="uniform environment radiance")
     p.add_argument("--tiling", type=float, default=1.0, help="copies of the map per its physical size")
     p.add_argument("--tiles", type=float, default=1.0, help="mesh size in map tiles (plane side, sphere circumference)")
@@ -46,8 +46,9 @@ def register(sub) -> None:
     _common(r)
     r.add_argument("-o", "--output", required=True, help="out.png or out.exr; with --sequence a folder")
     r.add_argument("--size", type=parse_size, default=(512, 512), help="WxH pixels")
-    r.add_argument("--sequence", choices=["turntable", "light-sweep"], default=None)
-    r.add_argument("--frames", type=int, default=36)
+    r.add_argument("--sequence", choices=["turntable", "light-sweep"], default=None,
+                   help="render a sequence of frames instead of one image")
+    r.add_argument("--frames", type=int, default=36, help="frames of a --sequence (default 36)")
     r.add_argument("--format", choices=["png", "exr"], default="png", help="sequence frame format")
     r.add_argument("--video", action="store_true", help="also encode OUTPUT/video.mp4 when ffmpeg is on the PATH")
     r.set_defaults(run=run_render)

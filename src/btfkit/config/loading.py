@@ -14,7 +14,8 @@ from ..errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 
-__all__ = ["load_toml", "parse_toml", "dump_toml", "default_rig", "format_validation_error"]
+__all__ = ["load_toml", "parse_toml", "dump_toml", "default_rig", "format_validation_error", "validation_problems",
+           "infer_kind", "check_toml"]
 
 
 def _key_path(loc) -> str:
@@ -44,6 +45,49 @@ def format_validation_error(source: str, err: ValidationError) -> str:
             got = f" (got {shown if len(shown) <= 80 else shown[:77] + '...'})"
     more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
     return f"{source}: {_key_path(first['loc'])}: {msg}{got}{more}"
+
+
+def validation_problems(source: str, err: ValidationError) -> list[str]:
+    """Every problem of ``err``, one line each (as :func:`format_validation_error`)."""
+    out = []
+    for e in err.errors():
+        msg = {"extra_forbidden": "unknown key", "missing": "required key is missing"}.get(e["type"], e["msg"])
+        got = ""
+        if e["type"] != "missing" and "input" in e and not isinstance(e["input"], (dict, list)):
+            shown = repr(e["input"])
+            got = f" (got {shown if len(shown) <= 80 else shown[:77] + '...'})"
+        out.append(f"{source}: {_key_path(e['loc'])}: {msg}{got}")
+    return out
+
+
+def infer_kind(data: dict, models: dict) -> str:
+    """The kind (a key of ``models``, name → pydantic model) whose top-level
+    fields the table ``data`` shares most keys with (ties: the first)."""
+    keys = set(data)
+    score = {k: len(keys & set(m.model_fields)) - len(keys - set(m.model_fields)) for k, m in models.items()}
+    return max(models, key=lambda k: score[k])
+
+
+def check_toml(path, models: dict, kind: str | None = None) -> tuple[str, object | None, list[str]]:
+    """(kind, the validated model or None, every problem as a line) of a
+    TOML file; ``kind`` None: inferred from its keys (:func:`infer_kind`).
+    A file that cannot be read or parsed raises ConfigError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read it as UTF-8 text ({e.__class__.__name__})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    kind = kind or infer_kind(data, models)
+    try:
+        return kind, models[kind].model_validate(data), []
+    except ValidationError as e:
+        return kind, None, validation_problems(str(path), e)
 
 
 def parse_toml(text: str, model: type[M], source: str = "<string>") -> M:
