@@ -197,3 +197,19 @@ def test_a_thread_of_the_same_process_is_refused_too(tmp_path):
         t.join()
     assert "another thread of this process" in got[0]
     assert os.getpid() and not lock_path(tmp_path / "out").exists()
+
+
+def test_a_representation_fit_into_a_folder_being_written_is_refused(tmp_path):
+    from btfkit.fitting.represent import fit_representation
+
+    cube = _cube(tmp_path / "cube.zarr")
+    out = tmp_path / "fit"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline() == b"held\n"
+        with pytest.raises(LockedError, match=rf"is being written by pid {holder.pid}"):
+            fit_representation(cube, out, representation="factorized", ranks=(2,), workers=1, report=False)
+    finally:
+        holder.stdin.close()
+        holder.wait(10)
+    assert not (out / "params.zarr").exists()

@@ -49,6 +49,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..reflectance import LafortuneParams
 from ..reflectance.basis import MAX_RANK
+from ..store.atomic import exclusive_lock
 from ..store.cube import BtfCube, open_cube
 from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
@@ -449,7 +450,7 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
     D = len(split.train_views) * len(split.train_lights)
     cap = cap if cap is not None else budget if budget is not None else 60.0
     say = progress or (lambda *a: None)
-    with job_runner(workers, scheduler) as run:
+    with exclusive_lock(out, "fit"), job_runner(workers, scheduler) as run:  # one writer per fit folder
         common = dict(split=split, seed=seed, progress=progress, run=run, truth=None if truth is None else str(truth))
         return _fit_families(cube, out, representation, wanted_families=families, lobes=lobes, colour=colour,
                              ranks=ranks, clusters=clusters, tolerance=tolerance, budget=budget, holdout=holdout,
