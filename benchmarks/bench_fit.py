@@ -7,7 +7,7 @@ also as a ratio to the accurate mode in the same run.  Baselines side by
 side: a per-texel ``scipy.optimize.least_squares(method="lm")`` fit (on a
 texel subset, reported per texel, on the same workers) and a truncated PCA
 storing the same number of floats per texel.  See
-:mod:`btfkit.fitting.bench`; ``btfkit fit bench`` runs the same.
+:mod:`btfkit.fitting.bench`; ``btfkit bench fit`` runs the same.
 
     python benchmarks/bench_fit.py [--smoke | --full] [--rows R --step S] [--workers W]
                                    [--plot FILE] [--json] [--cache DIR]

@@ -9,7 +9,7 @@ on fitted and held-out directions, floats per texel with the shared bases
 counted per texel, texels/s and peak memory; per budget the choice next to
 a plain ``numpy.linalg.svd`` baseline computed in the same run; a Pareto
 plot per material.  See :mod:`btfkit.fitting.bench_representations`;
-``btfkit fit bench`` runs the same.
+``btfkit bench fit`` runs the same.
 
     python benchmarks/bench_representations.py [--smoke | --full] [--workers W]
                                                [--plot DIR] [--json] [--cache DIR]

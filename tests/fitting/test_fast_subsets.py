@@ -222,7 +222,7 @@ def test_noisy_error_through_the_reduced_passes_sits_at_the_noise_level(n_pairs,
 
 def test_cli_fit_bench_smoke(tmp_path):
     plot = tmp_path / "pareto.png"
-    p = subprocess.run([sys.executable, "-m", "btfkit", "fit", "bench", "--smoke", "--workers", "1", "--json",
+    p = subprocess.run([sys.executable, "-m", "btfkit", "bench", "fit", "--smoke", "--workers", "1", "--json",
                         "--plot", str(plot)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     both = json.loads(p.stdout.strip().splitlines()[-1])

@@ -1,5 +1,7 @@
-"""``btfkit fit``: per-texel Lafortune fits of a cube; ``btfkit fit bench``:
-the speed/accuracy benchmark of the modes (:mod:`btfkit.fitting.bench`)."""
+"""``btfkit fit``: a representation of a cube (Lafortune lobes by default);
+``btfkit bench fit``: the speed/accuracy benchmark of the fit modes
+(:mod:`btfkit.fitting.bench`) and of the representations
+(:mod:`btfkit.fitting.bench_representations`)."""
 
 from __future__ import annotations
 
@@ -11,9 +13,9 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    f = sub.add_parser("fit", help="fit per-texel Lafortune lobes (and a residual) to a cube",
-                       description="btfkit fit CUBE --out FIT [options]  |  btfkit fit bench [bench options]")
-    f.add_argument("cube", help="cube folder, or 'bench' to run the speed/accuracy benchmark")
+    f = sub.add_parser("fit", help="fit a representation of a cube: Lafortune lobes (default), bases, hybrids",
+                       description="btfkit fit CUBE --out FIT [options]  (the benchmark: btfkit bench fit)")
+    f.add_argument("cube", help="cube folder")
     f.add_argument("--out", default=None, help="fit folder (a rerun resumes the tiles already done); required")
     f.add_argument("--mode", choices=["fast", "balanced", "accurate"], default="balanced",
                    help="speed/accuracy trade (docs/fitting.md)")
@@ -50,8 +52,14 @@ def register(sub) -> None:
     f.add_argument("--seed", type=int, default=0, help="seed of the starts, clusters and hold-out (default 0)")
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
-    f.add_argument("--json", action="store_true", help="print the summary (bench: the rows) as JSON")
-    b = f.add_argument_group("bench", "options of 'btfkit fit bench' (docs/fitting.md, Speed and accuracy)")
+    f.add_argument("--json", action="store_true", help="print the summary as JSON")
+    f.set_defaults(run=_cmd_fit)
+
+    bench = sub.add_parser("bench", help="benchmarks that print tables (speed against accuracy, measured)")
+    bs = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
+    b = bs.add_parser("fit", help="the fit modes' speed/accuracy trade and the representations on foreign "
+                                  "materials (docs/fitting.md, Speed and accuracy; Representations)",
+                      description="btfkit bench fit [--suite all|modes|representations] [--smoke | --full]")
     size = b.add_mutually_exclusive_group()
     size.add_argument("--smoke", action="store_true", help="a tiny cube (seconds)")
     size.add_argument("--full", action="store_true", help="modes: 256x256 texels x 81x81 directions; "
@@ -64,7 +72,10 @@ def register(sub) -> None:
                                                 "material beside it, NAME_<material>.png)")
     b.add_argument("--suite", choices=["all", "modes", "representations"], default="all",
                    help="the Lafortune fit modes, the representations on foreign materials, or both")
-    f.set_defaults(run=_cmd_fit)
+    b.add_argument("--seed", type=int, default=0, help="seed of the materials, noise and fits (default 0)")
+    b.add_argument("--workers", type=int, default=None, help="local processes (default 2)")
+    b.add_argument("--json", action="store_true", help="print the rows as JSON")
+    b.set_defaults(run=_cmd_bench)
 
 
 def _options(a, cube):
@@ -123,12 +134,14 @@ def _cmd_bench(a) -> int:
 
 
 def _cmd_fit(a) -> int:
+    from pathlib import Path
+
     from ..errors import ConfigError
     from ..fitting.driver import fit_cube
     from ..store.cube import open_cube
 
-    if a.cube == "bench":
-        return _cmd_bench(a)
+    if a.cube == "bench" and not Path(a.cube).exists():
+        raise ConfigError("btfkit fit bench: the benchmark is `btfkit bench fit` (see btfkit bench fit --help)")
     if a.out is None:
         raise ConfigError("btfkit fit: --out FIT is required")
 
