@@ -11,14 +11,15 @@ subprocesses, each timed by its wall clock:
   statistics, the measured-vs-fitted pairs and the HTML report);
 * ``btfkit run`` again on the finished folder (every stage up to date).
 
-The table gives wall and CPU times (the command and every process it
-starts) and two ratios: run ÷ the separate commands' sum (target ≤ 1.1×)
+The table gives wall and CPU times (of the command and the processes it
+waits for; with ``--workers`` above 1 the pool's workers are not counted,
+hence one worker by default) and two ratios: run ÷ the separate commands' sum (target ≤ 1.1×)
 and rerun ÷ run (target < 0.1×).  On a machine shared with other work the
 wall time follows the others' load; the CPU time much less.  Each
 measurement is repeated ``--repeats`` times, the order alternating, and
 the median is shown, with each repeat's wall-time ratio.
 
-    python benchmarks/bench_run.py              # 10 lights, 48² texels (about 2 minutes on 2 cores)
+    python benchmarks/bench_run.py              # 10 lights, 48² texels (about 4 minutes on 2 cores)
     python benchmarks/bench_run.py --smoke      # 2 lights, no supersampling (seconds)
 """
 
@@ -98,7 +99,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--smoke", action="store_true", help="2 lights, no supersampling, tiny renders (seconds)")
     p.add_argument("--lights", type=int, default=10)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=1,
+                   help="local processes of process and fit (default 1: pool workers' CPU time is not counted)")
     p.add_argument("--mode", default="balanced", choices=["fast", "balanced", "accurate"])
     p.add_argument("--tile", type=int, default=16)
     p.add_argument("--size", type=int, default=384, help="render size (pixels, square)")
