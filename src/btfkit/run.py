@@ -44,7 +44,8 @@ from .errors import ConfigError, DataError
 from .progress import log
 from .store.atomic import atomic_directory, atomic_write_json
 
-__all__ = ["STAGES", "RUN_FORMAT", "run_pipeline", "load_run_config", "session_calibration", "format_summary"]
+__all__ = ["STAGES", "RUN_FORMAT", "run_pipeline", "load_run_config", "session_calibration", "format_summary",
+           "StageRecords", "output_identity"]
 
 STAGES = ("process", "fit", "render", "report")
 RUN_FORMAT = "btfkit-run"
