@@ -62,3 +62,26 @@ def test_rig_schedule_config_and_board(tmp_path):
 def test_selftest(tmp_path):
     s = doc(run("rig", "selftest", "--json"))
     assert s["passed"] is True and all(c["passed"] for c in s["checks"]) and s["checks"]
+
+
+def test_process_does_not_replace_a_cube_of_other_inputs(session):
+    """A cube at --out built from another calibration is refused without
+    --force (nothing replaced); the same inputs rebuild it; --force replaces."""
+    from btfkit.store.calibration import read_calibration
+    from btfkit.store.cube import open_cube
+
+    tmp, rig = session
+    out = tmp / "c2.zarr"
+    args = ["process", str(tmp / "s"), "--out", str(out), "--quiet"]
+    assert run(*args, "--calibration", str(tmp / "cal.json")).returncode == 0
+    first = open_cube(out).attrs["inputs"]
+    cal = read_calibration(tmp / "cal.json")
+    cal.lights[0].intensity = cal.lights[0].intensity * 2.0
+    write_calibration(tmp / "cal2.json", cal)
+    p = run(*args, "--calibration", str(tmp / "cal2.json"))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "built from other inputs is there (the calibration differs)" in p.stderr and "--force" in p.stderr
+    assert open_cube(out).attrs["inputs"] == first  # untouched
+    assert run(*args, "--calibration", str(tmp / "cal.json")).returncode == 0  # the same inputs: rebuilt
+    assert run(*args, "--calibration", str(tmp / "cal2.json"), "--force").returncode == 0
+    assert open_cube(out).attrs["inputs"]["calibration_sha256"] != first["calibration_sha256"]

@@ -93,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="calibration JSON (default: SESSION/calibration.json, the rig's, copied at capture start)")
     pr.add_argument("--config", default=None, help="processing TOML")
     pr.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
+    pr.add_argument("--force", action="store_true",
+                    help="replace a cube at --out that was built from other inputs or options")
     add_json(pr, "the cube's shape and mask statistics")
 
     ds = sub.add_parser("dataset", help="capture dataset tools")
@@ -184,6 +186,7 @@ def _cmd_process(a) -> int:
     cal = read_calibration(session_calibration_path(a.session, a.calibration))
     cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
     gain, read_noise = noise_model_from_rig(ds.rig)
+    _refuse_other_cube(a, ds, cal, cfg, gain, read_noise)
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers,
                           progress=up, on_warning=lambda msg: _progress.log(f"btfkit: warning: {msg}"))
@@ -200,6 +203,31 @@ def _cmd_process(a) -> int:
             print(f"btfkit: warning: {100 * frac:.2f} % of the cube's samples are {reason} (more than {100 * limit:g} %)"
                   + ("; the session's report.txt lists the pairs" if reason == "saturated" else ""), file=sys.stderr)
     return 0
+
+
+def _refuse_other_cube(a, ds, cal, cfg, gain, read_noise) -> None:
+    """A cube at --out built from other inputs is not replaced without --force
+    (one built from the same ones is rebuilt: the same cube)."""
+    from pathlib import Path
+
+    from ..errors import BtfkitError, ConfigError
+    from ..processing.build import cube_inputs
+    from ..store.cube import open_cube
+
+    out = Path(a.out)
+    if not out.exists() or a.force:
+        return
+    try:
+        old = open_cube(out).attrs.get("inputs") or {}
+    except BtfkitError:
+        raise ConfigError(f"{out}: exists and is not a readable cube: give another --out "
+                          "(process replaces only cubes)") from None
+    new = cube_inputs(ds, cal, cfg, gain_e_per_dn=gain, read_noise_dn=read_noise)
+    if old.get("digest") != new["digest"]:
+        what = [k for k in ("manifest_sha256", "calibration_sha256", "options", "cameras", "lights", "noise")
+                if old.get(k) != new[k]]
+        why = ("the " + ", ".join(w.replace("_sha256", "") for w in what) + (" differ" if len(what) > 1 else " differs")) if old else "it records no inputs"
+        raise ConfigError(f"{out}: a cube built from other inputs is there ({why}): --force replaces it")
 
 
 MASK_WARN_FRACTION = {"saturated": 0.001}  # process warns when more of a cube's samples are masked for this reason

@@ -64,7 +64,7 @@ from .raw import decode_raw
 from .rectify import cfa_channel_offsets, flag_at, project_texels, sample_channels_at, texel_directions
 from .resample import resample_block
 
-__all__ = ["PairJob", "PairResult", "process_pair", "build_cube", "noise_model_from_rig"]
+__all__ = ["PairJob", "PairResult", "process_pair", "build_cube", "cube_inputs", "noise_model_from_rig"]
 
 
 def noise_model_from_rig(rig: dict) -> tuple[float | None, float]:
@@ -278,6 +278,37 @@ def _disk_full_is_one_line(build):
 
 
 @_disk_full_is_one_line
+def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, cameras=None, lights=None,
+                gain_e_per_dn: float | None = None, read_noise_dn: float = 0.0) -> dict:
+    """What a cube is built from, as :func:`build_cube` records it (cube
+    attrs ``inputs``): the dataset's manifest (sha256 of its file), the
+    calibration's content (its dated ``created`` field left out), the
+    options, the camera and light selection and the noise model, and one
+    ``digest`` of them all.  Two builds with equal digests give the same
+    cube."""
+    import dataclasses
+    import hashlib
+    import json
+
+    opt = ProcessingOptions.from_config(config)
+    manifest = Path(dataset.path) / "manifest.json"
+    try:
+        manifest_sha = hashlib.sha256(manifest.read_bytes()).hexdigest()
+    except OSError as e:
+        raise DataError(f"{manifest}: cannot read it: {e.strerror}") from None
+    cal = {k: v for k, v in calibration.to_dict().items() if k != "created"}
+    out = {
+        "manifest_sha256": manifest_sha,
+        "calibration_sha256": hashlib.sha256(json.dumps(cal, sort_keys=True).encode()).hexdigest(),
+        "options": json.loads(json.dumps(dataclasses.asdict(opt), default=str)),
+        "cameras": list(cameras) if cameras else None,
+        "lights": list(lights) if lights else None,
+        "noise": [None if gain_e_per_dn is None else float(gain_e_per_dn), float(read_noise_dn)],
+    }
+    out["digest"] = hashlib.sha256(json.dumps(out, sort_keys=True).encode()).hexdigest()
+    return out
+
+
 def build_cube(
     dataset: Dataset,
     calibration: Calibration,
@@ -343,6 +374,8 @@ def build_cube(
         "units_note": "BTF value sr^-1 from DN/s at ISO %g" % opt.reference_iso,
         "source": str(dataset.path),
         "session_id": dataset.session_id,
+        "inputs": cube_inputs(dataset, calibration, opt, cameras=cameras, lights=lights,
+                              gain_e_per_dn=gain_e_per_dn, read_noise_dn=read_noise_dn),
     }
     resampling = opt.resample_to != "none"
     if resampling and opt.resample_to != "bonn81":
