@@ -7,8 +7,9 @@ STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo-out
 
 # Debian packages: headless GL (Mesa llvmpipe over EGL), libusb for pyusb,
-# gphoto2 as a real PTP/IP peer, xvfb for the window smoke test.
-APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 gphoto2 xvfb
+# gphoto2 as a real PTP/IP peer, xvfb for the window smoke test, chromium
+# to open the HTML reports in a real browser.
+APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 gphoto2 xvfb chromium
 
 .PHONY: all setup system-deps demo test test-fast clean
 
