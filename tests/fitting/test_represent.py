@@ -245,3 +245,36 @@ def test_choose_prefers_the_smaller_model_at_the_noise_floor():
     assert choose([small, big], budget=60) is small
     better = Candidate("factorized", "rgb", (12,), floats_per_texel=50, rel_fit=0.0020, rel_all=0.00300)
     assert choose([small, big, better], budget=60) is better
+
+
+@pytest.mark.parametrize("rep", ["factorized", "guided"])
+def test_reported_holdout_error_is_what_the_viewer_shows_there(tmp_path, rep):
+    """The held-out error a fit reports is the error of the evaluation the
+    viewer and reconstruct use (``fitting.evaluate``) at the held-out pairs,
+    on a material of another family (microfacet): measured, not assumed."""
+    import math
+
+    from btfkit.fitting.bench_representations import render_material_cube
+    from btfkit.fitting.evaluate import evaluate
+    from btfkit.fitting.factorize import holdout_split
+    from btfkit.geometry import mean_directions
+    from btfkit.reflectance.materials import MicrofacetMaterial
+
+    dirs = np.asarray(bonn81().vectors[::3], np.float64)
+    cube = render_material_cube(tmp_path / "c.zarr", MicrofacetMaterial(8, 8, 0), dirs, dirs, noise_sigma=0.0,
+                                seed=1, tile=8)
+    res = fit_representation(cube, tmp_path / "fit", representation=rep, holdout=0.15, seed=0, workers=1,
+                             ranks=(3, 1), report=False)
+    s = res.attrs["summary"]
+    train = holdout_split(cube.n_views, cube.n_lights, 0.15, 0).train_pairs()
+    y = np.asarray(cube.data[...], np.float64)
+    valid = np.asarray(cube.mask[...]) == 0
+    pred = evaluate(tmp_path / "fit", mean_directions(cube.view_dirs), mean_directions(cube.light_dirs))
+
+    def rel(sel):
+        m = sel[:, :, None, None] & valid
+        return math.sqrt(((pred - y)[m] ** 2).sum() / (y[m] ** 2).sum())
+
+    # float32 storage of the coefficients and bases: relative agreement to ~1e-6
+    assert rel(train) == pytest.approx(s["rel_rmse"], rel=1e-5)
+    assert rel(~train) == pytest.approx(s["rel_rmse_holdout"], rel=1e-5)
