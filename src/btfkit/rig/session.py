@@ -55,6 +55,7 @@ from ..store.atomic import atomic_write_bytes
 from ..store.calibration import SESSION_CALIBRATION, read_calibration
 from ..store.dataset import Dataset, create_dataset, open_dataset, sha256_file
 from .camera_link import Shot
+from .frame_check import CorruptFrameError
 from .exposure import (SHORTEST_EXPOSURE_S, STOP_CAP, STOP_FIXED, STOP_SHORTEST, STOP_TARGET, PairExposure,
                        estimated_brackets, region_saturated_fraction, sample_region)
 
@@ -272,6 +273,13 @@ def run_session(
     def saturated_fraction(cid: str, shot: Shot) -> float:
         if shot.check is not None and shot.check.saturated_fraction == 0.0:
             return 0.0  # nothing saturated anywhere in the frame
+        if shot.check is None and exp.mode == "fixed":
+            # a link without a frame check: the caller vouches for the payload, which need not be a raw
+            # file LibRaw reads; its saturation is then not measured (NaN), not a failure of the pair
+            try:
+                return region_saturated_fraction(shot.data, regions[cid], source=f"camera {cid}")
+            except CorruptFrameError:
+                return float("nan")
         return region_saturated_fraction(shot.data, regions[cid], source=f"camera {cid}")
 
     def exposures(cid: str):

@@ -78,7 +78,7 @@ class SimLightController:
         if self._thread is not None:
             self._running = False
             os.write(self._wake_w, b"x")
-            self._thread.join(5)
+            self._thread.join(30)  # it looks every 10 ms; a loaded machine may take a while to schedule it
             self._thread = None
         self._unplug()
         for fd in (self._wake_r, self._wake_w):
@@ -178,9 +178,14 @@ class SimLightController:
     def _serve(self) -> None:
         while self._running:
             fds = [self._wake_r] + ([self._master] if self._master is not None else [])
-            ready, _, _ = select.select(fds, [], [], 0.01)
-            if self._wake_r in ready:
-                os.read(self._wake_r, 64)
+            try:
+                ready, _, _ = select.select(fds, [], [], 0.01)
+                if self._wake_r in ready:
+                    os.read(self._wake_r, 64)
+            except (OSError, ValueError):
+                if not self._running:
+                    return  # stop() closed the descriptors while this thread was between two looks
+                raise
             while self._calls:
                 fn, done = self._calls.popleft()
                 fn()
