@@ -40,8 +40,8 @@ def _holder_pid(path):
 
 
 def test_two_capture_resumes_at_once_the_second_is_refused_and_nothing_is_taken_twice(tmp_path):
-    rig = campaign_rig(3, 4)
-    # readout time: the session lasts seconds, long enough to overlap a second start
+    rig = campaign_rig(3, 8)
+    # readout time: the session lasts seconds, long enough to overlap a second start (on a loaded machine too)
     rig = rig.model_copy(update={"sim": rig.sim.model_copy(update={
         "timing": rig.sim.timing.model_copy(update={"readout_s": 0.15})})})
     (tmp_path / "rig.toml").write_text(dump_toml(rig))
@@ -68,7 +68,7 @@ def test_two_capture_resumes_at_once_the_second_is_refused_and_nothing_is_taken_
     assert a.returncode == 0, err_a
     row = CampaignRun(0)
     _audit(out, row)
-    assert row.status == "complete" and row.pairs == 12
+    assert row.status == "complete" and row.pairs == 3 * 8
     assert (row.lost, row.duplicated, row.corrupt) == (0, 0, 0)
     # each pair's frames were taken by one run: the refused run took none
     events = [json.loads(line) for line in (out / "journal.jsonl").read_text().splitlines() if line.strip()]

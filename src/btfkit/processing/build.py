@@ -277,7 +277,6 @@ def _disk_full_is_one_line(build):
     return wrapper
 
 
-@_disk_full_is_one_line
 def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, cameras=None, lights=None,
                 gain_e_per_dn: float | None = None, read_noise_dn: float = 0.0) -> dict:
     """What a cube is built from, as :func:`build_cube` records it (cube
@@ -309,6 +308,7 @@ def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, came
     return out
 
 
+@_disk_full_is_one_line
 def build_cube(
     dataset: Dataset,
     calibration: Calibration,
