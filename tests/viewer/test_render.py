@@ -380,6 +380,11 @@ def test_save_png_encodes_srgb(tmp_path):
     assert read.dtype == np.uint8 and read.shape == (3, 4, 3)
     np.testing.assert_array_equal(read[..., ::-1], _srgb_codes(linear * 0.5))
     assert [p.name for p in tmp_path.iterdir()] == ["out.png"]
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the mode open() gives, not a temporary file's 0600
 
 
 def test_save_png_leaves_existing_file_on_error(tmp_path):

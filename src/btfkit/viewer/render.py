@@ -19,9 +19,7 @@ Two entry points:
 from __future__ import annotations
 
 import contextlib
-import os
 import re
-import tempfile
 from importlib import resources
 from pathlib import Path
 
@@ -446,14 +444,6 @@ def save_png(path, linear_rgb, exposure: float = 1.0) -> None:
     ok, png = cv2.imencode(".png", np.ascontiguousarray(codes[..., ::-1]))  # OpenCV wants BGR
     if not ok:
         raise DataError(f"{path}: PNG encoding failed")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(png.tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    from ..store.atomic import atomic_write_bytes
+
+    atomic_write_bytes(path, png.tobytes())  # temporary name, fsync, rename; the mode open() would give
