@@ -35,7 +35,9 @@ def _common(p) -> None:
     p.add_argument("--light", type=parse_angles, action="append", default=None, metavar="THETA,PHI",
                    help="a distant light in degrees, repeatable (default: 30,180)")
     p.add_argument("--view", type=parse_angles, default=(30.0, 0.0), metavar="THETA,PHI", help="view in degrees")
-    p.add_argument("--exposure", type=float, default=1.0, help="linear scale applied before display (default 1)")
+    p.add_argument("--exposure", type=_exposure, default=None, metavar="F|auto",
+                   help="linear scale before display; render: 'auto' (default) maps the lit pixels' log-average "
+                        "luminance to mid grey; view: default 1")
     p.add_argument("--ambient", type=float, default=0.0, help="uniform environment radiance")
     p.add_argument("--tiling", type=float, default=1.0, help="copies of the map per its physical size")
     p.add_argument("--tiles", type=float, default=1.0, help="mesh size in map tiles (plane side, sphere circumference)")
@@ -51,6 +53,9 @@ def register(sub) -> None:
     r.add_argument("--frames", type=int, default=36, help="frames of a --sequence (default 36)")
     r.add_argument("--format", choices=["png", "exr"], default="png", help="sequence frame format")
     r.add_argument("--video", action="store_true", help="also encode OUTPUT/video.mp4 when ffmpeg is on the PATH")
+    r.add_argument("--tonemap", choices=["filmic", "none"], default="filmic",
+                   help="PNG: roll highlights off with the ACES filmic curve (default) or none (linear, clipped); "
+                        "EXR is always linear")
     r.set_defaults(run=run_render)
     v = sub.add_parser("view", help="interactive viewer (needs a display)")
     _common(v)
@@ -60,6 +65,21 @@ def register(sub) -> None:
     v.add_argument("--frames", type=int, default=None, help="close after this many frames (scripts, tests)")
     v.add_argument("--screenshot", default=None, help="write the last frame to this PNG")
     v.set_defaults(run=run_view)
+
+
+def _exposure(text: str):
+    import argparse
+    import math
+
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'auto', got {text!r}")
+    return v
 
 
 def _scene(a):
@@ -83,12 +103,13 @@ def run_render(a) -> int:
     from ..viewer.scene import render_mesh
 
     material, mesh, lights, vt, vp = _scene(a)
+    exposure = "auto" if a.exposure is None else a.exposure
     ctx = create_context()
     try:
         if a.sequence:
             paths = render_sequence(ctx, material, mesh, a.output, kind=a.sequence, frames=a.frames,
-                                    view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=a.exposure,
-                                    ambient=a.ambient, tiling=a.tiling, fmt=a.format)
+                                    view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=exposure,
+                                    ambient=a.ambient, tiling=a.tiling, fmt=a.format, tonemap=a.tonemap)
             print(f"wrote {len(paths)} frames to {a.output} — {material.name}: {material.describe()}")
             if a.video:
                 if a.format != "png":
@@ -99,8 +120,9 @@ def run_render(a) -> int:
         else:
             img = render_mesh(material, mesh, lights, view_theta=vt, view_phi=vp, size=a.size,
                               ambient=a.ambient, tiling=a.tiling, ctx=ctx)
-            save_image(a.output, img, exposure=a.exposure)
-            print(f"wrote {a.output} — {material.name}: {material.describe()}")
+            used = save_image(a.output, img, exposure=exposure, tonemap=a.tonemap)
+            how = "" if str(a.output).lower().endswith(".exr") else f" (exposure {used:.3g}, tone map {a.tonemap})"
+            print(f"wrote {a.output}{how} — {material.name}: {material.describe()}")
     finally:
         ctx.release()
     return 0
@@ -109,4 +131,6 @@ def run_render(a) -> int:
 def run_view(a) -> int:
     from ..viewer.app import run_viewer
 
+    if a.exposure in (None, "auto"):  # the window's exposure is a key press away (default 1)
+        a.exposure = 1.0
     return run_viewer(a)

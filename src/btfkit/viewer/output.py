@@ -22,30 +22,39 @@ from .scene import Light, MeshRenderer, orbit_camera, turntable
 __all__ = ["save_image", "render_sequence", "encode_video"]
 
 
-def save_image(path, linear_rgb, exposure: float = 1.0) -> None:
-    """``.png``: 8-bit sRGB (:func:`save_png`); ``.exr``: linear half-float
-    RGB of exposure·image (scene-referred, for compositing)."""
+def save_image(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none") -> float:
+    """``.png``: 8-bit sRGB (:func:`save_png`, with ``exposure`` a number or
+    "auto" and ``tonemap``); ``.exr``: linear half-float RGB of
+    exposure·image (scene-referred, for compositing: never tone mapped, and
+    "auto" is 1).  Returns the exposure used."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".png":
-        save_png(path, linear_rgb, exposure)
+        from .tonemap import resolve_exposure
+
+        exposure = resolve_exposure(exposure, linear_rgb)
+        save_png(path, linear_rgb, exposure, tonemap)
+        return exposure
     elif suffix == ".exr":
+        exposure = 1.0 if exposure == "auto" else float(exposure)
         rgb = np.asarray(linear_rgb, dtype=np.float32) * np.float32(exposure)
         if np.isnan(rgb).any():
             raise DataError(f"{path}: image has NaN pixels")
         write_exr_rgb(path, np.ascontiguousarray(rgb), precision="half")
-    else:
-        raise ConfigError(f"{path}: output must end in .png or .exr")
+        return exposure
+    raise ConfigError(f"{path}: output must end in .png or .exr")
 
 
 def render_sequence(ctx, material, mesh, out_dir, *, kind: str, frames: int, view_theta: float, view_phi: float,
-                    lights, size=(256, 256), exposure: float = 1.0, ambient=0.0, tiling: float = 1.0,
-                    fmt: str = "png") -> list[Path]:
+                    lights, size=(256, 256), exposure: float | str = 1.0, ambient=0.0, tiling: float = 1.0,
+                    fmt: str = "png", tonemap: str = "none") -> list[Path]:
     """Write ``frames`` images ``frame_0000.png`` … into ``out_dir``.
 
     ``kind`` "turntable": the mesh turns by 2π·i/frames about z under
     ``lights``; "light-sweep": the first light (distant, its elevation kept)
-    moves to azimuth φ₀ + 2π·i/frames.
+    moves to azimuth φ₀ + 2π·i/frames.  ``exposure`` "auto" is taken from
+    the first frame and kept for all (no flicker); ``tonemap`` as
+    :func:`save_image`.
     """
     if kind not in ("turntable", "light-sweep"):
         raise ConfigError(f"sequence kind {kind!r}: turntable or light-sweep")
@@ -71,7 +80,7 @@ def render_sequence(ctx, material, mesh, out_dir, *, kind: str, frames: int, vie
                 phi = float(np.arctan2(first[1], first[0])) + step
                 frame_lights = [Light.distant(theta, phi, lights[0].power)] + lights[1:]
             path = out / f"frame_{i:04d}.{fmt}"
-            save_image(path, r.render(camera, frame_lights, model=model), exposure)
+            exposure = save_image(path, r.render(camera, frame_lights, model=model), exposure, tonemap)
             paths.append(path)
     return paths
 
