@@ -12,7 +12,7 @@ import pytest
 
 from btfkit.config import ExposureConfig, FaultPolicy, SessionPlan, default_rig
 from btfkit.errors import DeviceError
-from btfkit.rig.session import DiskFullError, run_session
+from btfkit.rig.session import DiskFullError, FailureKind, run_session
 from btfkit.rig.sim.dome import SimCamera, SimDome, SimLights
 from btfkit.store.dataset import open_dataset
 
@@ -190,7 +190,23 @@ def test_lights_that_do_not_switch_stop_the_session(tmp_path):
     assert report.status == "stopped"
     assert "3 lights in a row did not switch on" in report.stop_reason
     assert len(report.failures) == 3 * 2  # three lights × two cameras
+    assert {f.kind for f in report.failures} == {FailureKind.LIGHT_SWITCH}
     assert dome.light_on is None
+
+
+def test_camera_failures_that_mention_a_light_do_not_stop_the_session(tmp_path):
+    # the stop rule counts lights that did not switch (a failure kind), not reasons that read like one
+    rig = small_rig(cams=1, lights=4)
+    dome, cams, lights = links(rig)
+    light_ids = [l.id for l in rig.lights]
+    cams["cam0"] = Flaky(cams["cam0"], fail_on=set(range(100)),  # the text names the light that is on
+                         exc=lambda: DeviceError(f"light {dome.light_on} did not switch the trigger line"))
+    report = run_session(rig, fixed_plan(max_light_failures=2, pair_retries=0), tmp_path / "s", cams, lights)
+    assert report.status == "incomplete"  # not "stopped": every light switched
+    assert [f.light for f in report.failures] == light_ids  # all four tried, none stopped the run
+    assert report.failures[0].reason == f"light {light_ids[0]} did not switch the trigger line"
+    assert {f.kind for f in report.failures} == {FailureKind.CAPTURE}
+    assert open_dataset(tmp_path / "s").manifest["failures"][0]["kind"] == "capture"
 
 
 def test_cli_exit_code_says_incomplete(tmp_path):

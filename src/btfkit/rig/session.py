@@ -45,6 +45,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -59,7 +60,7 @@ from .frame_check import CorruptFrameError
 from .exposure import (SHORTEST_EXPOSURE_S, STOP_CAP, STOP_FIXED, STOP_SHORTEST, STOP_TARGET, PairExposure,
                        estimated_brackets, region_saturated_fraction, sample_region)
 
-__all__ = ["CameraLink", "LightLink", "SessionReport", "Failure", "DiskFullError", "run_session", "plan_of_dataset",
+__all__ = ["CameraLink", "LightLink", "SessionReport", "Failure", "FailureKind", "DiskFullError", "run_session", "plan_of_dataset",
            "install_calibration", "SIM_TRUTH_DIR"]
 
 SIM_TRUTH_DIR = "sim-truth"  # SESSION/sim-truth/calibration.json: the simulator's exact calibration, for scoring
@@ -85,11 +86,19 @@ class DiskFullError(DataError):
     """The dataset's disk has no room for the next frames."""
 
 
+class FailureKind(str, Enum):
+    """Why a (camera, light) pair failed."""
+
+    CAPTURE = "capture"  # the camera (or its link) failed the pair
+    LIGHT_SWITCH = "light_switch"  # the light did not switch on, so no camera could take the pair
+
+
 @dataclass(frozen=True)
 class Failure:
     camera: str
     light: str
     reason: str
+    kind: FailureKind = FailureKind.CAPTURE
 
 
 @dataclass
@@ -211,6 +220,229 @@ def _frame_bytes_estimate(rig: RigConfig, ds: Dataset) -> int:
     return max(c.intrinsics.width * c.intrinsics.height * 2 for c in rig.cameras) + (64 << 10)
 
 
+class _Stop(Exception):
+    """The fault policy ended the session (status and reason are in the report)."""
+
+
+def _open_session(rig: RigConfig, plan: SessionPlan, out_path, resume: bool, session_id: str | None,
+                  write_sim_truth) -> tuple[Dataset, list[str]]:
+    """The dataset to run into (recovered on resume, created otherwise) and what recovery repaired."""
+    if resume:
+        ds = open_dataset(out_path)
+        recovered = ds.recover()
+        if "calibration" not in ds.manifest:  # the start was cut short before the copy
+            install_calibration(ds, rig, write_sim_truth)
+        return ds, recovered
+    _resolve_calibration(rig)  # a calibration named but missing stops here, before the dataset exists
+    session_id = session_id or f"{plan.sample_id}-{time.strftime('%Y%m%dT%H%M%S')}"
+    ds = create_dataset(out_path, session_id=session_id, sample_id=plan.sample_id,
+                        rig=rig.model_dump(mode="json"), plan=plan.model_dump(mode="json"), notes=plan.notes)
+    install_calibration(ds, rig, write_sim_truth)
+    return ds, []
+
+
+class _SessionRun:
+    """One run of :func:`run_session`: the dataset, the links and the report they fill, as named steps."""
+
+    def __init__(self, rig: RigConfig, plan: SessionPlan, ds: Dataset, cameras: dict[str, CameraLink],
+                 lights: LightLink, cam_ids: list[str], light_ids: list[str], report: SessionReport, *,
+                 resume: bool, free_bytes: Callable[[Path], int]):
+        self.rig, self.plan, self.ds, self.cameras, self.lights = rig, plan, ds, cameras, lights
+        self.cam_ids, self.light_ids, self.report = cam_ids, light_ids, report
+        self.resume, self.free_bytes = resume, free_bytes
+        self.policy = plan.faults
+        self.exp = exp = plan.exposure
+        if exp.mode == "fixed":
+            self.n_times = len(exp.brackets_s)
+        else:
+            self.n_times = estimated_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
+        self.regions = {c.id: sample_region(c, rig.sample) for c in rig.cameras if c.id in cam_ids}
+        self.stopping = threading.Event()
+
+    # -- one (camera, light) pair -------------------------------------------------------------------
+    def saturated_fraction(self, cid: str, shot: Shot) -> float:
+        if shot.check is not None and shot.check.saturated_fraction == 0.0:
+            return 0.0  # nothing saturated anywhere in the frame
+        if shot.check is None and self.exp.mode == "fixed":
+            # a link without a frame check: the caller vouches for the payload, which need not be a raw
+            # file LibRaw reads; its saturation is then not measured (NaN), not a failure of the pair
+            try:
+                return region_saturated_fraction(shot.data, self.regions[cid], source=f"camera {cid}")
+            except CorruptFrameError:
+                return float("nan")
+        return region_saturated_fraction(shot.data, self.regions[cid], source=f"camera {cid}")
+
+    def exposures(self):
+        """The exposure times to ask for, longest first (auto: without end, down to the floor)."""
+        exp = self.exp
+        if exp.mode == "fixed":
+            yield from exp.brackets_s
+            return
+        t = exp.brackets_s[0]
+        while True:
+            yield max(t, SHORTEST_EXPOSURE_S)
+            t = t / 2.0 ** exp.step_stops
+
+    def disk_full_message(self, need: int, free: int) -> str:
+        return (f"{self.ds.path}: disk full: {free / 1e6:.0f} MB free, the next light needs about "
+                f"{need / 1e6:.0f} MB; free at least {(need - free) / 1e6:.0f} MB and run "
+                f"`btfkit capture resume {self.ds.path}`")
+
+    def write_frame(self, cam: CameraLink, cid: str, lid: str, shot: Shot, bracket: int) -> None:
+        try:
+            self.ds.add_frame(shot.data, camera=cid, serial=cam.serial, light=lid, exposure_s=shot.exposure_s,
+                              iso=shot.iso, bracket=bracket)
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                need = len(shot.data) * len(self.cam_ids) * self.n_times
+                raise DiskFullError(self.disk_full_message(need, self.free_bytes(self.ds.path))) from None
+            raise DataError(f"{self.ds.path}: cannot write a frame of camera {cid}: {exc.strerror}") from None
+
+    def shoot(self, cid: str, lid: str) -> int:
+        """Every exposure camera ``cid`` needs under light ``lid``; returns how many."""
+        cam, exp, ds = self.cameras[cid], self.exp, self.ds
+        if ds.frames_for(cid, lid) or (self.resume and any((ds.path / "raw" / cid).glob(f"{lid}_b*"))):
+            ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
+        taken: list[float] = []
+        stop, frac = STOP_FIXED, 0.0
+        for t in self.exposures():
+            if self.stopping.is_set():
+                raise DeviceError(f"camera {cid}: the session is stopping")
+            shot = cam.capture(t, exp.iso)
+            if taken and shot.exposure_s >= taken[-1]:
+                stop = STOP_SHORTEST if exp.mode == "auto" else stop
+                break  # the camera cannot go shorter: this frame adds nothing
+            self.write_frame(cam, cid, lid, shot, len(taken))
+            taken.append(shot.exposure_s)
+            if exp.mode == "fixed":
+                if shot.exposure_s <= min(taken):
+                    shortest = shot
+                continue
+            frac = self.saturated_fraction(cid, shot)
+            if frac <= exp.max_saturated_fraction:
+                stop = STOP_TARGET  # this light needs no shorter exposure on this camera
+                break
+            if t <= SHORTEST_EXPOSURE_S:  # no PTP camera goes shorter (one that stops earlier is caught above)
+                stop = STOP_SHORTEST
+                break
+            if exp.max_brackets is not None and len(taken) >= exp.max_brackets:
+                stop = STOP_CAP
+                break
+        if exp.mode == "fixed":
+            frac = self.saturated_fraction(cid, shortest)
+        pe = PairExposure(len(taken), min(taken), frac, stop)
+        self.report.exposure[(cid, lid)] = pe
+        left = {"fraction": frac, "shortest_s": pe.shortest_s, "stop": stop} \
+            if frac > exp.max_saturated_fraction else None
+        ds.mark_pair_done(cid, lid, len(taken), saturated=left)
+        return len(taken)
+
+    # -- one light ----------------------------------------------------------------------------------
+    def stop_cameras(self) -> None:
+        """SIGTERM or Ctrl-C: no further exposures, and captures in progress are given up."""
+        self.stopping.set()
+        for cam in self.cameras.values():
+            getattr(cam, "cancel", lambda: None)()
+
+    def run_light(self, lid: str, cids: list[str], pool) -> list[Failure]:
+        ds, report = self.ds, self.report
+        need = int(_frame_bytes_estimate(self.rig, ds) * len(cids) * self.n_times * self.policy.disk_margin)
+        free = self.free_bytes(ds.path)
+        if free < need:
+            raise DiskFullError(self.disk_full_message(need, free))
+        t_light = time.perf_counter()
+        try:
+            self.lights.set_light(lid)
+        except DeviceError as exc:
+            return [Failure(cid, lid, f"light {lid} did not switch on: {exc}", FailureKind.LIGHT_SWITCH)
+                    for cid in cids]
+        ds.journal("light_on", light=lid)
+        futures = {cid: pool.submit(self.shoot, cid, lid) for cid in cids}
+        # the manifest catches up with the journal while the cameras work (off the critical path)
+        ds.commit(min_interval_s=COMMIT_INTERVAL_S)
+        failures, fatal = [], None
+        for cid, fut in futures.items():
+            try:
+                n = fut.result()  # every camera finishes before the light goes off
+            except DeviceError as exc:
+                failures.append(Failure(cid, lid, str(exc)))
+                continue
+            except BaseException as exc:  # a full disk, Ctrl-C, a bug: stop after the others
+                fatal = fatal or exc
+                if not isinstance(exc, Exception):
+                    self.stop_cameras()
+                continue
+            report.brackets_per_light.setdefault(lid, {})[cid] = n
+            report.frames += n
+            report.pairs_done += 1
+        self.lights.set_light(None)  # if the lights cannot be switched off, the session must stop
+        ds.journal("light_off", light=lid)
+        report.light_seconds[lid] = report.light_seconds.get(lid, 0.0) + time.perf_counter() - t_light
+        if fatal is not None:
+            raise fatal
+        return failures
+
+    # -- the passes ---------------------------------------------------------------------------------
+    def run_pass(self, todo, pool, progress) -> list[Failure]:
+        """One pass over ``todo`` (light, cameras); stops the session after too many lights in a row fail."""
+        report = self.report
+        failures: list[Failure] = []
+        switch_failures_in_a_row = 0
+        for lid, cids in todo:
+            failed = self.run_light(lid, cids, pool)
+            failures += failed
+            switch_failed = bool(failed) and all(f.kind is FailureKind.LIGHT_SWITCH for f in failed)
+            switch_failures_in_a_row = switch_failures_in_a_row + 1 if switch_failed else 0
+            if switch_failures_in_a_row >= self.policy.max_light_failures:
+                report.failures = failures
+                report.status = "stopped"
+                report.stop_reason = f"{switch_failures_in_a_row} lights in a row did not switch on: {failed[0].reason}"
+                raise _Stop()
+            if progress:
+                progress(report.pairs_done, report.pairs_total, lid)
+        return failures
+
+    def run_passes(self, todo, pool, progress) -> None:
+        """The first pass, then up to ``pair_retries`` passes over the pairs that failed."""
+        report = self.report
+        for attempt in range(self.policy.pair_retries + 1):
+            failures = self.run_pass(todo, pool, progress)
+            report.failures = failures
+            if not failures or attempt == self.policy.pair_retries:
+                break
+            report.retried += failures
+            by_light: dict[str, list[str]] = {}
+            for f in failures:
+                by_light.setdefault(f.light, []).append(f.camera)
+            todo = [(lid, by_light[lid]) for lid in self.light_ids if lid in by_light]
+            self.ds.journal("retry_pass", pairs=[[f.camera, f.light] for f in failures])
+        report.status = "complete" if not report.failures else "incomplete"
+
+    def todo(self) -> list[tuple[str, list[str]]]:
+        """(light, cameras not yet done under it), for the lights with any; counts the pairs in the report."""
+        done = self.ds.pairs_done
+        todo = [(lid, [cid for cid in self.cam_ids if (cid, lid) not in done]) for lid in self.light_ids]
+        todo = [(lid, cids) for lid, cids in todo if cids]
+        self.report.pairs_total = len(self.cam_ids) * len(self.light_ids)
+        self.report.pairs_done = self.report.pairs_total - sum(len(c) for _, c in todo)
+        return todo
+
+    def finish(self, t0: float, on_end) -> None:
+        """Lights off, the manifest final, the journal closed, ``on_end`` told — however the run ended."""
+        report, ds = self.report, self.ds
+        report.seconds = time.perf_counter() - t0
+        try:
+            self.lights.set_light(None)
+        finally:
+            ds.commit(status=report.status, failures=[vars(f) for f in report.failures],
+                      stop_reason=report.stop_reason)
+            ds.journal("session_end", status=report.status, frames=report.frames,
+                       failures=[[f.camera, f.light] for f in report.failures], reason=report.stop_reason)
+            ds.close()
+            if on_end is not None:
+                on_end(report)
+
+
 def run_session(
     rig: RigConfig,
     plan: SessionPlan,
@@ -235,185 +467,22 @@ def run_session(
     ``write_sim_truth``: see :func:`install_calibration`.
     """
     t0 = time.perf_counter()
-    policy = plan.faults
-    free_bytes = free_bytes or (lambda p: shutil.disk_usage(p).free)
     cam_ids = _select([c.id for c in rig.cameras], plan.cameras, "cameras")
     light_ids = _select([l.id for l in rig.lights], plan.lights, "lights")
     missing = [cid for cid in cam_ids if cid not in cameras]
     if missing:
         raise DeviceError(f"session: no link to camera(s) {', '.join(missing)}")
-    if resume:
-        ds = open_dataset(out_path)
-        recovered = ds.recover()
-        if "calibration" not in ds.manifest:  # the start was cut short before the copy
-            install_calibration(ds, rig, write_sim_truth)
-    else:
-        _resolve_calibration(rig)  # a calibration named but missing stops here, before the dataset exists
-        session_id = session_id or f"{plan.sample_id}-{time.strftime('%Y%m%dT%H%M%S')}"
-        ds = create_dataset(out_path, session_id=session_id, sample_id=plan.sample_id,
-                            rig=rig.model_dump(mode="json"), plan=plan.model_dump(mode="json"), notes=plan.notes)
-        recovered = []
-        install_calibration(ds, rig, write_sim_truth)
+    ds, recovered = _open_session(rig, plan, out_path, resume, session_id, write_sim_truth)
     report = SessionReport(ds, recovered=recovered, resumed=resume,
                            max_saturated_fraction=plan.exposure.max_saturated_fraction)
-    done = ds.pairs_done
-    todo = [(lid, [cid for cid in cam_ids if (cid, lid) not in done]) for lid in light_ids]
-    todo = [(lid, cids) for lid, cids in todo if cids]
-    report.pairs_total = len(cam_ids) * len(light_ids)
-    report.pairs_done = report.pairs_total - sum(len(c) for _, c in todo)
+    run = _SessionRun(rig, plan, ds, cameras, lights, cam_ids, light_ids, report, resume=resume,
+                      free_bytes=free_bytes or (lambda p: shutil.disk_usage(p).free))
+    todo = run.todo()
     ds.journal("session_resume" if resume else "session_start", pairs_todo=report.pairs_total - report.pairs_done,
                repaired=recovered)
-    exp = plan.exposure
-    if exp.mode == "fixed":
-        n_times = len(exp.brackets_s)
-    else:
-        n_times = estimated_brackets(exp.brackets_s[0], exp.step_stops, exp.max_brackets)
-    regions = {c.id: sample_region(c, rig.sample) for c in rig.cameras if c.id in cam_ids}
-
-    def saturated_fraction(cid: str, shot: Shot) -> float:
-        if shot.check is not None and shot.check.saturated_fraction == 0.0:
-            return 0.0  # nothing saturated anywhere in the frame
-        if shot.check is None and exp.mode == "fixed":
-            # a link without a frame check: the caller vouches for the payload, which need not be a raw
-            # file LibRaw reads; its saturation is then not measured (NaN), not a failure of the pair
-            try:
-                return region_saturated_fraction(shot.data, regions[cid], source=f"camera {cid}")
-            except CorruptFrameError:
-                return float("nan")
-        return region_saturated_fraction(shot.data, regions[cid], source=f"camera {cid}")
-
-    def exposures(cid: str):
-        """The exposure times to ask camera ``cid`` for, longest first (auto: without end, down to the floor)."""
-        if exp.mode == "fixed":
-            for t in exp.brackets_s:
-                yield t
-            return
-        t = exp.brackets_s[0]
-        while True:
-            yield max(t, SHORTEST_EXPOSURE_S)
-            t = t / 2.0 ** exp.step_stops
-
-    def disk_full_message(need: int, free: int) -> str:
-        return (f"{ds.path}: disk full: {free / 1e6:.0f} MB free, the next light needs about {need / 1e6:.0f} MB; "
-                f"free at least {(need - free) / 1e6:.0f} MB and run `btfkit capture resume {ds.path}`")
-
-    def shoot(cid: str, lid: str) -> int:
-        """Every exposure camera ``cid`` needs under light ``lid``; returns how many."""
-        cam = cameras[cid]
-        if ds.frames_for(cid, lid) or (resume and any((ds.path / "raw" / cid).glob(f"{lid}_b*"))):
-            ds.drop_pair(cid, lid)  # an unfinished earlier attempt: start the pair again
-        taken: list[float] = []
-        stop, frac = STOP_FIXED, 0.0
-        for t in exposures(cid):
-            if stopping.is_set():
-                raise DeviceError(f"camera {cid}: the session is stopping")
-            shot = cam.capture(t, exp.iso)
-            if taken and shot.exposure_s >= taken[-1]:
-                stop = STOP_SHORTEST if exp.mode == "auto" else stop
-                break  # the camera cannot go shorter: this frame adds nothing
-            try:
-                ds.add_frame(shot.data, camera=cid, serial=cam.serial, light=lid, exposure_s=shot.exposure_s,
-                             iso=shot.iso, bracket=len(taken))
-            except OSError as exc:
-                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                    raise DiskFullError(disk_full_message(len(shot.data) * len(cam_ids) * n_times,
-                                                          free_bytes(ds.path))) from None
-                raise DataError(f"{ds.path}: cannot write a frame of camera {cid}: {exc.strerror}") from None
-            taken.append(shot.exposure_s)
-            if exp.mode == "fixed":
-                if shot.exposure_s <= min(taken):
-                    shortest = shot
-                continue
-            frac = saturated_fraction(cid, shot)
-            if frac <= exp.max_saturated_fraction:
-                stop = STOP_TARGET  # this light needs no shorter exposure on this camera
-                break
-            if t <= SHORTEST_EXPOSURE_S:  # no PTP camera goes shorter (one that stops earlier is caught above)
-                stop = STOP_SHORTEST
-                break
-            if exp.max_brackets is not None and len(taken) >= exp.max_brackets:
-                stop = STOP_CAP
-                break
-        if exp.mode == "fixed":
-            frac = saturated_fraction(cid, shortest)
-        pe = PairExposure(len(taken), min(taken), frac, stop)
-        report.exposure[(cid, lid)] = pe
-        left = {"fraction": frac, "shortest_s": pe.shortest_s, "stop": stop} \
-            if frac > exp.max_saturated_fraction else None
-        ds.mark_pair_done(cid, lid, len(taken), saturated=left)
-        return len(taken)
-
-    stopping = threading.Event()
-
-    def stop_cameras() -> None:
-        """SIGTERM or Ctrl-C: no further exposures, and captures in progress are given up."""
-        stopping.set()
-        for cam in cameras.values():
-            getattr(cam, "cancel", lambda: None)()
-
-    def run_light(lid: str, cids: list[str], pool) -> list[Failure]:
-        need = int(_frame_bytes_estimate(rig, ds) * len(cids) * n_times * policy.disk_margin)
-        free = free_bytes(ds.path)
-        if free < need:
-            raise DiskFullError(disk_full_message(need, free))
-        t_light = time.perf_counter()
-        try:
-            lights.set_light(lid)
-        except DeviceError as exc:
-            return [Failure(cid, lid, f"light {lid} did not switch on: {exc}") for cid in cids]
-        ds.journal("light_on", light=lid)
-        futures = {cid: pool.submit(shoot, cid, lid) for cid in cids}
-        # the manifest catches up with the journal while the cameras work (off the critical path)
-        ds.commit(min_interval_s=COMMIT_INTERVAL_S)
-        failures, fatal = [], None
-        for cid, fut in futures.items():
-            try:
-                n = fut.result()  # every camera finishes before the light goes off
-            except DeviceError as exc:
-                failures.append(Failure(cid, lid, str(exc)))
-                continue
-            except BaseException as exc:  # a full disk, Ctrl-C, a bug: stop after the others
-                fatal = fatal or exc
-                if not isinstance(exc, Exception):
-                    stop_cameras()
-                continue
-            report.brackets_per_light.setdefault(lid, {})[cid] = n
-            report.frames += n
-            report.pairs_done += 1
-        lights.set_light(None)  # if the lights cannot be switched off, the session must stop
-        ds.journal("light_off", light=lid)
-        report.light_seconds[lid] = report.light_seconds.get(lid, 0.0) + time.perf_counter() - t_light
-        if fatal is not None:
-            raise fatal
-        return failures
-
     pool = ThreadPoolExecutor(max_workers=max(1, min(len(cam_ids), max_parallel)), thread_name_prefix="camera")
     try:
-        for attempt in range(policy.pair_retries + 1):
-            failures: list[Failure] = []
-            light_failures_in_a_row = 0
-            for lid, cids in todo:
-                failed = run_light(lid, cids, pool)
-                failures += failed
-                switch_failed = failed and all(f.reason.startswith(f"light {lid} did not switch") for f in failed)
-                light_failures_in_a_row = light_failures_in_a_row + 1 if switch_failed else 0
-                if light_failures_in_a_row >= policy.max_light_failures:
-                    report.failures = failures
-                    report.status = "stopped"
-                    report.stop_reason = f"{light_failures_in_a_row} lights in a row did not switch on: {failed[0].reason}"
-                    raise _Stop()
-                if progress:
-                    progress(report.pairs_done, report.pairs_total, lid)
-            report.failures = failures
-            if not failures or attempt == policy.pair_retries:
-                break
-            report.retried += failures
-            by_light: dict[str, list[str]] = {}
-            for f in failures:
-                by_light.setdefault(f.light, []).append(f.camera)
-            todo = [(lid, by_light[lid]) for lid in light_ids if lid in by_light]
-            ds.journal("retry_pass", pairs=[[f.camera, f.light] for f in failures])
-        report.status = "complete" if not report.failures else "incomplete"
+        run.run_passes(todo, pool, progress)
     except _Stop:
         pass
     except DiskFullError as exc:
@@ -422,23 +491,9 @@ def run_session(
     except BaseException as exc:
         report.status = "interrupted"
         report.stop_reason = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
-        stop_cameras()
+        run.stop_cameras()
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        report.seconds = time.perf_counter() - t0
-        try:
-            lights.set_light(None)
-        finally:
-            ds.commit(status=report.status, failures=[vars(f) for f in report.failures],
-                      stop_reason=report.stop_reason)
-            ds.journal("session_end", status=report.status, frames=report.frames,
-                       failures=[[f.camera, f.light] for f in report.failures], reason=report.stop_reason)
-            ds.close()
-            if on_end is not None:
-                on_end(report)
+        run.finish(t0, on_end)
     return report
-
-
-class _Stop(Exception):
-    """The fault policy ended the session (status and reason are in the report)."""
