@@ -256,153 +256,223 @@ def calibrate_dome(
         mv = _initial_poses_multiview(obs, intrinsics, cam_ids, R0, t0, reference, board_corner_points(board))
         if mv is not None and set(mv[1]) >= set(init_f):
             init_c, init_f, used = mv[0], mv[1], "multiview"
-    frame_ids = sorted(f for f in init_f if f != reference)
     obs = {k: d for k, d in obs.items() if k[1] in init_f}
-    free = {c: DISTORTION_MODELS[intrinsics[c].model][0] for c in cam_ids}
-    nth = {c: (4 + len(free[c])) if refine_intrinsics else 0 for c in cam_ids}
-    # parameter layout
-    off, pos = {}, 0
-    for c in cam_ids:
-        off[c] = pos
-        pos += nth[c] + 6
-    foff = {}
-    for f in frame_ids:
-        foff[f] = pos
-        pos += 6
-    x0 = np.zeros(pos)
-    theta0 = {c: _theta(intrinsics[c].K, intrinsics[c].dist, free[c]) for c in cam_ids}
-    prior_L = {}
-    for c in cam_ids:
-        if nth[c]:
-            x0[off[c] : off[c] + nth[c]] = theta0[c]
-            prior_L[c] = np.linalg.cholesky(np.linalg.inv(intrinsics[c].covariance)).T
-        R, t = init_c[c]
-        x0[off[c] + nth[c] : off[c] + nth[c] + 6] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
-    for f in frame_ids:
-        R, t = init_f[f]
-        x0[foff[f] : foff[f] + 6] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
-    keys = sorted(obs)
-    sigma = {c: max(intrinsics[c].sigma_px, 1e-3) for c in cam_ids}
+    layout = _DomeLayout.of(cam_ids, sorted(f for f in init_f if f != reference), reference,
+                            {c: intrinsics[c].model for c in cam_ids}, refine_intrinsics)
+    problem = _DomeProblem(layout, obs, intrinsics, R0, t0)
+    x, J, nfev = problem.solve(problem.pack(init_c, init_f))
+    cov = problem.covariance(x, J)
+    pts = texel_grid_points(grid)
+    res = problem.residuals_px(x)
+    cams = {c: problem.camera_result(x, cov, c, res[c], pts) for c in cam_ids}
+    frames = {reference: (R0, t0)}
+    for f in layout.frame_ids:
+        frames[f] = problem.frame_pose(x, f)
+    allr = np.concatenate([res[c] for c in cam_ids]).reshape(-1, 2)
+    return DomeResult(cams, frames, float(np.sqrt(np.mean(np.sum(allr**2, axis=1)))), init=used,
+                      initial_cameras={c: init_c[c] for c in cam_ids}, nfev=int(nfev))
 
-    def unpack_cam(x, c):
-        th = x[off[c] : off[c] + nth[c]] if nth[c] else theta0[c]
-        K, dist = _K_dist(th, free[c])
-        p = x[off[c] + nth[c] : off[c] + nth[c] + 6]
+
+@dataclass(frozen=True)
+class _DomeLayout:
+    """Where each unknown lives in the parameter vector: per camera its intrinsics θ_c (``nth[c]``
+    values, none when they are held) then its pose (6), then each non-reference frame's board pose (6)."""
+
+    cam_ids: list[str]
+    frame_ids: list[int]
+    reference: int
+    free: dict[str, list[int]]  # the distortion coefficients each camera's model frees
+    nth: dict[str, int]  # how many intrinsics each camera refines (0: held at the prior)
+    off: dict[str, int]  # camera → offset of its block
+    foff: dict[int, int]  # frame → offset of its pose
+    size: int
+
+    @classmethod
+    def of(cls, cam_ids, frame_ids, reference, models, refine_intrinsics) -> "_DomeLayout":
+        free = {c: DISTORTION_MODELS[models[c]][0] for c in cam_ids}
+        nth = {c: (4 + len(free[c])) if refine_intrinsics else 0 for c in cam_ids}
+        off, pos = {}, 0
+        for c in cam_ids:
+            off[c] = pos
+            pos += nth[c] + 6
+        foff = {}
+        for f in frame_ids:
+            foff[f] = pos
+            pos += 6
+        return cls(list(cam_ids), list(frame_ids), reference, free, nth, off, foff, pos)
+
+    def theta(self, c: str) -> slice:
+        return slice(self.off[c], self.off[c] + self.nth[c])
+
+    def pose(self, c: str) -> slice:
+        return slice(self.off[c] + self.nth[c], self.off[c] + self.nth[c] + 6)
+
+    def camera(self, c: str) -> slice:
+        """θ_c and the pose together (the block of the covariance a camera's result carries)."""
+        return slice(self.off[c], self.off[c] + self.nth[c] + 6)
+
+    def frame(self, f: int) -> slice:
+        return slice(self.foff[f], self.foff[f] + 6)
+
+
+class _DomeProblem:
+    """The bundle adjustment of the module doc: whitened residuals, their analytic Jacobian, the
+    two-stage solve (re-estimating each σ_c between) and the uncertainty of the solution."""
+
+    def __init__(self, layout: _DomeLayout, obs, intrinsics: dict[str, IntrinsicsResult], R0, t0):
+        self.L, self.obs, self.intrinsics, self.R0, self.t0 = layout, obs, intrinsics, R0, t0
+        self.keys = sorted(obs)
+        self.theta0 = {c: _theta(intrinsics[c].K, intrinsics[c].dist, layout.free[c]) for c in layout.cam_ids}
+        self.prior_L = {c: np.linalg.cholesky(np.linalg.inv(intrinsics[c].covariance)).T
+                        for c in layout.cam_ids if layout.nth[c]}
+        self.sigma = {c: max(intrinsics[c].sigma_px, 1e-3) for c in layout.cam_ids}
+
+    # -- parameters ---------------------------------------------------------------------------------
+    def pack(self, init_c, init_f) -> np.ndarray:
+        L = self.L
+        x0 = np.zeros(L.size)
+        for c in L.cam_ids:
+            if L.nth[c]:
+                x0[L.theta(c)] = self.theta0[c]
+            R, t = init_c[c]
+            x0[L.pose(c)] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
+        for f in L.frame_ids:
+            R, t = init_f[f]
+            x0[L.frame(f)] = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
+        return x0
+
+    def unpack_cam(self, x, c):
+        th = x[self.L.theta(c)] if self.L.nth[c] else self.theta0[c]
+        K, dist = _K_dist(th, self.L.free[c])
+        p = x[self.L.pose(c)]
         return K, dist, cv2.Rodrigues(p[:3])[0], p[3:]
 
-    def frame_pose(x, f):
-        if f == reference:
-            return R0, t0
-        p = x[foff[f] : foff[f] + 6]
+    def frame_pose(self, x, f):
+        if f == self.L.reference:
+            return self.R0, self.t0
+        p = x[self.L.frame(f)]
         return cv2.Rodrigues(p[:3])[0], p[3:]
 
-    def image_residuals(x):
+    # -- residuals and Jacobian ---------------------------------------------------------------------
+    def image_residuals(self, x) -> list[np.ndarray]:
         out = []
-        for c, f in keys:
-            d = obs[(c, f)]
-            K, dist, Rc, tc = unpack_cam(x, c)
-            R, t = _compose(Rc, tc, *frame_pose(x, f))
+        for c, f in self.keys:
+            d = self.obs[(c, f)]
+            K, dist, Rc, tc = self.unpack_cam(x, c)
+            R, t = _compose(Rc, tc, *self.frame_pose(x, f))
             q = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
-            out.append(((q - d.image_points) / sigma[c]).ravel())
+            out.append(((q - d.image_points) / self.sigma[c]).ravel())
         return out
 
-    def residuals(x):
-        r = image_residuals(x)
-        for c in prior_L:
-            r.append(prior_L[c] @ (x[off[c] : off[c] + nth[c]] - theta0[c]))
+    def residuals(self, x) -> np.ndarray:
+        r = self.image_residuals(x)
+        for c in self.prior_L:
+            r.append(self.prior_L[c] @ (x[self.L.theta(c)] - self.theta0[c]))
         return np.concatenate(r)
 
-    def jacobian(x):
-        # Analytic: the board → camera pose of an observation is the
-        # composition (cv2.composeRT) of frame and camera poses, and
-        # cv2.projectPoints gives ∂q/∂(pose, intrinsics) of the composite.
+    def residuals_px(self, x) -> dict[str, np.ndarray]:
+        """Each camera's image residuals in pixels (not whitened), all its views."""
+        res = self.image_residuals(x)
+        return {c: np.concatenate([r * self.sigma[c] for (cc, _f), r in zip(self.keys, res) if cc == c])
+                for c in self.L.cam_ids}
+
+    def _observation_blocks(self, x, c, f) -> list[tuple[int, np.ndarray]]:
+        """(first column, block) of the whitened ∂q/∂x of view (c, f): the board → camera pose is the
+        composition (cv2.composeRT) of frame and camera poses, and cv2.projectPoints gives
+        ∂q/∂(pose, intrinsics) of the composite."""
+        L, d = self.L, self.obs[(c, f)]
+        K, dist, _Rc, _tc = self.unpack_cam(x, c)
+        pc = x[L.pose(c)]
+        if f == L.reference:
+            rf, tf = cv2.Rodrigues(self.R0)[0], self.t0.reshape(3, 1)
+        else:
+            pf = x[L.frame(f)]
+            rf, tf = pf[:3].reshape(3, 1), pf[3:].reshape(3, 1)
+        r3, t3, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = cv2.composeRT(
+            rf, tf, pc[:3].reshape(3, 1), pc[3:].reshape(3, 1))
+        _, jac = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), r3, t3, K, dist)
+        jac = jac / self.sigma[c]
+        dq_pose = jac[:, :6]
+        blocks = [(L.pose(c).start, dq_pose @ np.block([[dr3dr2, dr3dt2], [dt3dr2, dt3dt2]]))]
+        if L.nth[c]:
+            blocks.append((L.off[c], jac[:, [6, 7, 8, 9] + [10 + i for i in L.free[c]]]))
+        if f != L.reference:
+            blocks.append((L.foff[f], dq_pose @ np.block([[dr3dr1, dr3dt1], [dt3dr1, dt3dt1]])))
+        return blocks
+
+    def jacobian(self, x) -> np.ndarray:
         rows, cols, vals = [], [], []
+
+        def put(row, c0, B):
+            rr, cc = np.meshgrid(np.arange(row, row + B.shape[0]), np.arange(c0, c0 + B.shape[1]), indexing="ij")
+            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(B.ravel())
+
         row = 0
-        for c, f in keys:
-            d = obs[(c, f)]
-            K, dist, Rc, tc = unpack_cam(x, c)
-            pc = x[off[c] + nth[c] : off[c] + nth[c] + 6]
-            if f == reference:
-                rf, tf = cv2.Rodrigues(R0)[0], t0.reshape(3, 1)
-            else:
-                rf, tf = x[foff[f] : foff[f] + 3].reshape(3, 1), x[foff[f] + 3 : foff[f] + 6].reshape(3, 1)
-            r3, t3, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = cv2.composeRT(
-                rf, tf, pc[:3].reshape(3, 1), pc[3:].reshape(3, 1))
-            _, jac = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), r3, t3, K, dist)
-            jac = jac / sigma[c]
-            dq_pose = jac[:, :6]
-            blocks = [(off[c] + nth[c], dq_pose @ np.block([[dr3dr2, dr3dt2], [dt3dr2, dt3dt2]]))]
-            if nth[c]:
-                blocks.append((off[c], jac[:, [6, 7, 8, 9] + [10 + i for i in free[c]]]))
-            if f != reference:
-                blocks.append((foff[f], dq_pose @ np.block([[dr3dr1, dr3dt1], [dt3dr1, dt3dt1]])))
-            m = jac.shape[0]
+        for c, f in self.keys:
+            blocks = self._observation_blocks(x, c, f)
             for c0, B in blocks:
-                rr, cc = np.meshgrid(np.arange(row, row + m), np.arange(c0, c0 + B.shape[1]), indexing="ij")
-                rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(B.ravel())
-            row += m
-        for c in prior_L:
-            rr, cc = np.meshgrid(np.arange(row, row + nth[c]), np.arange(off[c], off[c] + nth[c]), indexing="ij")
-            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(prior_L[c].ravel())
-            row += nth[c]
+                put(row, c0, B)
+            row += blocks[0][1].shape[0]
+        for c, P in self.prior_L.items():
+            put(row, self.L.off[c], P)
+            row += self.L.nth[c]
         # A dome has ~10² unknowns: the dense exact trust-region step converges
         # in a few iterations where the sparse (lsmr) one takes dozens.
-        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(row, pos)).toarray()
+        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(row, self.L.size)).toarray()
 
-    n_res = sum(2 * obs[k].n for k in keys) + sum(nth[c] for c in prior_L)
-    x = x0
-    nfev = 0
-    for _ in range(1):  # solve, re-estimate each camera's σ from its residuals, solve again
-        sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
-        nfev += sol.nfev
-        x = sol.x
-        res = image_residuals(x)
-        for c in cam_ids:
-            rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, res) if cc == c])
-            sigma[c] = max(float(np.sqrt(np.mean(rc**2))), 1e-3)
-    sol = least_squares(residuals, x, jac=jacobian, method="trf", tr_solver="exact", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
-    nfev += sol.nfev
-    x = sol.x
-    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-    m_img = n_res - sum(nth[c] for c in prior_L)
-    dof = max(m_img - pos, 1)
-    scale = float(np.sum(residuals(x)[:m_img] ** 2)) / dof  # ≈ 1 when the σ_c are right
-    try:
-        cov = np.linalg.inv(J.T @ J) * max(scale, 1.0)
-    except np.linalg.LinAlgError:
-        raise FitError("dome calibration: normal equations are singular (too few shared views)") from None
-    if not np.all(np.isfinite(cov)):
-        raise FitError("dome calibration: covariance is not finite")
-    pts = texel_grid_points(grid)
-    cams = {}
-    all_res = []
-    for c in cam_ids:
-        K, dist, Rc, tc = unpack_cam(x, c)
-        idx = np.r_[off[c] : off[c] + nth[c] + 6]
+    # -- solve and uncertainty ----------------------------------------------------------------------
+    def _least_squares(self, x):
+        return least_squares(self.residuals, x, jac=self.jacobian, method="trf", tr_solver="exact", x_scale="jac",
+                             xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
+
+    def solve(self, x0) -> tuple[np.ndarray, np.ndarray, int]:
+        """Solve, re-estimate each camera's σ from its residuals, solve again: (x, J, evaluations)."""
+        sol = self._least_squares(x0)
+        nfev, x = sol.nfev, sol.x
+        for c, rc in self.residuals_px(x).items():
+            self.sigma[c] = max(float(np.sqrt(np.mean(rc**2))), 1e-3)
+        sol = self._least_squares(x)
+        J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+        return sol.x, J, nfev + sol.nfev
+
+    def covariance(self, x, J) -> np.ndarray:
+        """(JᵀJ)⁻¹, scaled up by the residuals' variance factor where it exceeds 1."""
+        m_img = sum(2 * self.obs[k].n for k in self.keys)
+        dof = max(m_img - self.L.size, 1)
+        scale = float(np.sum(self.residuals(x)[:m_img] ** 2)) / dof  # ≈ 1 when the σ_c are right
+        try:
+            cov = np.linalg.inv(J.T @ J) * max(scale, 1.0)
+        except np.linalg.LinAlgError:
+            raise FitError("dome calibration: normal equations are singular (too few shared views)") from None
+        if not np.all(np.isfinite(cov)):
+            raise FitError("dome calibration: covariance is not finite")
+        return cov
+
+    def camera_result(self, x, cov, c: str, rc, pts) -> CameraPoseResult:
+        """Camera ``c``'s solution with its uncertainty propagated to the texel grid ``pts`` (px), its
+        centre (mm) and orientation (degrees); ``rc`` its residuals (px)."""
+        L, intr = self.L, self.intrinsics[c]
+        nth = L.nth[c]
+        K, dist, Rc, tc = self.unpack_cam(x, c)
+        idx = np.r_[L.camera(c)]
         Cc = cov[np.ix_(idx, idx)]
-        rc = np.concatenate([r * sigma[c] for (cc, _f), r in zip(keys, image_residuals(x)) if cc == c])
-        all_res.append(rc)
         pc = x[idx]
-        Jq = _numeric_jacobian(lambda p: _project_with(p, nth[c], free[c], theta0[c], pts), pc)
+        Jq = _numeric_jacobian(lambda p: _project_with(p, nth, L.free[c], self.theta0[c], pts), pc)
         Sq = Jq @ Cc @ Jq.T
-        sq = np.sqrt(np.maximum([np.linalg.eigvalsh(Sq[2 * i : 2 * i + 2, 2 * i : 2 * i + 2])[-1] for i in range(len(pts))], 0))
+        sq = np.sqrt(np.maximum([np.linalg.eigvalsh(Sq[2 * i : 2 * i + 2, 2 * i : 2 * i + 2])[-1]
+                                 for i in range(len(pts))], 0))
         Jc = _numeric_jacobian(lambda p: _centre_of(p[-6:]), pc)
         centre_sigma = float(np.sqrt(np.trace(Jc @ Cc @ Jc.T) / 3))
-        Cr = Cc[nth[c] : nth[c] + 3, nth[c] : nth[c] + 3]
-        cams[c] = CameraPoseResult(
-            id=c, camera=PinholeCamera(K, dist, Rc, tc, intrinsics[c].image_size[0], intrinsics[c].image_size[1], name=c),
-            model=intrinsics[c].model, covariance=Cc if nth[c] else Cc, sigma_px=sigma[c],
+        Cr = Cc[nth : nth + 3, nth : nth + 3]
+        return CameraPoseResult(
+            id=c, camera=PinholeCamera(K, dist, Rc, tc, intr.image_size[0], intr.image_size[1], name=c),
+            model=intr.model, covariance=Cc, sigma_px=self.sigma[c],
             rms_px=float(np.sqrt(np.mean(rc.reshape(-1, 2) ** 2) * 2)),
-            n_frames=sum(1 for k in keys if k[0] == c), n_points=int(rc.size // 2),
+            n_frames=sum(1 for k in self.keys if k[0] == c), n_points=int(rc.size // 2),
             projection_sigma_rms_px=float(np.sqrt(np.mean(sq**2))), projection_sigma_max_px=float(np.max(sq)),
             centre_sigma_mm=1000 * centre_sigma, rotation_sigma_deg=float(np.degrees(np.sqrt(np.trace(Cr) / 3))),
         )
-    frames = {reference: (R0, t0)}
-    for f in frame_ids:
-        frames[f] = frame_pose(x, f)
-    allr = np.concatenate(all_res).reshape(-1, 2)
-    return DomeResult(cams, frames, float(np.sqrt(np.mean(np.sum(allr**2, axis=1)))), init=used,
-                      initial_cameras={c: init_c[c] for c in cam_ids}, nfev=int(nfev))
 
 
 def _project_with(p, nth, free, theta0, pts):
