@@ -129,8 +129,11 @@ def run_render(a) -> int:
 
 
 def run_view(a) -> int:
-    from ..viewer.app import run_viewer
+    from ..viewer.app import ViewerParams, run_viewer
 
-    if a.exposure in (None, "auto"):  # the window's exposure is a key press away (default 1)
-        a.exposure = 1.0
-    return run_viewer(a)
+    # the window's exposure is a key press away (default 1)
+    exposure = 1.0 if a.exposure in (None, "auto") else float(a.exposure)
+    return run_viewer(ViewerParams(
+        fit=a.fit, materials=tuple(a.material), cube=a.cube, mesh=a.mesh, tiles=a.tiles, size=tuple(a.size),
+        view_deg=tuple(a.view), lights_deg=tuple(tuple(l) for l in (a.light or [(30.0, 180.0)])),
+        exposure=exposure, ambient=a.ambient, tiling=a.tiling, frames=a.frames, screenshot=a.screenshot))
