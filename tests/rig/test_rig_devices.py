@@ -112,3 +112,21 @@ def test_selftest_fails_a_dead_light(tmp_path, monkeypatch):
     failed = [d for d, ok, _ in result.lines if not ok]
     assert failed == [f"camera {c.id}" for c in rig.cameras]
     assert "no brighter" in result.format()
+
+
+def test_selftest_without_a_light_controller_skips_the_brightness_check(tmp_path):
+    """No light controller on its port: the cameras' frames are all dark, so lit − dark could not be
+    measured; that is not a pass (no 'PASS … lit − dark = 0.0 DN'), and the selftest does not pass."""
+    rig = small_rig()
+    lc = rig.light_controller.model_copy(update={"port": str(tmp_path / "no-such-tty"), "candidates": None,
+                                                 "timeout_s": 0.2, "retries": 0})
+    rig = rig.model_copy(update={"light_controller": lc})
+    result = selftest(rig, simulator=start_simulator)
+    assert not result.passed
+    text = result.format()
+    assert "lit − dark =" not in text
+    cams = [f"camera {c.id}" for c in rig.cameras]
+    assert [result.status(i) for i, (d, _, _) in enumerate(result.lines) if d in cams] == ["SKIP"] * len(cams)
+    assert text.count("SKIP  camera") == len(cams) and "no light controller" in text
+    assert [result.status(i) for i in range(len(result.lines))].count("FAIL") == 1  # the controller itself
+    assert text.splitlines()[-1] == f"selftest FAILED: 1 of {len(result.lines)} checks ({len(cams)} more could not run)"

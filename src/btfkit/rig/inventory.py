@@ -11,6 +11,8 @@ alone and off again as the controller's own state query confirms; every
 camera takes a frame with all lights off and one with a light on, each
 frame decodes as a Bayer raw of the size the rig file states, and the lit
 frame is brighter than the dark one by more than the dark frame's noise.
+Without a light controller that last comparison cannot run: the camera's
+check reads SKIP with the reason, and the selftest does not pass.
 """
 
 from __future__ import annotations
@@ -90,7 +92,11 @@ def scan_usb(backend=None) -> list[DeviceRow]:
 
 @dataclass
 class SelftestResult:
+    """The checks' outcomes.  A check that could not run (``skipped``) is not passed: it reads SKIP
+    with its reason, and the selftest as a whole does not pass."""
+
     lines: list[tuple[str, bool, str]] = field(default_factory=list)  # (device, passed, detail)
+    skipped: list[int] = field(default_factory=list)  # indices into ``lines`` of the checks that could not run
 
     @property
     def passed(self) -> bool:
@@ -99,10 +105,26 @@ class SelftestResult:
     def add(self, device: str, ok: bool, detail: str) -> None:
         self.lines.append((device, ok, detail))
 
+    def skip(self, device: str, reason: str) -> None:
+        """A check that could not run, with why."""
+        self.skipped.append(len(self.lines))
+        self.lines.append((device, False, reason))
+
+    def status(self, i: int) -> str:
+        """PASS, FAIL or SKIP for check ``i``."""
+        return "SKIP" if i in self.skipped else ("PASS" if self.lines[i][1] else "FAIL")
+
     def format(self) -> str:
-        out = [f"{'PASS' if ok else 'FAIL'}  {device:<22} {detail}" for device, ok, detail in self.lines]
-        n_fail = sum(not ok for _, ok, _ in self.lines)
-        out.append("selftest passed" if self.passed else f"selftest FAILED: {n_fail} of {len(self.lines)} checks")
+        out = [f"{self.status(i)}  {device:<22} {detail}" for i, (device, _ok, detail) in enumerate(self.lines)]
+        n_skip = len(self.skipped)
+        n_fail = sum(not ok for _, ok, _ in self.lines) - n_skip
+        if self.passed:
+            out.append("selftest passed")
+        elif n_fail:
+            out.append(f"selftest FAILED: {n_fail} of {len(self.lines)} checks"
+                       + (f" ({n_skip} more could not run)" if n_skip else ""))
+        else:
+            out.append(f"selftest not passed: {n_skip} of {len(self.lines)} checks could not run")
         return "\n".join(out)
 
 
@@ -172,11 +194,15 @@ def selftest(rig: RigConfig, *, wire: str | None = None, exposure_s: float = 1 /
                     # the mean of n pixels has standard error σ/√n; 6 of those is no accident
                     gain = float(lit_rgb.mean() - dark_rgb.mean())
                     noise = float(dark_rgb.std()) / np.sqrt(dark_rgb.size)
-                    if lights is not None and not gain > 6 * max(noise, 1e-6):
+                    frames = f"{w}×{h} raw, {len(lit.data) / 1e6:.2f} MB, {t_dark:.2f} s per frame"
+                    if lights is None:  # both frames were dark: nothing says the camera sees light
+                        result.skip(f"camera {cid}", f"{frames}; lit − dark not measured: no light controller "
+                                    "to switch a light on")
+                    elif not gain > 6 * max(noise, 1e-6):
                         raise DeviceError(f"frame under light {test_light} is no brighter than with all lights off "
                                           f"(+{gain:.2f} DN, noise of the mean {noise:.3f} DN)")
-                    result.add(f"camera {cid}", True, f"{w}×{h} raw, {len(lit.data) / 1e6:.2f} MB, "
-                               f"{t_dark:.2f} s per frame; lit − dark = {gain:.1f} DN")
+                    else:
+                        result.add(f"camera {cid}", True, f"{frames}; lit − dark = {gain:.1f} DN")
                 except BtfkitError as exc:
                     result.add(f"camera {cid}", False, str(exc))
                 if progress:
