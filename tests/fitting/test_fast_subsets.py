@@ -19,8 +19,8 @@ from scipy import stats
 from btfkit.fitting import FitOptions, FitStatus, fit_tile_samples, tile_samples
 from btfkit.fitting import batched as bt
 from btfkit.fitting import lafortune_fit as lf
+from btfkit.fitting import problem as pr
 from btfkit.fitting import residual as res
-from btfkit.fitting.driver import tile_samples as cube_to_texel_major
 from btfkit.fitting.samples import cube_tile_samples, direction_groups, stratified_directions
 from btfkit.geometry import bonn81
 from btfkit.reflectance import btf_value
@@ -50,7 +50,7 @@ def test_stratified_subset_is_seeded_and_its_weights_sum_exactly_per_bin():
     assert got[0] / pop[0] > 2 * chosen.size / bins.size
     # a function constant in each bin: the weighted subset sum is the full sum
     f = np.cos(bins.astype(float))
-    wbin = bt._strata_weights(s.valid, bins, chosen, 24)
+    wbin = bt.strata_weights(s.valid, bins, chosen, 24)
     est = np.sum(wbin[:, bins[chosen]] * (f[chosen] * s.valid[:, chosen]), axis=1)
     np.testing.assert_allclose(est, np.sum(f * s.valid, axis=1), rtol=1e-12)
     assert stratified_directions(s, 2000, seed=0) is None
@@ -71,7 +71,7 @@ def _random_lobes(t, k, seed, iso=False):
     x = np.concatenate([c, np.log(rng.uniform(3, 60, (t, k, 1)))], axis=2)
     if iso:
         x[..., 1] = x[..., 0]
-    return bt._normalise(x)
+    return bt.normalise(x)
 
 
 def test_direction_groups_cover_the_directions_and_are_seeded_by_geometry_alone():
@@ -97,9 +97,9 @@ def test_pseudo_samples_of_single_direction_groups_give_the_exact_cost(k):
     s = _noisy_tile(700, seed=12)
     opts = FitOptions(mode="fast", n_lobes=k)
     idx = np.arange(s.n_texels)
-    layout = lf._Layout(k, False)
-    exact, _, _ = bt._texel_batch(s, opts, idx, k, layout)
-    grouped = bt._GroupSums(s, idx, np.arange(s.n_directions))
+    layout = pr.Layout(k, False)
+    exact, _, _ = bt.texel_batch(s, opts, idx, k, layout)
+    grouped = bt.GroupSums(s, idx, np.arange(s.n_directions))
     high = np.stack([np.random.default_rng(i).choice(s.n_directions, 50, replace=False) for i in idx])
     x = _random_lobes(len(idx), k, seed=13)
     f = exact.cost(x)[0]
@@ -115,13 +115,13 @@ def test_pseudo_samples_give_the_exact_cost_where_the_lobe_is_constant_over_grou
     s = _noisy_tile(3000, seed=14)
     opts = FitOptions(mode="fast")
     idx = np.arange(s.n_texels)
-    layout = lf._Layout(1, False)
-    exact, _, _ = bt._texel_batch(s, opts, idx, 1, layout)
+    layout = pr.Layout(1, False)
+    exact, _, _ = bt.texel_batch(s, opts, idx, 1, layout)
     dark = np.tile([[[0.0, 0.0, -1.0, np.log(5.0)]]], (len(idx), 1, 1))
     x = _random_lobes(len(idx), 1, seed=15)
     diffs = []
     for n_groups in (64, 512):
-        grouped = bt._GroupSums(s, idx, direction_groups(s, n_groups))
+        grouped = bt.GroupSums(s, idx, direction_groups(s, n_groups))
         batch = grouped.batch(s, opts, 1, layout)
         np.testing.assert_allclose(batch.cost(dark)[0], exact.cost(dark)[0], rtol=1e-10)
         diffs.append(np.abs(batch.cost(x)[0] - exact.cost(x)[0]))
@@ -136,7 +136,7 @@ def test_exact_gradient_pass_is_the_normal_equations_gradient(k, iso):
     s = _noisy_tile(600, seed=16)
     opts = FitOptions(mode="fast", n_lobes=k)
     idx = np.arange(s.n_texels)
-    batch, _, _ = bt._texel_batch(s, opts, idx, k, lf._Layout(k, iso))
+    batch, _, _ = bt.texel_batch(s, opts, idx, k, pr.Layout(k, iso))
     x = _random_lobes(len(idx), k, seed=17, iso=iso)
     _, rd, al, col, terms = batch.cost(x, keep=True)
     np.testing.assert_allclose(batch.gradient(x, rd, al, col, terms), batch.step_system(x)[1], rtol=1e-9,
@@ -178,12 +178,26 @@ def test_cube_tile_samples_match_the_texel_major_build():
     wi[3, 1, 2] = np.inf
     for cos_included in (True, False):
         got = cube_tile_samples(values, mask, wi, wr, cos_included=cos_included)
-        vals, wi_t, wr_t, valid = cube_to_texel_major(values, mask, wi, wr)
+        vals, wi_t, wr_t, valid = _texel_major(values, mask, wi, wr)
         with np.errstate(invalid="ignore"):
             ref = tile_samples(vals, wi_t, wr_t, valid, cos_included=cos_included, shape=(tr, tc))
         for a, b in [(got.y, ref.y), (got.w, ref.w), (got.a, ref.a), (got.p, ref.p)]:
             np.testing.assert_array_equal(a, b)
         assert got.shape == ref.shape
+
+
+def _texel_major(values, mask, wi, wr):
+    """The reference rearrangement of a tile, by moving axes: values
+    (V, L, tr, tc, C), mask (V, L, tr, tc), wi (L, tr, tc, 3), wr (V, tr,
+    tc, 3) → values (T, D, C), wi, wr (T, D, 3), valid (T, D) with T = tr·tc
+    row-major and D = V·L view-major."""
+    V, L, tr, tc, C = values.shape
+    T, D = tr * tc, V * L
+    vals = np.moveaxis(values, (2, 3), (0, 1)).reshape(T, D, C)
+    valid = np.moveaxis(mask == 0, (2, 3), (0, 1)).reshape(T, D)
+    wi_t = np.moveaxis(np.broadcast_to(wi[None], (V, L, tr, tc, 3)), (2, 3), (0, 1)).reshape(T, D, 3)
+    wr_t = np.moveaxis(np.broadcast_to(wr[:, None], (V, L, tr, tc, 3)), (2, 3), (0, 1)).reshape(T, D, 3)
+    return vals, wi_t.astype(np.float64), wr_t.astype(np.float64), valid
 
 
 def test_noise_free_data_is_recovered_through_the_subset_passes():
@@ -253,11 +267,11 @@ def test_probe_screening_picks_what_screening_every_texel_picks_on_piecewise_mat
     s = tile_samples(y, wi, wr, shape=(4, 6))
     opts = FitOptions(mode="fast")
     idx = np.arange(s.n_texels)
-    batch, _, _ = bt._texel_batch(s, opts, idx, 1, lf._Layout(1, False))
-    cands = bt._candidates(opts, 1)
+    batch, _, _ = bt.texel_batch(s, opts, idx, 1, pr.Layout(1, False))
+    cands = bt.candidates(opts, 1)
     rows, cols = np.divmod(idx, 6)
     probe = np.flatnonzero((rows % 2 == 0) & (cols % 2 == 0))
-    full = bt._screen(batch, cands)
-    probed = bt._screen(batch, cands, probe)
+    full = bt.screen(batch, cands)
+    probed = bt.screen(batch, cands, probe)
     np.testing.assert_array_equal(probed[0], full[0])
     assert len(np.unique(full[2])) >= 2  # the two materials chose different starts

@@ -11,6 +11,7 @@ from scipy import optimize, stats
 
 from btfkit.errors import FitError
 from btfkit.fitting import lafortune_fit as lf
+from btfkit.fitting import problem as pr
 from btfkit.fitting.lafortune_fit import FitOptions, FitStatus, fit_texel, fit_texels, n_parameters
 from btfkit.geometry import bonn81, spherical_to_vector
 from btfkit.reflectance import LafortuneParams, btf_value, lobe_value_and_grad
@@ -360,7 +361,7 @@ def test_nnls2_matches_scipy():
         y = rng.normal(0, 1, d) + rng.uniform(-1, 2) * a + rng.uniform(-1, 2) * a * lobe
         s_max = np.inf if trial % 3 == 0 else rng.uniform(0, 2)
         s = a * lobe
-        got = lf._nnls2(w @ (a * a), w @ (a * s), w @ (s * s), w @ (a * y), w @ (s * y), s_max)
+        got = pr.nnls2(w @ (a * a), w @ (a * s), w @ (s * s), w @ (a * y), w @ (s * y), s_max)
         sw = np.sqrt(w)
         design = np.column_stack([sw * a, sw * s])
         ref = optimize.lsq_linear(design, sw * y, bounds=([0, 0], [np.inf, s_max]), method="bvls", tol=1e-14).x
@@ -403,9 +404,9 @@ def test_projected_gradient_matches_finite_differences(n_lobes, albedo_max):
     rng = np.random.default_rng(n_lobes)
     y = btf_value(ANISO, wi, wr) + rng.normal(0, 0.05, (len(wi), 3))
     w = rng.uniform(0.5, 2.0, (len(wi), 3))
-    yv, wv, a, p = lf._prepare(y, wi, wr, None, w, True)
+    yv, wv, a, p = pr.prepare_samples(y, wi, wr, None, w, True)
     # with albedo_max = 0.2 the bound is active in some channels at some points
-    problem = lf._TexelProblem(yv, wv, a, p, n_lobes, albedo_max)
+    problem = pr.TexelProblem(yv, wv, a, p, n_lobes, albedo_max)
     checked = at_bound = 0
     for _ in range(20):
         x = np.concatenate(
@@ -440,7 +441,7 @@ def test_inline_lobe_kernel_matches_reflectance():
     theta = np.deg2rad(rng.uniform(0, 89, (50, 2)))
     wi = np.concatenate([wi, spherical_to_vector(theta[:, 0], rng.uniform(0, 7, 50))])
     wr = np.concatenate([wr, spherical_to_vector(theta[:, 1], rng.uniform(0, 7, 50))])
-    problem = lf._TexelProblem(np.ones((len(wi), 1)), np.ones((len(wi), 1)), wi[:, 2], wi * wr, 3)
+    problem = pr.TexelProblem(np.ones((len(wi), 1)), np.ones((len(wi), 1)), wi[:, 2], wi * wr, 3)
     c = rng.uniform(-1, 1, (3, 3))
     n = np.array([0.5, 37.0, 1e4])
     v, _, _ = problem.lobe_terms(c, n)
@@ -452,8 +453,8 @@ def test_inline_lobe_kernel_matches_reflectance():
     spread = np.abs(c) @ np.abs(p).T
     # values below exp(LOG_VALUE_MIN) ≈ 1e-304 are flushed to zero (the slow
     # path of exp for subnormal results is avoided); above, the bound holds
-    tiny = ref < np.exp(lf.LOG_VALUE_MIN) * (1 + 1e-9)
-    assert np.all(v[tiny] <= np.exp(lf.LOG_VALUE_MIN) * (1 + 1e-9))
+    tiny = ref < np.exp(pr.LOG_VALUE_MIN) * (1 + 1e-9)
+    assert np.all(v[tiny] <= np.exp(pr.LOG_VALUE_MIN) * (1 + 1e-9))
     rel = np.abs(v - ref) / np.where(ref > 0, ref, 1.0)
     bound = 4 * np.finfo(float).eps * (1 + n[:, None] * spread / np.maximum(b, 1e-300))
     np.testing.assert_array_less(rel[~tiny], bound[~tiny])
@@ -494,8 +495,8 @@ def test_results_are_deterministic():
     a, b = fit_texel(y, wi, wr, options=opts), fit_texel(y, wi, wr, options=opts)
     np.testing.assert_array_equal(a.params.lobe_c, b.params.lobe_c)
     assert a.n_evals == b.n_evals
-    starts_9 = lf._start_vectors(opts)
-    starts_10 = lf._start_vectors(FitOptions(random_starts=3, seed=10))
+    starts_9 = pr.start_vectors(opts)
+    starts_10 = pr.start_vectors(FitOptions(random_starts=3, seed=10))
     assert len(starts_9) == len(lf.DEFAULT_STARTS) + 3
     assert not np.allclose(starts_9[-1], starts_10[-1])
 

@@ -13,6 +13,7 @@ from btfkit.fitting import FitOptions, FitStatus, fit_tile_samples, tile_samples
 from btfkit.fitting import batched as bt
 from btfkit.fitting.options import DEFAULT_STARTS, GRID_STARTS
 from btfkit.fitting import lafortune_fit as lf
+from btfkit.fitting import problem as pr
 from btfkit.geometry import bonn81, spherical_to_vector
 from btfkit.reflectance import LafortuneParams, btf_value
 
@@ -204,12 +205,11 @@ def test_batched_gradient_matches_finite_differences():
     s = tile_samples(y, wi, wr)
     checked = 0
     for k, iso in [(1, False), (1, True), (2, False), (3, True)]:
-        yy, w, a, p, _, amax = bt._scaled(s, FitOptions(), np.array([0]))
-        layout = lf._Layout(k, iso)
-        b = bt._Batch(yy, w, a, p, amax, k, layout)
+        layout = pr.Layout(k, iso)
+        b = bt.texel_batch(s, FitOptions(), np.array([0]), k, layout)[0]
         for _ in range(8):
             x = np.concatenate([[*rng.uniform(-1, 1, 3), rng.uniform(0, 4)] for _ in range(k)])
-            x = bt._normalise(layout.expand(layout.reduce(x)).reshape(1, k, 4))
+            x = bt.normalise(layout.expand(layout.reduce(x)).reshape(1, k, 4))
             z = layout.reduce(x.ravel())
             _, _, al, _ = b.cost(x)
             if not np.all(al > 0):
@@ -217,7 +217,7 @@ def test_batched_gradient_matches_finite_differences():
             _, jtr = b.step_system(x)
 
             def cost(zz):
-                return b.cost(bt._normalise(layout.expand(zz).reshape(1, k, 4)))[0][0]
+                return b.cost(bt.normalise(layout.expand(zz).reshape(1, k, 4)))[0][0]
 
             fd = np.array([(cost(z + e) - cost(z - e)) / 2e-6 for e in np.eye(z.size) * 1e-6])
             # central differences, h = 1e-6: error ~h²f''' + ε f/h ≈ 1e-10 relative
@@ -238,7 +238,7 @@ def test_batched_nnls_matches_the_scalar_one():
     arr = np.array(args).T
     d, s = bt.nnls2_batched(*arr)
     for i, row in enumerate(args):
-        d1, s1 = lf._nnls2(*row)
+        d1, s1 = pr.nnls2(*row)
         assert d[i] == pytest.approx(d1, rel=1e-9, abs=1e-12) and s[i] == pytest.approx(s1, rel=1e-9, abs=1e-12)
 
 
@@ -247,9 +247,9 @@ def test_results_do_not_depend_on_the_tile_split_for_per_texel_modes():
     wi, wr = bonn_pairs(seed=11)
     truth = two_materials(1, 3, seed=11)
     y = values_of(truth, wi, wr) + np.random.default_rng(11).normal(0, 0.01, (3, 400, 3))
-    whole = fit_tile_samples(tile_samples(y, wi, wr, shape=(1, 3)), FitOptions())
+    whole = fit_tile_samples(tile_samples(y, wi, wr, shape=(1, 3)), FitOptions(mode="accurate"))
     for i in range(3):
-        one = fit_tile_samples(tile_samples(y[i : i + 1], wi, wr), FitOptions())
+        one = fit_tile_samples(tile_samples(y[i : i + 1], wi, wr), FitOptions(mode="accurate"))
         np.testing.assert_array_equal(one.params.lobe_n[0], whole.params.lobe_n[i])
         # the tile modes screen the grid starts too: fit_texel given the same
         # starts agrees, up to the LM polish the tile modes add, which only

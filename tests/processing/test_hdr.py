@@ -1,6 +1,6 @@
 import numpy as np
 
-from btfkit.processing.hdr import merge_exposures
+from btfkit.processing.hdr import merge_brackets
 
 
 def _simulate(rate, times, gain, read_dn, white, rng):
@@ -14,6 +14,12 @@ def _simulate(rate, times, gain, read_dn, white, rng):
     return imgs, sats
 
 
+def merge_exif(images, saturated, times, **kw):
+    """(rate, no usable bracket, brackets used) of a merge trusting the EXIF times."""
+    r = merge_brackets(images, saturated, times, ratio_policy="exif", **kw)
+    return r.rate, r.used == 0, r.used
+
+
 def test_merge_is_unbiased_across_bracket_seams():
     """A ramp of rates spanning 3 brackets: the merged rate has no bias at
     the seams beyond the standard error of the mean."""
@@ -24,7 +30,7 @@ def test_merge_is_unbiased_across_bracket_seams():
     n = 4000
     rate = np.repeat(rates[:, None], n, axis=1)[..., None].repeat(3, axis=-1)
     imgs, sats = _simulate(rate, times, gain, read_dn, white, rng)
-    merged, all_sat, used = merge_exposures(imgs, sats, times, gain_e_per_dn=gain, read_noise_dn=read_dn)
+    merged, all_sat, used = merge_exif(imgs, sats, times, gain_e_per_dn=gain, read_noise_dn=read_dn)
     assert not all_sat.any()
     mean = merged.mean(axis=1)[:, 0]
     # predicted variance of the best single exposure bounds the merged variance
@@ -39,7 +45,7 @@ def test_merge_variance_beats_single_exposure():
     times = [0.1, 0.05]
     rate = np.full((20000, 1, 3), 2e4)
     imgs, sats = _simulate(rate, times, gain, read_dn, white, rng)
-    merged, _, _ = merge_exposures(imgs, sats, times, gain_e_per_dn=gain, read_noise_dn=read_dn)
+    merged, _, _ = merge_exif(imgs, sats, times, gain_e_per_dn=gain, read_noise_dn=read_dn)
     var_merged = merged.var()
     var_long = (imgs[0] / times[0]).var()
     # inverse-variance weighting: 1/var = Σ 1/var_k
@@ -56,7 +62,7 @@ def test_all_saturated_and_nan_are_flagged():
     sat_all = np.ones((2, 2), bool)
     bad = img.copy()
     bad[0, 0, 1] = np.nan
-    merged, all_sat, used = merge_exposures([img, bad], [sat_all, np.zeros((2, 2), bool)], times)
+    merged, all_sat, used = merge_exif([img, bad], [sat_all, np.zeros((2, 2), bool)], times)
     assert all_sat[0, 0] and not all_sat[1, 1]
     assert np.isfinite(merged).all()
     np.testing.assert_allclose(merged[1, 1], 100.0 / 0.01)

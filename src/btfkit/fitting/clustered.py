@@ -10,7 +10,7 @@ together; k-means++ (Arthur & Vassilvitskii 2007) via
 (C, n per lobe) is fitted by nlopt to the summed projected cost of up to
 ``_POOL`` of its texels — every texel keeps its own ρ_d, ρ_s in that cost,
 so the gradient is the sum of the per-texel gradients of
-:class:`lafortune_fit._TexelProblem` (Danskin's theorem, texel by texel) —
+:class:`problem.TexelProblem` (Danskin's theorem, texel by texel) —
 and then only the linear parameters ρ_d, ρ_s are solved per texel.
 """
 
@@ -21,7 +21,7 @@ import math
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from . import lafortune_fit as lf
+from . import problem as pr
 from .batched import BatchedFit, fit_setup, solve_albedos
 from .options import FitOptions, FitStatus
 from .samples import TileSamples
@@ -99,7 +99,7 @@ def fit_lobes_clustered(samples: TileSamples, options: FitOptions, *, n_lobes=No
     if idx.size:
         labels = cluster_texels(samples.take(texels=idx), options.clusters, options.seed, directions)
         rng = np.random.default_rng([options.seed, 11])
-        layout = lf._Layout(k, iso)
+        layout = pr.Layout(k, iso)
         sub = samples if directions is None else samples.take(directions=directions)
         for lab in np.unique(labels):
             members = idx[labels == lab]
@@ -109,11 +109,11 @@ def fit_lobes_clustered(samples: TileSamples, options: FitOptions, *, n_lobes=No
                 y, w, a, p = sub.texel(i)
                 w = w / np.max(w)
                 w = w / np.mean(w)
-                scale = lf._rms(y * np.sqrt(w))
+                scale = pr.rms(y * np.sqrt(w))
                 amax = math.inf if options.max_lobe_albedo is None else options.max_lobe_albedo / scale
-                problems.append(lf._TexelProblem(y / scale, w, a, p, k, amax))
+                problems.append(pr.TexelProblem(y / scale, w, a, p, k, amax))
             pooled = _PooledProblem(problems, k)
-            starts = lf.screening_starts(options, k)
+            starts = pr.screening_starts(options, k)
             if init is not None:
                 starts = [s.ravel() for i in pool for s in np.asarray(init)[i]] + starts
             starts = [layout.expand(layout.reduce(s)) for s in starts]
@@ -121,22 +121,23 @@ def fit_lobes_clustered(samples: TileSamples, options: FitOptions, *, n_lobes=No
             screened = sorted(starts, key=lambda s: pooled.objective(s, empty))
             best_f, code = math.inf, 0
             for s in screened[: options.n_refine]:
-                c_run = lf._run_local(pooled, s, options, layout)
+                c_run = pr.run_local(pooled, s, options, layout)
                 if pooled.best_f < best_f:  # the status of the run that found the best point
                     best_f, code = pooled.best_f, c_run
             xc = pooled.best_x.reshape(k, 4).copy()
             m = np.max(np.abs(xc[0, :3]))
             xc[0, :3] /= max(m, 1e-12)
             x[members] = xc
-            status[members] = lf._status_of(code)
+            status[members] = pr.status_of(code)
             evals[members] = pooled.n_evals // max(len(members), 1)
-    rho_d, rho_s, rmse, cost = solve_albedos(samples, x, options, isotropic=iso)
+    sol = solve_albedos(samples, x, options, isotropic=iso)
+    rho_d, rho_s, rmse, cost = sol.rho_d, sol.rho_s, sol.rmse, sol.cost
     live = np.any((samples.y > 0) & (samples.w > 0), axis=(1, 2))
     has = np.any(samples.valid, axis=1)
     dif = np.flatnonzero(~mask & live)
     if k and dif.size:
-        rd0, _, rm0, co0 = solve_albedos(samples.take(texels=dif), np.zeros((dif.size, 0, 4)), options)
-        rho_d[dif], rho_s[dif], rmse[dif], cost[dif] = rd0, 0.0, rm0, co0
+        d0 = solve_albedos(samples.take(texels=dif), np.zeros((dif.size, 0, 4)), options)
+        rho_d[dif], rho_s[dif], rmse[dif], cost[dif] = d0.rho_d, 0.0, d0.rmse, d0.cost
     status[~mask & live] = FitStatus.DIFFUSE_ONLY
     status[has & ~live] = FitStatus.BLACK
     status[~has] = FitStatus.NO_DATA

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..reflectance import LafortuneParams
-from . import lafortune_fit as lf
-from .batched import BatchedFit, _Batch, fit_lobes_batched, polish
+from . import problem as pr
+from .batched import Batch, BatchedFit, fit_lobes_batched, polish
 from .clustered import fit_lobes_clustered
 from .options import GRID_STARTS, FitOptions, FitStatus
 from .samples import TileSamples, stratified_directions
@@ -85,11 +85,11 @@ def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, fi
     """nlopt per texel of ``mask``; starts: ``first``'s x (balanced, one
     run) or the options' starts (accurate), with ``init`` screened too."""
     eligible = mask & samples.live if k else np.zeros_like(mask)
-    eligible &= np.count_nonzero(samples.valid, axis=1) >= 2 + lf._lobe_dof(k, iso)
+    eligible &= np.count_nonzero(samples.valid, axis=1) >= 2 + pr.lobe_dof(k, iso)
     # the container, with the diffuse-only fit of the texels nlopt does not fit
     out = fit_lobes_batched(samples, options, n_lobes=k, isotropic=iso, texels=np.zeros(samples.n_texels, bool),
                             solve=~eligible)
-    default = lf.screening_starts(options, k) if k else []
+    default = pr.screening_starts(options, k) if k else []
     n_ch = samples.n_channels
     for i in np.flatnonzero(eligible):
         y, w, a, p = samples.texel(i)
@@ -100,19 +100,19 @@ def _fit_nlopt(samples: TileSamples, options: FitOptions, k, iso, mask, init, fi
         else:
             starts = starts + default
             n_refine = options.n_refine
-        f = lf._fit_prepared(y, w, a, p, n_ch, options, n_lobes=k, isotropic=iso, x_starts=starts, n_refine=n_refine)
+        f = pr.fit_prepared(y, w, a, p, n_ch, options, n_lobes=k, isotropic=iso, x_starts=starts, n_refine=n_refine)
         out.rho_d[i], out.rho_s[i], out.lobe_c[i], out.lobe_n[i] = f.rho_d, f.rho_s, f.lobe_c, f.lobe_n
         out.x[i] = f.x.reshape(k, 4)
         out.rmse[i], out.cost[i], out.status[i] = f.rmse, f.cost, f.status
         out.n_evals[i] = f.n_evals + (0 if first is None else first.n_evals[i])
     if eligible.any():
         x = out.x.copy()
-        rd, rs, rm, co, ev = polish(samples, x, options, eligible, iso)
+        p = polish(samples, x, options, eligible, iso)
         e = eligible
-        c, n = _Batch.lobes(x)
+        c, n = Batch.lobes(x)
         out.x[e], out.lobe_c[e], out.lobe_n[e] = x[e], c[e], n[e]
-        out.rho_d[e], out.rho_s[e], out.rmse[e], out.cost[e] = rd[e], rs[e], rm[e], co[e]
-        out.n_evals[e] += ev[e]
+        out.rho_d[e], out.rho_s[e], out.rmse[e], out.cost[e] = p.rho_d[e], p.rho_s[e], p.rmse[e], p.cost[e]
+        out.n_evals[e] += p.evals[e]
     return out
 
 

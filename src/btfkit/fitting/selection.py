@@ -12,7 +12,7 @@ criterion improves:
 
   N the texel's valid values (samples × channels), RSS the weighted
   residual sum of squares (weights relative, scale-free), p the model's
-  free parameters (:func:`lafortune_fit.n_parameters`).  RSS/N is floored
+  free parameters (:func:`problem.n_parameters`).  RSS/N is floored
   at (``REL_FLOOR``·rms y)²: below that a cube stored in float32 (relative
   rounding 6·10⁻⁸) and a solver at its tolerance cannot tell two models
   apart, so noise-free data selects the simplest exact model.
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import lafortune_fit as lf
+from . import problem as pr
 from .options import FitOptions
 
 __all__ = ["REL_FLOOR", "ladder", "bic", "texel_criterion", "choose_residual_rank"]
@@ -70,7 +70,7 @@ def texel_criterion(options: FitOptions, cost, n_obs, rel_rmse, n_lobes, isotrop
     """
     if options.select == "tolerance":
         return np.where(rel_rmse <= options.tolerance, -1.0, rel_rmse)
-    return bic(cost, n_obs, lf.n_parameters(n_lobes, n_channels, isotropic))
+    return bic(cost, n_obs, pr.n_parameters(n_lobes, n_channels, isotropic))
 
 
 def choose_residual_rank(options: FitOptions, singular_values, rss0, n_values, n_rows, n_directions,

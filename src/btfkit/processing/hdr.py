@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["HdrResult", "ExposureRatioWarning", "merge_brackets", "merge_exposures", "estimate_exposure_ratio",
+__all__ = ["HdrResult", "ExposureRatioWarning", "merge_brackets", "estimate_exposure_ratio",
            "predicted_merge_variance"]
 
 
@@ -198,19 +198,3 @@ def merge_brackets(
     t_out = np.empty(K)
     t_out[order] = t
     return HdrResult(rate.astype(np.float32), variance, sat_px, dark_px, invalid_px, used, t_out, ratios)
-
-
-def merge_exposures(
-    images,
-    saturated,
-    exposures_s,
-    *,
-    gain_e_per_dn: float | None = None,
-    read_noise_dn: float = 0.0,
-):
-    """Merge brackets trusting EXIF's times; returns (rate (H, W, C) float32
-    DN/s, no usable bracket (H, W) bool, used (H, W) uint8).  See
-    :func:`merge_brackets`, which this calls with ``ratio_policy="exif"``."""
-    r = merge_brackets(images, saturated, exposures_s, gain_e_per_dn=gain_e_per_dn, read_noise_dn=read_noise_dn,
-                       ratio_policy="exif")
-    return r.rate, r.used == 0, r.used

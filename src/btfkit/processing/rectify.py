@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry import PinholeCamera, SampleGrid
 
-__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "full_to_binned", "cfa_channel_offsets", "sample_channels_at"]
+__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "cfa_channel_offsets", "sample_channels_at"]
 
 
 def texel_directions(grid: SampleGrid, point) -> tuple[np.ndarray, np.ndarray]:
@@ -47,13 +47,6 @@ def project_texels(camera: PinholeCamera, grid: SampleGrid) -> tuple[np.ndarray,
     seen = (xc[..., 2] > 0) & above
     seen &= (px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5)
     return px, seen
-
-
-def full_to_binned(px, binning: int = 2):
-    """Map full-resolution pixel coordinates to a b×b-binned image."""
-    if binning == 1:
-        return np.asarray(px, dtype=np.float64)
-    return (np.asarray(px, dtype=np.float64) - (binning - 1) / 2.0) / binning
 
 
 def cfa_channel_offsets(pattern) -> np.ndarray:

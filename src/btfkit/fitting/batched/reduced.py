@@ -1,0 +1,216 @@
+"""The batches of a tile the batched passes iterate on: every direction
+(:func:`texel_batch`), a stratified subset (:func:`gathered_batch` with
+:func:`strata_weights`), and each texel's highlight directions plus one
+pseudo-sample per direction group (:class:`GroupSums`, :func:`refine_on_highlights`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...reflectance import BASE_MIN
+from ..options import FitOptions
+from ..samples import TileSamples
+from .lm import Batch, lm, n_obs
+
+#: texels per block of the all-direction evaluations (cache-sized temporaries)
+BLOCK = 32
+
+
+def texel_weights(samples: TileSamples, idx):
+    """Weights of texels ``idx`` scaled to mean 1 over their valid values,
+    (T, D, Cw), and the count of valid values (T,)."""
+    w = samples.w[idx]
+    per = samples.n_channels // w.shape[2]  # values per weight
+    wmax = np.max(w, axis=(1, 2))
+    w = w / np.where(wmax > 0, wmax, 1.0)[:, None, None]
+    nval = np.maximum(np.count_nonzero(w, axis=(1, 2)) * per, 1)
+    mean = np.sum(w, axis=(1, 2)) * per / nval
+    return w / np.where(mean > 0, mean, 1.0)[:, None, None], nval
+
+
+def albedo_bound(options: FitOptions, scale):
+    """Bound of α (T,) for values divided by ``scale`` (T,), or in their
+    own units when ``scale`` is a texel count."""
+    n = scale if np.ndim(scale) == 0 else len(scale)
+    bound = np.full(n, np.inf if options.max_lobe_albedo is None else float(options.max_lobe_albedo))
+    return bound if np.ndim(scale) == 0 else bound / scale
+
+
+def take_rows(arr, idx):
+    """arr[idx] along the first axis; a view when idx is a contiguous range."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return arr[idx[0] : idx[-1] + 1]
+    return arr[idx]
+
+
+def gathered_batch(samples: TileSamples, options: FitOptions, idx, dirs, n_lobes, layout, dir_weight=None):
+    """The batch of texels ``idx`` on directions ``dirs`` (T, M) per texel,
+    (M,) shared or None (all), the weights times ``dir_weight`` (T, M); in
+    the values' units (``TileSamples.weighted``)."""
+    yt, at, pt, scale, _ = samples.weighted
+    scale = take_rows(scale, idx)
+    yt, at, pt = take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx)
+    if dirs is not None and dirs.ndim == 1:
+        yt, at, pt = yt[:, :, dirs], at[:, :, dirs], pt[:, :, dirs]
+    elif dirs is not None:
+        yt, at, pt = (np.take_along_axis(q, dirs[:, None, :], axis=2) for q in (yt, at, pt))
+    bound = albedo_bound(options, len(scale))
+    if dir_weight is None:
+        batch = Batch(yt, at, pt, bound, n_lobes, layout)
+    else:
+        sq = np.sqrt(dir_weight)[:, None, :]
+        batch = Batch(yt * sq, at * sq, pt, bound, n_lobes, layout)
+        # the weighted subset stands for the values of every direction
+        batch.n_obs = np.sum(dir_weight * (at[:, 0] != 0), axis=1) * samples.n_channels
+    batch.unit = scale * scale
+    return batch
+
+
+def highlight_directions(samples: TileSamples, idx, x, n_keep):
+    """Per texel the ``n_keep`` directions (T, n_keep) where its lobes at x
+    (T, K, 4) are largest, among the valid ones with a > 0.
+
+    For one lobe b^n grows with the base b, so the base ranks the
+    directions; several lobes are ranked by the largest n_j·log b_j.
+    """
+    out = np.empty((len(idx), n_keep), np.intp)
+    c, n = Batch.lobes(x)
+    pt, valid = samples.weighted[2], samples.valid
+    for b0 in range(0, len(idx), BLOCK):
+        sl = slice(b0, b0 + BLOCK)
+        i = idx[sl]
+        base = c[sl] @ take_rows(pt, i)  # (tb, K, D)
+        if base.shape[1] == 1:
+            key = base[:, 0]
+        else:
+            key = np.max(n[sl, :, None] * np.log(np.maximum(base, BASE_MIN)), axis=1)
+        key = np.where(take_rows(valid, i) & (take_rows(samples.a, i) > 0), key, -np.inf)
+        out[sl] = np.argpartition(-key, n_keep - 1, axis=1)[:, :n_keep]
+    return out
+
+
+def strata_weights(valid, bins, chosen_dirs, n_bins):
+    """Per texel (T, n_bins) weights of the chosen directions of each bin:
+    the bin's valid directions over its valid chosen ones, so that the
+    weighted sum over the chosen directions estimates the sum over the bin
+    (stratified sampling)."""
+    onehot = (bins[:, None] == np.arange(n_bins)).astype(np.float64)  # (D, nb)
+    pop = valid.astype(np.float64) @ onehot
+    chosen = valid[:, chosen_dirs].astype(np.float64) @ onehot[chosen_dirs]
+    return np.where(chosen > 0, pop / np.where(chosen > 0, chosen, 1.0), 0.0)
+
+
+class GroupSums:
+    """Per texel and direction group (``labels`` (D,), G groups) the sums
+    over the group's directions of at² (Cw rows), at·yt (C rows) and
+    w·p (3 rows) with w = Σ_Cw at², formed in one pass over the tile's
+    values (a block of texels at a time; contiguous segments when the
+    columns are sorted by group, as the cube reader leaves them); the
+    totals of a group less some of its directions give the pseudo-samples
+    of :meth:`batch`."""
+
+    def __init__(self, samples: TileSamples, idx, labels):
+        yt, at, pt, scale, _ = samples.weighted
+        yt, at, pt = take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx)
+        self.idx, self.labels, self.scale = idx, labels, take_rows(scale, idx)
+        self.n_groups = g = int(labels.max()) + 1
+        t, self.n_ch, d = yt.shape
+        self.cw = cw = at.shape[1]
+        self.s_yy_c = np.einsum("tcd,tcd->tc", yt, yt)  # Σ yt² over every direction, per channel
+        self.s_yy = self.s_yy_c.sum(axis=1)
+        self.n_obs = n_obs(at, self.n_ch)
+        order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
+        starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
+        nq = cw + self.n_ch
+        # at² and at·yt of every direction are kept: the final all-direction solve's products
+        self.stat = np.empty((t, nq, d))
+        self.sums = np.empty((t, nq + 3, g))
+        q = np.empty((min(t, BLOCK), nq + 3, d))
+        for b0 in range(0, t, BLOCK):
+            sl = slice(b0, b0 + BLOCK)
+            qb = self.products(yt[sl], at[sl], pt[sl], out=q[: len(yt[sl])])
+            self.stat[sl] = qb[:, :nq]
+            self.sums[sl] = np.add.reduceat(qb if order is None else np.take(qb, order, axis=2), starts, axis=2)
+
+    def full_sums(self, pos):
+        """(stat, s_aa, s_ay, s_yy, n_obs) of texels ``self.idx[pos]`` on
+        every direction, as ``Batch`` forms them, from the kept products."""
+        cw, n_ch = self.cw, self.n_ch
+        tot = self.sums[pos, : cw + n_ch].sum(axis=2)
+        return self.stat[pos], tot[:, :cw], tot[:, cw:], self.s_yy_c[pos], self.n_obs[pos]
+
+    def products(self, yt, at, pt, out=None):
+        """(T, Q, M) rows at², at·yt, w·p."""
+        cw, n_ch = self.cw, self.n_ch
+        q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2])) if out is None else out
+        np.multiply(at, at, out=q[:, :cw])
+        np.multiply(at if cw == n_ch else np.broadcast_to(at, yt.shape), yt, out=q[:, cw : cw + n_ch])
+        w = q[:, 0] if cw == 1 else q[:, :cw].sum(axis=1)
+        np.multiply(w[:, None], pt, out=q[:, cw + n_ch :])
+        return q
+
+    def batch(self, samples: TileSamples, options: FitOptions, n_lobes, layout, high=None) -> "Batch":
+        """The pseudo-samples of every group, less the directions ``high``
+        (T, M) of each texel, which join the batch one by one."""
+        t, g, cw, n_ch = len(self.idx), self.n_groups, self.cw, self.n_ch
+        sums = self.sums
+        parts = []
+        if high is not None and high.shape[1]:
+            yt, at, pt, _, _ = samples.weighted
+            yt, at, pt = take_rows(yt, self.idx), take_rows(at, self.idx), take_rows(pt, self.idx)
+            parts = [np.take_along_axis(q, high[:, None, :], axis=2) for q in (yt, at, pt)]
+            hq = self.products(*parts)  # (T, Q, M)
+            flat = (np.arange(t)[:, None] * g + self.labels[high]).ravel()
+            sums = sums.copy()
+            for j in range(sums.shape[1]):
+                sums[:, j] -= np.bincount(flat, weights=hq[:, j].ravel(), minlength=t * g).reshape(t, g)
+        a2 = sums[:, :cw]
+        wg = a2[:, 0] if cw == 1 else a2.sum(axis=1)
+        wtot = np.sum(self.sums[:, :cw], axis=(1, 2))
+        # a group whose directions were all taken one by one keeps round-off only
+        empty = ~(wg > 1e-9 * wtot[:, None] / g)
+        a_g = np.where(empty[:, None], 0.0, np.sqrt(np.maximum(a2, 0.0)))
+        live = a_g > 0
+        y_g = np.where(live if cw == n_ch else np.broadcast_to(live, (t, n_ch, g)),
+                       sums[:, cw : cw + n_ch] / np.where(live, a_g, 1.0), 0.0)
+        p_g = np.where(empty[:, None], 0.0, sums[:, cw + n_ch :] / np.where(empty, 1.0, wg)[:, None])
+        if parts:
+            y_g, a_g, p_g = (np.concatenate([h, q], axis=2) for h, q in zip(parts, (y_g, a_g, p_g)))
+        batch = Batch(np.ascontiguousarray(y_g), np.ascontiguousarray(a_g), np.ascontiguousarray(p_g),
+                                       albedo_bound(options, t), n_lobes, layout)
+        # Σ yt² of the values a pseudo-sample stands for exceeds its own yt²:
+        # the difference is the same for every parameter, kept as an offset
+        batch.offset = np.maximum(self.s_yy - batch.s_yy.sum(axis=1), 0.0)
+        batch.n_obs = self.n_obs
+        batch.unit = self.scale * self.scale
+        return batch
+
+
+def refine_on_highlights(samples, options, idx, x, grouped: GroupSums, layout):
+    """Second LM pass of texels ``idx`` from x on their highlight directions
+    one by one plus the pseudo-samples of the other directions; returns
+    (x, cost, evals, converged, the batch)."""
+    k = x.shape[1]
+    n_high = min(options.fast_highlight_directions, samples.n_directions)
+    high = highlight_directions(samples, idx, x, n_high)
+    batch = grouped.batch(samples, options, k, layout, high)
+    return lm(batch, x, options.fast_iterations, options.xtol_rel) + (batch,)
+
+
+def texel_batch(samples: TileSamples, options: FitOptions, i, n_lobes, layout, grouped=None):
+    """The batch of texels ``i`` on every direction, in the values' units;
+    returns (batch, scale (T,), uniform) (see ``TileSamples.weighted``).
+    ``grouped``: a :class:`GroupSums` whose kept products serve, when it
+    holds these texels."""
+    yt, at, pt, scale, uniform = samples.weighted
+    scale = take_rows(scale, i)
+    sums = None
+    if grouped is not None and len(i):
+        pos = np.minimum(np.searchsorted(grouped.idx, i), len(grouped.idx) - 1)
+        if np.array_equal(grouped.idx[pos], i):
+            sums = grouped.full_sums(pos)
+    batch = Batch(take_rows(yt, i), take_rows(at, i), take_rows(pt, i), albedo_bound(options, len(i)),
+                                   n_lobes, layout, sums)
+    batch.unit = scale * scale
+    return batch, scale, uniform
