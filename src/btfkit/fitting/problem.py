@@ -37,6 +37,10 @@ the objective has several basins along n.  Where the exact NNLS sets ρ_s = 0
 in every channel the objective does not depend on the lobe shape at all (a
 flat region without gradient); such starts have the diffuse-only cost and
 rank last in the screening.
+
+:func:`lafortune_fit.fit_texel` fits one texel with :func:`fit_prepared`;
+the tile solvers (:mod:`.batched`, :mod:`.clustered`, :mod:`.modes`) share
+the layout, bounds, starts and the bounded albedo solve defined here.
 """
 
 from __future__ import annotations
@@ -81,6 +85,8 @@ def n_parameters(n_lobes: int, n_channels: int, isotropic: bool = False) -> int:
 
 
 def lobe_dof(n_lobes: int, isotropic: bool = False) -> int:
+    """Free lobe-shape parameters of ``n_lobes`` lobes: the first lobe's
+    scale is ρ_s's, so it has one coefficient fewer than the others."""
     if not n_lobes:
         return 0
     per = 3 if isotropic else 4
@@ -105,6 +111,7 @@ class Layout:
             self.expand_matrix = np.eye(4 * n_lobes)
 
     def expand(self, z):
+        """Lobe variables x = E z of solver variables z."""
         return self.expand_matrix @ z
 
     def reduce(self, x):
@@ -115,6 +122,7 @@ class Layout:
         return np.column_stack([(xs[:, 0] + xs[:, 1]) / 2, xs[:, 2], xs[:, 3]]).ravel()
 
     def bounds(self):
+        """Lower and upper bounds of the solver variables z (see :func:`bounds`)."""
         lo, hi = bounds(self.n_lobes)
         if not self.isotropic:
             return lo, hi
@@ -155,6 +163,9 @@ def screening_starts(options: FitOptions, n_lobes: int) -> list[np.ndarray]:
 
 
 def bounds(n_lobes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds (4K,) of the lobe variables x: the first
+    lobe's u in [−``_U_BOUND``, ``_U_BOUND``]³, further lobes' C in
+    [−1, 1]³, log n in [log EXPONENT_MIN, log EXPONENT_MAX]."""
     lo, hi = [], []
     for j in range(n_lobes):
         cb = _U_BOUND if j == 0 else 1.0
@@ -449,6 +460,7 @@ def run_local(problem: TexelProblem, x0, options: FitOptions, layout: Layout | N
 
 
 def status_of(code: int) -> FitStatus:
+    """The :class:`FitStatus` of an nlopt result code."""
     if code == nlopt.MAXEVAL_REACHED:
         return FitStatus.MAX_EVALS
     if code > 0:

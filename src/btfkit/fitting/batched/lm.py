@@ -251,6 +251,7 @@ def reduce_lobes(layout: Layout, x):
 
 
 def expand_lobes(layout: Layout, z, k):
+    """Lobe variables x (T, K, 4) of solver variables z (T, P)."""
     return (z @ layout.expand_matrix.T).reshape(len(z), k, 4)
 
 
