@@ -9,7 +9,7 @@ import pytest
 
 from btfkit.errors import ConfigError
 from btfkit.pipeline import capture_session, pre_session_check
-from btfkit.rig.schedule import Queue, QueueHeld, Verdict, format_entries, parse_when, run_due
+from btfkit.rig.schedule import Queue, QueueHeld, Verdict, format_entries, parse_when, parse_when_ahead, run_due
 from btfkit.store.dataset import open_dataset
 
 PLAN = 'sample_id = "{sid}"\ncameras = ["cam0"]\nlights = ["L00", "L01"]\n{extra}\n[exposure]\nmode = "fixed"\nbrackets_s = [0.01]\n'
@@ -103,6 +103,18 @@ def test_a_dead_runner_s_session_is_resumed(tmp_path):
     assert "resuming" in " ".join(h["message"] for h in q.get(e.id).history)
 
 
+def test_a_time_in_the_past_is_refused_within_a_minute_it_is_now(tmp_path):
+    now = dt.datetime(2026, 12, 15, 7, 0, 30, tzinfo=dt.timezone.utc)
+    assert parse_when_ahead("2026-12-15T07:00+00:00", now) == now.replace(second=0)  # this minute
+    assert parse_when_ahead("+0s", now) == now
+    with pytest.raises(ConfigError, match=r"--at '2026-12-15T06:59\+00:00': 2026-12-15T06:59\+00:00 is in the past"):
+        parse_when_ahead("2026-12-15T06:59+00:00", now)
+    q = Queue(tmp_path / "q")
+    with pytest.raises(ConfigError, match="in the past"):
+        q.add(plan_file(tmp_path), at="2020-01-01T00:00", out=tmp_path / "s")
+    assert q.entries() == [] and not (tmp_path / "q").exists()
+
+
 def test_cli_add_list_run_once(tmp_path):
     def btfkit(*args):
         return subprocess.run([sys.executable, "-m", "btfkit", "--quiet", "schedule", "--queue", str(tmp_path / "q"), *args],
@@ -117,6 +129,11 @@ def test_cli_add_list_run_once(tmp_path):
     assert "complete" in btfkit("list").stdout
     p = btfkit("add", str(plan_file(tmp_path, "x")), "--at", "yesterday-ish", "--out", str(tmp_path / "x"))
     assert p.returncode == 2 and p.stderr.startswith("btfkit: error: --at 'yesterday-ish'")
+    p = btfkit("add", str(plan_file(tmp_path, "y")), "--at", "2020-01-01T07:00", "--out", str(tmp_path / "y"))
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.startswith("btfkit: error: --at '2020-01-01T07:00': 2020-01-01T07:00") and "in the past" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert [e.out for e in Queue(tmp_path / "q").entries()] == [str((tmp_path / "s").resolve())]  # nothing queued
 
 
 def btfkit_schedule(tmp_path, *args):

@@ -42,7 +42,7 @@ from ..errors import BtfkitError, ConfigError, DataError
 from ..progress import log
 from ..store.atomic import atomic_write_json, atomic_write_text
 
-__all__ = ["Entry", "Queue", "QueueHeld", "Verdict", "default_queue_dir", "parse_when", "run_entry", "run_due",
+__all__ = ["Entry", "Queue", "QueueHeld", "Verdict", "default_queue_dir", "parse_when", "parse_when_ahead", "run_entry", "run_due",
            "format_entries", "session_progress", "STATES", "RETRYABLE"]
 
 STATES = ("pending", "running", "complete", "incomplete", "held", "failed")
@@ -79,6 +79,20 @@ def parse_when(text: str, now: _dt.datetime | None = None) -> _dt.datetime:
     except ValueError:
         raise ConfigError(f"--at {text!r}: not a time (use e.g. 2026-12-15T07:00, 'now' or +30m)") from None
     return when if when.tzinfo else when.astimezone()
+
+
+PAST_GRACE_S = 60.0  # an --at within the current minute is "now", not the past
+
+
+def parse_when_ahead(text: str, now: _dt.datetime | None = None) -> _dt.datetime:
+    """:func:`parse_when`, refusing a time already past (by more than :data:`PAST_GRACE_S`): a session
+    queued for then would otherwise run at once, unlike what was asked."""
+    now = now or _now()
+    when = parse_when(text, now)
+    if (now - when).total_seconds() > PAST_GRACE_S:
+        raise ConfigError(f"--at {text!r}: {when.isoformat(timespec='minutes')} is in the past "
+                          f"(now {now.isoformat(timespec='minutes')}); give a later time, or 'now'")
+    return when
 
 
 @dataclass
@@ -153,7 +167,7 @@ class Queue:
         for e in self.entries():
             if e.out == out and e.status in ("pending", "running", "held"):
                 raise ConfigError(f"{out}: already the output of queued session {e.id}")
-        when = parse_when(at)
+        when = parse_when_ahead(at)
         entry_id = f"{when.strftime('%Y%m%dT%H%M')}-{uuid.uuid4().hex[:6]}"
         self.path.mkdir(parents=True, exist_ok=True)
         plan_copy = self.path / f"{entry_id}.plan.toml"
@@ -176,7 +190,7 @@ class Queue:
         if entry.status not in RETRYABLE:
             raise ConfigError(f"queued session {entry.id} is {entry.status}; only a "
                               f"{', '.join(RETRYABLE[:-1])} or {RETRYABLE[-1]} one can be retried")
-        entry.at = parse_when(at).isoformat(timespec="seconds")
+        entry.at = parse_when_ahead(at).isoformat(timespec="seconds")
         entry.resume = (Path(entry.out) / "manifest.json").exists()
         entry.stage = ""
         _note(entry, "pending", f"requeued after {entry.status}" + ("; it will be resumed" if entry.resume else ""))
