@@ -275,3 +275,23 @@ def test_probe_screening_picks_what_screening_every_texel_picks_on_piecewise_mat
     probed = bt.screen(batch, cands, probe)
     np.testing.assert_array_equal(probed[0], full[0])
     assert len(np.unique(full[2])) >= 2  # the two materials chose different starts
+
+
+def test_a_batch_subset_is_the_batch_of_those_texels():
+    """``Batch.subset`` keeps the sums it was built with: the subset's cost,
+    albedos and normal equations are those of a batch built from the
+    subset's texels alone, to the last bit (the same products, in the same
+    order)."""
+    s = _noisy_tile(600, seed=19, rows=2, cols=3)
+    opts = FitOptions(mode="fast")
+    layout = pr.Layout(1, False)
+    whole, _, _ = bt.texel_batch(s, opts, np.arange(s.n_texels), 1, layout)
+    some = np.array([1, 4, 5])
+    alone, _, _ = bt.texel_batch(s, opts, some, 1, layout)
+    x = _random_lobes(s.n_texels, 1, seed=20)
+    sub = whole.subset(some)
+    assert sub.n_texels == 3
+    for a, b in zip(sub.cost(x[some]), alone.cost(x[some])):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(sub.step_system(x[some]), alone.step_system(x[some])):
+        np.testing.assert_array_equal(a, b)
