@@ -1,5 +1,5 @@
-"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in; OpenEXR images (a cube) or a UBO2014 DFMF
-file (a factorized fit) out."""
+"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in; OpenEXR images (a cube), a UBO2014 DFMF
+file (a factorized fit) or a WebGL2 page (any fit, ``export web``) out."""
 
 from __future__ import annotations
 
@@ -46,9 +46,12 @@ def register(sub) -> None:
 
     e = sub.add_parser(
         "export", help="export a cube as OpenEXR images per (view, light), or a factorized fit as a UBO2014 DFMF .btf",
-        description="btfkit export CUBE --out DIR [--format exr]  |  btfkit export FIT --out FILE.btf [--format ubo2014]. "
-                    "A fit folder (one with params.zarr) exports as ubo2014 by default, anything else as exr.")
-    e.add_argument("source", metavar="CUBE|FIT", help="cube folder, or fit folder (factorized, one cluster)")
+        description="btfkit export CUBE --out DIR [--format exr]  |  btfkit export FIT --out FILE.btf [--format ubo2014]"
+                    "  |  btfkit export web FIT --out DIR [--single-file]. "
+                    "A fit folder (one with params.zarr) exports as ubo2014 by default, anything else as exr; "
+                    "'web' writes a self-contained WebGL2 viewer page of the fit.")
+    e.add_argument("source", metavar="CUBE|FIT", nargs="+",
+                   help="cube folder, or fit folder (factorized, one cluster); 'web FIT' for the browser page")
     e.add_argument("--out", required=True, help="output folder (exr) or .btf file (ubo2014)")
     e.add_argument("--format", choices=["exr", "ubo2014"], default=None,
                    help="exr: one OpenEXR image per (view, light) of a cube; ubo2014: a factorized fit as one DFMF "
@@ -58,6 +61,10 @@ def register(sub) -> None:
     e.add_argument("--precision", choices=["half", "float"], default=None, help="exr: channel type (default half)")
     e.add_argument("--scalar", choices=["half", "float"], default=None,
                    help="ubo2014: stored scalar, half (2 bytes, default) or float (4 bytes)")
+    e.add_argument("--single-file", action="store_true",
+                   help="web: everything in one index.html (default: index.html, material.js, material.json)")
+    e.add_argument("--cube", default=None, help="web: the fitted cube, for a residual's direction tables "
+                   "(default: the fit's own tables or source cube)")
     e.set_defaults(run=_cmd_export)
 
 
@@ -91,6 +98,13 @@ def _cmd_export(a) -> int:
 
     from ..errors import ConfigError
 
+    if a.source[0] == "web":
+        return _cmd_export_web(a)
+    if len(a.source) != 1:
+        raise ConfigError(f"export takes one CUBE or FIT, got {' '.join(a.source)!r} (or 'web FIT')")
+    if a.single_file or a.cube is not None:
+        raise ConfigError("--single-file and --cube apply to 'btfkit export web FIT'")
+    a.source = a.source[0]
     fmt = a.format or ("ubo2014" if (Path(a.source) / "params.zarr").exists() else "exr")
     if fmt == "ubo2014":
         from ..processing.formats.ubo2014_write import export_fit_ubo2014
@@ -110,4 +124,22 @@ def _cmd_export(a) -> int:
         paths = export_exr(a.source, a.out, views=a.views, lights=a.lights, precision=a.precision or "half",
                            progress=up)
     print(f"wrote {len(paths)} EXR images into {a.out}")
+    return 0
+
+
+def _cmd_export_web(a) -> int:
+    from ..errors import ConfigError
+    from ..viewer.web import export_web
+
+    if len(a.source) != 2:
+        raise ConfigError("export web takes one fit folder: btfkit export web FIT --out DIR")
+    given = [f"--{n}" for n in ("format", "views", "lights", "precision", "scalar") if getattr(a, n) is not None]
+    if given:
+        raise ConfigError(f"{' and '.join(given)} do not apply to export web")
+    with _progress.progress("export web", None) as up:
+        meta = export_web(a.source[1], a.out, single_file=a.single_file, cube_path=a.cube, progress=up)
+    total = sum(meta["files"].values())
+    print(f"wrote {a.out}/index.html ({', '.join(f'{k} {v} bytes' for k, v in meta['files'].items())}; "
+          f"material data {meta['data_bytes']} bytes = {meta['data_bytes'] / meta['float16_bytes']:.2f}× the fit's "
+          f"float16 size, {total} bytes in all) — {meta['name']}: {meta['describe']}")
     return 0

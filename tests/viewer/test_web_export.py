@@ -1,0 +1,241 @@
+"""``btfkit export web``: the page in a real browser (headless Debian
+Chromium, software WebGL2 through SwiftShader, driven by Playwright).
+
+The page's screenshot is compared with ``btfkit render``'s PNG of the same
+fit at the same camera, light, exposure and tone map, and a change of the
+light in the page moves the highlight where the CPU model puts it.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from btfkit.reflectance import LafortuneParams
+from btfkit.store.fit import FitResult, write_fit
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (make system-deps)")
+playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[test])")
+
+ROWS = COLS = 32
+PITCH = 1e-3
+SIZE = (320, 240)
+VIEW = (40.0, 20.0)
+LIGHT = (35.0, 200.0)
+ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--force-color-profile=srgb",
+        "--disable-gpu-rasterization"]
+
+
+def smooth_params() -> LafortuneParams:
+    """float16-exact maps varying slowly across the sample (two lobes), so
+    that texture-filter precision moves a pixel by little."""
+    r, c = np.mgrid[:ROWS, :COLS] / (ROWS - 1)
+    rho_d = np.stack([0.05 + 0.15 * r, 0.08 + 0.1 * c, 0.1 + 0.05 * r * c], -1)
+    rho_s = np.stack([0.6 + 0.2 * c, 0.5 + 0.2 * r, 0.4 + 0.1 * c], -1)
+    lc = np.broadcast_to(np.array([[-1.0, -1.0, 1.0], [-0.6, -0.9, 0.9]]), (ROWS, COLS, 2, 3))
+    ln = np.stack([60 + 20 * c, 4 + 2 * r], -1)
+    return LafortuneParams(rho_d, rho_s, lc, ln).astype(np.float16).astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def fit(tmp_path_factory):
+    path = tmp_path_factory.mktemp("web") / "fit"
+    z = np.zeros((ROWS, COLS))
+    write_fit(path, FitResult(smooth_params(), z, z.copy(),
+                              {"model": "lafortune", "pitch_m": PITCH, "cos_included": True, "n_lobes": 2}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(fit, tmp_path_factory):
+    out = tmp_path_factory.mktemp("page")
+    run = subprocess.run([sys.executable, "-m", "btfkit", "export", "web", str(fit), "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url):
+    """(page, console errors, requests other than file:// ones)."""
+    page = browser.new_page(viewport={"width": 900, "height": 700}, device_scale_factor=1)
+    errors, remote = [], []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("request", lambda r: None if r.url.startswith(("file://", "data:", "blob:")) else remote.append(r.url))
+    page.goto(url + "?bare")
+    page.wait_for_function("window.btfkit && (window.btfkit.ready || window.btfkit.error)", timeout=30000)
+    assert page.evaluate("window.btfkit.error || null") is None, errors
+    return page, errors, remote
+
+
+def screenshot(page) -> np.ndarray:
+    """The canvas as (H, W, 3) uint8 RGB."""
+    png = page.locator("#view").screenshot()
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def test_exported_shader_is_the_desktop_shader_translated(fit):
+    from btfkit.viewer.material import load_material, material_maps
+    from btfkit.viewer.render import shader_source
+    from btfkit.viewer.web import ES_VERSION, _DISPLAY, _PRECISION, web_shaders
+
+    maps = material_maps(load_material(fit))
+    vertex, fragment = web_shaders(maps)
+    options = dict(groups=0, clustered=False, guided=False)
+    desktop_v, desktop_f = shader_source("mesh.vert", **options), shader_source("mesh.frag", **options)
+    head = f"{ES_VERSION}\n{_PRECISION}"
+    assert vertex == head + desktop_v.partition("\n")[2]
+    # undo the fragment shader's two renames and the appended display transform
+    assert fragment.startswith(head) and fragment.endswith(_DISPLAY)
+    body = fragment[len(head):-len(_DISPLAY)]
+    assert body.replace("void material_main()", "void main()").replace("\nvec4 colour;", "\nout vec4 colour;") \
+        == desktop_f.partition("\n")[2]
+    assert "laf_brdf" in body and "LAF_EXPONENT_MAX" in body  # the model code came along
+
+
+def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):
+    import json
+
+    from btfkit.viewer.material import load_material
+    from btfkit.viewer.web import float16_size
+
+    meta = json.loads((exported / "material.json").read_text())
+    f16 = float16_size(load_material(fit))
+    assert meta["float16_bytes"] == f16 == 2 * ROWS * COLS * (3 + 3 + 2 * 4)
+    assert (exported / "material.js").stat().st_size <= 1.2 * f16
+    assert {m["name"] for m in meta["maps"]} == {"rho_d", "rho_s", "lobes"}
+    assert all(m["dtype"] == "float16" and "binary16" in m["quantisation"] for m in meta["maps"])
+
+
+def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path):
+    from btfkit.viewer.material import load_material
+    from btfkit.viewer.mesh import mesh_by_name
+    from btfkit.viewer.render import save_png
+    from btfkit.viewer.scene import Light, render_mesh
+    from btfkit.viewer.tonemap import auto_exposure, filmic
+
+    page, errors, remote = open_page(browser, (exported / "index.html").as_uri())
+    assert page.evaluate("!!document.getElementById('view').getContext('webgl2')")
+    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]})")
+    page.evaluate(f"btfkit.setView({VIEW[0]}, {VIEW[1]})")
+    page.evaluate(f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]})")
+
+    material = load_material(fit)
+    linear = render_mesh(material, mesh_by_name("plane", material.tile_size_m, 1.0),
+                         [Light.distant(*np.deg2rad(LIGHT))], view_theta=np.deg2rad(VIEW[0]),
+                         view_phi=np.deg2rad(VIEW[1]), size=SIZE)
+    exposure = auto_exposure(linear)
+    page.evaluate("btfkit.setExposure('auto')")
+    page_exposure = page.evaluate("btfkit.state().exposure")
+    # the page's auto exposure is the same rule on its own float frame
+    assert page_exposure == pytest.approx(exposure, rel=1e-3)
+    page.evaluate(f"btfkit.setExposure({exposure!r})")
+    shot = screenshot(page).astype(np.int32)
+    save_png(tmp_path / "render.png", linear, exposure=exposure, tonemap="filmic")
+    ref = cv2.imread(str(tmp_path / "render.png"))[..., ::-1].astype(np.int32)
+    assert shot.shape == ref.shape
+
+    # Pixels inside the sample in both images, 2 px from its outline
+    # (rasterisation of an edge pixel is the implementation's choice).
+    inside = cv2.erode(((shot.sum(-1) > 0) & (ref.sum(-1) > 0)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert inside.mean() > 0.2  # the sample covers about a quarter of the frame
+    # Bound: each image is within half a code of its exact value (1 code
+    # between them), the parameters are the same float16 bits in both, and
+    # the two GPUs' float32 arithmetic and bilinear filter weights (8-bit
+    # sub-texel precision on both rasterisers) change the linear value by a
+    # relative ε ≤ 2^-8 · (the largest relative step between neighbouring
+    # texels of the map, here ≤ 5 %) ≈ 2e-4, plus float32 exp2/log2 on
+    # n·log2 b: ≤ 1e-4 — ε = 1e-3 with margin.  A relative ε moves a code
+    # by 255·|d sRGB(filmic(x)) / d ln x|·ε.
+    x = np.clip(linear * exposure, 1e-6, None)
+    h = 1e-3
+    srgb = lambda v: np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1 / 2.4) - 0.055)  # noqa: E731
+    slope = np.abs(srgb(filmic(x * np.exp(h))) - srgb(filmic(x * np.exp(-h)))) / (2 * h)
+    bound = 1 + 255 * slope * 1e-3
+    diff = np.abs(shot - ref)
+    excess = diff[inside] - bound[inside]
+    assert excess.max() <= 0, f"{int((excess > 0).sum())} pixels past the bound, max diff {diff[inside].max()}"
+    assert errors == [] and remote == []
+    page.close()
+
+
+def cpu_image(params: LafortuneParams, light, view, size) -> np.ndarray:
+    """Per pixel of the page's camera: the CPU model's radiance (nearest
+    texel) of the plane, 0 off the sample."""
+    from btfkit.geometry import spherical_to_vector
+    from btfkit.reflectance import btf_value
+    from btfkit.viewer.render import orbit_camera
+
+    w, h = COLS * PITCH, ROWS * PITCH
+    cam = orbit_camera(0.5 * np.hypot(w, h), view_theta=np.deg2rad(view[0]), view_phi=np.deg2rad(view[1]), size=size)
+    v, u = np.mgrid[:size[1], :size[0]].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T @ cam.R  # world directions
+    eye = cam.centre
+    s = -eye[2] / rays[..., 2]
+    p = eye + s[..., None] * rays
+    col, row = np.floor((p[..., 0] + w / 2) / PITCH).astype(int), np.floor((p[..., 1] + h / 2) / PITCH).astype(int)
+    on = (col >= 0) & (col < COLS) & (row >= 0) & (row < ROWS)
+    col, row = np.clip(col, 0, COLS - 1), np.clip(row, 0, ROWS - 1)
+    wr = eye - p
+    wr /= np.linalg.norm(wr, axis=-1, keepdims=True)
+    wi = np.broadcast_to(spherical_to_vector(*np.deg2rad(light)), wr.shape)
+    texel = LafortuneParams(params.rho_d[row, col], params.rho_s[row, col], params.lobe_c[row, col],
+                            params.lobe_n[row, col])
+    return np.where(on[..., None], btf_value(texel, wi, wr, True), 0.0)
+
+
+def brightest(rgb) -> np.ndarray:
+    lum = cv2.blur(np.asarray(rgb, np.float64) @ [0.2126, 0.7152, 0.0722], (7, 7))
+    return np.array(np.unravel_index(np.argmax(lum), lum.shape))
+
+
+def test_light_change_moves_the_highlight_where_the_cpu_says(exported, browser):
+    page, errors, _ = open_page(browser, (exported / "index.html").as_uri())
+    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({VIEW[0]}, {VIEW[1]}); "
+                  "btfkit.setTonemap('none')")
+    params = smooth_params()
+    spots = []
+    # the mirror direction of the first light is the view at the image
+    # centre; the second moves the highlight sideways
+    for light in ((VIEW[0], VIEW[1] + 180.0), (VIEW[0], VIEW[1] + 192.0)):
+        cpu = cpu_image(params, light, VIEW, SIZE)
+        # linear display, the CPU's maximum at 0.8: no clipped plateau
+        page.evaluate(f"btfkit.setLight({light[0]}, {light[1]}); btfkit.setExposure({0.8 / cpu.max()!r})")
+        shot = screenshot(page)
+        assert shot.max() < 255
+        seen, predicted = brightest(shot), brightest(cpu)
+        # the 7 px box-filtered maximum, within 3 px (nearest texel on the CPU)
+        assert np.abs(seen - predicted).max() <= 3, (light, seen, predicted)
+        spots.append(seen)
+    assert np.abs(spots[1] - spots[0]).max() > 15  # it moved, as predicted
+    assert errors == []
+    page.close()
+
+
+def test_single_file_page_renders_alone(fit, browser, tmp_path):
+    from btfkit.viewer.web import export_web
+
+    meta = export_web(fit, tmp_path / "one", single_file=True)
+    assert sorted(p.name for p in (tmp_path / "one").iterdir()) == ["index.html"]
+    assert meta["files"]["index.html"] > meta["data_bytes"]
+    page, errors, remote = open_page(browser, (tmp_path / "one" / "index.html").as_uri())
+    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setMesh('sphere')")
+    shot = screenshot(page)
+    lit = shot.sum(-1) > 0
+    assert 0.2 < lit.mean() < 0.9 and shot.max() < 255  # a lit sphere, highlight rolled off, not clipped
+    assert errors == [] and remote == []
+    page.close()
