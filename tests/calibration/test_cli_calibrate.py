@@ -45,9 +45,15 @@ def test_calibrate_chain_on_the_simulated_dome(tmp_path, small_rig_file, capsys)
     intr, cal, cal2 = tmp_path / "intr.json", tmp_path / "cal.json", tmp_path / "cal2.json"
     assert main(["calibrate", "intrinsics", "--sim", "--views", "8", "--out", str(intr), *r]) == 0
     assert [c.id for c in read_intrinsics(intr)] == ["a", "b"]
+    err = capsys.readouterr().err  # progress: a line per camera as it starts
+    assert [l for l in err.splitlines() if l.startswith("intrinsics of camera")] == [
+        "intrinsics of camera a (1/2): rendering 8 board views, detecting the corners, calibrating ...",
+        "intrinsics of camera b (2/2): rendering 8 board views, detecting the corners, calibrating ..."]
     assert main(["calibrate", "dome", "--sim", "--intrinsics", str(intr), "--out", str(cal), *r]) == 0
-    out = capsys.readouterr().out
+    cap = capsys.readouterr()
+    out = cap.out
     assert "texel error vs truth" in out and f"wrote {cal}" in out
+    assert "detect (cameras): 2/2 (100%)" in cap.err and "bundle adjustment: 2 cameras, " in cap.err
 
     dome = SimDome(rig)
     frames = render_dome_frames(dome.cameras, rig.board, DOME_BOARD_POSES, seed=0, supersample=dome.supersample, blur_sigma_px=0.7)

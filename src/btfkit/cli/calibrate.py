@@ -78,6 +78,12 @@ def _log(msg: str) -> None:
     log(msg)
 
 
+def _progress(description: str, total: int):
+    from ..progress import progress
+
+    return progress(description, total)
+
+
 def _vec3(text: str):
     import argparse
 
@@ -137,19 +143,26 @@ def _cmd_intrinsics(a) -> int:
 
         dome = SimDome(rig)
         ids = [a.camera] if a.camera else list(dome.cameras)
-        for cid in ids:
+        for i, cid in enumerate(ids):
             if cid not in dome.cameras:
                 raise ConfigError(f"--camera {cid!r}: the rig has cameras {', '.join(dome.cameras)}")
+            _log(f"intrinsics of camera {cid} ({i + 1}/{len(ids)}): rendering {a.views} board views, "
+                 "detecting the corners, calibrating ...")
             results[cid] = intrinsics_from_images(intrinsics_views(dome, rig.board, cid, a.views, seed=a.seed),
                                                   rig.board, model=a.model, name=cid)
     else:
         if not a.images:
             raise ConfigError("calibrate intrinsics: give board images or --sim")
-        dets = [detect_board(read_grey(p), rig.board, source=str(p)) for p in a.images]
+        dets = []
+        with _progress("detect (images)", len(a.images)) as up:
+            for p in a.images:
+                dets.append(detect_board(read_grey(p), rig.board, source=str(p)))
+                up(len(dets))
         for d in dets:
             if not d.ok:
                 (_log if a.json else print)(f"skipped {d.message}")
         cid = a.camera or "camera"
+        _log(f"calibrating the intrinsics of {cid} from {sum(d.ok for d in dets)} views ...")
         results[cid] = calibrate_intrinsics(dets, model=a.model, name=cid)
     keep = [c for c in read_intrinsics(a.out) if c.id not in results] if Path(a.out).exists() else []
     records = [intrinsics_record(r, cid) for cid, r in results.items()]
@@ -185,22 +198,33 @@ def _cmd_dome(a) -> int:
         from ..rig.sim.dome import SimDome
 
         dome = SimDome(rig)
-        for cid in dome.cameras:
+        for i, cid in enumerate(dome.cameras):
             if cid not in intr:
+                _log(f"intrinsics of camera {cid} ({i + 1}/{len(dome.cameras)}): rendering {a.views} board views, "
+                     "calibrating ...")
                 intr[cid] = intrinsics_from_images(intrinsics_views(dome, rig.board, cid, a.views, seed=a.seed),
                                                    rig.board, name=cid)
                 (_log if a.json else print)(_intrinsics_line(cid, intr[cid]))
-        dets = dome_detections(dome_board_views(dome, rig.board, seed=a.seed), rig.board, intr)
+        _log(f"rendering the board in its dome placements on {len(dome.cameras)} cameras ...")
+        views = dome_board_views(dome, rig.board, seed=a.seed)
+        dets = {}
+        with _progress("detect (cameras)", len(views)) as up:
+            for cid, per in views.items():  # one camera at a time, for the progress line
+                dets.update(dome_detections({cid: per}, rig.board, intr))
+                up(len(dets))
     else:
         if not a.folder:
             raise ConfigError("calibrate dome: give the image folder or --sim")
         if not intr:
             raise ConfigError("calibrate dome: give the cameras' intrinsics files (--intrinsics FILE…)")
+        _log(f"detecting the board in the images of {a.folder} ...")
         dets = dome_detections_from_folder(a.folder, rig.board, intr)
     for per in dets.values():
         for d in per.values():
             if not d.ok:
                 (_log if a.json else print)(f"skipped {d.message}")
+    n_views = sum(d.ok for per in dets.values() for d in per.values())
+    _log(f"bundle adjustment: {len(dets)} cameras, {n_views} board views ...")
     res = calibrate_dome(dets, intr, rig.board, grid)
     serials = {c.id: c.serial for c in rig.cameras}
     cal = calibration_from_results(res, grid, nominal_lights(rig), serials=serials,
@@ -251,12 +275,15 @@ def _cmd_lights(a) -> int:
                 raise ConfigError(f"--lights: the rig has no light {lid!r}")
         from ..rig.sim.calibration_scenes import mirror_sphere_views
 
+        _log(f"rendering the mirror sphere under {len(ids)} lights on {len(dome.cameras)} cameras ...")
         highlights = highlights_from_images(mirror_sphere_views(dome, ids, centre, radius, seed=a.seed))
     else:
         if not a.folder:
             raise ConfigError("calibrate lights: give the image folder or --sim")
+        _log(f"finding the highlights in the images of {a.folder} ...")
         highlights = highlights_from_folder(a.folder)
     before = {l.id: l.position for l in cal.lights}
+    _log(f"refining {len(highlights)} light positions ...")
     new, results = refine_lights(cal, highlights, centre, radius, prior_sigma_m=a.prior_sigma_m, pixel_sigma=a.pixel_sigma)
     write_calibration(a.out, new)
     lines, rows = [], {}
@@ -301,6 +328,8 @@ def _cmd_check(a) -> int:
     elif a.sim:
         from ..rig.sim.dome import SimDome
 
+        read_calibration(a.reference)  # a bad reference fails before the work starts
+        _log(f"checking the simulated rig's {len(rig.cameras)} cameras against {a.reference} ...")
         res = check_rig(rig, a.reference, out_dir=a.report, dome=SimDome(rig))
     else:
         from ..rig.connect import connect_rig
@@ -309,6 +338,7 @@ def _cmd_check(a) -> int:
         from ..rig.sim.devices import start_simulator
 
         with connect_rig(rig, simulator=start_simulator) as links:
+            _log(f"checking the rig's {len(links.cameras)} cameras against {a.reference} ...")
             res = check_rig(rig, a.reference, out_dir=a.report, links=links)
     text = res.lines() + ([f"report {a.report}/index.html"] if a.report else [])
     cams = [{k: v for k, v in vars(c).items() if k != "texel_displacement"} for c in res.cameras]
