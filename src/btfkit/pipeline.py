@@ -195,7 +195,7 @@ def _error_map_png(path, rel_map, regions):
 def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     """Simulate, process, fit and render; return (and write) the summary."""
     from .fitting.driver import fit_cube
-    from .fitting.lafortune_fit import FitOptions
+    from .fitting.options import FitOptions
     from .processing.build import build_cube, noise_model_from_rig
     from .reflectance import btf_value
     from .rig.sim.dome import SimDome
@@ -240,7 +240,8 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     t = time.perf_counter()
     log("fitting one Lafortune lobe per texel ...")
     with progress("fit (tiles)") as up:
-        fit = fit_cube(cube, out / "fit", FitOptions(n_lobes=1, cos_included=cube.cos_included), workers=workers, progress=up)
+        fit = fit_cube(cube, out / "fit", FitOptions(n_lobes=1, mode="accurate", cos_included=cube.cos_included),
+                       workers=workers, progress=up)
     timings["fit_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

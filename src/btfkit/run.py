@@ -238,11 +238,7 @@ def _fit(cube_path: Path, fit_path: Path, cfg: RunConfig, workers, scheduler, sa
     cube = open_cube(cube_path)
     rep = f.chosen_representation
     if rep == "lafortune" and not f.holdout:
-        select = f.select or ("tolerance" if f.tolerance is not None else None)
-        iso = {"aniso": False, "iso": True, "auto": None}[f.lobe_type]
-        rank = None if f.residual_rank == "auto" else int(f.residual_rank)
-        opts = FitOptions(n_lobes=f.lobes, isotropic=iso, cos_included=cube.cos_included, mode=f.mode, select=select,
-                          tolerance=f.tolerance, residual_rank=rank, clusters=f.clusters, seed=f.seed)
+        opts = FitOptions.from_config(f, cos_included=cube.cos_included)
         res = fit_cube(cube, fit_path, opts, workers=workers, scheduler=scheduler,
                        progress=lambda d, t: say("fit (tiles)", d, t))
     else:

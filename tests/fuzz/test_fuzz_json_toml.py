@@ -103,7 +103,7 @@ _TOML_SEEDS = {
     "processing": (ProcessingConfig, 'working_space = "sRGB"\ntile = 32\nreference_iso = 100.0\n'
                                      "colour_matrix = [[0.4, 0.35, 0.18], [0.21, 0.72, 0.07], [0.02, 0.12, 0.95]]\n"
                                      '[dark_frames]\ncam0 = ["dark/a.dng"]\n'),
-    "fitting": (FittingConfig, 'n_lobes = 2\nmode = "accurate"\ntolerance = 1e-6\nworkers = 2\n'),
+    "fitting": (FittingConfig, 'lobes = 2\nmode = "accurate"\ntolerance = 1e-6\nseed = 2\n'),
 }
 _TOML_VALUES = ["nan", "inf", "-inf", "+inf", "1e30", "-1e30", "1e400", "-1", "0", "0.0", "-0.0", "99999999999999999999",
                 '"x"', "''", "true", "[]", "[1, 2]", "[nan, 1, 2]", "{a = 1}", "1979-05-27T07:32:00Z", '"\\u0000"']

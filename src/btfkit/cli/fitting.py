@@ -8,8 +8,12 @@ from __future__ import annotations
 import json
 
 from .. import progress as _progress
+from ..config.models import FittingConfig
 
-__all__ = ["register"]
+__all__ = ["register", "fit_config"]
+
+#: The fit options' defaults: those of the fit stage's configuration model.
+_D = {k: v.default for k, v in FittingConfig.model_fields.items()}
 
 
 def register(sub) -> None:
@@ -17,20 +21,25 @@ def register(sub) -> None:
                        description="btfkit fit CUBE --out FIT [options]  (the benchmark: btfkit bench fit)")
     f.add_argument("cube", help="cube folder")
     f.add_argument("--out", default=None, help="fit folder (a rerun resumes the tiles already done); required")
-    f.add_argument("--mode", choices=["fast", "balanced", "accurate"], default="balanced",
-                   help="speed/accuracy trade (docs/fitting.md)")
-    f.add_argument("--lobes", type=int, default=1, choices=[0, 1, 2, 3],
-                   help="number of lobes; with --select the most tried")
-    f.add_argument("--lobe-type", choices=["aniso", "iso", "auto"], default="aniso",
-                   help="anisotropic lobes, isotropic (C_x = C_y), or chosen per texel (needs --select)")
+    f.add_argument("--config", default=None,
+                   help="fit TOML (the keys of docs/configuration.md, Fit); an option given here wins over the file")
+    f.add_argument("--mode", choices=["fast", "balanced", "accurate"], default=None,
+                   help=f"speed/accuracy trade (docs/fitting.md; default {_D['mode']})")
+    f.add_argument("--lobes", type=int, default=None, choices=[0, 1, 2, 3],
+                   help=f"number of lobes; with --select the most tried (default {_D['lobes']})")
+    f.add_argument("--lobe-type", choices=["aniso", "iso", "auto"], default=None,
+                   help="anisotropic lobes, isotropic (C_x = C_y), or chosen per texel (needs --select; "
+                        f"default {_D['lobe_type']})")
     f.add_argument("--select", choices=["bic", "tolerance"], default=None,
                    help="choose lobes per texel by BIC or by --tolerance")
     f.add_argument("--tolerance", type=float, default=None,
                    help="relative RMSE target: of each texel's lobes with the lafortune representation "
                         "(implies --select tolerance), of the whole material with another representation")
-    f.add_argument("--residual-rank", default="0",
-                   help="rank of the residual s·H: an integer, or 'auto' (chosen by the criterion)")
-    f.add_argument("--clusters", type=int, default=0, help="fast mode: k-means materials per tile (0: off)")
+    f.add_argument("--residual-rank", default=None,
+                   help=f"rank of the residual s·H: an integer, or 'auto' (chosen by the criterion; "
+                        f"default {_D['residual_rank']})")
+    f.add_argument("--clusters", type=int, default=None,
+                   help=f"fast mode: k-means materials per tile (0: off; default {_D['clusters']})")
     r = f.add_argument_group("representation", "what represents the BTF (docs/fitting.md, Representations)")
     r.add_argument("--representation", choices=["lafortune", "factorized", "local", "hybrid", "guided", "auto"],
                    default=None,
@@ -40,16 +49,18 @@ def register(sub) -> None:
                         "when --budget is given)")
     r.add_argument("--budget", type=float, default=None,
                    help="floats per texel (shared bases counted per texel) the representation may use")
-    r.add_argument("--holdout", type=float, default=0.0,
+    r.add_argument("--holdout", type=float, default=None,
                    help="fraction of views and of lights held out of the fit; the error there is reported "
-                        "(and counts in the choice of a representation)")
+                        f"(and counts in the choice of a representation; default {_D['holdout']})")
     r.add_argument("--rank", default=None,
                    help="fixed basis rank: K (rgb) or KY,KC (luma-chroma) instead of a ladder of sizes")
     r.add_argument("--colour", choices=["rgb", "luma-chroma"], default=None,
                    help="bases per RGB channel or for luminance and colour differences (default: both tried "
                         "by auto; luma-chroma otherwise)")
-    r.add_argument("--basis-clusters", type=int, default=8, help="texel clusters of the local representation")
-    f.add_argument("--seed", type=int, default=0, help="seed of the starts, clusters and hold-out (default 0)")
+    r.add_argument("--basis-clusters", type=int, default=None,
+                   help=f"texel clusters of the local representation (default {_D['basis_clusters']})")
+    f.add_argument("--seed", type=int, default=None,
+                   help=f"seed of the starts, clusters and hold-out (default {_D['seed']})")
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
     f.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -78,23 +89,44 @@ def register(sub) -> None:
     b.set_defaults(run=_cmd_bench)
 
 
-def _options(a, cube):
-    from ..errors import ConfigError
-    from ..fitting.options import FitOptions
+def fit_config(a) -> FittingConfig:
+    """The fit stage's configuration of a ``btfkit fit`` command line: the
+    ``--config`` file's values (the model's defaults where it has none), then
+    every option given on the command line (the command line wins)."""
+    from pydantic import ValidationError
 
-    select = a.select or ("tolerance" if a.tolerance is not None else None)
-    iso = {"aniso": False, "iso": True, "auto": None}[a.lobe_type]
-    if iso is None and select is None:
-        raise ConfigError("--lobe-type auto: needs --select (or --tolerance)")
-    if a.residual_rank == "auto":
-        rank = None
-    else:
+    from ..config import load_toml
+    from ..config.loading import format_validation_error
+    from ..errors import ConfigError
+
+    base = load_toml(a.config, FittingConfig) if a.config else FittingConfig()
+    given = {k: getattr(a, k) for k in FittingConfig.model_fields if getattr(a, k, None) is not None}
+    if "residual_rank" in given and given["residual_rank"] != "auto":
         try:
-            rank = int(a.residual_rank)
+            given["residual_rank"] = int(given["residual_rank"])
         except ValueError:
             raise ConfigError(f"--residual-rank: {a.residual_rank!r} is not an integer or 'auto'") from None
-    return FitOptions(n_lobes=a.lobes, isotropic=iso, cos_included=cube.cos_included, mode=a.mode,
-                      select=select, tolerance=a.tolerance, residual_rank=rank, clusters=a.clusters, seed=a.seed)
+    if "rank" in given:
+        try:
+            given["rank"] = tuple(int(k) for k in str(a.rank).split(","))
+        except ValueError:
+            raise ConfigError(f"--rank: {a.rank!r} is not K or KY,KC") from None
+    values = {**dict(base), **given}
+    if values["lobe_type"] == "auto" and values["select"] is None and values["tolerance"] is None:
+        raise ConfigError("--lobe-type auto: needs --select (or --tolerance)")
+    if values["select"] is not None and (values["representation"] or ("auto" if values["budget"] is not None
+                                                                      else "lafortune")) != "lafortune":
+        raise ConfigError(f"--select {values['select']}: per-texel lobe selection applies to "
+                          f"--representation lafortune")
+    try:
+        return FittingConfig(**values)
+    except ValidationError as e:
+        loc = e.errors()[0]["loc"]
+        key = str(loc[0]) if loc else ""
+        if key in given:  # a bad option: named as typed
+            rest = format_validation_error("btfkit fit", e).removeprefix(f"btfkit fit: {key}:")
+            raise ConfigError(f"--{key.replace('_', '-')}:{rest}") from None
+        raise ConfigError(format_validation_error(a.config or "btfkit fit", e)) from None
 
 
 def _cmd_bench(a) -> int:
@@ -138,6 +170,7 @@ def _cmd_fit(a) -> int:
 
     from ..errors import ConfigError
     from ..fitting.driver import fit_cube
+    from ..fitting.options import FitOptions
     from ..store.cube import open_cube
 
     if a.cube == "bench" and not Path(a.cube).exists():
@@ -145,11 +178,15 @@ def _cmd_fit(a) -> int:
     if a.out is None:
         raise ConfigError("btfkit fit: --out FIT is required")
 
+    cfg = fit_config(a)
     cube = open_cube(a.cube)
-    rep = a.representation or ("auto" if a.budget is not None else "lafortune")
-    if rep != "lafortune" or a.holdout:
-        return _cmd_represent(a, cube, rep)
-    opts = _options(a, cube)
+    rep = cfg.chosen_representation
+    if rep != "lafortune" or cfg.holdout:
+        if cfg.select is not None:
+            raise ConfigError(f"--select {cfg.select}: per-texel lobe selection applies to the lobes without "
+                              f"--holdout")
+        return _cmd_represent(a, cfg, cube, rep)
+    opts = FitOptions.from_config(cfg, cos_included=cube.cos_included)
     with _progress.progress("fit (tiles)", None) as up:
         res = fit_cube(cube, a.out, opts, workers=a.workers, scheduler=a.scheduler, progress=up)
     s = res.attrs["summary"]
@@ -162,18 +199,9 @@ def _cmd_fit(a) -> int:
     return 0
 
 
-def _cmd_represent(a, cube, rep) -> int:
-    from ..errors import ConfigError
+def _cmd_represent(a, cfg: FittingConfig, cube, rep) -> int:
     from ..fitting.represent import fit_representation
 
-    ranks = None
-    if a.rank is not None:
-        try:
-            ranks = tuple(int(k) for k in str(a.rank).split(","))
-        except ValueError:
-            raise ConfigError(f"--rank: {a.rank!r} is not K or KY,KC") from None
-    if a.select is not None:
-        raise ConfigError(f"--select {a.select}: per-texel lobe selection applies to --representation lafortune")
     import contextlib
 
     with contextlib.ExitStack() as stack:
@@ -185,9 +213,9 @@ def _cmd_represent(a, cube, rep) -> int:
                 state["stage"], state["up"] = stage, stack.enter_context(_progress.progress(stage, total))
             state["up"](done, total)
 
-        res = fit_representation(cube, a.out, representation=rep, lobes=max(a.lobes, 0), colour=a.colour, ranks=ranks,
-                                 clusters=a.basis_clusters, tolerance=a.tolerance, budget=a.budget,
-                                 holdout=a.holdout, seed=a.seed, mode=a.mode, workers=a.workers,
+        res = fit_representation(cube, a.out, representation=rep, lobes=cfg.lobes, colour=cfg.colour, ranks=cfg.rank,
+                                 clusters=cfg.basis_clusters, tolerance=cfg.tolerance, budget=cfg.budget,
+                                 holdout=cfg.holdout, seed=cfg.seed, mode=cfg.mode, workers=a.workers,
                                  scheduler=a.scheduler, progress=progress)
     s = res.attrs["summary"]
     if a.json:

@@ -91,7 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True, help="cube folder (zarr)")
     pr.add_argument("--calibration", default=None,
                     help="calibration JSON (default: SESSION/calibration.json, the rig's, copied at capture start)")
-    pr.add_argument("--config", default=None, help="processing TOML")
+    pr.add_argument("--config", default=None,
+                    help="processing TOML (its keys and defaults: docs/configuration.md, Processing; no option of "
+                         "this command sets one of them)")
     pr.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
     pr.add_argument("--force", action="store_true",
                     help="replace a cube at --out that was built from other inputs or options")
@@ -182,9 +184,9 @@ def _cmd_process(a) -> int:
     from ..store.cube import mask_statistics
     from ..store.dataset import open_dataset
 
+    cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()  # a bad file: before any reading
     ds = open_dataset(a.session)
     cal = read_calibration(session_calibration_path(a.session, a.calibration))
-    cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()
     gain, read_noise = noise_model_from_rig(ds.rig)
     _refuse_other_cube(a, ds, cal, cfg, gain, read_noise)
     with _progress.progress("process", None) as up:

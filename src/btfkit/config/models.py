@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
+
+from ..reflectance import EXPONENT_MAX, EXPONENT_MIN, MAX_LOBES
 
 Vec3 = tuple[float, float, float]
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -303,15 +305,41 @@ class SessionPlan(_Model):
 
 
 class ProcessingConfig(_Model):
-    working_space: Literal["sRGB", "ACEScg"] = "sRGB"
-    cos_included: bool = True
+    """Options of the processing stage (``btfkit process --config``, ``[processing]`` of a run TOML):
+    raw frames of a capture dataset to a BTF cube (docs/processing.md)."""
+
+    working_space: Literal["sRGB", "ACEScg"] = Field(
+        default="sRGB", description="linear RGB primaries of the cube's values")
+    cos_included: bool = Field(
+        default=True, description="the cube's values are f_r·cos θ_i (the measured quantity); false is refused")
     saturation_margin: float = Field(
-        default=0.98, gt=0, le=1, description="fraction of the white level counted as saturated"
-    )
+        default=0.98, gt=0, le=1,
+        description="a photosite at or above black + margin·(white − black) counts as saturated")
     tile: int = Field(default=32, ge=4, le=1024, description="texel tile edge of the cube's chunks")
     colour_matrix: Literal["dng", "identity"] | tuple[Vec3, Vec3, Vec3] = Field(
         default="dng", description="camera RGB → XYZ: the raw file's matrices, the identity, or a 3×3 (rows)")
-    chromatic_adaptation: Literal["Bradford", "CAT02"] = "Bradford"
+    chromatic_adaptation: Literal["Bradford", "CAT02"] = Field(
+        default="Bradford", description="white-point adaptation from the scene illuminant to the working space's")
+    dark_frames: dict[str, list[str]] = Field(
+        default_factory=dict, description="camera id → dark raw files (relative to the dataset folder)")
+    flat_fields: dict[str, list[str]] = Field(
+        default_factory=dict, description="camera id → flat-field raw files (relative to the dataset folder)")
+    exposure_ratio: Literal["estimate", "warn", "exif"] = Field(
+        default="estimate", description="HDR: bracket ratios measured from the pixels, only checked, or as the files say")
+    exposure_ratio_tolerance: PositiveFloat = Field(
+        default=0.01, description="relative disagreement of a measured bracket ratio with the files' that is reported")
+    reference_iso: PositiveFloat = Field(default=100.0, le=1e7, description="the gain the output rate refers to")
+    resample_to: Literal["none", "bonn81"] = Field(
+        default="none", description="keep the measured directions, or resample onto the Bonn 81×81 set")
+    resample_interpolation: Literal["barycentric", "nearest"] = Field(
+        default="barycentric", description="how resampling interpolates between measured directions")
+    resample_max_angle_deg: PositiveFloat = Field(
+        default=10.0, description="a target direction farther than this from every measured one is masked")
+    max_view_theta_deg: float = Field(
+        default=85.0, gt=0, le=90,
+        description="texels seen more grazing than this are masked unseen (their footprint is a sliver of a pixel)")
+    memory_bytes: int = Field(
+        default=256 << 20, ge=1, description="staging buffer of the streaming cube writer, in bytes")
 
     @field_validator("colour_matrix")
     @classmethod
@@ -325,23 +353,177 @@ class ProcessingConfig(_Model):
             if scale == 0 or abs(float(np.linalg.det(m))) <= 1e-9 * scale**3:
                 raise ValueError("the 3×3 matrix is singular (it must map camera RGB onto all of XYZ)")
         return v
-    dark_frames: dict[str, list[str]] = Field(
-        default_factory=dict, description="camera id → dark raw files (relative to the dataset folder)")
-    flat_fields: dict[str, list[str]] = Field(
-        default_factory=dict, description="camera id → flat-field raw files (relative to the dataset folder)")
-    exposure_ratio: Literal["estimate", "warn", "exif"] = Field(
-        default="estimate", description="HDR: bracket ratios measured from the pixels, only checked, or as the files say")
-    exposure_ratio_tolerance: PositiveFloat = 0.01
-    reference_iso: PositiveFloat = Field(default=100.0, le=1e7)
-    resample_to: Literal["none", "bonn81"] = "none"
-    resample_interpolation: Literal["barycentric", "nearest"] = "barycentric"
-    resample_max_angle_deg: PositiveFloat = 10.0
-    max_view_theta_deg: float = Field(default=85.0, gt=0, le=90)
-    memory_bytes: int = Field(default=256 << 20, ge=1 << 20, description="staging buffer of the streaming cube writer")
+
+    @field_validator("cos_included")
+    @classmethod
+    def _cos_included(cls, v):
+        if not v:
+            raise ValueError("false is not supported: the measured value includes cos θ_i (set true or leave it out)")
+        return v
+
+
+#: Speed/accuracy modes of the Lafortune fit, fastest first.
+FIT_MODES = ("fast", "balanced", "accurate")
+
+#: Initial single-lobe guesses ((C_x, C_y, C_z), n): standard (mirror)
+#: reflection at exponents a decade apart, two anisotropic lobes and a
+#: retro-reflective one.
+DEFAULT_STARTS: tuple = (
+    ((-1.0, -1.0, 1.0), 3.0),
+    ((-1.0, -1.0, 1.0), 30.0),
+    ((-1.0, -1.0, 1.0), 300.0),
+    ((-1.0, -1.0, 1.0), 3000.0),
+    ((-1.0, -0.5, 1.0), 30.0),
+    ((-0.5, -1.0, 1.0), 30.0),
+    ((1.0, 1.0, 1.0), 10.0),
+)
+
+
+class LafortuneFitConfig(_Model):
+    """Every knob of the Lafortune fit, per texel and per cube (the solver's options,
+    :class:`btfkit.fitting.options.FitOptions`); docs/fitting.md has the measured trade of the modes."""
+
+    n_lobes: int = Field(default=1, ge=0, le=MAX_LOBES, description="lobes per texel; with select the most tried")
+    cos_included: bool = Field(default=True, description="the cube's values are f_r·cos θ_i")
+    isotropic: StrictBool | None = Field(
+        default=False, description="true ties C_x = C_y in every lobe, false leaves them free, "
+                                   "null lets select choose (without select null means false)")
+    max_lobe_albedo: PositiveFloat | None = Field(
+        default=1.0, description="bound on α = ρ_s·2π/(n₁ + 2), the light fraction the lobes reflect at normal "
+                                 "incidence (1: energy conservation in sr⁻¹); null leaves ρ_s unbounded above")
+    mode: Literal["fast", "balanced", "accurate"] = Field(
+        default="balanced", description="accurate: nlopt per texel from the best screened starts; balanced: the "
+                                        "fast result, then one nlopt run per texel; fast: batched Levenberg–Marquardt "
+                                        "over a tile's texels at once (k-means materials with clusters > 0)")
+    fast_directions: int = Field(
+        default=256, ge=8, description="fast: size of the reduced problems (a stratified subset of the samples for "
+                                       "screening and the first pass; direction groups for the second)")
+    fast_highlight_directions: int = Field(
+        default=256, ge=0, description="fast: directions per texel where its first-pass lobes are largest, taken "
+                                       "one by one in the second pass")
+    fast_refine_iterations: int = Field(
+        default=3, ge=0, description="fast: LM iterations on every direction for texels the reduced passes left "
+                                     "more than a noise variance above their optimum (0: none)")
+    fast_iterations: int = Field(default=30, ge=1, description="fast: Levenberg–Marquardt iterations per pass")
+    clusters: int = Field(default=0, ge=0, description="fast: k-means materials per tile (0: off)")
+    select: Literal["bic", "tolerance"] | None = Field(
+        default=None, description="choose the model per texel over 0..n_lobes lobes, iso/aniso: by BIC or by the "
+                                  "simplest within tolerance (null: exactly n_lobes)")
+    tolerance: PositiveFloat | None = Field(
+        default=None, description="relative RMSE target of select 'tolerance' (and of the residual rank when "
+                                  "residual_rank is null)")
+    residual_rank: int | None = Field(
+        default=0, ge=0, description="rank of the residual s(x)·H(ω_i, ω_r) (0: none; null: chosen up to "
+                                     "residual_max_rank by select's criterion, BIC without one)")
+    residual_max_rank: int = Field(default=8, ge=1, description="the largest residual rank a chosen rank may take")
+    algorithm: str = Field(
+        default="LD_SLSQP", description="nlopt local algorithm of accurate and balanced (LD_*: analytic gradient, "
+                                        "LN_*: derivative-free)")
+    max_evals: int = Field(default=200, ge=1, description="objective evaluations per nlopt run")
+    xtol_rel: float = Field(default=1e-7, gt=0, lt=1,
+                            description="relative step tolerance of the local runs (absolute near zero)")
+    starts: tuple[tuple[Vec3, float], ...] = Field(
+        default=DEFAULT_STARTS, description="single-lobe initial guesses ((C_x, C_y, C_z), n); lobe j > 1 of a "
+                                            "multi-lobe start takes guess (i + j) mod len(starts) at 0.9 C")
+    random_starts: int = Field(
+        default=0, ge=0, description="extra starts, C uniform in [−1, 1]³ and log n uniform, drawn once from seed")
+    n_refine: int = Field(default=2, ge=1, description="how many of the screened starts nlopt refines")
+    holdout: float = Field(default=0.0, ge=0.0, lt=1.0,
+                           description="fraction of view and of light directions left out of the fit")
+    holdout_seed: int = Field(default=0, description="seed of the held-out directions")
+    subtract_basis: str | None = Field(
+        default=None, description="a fit folder whose basis is subtracted before the lobes are fitted (hybrids)")
+    seed: int = Field(default=0, description="every random choice: starts, direction subsets, k-means")
+    dtype: Literal["float64", "float32"] = Field(default="float64", description="output float dtype")
+
+    @field_validator("dtype", mode="before")
+    @classmethod
+    def _dtype_name(cls, v):
+        if not isinstance(v, str):  # numpy's float64 / float32 (types or dtypes)
+            import numpy as np
+
+            try:
+                return np.dtype(v).name
+            except TypeError:
+                return v
+        return v
+
+    @field_validator("algorithm")
+    @classmethod
+    def _nlopt_local(cls, v):
+        import nlopt
+
+        # AUGLAG needs a subsidiary optimiser and constraints this fit has not
+        if not hasattr(nlopt, v) or not v.startswith(("LD_", "LN_")) or "AUGLAG" in v:
+            raise ValueError(f"{v!r} is not an nlopt local algorithm (LD_* or LN_*)")
+        return v
+
+    @field_validator("starts")
+    @classmethod
+    def _starts(cls, v):
+        for i, (c, n) in enumerate(v):
+            if not max(abs(x) for x in c) > 0:
+                raise ValueError(f"[{i}]: C must not be all zero")
+            if not EXPONENT_MIN <= n <= EXPONENT_MAX:
+                raise ValueError(f"[{i}]: n = {n} outside [{EXPONENT_MIN}, {EXPONENT_MAX}]")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.select == "tolerance" and self.tolerance is None:
+            raise ValueError("select 'tolerance' needs a tolerance")
+        if self.n_lobes > 0 and len(self.starts) + self.random_starts == 0:
+            raise ValueError("no start for a lobe fit (starts is empty and random_starts 0)")
+        return self
 
 
 class FittingConfig(_Model):
-    n_lobes: int = Field(default=1, ge=0, le=3)
-    mode: Literal["fast", "balanced", "accurate"] = "balanced"
-    tolerance: float | None = Field(default=None, gt=0)
-    workers: int | None = Field(default=None, ge=1)
+    """Options of the fit stage (``btfkit fit --config``, ``[fit]`` of a run TOML): what represents the
+    BTF and how the Lafortune lobes are fitted (docs/fitting.md).  Every key is a ``btfkit fit`` option."""
+
+    representation: Literal["lafortune", "factorized", "local", "hybrid", "guided", "auto"] | None = Field(
+        default=None, description="what represents the BTF; default lafortune, or auto when a budget is given")
+    lobes: int = Field(default=1, ge=0, le=MAX_LOBES, description="number of lobes; with select the most tried")
+    mode: Literal["fast", "balanced", "accurate"] = Field(
+        default=LafortuneFitConfig.model_fields["mode"].default, description="speed/accuracy trade")
+    lobe_type: Literal["aniso", "iso", "auto"] = Field(
+        default="aniso", description="anisotropic lobes, isotropic (C_x = C_y), or chosen per texel (needs select)")
+    select: Literal["bic", "tolerance"] | None = Field(
+        default=None, description="choose lobes per texel by BIC or by tolerance")
+    tolerance: PositiveFloat | None = Field(
+        default=None, description="relative RMSE target: of each texel's lobes with the lafortune representation "
+                                  "(implies select 'tolerance'), of the whole material with another one")
+    residual_rank: int | Literal["auto"] = Field(default=0, description="rank of the lobes' residual basis, or auto")
+    clusters: int = Field(default=0, ge=0, description="fast mode: k-means materials per tile (0: off)")
+    budget: PositiveFloat | None = Field(default=None, description="floats per texel the representation may use")
+    holdout: float = Field(default=0.0, ge=0.0, lt=1.0, description="fraction of views and lights held out")
+    rank: tuple[int, ...] | None = Field(default=None, description="fixed basis rank: [K] or [KY, KC]")
+    colour: Literal["rgb", "luma-chroma"] | None = Field(
+        default=None, description="bases per RGB channel or for luminance and colour differences")
+    basis_clusters: int = Field(default=8, ge=2, description="texel clusters of the local representation")
+    seed: int = Field(default=0, description="seed of the starts, clusters and hold-out")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if isinstance(self.residual_rank, int) and self.residual_rank < 0:
+            raise ValueError("residual_rank must be ≥ 0 or 'auto'")
+        if self.lobe_type == "auto" and self.select is None and self.tolerance is None:
+            raise ValueError("lobe_type 'auto' needs select (or tolerance)")
+        if self.select is not None and self.chosen_representation != "lafortune":
+            raise ValueError(f"select: per-texel lobe selection applies to representation 'lafortune', "
+                             f"not {self.chosen_representation!r}")
+        if self.rank is not None and not (1 <= len(self.rank) <= 2 and all(k >= 1 for k in self.rank)):
+            raise ValueError("rank must be [K] or [KY, KC], each ≥ 1")
+        return self
+
+    @property
+    def chosen_representation(self) -> str:
+        return self.representation or ("auto" if self.budget is not None else "lafortune")
+
+    def lafortune(self, cos_included: bool = True) -> dict:
+        """The :class:`LafortuneFitConfig` fields these options set (the rest keep their defaults)."""
+        return dict(n_lobes=self.lobes, isotropic={"aniso": False, "iso": True, "auto": None}[self.lobe_type],
+                    cos_included=cos_included, mode=self.mode,
+                    select=self.select or ("tolerance" if self.tolerance is not None else None),
+                    tolerance=self.tolerance, residual_rank=None if self.residual_rank == "auto" else self.residual_rank,
+                    clusters=self.clusters, seed=self.seed)

@@ -285,7 +285,6 @@ def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, came
     options, the camera and light selection and the noise model, and one
     ``digest`` of them all.  Two builds with equal digests give the same
     cube."""
-    import dataclasses
     import hashlib
     import json
 
@@ -299,7 +298,7 @@ def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, came
     out = {
         "manifest_sha256": manifest_sha,
         "calibration_sha256": hashlib.sha256(json.dumps(cal, sort_keys=True).encode()).hexdigest(),
-        "options": json.loads(json.dumps(dataclasses.asdict(opt), default=str)),
+        "options": json.loads(json.dumps(opt.model_dump(), default=str)),
         "cameras": list(cameras) if cameras else None,
         "lights": list(lights) if lights else None,
         "noise": [None if gain_e_per_dn is None else float(gain_e_per_dn), float(read_noise_dn)],
@@ -335,8 +334,6 @@ def build_cube(
     instead of local processes (the same cube).  Returns the opened cube.
     """
     opt = ProcessingOptions.from_config(config)
-    if not opt.cos_included:
-        raise DataError("processing: cos_included = false is not supported yet (the measured value includes cos θ_i)")
     have_cams = {f.camera for f in dataset.frames}
     have_lights = {f.light for f in dataset.frames}
     for cid in sorted(have_cams):
