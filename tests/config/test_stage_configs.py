@@ -67,7 +67,7 @@ def test_cos_included_false_is_refused_at_load(tmp_path):
         with pytest.raises(ConfigError) as e:
             load_toml(path, ProcessingConfig if name == "processing.toml" else RunConfig)
         msg = str(e.value)
-        assert "\n" not in msg and msg.startswith(f"{path}: {key}: ") and "false is not supported" in msg
+        assert "\n" not in msg and msg.startswith(f"{path}: {key}: false is not supported: ")
     with pytest.raises(ConfigError, match="ProcessingOptions: cos_included: "):
         ProcessingOptions(cos_included=False)
 

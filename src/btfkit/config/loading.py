@@ -32,7 +32,7 @@ def format_validation_error(source: str, err: ValidationError) -> str:
     """One line: ``source: key.path: message (got …)`` for the first error."""
     errors = err.errors()
     first = errors[0]
-    msg = first["msg"]
+    msg = first["msg"].removeprefix("Value error, ")  # a validator's own words
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
     elif first["type"] == "missing":
@@ -51,7 +51,8 @@ def validation_problems(source: str, err: ValidationError) -> list[str]:
     """Every problem of ``err``, one line each (as :func:`format_validation_error`)."""
     out = []
     for e in err.errors():
-        msg = {"extra_forbidden": "unknown key", "missing": "required key is missing"}.get(e["type"], e["msg"])
+        msg = {"extra_forbidden": "unknown key", "missing": "required key is missing"}.get(
+            e["type"], e["msg"].removeprefix("Value error, "))
         got = ""
         if e["type"] != "missing" and "input" in e and not isinstance(e["input"], (dict, list)):
             shown = repr(e["input"])
