@@ -140,3 +140,36 @@ def test_a_worker_opens_a_cube_again_when_it_was_written_anew(tmp_path):
     again = _worker_cube(path)
     assert again is not first
     np.testing.assert_allclose(again.view_dirs[:, 0, 0], other, atol=1e-6)
+
+
+def test_maps_show_the_parameters_and_legend_the_codes(cube, tmp_path):
+    """maps.png: diffuse, specular, exponent, anisotropy and error with colour bars over their full
+    range (the RGB panel scaled so nothing clips); lobes, lobe shape and status as categorical maps
+    whose legends name each code present with its texel count, and no colour bar."""
+    import matplotlib.pyplot as plt
+
+    from btfkit.fitting.options import FitStatus
+    from btfkit.fitting.report import lobe_anisotropy, parameter_maps_figure
+
+    res = fit_cube(cube[0], tmp_path / "fit", OPTS, workers=1, report=False)
+    fig = parameter_maps_figure(res)
+    panels = {ax.get_title().split("\n")[0]: ax for ax in fig.axes if ax.get_title()}
+    assert {"diffuse ρd", "specular ρs, mean of channels", "exponent n, lobe 1", "relative RMSE",
+            "lobes per texel", "lobe shape", "fit status"} <= set(panels)
+    assert any(t.startswith("anisotropy of lobe 1") for t in panels)
+    bars = [ax for ax in fig.axes if not ax.get_title() and ax.get_label() == "<colorbar>"]
+    assert len(bars) == 4  # specular, exponent, anisotropy, error: the codes have legends instead
+    rgb = panels["diffuse ρd"].images[0].get_array()
+    assert float(np.max(rgb)) == pytest.approx(1.0)  # scaled to its maximum: no highlight clipped
+    rel = panels["relative RMSE"].images[0]
+    assert rel.norm.vmax == pytest.approx(float(np.nanmax(res.rel_rmse)))
+    status = res.maps["status"]
+    legend = [t.get_text() for t in panels["fit status"].get_legend().get_texts()]
+    assert legend == [f"{FitStatus(v).name.lower().replace('_', ' ')}: {int(np.sum(status == v))}"
+                      for v in np.unique(status)]
+    lobes = [t.get_text() for t in panels["lobes per texel"].get_legend().get_texts()]
+    assert sum(int(t.rsplit(": ", 1)[1]) for t in lobes) == status.size
+    plt.close(fig)
+    # anisotropy: 0 for a lobe with C_x = C_y, ±1 for a lobe along one axis only
+    np.testing.assert_allclose(lobe_anisotropy(np.array([[-0.5, -0.5, 1.0], [-1.0, 0.0, 1.0], [0, 0.3, 1]])),
+                               [0.0, 1.0, -1.0])

@@ -1,8 +1,10 @@
 """A fit's report: what was fitted, what the selection chose, how well.
 
 ``FIT/report.md`` with PNG figures beside it: the histogram of chosen
-models, maps of the number of lobes, isotropy, relative error and status,
-and the residual's singular values.  Plain markdown so it reads in a
+models; maps of the parameters (diffuse and specular albedo, the first
+lobe's exponent and anisotropy), the relative error, and the codes (lobes
+per texel, isotropic, status) with categorical legends; and the residual's
+singular values.  Plain markdown so it reads in a
 terminal, a browser or a repository viewer.
 """
 
@@ -16,7 +18,7 @@ from ..store.atomic import atomic_path, atomic_write_text
 from ..store.fit import FitResult
 from .options import FitStatus
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "write_parameter_maps", "parameter_maps_figure", "lobe_anisotropy"]
 
 
 def _save(fig, path: Path) -> None:
@@ -39,6 +41,133 @@ def _map_figure(panels, path: Path, size) -> None:
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
+
+
+def _categorical_panel(fig, ax, title: str, codes, labels: dict) -> None:
+    """A map of integer codes in distinct colours, with a legend naming each code present (and how
+    many texels have it) instead of a colour bar."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.patches import Patch
+
+    codes = np.asarray(codes, dtype=np.int64)
+    present = sorted(int(v) for v in np.unique(codes))
+    palette = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c",
+               "#ccb974", "#64b5cd"]
+    colours = [palette[i % len(palette)] for i in range(len(present))]
+    index = np.searchsorted(present, codes)  # each texel's position among the codes present
+    ax.imshow(index, cmap=ListedColormap(colours), norm=BoundaryNorm(np.arange(len(present) + 1) - 0.5,
+                                                                      len(present)), interpolation="nearest")
+    handles = [Patch(facecolor=c, edgecolor="0.3", label=f"{labels.get(v, v)}: {int(np.sum(codes == v))}")
+               for v, c in zip(present, colours)]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.03), fontsize=9, frameon=False,
+              ncol=min(len(present), 3), handlelength=1.0, columnspacing=0.8)
+    ax.set_title(title, fontsize=11)
+
+
+def _continuous_panel(fig, ax, title: str, img, cmap: str, *, log: bool = False, symmetric: bool = False,
+                      bad: str = "0.85") -> None:
+    """A map with a colour bar over its finite values' full range (nothing clipped); NaN texels in
+    colour ``bad``."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm, Normalize
+
+    img = np.asarray(img, dtype=float)
+    finite = img[np.isfinite(img) & ((img > 0) if log else True)]
+    cm = plt.get_cmap(cmap).with_extremes(bad=bad)
+    if finite.size == 0:
+        ax.imshow(np.full(img.shape, np.nan), cmap=cm, interpolation="nearest")
+        ax.set_title(f"{title}\n(no values)", fontsize=11)
+        return
+    lo, hi = float(finite.min()), float(finite.max())
+    if symmetric:
+        m = max(abs(lo), abs(hi), 1e-12)
+        norm = Normalize(-m, m)
+    elif log and hi > lo:
+        norm = LogNorm(lo, hi)
+    else:
+        norm = Normalize(lo, hi if hi > lo else lo + max(abs(lo), 1.0) * 1e-6)
+    shown = np.where(np.isfinite(img) & ((img > 0) if log else True), img, np.nan)
+    im = ax.imshow(shown, cmap=cm, norm=norm, interpolation="nearest")
+    if hi == lo:
+        title += f"\n(constant {lo:.3g})"
+    ax.set_title(title, fontsize=11)
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
+    bar.ax.tick_params(labelsize=9)
+
+
+def _rgb_panel(ax, title: str, rgb) -> None:
+    """An RGB map scaled so that its largest value is white (nothing clipped); the scale in the title."""
+    rgb = np.nan_to_num(np.asarray(rgb, dtype=float)[..., :3], nan=0.0).clip(min=0.0)
+    top = float(rgb.max())
+    ax.imshow(rgb / top if top > 0 else rgb, interpolation="nearest")
+    ax.set_title(f"{title}\n(RGB, white = {top:.3g})", fontsize=11)
+
+
+def lobe_anisotropy(lobe_c) -> np.ndarray:
+    """(|C_x| − |C_y|) / (|C_x| + |C_y|) of Lafortune lobes ``lobe_c`` (..., 3): 0 for an isotropic
+    lobe, towards ±1 the more it stretches along x or y; NaN where C_x = C_y = 0."""
+    cx, cy = np.abs(np.asarray(lobe_c[..., 0], float)), np.abs(np.asarray(lobe_c[..., 1], float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cx + cy > 0, (cx - cy) / (cx + cy), np.nan)
+
+
+def write_parameter_maps(result: FitResult, path: Path) -> Path:
+    """``maps.png`` (see :func:`parameter_maps_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = parameter_maps_figure(result)
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
+def parameter_maps_figure(result: FitResult):
+    """Diffuse and specular albedo, the first lobe's exponent and anisotropy, the relative error
+    (colour bars over the full range, grey or black: no lobe), and the codes — lobes per texel,
+    lobe shape, status — as categorical maps with a legend of the codes present."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p, maps = result.params, result.maps
+    n_lobes = maps.get("n_lobes")
+    has_lobe = (np.asarray(n_lobes) >= 1) if n_lobes is not None else np.ones(p.rho_d.shape[:2], bool)
+    has_lobe = has_lobe & np.any(np.asarray(p.rho_s) > 0, axis=-1) if p.n_lobes else np.zeros_like(has_lobe)
+    rows, cols = p.rho_d.shape[:2]
+    w = 3.4 * max(1.0, min(cols / rows, 2.0))
+    fig, axes = plt.subplots(2, 4, figsize=(4 * w, 2 * 3.6), squeeze=False)
+    _rgb_panel(axes[0, 0], "diffuse ρd", p.rho_d)
+    _continuous_panel(fig, axes[0, 1], "specular ρs, mean of channels\n(log; grey: no lobe)",
+                      np.where(has_lobe, np.mean(p.rho_s, axis=-1), np.nan), "viridis", log=True)
+    if p.n_lobes:
+        _continuous_panel(fig, axes[0, 2], "exponent n, lobe 1" + (f" of {p.n_lobes}" if p.n_lobes > 1 else "")
+                          + "\n(log; grey: no lobe)", np.where(has_lobe, p.lobe_n[..., 0], np.nan), "cividis",
+                          log=True)
+        _continuous_panel(fig, axes[0, 3], "anisotropy of lobe 1, (|Cx|−|Cy|)/(|Cx|+|Cy|)\n"
+                          "(0: isotropic; black: no lobe)",
+                          np.where(has_lobe, lobe_anisotropy(p.lobe_c[..., 0, :]), np.nan), "coolwarm",
+                          symmetric=True, bad="black")
+    else:
+        for ax, what in ((axes[0, 2], "exponent n"), (axes[0, 3], "anisotropy")):
+            _continuous_panel(fig, ax, what, np.full((rows, cols), np.nan), "cividis")
+    _continuous_panel(fig, axes[1, 0], "relative RMSE", result.rel_rmse, "magma")
+    if n_lobes is not None:
+        _categorical_panel(fig, axes[1, 1], "lobes per texel", n_lobes, {0: "0 (diffuse)", 1: "1 lobe"}
+                           | {k: f"{k} lobes" for k in range(2, 10)})
+    if maps.get("isotropic") is not None:
+        iso = np.where(has_lobe, np.asarray(maps["isotropic"], np.int64), -1)
+        _categorical_panel(fig, axes[1, 2], "lobe shape", iso, {-1: "no lobe", 0: "anisotropic", 1: "isotropic"})
+    if maps.get("status") is not None:
+        _categorical_panel(fig, axes[1, 3], "fit status", maps["status"],
+                           {int(m.value): m.name.lower().replace("_", " ") for m in FitStatus})
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if not ax.images:
+            ax.set_visible(False)
+    fig.tight_layout(h_pad=3.0)
+    return fig
 
 
 def write_report(folder, result: FitResult) -> Path:
@@ -65,10 +194,7 @@ def write_report(folder, result: FitResult) -> Path:
     plt.close(fig)
     figs.append(("Chosen models", "chosen_models.png"))
 
-    maps = result.maps
-    panels = [("lobes", maps.get("n_lobes"), "viridis"), ("isotropic", maps.get("isotropic"), "gray"),
-              ("relative RMSE", result.rel_rmse, "magma"), ("status", maps.get("status"), "tab10")]
-    _map_figure([p for p in panels if p[1] is not None], folder / "maps.png", (3.2, 3))
+    write_parameter_maps(result, folder / "maps.png")
     figs.append(("Maps", "maps.png"))
 
     sing = s.get("residual_singular_values", [])
