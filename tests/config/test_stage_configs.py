@@ -130,3 +130,22 @@ def test_fit_reads_its_config_and_the_command_line_wins(small_cube, tmp_path, ca
     err = capsys.readouterr().err.strip()
     assert err.startswith("btfkit: error: --holdout: Input should be less than 1 (got 1.5)") and "\n" not in err
     assert not (tmp_path / "f2").exists() and not (tmp_path / "f3").exists()
+
+
+def test_an_inconsistent_fit_config_names_the_file_or_the_option(tmp_path):
+    toml = tmp_path / "fit.toml"
+    toml.write_text('lobe_type = "auto"\n')
+    parse = build_parser().parse_args
+    # the file must be valid on its own (as `config check` judges it)
+    with pytest.raises(ConfigError, match=f"^{toml}: \\(top level\\): lobe_type 'auto' needs select"):
+        fit_config(parse(["fit", "c", "--out", "f", "--config", str(toml), "--select", "bic"]))
+    toml.write_text('lobe_type = "auto"\nselect = "bic"\n')
+    assert fit_config(parse(["fit", "c", "--out", "f", "--config", str(toml)])).lobe_type == "auto"
+    with pytest.raises(ConfigError, match="^--lobe-type auto: needs --select"):
+        fit_config(parse(["fit", "c", "--out", "f", "--lobe-type", "auto"]))
+    toml.write_text('representation = "factorized"\n')
+    with pytest.raises(ConfigError, match="^--select bic: per-texel lobe selection applies to --representation"):
+        fit_config(parse(["fit", "c", "--out", "f", "--config", str(toml), "--select", "bic"]))
+    toml.write_text('select = "bic"\n')
+    with pytest.raises(ConfigError, match=f"^{toml}: select 'bic': per-texel lobe selection applies to "):
+        fit_config(parse(["fit", "c", "--out", "f", "--config", str(toml), "--representation", "local"]))

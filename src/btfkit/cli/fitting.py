@@ -112,12 +112,15 @@ def fit_config(a) -> FittingConfig:
         except ValueError:
             raise ConfigError(f"--rank: {a.rank!r} is not K or KY,KC") from None
     values = {**dict(base), **given}
+
+    def named(key):  # an option as typed, or the file's key
+        return f"--{key.replace('_', '-')} {values[key]}" if key in given else f"{a.config}: {key} {values[key]!r}"
+
     if values["lobe_type"] == "auto" and values["select"] is None and values["tolerance"] is None:
-        raise ConfigError("--lobe-type auto: needs --select (or --tolerance)")
+        raise ConfigError(f"{named('lobe_type')}: needs --select (or --tolerance)")
     if values["select"] is not None and (values["representation"] or ("auto" if values["budget"] is not None
                                                                       else "lafortune")) != "lafortune":
-        raise ConfigError(f"--select {values['select']}: per-texel lobe selection applies to "
-                          f"--representation lafortune")
+        raise ConfigError(f"{named('select')}: per-texel lobe selection applies to --representation lafortune")
     try:
         return FittingConfig(**values)
     except ValidationError as e:
