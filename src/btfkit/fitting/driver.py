@@ -57,31 +57,13 @@ from .options import FitOptions, FitStatus
 from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
-__all__ = ["tile_samples", "fit_tile", "fit_cube", "TILES_DIR"]
+__all__ = ["fit_tile", "fit_cube", "TILES_DIR"]
 
 TILES_DIR = "tiles"
 #: rows of each tile's residual sketch beyond the largest rank asked for
 _SKETCH_MARGIN = 4
 _MAP_KEYS = ("rho_d", "rho_s", "lobe_c", "lobe_n", "rmse", "rel_rmse", "n_lobes", "isotropic", "status",
              "criterion", "n_valid", "n_evals")
-
-
-def tile_samples(values, mask, wi, wr):
-    """Rearrange one tile into per-texel sample lists.
-
-    values (V, L, tr, tc, C), mask (V, L, tr, tc), wi (L, tr, tc, 3),
-    wr (V, tr, tc, 3) → values (T, D, C), wi (T, D, 3), wr (T, D, 3),
-    valid (T, D) with T = tr·tc (row-major) and D = V·L (view-major).
-    """
-    V, L, tr, tc, C = values.shape
-    T, D = tr * tc, V * L
-    vals = np.moveaxis(values, (2, 3), (0, 1)).reshape(T, D, C)
-    valid = np.moveaxis(mask == 0, (2, 3), (0, 1)).reshape(T, D)
-    wi_full = np.broadcast_to(wi[None], (V, L, tr, tc, 3))
-    wr_full = np.broadcast_to(wr[:, None], (V, L, tr, tc, 3))
-    wi_t = np.moveaxis(wi_full, (2, 3), (0, 1)).reshape(T, D, 3)
-    wr_t = np.moveaxis(wr_full, (2, 3), (0, 1)).reshape(T, D, 3)
-    return vals, wi_t.astype(np.float64), wr_t.astype(np.float64), valid
 
 
 #: the cubes a worker opened: (path, stamp) → cube; a worker's threads share it
