@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import enum
 import json
+import re
 import types
 import typing
 
@@ -30,7 +31,7 @@ SECTIONS: tuple = (
      "`btfkit run --config FILE`: the tables above and the report's renders, plus `workers`."),
     ("Run: render", RunRenderConfig, "The `[render]` table of a run TOML."),
     ("Lafortune fit (FitOptions)", LafortuneFitConfig,
-     "Every knob of the Lafortune fit, as `btfkit.fitting.FitOptions` in code: the fit stage's keys set "
+     "Not read from a file: `btfkit.fitting.FitOptions` in code. The fit stage's keys set "
      "`n_lobes` (`lobes`), `isotropic` (`lobe_type`), `mode`, `select`, `tolerance`, `residual_rank`, "
      "`clusters` and `seed`; `cos_included` follows the cube; the others keep these defaults."),
 )
@@ -56,9 +57,19 @@ def _type(t) -> str:
     return {bool: "bool", int: "int", float: "float", str: "str"}.get(t, getattr(t, "__name__", str(t)))
 
 
+def _metadata(info) -> list:
+    """The constraints of a field, also those inside an optional type (``PositiveFloat | None``)."""
+    found = list(info.metadata)
+    for a in typing.get_args(info.annotation):
+        if typing.get_origin(a) is typing.Annotated:
+            for m in a.__metadata__:
+                found.extend(getattr(m, "metadata", [m]))
+    return found
+
+
 def _range(info) -> str:
     out = []
-    for m in info.metadata:
+    for m in _metadata(info):
         for cls, sym in ((at.Gt, ">"), (at.Ge, "≥"), (at.Lt, "<"), (at.Le, "≤")):
             if isinstance(m, cls):
                 out.append(f"{sym} {getattr(m, cls.__name__.lower())}")
@@ -100,7 +111,7 @@ def reference_markdown() -> str:
         "every problem). `null` in a default means the key is unset (leave it out of the file).",
     ]
     for title, model, where in SECTIONS:
-        doc = (model.__doc__ or "").strip().split("\n\n")[0]
+        doc = re.sub(r":\w+:`([^`]+)`", r"`\1`", (model.__doc__ or "").strip().split("\n\n")[0]).replace("``", "`")
         lines += ["", f"## {title}", "", " ".join(doc.split()), "", where, ""] + _table(model)
     return "\n".join(lines) + "\n"
 
