@@ -121,28 +121,25 @@ def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):
     assert all(m["dtype"] == "float16" and "binary16" in m["quantisation"] for m in meta["maps"])
 
 
-def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path):
+def matches_render(page, fit, tmp_path) -> None:
+    """The page's screenshot of ``fit`` at VIEW, LIGHT, the render's auto
+    exposure and the filmic curve against ``btfkit render``'s PNG."""
     from btfkit.viewer.material import load_material
     from btfkit.viewer.mesh import mesh_by_name
     from btfkit.viewer.render import save_png
     from btfkit.viewer.scene import Light, render_mesh
     from btfkit.viewer.tonemap import auto_exposure, filmic
 
-    page, errors, remote = open_page(browser, (exported / "index.html").as_uri())
-    assert page.evaluate("!!document.getElementById('view').getContext('webgl2')")
-    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]})")
-    page.evaluate(f"btfkit.setView({VIEW[0]}, {VIEW[1]})")
-    page.evaluate(f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]})")
-
+    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({VIEW[0]}, {VIEW[1]}); "
+                  f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]}); btfkit.setTonemap('filmic')")
     material = load_material(fit)
     linear = render_mesh(material, mesh_by_name("plane", material.tile_size_m, 1.0),
                          [Light.distant(*np.deg2rad(LIGHT))], view_theta=np.deg2rad(VIEW[0]),
                          view_phi=np.deg2rad(VIEW[1]), size=SIZE)
     exposure = auto_exposure(linear)
     page.evaluate("btfkit.setExposure('auto')")
-    page_exposure = page.evaluate("btfkit.state().exposure")
     # the page's auto exposure is the same rule on its own float frame
-    assert page_exposure == pytest.approx(exposure, rel=1e-3)
+    assert page.evaluate("btfkit.state().exposure") == pytest.approx(exposure, rel=1e-3)
     page.evaluate(f"btfkit.setExposure({exposure!r})")
     shot = screenshot(page).astype(np.int32)
     save_png(tmp_path / "render.png", linear, exposure=exposure, tonemap="filmic")
@@ -169,6 +166,31 @@ def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path)
     diff = np.abs(shot - ref)
     excess = diff[inside] - bound[inside]
     assert excess.max() <= 0, f"{int((excess > 0).sum())} pixels past the bound, max diff {diff[inside].max()}"
+
+
+def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path):
+    page, errors, remote = open_page(browser, (exported / "index.html").as_uri())
+    assert page.evaluate("!!document.getElementById('view').getContext('webgl2')")
+    matches_render(page, fit, tmp_path)
+    assert errors == [] and remote == []
+    page.close()
+
+
+@pytest.mark.parametrize("model", ["factorized", "local", "hybrid", "guided"])
+def test_every_representation_matches_render(model, browser, tmp_path):
+    """The basis term (one basis, clusters, lobes + basis, lobe-guided) as
+    the desktop viewer draws it: the same tables, the same shader code."""
+    from btfkit.viewer.web import export_web
+
+    from .test_representations import make_term, write
+
+    spec = {"factorized": ((1, 1, (4, 3)), {}), "local": ((2, 3, (3, 2)), {}),
+            "hybrid": ((3, 2, (2, 2)), {"n_lobes": 1, "seed": 3}), "guided": ((4, 1, (3, 2)), {"n_lobes": 1, "seed": 4})}
+    term_args, kwargs = spec[model]
+    fit = write(tmp_path / model, model, make_term(*term_args), **kwargs)
+    export_web(fit, tmp_path / "page")
+    page, errors, remote = open_page(browser, (tmp_path / "page" / "index.html").as_uri())
+    matches_render(page, fit, tmp_path)
     assert errors == [] and remote == []
     page.close()
 

@@ -265,7 +265,7 @@ const state = {
   tonemap: M.defaults.tonemap, mesh: M.defaults.mesh, tiles: M.defaults.tiles, tiling: M.defaults.tiling,
   fov: 30.0,
 };
-let gl = null, prog = null, meshes = {}, uniforms = {}, ready = null;
+let gl = null, prog = null, meshes = {}, uniforms = {}, ready = null, spareUnit = 0;
 
 function fail(message) {
   statusLine.textContent = "error: " + message;
@@ -454,6 +454,7 @@ function draw(display, exposure) {
 function autoExposure() {
   const W = canvas.width, H = canvas.height;
   const fbo = gl.createFramebuffer(), colour = gl.createTexture(), depth = gl.createRenderbuffer();
+  gl.activeTexture(gl.TEXTURE0 + spareUnit);  // not a unit the material's samplers use
   gl.bindTexture(gl.TEXTURE_2D, colour);
   gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, W, H, 0, gl.RGBA, gl.FLOAT, null);
   gl.bindRenderbuffer(gl.RENDERBUFFER, depth);
@@ -548,6 +549,7 @@ async function start() {
     gl.uniform1i(loc, unit);
     unit += 1;
   }
+  spareUnit = unit;
   const ints = {n_lobes: M.n_lobes, residual_groups: M.groups, residual_layers: 3 * M.groups,
                 residual_clusters: M.clusters, cos_included: M.cos_included ? 1 : 0, material_linear: 1, material_repeat: 1};
   for (const [name, value] of Object.entries(ints)) gl.uniform1i(gl.getUniformLocation(prog, name), value);
