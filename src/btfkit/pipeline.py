@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,7 @@ from .errors import BtfkitError, DataError
 from .store.atomic import atomic_write_json, atomic_write_text, exclusive_lock
 
 __all__ = ["load_rig", "capture_session", "pre_session_check", "post_session_run", "run_demo", "format_summary",
-           "demo_plan"]
+           "demo_plan", "evaluate_against_truth", "TruthComparison"]
 
 
 def load_rig(path=None) -> RigConfig:
@@ -192,79 +194,61 @@ def _error_map_png(path, rel_map, regions):
     plt.close(fig)
 
 
-def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
-    """Simulate, process, fit and render; return (and write) the summary."""
-    from .fitting.driver import fit_cube
-    from .fitting.options import FitOptions
-    from .processing.build import build_cube, noise_model_from_rig
-    from .reflectance import btf_value
-    from .rig.sim.dome import SimDome
-    from .rig.sim.material import REGIONS, material_region_interior
-    from .store.calibration import read_calibration, session_calibration_path
-    from .store.dataset import open_dataset
-    from .viewer.render import render_plane, save_png
+_DEMO_OUTPUTS = ("session", "cube.zarr", "fit", "preview.png", "error_map.png", "summary.json", "summary.txt")
 
-    out = Path(out)
+
+def _clear_demo_output(out: Path) -> None:
+    """Make ``out`` ready for a demo: an earlier demo's outputs go, anything else is refused."""
     if out.exists() and any(out.iterdir()):
         if not (out / "summary.json").exists():
             raise DataError(f"{out}: exists and is not an earlier demo output (refusing to overwrite it)")
         import shutil
 
-        for name in ("session", "cube.zarr", "fit", "preview.png", "error_map.png", "summary.json", "summary.txt"):
+        for name in _DEMO_OUTPUTS:
             p = out / name
             if p.is_dir():
                 shutil.rmtree(p)
             elif p.exists():
                 p.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    rig = load_rig(rig_path)
-    timings = {}
 
+
+@contextmanager
+def _timed(timings: dict, key: str):
     t = time.perf_counter()
-    wire = rig.sim.camera_wire if rig.sim is not None else "usb"
-    log(f"capturing on the simulated dome (cameras: PTP over {'USB' if wire == 'usb' else 'PTP/IP'}, lights: serial pty) ...")
-    dome = SimDome(rig, seed=seed)
-    report = capture_session(rig, demo_plan(), out / "session", dome=dome)
-    timings["capture_s"] = time.perf_counter() - t
+    yield
+    timings[key] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    log("processing raw frames into the BTF cube ...")
-    ds = open_dataset(out / "session")
-    cal = read_calibration(session_calibration_path(out / "session"))
-    gain, read_noise = noise_model_from_rig(ds.rig)
-    with progress("process (camera, light)") as up:
-        cube = build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain, on_warning=log,
-                          read_noise_dn=read_noise, workers=workers, progress=up)
-    timings["process_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    log("fitting one Lafortune lobe per texel ...")
-    with progress("fit (tiles)") as up:
-        fit = fit_cube(cube, out / "fit", FitOptions(n_lobes=1, mode="accurate", cos_included=cube.cos_included),
-                       workers=workers, progress=up)
-    timings["fit_s"] = time.perf_counter() - t
+def _rel_rms(a, b) -> float:
+    return float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b**2)), 1e-300))
 
-    t = time.perf_counter()
-    log("rendering the preview (EGL) ...")
-    # seen from −y (columns run left to right), lit from near the mirror
-    # direction so the glossy band shows its highlight
-    img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(35.0), view_phi=np.deg2rad(270.0),
-                       light_theta=np.deg2rad(30.0), light_phi=np.deg2rad(90.0), size=(512, 512))
-    lit = img[img.max(axis=-1) > 0]
-    exposure = 0.3 / float(np.median(lit)) if lit.size else 1.0  # mid-grey for the median pixel
-    save_png(out / "preview.png", img, exposure=exposure)
-    timings["render_s"] = time.perf_counter() - t
 
-    # --- comparison with the simulator's ground truth ---------------------
-    data = np.asarray(cube.data[...], dtype=np.float64)
-    valid = np.asarray(cube.mask[...]) == 0
-    wi = cube.light_dirs.astype(np.float64)[None]  # (1, L, R, C, 3)
-    wr = cube.view_dirs.astype(np.float64)[:, None]  # (V, 1, R, C, 3)
-    gt = btf_value(dome.material, wi, wr, cos_included=True)
-    model = btf_value(fit.params, wi, wr, cos_included=True)
-    interior = material_region_interior(dome.regions, margin=1)
-    vmask = valid & interior[None, None]
-    vm3 = np.broadcast_to(vmask[..., None], data.shape)
+@dataclass
+class TruthComparison:
+    """How a fit and its measurements compare with the simulator's ground truth."""
+
+    errors: dict  # whole-cube relative RMSEs (fit and measurement vs truth, fit vs measurement), valid fraction
+    parameters: dict  # region name → parameter errors of its interior texels
+    per_texel: np.ndarray  # (rows, cols) relative RMSE of the fit vs truth; NaN off the regions' interiors
+
+
+def evaluate_against_truth(data, valid, light_dirs, view_dirs, fitted, truth, regions) -> TruthComparison:
+    """Compare a cube's values ``data`` (V, L, R, C, 3; ``valid`` (V, L, R, C)) and the parameters
+    ``fitted`` with the true parameters ``truth`` of a material of ``regions`` (R, C), at the cube's
+    per-texel directions ``light_dirs`` (L, R, C, 3) and ``view_dirs`` (V, R, C, 3).  Only the
+    interior of each region counts (its border texels mix two materials).  Pure: no I/O."""
+    from .reflectance import btf_value
+    from .reflectance.materials import REGIONS, material_region_interior
+
+    data = np.asarray(data, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    wi = np.asarray(light_dirs, dtype=np.float64)[None]  # (1, L, R, C, 3)
+    wr = np.asarray(view_dirs, dtype=np.float64)[:, None]  # (V, 1, R, C, 3)
+    gt = btf_value(truth, wi, wr, cos_included=True)
+    model = btf_value(fitted, wi, wr, cos_included=True)
+    interior = material_region_interior(regions, margin=1)
+    vm3 = np.broadcast_to((valid & interior[None, None])[..., None], data.shape)
     per_texel = np.sqrt(np.sum(np.where(vm3, (model - gt) ** 2, 0), axis=(0, 1, 4)) /
                         np.maximum(np.sum(np.where(vm3, gt**2, 0), axis=(0, 1, 4)), 1e-300))
     errors = {
@@ -274,29 +258,65 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
         "valid_fraction": float(valid.mean()),
     }
     params = {}
-    p, g = fit.params, dome.material
+    p, g = fitted, truth
     for rid, name in REGIONS.items():
-        sel = (dome.regions == rid) & interior
+        sel = (regions == rid) & interior
         if not sel.any():
             continue
-
-        def rel(a, b):
-            return float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b**2)), 1e-300))
-
         params[name] = {
             "texels": int(sel.sum()),
-            "rho_d_rel_rmse": rel(p.rho_d[sel], g.rho_d[sel]),
-            "rho_s_rel_rmse": rel(p.rho_s[sel], g.rho_s[sel]),
-            "n_rel_rmse": rel(p.lobe_n[sel][:, 0], g.lobe_n[sel][:, 0]),
+            "rho_d_rel_rmse": _rel_rms(p.rho_d[sel], g.rho_d[sel]),
+            "rho_s_rel_rmse": _rel_rms(p.rho_s[sel], g.rho_s[sel]),
+            "n_rel_rmse": _rel_rms(p.lobe_n[sel][:, 0], g.lobe_n[sel][:, 0]),
             "C_rmse": float(np.sqrt(np.mean((p.lobe_c[sel][:, 0] - g.lobe_c[sel][:, 0]) ** 2))),
             "rho_s_median_rel_err": float(np.median(np.abs(p.rho_s[sel] / g.rho_s[sel] - 1))),
             "n_median_rel_err": float(np.median(np.abs(p.lobe_n[sel][:, 0] / g.lobe_n[sel][:, 0] - 1))),
             "n_true_median": float(np.median(g.lobe_n[sel][:, 0])),
             "n_fit_median": float(np.median(p.lobe_n[sel][:, 0])),
         }
-    _error_map_png(out / "error_map.png", np.where(interior, per_texel, np.nan), dome.regions)
+    return TruthComparison(errors, params, np.where(interior, per_texel, np.nan))
 
-    summary = {
+
+def _demo_process(out: Path, workers):
+    """The demo session's raw frames → ``out/cube.zarr``."""
+    from .processing.build import build_cube, noise_model_from_rig
+    from .store.calibration import read_calibration, session_calibration_path
+    from .store.dataset import open_dataset
+
+    log("processing raw frames into the BTF cube ...")
+    ds = open_dataset(out / "session")
+    cal = read_calibration(session_calibration_path(out / "session"))
+    gain, read_noise = noise_model_from_rig(ds.rig)
+    with progress("process (camera, light)") as up:
+        return build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain, on_warning=log,
+                          read_noise_dn=read_noise, workers=workers, progress=up)
+
+
+def _demo_fit(out: Path, cube, workers):
+    from .fitting.driver import fit_cube
+    from .fitting.options import FitOptions
+
+    log("fitting one Lafortune lobe per texel ...")
+    with progress("fit (tiles)") as up:
+        return fit_cube(cube, out / "fit", FitOptions(n_lobes=1, mode="accurate", cos_included=cube.cos_included),
+                        workers=workers, progress=up)
+
+
+def _demo_preview(path: Path, fit) -> None:
+    from .viewer.render import render_plane, save_png
+
+    log("rendering the preview (EGL) ...")
+    # seen from −y (columns run left to right), lit from near the mirror
+    # direction so the glossy band shows its highlight
+    img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(35.0), view_phi=np.deg2rad(270.0),
+                       light_theta=np.deg2rad(30.0), light_phi=np.deg2rad(90.0), size=(512, 512))
+    lit = img[img.max(axis=-1) > 0]
+    exposure = 0.3 / float(np.median(lit)) if lit.size else 1.0  # mid-grey for the median pixel
+    save_png(path, img, exposure=exposure)
+
+
+def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthComparison) -> dict:
+    return {
         "out": str(out),
         "rig": rig.name,
         "cameras": cube.n_views,
@@ -305,8 +325,8 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
         "frames": report.frames,
         "brackets": {lid: max(v.values()) for lid, v in report.brackets_per_light.items()},
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
-        "errors": errors,
-        "parameters": params,
+        "errors": comparison.errors,
+        "parameters": comparison.parameters,
         "outputs": {
             "session": str(out / "session"),
             "cube": str(out / "cube.zarr"),
@@ -317,6 +337,33 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
             "summary": str(out / "summary.txt"),
         },
     }
+
+
+def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
+    """Simulate, process, fit and render; compare with the ground truth (:func:`evaluate_against_truth`);
+    return (and write) the summary."""
+    from .rig.sim.dome import SimDome
+
+    out = Path(out)
+    _clear_demo_output(out)
+    rig = load_rig(rig_path)
+    timings: dict = {}
+    with _timed(timings, "capture_s"):
+        wire = rig.sim.camera_wire if rig.sim is not None else "usb"
+        log(f"capturing on the simulated dome (cameras: PTP over {'USB' if wire == 'usb' else 'PTP/IP'}, "
+            "lights: serial pty) ...")
+        dome = SimDome(rig, seed=seed)
+        report = capture_session(rig, demo_plan(), out / "session", dome=dome)
+    with _timed(timings, "process_s"):
+        cube = _demo_process(out, workers)
+    with _timed(timings, "fit_s"):
+        fit = _demo_fit(out, cube, workers)
+    with _timed(timings, "render_s"):
+        _demo_preview(out / "preview.png", fit)
+    comparison = evaluate_against_truth(cube.data[...], np.asarray(cube.mask[...]) == 0, cube.light_dirs,
+                                        cube.view_dirs, fit.params, dome.material, dome.regions)
+    _error_map_png(out / "error_map.png", comparison.per_texel, dome.regions)
+    summary = _demo_summary(out, rig, cube, report, timings, comparison)
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.txt", format_summary(summary) + "\n")
     return summary
