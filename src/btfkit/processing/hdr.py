@@ -122,79 +122,124 @@ def merge_brackets(
         raise ValueError("exposure times must be finite and > 0")
     if ratio_policy not in ("estimate", "warn", "exif"):
         raise ValueError(f"ratio_policy {ratio_policy!r} is not 'estimate', 'warn' or 'exif'")
-    a = np.ones(K) if relative_gain is None else np.asarray(relative_gain, dtype=np.float64)
-    order = np.argsort(-t_exif, kind="stable")  # longest first
-    imgs = [np.asarray(images[i], dtype=np.float64) for i in order]
-    H, W, C = imgs[0].shape
-    clipped = black_clipped if black_clipped is not None else [np.zeros((H, W), bool)] * K
-    sats = [np.asarray(saturated[i], dtype=bool) for i in order]
-    lows = [np.asarray(clipped[i], dtype=bool) for i in order]
-    finite = [np.all(np.isfinite(im), axis=-1) for im in imgs]
-    usable = [f & ~s & ~lo for f, s, lo in zip(finite, sats, lows)]
-    t = t_exif[order].copy()
-    a = a[order]
-    label = [str(names[i]) if names is not None else f"bracket {i}" for i in order]
-
+    br = _Brackets.longest_first(images, saturated, black_clipped, t_exif, relative_gain, names)
     ratios = []
     if ratio_policy != "exif":
         floor = min_signal_dn if min_signal_dn is not None else max(50.0 * read_noise_dn, 20.0)
-        for k in range(1, K):
+        ratios = br.check_ratios(floor, ratio_tolerance, replace=ratio_policy == "estimate")
+    rate, variance, used = br.weighted_merge(gain_e_per_dn, read_noise_dn)
+    sat_px, dark_px, invalid_px = br.fill_unmerged(rate, used == 0)
+    t_out = np.empty(K)
+    t_out[br.order] = br.t
+    return HdrResult(rate.astype(np.float32), variance, sat_px, dark_px, invalid_px, used, t_out, ratios)
+
+
+@dataclass
+class _Brackets:
+    """The brackets of one merge, longest exposure first, with what is usable in each."""
+
+    order: np.ndarray  # input index of each bracket here
+    imgs: list  # (H, W, C) DN above black
+    sats: list  # (H, W) saturated
+    lows: list  # (H, W) clipped at black
+    finite: list  # (H, W) all channels finite
+    t: np.ndarray  # exposure times (EXIF; measured ratios may replace them)
+    a: np.ndarray  # relative gain per bracket
+    label: list  # names for the warnings
+
+    @classmethod
+    def longest_first(cls, images, saturated, black_clipped, t_exif, relative_gain, names) -> "_Brackets":
+        K = len(t_exif)
+        a = np.ones(K) if relative_gain is None else np.asarray(relative_gain, dtype=np.float64)
+        order = np.argsort(-t_exif, kind="stable")  # longest first
+        imgs = [np.asarray(images[i], dtype=np.float64) for i in order]
+        H, W, _C = imgs[0].shape
+        clipped = black_clipped if black_clipped is not None else [np.zeros((H, W), bool)] * K
+        return cls(order, imgs, [np.asarray(saturated[i], dtype=bool) for i in order],
+                   [np.asarray(clipped[i], dtype=bool) for i in order],
+                   [np.all(np.isfinite(im), axis=-1) for im in imgs], t_exif[order].copy(), a[order],
+                   [str(names[i]) if names is not None else f"bracket {i}" for i in order])
+
+    @property
+    def usable(self) -> list:
+        return [f & ~s & ~lo for f, s, lo in zip(self.finite, self.sats, self.lows)]
+
+    @property
+    def scale(self) -> np.ndarray:
+        return self.a * self.t  # DN per (DN/s at the reference gain)
+
+    def check_ratios(self, floor: float, tolerance: float, *, replace: bool) -> list:
+        """Each neighbouring pair's exposure ratio measured against EXIF's; a disagreement warns and,
+        with ``replace``, the measured ratio sets the shorter bracket's time.  Returns
+        (EXIF ratio, measured, its standard error, pixels, replaced) per pair."""
+        usable, imgs, t, a = self.usable, self.imgs, self.t, self.a
+        ratios = []
+        for k in range(1, len(t)):
             r_exif = (a[k - 1] * t[k - 1]) / (a[k] * t[k])
             both = usable[k - 1] & usable[k]
             top = np.max(imgs[k - 1][usable[k - 1]]) if usable[k - 1].any() else 0.0
             # 0.8: stay clear of the long bracket's white level even if EXIF is off by 20 %
             r, se, n = estimate_exposure_ratio(imgs[k - 1], imgs[k], both, floor, 0.8 * top / r_exif)
             replaced = False
-            if np.isfinite(r) and abs(r / r_exif - 1) > max(5 * se / r, ratio_tolerance):
-                what = "using the measured ratio" if ratio_policy == "estimate" else "keeping EXIF's"
+            if np.isfinite(r) and abs(r / r_exif - 1) > max(5 * se / r, tolerance):
+                what = "using the measured ratio" if replace else "keeping EXIF's"
                 warnings.warn(
-                    f"{label[k - 1]} / {label[k]}: exposure ratio measured from {n} pixel values is "
+                    f"{self.label[k - 1]} / {self.label[k]}: exposure ratio measured from {n} pixel values is "
                     f"{r:.4g} ± {se:.2g}, EXIF says {r_exif:.4g} ({100 * (r / r_exif - 1):+.1f} %); {what}",
-                    ExposureRatioWarning, stacklevel=2,
+                    ExposureRatioWarning, stacklevel=3,
                 )
-                if ratio_policy == "estimate":
+                if replace:
                     t[k] = a[k - 1] * t[k - 1] / (r * a[k])
                     replaced = True
             ratios.append((float(r_exif), r, se, n, replaced))
-    scale = a * t  # DN per (DN/s at the reference gain)
+        return ratios
 
-    pilot = np.zeros((H, W, C))
-    have = np.zeros((H, W), dtype=bool)
-    for im, ok, sk in zip(imgs, usable, scale):
-        take = ok & ~have
-        pilot[take] = im[take] / sk
-        have |= take
-    pilot = np.maximum(pilot, 0.0)
+    def weighted_merge(self, gain_e_per_dn, read_noise_dn):
+        """The inverse-variance weighted rate (weights from a pilot: the longest usable bracket of each
+        pixel), its variance (None without a noise model), and how many brackets each pixel used."""
+        imgs, usable, scale = self.imgs, self.usable, self.scale
+        H, W, C = imgs[0].shape
+        pilot = np.zeros((H, W, C))
+        have = np.zeros((H, W), dtype=bool)
+        for im, ok, sk in zip(imgs, usable, scale):
+            take = ok & ~have
+            pilot[take] = im[take] / sk
+            have |= take
+        pilot = np.maximum(pilot, 0.0)
+        num = np.zeros((H, W, C))
+        den = np.zeros((H, W, C))
+        used = np.zeros((H, W), dtype=np.uint8)
+        for im, ok, tk, sk in zip(imgs, usable, self.t, scale):
+            if gain_e_per_dn is None:
+                w = np.full((H, W, C), tk)
+            else:
+                w = tk**2 / np.maximum(pilot * tk / gain_e_per_dn + read_noise_dn**2, 1e-12)
+            w = np.where(ok[..., None], w, 0.0)
+            num += w * np.where(ok[..., None], im / sk, 0.0)
+            den += w
+            used += ok
+        rate = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+        variance = None
+        if gain_e_per_dn is not None:
+            variance = np.where(den > 0, 1.0 / np.where(den > 0, den, 1.0), np.inf).astype(np.float32)
+        return rate, variance, used
 
-    num = np.zeros((H, W, C))
-    den = np.zeros((H, W, C))
-    used = np.zeros((H, W), dtype=np.uint8)
-    for im, ok, tk, sk in zip(imgs, usable, t, scale):
-        if gain_e_per_dn is None:
-            w = np.full((H, W, C), tk)
-        else:
-            w = tk**2 / np.maximum(pilot * tk / gain_e_per_dn + read_noise_dn**2, 1e-12)
-        w = np.where(ok[..., None], w, 0.0)
-        num += w * np.where(ok[..., None], im / sk, 0.0)
-        den += w
-        used += ok
-    none = used == 0
-    rate = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
-    variance = None
-    if gain_e_per_dn is not None:
-        variance = np.where(den > 0, 1.0 / np.where(den > 0, den, 1.0), np.inf).astype(np.float32)
-    any_sat = np.logical_or.reduce(sats)
-    any_dark = np.logical_or.reduce([lo & f for lo, f in zip(lows, finite)])
-    sat_px = none & any_sat
-    dark_px = none & ~any_sat & any_dark
-    invalid_px = none & ~sat_px & ~dark_px
-    if sat_px.any():
-        bound = next((im / sk for im, f, sk in zip(reversed(imgs), reversed(finite), reversed(scale)) if f[sat_px].all()), None)
-        shortest = np.nan_to_num(imgs[-1] / scale[-1], nan=0.0, posinf=0.0, neginf=0.0) if bound is None else bound
-        rate[sat_px] = shortest[sat_px]
-    if dark_px.any():
-        rate[dark_px] = np.nan_to_num(imgs[0] / scale[0], nan=0.0, posinf=0.0, neginf=0.0)[dark_px]
-    rate[invalid_px] = 0.0
-    t_out = np.empty(K)
-    t_out[order] = t
-    return HdrResult(rate.astype(np.float32), variance, sat_px, dark_px, invalid_px, used, t_out, ratios)
+    def fill_unmerged(self, rate, none):
+        """Pixels no bracket could give (``none``), filled in ``rate``: saturated everywhere → the
+        shortest finite bracket (a lower bound); black everywhere → the longest; otherwise 0.
+        Returns the three masks."""
+        imgs, finite, scale = self.imgs, self.finite, self.scale
+        any_sat = np.logical_or.reduce(self.sats)
+        any_dark = np.logical_or.reduce([lo & f for lo, f in zip(self.lows, finite)])
+        sat_px = none & any_sat
+        dark_px = none & ~any_sat & any_dark
+        invalid_px = none & ~sat_px & ~dark_px
+        if sat_px.any():
+            bound = next((im / sk for im, f, sk in zip(reversed(imgs), reversed(finite), reversed(scale))
+                          if f[sat_px].all()), None)
+            shortest = np.nan_to_num(imgs[-1] / scale[-1], nan=0.0, posinf=0.0, neginf=0.0) if bound is None else bound
+            rate[sat_px] = shortest[sat_px]
+        if dark_px.any():
+            rate[dark_px] = np.nan_to_num(imgs[0] / scale[0], nan=0.0, posinf=0.0, neginf=0.0)[dark_px]
+        rate[invalid_px] = 0.0
+        return sat_px, dark_px, invalid_px
