@@ -438,7 +438,7 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
              mode: str | None = None, scheduler=None, progress=None, report: bool = True) -> FitResult:
     """Fit every texel of ``cube``; write ``out_path`` and return the result.
 
-    options: :class:`FitOptions` (default: accurate, one lobe, the cube's
+    options: :class:`FitOptions` (default: its defaults, balanced, one lobe, the cube's
     cos θ_i convention); ``mode`` overrides ``options.mode``; workers:
     local processes (default all cores); scheduler: a Dask scheduler
     address ("tcp://host:8786") or a ``distributed.Client`` — then tiles
