@@ -152,6 +152,24 @@ def _parser():
     return p
 
 
+def test_view_command_builds_typed_parameters(monkeypatch):
+    """`btfkit view` turns its options into ViewerParams (degrees as given, exposure 1 for 'auto');
+    the window itself is tested under xvfb below."""
+    from btfkit.viewer import app
+
+    seen = []
+    monkeypatch.setattr(app, "run_viewer", lambda params: seen.append(params) or 0)
+    a = _parser().parse_args(["view", "FIT", "--material", "M2", "--light", "10,20", "--light", "30,40",
+                              "--view", "5,6", "--size", "200x100", "--exposure", "auto", "--frames", "3"])
+    assert a.run(a) == 0
+    (p,) = seen
+    assert p == app.ViewerParams(fit="FIT", materials=("M2",), size=(200, 100), view_deg=(5.0, 6.0),
+                                 lights_deg=((10.0, 20.0), (30.0, 40.0)), exposure=1.0, frames=3)
+    a = _parser().parse_args(["view", "FIT", "--exposure", "2"])
+    a.run(a)
+    assert seen[-1].exposure == 2.0 and seen[-1].lights_deg == ((30.0, 180.0),)
+
+
 def test_render_command_writes_png_exr_and_sequences(fitted, tmp_path):
     from btfkit.store.exr import read_exr_rgb
 
