@@ -7,7 +7,6 @@ everything with the simulator's ground truth.
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
