@@ -121,21 +121,22 @@ def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):
     assert all(m["dtype"] == "float16" and "binary16" in m["quantisation"] for m in meta["maps"])
 
 
-def matches_render(page, fit, tmp_path) -> None:
-    """The page's screenshot of ``fit`` at VIEW, LIGHT, the render's auto
-    exposure and the filmic curve against ``btfkit render``'s PNG."""
+def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
+    """The page's screenshot of ``fit`` on ``mesh`` (one map tile) at
+    ``view``, LIGHT, the render's auto exposure and the filmic curve
+    against ``btfkit render``'s PNG."""
     from btfkit.viewer.material import load_material
     from btfkit.viewer.mesh import mesh_by_name
     from btfkit.viewer.render import save_png
     from btfkit.viewer.scene import Light, render_mesh
     from btfkit.viewer.tonemap import auto_exposure, filmic
 
-    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({VIEW[0]}, {VIEW[1]}); "
-                  f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]}); btfkit.setTonemap('filmic')")
+    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({view[0]}, {view[1]}); "
+                  f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]}); btfkit.setTonemap('filmic'); btfkit.setMesh('{mesh}', 1)")
     material = load_material(fit)
-    linear = render_mesh(material, mesh_by_name("plane", material.tile_size_m, 1.0),
-                         [Light.distant(*np.deg2rad(LIGHT))], view_theta=np.deg2rad(VIEW[0]),
-                         view_phi=np.deg2rad(VIEW[1]), size=SIZE)
+    linear = render_mesh(material, mesh_by_name(mesh, material.tile_size_m, 1.0),
+                         [Light.distant(*np.deg2rad(LIGHT))], view_theta=np.deg2rad(view[0]),
+                         view_phi=np.deg2rad(view[1]), size=SIZE)
     exposure = auto_exposure(linear)
     page.evaluate("btfkit.setExposure('auto')")
     # the page's auto exposure is the same rule on its own float frame
@@ -149,20 +150,28 @@ def matches_render(page, fit, tmp_path) -> None:
     # Pixels inside the sample in both images, 2 px from its outline
     # (rasterisation of an edge pixel is the implementation's choice).
     inside = cv2.erode(((shot.sum(-1) > 0) & (ref.sum(-1) > 0)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    assert inside.mean() > 0.2  # the sample covers about a quarter of the frame
+    assert inside.mean() > 0.2  # the sample covers a quarter (plane) to a half (sphere) of the frame
     # Bound: each image is within half a code of its exact value (1 code
-    # between them), the parameters are the same float16 bits in both, and
-    # the two GPUs' float32 arithmetic and bilinear filter weights (8-bit
-    # sub-texel precision on both rasterisers) change the linear value by a
-    # relative ε ≤ 2^-8 · (the largest relative step between neighbouring
-    # texels of the map, here ≤ 5 %) ≈ 2e-4, plus float32 exp2/log2 on
-    # n·log2 b: ≤ 1e-4 — ε = 1e-3 with margin.  A relative ε moves a code
-    # by 255·|d sRGB(filmic(x)) / d ln x|·ε.
+    # between them); the parameters are the same float16 bits in both; the
+    # two rasterisers' bilinear weights (8-bit sub-texel precision) move a
+    # filtered value by ≤ 2^-8 of the step between neighbouring texels
+    # (measured with the CPU evaluation at the centre's directions,
+    # neighbours across the map's wrap included, as REPEAT filters), and
+    # float32 arithmetic (exp2/log2 of n·log2 b, the basis lookups) adds
+    # ≤ 1e-4 relative: ε = 2^-8·step + 1e-4.  A relative ε moves a code by
+    # 255·|d sRGB(filmic(x)) / d ln x|·ε.
+    from btfkit.fitting.evaluate import evaluate
+    from btfkit.geometry import spherical_to_vector
+
+    v = evaluate(fit, spherical_to_vector(*np.deg2rad(view))[None], spherical_to_vector(*np.deg2rad(LIGHT))[None])[0, 0]
+    step = max(float(np.max(np.abs(v - np.roll(v, 1, axis)) / np.maximum(np.maximum(np.abs(v), np.abs(np.roll(v, 1, axis))), 1e-6)))
+               for axis in (0, 1))
+    eps = 2.0**-8 * step + 1e-4
     x = np.clip(linear * exposure, 1e-6, None)
     h = 1e-3
     srgb = lambda v: np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1 / 2.4) - 0.055)  # noqa: E731
     slope = np.abs(srgb(filmic(x * np.exp(h))) - srgb(filmic(x * np.exp(-h)))) / (2 * h)
-    bound = 1 + 255 * slope * 1e-3
+    bound = 1 + 255 * slope * eps
     diff = np.abs(shot - ref)
     excess = diff[inside] - bound[inside]
     assert excess.max() <= 0, f"{int((excess > 0).sum())} pixels past the bound, max diff {diff[inside].max()}"
@@ -255,9 +264,8 @@ def test_single_file_page_renders_alone(fit, browser, tmp_path):
     assert sorted(p.name for p in (tmp_path / "one").iterdir()) == ["index.html"]
     assert meta["files"]["index.html"] > meta["data_bytes"]
     page, errors, remote = open_page(browser, (tmp_path / "one" / "index.html").as_uri())
-    page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setMesh('sphere')")
-    shot = screenshot(page)
-    lit = shot.sum(-1) > 0
-    assert 0.2 < lit.mean() < 0.9 and shot.max() < 255  # a lit sphere, highlight rolled off, not clipped
+    # the page's sphere (built in JavaScript) is mesh.py's: same UVs, frames
+    # (seen from φ = 200°, the UV seam at φ = 0 faces away)
+    matches_render(page, fit, tmp_path, mesh="sphere", view=(60.0, 200.0))
     assert errors == [] and remote == []
     page.close()

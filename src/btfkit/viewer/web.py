@@ -226,7 +226,7 @@ _PAGE = r"""<!DOCTYPE html>
 <style>
  html, body { margin: 0; background: #202020; color: #ddd; font: 13px sans-serif; }
  #view { display: block; touch-action: none; }
- #panel { position: absolute; top: 8px; right: 8px; width: 250px; background: rgba(0,0,0,0.6); padding: 8px; border-radius: 4px; }
+ #panel { position: absolute; top: 8px; right: 8px; width: 250px; background: rgba(48,48,48,0.85); padding: 8px; border-radius: 4px; }
  #panel label { display: block; margin: 3px 0; }
  #panel input[type=range] { width: 140px; vertical-align: middle; }
  #status { position: absolute; left: 8px; bottom: 8px; }
@@ -570,7 +570,16 @@ window.btfkit = {
   state() { return JSON.parse(JSON.stringify(state)); },
   render: render,
 };
-if (new URLSearchParams(location.search).has("bare")) document.body.classList.add("bare");
+// the address may preset the state: ?mesh=sphere&tiles=2&view=40,20&light=30,180&exposure=0.5&tonemap=none&bare
+const query = new URLSearchParams(location.search);
+if (query.has("bare")) document.body.classList.add("bare");
+const pair = (text) => text.split(",").map(Number).slice(0, 2);
+if (query.has("mesh")) state.mesh = query.get("mesh") === "sphere" ? "sphere" : "plane";
+if (query.has("tiles")) state.tiles = Math.max(1, Number(query.get("tiles")) || 1);
+if (query.has("view")) state.view = pair(query.get("view"));
+if (query.has("light")) state.light = pair(query.get("light"));
+if (query.has("tonemap")) state.tonemap = query.get("tonemap") === "none" ? "none" : "filmic";
+if (query.has("exposure") && Number(query.get("exposure")) > 0) { state.auto = false; state.exposure = Number(query.get("exposure")); }
 ready = start().then(() => { window.btfkit.ready = true; }, (e) => { window.btfkit.error = String(e); console.error(String(e)); });
 })();
 </script>
