@@ -135,7 +135,7 @@ def _cmd_export_web(a) -> int:
         raise ConfigError("export web takes one fit folder: btfkit export web FIT --out DIR")
     given = [f"--{n}" for n in ("format", "views", "lights", "precision", "scalar") if getattr(a, n) is not None]
     if given:
-        raise ConfigError(f"{' and '.join(given)} do not apply to export web")
+        raise ConfigError(f"{' and '.join(given)}: not options of export web (it takes --out, --single-file, --cube)")
     with _progress.progress("export web", None) as up:
         meta = export_web(a.source[1], a.out, single_file=a.single_file, cube_path=a.cube, progress=up)
     total = sum(meta["files"].values())

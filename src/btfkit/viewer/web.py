@@ -166,6 +166,9 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
     """Write the page of fit ``fit_path`` into folder ``out_dir``: index.html,
     material.js (the data) and material.json (the sidecar), or index.html
     alone with ``single_file``.  Returns the sidecar with the files' sizes."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a folder")
     material = load_material(fit_path, cube_path)
     maps = material_maps(material)
     vertex, fragment = web_shaders(maps)
@@ -191,9 +194,6 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
                      "mesh": "plane", "tiles": 1.0, "tiling": 1.0},
     }
     data_js = "window.BTFKIT_MATERIAL = " + json.dumps({**meta, "data": blobs}, separators=(",", ":")) + ";\n"
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise DataError(f"{out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     from ..store.atomic import atomic_write_bytes
 
