@@ -20,8 +20,6 @@ from btfkit.reflectance import LafortuneParams
 from btfkit.store.fit import FitResult, write_fit
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (make system-deps)")
-playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[test])")
 
 ROWS = COLS = 32
 PITCH = 1e-3
@@ -63,6 +61,9 @@ def exported(fit, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser():
+    if CHROMIUM is None:
+        pytest.skip("Debian chromium is not installed (make system-deps)")
+    playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[test])")
     with playwright_api.sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         yield b
@@ -269,3 +270,20 @@ def test_single_file_page_renders_alone(fit, browser, tmp_path):
     matches_render(page, fit, tmp_path, mesh="sphere", view=(60.0, 200.0))
     assert errors == [] and remote == []
     page.close()
+
+
+def test_cli_refuses_bad_use_and_leaves_files_alone(fit, tmp_path):
+    occupied = tmp_path / "taken"
+    occupied.write_text("keep")
+    cases = [(["web", str(fit), "--out", str(occupied)], "exists and is not a folder"),
+             (["web", str(tmp_path / "nofit"), "--out", str(tmp_path / "a")], "not a fit"),
+             (["web", str(fit), "--out", str(tmp_path / "b"), "--views", "1"], "--views"),
+             ([str(fit), "--out", str(tmp_path / "c.btf"), "--single-file"], "--single-file")]
+    for args, message in cases:
+        run = subprocess.run([sys.executable, "-m", "btfkit", "export", *args], capture_output=True, text=True,
+                             timeout=120)
+        assert run.returncode != 0 and "Traceback" not in run.stderr, run.stderr
+        lines = [line for line in run.stderr.splitlines() if line.startswith("btfkit: error:")]
+        assert len(lines) == 1 and message in lines[0], run.stderr
+    assert occupied.read_text() == "keep"
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
