@@ -72,6 +72,16 @@ def test_no_fitting_module_uses_the_solvers_private_names():
     assert not found, "\n".join(found)
 
 
+def test_no_fitting_module_uses_another_fitting_modules_private_names():
+    """The same for every module of the package: the driver's job runner and
+    worker cache, the factorization's passes are public where shared."""
+    found = [f"{p.relative_to(SRC)}:{line}: {what}"
+             for p in sorted(FITTING.rglob("*.py")) for line, what, target in _violations(p)
+             if target.startswith("btfkit.fitting") and target != _module_of(p)
+             and not _module_of(p).startswith(target + ".") and not target.startswith(_module_of(p) + ".")]
+    assert not found, "\n".join(found)
+
+
 def test_the_walk_finds_both_forms_and_resolves_relative_imports():
     text = "from ..problem import _hidden\nfrom .. import problem as pr\nx = pr._other\ny = pr.public\n"
     got = [(w, t) for _, w, t in _violations(FITTING / "batched" / "m.py", text)]

@@ -128,16 +128,16 @@ def test_residual_basis_comes_back_in_the_cube_direction_order(tmp_path):
 def test_a_worker_opens_a_cube_again_when_it_was_written_anew(tmp_path):
     """Workers keep the opened cube (its direction tables are read whole on
     opening); a cube written anew at the same path is opened again."""
-    from btfkit.fitting.driver import _worker_cube
+    from btfkit.fitting.driver import worker_cube
 
     params, _ = default_material(SampleGrid(3, 3, 1e-4), seed=0)
     path = tmp_path / "c.zarr"
     render_cube(path, params, bonn81().vectors[::20], bonn81().vectors[::20], tile=3)
-    first = _worker_cube(path)
-    assert _worker_cube(path) is first
+    first = worker_cube(path)
+    assert worker_cube(path) is first
     other = bonn81().vectors[1::20]
     render_cube(path, params, other, other, tile=3)
-    again = _worker_cube(path)
+    again = worker_cube(path)
     assert again is not first
     np.testing.assert_allclose(again.view_dirs[:, 0, 0], other, atol=1e-6)
 

@@ -57,7 +57,7 @@ from .options import FitOptions, FitStatus
 from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
-__all__ = ["fit_tile", "fit_cube", "TILES_DIR"]
+__all__ = ["fit_tile", "fit_cube", "TILES_DIR", "worker_cube", "worker_context", "run_jobs", "forget_opened_cubes"]
 
 TILES_DIR = "tiles"
 #: rows of each tile's residual sketch beyond the largest rank asked for
@@ -73,7 +73,14 @@ _OPENED_LOCK = threading.Lock()
 _OPENED_MAX = 4
 
 
-def _worker_cube(path) -> BtfCube:
+def forget_opened_cubes() -> None:
+    """Drop the cubes :func:`worker_cube` holds open in this process (after
+    a job runner's work, so that no cube stays held)."""
+    with _OPENED_LOCK:
+        _OPENED.clear()
+
+
+def worker_cube(path) -> BtfCube:
     """The cube at ``path``, opened once per process: a worker fits many
     tiles of one cube, and opening reads its direction tables whole.  It is
     opened again when its metadata files changed (a cube written anew).
@@ -156,7 +163,7 @@ def _sketch_rank(options: FitOptions) -> int:
 def fit_tile(args) -> dict:
     """Pass 1 of one tile: (cube path, (r0, r1, c0, c1), options) → arrays."""
     path, tile, options = args
-    cube = _worker_cube(path)
+    cube = worker_cube(path)
     source = tile_source(cube, tile)  # before the read: what is fitted is no older than this
     samples = _read_samples(cube, tile, options)
     fit = fit_tile_samples(samples, options)
@@ -192,7 +199,7 @@ def fit_tile(args) -> dict:
 def _residual_tile(args) -> dict:
     """Pass 2 of one tile: coefficients s on H and the final rmse."""
     path, tile, params, h = args
-    cube = _worker_cube(path)
+    cube = worker_cube(path)
     samples = _read_samples(cube, tile)
     r = res.residual_matrix(params, samples)
     valid = samples.valid
@@ -386,7 +393,7 @@ def _load_tile(folder: Path, tile, manifest: str | None = None, source: str | No
 _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def _worker_context():
+def worker_context():
     """The multiprocessing context of local workers, with ``_WORKER_ENV``
     set while they start (the forkserver inherits the environment when it
     starts) and the caller's environment restored afterwards; its workers
@@ -394,7 +401,7 @@ def _worker_context():
     return worker_context(_WORKER_ENV)
 
 
-def _run_jobs(func, jobs, workers, scheduler):
+def run_jobs(func, jobs, workers, scheduler):
     """Yield func(job) results as they complete (any order)."""
     if not jobs:
         return
@@ -483,7 +490,7 @@ def _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
     if progress:
         progress(len(done), len(tiles))
     jobs = [(str(cube.path), t, options) for t in tiles if t not in done]
-    for data in _run_jobs(fit_tile, jobs, workers, scheduler):
+    for data in run_jobs(fit_tile, jobs, workers, scheduler):
         t = tuple(int(v) for v in data["tile"])
         data["manifest"] = np.array(manifest)
         _save_tile(folder, data)
@@ -507,7 +514,7 @@ def _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
             h = basis[:rank]
             s = np.zeros((cube.rows, cube.cols, cube.data.shape[-1], rank))
             rjobs = [(str(cube.path), t, _tile_params(maps, t), h) for t in tiles]
-            for data in _run_jobs(_residual_tile, rjobs, workers, scheduler):
+            for data in run_jobs(_residual_tile, rjobs, workers, scheduler):
                 r0, r1, c0, c1 = (int(v) for v in data["tile"])
                 s[r0:r1, c0:c1] = data["s"]
                 maps["rmse"][r0:r1, c0:c1] = data["rmse"]

@@ -26,7 +26,7 @@ them.  At a table pair the weights are (1, 0, 0) and the value is the
 table entry (s·H)[v, l] itself; in between the analytic lobe places the
 highlight that the interpolation of a table cannot.  The fitting scores
 its held-out directions with the same correction
-(:func:`btfkit.fitting.factorize._tile_matrices` with ``guide``).
+(the factorization's tile matrices with ``guide``).
 
 H is known at its table directions; where a requested direction equals a
 table direction (to :data:`MATCH_TOLERANCE`, the float32 resolution the

@@ -62,6 +62,7 @@ __all__ = [
     "TilePlan",
     "FactorResult",
     "factorize_cube",
+    "rescore",
     "job_runner",
 ]
 
@@ -307,10 +308,10 @@ def _power_job(args) -> list:
     vectors, after the first pass); with ``keep``, also Y Z per texel and
     Σ y² (the last pass of a cube without masks or held-out pairs: the
     coefficients and every rank's error follow without another read)."""
-    from .driver import _worker_cube
+    from .driver import worker_cube
 
     path, tile, plan, z, fill, keep = args
-    cube = _worker_cube(path)
+    cube = worker_cube(path)
     if plan.cluster is None:
         fast = _dir_major(cube, tile, plan)
         if fast is not None:
@@ -390,10 +391,10 @@ def _final_job(args) -> dict:
     k = 0..k_max, the squared errors per texel on fitted and held-out pairs,
     against the cube's values and, when the plan names one, a truth cube's.
     The colour transform is orthonormal, so the errors of the groups add."""
-    from .driver import _worker_cube
+    from .driver import worker_cube
 
     path, tile, plan, bases, hold_bases, kmax = args
-    cube = _worker_cube(path)
+    cube = worker_cube(path)
     train, hold, guided = _tile_matrices(_read_tile(cube, tile), plan, plan.guides)
     refs = {"": (train, hold)}
     refs.update({f"guided[{name}]_": (train, h) for name, h in guided.items()})
@@ -625,16 +626,16 @@ def job_runner(workers: int | None = None, scheduler=None):
     pass over a small cube)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from .driver import _run_jobs, _worker_context
+    from .driver import run_jobs, worker_context
 
     if scheduler is not None:
-        yield lambda func, jobs: _run_jobs(func, jobs, None, scheduler)
+        yield lambda func, jobs: run_jobs(func, jobs, None, scheduler)
         return
     workers = workers or os.cpu_count() or 1
     if workers <= 1:
         yield lambda func, jobs: map(func, jobs)
         return
-    with _worker_context() as ctx, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with worker_context() as ctx, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         yield lambda func, jobs: pool.map(func, jobs)
 
 
@@ -662,7 +663,7 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
             return factorize_cube(cube, colour=colour, ranks=ranks, clusters=clusters, split=split,
                                   params=params, passes=passes, oversample=oversample, cluster_rank=cluster_rank,
                                   seed=seed, progress=progress, run=own, truth=truth, guides=guides)
-    from .driver import _OPENED
+    from .driver import forget_opened_cubes
 
     t_start = time.perf_counter()
     if not isinstance(cube, BtfCube):
@@ -737,7 +738,7 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
     else:
         res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, kmax, run, progress, "coefficients")
     seconds["coefficients"] = time.perf_counter() - t0
-    _OPENED.clear()
+    forget_opened_cubes()
     seconds["total"] = time.perf_counter() - t_start
     cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
     out = FactorResult(colour, transform, groups, split, bases, sing, cmap, tuple(kmax), res["err_fit"],
@@ -784,6 +785,44 @@ def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
             og.append(np.moveaxis(interpolate_basis(h, lights, views, all_l[li], all_v[vi]), -1, 0))
         out.append(og)
     return out
+
+
+def rescore(cube: BtfCube, fr: FactorResult, ranks, *, cluster_ranks=None, lobes: LafortuneParams | None = None,
+            guided: bool = False, run, progress=None) -> FactorResult:
+    """``fr`` at smaller ``ranks`` (one per group; ``cluster_ranks``: one row
+    per cluster, the functions above a cluster's ranks zero), its
+    coefficients and errors from one more pass on the same bases: what a
+    texel with masked samples needs, whose least-squares coefficients at a
+    lower rank are not the truncation of those at the largest.  ``lobes``:
+    the lafortune part subtracted first (hybrids) or, with ``guided``, the
+    guide of a guided model; ``run``: a :func:`job_runner`."""
+    from .driver import forget_opened_cubes
+
+    tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
+    split = fr.split
+    weights = _hold_weights(cube, split) if guided and split.n_holdout_pairs else None
+    clustered = fr.n_clusters > 1
+
+    def plan_of(t):
+        r0, r1, c0, c1 = t
+        part = None if lobes is None else lobes[r0:r1, c0:c1]
+        return TilePlan(fr.transform, fr.groups, split, cube.cos_included,
+                        fr.cluster[r0:r1, c0:c1] if clustered else None,
+                        None if guided else part, None, {"g": part} if guided else None, weights)
+
+    ranks = tuple(int(k) for k in ranks)
+    bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, ranks)]
+    if cluster_ranks is not None:  # the functions above a cluster's ranks are zero (their coefficients come out zero)
+        cr = np.asarray(cluster_ranks)
+        bases = [[np.concatenate([b[:cr[c, g]], np.zeros_like(b[cr[c, g]:])]) for c, b in enumerate(bg)]
+                 for g, bg in enumerate(bases)]
+    hold = _holdout_bases(bases, split, cube, fr.view_dirs, fr.light_dirs) if split.n_holdout_pairs else None
+    res = _final(cube, tiles, plan_of, bases, hold, ranks, run, progress, "coefficients")
+    forget_opened_cubes()
+    return FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster, ranks,
+                        res["err_fit"], res.get("guided[g]_err_hold", res["err_hold"]) if guided else res["err_hold"],
+                        res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
+                        res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
 
 
 def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) -> dict:

@@ -678,32 +678,7 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
 def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common) -> FactorResult:
     """The coefficients of a smaller size than the family's largest: one
     more pass on the same bases (least squares on masked texels)."""
-    from .driver import _OPENED
-    from .factorize import TilePlan, _final, _hold_weights, _holdout_bases
+    from .factorize import rescore
 
-    tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
-    split = fr.split
-
-    guided = fam.name == "guided"
-    weights = _hold_weights(cube, split) if guided and split.n_holdout_pairs else None
-
-    def plan_of(t):
-        r0, r1, c0, c1 = t
-        lobes = None if fam.params is None else fam.params[r0:r1, c0:c1]
-        return TilePlan(fr.transform, fr.groups, split, cube.cos_included,
-                        fr.cluster[r0:r1, c0:c1] if best.clusters > 1 else None,
-                        None if guided else lobes, None, {"g": lobes} if guided else None, weights)
-
-    ranks = tuple(best.grid_ranks)
-    bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, ranks)]
-    if best.cluster_ranks:  # the functions above a cluster's ranks are zero (their coefficients come out zero)
-        cr = np.asarray(best.cluster_ranks)
-        bases = [[np.concatenate([b[:cr[c, g]], np.zeros_like(b[cr[c, g]:])]) for c, b in enumerate(bg)]
-                 for g, bg in enumerate(bases)]
-    hold = _holdout_bases(bases, split, cube, fr.view_dirs, fr.light_dirs) if split.n_holdout_pairs else None
-    res = _final(cube, tiles, plan_of, bases, hold, ranks, common["run"], common.get("progress"), "coefficients")
-    _OPENED.clear()
-    return FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster, ranks,
-                        res["err_fit"], res.get("guided[g]_err_hold", res["err_hold"]) if guided else res["err_hold"],
-                        res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
-                        res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
+    return rescore(cube, fr, best.grid_ranks, cluster_ranks=best.cluster_ranks or None, lobes=fam.params,
+                   guided=fam.name == "guided", run=common["run"], progress=common.get("progress"))

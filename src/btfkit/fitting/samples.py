@@ -134,7 +134,7 @@ class TileSamples:
         return TileSamples(self.y[t][:, d], self.w[t][:, d], self.a[t][:, d], self.p[t][:, d], shape, order, groups)
 
     def texel(self, i: int):
-        """(y, w, a, p) of texel i's valid samples, as ``lafortune_fit._prepare`` gives."""
+        """(y, w, a, p) of texel i's valid samples, as ``problem.prepare_samples`` gives."""
         ok = np.all(self.w[i] > 0, axis=1)
         w = np.broadcast_to(self.w[i], self.y[i].shape)
         return self.y[i][ok], w[ok], self.a[i][ok], self.p[i][ok]
