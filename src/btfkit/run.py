@@ -298,16 +298,12 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
     read_calibration(cal_path)  # a bad calibration stops the run before anything is written
     out.mkdir(parents=True, exist_ok=True)
 
-    client, own_client = scheduler, False
-    if scheduler is not None and isinstance(scheduler, str):
-        try:
-            from distributed import Client
-        except ImportError:  # pragma: no cover - a dependency
-            raise ConfigError("--scheduler needs dask.distributed installed") from None
-        try:
-            client, own_client = Client(scheduler, timeout="30s"), True
-        except Exception as e:
-            raise ConfigError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
+    import contextlib
+
+    from .workers import dask_client
+
+    clients = contextlib.ExitStack()  # one client for both stages, closed at the end if opened here
+    client = clients.enter_context(dask_client(scheduler)) if scheduler is not None else None
 
     paths = {"cube": out / "cube.zarr", "fit": out / "fit", "renders": out / "renders", "report": out / "report.html"}
     ran, seconds = {}, {}
@@ -380,8 +376,7 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
                              "renders": render_id}
             stage("report", report_inputs, [paths["report"]], report_work)
     finally:
-        if own_client:
-            client.close()
+        clients.close()
 
     summary = {
         "session": str(session),

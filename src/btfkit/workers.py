@@ -30,7 +30,7 @@ import time
 import weakref
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers", "stop_on_signals"]
+__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers", "stop_on_signals", "dask_client"]
 
 #: how often a worker checks that the process that started it is alive
 WATCH_INTERVAL_S = 0.5
@@ -175,3 +175,28 @@ def process_pool(workers: int, env: dict | None = None):
             raise  # the shutdown below then finds the pool broken: nothing left waits
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def dask_client(scheduler, what: str = "--scheduler"):
+    """A ``distributed.Client`` for ``scheduler`` (an address such as
+    "tcp://host:8786", or a Client, used as it is); one opened here is
+    closed on leaving.  A scheduler that does not answer is a one-line
+    :class:`~btfkit.errors.ConfigError` naming it (``what``: the option)."""
+    from .errors import ConfigError
+
+    try:
+        from distributed import Client
+    except ImportError:  # pragma: no cover - a dependency
+        raise ConfigError(f"{what} needs dask.distributed installed") from None
+    if isinstance(scheduler, Client):
+        yield scheduler
+        return
+    try:
+        client = Client(str(scheduler), timeout="30s")
+    except Exception as e:
+        raise ConfigError(f"{what} {scheduler!r}: cannot connect ({e})") from None
+    try:
+        yield client
+    finally:
+        client.close()

@@ -406,24 +406,14 @@ def run_jobs(func, jobs, workers, scheduler):
     if not jobs:
         return
     if scheduler is not None:
-        try:
-            from distributed import Client, as_completed
-        except ImportError:  # pragma: no cover - a dependency
-            raise ConfigError("--scheduler needs dask.distributed installed") from None
-        client = scheduler if isinstance(scheduler, Client) else None
-        own = client is None
-        if own:
-            try:
-                client = Client(str(scheduler), timeout="30s")
-            except Exception as e:
-                raise ConfigError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
-        try:
+        from distributed import as_completed
+
+        from ..workers import dask_client
+
+        with dask_client(scheduler) as client:
             futures = client.map(func, jobs, pure=False)
             for fut in as_completed(futures):
                 yield fut.result()
-        finally:
-            if own:
-                client.close()
         return
     workers = workers or os.cpu_count() or 1
     if workers > 1 and len(jobs) > 1:

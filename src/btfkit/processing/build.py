@@ -200,19 +200,11 @@ def _dask_results(jobs, scheduler):
     flight.  Each pair is computed by the same function from the same job,
     so the cube does not depend on where pairs ran; workers must see the
     dataset under the same paths (a shared file system)."""
-    try:
-        from distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - a dependency
-        raise DataError("processing: a Dask scheduler needs dask.distributed installed") from None
-    own = not isinstance(scheduler, Client)
-    if own:
-        try:
-            client = Client(str(scheduler), timeout="30s")
-        except Exception as e:
-            raise DataError(f"scheduler {scheduler!r}: cannot connect ({e})") from None
-    else:
-        client = scheduler
-    try:
+    from distributed import as_completed
+
+    from ..workers import dask_client
+
+    with dask_client(scheduler, "processing: scheduler") as client:
         slots = max(1, 2 * sum(client.nthreads().values()))
         it = iter(jobs)
         pending = as_completed([client.submit(process_pair, job, pure=False) for job in _take(it, slots)])
@@ -222,9 +214,6 @@ def _dask_results(jobs, scheduler):
             nxt = next(it, None)
             if nxt is not None:
                 pending.add(client.submit(process_pair, nxt, pure=False))
-    finally:
-        if own:
-            client.close()
 
 
 def _take(it, n):
