@@ -89,14 +89,14 @@ def screenshot(page) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
 
-def test_exported_shader_is_the_desktop_shader_translated(fit):
-    from btfkit.viewer.material import load_material, material_maps
+@pytest.mark.parametrize("groups,clusters,guided", [(0, 1, False), (2, 1, False), (1, 3, False), (2, 1, True)])
+def test_exported_shader_is_the_desktop_shader_translated(groups, clusters, guided):
     from btfkit.viewer.render import shader_source
     from btfkit.viewer.web import ES_VERSION, _DISPLAY, _PRECISION, web_shaders
 
-    maps = material_maps(load_material(fit))
-    vertex, fragment = web_shaders(maps)
-    options = dict(groups=0, clustered=False, guided=False)
+    vertex, fragment = web_shaders({"groups": np.asarray(groups), "clusters": np.asarray(clusters),
+                                    "guided": np.asarray(guided)})
+    options = dict(groups=groups, clustered=clusters > 1, guided=guided)
     desktop_v, desktop_f = shader_source("mesh.vert", **options), shader_source("mesh.frag", **options)
     head = f"{ES_VERSION}\n{_PRECISION}"
     assert vertex == head + desktop_v.partition("\n")[2]
@@ -105,7 +105,29 @@ def test_exported_shader_is_the_desktop_shader_translated(fit):
     body = fragment[len(head):-len(_DISPLAY)]
     assert body.replace("void material_main()", "void main()").replace("\nvec4 colour;", "\nout vec4 colour;") \
         == desktop_f.partition("\n")[2]
-    assert "laf_brdf" in body and "LAF_EXPONENT_MAX" in body  # the model code came along
+    assert "laf_brdf" in body and "LAF_EXPONENT_MAX" in body and "basis_weights" in body  # the model code came along
+
+
+def test_page_from_a_static_server(exported, browser):
+    """Served over HTTP the page loads the same way and asks its own
+    origin only."""
+    import functools
+    import http.server
+    import threading
+
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(exported))
+    handler.log_message = lambda *a, **k: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        origin = f"http://127.0.0.1:{server.server_address[1]}/"
+        page, errors, remote = open_page(browser, origin + "index.html")
+        assert errors == [] and remote and all(url.startswith(origin) for url in remote)
+        page.close()
+    finally:
+        server.shutdown()
+        server.server_close()
 
 
 def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):

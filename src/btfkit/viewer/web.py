@@ -222,6 +222,7 @@ _PAGE = r"""<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
+<link rel="icon" href="data:,">
 <title>@TITLE@ — btfkit</title>
 <style>
  html, body { margin: 0; background: #202020; color: #ddd; font: 13px sans-serif; }
