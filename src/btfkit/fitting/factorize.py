@@ -666,93 +666,142 @@ def factorize_cube(cube, *, colour: str = "rgb", ranks=(8,), clusters: int = 1, 
     from .driver import forget_opened_cubes
 
     t_start = time.perf_counter()
-    if not isinstance(cube, BtfCube):
-        cube = open_cube(cube)
-    if colour not in COLOUR_SPACES:
-        raise ConfigError(f"colour space {colour!r} is not one of {', '.join(COLOUR_SPACES)}")
-    if cube.data.shape[-1] != 3:
-        raise ConfigError(f"{cube.path}: factorized representations need 3 channels, the cube has {cube.data.shape[-1]}")
-    transform, groups = COLOUR_SPACES[colour]
-    kmax = [int(k) for k in ranks]
-    if len(kmax) != len(groups) or min(kmax) < 0:
-        raise ConfigError(f"ranks {tuple(kmax)}: colour space {colour!r} needs {len(groups)} non-negative ranks")
-    split = split or holdout_split(cube.n_views, cube.n_lights, 0.0)
-    D = len(split.train_views) * len(split.train_lights)
-    if max(kmax) > D:
-        raise ConfigError(f"rank {max(kmax)} exceeds the {D} fitted directions")
-    tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
-
-    hold_weights = None
-    if guides and split.n_holdout_pairs:
-        hold_weights = _hold_weights(cube, split)
-
-    def plan_for(cluster_map, with_truth=True):
-        def plan_of(t):
-            r0, r1, c0, c1 = t
-            return TilePlan(transform, groups, split, cube.cos_included,
-                            None if cluster_map is None else cluster_map[r0:r1, c0:c1],
-                            None if params is None else params[r0:r1, c0:c1],
-                            None if truth is None or not with_truth else str(truth),
-                            None if not guides or not with_truth else {k: g[r0:r1, c0:c1] for k, g in guides.items()},
-                            hold_weights if with_truth else None)
-        return plan_of
-
-    rng = np.random.default_rng([seed, 104729])
-
-    def start(n_clusters, ks):
-        return [[rng.standard_normal((D, min(D, k + oversample))) for _ in range(n_clusters)] for k in ks]
-
+    job = _Job.checked(cube, colour, ranks, split, params=params, passes=passes, oversample=oversample, seed=seed,
+                       run=run, progress=progress, truth=truth, guides=guides)
     seconds = {}
     cluster_map = None
-    n_cl = 1
     if clusters > 1:
-        k_c = cluster_rank or max(4, 2 * max(kmax))  # clusters found in a richer global basis than each keeps
-        ranks_c = [min(k_c, D)] * len(groups)
         t0 = time.perf_counter()
-        bases, _, _ = _subspace(cube, tiles, plan_for(None), start(1, ranks_c), ranks_c, passes, run, progress,
-                                "global basis")
-        res = _final(cube, tiles, plan_for(None, False), bases, None, ranks_c, run, progress, "global coefficients")
-        feats = np.concatenate([s.reshape(cube.rows * cube.cols, -1) for s in res["s"]], axis=1)
-        cluster_map = _kmeans(feats, clusters, seed).reshape(cube.rows, cube.cols)
-        n_cl = int(cluster_map.max()) + 1
+        cluster_map = job.cluster_texels(clusters, cluster_rank, seed)
         seconds["clustering"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fused = None
-    if max(kmax) == 0:  # only the Lafortune part's errors are wanted
-        bases = [[np.zeros((0, D))] for _ in groups]
-        sing = [[np.zeros(0)] for _ in groups]
-    else:
-        # without held-out pairs, a truth, guides or clusters, the last pass's Y Z are the coefficients
-        can_fuse = not split.n_holdout_pairs and truth is None and not guides and cluster_map is None
-        bases, sing, fused = _subspace(cube, tiles, plan_for(cluster_map), start(n_cl, kmax), kmax, passes, run,
-                                       progress, "basis", keep_last=can_fuse)
+    bases, sing, fused = job.bases(cluster_map)
     seconds["basis"] = time.perf_counter() - t0
+    split, cube = job.split, job.cube
     view_dirs = mean_directions(cube.view_dirs)[split.views]
     light_dirs = mean_directions(cube.light_dirs)[split.lights]
-    hold_bases = None
-    if split.n_holdout_pairs:
-        hold_bases = _holdout_bases(bases, split, cube, view_dirs, light_dirs)
+    hold_bases = _holdout_bases(bases, split, cube, view_dirs, light_dirs) if split.n_holdout_pairs else None
     t0 = time.perf_counter()
     if fused is not None:
-        res = _fused_final(cube, tiles, fused, kmax, groups)
+        res = _fused_final(cube, job.tiles, fused, job.kmax, job.groups)
     else:
-        res = _final(cube, tiles, plan_for(cluster_map), bases, hold_bases, kmax, run, progress, "coefficients")
+        res = _final(cube, job.tiles, job.plan_for(cluster_map), bases, hold_bases, job.kmax, run, progress,
+                     "coefficients")
     seconds["coefficients"] = time.perf_counter() - t0
     forget_opened_cubes()
     seconds["total"] = time.perf_counter() - t_start
-    cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
-    out = FactorResult(colour, transform, groups, split, bases, sing, cmap, tuple(kmax), res["err_fit"],
-                       res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"], res["s"],
-                       view_dirs, light_dirs, seconds,
-                       {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_") and "guided" not in k},
-                       bool(np.any(res["n_fit"] < 3 * D)))
-    out.guided = {}
-    for name in guides or {}:
-        tag = f"guided[{name}]_"
-        out.guided[name] = dataclasses.replace(
-            out, err_hold=res.get(tag + "err_hold", out.err_hold), guided={},
-            truth={**out.truth, **{k[len("truth_" + tag):]: v for k, v in res.items() if k.startswith("truth_" + tag)}})
-    return out
+    return job.result(colour, res, bases, sing, cluster_map, view_dirs, light_dirs, seconds)
+
+
+@dataclass
+class _Job:
+    """One factorization's reading of the cube: its colour groups and
+    ranks, the split, the tiles and what each tile's plan carries (a lobe
+    fit to subtract, a truth cube, guides)."""
+
+    cube: BtfCube
+    transform: np.ndarray
+    groups: tuple
+    kmax: list
+    split: Split
+    tiles: list
+    params: LafortuneParams | None
+    truth: object
+    guides: dict | None
+    hold_weights: object
+    passes: int
+    oversample: int
+    run: object
+    progress: object
+    rng: np.random.Generator
+
+    @classmethod
+    def checked(cls, cube, colour, ranks, split, *, params, passes, oversample, seed, run, progress, truth,
+                guides) -> "_Job":
+        """The job for these arguments, each checked (one-line ConfigError)."""
+        if not isinstance(cube, BtfCube):
+            cube = open_cube(cube)
+        if colour not in COLOUR_SPACES:
+            raise ConfigError(f"colour space {colour!r} is not one of {', '.join(COLOUR_SPACES)}")
+        if cube.data.shape[-1] != 3:
+            raise ConfigError(f"{cube.path}: factorized representations need 3 channels, "
+                              f"the cube has {cube.data.shape[-1]}")
+        transform, groups = COLOUR_SPACES[colour]
+        kmax = [int(k) for k in ranks]
+        if len(kmax) != len(groups) or min(kmax) < 0:
+            raise ConfigError(f"ranks {tuple(kmax)}: colour space {colour!r} needs {len(groups)} non-negative ranks")
+        split = split or holdout_split(cube.n_views, cube.n_lights, 0.0)
+        D = len(split.train_views) * len(split.train_lights)
+        if max(kmax) > D:
+            raise ConfigError(f"rank {max(kmax)} exceeds the {D} fitted directions")
+        tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
+        hold_weights = _hold_weights(cube, split) if guides and split.n_holdout_pairs else None
+        return cls(cube, transform, groups, kmax, split, tiles, params, truth, guides, hold_weights, passes,
+                   oversample, run, progress, np.random.default_rng([seed, 104729]))
+
+    @property
+    def D(self) -> int:
+        return len(self.split.train_views) * len(self.split.train_lights)
+
+    def plan_for(self, cluster_map, with_truth: bool = True):
+        """plan_of(tile) → :class:`TilePlan` (without the truth and guides
+        when not ``with_truth``: a pass that only needs coefficients)."""
+        def plan_of(t):
+            r0, r1, c0, c1 = t
+            return TilePlan(self.transform, self.groups, self.split, self.cube.cos_included,
+                            None if cluster_map is None else cluster_map[r0:r1, c0:c1],
+                            None if self.params is None else self.params[r0:r1, c0:c1],
+                            None if self.truth is None or not with_truth else str(self.truth),
+                            None if not self.guides or not with_truth else
+                            {k: g[r0:r1, c0:c1] for k, g in self.guides.items()},
+                            self.hold_weights if with_truth else None)
+        return plan_of
+
+    def start(self, n_clusters: int, ks) -> list:
+        """Gaussian starting subspaces [group][cluster] (D, k + oversample)."""
+        D = self.D
+        return [[self.rng.standard_normal((D, min(D, k + self.oversample))) for _ in range(n_clusters)] for k in ks]
+
+    def cluster_texels(self, clusters: int, cluster_rank: int | None, seed: int) -> np.ndarray:
+        """The texels' clusters (rows, cols): k-means on their coefficients in
+        a global basis richer than each cluster keeps."""
+        k_c = cluster_rank or max(4, 2 * max(self.kmax))
+        ranks_c = [min(k_c, self.D)] * len(self.groups)
+        bases, _, _ = _subspace(self.cube, self.tiles, self.plan_for(None), self.start(1, ranks_c), ranks_c,
+                                self.passes, self.run, self.progress, "global basis")
+        res = _final(self.cube, self.tiles, self.plan_for(None, False), bases, None, ranks_c, self.run,
+                     self.progress, "global coefficients")
+        feats = np.concatenate([s.reshape(self.cube.rows * self.cube.cols, -1) for s in res["s"]], axis=1)
+        return _kmeans(feats, clusters, seed).reshape(self.cube.rows, self.cube.cols)
+
+    def bases(self, cluster_map):
+        """(bases [group][cluster], singular values, the fused last pass or None)."""
+        if max(self.kmax) == 0:  # only the Lafortune part's errors are wanted
+            return [[np.zeros((0, self.D))] for _ in self.groups], [[np.zeros(0)] for _ in self.groups], None
+        n_cl = 1 if cluster_map is None else int(cluster_map.max()) + 1
+        # without held-out pairs, a truth, guides or clusters, the last pass's Y Z are the coefficients
+        can_fuse = not self.split.n_holdout_pairs and self.truth is None and not self.guides and cluster_map is None
+        return _subspace(self.cube, self.tiles, self.plan_for(cluster_map), self.start(n_cl, self.kmax), self.kmax,
+                         self.passes, self.run, self.progress, "basis", keep_last=can_fuse)
+
+    def result(self, colour, res, bases, sing, cluster_map, view_dirs, light_dirs, seconds) -> FactorResult:
+        """The :class:`FactorResult` of the final pass ``res``, with one
+        per guide (their held-out errors differ)."""
+        cube = self.cube
+        cmap = np.zeros((cube.rows, cube.cols), np.int32) if cluster_map is None else cluster_map.astype(np.int32)
+        out = FactorResult(colour, self.transform, self.groups, self.split, bases, sing, cmap, tuple(self.kmax),
+                           res["err_fit"], res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
+                           res["s"], view_dirs, light_dirs, seconds,
+                           {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_") and "guided" not in k},
+                           bool(np.any(res["n_fit"] < 3 * self.D)))
+        out.guided = {}
+        for name in self.guides or {}:
+            tag = f"guided[{name}]_"
+            out.guided[name] = dataclasses.replace(
+                out, err_hold=res.get(tag + "err_hold", out.err_hold), guided={},
+                truth={**out.truth,
+                       **{k[len("truth_" + tag):]: v for k, v in res.items() if k.startswith("truth_" + tag)}})
+        return out
 
 
 def _hold_weights(cube, split: Split):
