@@ -140,12 +140,12 @@ def _scipy_lm(values, dirs, workers):
     processes are up; returns (LafortuneParams (N, 1), seconds)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from .driver import worker_context
+    from .driver import fit_worker_context
 
     chunks = [c for c in np.array_split(np.arange(values.shape[2]), max(workers, 1)) if c.size]
     jobs = [(np.ascontiguousarray(values[:, :, c]), dirs) for c in chunks]
     if len(jobs) > 1:
-        with worker_context() as ctx, ProcessPoolExecutor(len(jobs), mp_context=ctx) as pool:
+        with fit_worker_context() as ctx, ProcessPoolExecutor(len(jobs), mp_context=ctx) as pool:
             list(pool.map(scipy_lm_texels, [(values[:, :, :0], dirs)] * len(jobs)))  # start the workers
             t0 = time.perf_counter()
             parts = list(pool.map(scipy_lm_texels, jobs))

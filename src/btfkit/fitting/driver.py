@@ -57,7 +57,8 @@ from .options import FitOptions, FitStatus
 from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
-__all__ = ["fit_tile", "fit_cube", "TILES_DIR", "worker_cube", "worker_context", "run_jobs", "forget_opened_cubes"]
+__all__ = ["fit_tile", "fit_cube", "TILES_DIR", "worker_cube", "fit_worker_context", "run_jobs",
+           "forget_opened_cubes"]
 
 TILES_DIR = "tiles"
 #: rows of each tile's residual sketch beyond the largest rank asked for
@@ -393,7 +394,7 @@ def _load_tile(folder: Path, tile, manifest: str | None = None, source: str | No
 _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def worker_context():
+def fit_worker_context():
     """The multiprocessing context of local workers, with ``_WORKER_ENV``
     set while they start (the forkserver inherits the environment when it
     starts) and the caller's environment restored afterwards; its workers

@@ -626,7 +626,7 @@ def job_runner(workers: int | None = None, scheduler=None):
     pass over a small cube)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from .driver import run_jobs, worker_context
+    from .driver import fit_worker_context, run_jobs
 
     if scheduler is not None:
         yield lambda func, jobs: run_jobs(func, jobs, None, scheduler)
@@ -635,7 +635,7 @@ def job_runner(workers: int | None = None, scheduler=None):
     if workers <= 1:
         yield lambda func, jobs: map(func, jobs)
         return
-    with worker_context() as ctx, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with fit_worker_context() as ctx, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         yield lambda func, jobs: pool.map(func, jobs)
 
 
