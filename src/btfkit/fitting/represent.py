@@ -462,117 +462,13 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
 def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, ranks, clusters, tolerance, budget,
                   holdout, seed, mode, workers, scheduler, report, split, texels, D, cap, say, common, t_start,
                   monitor=None, alternate=True):
-    families = wanted_families
-    wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid", "guided")}.get(
-        representation, (representation,))
-    if representation == "auto" and not split.n_holdout_pairs:
-        # at the fitted directions a guided fit is its factorization, at a cost: without held-out
-        # directions there is nothing to judge its guide by
-        wanted = tuple(w for w in wanted if w != "guided")
     if colour is not None and colour not in ("rgb", "luma-chroma"):
         raise ConfigError(f"--colour {colour!r} is not rgb or luma-chroma")
-
-    def top(col, n_cl=1, n_lobes=0, lobe_fl=0):
-        """(ranks to factorize at, grid of candidates or None for all)."""
-        if ranks is not None:
-            r = tuple(int(k) for k in ranks)
-            need = 1 if col == "rgb" else 2
-            if len(r) != need:
-                raise ConfigError(f"--rank {','.join(map(str, r))}: colour {col} needs {need} rank(s)")
-            return r, [r]
-        return max_ranks(col, cap, texels, D, lobe_fl=lobe_fl, clusters=n_cl), None
-
-    fams: list[_Family] = []
-    lobe_fit = None
-    lobe_fits = {}
-    if {"lafortune", "hybrid", "guided"} & set(wanted):
-        from .driver import fit_cube
-
-        kinds = {(False, False)} | ({(iso, shared) for iso, _, shared in GUIDES.values()} if "guided" in wanted
-                                    else set())
-        for iso, shared in sorted(kinds):
-            tag = "lobes shared per material" if shared else "isotropic lobes" if iso else "lafortune lobes"
-            say(tag, 0, 1)
-            t0 = time.perf_counter()
-            opts = FitOptions(n_lobes=lobes, cos_included=cube.cos_included, mode="fast" if shared else mode,
-                              holdout=holdout, holdout_seed=seed, seed=seed, isotropic=iso,
-                              clusters=SHARED_GUIDE_CLUSTERS if shared else 0)
-            folder = out / ("lobes-shared" if shared else "lobes-iso" if iso else "lobes")
-            lobe_fits[(iso, shared)] = (fit_cube(cube, folder, opts, workers=workers, scheduler=scheduler,
-                                                 report=False,
-                                                 progress=lambda done, total, tag=tag: say(tag, done, total)),
-                                        time.perf_counter() - t0)
-        lobe_fit, dt = lobe_fits[(False, False)]
-        fr = factorize_cube(cube, colour="rgb", ranks=(0,), params=lobe_fit.params, **common)
-        fams.append(_Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", lobes, dt)))
-    guides, guide_fits, guide_fl = {}, {}, {}
-    if "guided" in wanted:
-        for v, (iso, _, shared) in GUIDES.items():
-            guide_fits[v] = lobe_fits[(iso, shared)]
-            guides[v] = guide_lobes(guide_fits[v][0].params, v)
-            guide_fl[v] = guide_floats(lobes, v, shapes=distinct_shapes(guides[v]) if shared else 0, texels=texels)
-    for name in wanted:
-        n_before = len(fams)
-        mon = monitor() if monitor is not None else None
-        if mon is not None:
-            mon.__enter__()
-        try:
-            t0 = time.perf_counter()
-            grid = None
-            if name in ("factorized", "factorized-rgb", "guided"):
-                if name == "guided" and "factorized" in wanted:
-                    continue  # scored with the factorized family's factorization
-                col = colour or ("rgb" if name == "factorized-rgb" else "luma-chroma")
-                if name == "factorized-rgb" and colour is not None:
-                    continue
-                top_ranks, grid = top(col)
-                use = guides if name != "factorized-rgb" else {}
-                fr = factorize_cube(cube, colour=col, ranks=top_ranks, guides=use, **common)
-                dt = time.perf_counter() - t0
-                if name != "guided":
-                    fams.append(_Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=cap)))
-                for v, g in use.items():  # the same factorization, its interpolation guided by lobes
-                    top_g = top(col, 1, lobes, guide_fl[v])[0] if ranks is None else top_ranks
-                    grid_g = grid or [r for r in rank_grid(top_ranks) if all(a <= b for a, b in zip(r, top_g))]
-                    fams.append(_Family("guided", fr.guided[v], g, guide_fits[v][0],
-                                        _scored(fr.guided[v], "guided", lobes, dt + guide_fits[v][1], grid_g,
-                                                guide=v, cap=cap, guide_fl=guide_fl[v])))
-                continue
-            if name == "local":
-                col = colour or "luma-chroma"
-                top_ranks, grid = top(col, clusters)
-                fr = factorize_cube(cube, colour=col, ranks=top_ranks, clusters=clusters, **common)
-                fams.append(_Family("local", fr, None, None))
-            elif name == "hybrid":
-                col = colour or "luma-chroma"
-                top_ranks, grid = top(col, 1, lobes, hybrid_lobe_floats(lobes))
-                kept = hybrid_lobes(lobe_fit.params)
-                fr = factorize_cube(cube, colour=col, ranks=top_ranks, params=kept, **common)
-                fams.append(_Family("hybrid", fr, kept, lobe_fit))
-                if lobes and alternate:
-                    fams[-1].candidates = _scored(fr, "hybrid", lobes, time.perf_counter() - t0, grid, cap=cap)
-                    # alternate once: the lobes refitted to what the basis leaves, the basis to what they leave
-                    say("hybrid: lobes refitted to what the basis leaves", 0, 1)
-                    lf2, kept2, fr2 = _alternate(cube, out, fr, top_ranks, col, lobes, mode, holdout, seed, workers,
-                                                 scheduler, common, say)
-                    fams.append(_Family("hybrid", fr2, kept2, lf2))
-                    for c in _scored(fr2, "hybrid", lobes, time.perf_counter() - t0, grid, cap=cap):
-                        c.alternations = 1
-                        fams[-1].candidates.append(c)
-                    continue
-            else:
-                continue
-            fams[-1].candidates = _scored(fams[-1].fr, fams[-1].name, lobes if name == "hybrid" else 0,
-                                          time.perf_counter() - t0, grid, cap=cap)
-            if name == "local" and ranks is None:
-                fams[-1].candidates += _per_cluster(fams[-1].fr, time.perf_counter() - t0, cap, budget, tolerance)
-        finally:
-            if mon is not None:
-                mon.__exit__(None, None, None)
-                for f in fams[n_before:]:
-                    for c in f.candidates:
-                        c.peak_rss = mon.peak
-
+    wanted = _wanted_families(representation, wanted_families, split)
+    fit = _Families(cube, out, lobes=lobes, colour=colour, ranks=ranks, clusters=clusters, tolerance=tolerance,
+                    budget=budget, holdout=holdout, seed=seed, mode=mode, workers=workers, scheduler=scheduler,
+                    texels=texels, D=D, cap=cap, say=say, common=common, alternate=alternate)
+    fams = fit.run(wanted, monitor)
     everything = [c for f in fams for c in f.candidates]
     best = choose(everything, tolerance=tolerance, budget=budget)
     best.chosen = True
@@ -586,6 +482,164 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
 
         write_representation_report(out, result)
     return result
+
+
+def _wanted_families(representation, families, split) -> tuple:
+    """The families a representation asks for (``families``: the
+    benchmarks' own list)."""
+    wanted = families or {"auto": ("lafortune", "factorized", "factorized-rgb", "local", "hybrid", "guided")}.get(
+        representation, (representation,))
+    if representation == "auto" and not split.n_holdout_pairs:
+        # at the fitted directions a guided fit is its factorization, at a cost: without held-out
+        # directions there is nothing to judge its guide by
+        wanted = tuple(w for w in wanted if w != "guided")
+    return tuple(wanted)
+
+
+@dataclass
+class _Families:
+    """Every family of candidates one ``fit_representation`` call computes,
+    each at its largest size (every smaller one scored in the same passes)."""
+
+    cube: BtfCube
+    out: Path
+    lobes: int
+    colour: str | None
+    ranks: tuple | None
+    clusters: int
+    tolerance: float | None
+    budget: float | None
+    holdout: float
+    seed: int
+    mode: str
+    workers: int | None
+    scheduler: object
+    texels: int
+    D: int
+    cap: float
+    say: object
+    common: dict
+    alternate: bool = True
+    lobe_fits: dict = field(default_factory=dict)  # (isotropic, shared) → (FitResult, seconds)
+    guides: dict = field(default_factory=dict)  # variant → (lobes, FitResult, seconds, floats)
+
+    def top(self, col, n_cl=1, lobe_fl=0):
+        """(ranks to factorize at, grid of candidates or None for all)."""
+        if self.ranks is not None:
+            r = tuple(int(k) for k in self.ranks)
+            need = 1 if col == "rgb" else 2
+            if len(r) != need:
+                raise ConfigError(f"--rank {','.join(map(str, r))}: colour {col} needs {need} rank(s)")
+            return r, [r]
+        return max_ranks(col, self.cap, self.texels, self.D, lobe_fl=lobe_fl, clusters=n_cl), None
+
+    def run(self, wanted, monitor=None) -> list:
+        fams: list[_Family] = []
+        if {"lafortune", "hybrid", "guided"} & set(wanted):
+            fams.append(self.lafortune("guided" in wanted))
+        if "guided" in wanted:
+            self.make_guides()
+        for name in wanted:
+            mon = monitor() if monitor is not None else None
+            if mon is not None:
+                mon.__enter__()
+            try:
+                got = self.family(name, wanted)
+            finally:
+                if mon is not None:
+                    mon.__exit__(None, None, None)
+            for f in got:
+                for c in f.candidates:
+                    c.peak_rss = mon.peak if mon is not None else c.peak_rss
+            fams += got
+        return fams
+
+    def lafortune(self, with_guides: bool) -> _Family:
+        """The lobe fits (plain; with guides also isotropic and shared per
+        material) and the lafortune family."""
+        from .driver import fit_cube
+
+        cube, say = self.cube, self.say
+        kinds = {(False, False)} | ({(iso, shared) for iso, _, shared in GUIDES.values()} if with_guides else set())
+        for iso, shared in sorted(kinds):
+            tag = "lobes shared per material" if shared else "isotropic lobes" if iso else "lafortune lobes"
+            say(tag, 0, 1)
+            t0 = time.perf_counter()
+            opts = FitOptions(n_lobes=self.lobes, cos_included=cube.cos_included, mode="fast" if shared else self.mode,
+                              holdout=self.holdout, holdout_seed=self.seed, seed=self.seed, isotropic=iso,
+                              clusters=SHARED_GUIDE_CLUSTERS if shared else 0)
+            folder = self.out / ("lobes-shared" if shared else "lobes-iso" if iso else "lobes")
+            fitted = fit_cube(cube, folder, opts, workers=self.workers, scheduler=self.scheduler, report=False,
+                              progress=lambda done, total, tag=tag: say(tag, done, total))
+            self.lobe_fits[(iso, shared)] = (fitted, time.perf_counter() - t0)
+        lobe_fit, dt = self.lobe_fits[(False, False)]
+        fr = factorize_cube(cube, colour="rgb", ranks=(0,), params=lobe_fit.params, **self.common)
+        return _Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", self.lobes, dt))
+
+    def make_guides(self) -> None:
+        for v, (iso, _, shared) in GUIDES.items():
+            fitted, dt = self.lobe_fits[(iso, shared)]
+            g = guide_lobes(fitted.params, v)
+            fl = guide_floats(self.lobes, v, shapes=distinct_shapes(g) if shared else 0, texels=self.texels)
+            self.guides[v] = (g, fitted, dt, fl)
+
+    def family(self, name, wanted) -> list:
+        """The families of ``name``: factorized (and the guided ones that share
+        its factorization), local, hybrid (and its alternation)."""
+        t0 = time.perf_counter()
+        if name in ("factorized", "factorized-rgb", "guided"):
+            if (name == "guided" and "factorized" in wanted) or (name == "factorized-rgb" and self.colour is not None):
+                return []  # guided: scored with the factorized family's factorization
+            return self.factorized(name, t0)
+        if name == "local":
+            col = self.colour or "luma-chroma"
+            top_ranks, grid = self.top(col, self.clusters)
+            fr = factorize_cube(self.cube, colour=col, ranks=top_ranks, clusters=self.clusters, **self.common)
+            fam = _Family("local", fr, None, None, _scored(fr, "local", 0, time.perf_counter() - t0, grid, cap=self.cap))
+            if self.ranks is None:
+                fam.candidates += _per_cluster(fr, time.perf_counter() - t0, self.cap, self.budget, self.tolerance)
+            return [fam]
+        if name == "hybrid":
+            return self.hybrid(t0)
+        return []
+
+    def factorized(self, name, t0) -> list:
+        col = self.colour or ("rgb" if name == "factorized-rgb" else "luma-chroma")
+        top_ranks, grid = self.top(col)
+        use = {v: g for v, (g, *_rest) in self.guides.items()} if name != "factorized-rgb" else {}
+        fr = factorize_cube(self.cube, colour=col, ranks=top_ranks, guides=use, **self.common)
+        dt = time.perf_counter() - t0
+        fams = []
+        if name != "guided":
+            fams.append(_Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=self.cap)))
+        for v, g in use.items():  # the same factorization, its interpolation guided by lobes
+            _, fitted, guide_dt, fl = self.guides[v]
+            top_g = self.top(col, 1, fl)[0] if self.ranks is None else top_ranks
+            grid_g = grid or [r for r in rank_grid(top_ranks) if all(a <= b for a, b in zip(r, top_g))]
+            fams.append(_Family("guided", fr.guided[v], g, fitted,
+                                _scored(fr.guided[v], "guided", self.lobes, dt + guide_dt, grid_g, guide=v,
+                                        cap=self.cap, guide_fl=fl)))
+        return fams
+
+    def hybrid(self, t0) -> list:
+        col = self.colour or "luma-chroma"
+        top_ranks, grid = self.top(col, 1, hybrid_lobe_floats(self.lobes))
+        lobe_fit = self.lobe_fits[(False, False)][0]
+        kept = hybrid_lobes(lobe_fit.params)
+        fr = factorize_cube(self.cube, colour=col, ranks=top_ranks, params=kept, **self.common)
+        fams = [_Family("hybrid", fr, kept, lobe_fit,
+                        _scored(fr, "hybrid", self.lobes, time.perf_counter() - t0, grid, cap=self.cap))]
+        if self.lobes and self.alternate:
+            # alternate once: the lobes refitted to what the basis leaves, the basis to what they leave
+            self.say("hybrid: lobes refitted to what the basis leaves", 0, 1)
+            lf2, kept2, fr2 = _alternate(self.cube, self.out, fr, top_ranks, col, self.lobes, self.mode, self.holdout,
+                                         self.seed, self.workers, self.scheduler, self.common, self.say)
+            fam = _Family("hybrid", fr2, kept2, lf2)
+            for c in _scored(fr2, "hybrid", self.lobes, time.perf_counter() - t0, grid, cap=self.cap):
+                c.alternations = 1
+                fam.candidates.append(c)
+            fams.append(fam)
+        return fams
 
 
 def _alternate(cube, out, fr, top_ranks, col, lobes, mode, holdout, seed, workers, scheduler, common, say):
