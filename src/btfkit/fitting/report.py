@@ -245,16 +245,29 @@ def write_representation_report(folder, result: FitResult) -> Path:
     (floats per texel, basis floats, error on fitted and held-out
     directions, time), which was chosen and why, with a size/error plot
     and the error map (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     folder = Path(folder)
     s = result.attrs.get("summary", {})
     cands = s.get("candidates", [])
     choice = result.attrs.get("choice", {})
     hold = any(np.isfinite(c["rel_hold"]) for c in cands if c["rel_hold"] is not None)
+    _candidates_figure(folder / "candidates.png", cands, hold)
+    panels = [("relative RMSE (fitted)", result.rel_rmse, "magma")]
+    if result.basis is not None and result.basis.n_clusters > 1:
+        panels.append(("cluster", result.basis.cluster, "tab20"))
+    _map_figure(panels, folder / "maps.png", (3.6, 3.2))
+    chosen = [c for c in cands if c.get("chosen")]
+    lines = _choice_lines(result, s, choice, chosen, hold) + _candidate_tables(cands)
+    path = folder / "report.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path
+
+
+def _candidates_figure(path: Path, cands: list, hold: bool) -> None:
+    """Error against size per family (the envelope the choice sees), the chosen circled."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     fams = sorted({(c["family"], c["colour"], c.get("guide", "")) for c in cands})
@@ -288,14 +301,13 @@ def write_representation_report(folder, result: FitResult) -> Path:
     ax.legend(fontsize=7)
     ax.set_title("representations tried")
     fig.tight_layout()
-    _save(fig, folder / "candidates.png")
+    _save(fig, path)
     plt.close(fig)
 
-    panels = [("relative RMSE (fitted)", result.rel_rmse, "magma")]
-    if result.basis is not None and result.basis.n_clusters > 1:
-        panels.append(("cluster", result.basis.cluster, "tab20"))
-    _map_figure(panels, folder / "maps.png", (3.6, 3.2))
 
+
+def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: bool) -> list:
+    """The report's head: what was chosen, by which rule, and the hold-out."""
     if choice.get("tolerance") is not None and choice.get("budget") is not None:
         why = (f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g} within "
                f"{choice['budget']:g} floats per texel")
@@ -329,12 +341,18 @@ def write_representation_report(folder, result: FitResult) -> Path:
         lines += ["", f"Held out: views {s.get('holdout_views')}, lights {s.get('holdout_lights')} "
                       "(every pair with a held-out view or light), predicted by interpolating between the "
                       "fitted directions as the viewer does."]
-    lines += [
+    return lines
+
+
+def _candidate_tables(cands: list) -> list:
+    """The candidates no smaller one of their family beats, then every one tried."""
+    lines = [
         "",
         "| candidate | floats/texel | per-texel floats | basis floats | rel. RMSE fitted | rel. RMSE held-out "
         "| s | chosen |",
         "|---|---|---|---|---|---|---|---|",
     ]
+
     def front(c):  # no candidate of its family at most as large with a lower score
         same = [d for d in cands if (d["family"], d["colour"], d["clusters"]) == (c["family"], c["colour"], c["clusters"])]
         key = "rel_all" if c.get("rel_all") is not None and np.isfinite(c["rel_all"]) else "rel_fit"
@@ -359,6 +377,4 @@ def write_representation_report(folder, result: FitResult) -> Path:
         h = f"{c['rel_hold']:.5f}" if c["rel_hold"] is not None and np.isfinite(c["rel_hold"]) else "–"
         lines.append(f"| {c['label']} | {c['floats_per_texel']:.1f} | {c['rel_fit']:.5f} | {h} |")
     lines.append("")
-    path = folder / "report.md"
-    atomic_write_text(path, "\n".join(lines))
-    return path
+    return lines
