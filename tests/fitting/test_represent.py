@@ -278,3 +278,31 @@ def test_reported_holdout_error_is_what_the_viewer_shows_there(tmp_path, rep):
     # float32 storage of the coefficients and bases: relative agreement to ~1e-6
     assert rel(train) == pytest.approx(s["rel_rmse"], rel=1e-5)
     assert rel(~train) == pytest.approx(s["rel_rmse_holdout"], rel=1e-5)
+
+
+def test_fit_does_not_replace_another_finished_fit_without_force(tmp_path, capsys):
+    """A finished fit at --out made with other options (lobes: another mode;
+    a representation: another budget) is refused without --force and left
+    as it was; the same fit again is allowed (it resumes or recomputes)."""
+    from btfkit.cli.main import main
+
+    rng = np.random.default_rng(3)
+    V = L = len(DIRS)
+    h = np.abs(rng.normal(size=(2, V, L)))
+    s = rng.uniform(0.2, 1.0, size=(R, C, 3, 2))
+    _cube(tmp_path / "c.zarr", np.einsum("rcnk,kvl->vlrcn", s, h))
+    cube, out, rep = str(tmp_path / "c.zarr"), str(tmp_path / "fit"), str(tmp_path / "rep")
+    assert main(["--quiet", "fit", cube, "--out", out, "--mode", "fast", "--workers", "1"]) == 0
+    before = (tmp_path / "fit" / "tiles" / "manifest.json").read_bytes()
+    assert main(["--quiet", "fit", cube, "--out", out, "--mode", "fast", "--workers", "1"]) == 0  # the same: resumed
+    assert main(["--quiet", "fit", cube, "--out", out, "--mode", "balanced", "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a finished fit that is not this one (made with other options (mode 'fast' → 'balanced'" in err
+    assert "--force" in err and (tmp_path / "fit" / "tiles" / "manifest.json").read_bytes() == before
+    assert main(["--quiet", "fit", cube, "--out", out, "--mode", "balanced", "--workers", "1", "--force"]) == 0
+    args = ["--quiet", "fit", cube, "--out", rep, "--representation", "factorized", "--workers", "1"]
+    assert main([*args, "--budget", "30"]) == 0
+    assert main([*args, "--budget", "30"]) == 0
+    assert main([*args, "--budget", "20"]) == 2
+    assert "budget 30.0 → 20.0" in capsys.readouterr().err
+    assert read_fit(tmp_path / "rep").attrs["choice"]["budget"] == 30.0

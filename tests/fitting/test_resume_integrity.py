@@ -142,7 +142,8 @@ def test_a_second_writer_is_refused_with_the_holder_named(tmp_path):
         assert holder.stdout.readline() == b"held\n"
         with pytest.raises(LockedError, match=rf"{out}: is being written by pid {holder.pid} on .*\(fit, "):
             _fit(cube, out, OPTS.replace(mode="balanced"))
-        cli = subprocess.run([sys.executable, "-m", "btfkit", "fit", str(cube.path), "--out", str(out)],
+        # --force: past the refusal of a finished fit with other options, to the writer's lock
+        cli = subprocess.run([sys.executable, "-m", "btfkit", "fit", str(cube.path), "--out", str(out), "--force"],
                              capture_output=True, text=True)
         assert cli.returncode != 0
         lines = cli.stderr.strip().splitlines()

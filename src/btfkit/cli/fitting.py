@@ -64,6 +64,9 @@ def register(sub) -> None:
     f.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     f.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
     f.add_argument("--json", action="store_true", help="print the summary as JSON")
+    f.add_argument("--force", action="store_true",
+                   help="replace a finished fit at --out made from another cube or with other options "
+                        "(the same fit again resumes it)")
     f.set_defaults(run=_cmd_fit)
 
     bench = sub.add_parser("bench", help="benchmarks that print tables (speed against accuracy, measured)")
@@ -168,6 +171,14 @@ def _cmd_bench(a) -> int:
     return 0
 
 
+def _refuse_other_fit(a, why: str | None) -> None:
+    """A finished fit of other inputs at --out is not replaced without --force."""
+    from ..errors import ConfigError
+
+    if why and not a.force:
+        raise ConfigError(f"{a.out}: holds a finished fit that is not this one ({why}): --force replaces it")
+
+
 def _cmd_fit(a) -> int:
     from pathlib import Path
 
@@ -190,6 +201,9 @@ def _cmd_fit(a) -> int:
                               f"--holdout")
         return _cmd_represent(a, cfg, cube, rep)
     opts = FitOptions.from_config(cfg, cos_included=cube.cos_included)
+    from ..fitting.driver import other_fit
+
+    _refuse_other_fit(a, other_fit(a.out, cube, opts))
     with _progress.progress("fit (tiles)", None) as up:
         res = fit_cube(cube, a.out, opts, workers=a.workers, scheduler=a.scheduler, progress=up)
     s = res.attrs["summary"]
@@ -203,7 +217,11 @@ def _cmd_fit(a) -> int:
 
 
 def _cmd_represent(a, cfg: FittingConfig, cube, rep) -> int:
-    from ..fitting.represent import fit_representation
+    from ..fitting.represent import choice_of, fit_representation, other_representation
+
+    _refuse_other_fit(a, other_representation(a.out, cube, choice_of(
+        rep, tolerance=cfg.tolerance, budget=cfg.budget, holdout=cfg.holdout, seed=cfg.seed, mode=cfg.mode,
+        lobes=cfg.lobes, clusters=cfg.basis_clusters, colour=cfg.colour, ranks=cfg.rank)))
 
     import contextlib
 

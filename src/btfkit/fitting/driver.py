@@ -57,7 +57,7 @@ from .options import FitOptions, FitStatus
 from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
-__all__ = ["fit_tile", "fit_cube", "TILES_DIR", "worker_cube", "fit_worker_context", "run_jobs",
+__all__ = ["fit_tile", "fit_cube", "other_fit", "TILES_DIR", "worker_cube", "fit_worker_context", "run_jobs",
            "forget_opened_cubes"]
 
 TILES_DIR = "tiles"
@@ -314,14 +314,33 @@ def _remove_temporaries(folder: Path) -> int:
     return n
 
 
+def _store_identity(cube: BtfCube, options: FitOptions) -> dict:
+    ident = {"version": _STORE_VERSION, "fingerprint": options.fingerprint(), "options": options.to_dict(),
+             "cube": cube_identity(cube), "subtract_basis": _basis_identity(options)}
+    return json.loads(json.dumps(ident))  # as it reads back (tuples as lists)
+
+
+def other_fit(out, cube: BtfCube, options: FitOptions) -> str | None:
+    """Why the finished fit at ``out`` is not this fit of ``cube`` with
+    ``options`` (another cube, a rebuilt one, other options), or None when
+    there is none or it is the same (a rerun then resumes it)."""
+    out = Path(out)
+    if not (out / "params.zarr").exists():
+        return None
+    try:
+        old = json.loads((out / TILES_DIR / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return "it records no inputs"
+    new = _store_identity(cube, options)
+    return None if old == new else _why_other(old, new)
+
+
 def _open_tile_store(out: Path, cube: BtfCube, options: FitOptions, say=log) -> tuple[Path, str]:
     """``FIT/tiles/`` for this cube and these options, and its manifest's
     hash (which every tile saved into it records); a store made for other
     options or another cube is removed, and ``say`` tells why."""
     folder = out / TILES_DIR
-    ident = {"version": _STORE_VERSION, "fingerprint": options.fingerprint(), "options": options.to_dict(),
-             "cube": cube_identity(cube), "subtract_basis": _basis_identity(options)}
-    ident = json.loads(json.dumps(ident))  # as it reads back (tuples as lists)
+    ident = _store_identity(cube, options)
     manifest = folder / "manifest.json"
     if folder.exists():
         try:

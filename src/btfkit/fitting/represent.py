@@ -55,7 +55,8 @@ from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
 from .options import FitOptions
 
-__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "allocate_cluster_ranks", "fit_representation"]
+__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "allocate_cluster_ranks", "fit_representation", "choice_of",
+           "other_representation"]
 
 REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "guided", "auto")
 
@@ -473,15 +474,43 @@ def _fit_families(cube, out, representation, *, wanted_families, lobes, colour, 
     best = choose(everything, tolerance=tolerance, budget=budget)
     best.chosen = True
     fam = next(f for f in fams if best in f.candidates)
-    result = _write(cube, out, fam, best, everything, split, dict(representation=representation, tolerance=tolerance,
-                                                                   budget=budget, holdout=holdout, seed=seed,
-                                                                   mode=mode, lobes=lobes, clusters=clusters),
+    result = _write(cube, out, fam, best, everything, split,
+                    choice_of(representation, tolerance=tolerance, budget=budget, holdout=holdout, seed=seed,
+                              mode=mode, lobes=lobes, clusters=clusters, colour=colour, ranks=ranks),
                     common, time.perf_counter() - t_start)
     if report:
         from .report import write_representation_report
 
         write_representation_report(out, result)
     return result
+
+
+def choice_of(representation, *, tolerance, budget, holdout, seed, mode, lobes, clusters, colour, ranks) -> dict:
+    """What a representation fit was asked for, as its folder records it (attrs ``choice``)."""
+    return dict(representation=representation, tolerance=tolerance, budget=budget, holdout=holdout, seed=seed,
+                mode=mode, lobes=lobes, clusters=clusters, colour=colour,
+                ranks=None if ranks is None else [int(k) for k in ranks])
+
+
+def other_representation(out, cube: BtfCube, choice: dict) -> str | None:
+    """Why the fit at ``out`` is not this representation fit of ``cube``
+    (another cube, other choices), or None when there is none or it is the
+    same."""
+    out = Path(out)
+    if not (out / "params.zarr").exists():
+        return None
+    from ..errors import BtfkitError
+    from ..store.fit import read_fit
+
+    try:
+        attrs = read_fit(out).attrs
+    except BtfkitError:
+        return "it is not a readable fit"
+    if attrs.get("source") != str(cube.path):
+        return f"made from another cube ({attrs.get('source')})"
+    old = attrs.get("choice") or {}
+    changed = [f"{k} {old.get(k)!r} → {v!r}" for k, v in choice.items() if old.get(k) != v]
+    return ("made with other options (" + ", ".join(changed[:4]) + ")") if changed else None
 
 
 def _wanted_families(representation, families, split) -> tuple:
