@@ -30,7 +30,8 @@ import time
 import weakref
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers", "stop_on_signals", "dask_client"]
+__all__ = ["WATCH_INTERVAL_S", "worker_context", "process_pool", "stop_workers", "stop_on_signals", "dask_client",
+           "pass_on_signal"]
 
 #: how often a worker checks that the process that started it is alive
 WATCH_INTERVAL_S = 0.5
@@ -101,15 +102,22 @@ _previous: dict = {}
 _state = threading.Lock()
 
 
-def _on_signal(signum, frame):
-    stop_workers(grace_s=0.5)
-    prev = _previous.get(signum, signal.SIG_DFL)
+def pass_on_signal(prev, signum, frame) -> None:
+    """What the handler ``prev`` installed before ours would have done with
+    ``signum``: nothing if it ignored it, call it if it is a function (e.g.
+    ``signal.default_int_handler`` raises KeyboardInterrupt), else exit as
+    the default action would (status 128 + signum)."""
     if prev == signal.SIG_IGN:
         return
     if callable(prev):
-        prev(signum, frame)  # e.g. signal.default_int_handler raises KeyboardInterrupt
+        prev(signum, frame)
         return
     raise SystemExit(128 + signum)
+
+
+def _on_signal(signum, frame):
+    stop_workers(grace_s=0.5)
+    pass_on_signal(_previous.get(signum, signal.SIG_DFL), signum, frame)
 
 
 @contextlib.contextmanager

@@ -74,12 +74,7 @@ def check_toml(path, models: dict, kind: str | None = None) -> tuple[str, object
     TOML file; ``kind`` None: inferred from its keys (:func:`infer_kind`).
     A file that cannot be read or parsed raises ConfigError."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read it as UTF-8 text ({e.__class__.__name__})") from None
+    text = _read_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -103,11 +98,10 @@ def parse_toml(text: str, model: type[M], source: str = "<string>") -> M:
         raise ConfigError(format_validation_error(source, e)) from None
 
 
-def load_toml(path, model: type[M]) -> M:
-    """Load and validate a TOML file."""
-    path = Path(path)
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of the TOML file ``path`` (one-line ConfigError otherwise)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -116,6 +110,12 @@ def load_toml(path, model: type[M]) -> M:
         raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})") from None
     except OSError as e:
         raise ConfigError(f"{path}: cannot read: {e.strerror}") from None
+
+
+def load_toml(path, model: type[M]) -> M:
+    """Load and validate a TOML file."""
+    path = Path(path)
+    text = _read_text(path)
     return parse_toml(text, model, str(path))
 
 

@@ -38,7 +38,8 @@ from zarr.storage import LocalStore, WrapperStore
 
 from ..errors import BtfkitError, FormatError
 
-__all__ = ["RECORD_ATTR", "ChunkStore", "CheckedArray", "open_store", "check_chunk_files", "record_of"]
+__all__ = ["RECORD_ATTR", "ChunkStore", "CheckedArray", "open_store", "check_chunk_files", "record_of",
+           "open_group_array"]
 
 #: the array attribute that holds the chunk record
 RECORD_ATTR = "chunks_crc32c"
@@ -265,3 +266,23 @@ class CheckedArray:
 
     def get_block_selection(self, selection, **kw):
         return self._read("get_block_selection", selection, **kw)
+
+
+def open_group_array(root, group, store: ChunkStore, names: set, name: str, dtype: str, ndim: int | None = None):
+    """Array ``name`` of the opened zarr ``group`` at ``root`` (its store
+    ``store``, its array names ``names``), checked before use: present,
+    its metadata readable, of ``dtype`` (and ``ndim`` axes), and its chunk
+    files as its record says (:func:`check_chunk_files`).  Each failure is
+    a one-line FormatError naming the array."""
+    if name not in names:
+        raise FormatError(f"{root}: missing array {name!r}")
+    try:
+        a = group[name]
+    except Exception as e:
+        raise FormatError(f"{root}/{name}: unreadable array metadata ({e.__class__.__name__}: {e})") from None
+    if ndim is None and str(a.dtype) != dtype:
+        raise FormatError(f"{root}/{name}: dtype {a.dtype}, expected {dtype}")
+    if ndim is not None and (str(a.dtype) != dtype or a.ndim != ndim):
+        raise FormatError(f"{root}/{name}: {a.dtype} {tuple(a.shape)}, expected {dtype} with {ndim} axes")
+    check_chunk_files(root, name, record_of(store, name, a))
+    return a

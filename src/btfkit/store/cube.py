@@ -42,7 +42,7 @@ import zarr
 
 from ..errors import FormatError
 from .atomic import atomic_directory, exclusive_lock
-from .chunks import CheckedArray, check_chunk_files, open_store, record_of
+from .chunks import CheckedArray, open_group_array, open_store
 
 __all__ = [
     "CUBE_FORMAT",
@@ -531,16 +531,7 @@ def open_cube(path) -> BtfCube:
         raise FormatError(f"{path}: cube version {attrs.get('version')!r} is not supported (expected {CUBE_VERSION})")
     arrays = {}
     for name, dtype in CUBE_ARRAYS.items():
-        if name not in names:
-            raise FormatError(f"{path}: missing array {name!r}")
-        try:
-            a = g[name]
-        except Exception as e:
-            raise FormatError(f"{path}/{name}: unreadable array metadata ({e.__class__.__name__}: {e})") from None
-        if str(a.dtype) != dtype:
-            raise FormatError(f"{path}/{name}: dtype {a.dtype}, expected {dtype}")
-        check_chunk_files(path, name, record_of(store, name, a))
-        arrays[name] = a
+        arrays[name] = open_group_array(path, g, store, names, name, dtype)
     data, mask = arrays["data"], arrays["mask"]
     if data.ndim != 5 or min(data.shape) < 1:
         raise FormatError(f"{path}/data: shape {data.shape}, expected (view, light, row, col, channel), none empty")

@@ -45,7 +45,7 @@ from ..errors import DataError, FormatError
 from ..reflectance import LafortuneParams
 from ..reflectance.basis import BasisTerm, basis_term
 from .atomic import atomic_directory
-from .chunks import CheckedArray, check_chunk_files, open_store, record_of
+from .chunks import CheckedArray, open_group_array, open_store
 from .exr import write_exr_parts
 
 __all__ = ["FIT_FORMAT", "FIT_VERSION", "MAP_DTYPES", "FitResult", "write_fit", "read_fit"]
@@ -242,16 +242,7 @@ def read_fit(path) -> FitResult:
     _check_attrs(zpath, attrs)
 
     def array(name, dtype, ndim):
-        if name not in names:
-            raise FormatError(f"{zpath}: missing array {name!r}")
-        try:
-            a = g[name]
-        except Exception as e:
-            raise FormatError(f"{zpath}/{name}: unreadable array metadata ({e.__class__.__name__}: {e})") from None
-        if str(a.dtype) != dtype or a.ndim != ndim:
-            raise FormatError(f"{zpath}/{name}: {a.dtype} {tuple(a.shape)}, expected {dtype} with {ndim} axes")
-        check_chunk_files(zpath, name, record_of(store, name, a))
-        return a
+        return open_group_array(zpath, g, store, names, name, dtype, ndim)
 
     def shaped(name, dtype, shape):
         a = array(name, dtype, len(shape))

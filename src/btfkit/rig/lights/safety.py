@@ -56,13 +56,9 @@ class ExitGuard:
         self._installed = False
 
     def _on_signal(self, signum, frame) -> None:
-        prev = self._previous.get(signum, signal.SIG_DFL)
-        if prev == signal.SIG_IGN:
-            return
-        if callable(prev):
-            prev(signum, frame)  # e.g. signal.default_int_handler raises KeyboardInterrupt
-            return
-        raise SystemExit(128 + signum)
+        from ...workers import pass_on_signal
+
+        pass_on_signal(self._previous.get(signum, signal.SIG_DFL), signum, frame)
 
     def _at_exit(self) -> None:
         try:
