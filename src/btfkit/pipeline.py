@@ -309,9 +309,7 @@ def _demo_preview(path: Path, fit) -> None:
     # direction so the glossy band shows its highlight
     img = render_plane(fit.params, fit.pitch_m, view_theta=np.deg2rad(35.0), view_phi=np.deg2rad(270.0),
                        light_theta=np.deg2rad(30.0), light_phi=np.deg2rad(90.0), size=(512, 512))
-    lit = img[img.max(axis=-1) > 0]
-    exposure = 0.3 / float(np.median(lit)) if lit.size else 1.0  # mid-grey for the median pixel
-    save_png(path, img, exposure=exposure)
+    save_png(path, img, exposure="auto", tonemap="filmic")  # as btfkit render's previews: no highlight clipped
 
 
 def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthComparison) -> dict:

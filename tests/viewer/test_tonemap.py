@@ -57,3 +57,20 @@ def test_render_preview_keeps_the_highlight_unclipped(fitted, tmp_path):
     assert pre.sum(axis=2)[peak] >= np.percentile(pre.sum(axis=2), 95)
     with pytest.raises(SystemExit):
         parser.parse_args(["render", *common, "--exposure", "-1", "-o", str(tmp_path / "x.png")])
+
+
+def test_auto_exposure_keeps_a_bright_highlight_below_code_255(tmp_path):
+    """A highlight 400× the rest: the key alone would clip it; the exposure
+    is lowered until its brightest channel reaches X_WHITE, where the
+    filmic curve's 8-bit code is still 254 — and the rest is not black."""
+    from btfkit.viewer.render import save_png
+    from btfkit.viewer.tonemap import X_WHITE, filmic
+
+    img = np.full((16, 16, 3), 0.1)
+    img[4:6, 4:6] = [40.0, 30.0, 20.0]
+    e = auto_exposure(img)
+    assert e == pytest.approx(X_WHITE / 40.0, rel=1e-12) and e < KEY / np.exp(np.mean(np.log(img @ [0.2126, 0.7152, 0.0722])))
+    assert filmic(X_WHITE * 1.0001) > filmic(X_WHITE)  # still on the rising shoulder, not clipped flat
+    save_png(tmp_path / "h.png", img, exposure="auto", tonemap="filmic")
+    codes = cv2.imread(str(tmp_path / "h.png"))
+    assert codes.max() == 254 and codes[0, 0].max() > 0

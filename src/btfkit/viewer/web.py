@@ -47,6 +47,7 @@ import numpy as np
 from ..errors import DataError
 from .material import _SAMPLERS, Material, load_material, material_maps
 from .render import MAX_LIGHTS, shader_source
+from .tonemap import KEY, X_WHITE
 
 __all__ = ["ES_VERSION", "to_glsl_es", "web_shaders", "encode_array", "float16_size", "export_web"]
 
@@ -202,7 +203,8 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
     else:
         data_tag = '<script src="material.js"></script>'
     html = (_PAGE.replace("@TITLE@", _html_escape(material.name)).replace("@DATA@", data_tag)
-            .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment))
+            .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment)
+            .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE))))
     files = {"index.html": html.encode("utf-8")}
     if not single_file:
         files["material.js"] = data_js.encode("utf-8")
@@ -258,6 +260,7 @@ _PAGE = r"""<!DOCTYPE html>
 "use strict";
 (function () {
 const M = window.BTFKIT_MATERIAL;
+const KEY = @KEY@, X_WHITE = @X_WHITE@;  // btfkit.viewer.tonemap's auto exposure
 const canvas = document.getElementById("view");
 const statusLine = document.getElementById("status");
 const deg = Math.PI / 180;
@@ -451,7 +454,7 @@ function draw(display, exposure) {
 }
 
 // tonemap.auto_exposure: the lit pixels' log-average luminance to the key 0.18,
-// from a linear float32 frame
+// lowered so that their brightest channel stays at or below X_WHITE, from a linear float32 frame
 function autoExposure() {
   const W = canvas.width, H = canvas.height;
   const fbo = gl.createFramebuffer(), colour = gl.createTexture(), depth = gl.createRenderbuffer();
@@ -468,12 +471,13 @@ function autoExposure() {
   gl.readPixels(0, 0, W, H, gl.RGBA, gl.FLOAT, pixels);
   gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   gl.deleteFramebuffer(fbo); gl.deleteTexture(colour); gl.deleteRenderbuffer(depth);
-  let sum = 0, n = 0;
+  let sum = 0, n = 0, brightest = 0;
   for (let i = 0; i < W * H; ++i) {
-    const y = 0.2126 * pixels[4 * i] + 0.7152 * pixels[4 * i + 1] + 0.0722 * pixels[4 * i + 2];
-    if (y > 0 && isFinite(y)) { sum += Math.log(y); n += 1; }
+    const r = pixels[4 * i], g = pixels[4 * i + 1], b = pixels[4 * i + 2];
+    const y = 0.2126 * r + 0.7152 * g + 0.0722 * b;
+    if (y > 0 && isFinite(y)) { sum += Math.log(y); n += 1; brightest = Math.max(brightest, r, g, b); }
   }
-  return n ? 0.18 / Math.exp(sum / n) : 1.0;
+  return n ? Math.min(KEY / Math.exp(sum / n), X_WHITE / brightest) : 1.0;
 }
 
 function render() {
