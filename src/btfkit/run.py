@@ -266,26 +266,8 @@ def _stage_fit(resume: bool, fit_path: Path) -> None:
 # --- the pipeline ------------------------------------------------------------------------
 
 
-def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibration=None, workers=None,
-                 progress=None) -> dict:
-    """Process, fit, render and report one session into ``out_dir``.
-
-    ``config``: a :class:`~btfkit.config.RunConfig`, a dict of one, or the
-    path of a run TOML (default: the defaults); ``scheduler``: a Dask
-    scheduler address ("tcp://host:8786") or a ``distributed.Client``:
-    processing and fitting run there (the same results as a local run);
-    ``calibration``: a calibration file instead of the session's own;
-    ``workers``: local processes (default: the config's, else all cores);
-    ``progress(stage, done, total)``.  Stages whose inputs are unchanged
-    since they last completed are skipped (module doc).  Returns the
-    summary (also written to ``DIR/summary.json``).
-    """
-    t_start = time.perf_counter()
-    session = Path(session_dir).absolute()
-    out = Path(out_dir).absolute()  # the fit names its cube by path: the same wherever the run is started from
-    cfg = load_run_config(config)
-    workers = workers or cfg.workers
-    say = progress or (lambda stage, done, total: None)
+def _check_inputs(session: Path, out: Path, calibration) -> Path:
+    """Refuse a run that cannot start (before anything is written); the calibration file it uses."""
     if not (session / "manifest.json").is_file():
         raise DataError(f"{session}: not a capture dataset (no manifest.json)")
     if out.exists() and not out.is_dir():
@@ -296,9 +278,135 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
     from .store.calibration import read_calibration
 
     read_calibration(cal_path)  # a bad calibration stops the run before anything is written
-    out.mkdir(parents=True, exist_ok=True)
+    return cal_path
 
-    import contextlib
+
+class _Stages:
+    """Runs a stage unless its recorded inputs and output are unchanged; keeps what ran and how long."""
+
+    def __init__(self, records: StageRecords):
+        self.records = records
+        self.ran: dict[str, bool] = {}
+        self.seconds: dict[str, float] = {}
+
+    def output(self, name: str) -> str:
+        return self.records.get(name)["output"]
+
+    def run(self, name: str, inputs: dict, outputs: list, work) -> dict:
+        """The stage's result: recorded if it is up to date, else ``work(resume)``'s (then recorded)."""
+        records = self.records
+        inputs = {"version": _STAGE_VERSIONS[name], **inputs}
+        key = _digest(inputs)
+        rec = records.get(name)
+        if rec and rec.get("status") == "done" and rec.get("key") == key \
+                and rec.get("output") == output_identity(*outputs):
+            log(f"run: {name}: up to date, skipped")
+            self.ran[name], self.seconds[name] = False, 0.0
+            return rec["result"]
+        resume = bool(rec) and rec.get("status") == "started" and rec.get("key") == key
+        why = ("continuing an interrupted run" if resume else "first run" if rec is None
+               else "inputs changed" if rec.get("key") != key else "its output changed or is missing"
+               if rec.get("status") == "done" else "redoing an interrupted run with new inputs")
+        log(f"run: {name}: {why}")
+        records.start(name, key, inputs)
+        t0 = time.perf_counter()
+        result = work(resume)
+        dt = time.perf_counter() - t0
+        records.done(name, output_identity(*outputs), dt, result)
+        self.ran[name], self.seconds[name] = True, dt
+        return records.get(name)["result"]
+
+
+def _run_stages(session: Path, out: Path, cal_path: Path, cfg: RunConfig, paths: dict, workers, client, say):
+    """The four stages in order (the caller holds the run lock): their records and results."""
+    _remove_temporaries(out)
+    records = StageRecords(out, session)
+    stages = _Stages(records)
+    base = {"manifest_sha256": _sha256(session / "manifest.json"), "calibration": str(cal_path.resolve()),
+            "calibration_sha256": _sha256(cal_path)}
+    proc_opts = {k: v for k, v in cfg.processing.model_dump(mode="json").items() if k not in _NOT_IN_KEY}
+    render_opts = cfg.render.model_dump(mode="json")
+
+    processed = stages.run("process", {**base, "processing": proc_opts}, [paths["cube"]],
+                           lambda resume: _process(session, cal_path, paths["cube"], cfg, workers, client, say))
+    cube_id = stages.output("process")
+
+    def fit_work(resume):
+        _stage_fit(resume, paths["fit"])
+        return _fit(paths["cube"], paths["fit"], cfg, workers, client, say)
+
+    fitted = stages.run("fit", {"cube": cube_id, "fit": cfg.fit.model_dump(mode="json")}, [paths["fit"]], fit_work)
+    fit_id = stages.output("fit")
+
+    def render_work(resume):
+        from .run_report import render_stage
+
+        with atomic_directory(paths["renders"]) as tmp:
+            os.chmod(tmp, 0o777 & ~_umask())  # a folder as mkdir makes it, not mkdtemp's 0700
+            return render_stage(paths["cube"], paths["fit"], Path(tmp), cfg.render, say)
+
+    rendered = stages.run("render", {"cube": cube_id, "fit": fit_id, "render": render_opts}, [paths["renders"]],
+                          render_work)
+    render_id = stages.output("render")
+    check = _check_report(session)
+
+    def report_work(resume):
+        from .run_report import write_report
+
+        write_report(paths["report"], session=session, calibration=cal_path, check=check,
+                     cube=paths["cube"], fit=paths["fit"], renders=paths["renders"], processed=processed,
+                     fitted=fitted, rendered=rendered, records=records.data, say=say)
+        return {"bytes": paths["report"].stat().st_size}
+
+    facts = check.parent / "check.json" if check else None
+    report_inputs = {**base, "check": _sha256(check) if check else None,
+                     "check_json": _sha256(facts) if facts and facts.is_file() else None, "cube": cube_id,
+                     "fit": fit_id,
+                     "renders": render_id}
+    stages.run("report", report_inputs, [paths["report"]], report_work)
+    return {"stages": stages, "base": base, "check": check, "processed": processed, "fitted": fitted,
+            "rendered": rendered}
+
+
+def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibration=None, workers=None,
+                 progress=None) -> dict:
+    """Process, fit, render and report one session into ``out_dir``.
+
+    Stages whose inputs are unchanged since they last completed are skipped
+    (module doc).
+
+    Parameters
+    ----------
+    session_dir : path
+        The capture dataset (a folder with ``manifest.json``).
+    out_dir : path
+        The run folder (made if missing; an existing one must hold ``stages.json``).
+    config : RunConfig, dict or path, optional
+        A :class:`~btfkit.config.RunConfig`, a dict of one, or the path of a
+        run TOML (default: the defaults).
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address ("tcp://host:8786") or a client: processing
+        and fitting run there (the same results as a local run).
+    calibration : path, optional
+        A calibration file instead of the session's own.
+    workers : int, optional
+        Local processes (default: the config's, else all cores).
+    progress : callable, optional
+        ``progress(stage, done, total)``.
+
+    Returns
+    -------
+    dict
+        The summary (also written to ``DIR/summary.json``).
+    """
+    t_start = time.perf_counter()
+    session = Path(session_dir).absolute()
+    out = Path(out_dir).absolute()  # the fit names its cube by path: the same wherever the run is started from
+    cfg = load_run_config(config)
+    workers = workers or cfg.workers
+    say = progress or (lambda stage, done, total: None)
+    cal_path = _check_inputs(session, out, calibration)
+    out.mkdir(parents=True, exist_ok=True)
 
     from .workers import dask_client
 
@@ -306,93 +414,28 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
     client = clients.enter_context(dask_client(scheduler)) if scheduler is not None else None
 
     paths = {"cube": out / "cube.zarr", "fit": out / "fit", "renders": out / "renders", "report": out / "report.html"}
-    ran, seconds = {}, {}
     try:
         with _run_lock(out):
-            _remove_temporaries(out)
-            records = StageRecords(out, session)
-            base = {"manifest_sha256": _sha256(session / "manifest.json"), "calibration": str(cal_path.resolve()),
-                    "calibration_sha256": _sha256(cal_path)}
-            proc_opts = {k: v for k, v in cfg.processing.model_dump(mode="json").items() if k not in _NOT_IN_KEY}
-            render_opts = cfg.render.model_dump(mode="json")
-
-            def stage(name, inputs, outputs, work):
-                inputs = {"version": _STAGE_VERSIONS[name], **inputs}
-                key = _digest(inputs)
-                rec = records.get(name)
-                if rec and rec.get("status") == "done" and rec.get("key") == key \
-                        and rec.get("output") == output_identity(*outputs):
-                    log(f"run: {name}: up to date, skipped")
-                    ran[name], seconds[name] = False, 0.0
-                    return rec["result"]
-                resume = bool(rec) and rec.get("status") == "started" and rec.get("key") == key
-                why = ("continuing an interrupted run" if resume else "first run" if rec is None
-                       else "inputs changed" if rec.get("key") != key else "its output changed or is missing"
-                       if rec.get("status") == "done" else "redoing an interrupted run with new inputs")
-                log(f"run: {name}: {why}")
-                records.start(name, key, inputs)
-                t0 = time.perf_counter()
-                result = work(resume)
-                dt = time.perf_counter() - t0
-                records.done(name, output_identity(*outputs), dt, result)
-                ran[name], seconds[name] = True, dt
-                return records.get(name)["result"]
-
-            processed = stage("process", {**base, "processing": proc_opts}, [paths["cube"]],
-                              lambda resume: _process(session, cal_path, paths["cube"], cfg, workers, client, say))
-            cube_id = records.get("process")["output"]
-
-            def fit_work(resume):
-                _stage_fit(resume, paths["fit"])
-                return _fit(paths["cube"], paths["fit"], cfg, workers, client, say)
-
-            fitted = stage("fit", {"cube": cube_id, "fit": cfg.fit.model_dump(mode="json")}, [paths["fit"]], fit_work)
-            fit_id = records.get("fit")["output"]
-
-            def render_work(resume):
-                from .run_report import render_stage
-
-                with atomic_directory(paths["renders"]) as tmp:
-                    os.chmod(tmp, 0o777 & ~_umask())  # a folder as mkdir makes it, not mkdtemp's 0700
-                    return render_stage(paths["cube"], paths["fit"], Path(tmp), cfg.render, say)
-
-            rendered = stage("render", {"cube": cube_id, "fit": fit_id, "render": render_opts}, [paths["renders"]],
-                             render_work)
-            render_id = records.get("render")["output"]
-            check = _check_report(session)
-
-            def report_work(resume):
-                from .run_report import write_report
-
-                write_report(paths["report"], session=session, calibration=cal_path, check=check,
-                             cube=paths["cube"], fit=paths["fit"], renders=paths["renders"], processed=processed,
-                             fitted=fitted, rendered=rendered, records=records.data, say=say)
-                return {"bytes": paths["report"].stat().st_size}
-
-            facts = check.parent / "check.json" if check else None
-            report_inputs = {**base, "check": _sha256(check) if check else None,
-                             "check_json": _sha256(facts) if facts and facts.is_file() else None, "cube": cube_id,
-                             "fit": fit_id,
-                             "renders": render_id}
-            stage("report", report_inputs, [paths["report"]], report_work)
+            r = _run_stages(session, out, cal_path, cfg, paths, workers, client, say)
     finally:
         clients.close()
 
+    stages, check, processed = r["stages"], r["check"], r["processed"]
     summary = {
         "session": str(session),
         "out": str(out),
         "report": str(paths["report"]),
-        "calibration": {"path": str(cal_path), "sha256": base["calibration_sha256"]},
+        "calibration": {"path": str(cal_path), "sha256": r["base"]["calibration_sha256"]},
         "check_report": str(check) if check else None,
-        "stages": {n: {"ran": ran[n], "seconds": round(seconds[n], 3),
-                       "recorded_seconds": records.get(n).get("seconds")} for n in STAGES},
+        "stages": {n: {"ran": stages.ran[n], "seconds": round(stages.seconds[n], 3),
+                       "recorded_seconds": stages.records.get(n).get("seconds")} for n in STAGES},
         "cube": {"path": str(paths["cube"]), "shape": processed["shape"]},
         "mask_statistics": processed["mask_statistics"],
-        "fit": {"path": str(paths["fit"]), **fitted},
-        "renders": {"path": str(paths["renders"]), **rendered},
+        "fit": {"path": str(paths["fit"]), **r["fitted"]},
+        "renders": {"path": str(paths["renders"]), **r["rendered"]},
         "seconds": round(time.perf_counter() - t_start, 3),
     }
-    if any(ran.values()) or not (out / "summary.json").exists():
+    if any(stages.ran.values()) or not (out / "summary.json").exists():
         atomic_write_json(out / "summary.json", summary)
     return summary
 

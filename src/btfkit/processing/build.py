@@ -296,6 +296,82 @@ def cube_inputs(dataset: Dataset, calibration: Calibration, config=None, *, came
     return out
 
 
+def _selection(dataset: Dataset, calibration: Calibration, opt: ProcessingOptions, cameras, lights):
+    """The cameras and lights the cube is built from, in the calibration's order; every frame's camera and
+    light must be calibrated, and calibration frames must belong to a chosen camera."""
+    have_cams = {f.camera for f in dataset.frames}
+    have_lights = {f.light for f in dataset.frames}
+    for cid in sorted(have_cams):
+        calibration.camera(cid)  # a frame from an uncalibrated camera is an error
+    for lid in sorted(have_lights):
+        calibration.light(lid)
+    cams = cameras or [c.id for c in calibration.cameras if c.id in have_cams]
+    lts = lights or [l.id for l in calibration.lights if l.id in have_lights]
+    if not cams or not lts:
+        raise DataError(f"{dataset.path}: the dataset has no frames")
+    for cid in list(opt.dark_frames) + list(opt.flat_fields):
+        if cid not in cams:
+            raise DataError(f"processing: calibration frames given for camera {cid!r}, which is not in {dataset.path}")
+    return cams, lts
+
+
+def _pair_jobs(dataset: Dataset, calibration: Calibration, opt: ProcessingOptions, cams, lts, gain_e_per_dn,
+               read_noise_dn) -> list[PairJob]:
+    """One job per (camera, light), view-major."""
+    jobs = []
+    for v, cid in enumerate(cams):
+        for l, lid in enumerate(lts):
+            frames = dataset.frames_for(cid, lid)
+            if not frames:
+                raise DataError(f"{dataset.path}: no frame for camera {cid}, light {lid}")
+            jobs.append(PairJob(
+                v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
+                calibration, cid, lid, gain_e_per_dn, read_noise_dn, opt,
+                _paths(dataset, opt.dark_frames.get(cid, ())), _paths(dataset, opt.flat_fields.get(cid, ())),
+                tuple((f.size, f.sha256) for f in frames),
+            ))
+    return jobs
+
+
+def _write_measured_directions(writer, grid, cams, lts, view_centres, light_positions, attrs: dict) -> None:
+    """Per-texel view and light directions of the measured cameras and lights (no resampling)."""
+    for v, c in enumerate(view_centres):
+        writer.write_view_dirs(v, texel_directions(grid, c)[0])
+    for l, p in enumerate(light_positions):
+        writer.write_light_dirs(l, texel_directions(grid, p)[0])
+    attrs.update(view_ids=cams, light_ids=lts, view_theta_phi_deg=_nominal_deg(view_centres),
+                 light_theta_phi_deg=_nominal_deg(light_positions))
+
+
+def _resample_into(writer, sink, grid, opt: ProcessingOptions, targets, cams, lts, view_centres, light_positions,
+                   attrs: dict, step) -> None:
+    """The measured images of ``sink`` resampled block by block onto ``targets`` (views and lights), written
+    to the cube with their directions; ``step()`` after each block."""
+    vd = np.stack([texel_directions(grid, c)[0] for c in view_centres]).astype(np.float32)
+    ld = np.stack([texel_directions(grid, p)[0] for p in light_positions]).astype(np.float32)
+    nominal_v = np.array([c / np.linalg.norm(c) for c in view_centres])
+    nominal_l = np.array([p / np.linalg.norm(p) for p in light_positions])
+    for b, (r0, r1, c0, c1) in enumerate(sink.blocks):
+        values, mask = sink.read_block(b)
+        out_v, out_m = resample_block(
+            values, mask, vd[:, r0:r1, c0:c1], ld[:, r0:r1, c0:c1], targets, targets,
+            method=opt.resample_interpolation, max_angle_deg=opt.resample_max_angle_deg,
+            nominal_views=nominal_v, nominal_lights=nominal_l)
+        writer.write_tile(r0, c0, out_v, out_m)
+        step()
+    sink.remove()
+    for i, d in enumerate(targets):
+        writer.write_view_dirs(i, d)
+        writer.write_light_dirs(i, d)
+    names = [f"bonn81-{i:02d}" for i in range(len(targets))]
+    attrs.update(view_ids=names, light_ids=names, view_theta_phi_deg=_nominal_deg(targets),
+                 light_theta_phi_deg=_nominal_deg(targets),
+                 resampled={"to": "bonn81", "interpolation": opt.resample_interpolation,
+                            "measured_view_ids": cams, "measured_light_ids": lts,
+                            "measured_view_theta_phi_deg": _nominal_deg(view_centres),
+                            "measured_light_theta_phi_deg": _nominal_deg(light_positions)})
+
+
 @_disk_full_is_one_line
 def build_cube(
     dataset: Dataset,
@@ -315,40 +391,39 @@ def build_cube(
     """Build the cube for every (camera, light) with frames in ``dataset``,
     streaming it to ``out_path`` (memory bound in the module docstring).
 
-    ``config``: a ProcessingConfig or :class:`ProcessingOptions`;
-    ``progress(done, total)`` after each pair and each rechunked block;
-    ``on_warning(message)`` for each warning (exposure ratios; default:
-    :func:`warnings.warn`); ``scheduler``: a Dask scheduler address
-    ("tcp://host:8786") or a ``distributed.Client`` on which the pairs run
-    instead of local processes (the same cube).  Returns the opened cube.
+    Parameters
+    ----------
+    dataset : Dataset
+        The opened capture dataset.
+    calibration : Calibration
+        Cameras, lights and the texel grid; every camera and light with frames must be in it.
+    out_path : path
+        Where the cube (zarr) is written; it must not exist.
+    config : ProcessingConfig or ProcessingOptions, optional
+        The processing options (default: the defaults).
+    cameras, lights : list of str, optional
+        A selection of ids (default: every one with frames, in the calibration's order).
+    gain_e_per_dn, read_noise_dn : float, optional
+        The sensor's noise model (:func:`noise_model_from_rig`).
+    workers : int, optional
+        Local processes (default: all cores).
+    progress : callable, optional
+        ``progress(done, total)`` after each pair and each rechunked block.
+    on_warning : callable, optional
+        ``on_warning(message)`` for each warning (exposure ratios; default: :func:`warnings.warn`).
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address ("tcp://host:8786") or a client on which
+        the pairs run instead of local processes (the same cube).
+
+    Returns
+    -------
+    Cube
+        The opened cube.
     """
     opt = ProcessingOptions.from_config(config)
-    have_cams = {f.camera for f in dataset.frames}
-    have_lights = {f.light for f in dataset.frames}
-    for cid in sorted(have_cams):
-        calibration.camera(cid)  # a frame from an uncalibrated camera is an error
-    for lid in sorted(have_lights):
-        calibration.light(lid)
-    cams = cameras or [c.id for c in calibration.cameras if c.id in have_cams]
-    lts = lights or [l.id for l in calibration.lights if l.id in have_lights]
-    if not cams or not lts:
-        raise DataError(f"{dataset.path}: the dataset has no frames")
-    for cid in list(opt.dark_frames) + list(opt.flat_fields):
-        if cid not in cams:
-            raise DataError(f"processing: calibration frames given for camera {cid!r}, which is not in {dataset.path}")
+    cams, lts = _selection(dataset, calibration, opt, cameras, lights)
     grid = calibration.grid
-    jobs = []
-    for v, cid in enumerate(cams):
-        for l, lid in enumerate(lts):
-            frames = dataset.frames_for(cid, lid)
-            if not frames:
-                raise DataError(f"{dataset.path}: no frame for camera {cid}, light {lid}")
-            jobs.append(PairJob(
-                v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
-                calibration, cid, lid, gain_e_per_dn, read_noise_dn, opt,
-                _paths(dataset, opt.dark_frames.get(cid, ())), _paths(dataset, opt.flat_fields.get(cid, ())),
-                tuple((f.size, f.sha256) for f in frames),
-            ))
+    jobs = _pair_jobs(dataset, calibration, opt, cams, lts, gain_e_per_dn, read_noise_dn)
     V, L = len(cams), len(lts)
     warn = on_warning or (lambda msg: warnings.warn(msg, stacklevel=3))
     view_centres = [calibration.camera(c).camera.centre for c in cams]
@@ -375,47 +450,23 @@ def build_cube(
                             block_bytes=opt.memory_bytes) if resampling else writer.staging
         total = len(jobs) + len(sink.blocks)
         done = 0
+
+        def step():
+            nonlocal done
+            done += 1
+            if progress:
+                progress(done, total)
+
         for res in _results(jobs, workers, scheduler):
             sink.write_image(res.camera_index, res.light_index, res.values, res.mask)
             colour_sources.setdefault(cams[res.camera_index], res.colour_source)
             for msg in res.warnings:
                 warn(msg)
-            done += 1
-            if progress:
-                progress(done, total)
+            step()
         if not resampling:
-            for v, c in enumerate(view_centres):
-                writer.write_view_dirs(v, texel_directions(grid, c)[0])
-            for l, p in enumerate(light_positions):
-                writer.write_light_dirs(l, texel_directions(grid, p)[0])
-            attrs.update(view_ids=cams, light_ids=lts, view_theta_phi_deg=_nominal_deg(view_centres),
-                         light_theta_phi_deg=_nominal_deg(light_positions))
+            _write_measured_directions(writer, grid, cams, lts, view_centres, light_positions, attrs)
         else:
-            vd = np.stack([texel_directions(grid, c)[0] for c in view_centres]).astype(np.float32)
-            ld = np.stack([texel_directions(grid, p)[0] for p in light_positions]).astype(np.float32)
-            nominal_v = np.array([c / np.linalg.norm(c) for c in view_centres])
-            nominal_l = np.array([p / np.linalg.norm(p) for p in light_positions])
-            for b, (r0, r1, c0, c1) in enumerate(sink.blocks):
-                values, mask = sink.read_block(b)
-                out_v, out_m = resample_block(
-                    values, mask, vd[:, r0:r1, c0:c1], ld[:, r0:r1, c0:c1], targets, targets,
-                    method=opt.resample_interpolation, max_angle_deg=opt.resample_max_angle_deg,
-                    nominal_views=nominal_v, nominal_lights=nominal_l)
-                writer.write_tile(r0, c0, out_v, out_m)
-                done += 1
-                if progress:
-                    progress(done, total)
-            sink.remove()
-            for i, d in enumerate(targets):
-                writer.write_view_dirs(i, d)
-                writer.write_light_dirs(i, d)
-            names = [f"bonn81-{i:02d}" for i in range(len(targets))]
-            attrs.update(view_ids=names, light_ids=names, view_theta_phi_deg=_nominal_deg(targets),
-                         light_theta_phi_deg=_nominal_deg(targets),
-                         resampled={"to": "bonn81", "interpolation": opt.resample_interpolation,
-                                    "measured_view_ids": cams, "measured_light_ids": lts,
-                                    "measured_view_theta_phi_deg": _nominal_deg(view_centres),
-                                    "measured_light_theta_phi_deg": _nominal_deg(light_positions)})
+            _resample_into(writer, sink, grid, opt, targets, cams, lts, view_centres, light_positions, attrs, step)
         attrs["colour"] = {"matrix_source": colour_sources, "chromatic_adaptation": opt.chromatic_adaptation}
         writer.set_attrs(attrs)
         cube = writer.commit(progress=(lambda d, t: progress(len(jobs) + d, total)) if progress and not resampling else None)

@@ -216,13 +216,90 @@ def _check_attrs(where, attrs: dict) -> None:
             raise FormatError(f"{where}: attrs.{key} is {v!r}, expected a count ≥ 0")
 
 
+class _FitArrays:
+    """The checked arrays of one opened ``params.zarr`` group."""
+
+    def __init__(self, zpath: Path, group, store, names: set):
+        self.zpath, self.group, self.store, self.names = zpath, group, store, names
+
+    def array(self, name, dtype, ndim):
+        return open_group_array(self.zpath, self.group, self.store, self.names, name, dtype, ndim)
+
+    def shaped(self, name, dtype, shape):
+        a = self.array(name, dtype, len(shape))
+        if tuple(a.shape) != tuple(shape):
+            raise FormatError(f"{self.zpath}/{name}: shape {tuple(a.shape)}, expected {tuple(shape)}")
+        return a
+
+    def read(self, a, name, dtype=np.float64):
+        return np.asarray(CheckedArray(a, self.zpath / name)[...], dtype=dtype)
+
+    def basis(self, groups, R: int, C: int, rank: int) -> BasisTerm:
+        """The tabulated basis of ``attrs.basis_groups`` (shapes, its rank, finite values checked)."""
+        zpath = self.zpath
+        if not isinstance(groups, list) or not all(isinstance(x, list) for x in groups):
+            raise FormatError(f"{zpath}: attrs.basis_groups is {groups!r}, expected a list of channel lists")
+        vdir, ldir = self.array("view_dirs", "float32", 2), self.array("light_dirs", "float32", 2)
+        V, L = vdir.shape[0], ldir.shape[0]
+        parts = {"basis_transform": self.array("basis_transform", "float64", 2),
+                 "basis_cluster": self.shaped("basis_cluster", "int32", (R, C))}
+        for i in range(len(groups)):
+            hi, si = self.array(f"basis_h{i}", "float32", 4), self.array(f"basis_s{i}", "float32", 4)
+            if tuple(hi.shape[2:]) != (V, L) or tuple(si.shape[:2]) != (R, C):
+                raise FormatError(f"{zpath}: basis_h{i} {tuple(hi.shape)} / basis_s{i} {tuple(si.shape)} do not match "
+                                  f"({V}, {L}) directions and ({R}, {C}) texels")
+            parts[f"basis_h{i}"], parts[f"basis_s{i}"] = hi, si
+        read = self.read
+        try:
+            basis = BasisTerm(read(parts["basis_transform"], "basis_transform"), groups,
+                              [read(parts[f"basis_h{i}"], f"basis_h{i}") for i in range(len(groups))],
+                              [read(parts[f"basis_s{i}"], f"basis_s{i}") for i in range(len(groups))],
+                              read(parts["basis_cluster"], "basis_cluster", np.int32),
+                              read(vdir, "view_dirs"), read(ldir, "light_dirs"))
+        except DataError as e:
+            raise FormatError(f"{zpath}: {e}") from None
+        if basis.rank != rank:
+            raise FormatError(f"{zpath}: attrs.residual_rank is {rank}, the stored basis has {basis.rank}")
+        for name, a in (("basis_h", basis.h), ("basis_s", basis.s)):
+            for i, x in enumerate(a):
+                if not np.isfinite(x).all():
+                    raise FormatError(f"{zpath}: {name}{i} holds non-finite values")
+        return basis
+
+    def residual(self, R: int, C: int, CH: int, rank: int):
+        """The rank-``rank`` residual: ``h``, ``s`` and the direction tables (None where not stored)."""
+        _, V, L = self.array("residual_h", "float32", 3).shape
+        h = self.read(self.shaped("residual_h", "float32", (rank, V, L)), "residual_h")
+        s = self.read(self.shaped("residual_s", "float32", (R, C, CH, rank)), "residual_s")
+        vd = self.read(self.shaped("view_dirs", "float32", (V, 3)), "view_dirs") if "view_dirs" in self.names else None
+        ld = self.read(self.shaped("light_dirs", "float32", (L, 3)), "light_dirs") if "light_dirs" in self.names \
+            else None
+        return h, s, vd, ld
+
+
 def read_fit(path) -> FitResult:
     """Read a fit folder's ``params.zarr``; maps and residual when stored.
 
     Before anything is used: ``format`` and ``version``; every array's
     presence, dtype and shape; the attributes readers use; every recorded
     chunk present (see :mod:`btfkit.store.chunks`), each chunk's bytes
-    checked as it is read.  Anything else is a :class:`FormatError`.
+    checked as it is read.
+
+    Parameters
+    ----------
+    path : path
+        The fit folder (holding ``params.zarr``).
+
+    Returns
+    -------
+    FitResult
+        The parameters, error maps, attributes, selection maps and the
+        residual or tabulated basis when the fit has one.
+
+    Raises
+    ------
+    FormatError
+        For anything that is not a readable fit of this version.
     """
     path = Path(path)
     zpath = path / "params.zarr"
@@ -240,62 +317,19 @@ def read_fit(path) -> FitResult:
     if attrs.get("version") != FIT_VERSION:
         raise FormatError(f"{zpath}: fit version {attrs.get('version')!r} is not supported (expected {FIT_VERSION})")
     _check_attrs(zpath, attrs)
-
-    def array(name, dtype, ndim):
-        return open_group_array(zpath, g, store, names, name, dtype, ndim)
-
-    def shaped(name, dtype, shape):
-        a = array(name, dtype, len(shape))
-        if tuple(a.shape) != tuple(shape):
-            raise FormatError(f"{zpath}/{name}: shape {tuple(a.shape)}, expected {tuple(shape)}")
-        return a
-
-    def read(a, name, dtype=np.float64):
-        return np.asarray(CheckedArray(a, zpath / name)[...], dtype=dtype)
-
-    rho_d = array("rho_d", "float32", 3)
+    z = _FitArrays(zpath, g, store, names)
+    rho_d = z.array("rho_d", "float32", 3)
     R, C, CH = rho_d.shape
-    lobe_c = array("lobe_c", "float32", 4)
-    K = lobe_c.shape[2]
+    K = z.array("lobe_c", "float32", 4).shape[2]
     expect = {"rho_d": (R, C, CH), "rho_s": (R, C, CH), "lobe_c": (R, C, K, 3), "lobe_n": (R, C, K),
               "rmse": (R, C), "rel_rmse": (R, C)}
-    arrs = {k: read(shaped(k, "float32", shape), k) for k, shape in expect.items()}
-    maps = {k: read(shaped(k, dt, (R, C)), k, dt) for k, dt in MAP_DTYPES.items() if k in names}
+    arrs = {k: z.read(z.shaped(k, "float32", shape), k) for k, shape in expect.items()}
+    maps = {k: z.read(z.shaped(k, dt, (R, C)), k, dt) for k, dt in MAP_DTYPES.items() if k in names}
     rank = int(attrs.get("residual_rank", 0))
     h = s = vd = ld = basis = None
     if "basis_groups" in attrs:
-        groups = attrs["basis_groups"]
-        if not isinstance(groups, list) or not all(isinstance(x, list) for x in groups):
-            raise FormatError(f"{zpath}: attrs.basis_groups is {groups!r}, expected a list of channel lists")
-        vdir, ldir = array("view_dirs", "float32", 2), array("light_dirs", "float32", 2)
-        V, L = vdir.shape[0], ldir.shape[0]
-        parts = {"basis_transform": array("basis_transform", "float64", 2), "basis_cluster": shaped("basis_cluster", "int32", (R, C))}
-        for i in range(len(groups)):
-            hi, si = array(f"basis_h{i}", "float32", 4), array(f"basis_s{i}", "float32", 4)
-            if tuple(hi.shape[2:]) != (V, L) or tuple(si.shape[:2]) != (R, C):
-                raise FormatError(f"{zpath}: basis_h{i} {tuple(hi.shape)} / basis_s{i} {tuple(si.shape)} do not match "
-                                  f"({V}, {L}) directions and ({R}, {C}) texels")
-            parts[f"basis_h{i}"], parts[f"basis_s{i}"] = hi, si
-        try:
-            basis = BasisTerm(read(parts["basis_transform"], "basis_transform"), groups,
-                              [read(parts[f"basis_h{i}"], f"basis_h{i}") for i in range(len(groups))],
-                              [read(parts[f"basis_s{i}"], f"basis_s{i}") for i in range(len(groups))],
-                              read(parts["basis_cluster"], "basis_cluster", np.int32),
-                              read(vdir, "view_dirs"), read(ldir, "light_dirs"))
-        except DataError as e:
-            raise FormatError(f"{zpath}: {e}") from None
-        if basis.rank != rank:
-            raise FormatError(f"{zpath}: attrs.residual_rank is {rank}, the stored basis has {basis.rank}")
-        for name, a in (("basis_h", basis.h), ("basis_s", basis.s)):
-            for i, x in enumerate(a):
-                if not np.isfinite(x).all():
-                    raise FormatError(f"{zpath}: {name}{i} holds non-finite values")
+        basis = z.basis(attrs["basis_groups"], R, C, rank)
     elif rank:
-        ha = array("residual_h", "float32", 3)
-        _, V, L = ha.shape
-        h = read(shaped("residual_h", "float32", (rank, V, L)), "residual_h")
-        s = read(shaped("residual_s", "float32", (R, C, CH, rank)), "residual_s")
-        vd = read(shaped("view_dirs", "float32", (V, 3)), "view_dirs") if "view_dirs" in names else None
-        ld = read(shaped("light_dirs", "float32", (L, 3)), "light_dirs") if "light_dirs" in names else None
+        h, s, vd, ld = z.residual(R, C, CH, rank)
     params = LafortuneParams(arrs["rho_d"], arrs["rho_s"], arrs["lobe_c"], arrs["lobe_n"])
     return FitResult(params, arrs["rmse"], arrs["rel_rmse"], attrs, maps, h, s, vd, ld, basis)
