@@ -251,24 +251,10 @@ def reference_facts(path) -> dict:
             "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def write_check_report(result: CheckResult, reference: Calibration, folder, *, reference_name: str | None = None,
-                       reference_path=None, limits: CalibrationCheckConfig | None = None) -> Path:
-    """A self-contained HTML report (``folder/index.html``, its figures
-    embedded as ``data:`` URIs): the verdict, the reference (path, date and
-    sha256 when ``reference_path`` is given), the limits judged against
-    (``limits``: the rig's ``[check]``), a row per camera, the drift of every
-    camera and a texel displacement map per camera."""
-    import datetime as _dt
-    import html
-
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+def _drift_figure(result: CheckResult) -> str:
+    """Texel displacement and camera translation per camera, as a PNG data URI."""
     from matplotlib.figure import Figure
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    pts = texel_grid_points(reference.grid)
     ids = [c.id for c in result.cameras]
     fig = Figure(figsize=(7, 3))
     ax = fig.add_subplot(121)
@@ -278,25 +264,32 @@ def write_check_report(result: CheckResult, reference: Calibration, folder, *, r
     ax2.bar(ids, [c.translation_mm for c in result.cameras])
     ax2.set_ylabel("camera translation (mm)")
     fig.tight_layout()
-    drift = _png_data_uri(fig)
-    rows, imgs = [], []
-    for c in result.cameras:
-        if c.texel_displacement is not None:
-            f = Figure(figsize=(4, 3.4))
-            a = f.add_subplot(111)
-            mag = np.linalg.norm(c.texel_displacement, axis=1)
-            sc = a.scatter(pts[:, 0] * 1000, pts[:, 1] * 1000, c=mag, cmap="viridis")
-            a.quiver(pts[:, 0] * 1000, pts[:, 1] * 1000, c.texel_displacement[:, 0], -c.texel_displacement[:, 1], angles="xy")
-            a.set_xlabel("sample x (mm)")
-            a.set_ylabel("sample y (mm)")
-            a.set_title(f"{c.id}: texel displacement (px)")
-            f.colorbar(sc, ax=a)
-            f.tight_layout()
-            imgs.append(f'<img src="{_png_data_uri(f)}" alt="texel displacement of {html.escape(c.id)}">')
-        rows.append(f"<tr><td>{html.escape(c.id)}</td><td>{'PASS' if c.passed else 'FAIL'}</td><td>{c.texel_max_px:.3f}</td>"
-                    f"<td>{c.corner_rms_px:.3f}</td><td>{c.rotation_deg:.4f}</td><td>{c.translation_mm:.3f}</td>"
-                    f"<td>{c.n_corners}</td><td>{html.escape('; '.join(c.reasons))}</td></tr>")
-    esc = html.escape
+    return _png_data_uri(fig)
+
+
+def _displacement_image(c, pts) -> str:
+    """One camera's texel displacement map as an ``<img>`` element."""
+    import html
+
+    from matplotlib.figure import Figure
+
+    f = Figure(figsize=(4, 3.4))
+    a = f.add_subplot(111)
+    mag = np.linalg.norm(c.texel_displacement, axis=1)
+    sc = a.scatter(pts[:, 0] * 1000, pts[:, 1] * 1000, c=mag, cmap="viridis")
+    a.quiver(pts[:, 0] * 1000, pts[:, 1] * 1000, c.texel_displacement[:, 0], -c.texel_displacement[:, 1], angles="xy")
+    a.set_xlabel("sample x (mm)")
+    a.set_ylabel("sample y (mm)")
+    a.set_title(f"{c.id}: texel displacement (px)")
+    f.colorbar(sc, ax=a)
+    f.tight_layout()
+    return f'<img src="{_png_data_uri(f)}" alt="texel displacement of {html.escape(c.id)}">'
+
+
+def _reference_rows(reference: Calibration, reference_name, reference_path) -> str:
+    """The reference calibration's table rows (path, date and sha256 when ``reference_path`` is given)."""
+    from html import escape as esc
+
     if reference_path is not None:
         ref = reference_facts(reference_path)
         ref_html = (f"<tr><th>path</th><td>{esc(ref['path'])}</td></tr>"
@@ -305,20 +298,73 @@ def write_check_report(result: CheckResult, reference: Calibration, folder, *, r
                     f"<tr><th>sha256</th><td><code>{esc(ref['sha256'])}</code></td></tr>")
     else:
         ref_html = ""
-    ref_html = (f"<tr><th>reference</th><td>{esc(reference_name or reference.source or 'calibration')}</td></tr>"
-                f"<tr><th>source</th><td>{esc(reference.source or '-')}</td></tr>" + ref_html)
+    return (f"<tr><th>reference</th><td>{esc(reference_name or reference.source or 'calibration')}</td></tr>"
+            f"<tr><th>source</th><td>{esc(reference.source or '-')}</td></tr>" + ref_html)
 
+
+def _limit_rows(limits: CalibrationCheckConfig | None) -> str:
+    """The limits judged against, as table rows."""
     def lim(v, unit):
         return f"{v:g} {unit}" if v is not None else "reported, not judged"
 
     th = limits or CalibrationCheckConfig()
-    limits_html = "".join(f"<tr><th>{what}</th><td>{value}</td></tr>" for what, value in (
+    return "".join(f"<tr><th>{what}</th><td>{value}</td></tr>" for what, value in (
         ("texel displacement, max", lim(th.max_texel_displacement_px, "px")),
         ("board corner residual, RMS", lim(th.max_corner_rms_px, "px")),
         ("camera rotation", lim(th.max_rotation_deg, "°")),
         ("camera translation", lim(th.max_translation_mm, "mm")),
         ("corners seen, at least", str(th.min_corners)),
     ))
+
+
+def write_check_report(result: CheckResult, reference: Calibration, folder, *, reference_name: str | None = None,
+                       reference_path=None, limits: CalibrationCheckConfig | None = None) -> Path:
+    """A self-contained HTML report, its figures embedded as ``data:`` URIs:
+    the verdict, the reference, the limits judged against, a row per
+    camera, the drift of every camera and a texel displacement map per
+    camera.
+
+    Parameters
+    ----------
+    result : CheckResult
+        The check's result (:func:`check_calibration`).
+    reference : Calibration
+        The calibration checked against.
+    folder : path
+        Where ``index.html`` is written (made if missing).
+    reference_name : str, optional
+        How the reference is named in the report (default: its source).
+    reference_path : path, optional
+        The reference's file: its path, date and sha256 are shown.
+    limits : CalibrationCheckConfig, optional
+        The rig's ``[check]`` limits (default: the defaults).
+
+    Returns
+    -------
+    Path
+        ``folder/index.html``.
+    """
+    import datetime as _dt
+    import html
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = texel_grid_points(reference.grid)
+    drift = _drift_figure(result)
+    rows, imgs = [], []
+    for c in result.cameras:
+        if c.texel_displacement is not None:
+            imgs.append(_displacement_image(c, pts))
+        rows.append(f"<tr><td>{html.escape(c.id)}</td><td>{'PASS' if c.passed else 'FAIL'}</td><td>{c.texel_max_px:.3f}</td>"
+                    f"<td>{c.corner_rms_px:.3f}</td><td>{c.rotation_deg:.4f}</td><td>{c.translation_mm:.3f}</td>"
+                    f"<td>{c.n_corners}</td><td>{html.escape('; '.join(c.reasons))}</td></tr>")
+    esc = html.escape
+    ref_html = _reference_rows(reference, reference_name, reference_path)
+    limits_html = _limit_rows(limits)
     when = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Calibration check</title></head><body>
 <h1>Calibration check: {'PASSED' if result.passed else 'FAILED'}</h1>
