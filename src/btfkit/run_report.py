@@ -254,85 +254,123 @@ def _pair_figure(meas, fitted, mask, title) -> tuple[bytes, float]:
     return _figure_png(fig), rel
 
 
-def render_stage(cube_path: Path, fit_path: Path, out: Path, rcfg, say) -> dict:
-    """Write the preview, the turntable frames and the measured-vs-fitted
-    pairs into ``out`` (PNG); return what was written (relative names)."""
-    from .store.cube import open_cube
-    from .viewer.gl import create_context
-    from .viewer.material import load_material
+class _Counter:
+    """``say("render", done, total)`` after each image."""
+
+    def __init__(self, total: int, say):
+        self.done, self.total, self.say = 0, total, say
+
+    def step(self) -> None:
+        self.done += 1
+        self.say("render", self.done, self.total)
+
+
+def _render_preview(ctx, material, out: Path, rcfg, size) -> dict:
+    """The plane under the preview's view and light, tone-mapped to ``preview.png``."""
+    from .viewer.mesh import mesh_by_name
+    from .viewer.scene import Light, MeshRenderer, orbit_camera
+
+    plane = mesh_by_name("plane", material.tile_size_m)
+    vt, vp = np.deg2rad(rcfg.preview_view_deg)
+    light = Light.distant(*np.deg2rad(rcfg.preview_light_deg))
+    camera = orbit_camera(plane.radius, view_theta=vt, view_phi=vp, size=size)
+    with MeshRenderer(ctx, material, plane, size) as r:
+        img = r.render(camera, [light])
+    exposure, white = tone_exposure([img])
+    _write_png(out / "preview.png", tone_map(img, exposure, white))
+    return {"file": "preview.png", "view_deg": list(rcfg.preview_view_deg), "light_deg": list(rcfg.preview_light_deg)}
+
+
+def _render_turntable(ctx, material, out: Path, rcfg, size, counter: _Counter) -> dict:
+    """The turntable's frames, one exposure for the whole turn, as ``turntable/frame_NNNN.png``."""
     from .viewer.mesh import mesh_by_name
     from .viewer.scene import Light, MeshRenderer, orbit_camera, turntable
+
+    frames = []
+    mesh = mesh_by_name(rcfg.turntable_mesh, material.tile_size_m)
+    vt, vp = np.deg2rad(rcfg.turntable_view_deg)
+    light = Light.distant(*np.deg2rad(rcfg.turntable_light_deg))
+    camera = orbit_camera(mesh.radius, view_theta=vt, view_phi=vp, size=size)
+    with MeshRenderer(ctx, material, mesh, size) as r:
+        for i in range(rcfg.turntable_frames):
+            frames.append(r.render(camera, [light], model=turntable(2 * np.pi * i / rcfg.turntable_frames)))
+            counter.step()
+    exposure, white = tone_exposure(frames)  # one exposure for the whole turn
+    names = []
+    for i, f in enumerate(frames):
+        names.append(f"turntable/frame_{i:04d}.png")
+        _write_png(out / names[-1], tone_map(f, exposure, white))
+    return {"files": names, "mesh": rcfg.turntable_mesh, "view_deg": list(rcfg.turntable_view_deg),
+            "light_deg": list(rcfg.turntable_light_deg)}
+
+
+def _render_pairs(cube_path: Path, fit_path: Path, out: Path, n_pairs: int, counter: _Counter) -> list:
+    """Measured vs fitted images of ``n_pairs`` (view, light) pairs (held-out ones marked), as PNG figures."""
+    from .geometry import mean_directions
+    from .store.cube import open_cube
+    from .store.fit import read_fit
+
+    cube = open_cube(cube_path)
+    mv0, ml0 = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
+    fs = read_fit(fit_path).attrs.get("summary") or {}
+    held = np.zeros((cube.n_views, cube.n_lights), bool)
+    held[list(fs.get("holdout_views") or []), :] = True
+    held[:, list(fs.get("holdout_lights") or [])] = True
+    pairs = choose_pairs(mv0, ml0, n_pairs, held)
+    meas, fitted, mask, mv, ml = _pair_images(cube, fit_path, pairs)
+    vids = cube.attrs.get("view_ids") or [str(i) for i in range(cube.n_views)]
+    lids = cube.attrs.get("light_ids") or [str(i) for i in range(cube.n_lights)]
+    pairs_info = []
+    for i, (v, l) in enumerate(pairs):
+        vdeg, ldeg = _deg(mv[v]), _deg(ml[l])
+        title = (f"view {vids[v]} (θ {vdeg[0]:.0f}°, φ {vdeg[1]:.0f}°), light {lids[l]} "
+                 f"(θ {ldeg[0]:.0f}°, φ {ldeg[1]:.0f}°)" + (", held out of the fit" if held[v, l] else ""))
+        png, rel = _pair_figure(meas[i], fitted[i], mask[i], title)
+        name = f"pairs/pair_{i:02d}_v{v}_l{l}.png"
+        (out / "pairs").mkdir(exist_ok=True)
+        (out / name).write_bytes(png)
+        pairs_info.append({"file": name, "view": vids[v], "light": lids[l], "view_deg": list(vdeg),
+                           "light_deg": list(ldeg), "rel_rmse": None if rel != rel else rel,
+                           "valid_fraction": float(np.mean(mask[i] == 0)), "held_out": bool(held[v, l])})
+        counter.step()
+    return pairs_info
+
+
+def render_stage(cube_path: Path, fit_path: Path, out: Path, rcfg, say) -> dict:
+    """Write the preview, the turntable frames and the measured-vs-fitted pairs into ``out`` (PNG).
+
+    Parameters
+    ----------
+    cube_path, fit_path : Path
+        The run's cube and fit.
+    out : Path
+        An existing folder the images and ``renders.json`` go to.
+    rcfg : RenderConfig
+        The run's ``[render]`` options.
+    say : callable
+        ``say("render", done, total)`` after each image.
+
+    Returns
+    -------
+    dict
+        What was written (relative names), as ``renders.json`` holds it.
+    """
+    from .viewer.gl import create_context
+    from .viewer.material import load_material
 
     size = (rcfg.size, rcfg.size)
     material = load_material(fit_path)
     info = {"model": material.model, "material": material.describe(), "size": list(size)}
     ctx = create_context()
-    total = 1 + rcfg.turntable_frames + rcfg.pairs
-    done = 0
+    counter = _Counter(1 + rcfg.turntable_frames + rcfg.pairs, say)
     try:
-        plane = mesh_by_name("plane", material.tile_size_m)
-        vt, vp = np.deg2rad(rcfg.preview_view_deg)
-        light = Light.distant(*np.deg2rad(rcfg.preview_light_deg))
-        camera = orbit_camera(plane.radius, view_theta=vt, view_phi=vp, size=size)
-        with MeshRenderer(ctx, material, plane, size) as r:
-            img = r.render(camera, [light])
-        exposure, white = tone_exposure([img])
-        _write_png(out / "preview.png", tone_map(img, exposure, white))
-        info["preview"] = {"file": "preview.png", "view_deg": list(rcfg.preview_view_deg),
-                           "light_deg": list(rcfg.preview_light_deg)}
-        done += 1
-        say("render", done, total)
-        frames = []
+        info["preview"] = _render_preview(ctx, material, out, rcfg, size)
+        counter.step()
         if rcfg.turntable_frames:
-            mesh = mesh_by_name(rcfg.turntable_mesh, material.tile_size_m)
-            vt, vp = np.deg2rad(rcfg.turntable_view_deg)
-            light = Light.distant(*np.deg2rad(rcfg.turntable_light_deg))
-            camera = orbit_camera(mesh.radius, view_theta=vt, view_phi=vp, size=size)
-            with MeshRenderer(ctx, material, mesh, size) as r:
-                for i in range(rcfg.turntable_frames):
-                    frames.append(r.render(camera, [light], model=turntable(2 * np.pi * i / rcfg.turntable_frames)))
-                    done += 1
-                    say("render", done, total)
-            exposure, white = tone_exposure(frames)  # one exposure for the whole turn
-            names = []
-            for i, f in enumerate(frames):
-                names.append(f"turntable/frame_{i:04d}.png")
-                _write_png(out / names[-1], tone_map(f, exposure, white))
-            info["turntable"] = {"files": names, "mesh": rcfg.turntable_mesh,
-                                 "view_deg": list(rcfg.turntable_view_deg),
-                                 "light_deg": list(rcfg.turntable_light_deg)}
+            info["turntable"] = _render_turntable(ctx, material, out, rcfg, size, counter)
     finally:
         ctx.release()
-    cube = open_cube(cube_path)
-    pairs_info = []
-    if rcfg.pairs:
-        from .geometry import mean_directions
-
-        mv0, ml0 = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
-        from .store.fit import read_fit
-
-        fs = read_fit(fit_path).attrs.get("summary") or {}
-        held = np.zeros((cube.n_views, cube.n_lights), bool)
-        held[list(fs.get("holdout_views") or []), :] = True
-        held[:, list(fs.get("holdout_lights") or [])] = True
-        pairs = choose_pairs(mv0, ml0, rcfg.pairs, held)
-        meas, fitted, mask, mv, ml = _pair_images(cube, fit_path, pairs)
-        vids = cube.attrs.get("view_ids") or [str(i) for i in range(cube.n_views)]
-        lids = cube.attrs.get("light_ids") or [str(i) for i in range(cube.n_lights)]
-        for i, (v, l) in enumerate(pairs):
-            vdeg, ldeg = _deg(mv[v]), _deg(ml[l])
-            title = (f"view {vids[v]} (θ {vdeg[0]:.0f}°, φ {vdeg[1]:.0f}°), light {lids[l]} "
-                     f"(θ {ldeg[0]:.0f}°, φ {ldeg[1]:.0f}°)" + (", held out of the fit" if held[v, l] else ""))
-            png, rel = _pair_figure(meas[i], fitted[i], mask[i], title)
-            name = f"pairs/pair_{i:02d}_v{v}_l{l}.png"
-            (out / "pairs").mkdir(exist_ok=True)
-            (out / name).write_bytes(png)
-            pairs_info.append({"file": name, "view": vids[v], "light": lids[l], "view_deg": list(vdeg),
-                               "light_deg": list(ldeg), "rel_rmse": None if rel != rel else rel,
-                               "valid_fraction": float(np.mean(mask[i] == 0)), "held_out": bool(held[v, l])})
-            done += 1
-            say("render", done, total)
-    info["pairs"] = pairs_info
+    info["pairs"] = _render_pairs(cube_path, fit_path, out, rcfg.pairs, counter) if rcfg.pairs else []
     (out / "renders.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
 

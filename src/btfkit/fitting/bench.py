@@ -172,6 +172,35 @@ def truncated_pca(mat, k, seed=0, power=2):
     return (q @ (u[:, :k] * s[:k])) @ vt[:k] + mean
 
 
+def _scipy_row(part, truth, dirs, n_sp: int, stripe: int, n_rows: int, seed: int, workers: int,
+               accurate=None) -> BenchRow:
+    """The scipy baseline on ``n_sp`` random texels of the stripe; with ``accurate`` (the accurate mode's
+    parameters on the stripe), that mode's error on the same texels."""
+    rng = np.random.default_rng(seed)
+    pr, pc = rng.integers(0, [stripe, n_rows], size=(n_sp, 2)).T
+    values = np.stack([np.asarray(part.data[:, :, r, c]) for r, c in zip(pr, pc)], axis=2)
+    sp, dt = _scipy_lm(values, dirs, workers)
+    ref = render_values(truth[pr, pc][:, None], dirs, dirs)
+    rel, psnr = _rel_psnr(_scores(render_values(sp, dirs, dirs), ref))
+    row = BenchRow("scipy lm", {"texels": n_sp}, n_sp, dt, n_sp / dt, rel, psnr)
+    if accurate is not None:
+        a = accurate[pr, pc][:, None]
+        row.rel_rmse_accurate = _rel_psnr(_scores(render_values(a, dirs, dirs), ref))[0]
+    return row
+
+
+def _pca_row(part, truth, dirs, stripe: int, n_rows: int, seed: int) -> BenchRow:
+    """The truncated-PCA baseline (10 floats per texel) on the stripe."""
+    t0 = time.perf_counter()
+    v = np.asarray(part.data[...], np.float64)
+    mat = np.moveaxis(v, (2, 3), (0, 1)).reshape(stripe * n_rows, -1)
+    approx = truncated_pca(mat, 10, seed)
+    dt = time.perf_counter() - t0
+    approx = np.moveaxis(approx.reshape(stripe, n_rows, *v.shape[:2], 3), (0, 1), (2, 3))
+    rel, psnr = _rel_psnr(_scores(approx, render_values(truth[:stripe], dirs, dirs)))
+    return BenchRow("pca", {"floats_per_texel": 10}, mat.shape[0], dt, mat.shape[0] / dt, rel, psnr)
+
+
 def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, seed: int = 0, runs=None,
               workdir=None, cache_dir=None, rows: int | None = None, step: int | None = None,
               progress=None) -> dict:
@@ -225,27 +254,10 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, s
             fitted[i] = res.params[:stripe]
         acc = next((i for i, (m, k) in enumerate(runs) if m == "accurate" and not k), None)
         say("scipy least_squares(method='lm') per texel")
-        rng = np.random.default_rng(seed)
-        n_sp = cfg["scipy_texels"]
-        pr, pc = rng.integers(0, [stripe, n_rows], size=(n_sp, 2)).T
-        values = np.stack([np.asarray(part.data[:, :, r, c]) for r, c in zip(pr, pc)], axis=2)
-        sp, dt = _scipy_lm(values, dirs, workers)
-        ref = render_values(truth[pr, pc][:, None], dirs, dirs)
-        rel, psnr = _rel_psnr(_scores(render_values(sp, dirs, dirs), ref))
-        row = BenchRow("scipy lm", {"texels": n_sp}, n_sp, dt, n_sp / dt, rel, psnr)
-        if acc is not None:
-            a = fitted[acc][pr, pc][:, None]
-            row.rel_rmse_accurate = _rel_psnr(_scores(render_values(a, dirs, dirs), ref))[0]
-        out.append(row)
+        out.append(_scipy_row(part, truth, dirs, cfg["scipy_texels"], stripe, n_rows, seed, workers,
+                              fitted[acc] if acc is not None else None))
         say("truncated PCA")
-        t0 = time.perf_counter()
-        v = np.asarray(part.data[...], np.float64)
-        mat = np.moveaxis(v, (2, 3), (0, 1)).reshape(stripe * n_rows, -1)
-        approx = truncated_pca(mat, 10, seed)
-        dt = time.perf_counter() - t0
-        approx = np.moveaxis(approx.reshape(stripe, n_rows, *v.shape[:2], 3), (0, 1), (2, 3))
-        rel, psnr = _rel_psnr(_scores(approx, render_values(truth[:stripe], dirs, dirs)))
-        out.append(BenchRow("pca", {"floats_per_texel": 10}, mat.shape[0], dt, mat.shape[0] / dt, rel, psnr))
+        out.append(_pca_row(part, truth, dirs, stripe, n_rows, seed))
     if acc is not None:
         for r in out:
             if r.method != "scipy lm":

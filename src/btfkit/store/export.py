@@ -106,36 +106,8 @@ def _selection(sel, n: int, what: str) -> list[int]:
     return idx
 
 
-def export_exr(
-    cube,
-    out_dir,
-    *,
-    views=None,
-    lights=None,
-    precision: str = "half",
-    memory_bytes: int = 512 << 20,
-    progress=None,
-) -> list[Path]:
-    """Write one EXR per selected (view, light) pair into ``out_dir``; return the paths.
-
-    ``cube`` is a :class:`BtfCube` or a path; ``views`` / ``lights`` are
-    index lists (default all).  Since a cube chunk holds every direction of
-    a texel tile, the cube is read in blocks of views holding at most
-    ``memory_bytes`` (each block reads the whole cube once).  Values that
-    half cannot hold (|x| > 65504) raise a DataError rather than turning
-    into inf; use ``precision="float"`` for them.
-    """
-    if precision not in _DTYPES:
-        raise DataError(f"precision must be 'half' or 'float', not {precision!r}")
-    if not isinstance(cube, BtfCube):
-        cube = open_cube(cube)
-    V, L, R, C, CH = cube.shape
-    vsel = _selection(views, V, "view")
-    lsel = _selection(lights, L, "light")
-    view_deg, light_deg = cube_nominal_directions(cube)
-    vvec = cube.view_dirs[:, R // 2, C // 2, :]
-    lvec = cube.light_dirs[:, R // 2, C // 2, :]
-    names = list(cube.attrs.get("channels") or ["R", "G", "B"][:CH])
+def _common_header(cube: BtfCube) -> dict:
+    """The header every exported file shares: compression, the value convention, mask bits, chromaticities."""
     working_space = str(cube.attrs.get("working_space", "sRGB"))
     common = {
         "compression": OpenEXR.ZIP_COMPRESSION,
@@ -149,6 +121,72 @@ def export_exr(
     chroma = _chromaticities(working_space)
     if chroma is not None:
         common["chromaticities"] = chroma
+    return common
+
+
+def _direction_header(v: int, l: int, view_deg, light_deg, vvec, lvec) -> dict:
+    """The direction pair of one file: indices, nominal angles in degrees and unit vectors."""
+    return {
+        "btfkit_view_index": int(v),
+        "btfkit_light_index": int(l),
+        "btfkit_view_theta_deg": float(view_deg[v, 0]),
+        "btfkit_view_phi_deg": float(view_deg[v, 1]),
+        "btfkit_light_theta_deg": float(light_deg[l, 0]),
+        "btfkit_light_phi_deg": float(light_deg[l, 1]),
+        "btfkit_view_dir": tuple(float(x) for x in vvec[v]),
+        "btfkit_light_dir": tuple(float(x) for x in lvec[l]),
+    }
+
+
+def export_exr(
+    cube,
+    out_dir,
+    *,
+    views=None,
+    lights=None,
+    precision: str = "half",
+    memory_bytes: int = 512 << 20,
+    progress=None,
+) -> list[Path]:
+    """Write one EXR per selected (view, light) pair into ``out_dir``.
+
+    Since a cube chunk holds every direction of a texel tile, the cube is
+    read in blocks of views holding at most ``memory_bytes`` (each block
+    reads the whole cube once).
+
+    Parameters
+    ----------
+    cube : BtfCube or path
+        The cube to export.
+    out_dir : path
+        The folder the files go to (made if missing).
+    views, lights : sequence of int, optional
+        Index lists (default: all).
+    precision : {"half", "float"}
+        The channels' type.  Values that half cannot hold (|x| > 65504)
+        raise a :class:`DataError` rather than turning into inf.
+    memory_bytes : int
+        The most a block of views may hold in memory.
+    progress : callable, optional
+        ``progress(done, total)`` after each file.
+
+    Returns
+    -------
+    list of Path
+        The files written, view-major.
+    """
+    if precision not in _DTYPES:
+        raise DataError(f"precision must be 'half' or 'float', not {precision!r}")
+    if not isinstance(cube, BtfCube):
+        cube = open_cube(cube)
+    V, L, R, C, CH = cube.shape
+    vsel = _selection(views, V, "view")
+    lsel = _selection(lights, L, "light")
+    view_deg, light_deg = cube_nominal_directions(cube)
+    vvec = cube.view_dirs[:, R // 2, C // 2, :]
+    lvec = cube.light_dirs[:, R // 2, C // 2, :]
+    names = list(cube.attrs.get("channels") or ["R", "G", "B"][:CH])
+    common = _common_header(cube)
     dtype = _DTYPES[precision]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -168,17 +206,7 @@ def export_exr(
                         f"{cube.path}: view {v}, light {l} has values beyond the half range (±{_HALF_MAX:g}); "
                         "export with precision 'float'"
                     )
-                header = dict(common)
-                header.update({
-                    "btfkit_view_index": int(v),
-                    "btfkit_light_index": int(l),
-                    "btfkit_view_theta_deg": float(view_deg[v, 0]),
-                    "btfkit_view_phi_deg": float(view_deg[v, 1]),
-                    "btfkit_light_theta_deg": float(light_deg[l, 0]),
-                    "btfkit_light_phi_deg": float(light_deg[l, 1]),
-                    "btfkit_view_dir": tuple(float(x) for x in vvec[v]),
-                    "btfkit_light_dir": tuple(float(x) for x in lvec[l]),
-                })
+                header = {**common, **_direction_header(v, l, view_deg, light_deg, vvec, lvec)}
                 channels = {n: np.ascontiguousarray(img[..., k], dtype=dtype) for k, n in enumerate(names)}
                 channels["mask"] = np.ascontiguousarray(masks[i, j], dtype=np.uint32)
                 path = out_dir / direction_file_name(l * V + v, light_deg[l], view_deg[v])
