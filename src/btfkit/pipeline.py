@@ -285,7 +285,7 @@ def _demo_process(out: Path, workers):
     log("processing raw frames into the BTF cube ...")
     ds = open_dataset(out / "session")
     cal = read_calibration(session_calibration_path(out / "session"))
-    gain, read_noise = noise_model_from_rig(ds.rig)
+    gain, read_noise = noise_model_from_rig(ds.rig, cal)
     with progress("process (camera, light)") as up:
         return build_cube(ds, cal, out / "cube.zarr", gain_e_per_dn=gain, on_warning=log,
                           read_noise_dn=read_noise, workers=workers, progress=up)

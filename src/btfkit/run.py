@@ -214,7 +214,7 @@ def _process(session: Path, calibration: Path, cube_path: Path, cfg: RunConfig, 
 
     ds = open_dataset(session)
     cal = read_calibration(calibration)
-    gain, read_noise = noise_model_from_rig(ds.rig)
+    gain, read_noise = noise_model_from_rig(ds.rig, cal)
     warnings = []
 
     def warn(msg):

@@ -187,7 +187,7 @@ def _cmd_process(a) -> int:
     cfg = load_toml(a.config, ProcessingConfig) if a.config else ProcessingConfig()  # a bad file: before any reading
     ds = open_dataset(a.session)
     cal = read_calibration(session_calibration_path(a.session, a.calibration))
-    gain, read_noise = noise_model_from_rig(ds.rig)
+    gain, read_noise = noise_model_from_rig(ds.rig, cal)
     _refuse_other_cube(a, ds, cal, cfg, gain, read_noise)
     with _progress.progress("process", None) as up:
         cube = build_cube(ds, cal, a.out, config=cfg, gain_e_per_dn=gain, read_noise_dn=read_noise, workers=a.workers,

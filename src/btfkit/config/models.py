@@ -144,6 +144,8 @@ class CalibrationCheckConfig(_Model):
     max_rotation_deg: PositiveFloat | None = None
     max_translation_mm: PositiveFloat | None = None
     min_corners: int = Field(default=8, ge=6)
+    max_light_drift_percent: PositiveFloat = Field(
+        default=2.0, description="a light's output (any channel) against the calibration's, on the white reference")
 
 
 class SensorSimConfig(_Model):
@@ -153,6 +155,8 @@ class SensorSimConfig(_Model):
     white_level: int = Field(default=16383, gt=0)
     gain_e_per_dn: PositiveFloat = 1.5
     read_noise_e: float = Field(default=3.0, ge=0)
+    dark_current_e_per_s: float = Field(default=5.0, ge=0, le=1.0e6,
+                                        description="thermal electrons per pixel per second (shot noise included)")
     sensitivity: tuple[float, float, float] = Field(
         default=(4.0e6, 4.0e6, 4.0e6),
         description="electrons per second per unit radiance, per channel",
@@ -189,6 +193,12 @@ class SimConfig(_Model):
     camera_wire: Literal["usb", "ptpip"] = Field(
         default="usb", description="how the simulated cameras are reached: simulated USB bus or PTP/IP on loopback")
     timing: SimTimingConfig = SimTimingConfig()
+    light_intensity_spread: float = Field(
+        default=0.0, ge=0, le=0.5,
+        description="relative standard deviation of each light's true intensity about the rig's nominal one (seeded)")
+    light_colour_spread: float = Field(
+        default=0.0, ge=0, le=0.2,
+        description="relative standard deviation of each light's channel ratios about the nominal colour (seeded)")
 
 
 SIM_TRUTH_CALIBRATION = "sim-truth"  # RigConfig.calibration: the simulator's exact calibration

@@ -51,7 +51,7 @@ import numpy as np
 from ..config import ProcessingConfig
 from ..errors import DataError
 from ..geometry import bonn81, vector_to_spherical
-from ..store.calibration import Calibration
+from ..store.calibration import Calibration, noise_model_of
 from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, ImageStaging,
                           create_cube)
 from ..store.dataset import Dataset, file_problem
@@ -67,9 +67,14 @@ from .resample import resample_block
 __all__ = ["PairJob", "PairResult", "process_pair", "build_cube", "cube_inputs", "noise_model_from_rig"]
 
 
-def noise_model_from_rig(rig: dict) -> tuple[float | None, float]:
-    """(gain e⁻/DN, read noise DN) of the sensor a dataset's rig states, for
-    the HDR weights; (None, 0) when the rig states none."""
+def noise_model_from_rig(rig: dict, calibration: Calibration | None = None) -> tuple[float | None, float]:
+    """(gain e⁻/DN, read noise DN) for the HDR weights: the calibration's
+    measured sensor noise (its ``noise`` section, ``btfkit calibrate noise``)
+    when it has one, else what the dataset's rig states; (None, 0) when
+    neither says."""
+    measured = noise_model_of(calibration) if calibration is not None else None
+    if measured is not None:
+        return measured
     sensor = (rig.get("sim") or {}).get("sensor") or {}
     gain = sensor.get("gain_e_per_dn")
     if not gain:

@@ -21,6 +21,22 @@ Version 2 adds, all optional (absent when not known, e.g. ground truth):
 
 Version 1 files are read as before (no statistics).
 
+Optional radiometric sections (any version; absent until measured):
+
+    noise:             sensor noise from photon transfer (``btfkit calibrate
+                       noise``): {source, n_flat_pairs, n_dark_pairs,
+                       channels: {R|G|B: {gain_dn_per_e, gain_sigma,
+                       read_noise_e, read_noise_sigma_e, dark_current_e_per_s,
+                       dark_current_sigma_e_per_s, linearity_error_percent,
+                       n_pairs_fit}}}
+    lights_radiometry: each light's measured intensity and colour on a white
+                       reference (``btfkit calibrate radiometry``): {source,
+                       reference_albedo (3), colourspace, lights: {id:
+                       {intensity (3), sigma (3), relative, relative_sigma,
+                       rgb (3), rgb_sigma (3), xy (2), nominal_intensity (3),
+                       n_cameras, n_texels}}}; lights[].intensity holds the
+                       measured intensity then, so processing divides by it.
+
 The intrinsics file (``format: btfkit-intrinsics``) that ``btfkit calibrate
 intrinsics`` writes and ``btfkit calibrate dome`` reads is described below.
 """
@@ -41,7 +57,7 @@ from .atomic import atomic_write_json
 __all__ = [
     "CALIBRATION_FORMAT", "CameraCalibration", "LightCalibration", "Calibration", "write_calibration", "read_calibration",
     "INTRINSICS_FORMAT", "CameraIntrinsics", "write_intrinsics", "read_intrinsics",
-    "SESSION_CALIBRATION", "session_calibration_path",
+    "SESSION_CALIBRATION", "session_calibration_path", "noise_model_of",
 ]
 
 SESSION_CALIBRATION = "calibration.json"  # the rig's calibration, copied into a dataset at capture start
@@ -77,6 +93,8 @@ class Calibration:
     grid: SampleGrid
     source: str = ""
     extra: dict = field(default_factory=dict)
+    noise: dict | None = None  # see the module docstring
+    lights_radiometry: dict | None = None
 
     def camera(self, camera_id: str) -> CameraCalibration:
         for c in self.cameras:
@@ -125,6 +143,8 @@ class Calibration:
                 for l in self.lights
             ],
             **({"extra": self.extra} if self.extra else {}),
+            **({"noise": self.noise} if self.noise else {}),
+            **({"lights_radiometry": self.lights_radiometry} if self.lights_radiometry else {}),
         }
 
 
@@ -302,7 +322,50 @@ def read_calibration(path) -> Calibration:
             _covariance(path, f"{w}.covariance", l["covariance"], 3) if "covariance" in l else None,
         ))
     extra = d.get("extra", {})
-    return Calibration(cams, lights, grid, _str(path, "source", d.get("source", "")), _obj(path, "extra", extra))
+    return Calibration(cams, lights, grid, _str(path, "source", d.get("source", "")), _obj(path, "extra", extra),
+                       noise=_noise_section(path, d["noise"]) if "noise" in d else None,
+                       lights_radiometry=_radiometry_section(path, d["lights_radiometry"], [l.id for l in lights])
+                       if "lights_radiometry" in d else None)
+
+
+_NOISE_CHANNELS = ("R", "G", "B")
+
+
+def _noise_section(path, value) -> dict:
+    """The ``noise`` section, checked: every channel with a gain > 0 and a read noise ≥ 0."""
+    n = _obj(path, "noise", value)
+    ch = _obj(path, "noise.channels", _key(path, "noise", n, "channels"))
+    for c in _NOISE_CHANNELS:
+        w = f"noise.channels.{c}"
+        rec = _obj(path, w, _key(path, "noise.channels", ch, c))
+        _positive(path, f"{w}.gain_dn_per_e", _array(path, f"{w}.gain_dn_per_e", [_key(path, w, rec, "gain_dn_per_e")], (1,)))
+        r = _array(path, f"{w}.read_noise_e", [_key(path, w, rec, "read_noise_e")], (1,))
+        if r[0] < 0:
+            raise _fail(path, f"{w}.read_noise_e", f"must be ≥ 0, got {r[0]:g}")
+    return n
+
+
+def _radiometry_section(path, value, light_ids) -> dict:
+    """The ``lights_radiometry`` section, checked: every light it names is a light of the file."""
+    r = _obj(path, "lights_radiometry", value)
+    for lid, rec in _obj(path, "lights_radiometry.lights", _key(path, "lights_radiometry", r, "lights")).items():
+        w = f"lights_radiometry.lights.{lid}"
+        if lid not in light_ids:
+            raise _fail(path, w, "no such light in lights[]")
+        rec = _obj(path, w, rec)
+        _positive(path, f"{w}.intensity", _array(path, f"{w}.intensity", _key(path, w, rec, "intensity"), (3,)))
+    return r
+
+
+def noise_model_of(cal: Calibration) -> tuple[float, float] | None:
+    """(gain e⁻/DN, read noise DN) of the calibration's measured sensor noise,
+    averaged over the channels, or None when it has no ``noise`` section."""
+    if not cal.noise:
+        return None
+    ch = [cal.noise["channels"][c] for c in _NOISE_CHANNELS]
+    k = np.mean([float(c["gain_dn_per_e"]) for c in ch])  # DN per electron
+    read_dn = np.mean([float(c["gain_dn_per_e"]) * float(c["read_noise_e"]) for c in ch])
+    return float(1.0 / k), float(read_dn)
 
 
 # -- intrinsics files -------------------------------------------------------

@@ -26,7 +26,7 @@ from .material import default_material
 from .optics import CameraFootprint, SimScene, camera_footprint, render_radiance
 from .sensor import SensorModel, expose
 
-__all__ = ["SimDome", "SimCamera", "SimLights", "camera_from_config"]
+__all__ = ["SimDome", "SimCamera", "SimLights", "camera_from_config", "true_light_intensities"]
 
 
 def camera_from_config(cfg) -> PinholeCamera:
@@ -37,6 +37,29 @@ def camera_from_config(cfg) -> PinholeCamera:
     K = np.array([[intr.focal_px, 0.0, cx], [0.0, intr.focal_px, cy], [0.0, 0.0, 1.0]])
     R, t = look_at(cfg.pose.position, cfg.pose.look_at, cfg.pose.up)
     return PinholeCamera(K, np.asarray(intr.dist, dtype=float), R, t, intr.width, intr.height, name=cfg.id)
+
+
+def true_light_intensities(lights, intensity_spread: float, colour_spread: float, seed: int) -> dict:
+    """{light id: RGB intensity (3,)} the simulated lights really emit.
+
+    Each light's nominal intensity times a brightness factor 1 + N(0,
+    ``intensity_spread``²) and per-channel colour factors 1 + N(0,
+    ``colour_spread``²) normalised to mean 1 (so the colour does not change
+    the brightness), each factor clipped at 0.2; drawn from a generator
+    seeded with (seed, light index), so that the same rig and seed give the
+    same lights.  Both spreads 0: the nominal intensities exactly.
+    """
+    out = {}
+    for i, l in enumerate(lights):
+        nominal = np.asarray(l.intensity, dtype=float)
+        if not (intensity_spread or colour_spread):
+            out[l.id] = nominal
+            continue
+        rng = np.random.default_rng([int(seed), 0x11647, i])
+        brightness = max(0.2, 1.0 + intensity_spread * rng.standard_normal())
+        tint = np.maximum(0.2, 1.0 + colour_spread * rng.standard_normal(3))
+        out[l.id] = nominal * brightness * tint / tint.mean()
+    return out
 
 
 class SimDome:
@@ -60,6 +83,8 @@ class SimDome:
         self.serials = {c.id: c.serial for c in rig.cameras}
         self.sensor_cfg = sim.sensor
         self.lights = {l.id: l for l in rig.lights}
+        self.light_intensity = true_light_intensities(rig.lights, sim.light_intensity_spread,
+                                                      sim.light_colour_spread, self.seed)
         self._footprints: dict[str, CameraFootprint] = {}
         self._radiance: dict[tuple[str, str], np.ndarray] = {}
         self._counts: dict[tuple, int] = {}
@@ -87,6 +112,7 @@ class SimDome:
             white_level=sc.white_level,
             gain_e_per_dn=sc.gain_e_per_dn,
             read_noise_e=sc.read_noise_e,
+            dark_current_e_per_s=sc.dark_current_e_per_s,
             sensitivity=np.asarray(sc.sensitivity, dtype=float),
         )
 
@@ -97,7 +123,8 @@ class SimDome:
     def true_calibration(self) -> Calibration:
         return Calibration(
             cameras=[CameraCalibration(cid, self.serials[cid], cam, self.radiometric(cid)) for cid, cam in self.cameras.items()],
-            lights=[LightCalibration(l.id, np.asarray(l.position, float), np.asarray(l.intensity, float)) for l in self.lights.values()],
+            lights=[LightCalibration(l.id, np.asarray(l.position, float), self.light_intensity[l.id].copy())
+                    for l in self.lights.values()],
             grid=self.grid,
             source="simulator ground truth",
         )
@@ -116,7 +143,7 @@ class SimDome:
         if key not in self._radiance:
             l = self.lights[light_id]
             self._radiance[key] = render_radiance(
-                self.scene, self.footprint(camera_id), np.asarray(l.position, float), np.asarray(l.intensity, float)
+                self.scene, self.footprint(camera_id), np.asarray(l.position, float), self.light_intensity[light_id]
             )
         return self._radiance[key]
 

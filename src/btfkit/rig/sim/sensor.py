@@ -4,9 +4,11 @@ Model (the linear photon-transfer model of EMVA Standard 1288, Release 4.0
 Linear, chapter 2: signal and noise model): a pixel behind a colour filter of channel c that sees
 radiance L for an exposure of t seconds collects on average
 
-    μ_e = L · s_c · t          electrons (s_c: ``sensitivity``, e⁻/s per unit radiance),
+    μ_e = (L · s_c + μ_I) · t   electrons (s_c: ``sensitivity``, e⁻/s per unit radiance;
+                                μ_I: ``dark_current_e_per_s``, thermal electrons per second),
 
-the collected count is Poisson distributed (shot noise), the readout adds
+the collected count is Poisson distributed (shot noise of the light and of
+the dark current alike, EMVA 1288 §2.2 and §3.1), the readout adds
 Gaussian noise of σ_r electrons, and the ADC gives
 
     DN = clip(round(black + e / K), 0, white),     K = ``gain_e_per_dn`` (e⁻/DN).
@@ -55,6 +57,7 @@ class SensorModel:
     white_level: int = 16383
     gain_e_per_dn: float = 1.5
     read_noise_e: float = 3.0
+    dark_current_e_per_s: float = 0.0
     sensitivity: tuple[float, float, float] = field(default=(4.0e6, 4.0e6, 4.0e6))
 
     def __post_init__(self):
@@ -65,6 +68,8 @@ class SensorModel:
             raise ValueError("need 0 ≤ black_level < white_level ≤ 65535")
         if self.gain_e_per_dn <= 0 or self.read_noise_e < 0:
             raise ValueError("gain_e_per_dn must be > 0 and read_noise_e ≥ 0")
+        if not (np.isfinite(self.dark_current_e_per_s) and self.dark_current_e_per_s >= 0):
+            raise ValueError("dark_current_e_per_s must be a finite number ≥ 0")
         s = np.asarray(self.sensitivity, dtype=np.float64)
         if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
             raise ValueError("sensitivity must be three positive numbers (R, G, B)")
@@ -116,7 +121,7 @@ def _mean_electrons(radiance, exposure_s: float, sensor: SensorModel) -> np.ndar
         raise ValueError("radiance must be non-negative")
     s = np.asarray(sensor.sensitivity)[sensor.channel_map()]
     with np.errstate(over="ignore", invalid="ignore"):
-        mu = m * s * exposure_s
+        mu = (m * s + sensor.dark_current_e_per_s) * exposure_s
     # Anything above twice the full scale saturates whatever the noise does
     # (σ there is ~0.5 % of the signal), so capping keeps +inf and huge
     # values out of the Poisson sampler without changing any output.
