@@ -206,32 +206,10 @@ def fit_intrinsics_model(detections: list[BoardDetection], image_size, model: st
     return K, dist, rvecs, tvecs, info, rss
 
 
-def calibrate_intrinsics(
-    detections: list[BoardDetection],
-    image_size=None,
-    *,
-    model: str = "auto",
-    min_views: int = 4,
-    max_projection_sigma_px: float = 2.0,
-    max_focal_rel_sigma: float = 0.05,
-    name: str = "camera",
-) -> IntrinsicsResult:
-    """Calibrate one camera from board detections (views that are not
-    ``ok`` are skipped).  ``model``: a key of :data:`DISTORTION_MODELS` or
-    "auto" (smallest BIC).  Raises FitError with a one-line reason when there
-    are too few usable views, or when the result is too uncertain to trust:
-    the focal length's relative 1-σ above ``max_focal_rel_sigma`` (views
-    all nearly parallel confound focal length with distance; Zhang 2000 §3.3:
-    parallel planes add no constraint), or the worst 1-σ projection
-    uncertainty over the image above ``max_projection_sigma_px``."""
-    views = [d for d in detections if d.ok and d.n >= MIN_CORNERS]
-    if len(views) < min_views:
-        raise FitError(f"{name}: {len(views)} usable board views (of {len(detections)}), need at least {min_views}")
-    size = tuple(image_size) if image_size is not None else views[0].image_size
+def _fit_models(views, size, names: list[str], name: str):
+    """Fit each distortion model of ``names`` that the corners over-determine: the fits and a table
+    (model, RMS px, BIC) that includes the models OpenCV failed on (BIC inf)."""
     m = 2 * sum(d.n for d in views)
-    names = list(DISTORTION_MODELS) if model == "auto" else [model]
-    if any(n not in DISTORTION_MODELS for n in names):
-        raise FitError(f"{name}: unknown distortion model {model!r} (choose from auto, {', '.join(DISTORTION_MODELS)})")
     fits, table = {}, []
     for n in names:
         free = DISTORTION_MODELS[n][0]
@@ -240,7 +218,7 @@ def calibrate_intrinsics(
             continue
         try:
             fit = fit_intrinsics_model(views, size, n)
-        except cv2.error as e:
+        except cv2.error:
             table.append((n, float("nan"), float("inf")))
             continue
         rss = fit[5]
@@ -249,32 +227,22 @@ def calibrate_intrinsics(
         table.append((n, float(np.sqrt(rss / (m / 2))), float(bic)))
     if not fits:
         raise FitError(f"{name}: calibration failed for every distortion model ({m // 2} corners in {len(views)} views)")
-    best = min(fits, key=lambda n: dict((t[0], t[2]) for t in table)[n])
-    K, dist, rvecs, tvecs, info, rss = fits[best]
-    free = DISTORTION_MODELS[best][0]
-    p = 4 + len(free) + 6 * len(views)
-    sigma2 = rss / (m - p)
-    try:
-        full = sigma2 * np.linalg.inv(info)
-    except np.linalg.LinAlgError:
-        raise FitError(f"{name}: intrinsics are not determined by these views (singular normal equations)") from None
-    nt = 4 + len(free)
-    cov = full[:nt, :nt]
+    return fits, table
+
+
+def _per_view_rms(views, rvecs, tvecs, K, dist) -> np.ndarray:
+    """Each view's reprojection RMS (px)."""
     per_view = []
     for d, r, t in zip(views, rvecs, tvecs):
         proj = cv2.projectPoints(d.object_points.reshape(-1, 1, 3), r, t, K, dist)[0].reshape(-1, 2)
         per_view.append(float(np.sqrt(np.mean(np.sum((proj - d.image_points) ** 2, axis=1)))))
-    res = IntrinsicsResult(
-        K=K, dist=dist, model=best, image_size=(int(size[0]), int(size[1])),
-        params=["fx", "fy", "cx", "cy"] + [_DIST_NAMES[i] for i in free],
-        covariance=cov, rms_px=float(np.sqrt(rss / (m / 2))), sigma_px=float(np.sqrt(sigma2 / 1.0)),
-        per_view_rms=np.array(per_view), n_points=m // 2, rvecs=rvecs, tvecs=tvecs, models=table,
-        full_covariance=full, working_distance=float(np.median([np.linalg.norm(t) for t in tvecs])),
-    )
-    s = res.projection_sigma(pixel_grid(*res.image_size))
-    res.projection_sigma_rms_px = float(np.sqrt(np.mean(s**2)))
-    res.projection_sigma_max_px = float(np.max(s))
-    rel_f = float(np.sqrt(cov[0, 0]) / K[0, 0])
+    return np.array(per_view)
+
+
+def _refuse_uncertain(res: IntrinsicsResult, name: str, max_focal_rel_sigma: float,
+                      max_projection_sigma_px: float) -> None:
+    """FitError when the focal length or the projection is too uncertain to trust."""
+    rel_f = float(np.sqrt(res.covariance[0, 0]) / res.K[0, 0])
     if not np.isfinite(rel_f) or rel_f > max_focal_rel_sigma:
         raise FitError(
             f"{name}: focal length undetermined (±{100 * rel_f:.2g} %, limit {100 * max_focal_rel_sigma:g} %): "
@@ -286,4 +254,77 @@ def calibrate_intrinsics(
             f"{res.projection_sigma_max_px:.3g} px (limit {max_projection_sigma_px:g}), focal length ±{100 * rel_f:.2g} %; "
             "take more views, tilted in different directions"
         )
+
+
+def calibrate_intrinsics(
+    detections: list[BoardDetection],
+    image_size=None,
+    *,
+    model: str = "auto",
+    min_views: int = 4,
+    max_projection_sigma_px: float = 2.0,
+    max_focal_rel_sigma: float = 0.05,
+    name: str = "camera",
+) -> IntrinsicsResult:
+    """Calibrate one camera from board detections (views that are not ``ok`` are skipped).
+
+    Parameters
+    ----------
+    detections : list of BoardDetection
+        The board seen in several poses.
+    image_size : (width, height), optional
+        Default: the first usable view's.
+    model : str
+        A key of :data:`DISTORTION_MODELS` or "auto" (smallest BIC).
+    min_views : int
+        The fewest usable views accepted.
+    max_projection_sigma_px : float
+        The largest worst-case 1-σ projection uncertainty over the image accepted.
+    max_focal_rel_sigma : float
+        The largest relative 1-σ of the focal length accepted (views all
+        nearly parallel confound focal length with distance; Zhang 2000
+        §3.3: parallel planes add no constraint).
+    name : str
+        The camera's name in error messages.
+
+    Returns
+    -------
+    IntrinsicsResult
+        The camera matrix, distortion, their covariance and the fit's statistics.
+
+    Raises
+    ------
+    FitError
+        With a one-line reason: too few usable views, or a result too uncertain to trust.
+    """
+    views = [d for d in detections if d.ok and d.n >= MIN_CORNERS]
+    if len(views) < min_views:
+        raise FitError(f"{name}: {len(views)} usable board views (of {len(detections)}), need at least {min_views}")
+    size = tuple(image_size) if image_size is not None else views[0].image_size
+    m = 2 * sum(d.n for d in views)
+    names = list(DISTORTION_MODELS) if model == "auto" else [model]
+    if any(n not in DISTORTION_MODELS for n in names):
+        raise FitError(f"{name}: unknown distortion model {model!r} (choose from auto, {', '.join(DISTORTION_MODELS)})")
+    fits, table = _fit_models(views, size, names, name)
+    best = min(fits, key=lambda n: dict((t[0], t[2]) for t in table)[n])
+    K, dist, rvecs, tvecs, info, rss = fits[best]
+    free = DISTORTION_MODELS[best][0]
+    p = 4 + len(free) + 6 * len(views)
+    sigma2 = rss / (m - p)
+    try:
+        full = sigma2 * np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        raise FitError(f"{name}: intrinsics are not determined by these views (singular normal equations)") from None
+    nt = 4 + len(free)
+    res = IntrinsicsResult(
+        K=K, dist=dist, model=best, image_size=(int(size[0]), int(size[1])),
+        params=["fx", "fy", "cx", "cy"] + [_DIST_NAMES[i] for i in free],
+        covariance=full[:nt, :nt], rms_px=float(np.sqrt(rss / (m / 2))), sigma_px=float(np.sqrt(sigma2 / 1.0)),
+        per_view_rms=_per_view_rms(views, rvecs, tvecs, K, dist), n_points=m // 2, rvecs=rvecs, tvecs=tvecs,
+        models=table, full_covariance=full, working_distance=float(np.median([np.linalg.norm(t) for t in tvecs])),
+    )
+    s = res.projection_sigma(pixel_grid(*res.image_size))
+    res.projection_sigma_rms_px = float(np.sqrt(np.mean(s**2)))
+    res.projection_sigma_max_px = float(np.max(s))
+    _refuse_uncertain(res, name, max_focal_rel_sigma, max_projection_sigma_px)
     return res
