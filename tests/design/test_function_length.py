@@ -1,9 +1,7 @@
 """Function length over ``src/btfkit``, measured on the syntax tree (``end_lineno − lineno + 1`` of
-every function and method, nested ones included, decorators not counted).
-
-The orchestration functions that once did several things in one body — and, in the modules of
-:data:`WHOLE`, every function of the module — stay under :data:`LIMIT` lines.  The longest functions of the whole package
-are printed (``pytest -s``) so the rest can be followed as they are split.
+every function and method, nested ones included, decorators not counted): every one stays under
+:data:`LIMIT` lines, with no exceptions.  A function that grows past it is split into named steps or
+a small class.  The longest functions are printed (``pytest -s``).
 """
 
 import ast
@@ -13,18 +11,6 @@ import btfkit
 
 SRC = Path(btfkit.__file__).parent
 LIMIT = 80
-
-#: module → the functions that were split into named steps or small classes (they must still exist)
-SPLIT = {
-    "calibration/extrinsics.py": ["calibrate_dome"],
-    "rig/session.py": ["run_session"],
-    "pipeline.py": ["run_demo", "evaluate_against_truth"],
-    "viewer/app.py": ["run_viewer"],
-    "processing/hdr.py": ["merge_brackets"],
-    "fitting/report.py": ["write_report", "parameter_maps_figure"],
-}
-#: modules in which every function is under the limit
-WHOLE = {"calibration/extrinsics.py", "rig/session.py", "pipeline.py", "viewer/app.py", "processing/hdr.py"}
 
 
 def function_lengths(path: Path) -> dict[str, int]:
@@ -46,14 +32,14 @@ def function_lengths(path: Path) -> dict[str, int]:
     return out
 
 
-def test_split_functions_and_their_modules_are_short():
-    too_long = []
-    for module, names in SPLIT.items():
-        lengths = function_lengths(SRC / module)
-        missing = [n for n in names if n not in lengths]
-        assert not missing, f"{module}: no function {', '.join(missing)}"
-        checked = lengths if module in WHOLE else {n: lengths[n] for n in names}
-        too_long += [f"{module}:{name} {n} lines" for name, n in checked.items() if n >= LIMIT]
+def all_lengths() -> dict[str, int]:
+    """``module:qualified name`` → lines, for every function of the package."""
+    return {f"{p.relative_to(SRC).as_posix()}:{name}": n
+            for p in sorted(SRC.rglob("*.py")) for name, n in function_lengths(p).items()}
+
+
+def test_every_function_is_short():
+    too_long = sorted(f"{where} {n} lines" for where, n in all_lengths().items() if n >= LIMIT)
     assert not too_long, f"functions of {LIMIT} lines or more: " + "; ".join(too_long)
 
 
@@ -65,8 +51,7 @@ def test_the_measure_counts_what_it_should(tmp_path):
 
 
 def test_print_the_longest_functions():
-    rows = sorted(((n, f"{p.relative_to(SRC).as_posix()}:{name}")
-                   for p in SRC.rglob("*.py") for name, n in function_lengths(p).items()), reverse=True)
+    rows = sorted(((n, where) for where, n in all_lengths().items()), reverse=True)
     assert rows and all(n > 0 for n, _ in rows)
     print(f"\nlongest functions in src/btfkit (limit {LIMIT}):")
     for n, where in rows[:15]:

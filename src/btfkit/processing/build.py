@@ -427,28 +427,35 @@ def build_cube(
     """
     opt = ProcessingOptions.from_config(config)
     cams, lts = _selection(dataset, calibration, opt, cameras, lights)
-    grid = calibration.grid
     jobs = _pair_jobs(dataset, calibration, opt, cams, lts, gain_e_per_dn, read_noise_dn)
-    V, L = len(cams), len(lts)
-    warn = on_warning or (lambda msg: warnings.warn(msg, stacklevel=3))
-    view_centres = [calibration.camera(c).camera.centre for c in cams]
-    light_positions = [calibration.light(l).position for l in lts]
     attrs = {
         "working_space": opt.working_space,
         "cos_included": True,
-        "pitch_m": grid.pitch,
+        "pitch_m": calibration.grid.pitch,
         "units_note": "BTF value sr^-1 from DN/s at ISO %g" % opt.reference_iso,
         "source": str(dataset.path),
         "session_id": dataset.session_id,
         "inputs": cube_inputs(dataset, calibration, opt, cameras=cameras, lights=lights,
                               gain_e_per_dn=gain_e_per_dn, read_noise_dn=read_noise_dn),
     }
-    resampling = opt.resample_to != "none"
-    if resampling and opt.resample_to != "bonn81":
+    if opt.resample_to not in ("none", "bonn81"):
         raise DataError(f"processing.resample_to: {opt.resample_to!r} is not 'none' or 'bonn81'")
+    warn = on_warning or (lambda msg: warnings.warn(msg, stacklevel=4))
+    return _stream(calibration, opt, cams, lts, jobs, attrs, out_path, workers or os.cpu_count() or 1, scheduler,
+                   progress, warn)
+
+
+def _stream(calibration: Calibration, opt: ProcessingOptions, cams, lts, jobs, attrs: dict, out_path, workers: int,
+            scheduler, progress, warn):
+    """Run the pair jobs into the cube's staging (or, when resampling, a measured staging that is resampled
+    block by block), write directions and attributes, commit; the opened cube."""
+    grid = calibration.grid
+    V, L = len(cams), len(lts)
+    view_centres = [calibration.camera(c).camera.centre for c in cams]
+    light_positions = [calibration.light(l).position for l in lts]
+    resampling = opt.resample_to != "none"
     targets = bonn81().vectors if resampling else None
     shape = (len(targets), len(targets), grid.rows, grid.cols, 3) if resampling else (V, L, grid.rows, grid.cols, 3)
-    workers = workers or os.cpu_count() or 1
     colour_sources = {}
     with create_cube(out_path, shape, tile=opt.tile, block_bytes=opt.memory_bytes) as writer:
         sink = ImageStaging(writer.scratch("measured"), (V, L, grid.rows, grid.cols, 3), opt.tile,
