@@ -329,9 +329,10 @@ def _pair_jobs(dataset: Dataset, calibration: Calibration, opt: ProcessingOption
             frames = dataset.frames_for(cid, lid)
             if not frames:
                 raise DataError(f"{dataset.path}: no frame for camera {cid}, light {lid}")
+            gain, read_noise = noise_model_of(calibration, cid) or (gain_e_per_dn, read_noise_dn)
             jobs.append(PairJob(
                 v, l, [str(dataset.frame_path(f)) for f in frames], [f.exposure_s for f in frames],
-                calibration, cid, lid, gain_e_per_dn, read_noise_dn, opt,
+                calibration, cid, lid, gain, read_noise, opt,
                 _paths(dataset, opt.dark_frames.get(cid, ())), _paths(dataset, opt.flat_fields.get(cid, ())),
                 tuple((f.size, f.sha256) for f in frames),
             ))

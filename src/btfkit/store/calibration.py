@@ -24,11 +24,11 @@ Version 1 files are read as before (no statistics).
 Optional radiometric sections (any version; absent until measured):
 
     noise:             sensor noise from photon transfer (``btfkit calibrate
-                       noise``): {source, n_flat_pairs, n_dark_pairs,
-                       channels: {R|G|B: {gain_dn_per_e, gain_sigma,
-                       read_noise_e, read_noise_sigma_e, dark_current_e_per_s,
-                       dark_current_sigma_e_per_s, linearity_error_percent,
-                       n_pairs_fit}}}
+                       noise``): {source, cameras: {id: {n_flat_pairs,
+                       n_dark_pairs, channels: {R|G|B: {gain_dn_per_e,
+                       gain_sigma, read_noise_e, read_noise_sigma_e,
+                       dark_current_e_per_s, dark_current_sigma_e_per_s,
+                       linearity_error_percent, n_pairs_fit}}}}}
     lights_radiometry: each light's measured intensity and colour on a white
                        reference (``btfkit calibrate radiometry``): {source,
                        reference_albedo (3), colourspace, lights: {id:
@@ -323,7 +323,7 @@ def read_calibration(path) -> Calibration:
         ))
     extra = d.get("extra", {})
     return Calibration(cams, lights, grid, _str(path, "source", d.get("source", "")), _obj(path, "extra", extra),
-                       noise=_noise_section(path, d["noise"]) if "noise" in d else None,
+                       noise=_noise_section(path, d["noise"], [c.id for c in cams]) if "noise" in d else None,
                        lights_radiometry=_radiometry_section(path, d["lights_radiometry"], [l.id for l in lights])
                        if "lights_radiometry" in d else None)
 
@@ -331,17 +331,22 @@ def read_calibration(path) -> Calibration:
 _NOISE_CHANNELS = ("R", "G", "B")
 
 
-def _noise_section(path, value) -> dict:
-    """The ``noise`` section, checked: every channel with a gain > 0 and a read noise ≥ 0."""
+def _noise_section(path, value, camera_ids) -> dict:
+    """The ``noise`` section, checked: cameras of the file, each channel with a gain > 0 and a read noise ≥ 0."""
     n = _obj(path, "noise", value)
-    ch = _obj(path, "noise.channels", _key(path, "noise", n, "channels"))
-    for c in _NOISE_CHANNELS:
-        w = f"noise.channels.{c}"
-        rec = _obj(path, w, _key(path, "noise.channels", ch, c))
-        _positive(path, f"{w}.gain_dn_per_e", _array(path, f"{w}.gain_dn_per_e", [_key(path, w, rec, "gain_dn_per_e")], (1,)))
-        r = _array(path, f"{w}.read_noise_e", [_key(path, w, rec, "read_noise_e")], (1,))
-        if r[0] < 0:
-            raise _fail(path, f"{w}.read_noise_e", f"must be ≥ 0, got {r[0]:g}")
+    for cid, cam in _obj(path, "noise.cameras", _key(path, "noise", n, "cameras")).items():
+        if cid not in camera_ids:
+            raise _fail(path, f"noise.cameras.{cid}", "no such camera in cameras[]")
+        w0 = f"noise.cameras.{cid}"
+        ch = _obj(path, f"{w0}.channels", _key(path, w0, _obj(path, w0, cam), "channels"))
+        for c in _NOISE_CHANNELS:
+            w = f"{w0}.channels.{c}"
+            rec = _obj(path, w, _key(path, f"{w0}.channels", ch, c))
+            _positive(path, f"{w}.gain_dn_per_e",
+                      _array(path, f"{w}.gain_dn_per_e", [_key(path, w, rec, "gain_dn_per_e")], (1,)))
+            r = _array(path, f"{w}.read_noise_e", [_key(path, w, rec, "read_noise_e")], (1,))
+            if r[0] < 0:
+                raise _fail(path, f"{w}.read_noise_e", f"must be ≥ 0, got {r[0]:g}")
     return n
 
 
@@ -357,100 +362,16 @@ def _radiometry_section(path, value, light_ids) -> dict:
     return r
 
 
-def noise_model_of(cal: Calibration) -> tuple[float, float] | None:
-    """(gain e⁻/DN, read noise DN) of the calibration's measured sensor noise,
-    averaged over the channels, or None when it has no ``noise`` section."""
-    if not cal.noise:
+def noise_model_of(cal: Calibration, camera_id: str | None = None) -> tuple[float, float] | None:
+    """(gain e⁻/DN, read noise DN) of the calibration's measured sensor noise:
+    camera ``camera_id``'s averaged over its channels, or with no camera the
+    average over every measured camera; None when there is none."""
+    cams = (cal.noise or {}).get("cameras", {})
+    picked = [cams[camera_id]] if camera_id is not None and camera_id in cams else (
+        list(cams.values()) if camera_id is None else [])
+    if not picked:
         return None
-    ch = [cal.noise["channels"][c] for c in _NOISE_CHANNELS]
+    ch = [cam["channels"][c] for cam in picked for c in _NOISE_CHANNELS]
     k = np.mean([float(c["gain_dn_per_e"]) for c in ch])  # DN per electron
     read_dn = np.mean([float(c["gain_dn_per_e"]) * float(c["read_noise_e"]) for c in ch])
     return float(1.0 / k), float(read_dn)
-
-
-# -- intrinsics files -------------------------------------------------------
-#
-# ``btfkit calibrate intrinsics`` writes one per set of cameras (JSON,
-# ``format: btfkit-intrinsics``, version 1); ``btfkit calibrate dome`` reads it:
-#
-#     cameras[]: id, width, height, K (3×3), dist (5), model (distortion model
-#                name), params ([names] of the free intrinsics), covariance
-#                (P×P of params), stats {rms_px, sigma_px, n_views, n_points,
-#                projection_sigma_rms_px, projection_sigma_max_px,
-#                working_distance_m}
-
-INTRINSICS_FORMAT = "btfkit-intrinsics"
-INTRINSICS_VERSION = 1
-
-
-@dataclass
-class CameraIntrinsics:
-    id: str
-    width: int
-    height: int
-    K: np.ndarray
-    dist: np.ndarray
-    model: str
-    params: list[str]
-    covariance: np.ndarray
-    stats: dict = field(default_factory=dict)
-
-
-def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
-    atomic_write_json(path, {
-        "format": INTRINSICS_FORMAT,
-        "version": INTRINSICS_VERSION,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "cameras": [
-            {"id": c.id, "width": int(c.width), "height": int(c.height), "K": np.asarray(c.K, float).tolist(),
-             "dist": np.asarray(c.dist, float).tolist(), "model": c.model, "params": list(c.params),
-             "covariance": np.asarray(c.covariance, float).tolist(), "stats": dict(c.stats)}
-            for c in cameras
-        ],
-    })
-
-
-def read_intrinsics(path) -> list[CameraIntrinsics]:
-    path = Path(path)
-    d = _read_json(path, "intrinsics", INTRINSICS_FORMAT)
-    if d.get("version") != INTRINSICS_VERSION:
-        raise DataError(f"{path}: version {d.get('version')!r} not supported")
-    out = []
-    for i, c in enumerate(_list(path, "cameras", _key(path, "(top level)", d, "cameras"))):
-        w = f"cameras[{i}]"
-        c = _obj(path, w, c)
-        names = [_str(path, f"{w}.params[{k}]", n) for k, n in enumerate(_list(path, f"{w}.params", _key(path, w, c, "params")))]
-        out.append(CameraIntrinsics(
-            _str(path, f"{w}.id", _key(path, w, c, "id")),
-            _int(path, f"{w}.width", _key(path, w, c, "width"), 1, MAX_IMAGE_SIDE),
-            _int(path, f"{w}.height", _key(path, w, c, "height"), 1, MAX_IMAGE_SIDE),
-            _camera_matrix(path, f"{w}.K", _key(path, w, c, "K")),
-            _array(path, f"{w}.dist", _key(path, w, c, "dist"), (5,)), _str(path, f"{w}.model", _key(path, w, c, "model")),
-            names, _covariance(path, f"{w}.covariance", _key(path, w, c, "covariance"), len(names)),
-            dict(_obj(path, f"{w}.stats", c.get("stats", {}))),
-        ))
-    return out
-
-
-# -- the calibration a session is processed with ------------------------------
-
-
-def session_calibration_path(session_dir, override=None) -> Path:
-    """The calibration file to process ``session_dir`` with.
-
-    ``override`` (the ``--calibration`` flag) wins when given; otherwise the
-    copy of the rig's current calibration the session took at capture start
-    (``SESSION/calibration.json``).  Either missing is a one-line
-    :class:`~btfkit.errors.ConfigError` saying how to provide one.
-    """
-    if override is not None:
-        path = Path(override)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such calibration file (given with --calibration)")
-        return path
-    path = Path(session_dir) / SESSION_CALIBRATION
-    if not path.is_file():
-        raise ConfigError(
-            f"{Path(session_dir)}: the session holds no {SESSION_CALIBRATION}: name the rig's current calibration "
-            f"in the rig file (calibration = \"FILE\") before capturing, or pass --calibration FILE")
-    return path
