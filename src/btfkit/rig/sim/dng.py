@@ -102,13 +102,16 @@ def dng_bytes(
     model: str = "SimCam",
     serial: str = "SIM0001",
     colour_matrix=None,
+    as_shot_neutral=None,
 ) -> bytes:
     """The DNG file (bytes) of the raw frame ``mosaic`` (sensor.height, sensor.width) uint16.
 
     ``colour_matrix`` is ColorMatrix1 (3×3, XYZ → camera under D65); the
     default is diag(s / max s) · M₇₀₉ with s the sensor's channel
     sensitivities and M₇₀₉ from :func:`rec709_xyz_to_rgb`, and AsShotNeutral
-    is s / max s.  The same inputs always give the same bytes.
+    is s / max s unless ``as_shot_neutral`` (3,) gives it (a camera whose
+    channels see a white light unequally).  The same inputs always give the
+    same bytes.
     """
     data = np.asarray(mosaic)
     if data.dtype != np.uint16:
@@ -121,10 +124,16 @@ def dng_bytes(
         raise ValueError(f"ISO must be in 1..65535, got {iso}")
     neutral = np.asarray(sensor.sensitivity) / max(sensor.sensitivity)
     if colour_matrix is None:
+        if as_shot_neutral is not None:
+            raise ValueError("as_shot_neutral needs the colour_matrix it belongs to")
         colour_matrix = np.diag(neutral) @ rec709_xyz_to_rgb()
     cm = np.asarray(colour_matrix, dtype=np.float64)
     if cm.shape != (3, 3) or not np.all(np.isfinite(cm)):
         raise ValueError("colour_matrix must be a finite 3×3 matrix")
+    if as_shot_neutral is not None:
+        neutral = np.asarray(as_shot_neutral, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(neutral)) and np.all(neutral > 0)):
+            raise ValueError("as_shot_neutral must be three positive numbers")
 
     def tags(exif_offset: int):
         return [
