@@ -66,6 +66,13 @@ class LinkStats:
     bytes_downloaded: int = 0
     download_s: float = 0.0
     events: list[str] = field(default_factory=list)
+    # CPU time of the capturing thread (time.thread_time) by phase: "trigger"
+    # (settings, InitiateCapture, waiting for its events), "transfer"
+    # (GetObject), "check" (the frame check), "delete" (DeleteObject)
+    cpu_s: dict[str, float] = field(default_factory=dict)
+
+    def add_cpu(self, phase: str, seconds: float) -> None:
+        self.cpu_s[phase] = self.cpu_s.get(phase, 0.0) + seconds
 
 
 class PTPCameraLink:
@@ -206,18 +213,26 @@ class PTPCameraLink:
         pending = None  # (handle, info, exposure, iso) of a frame taken but not yet downloaded
         while True:
             try:
+                stats = self.stats
                 if pending is None:
+                    c0 = time.thread_time()
                     self._settle(exposure_s, iso)
                     handle, info = self._camera.capture(timeout=self.capture_timeout_s)
                     pending = handle, info, exposure_from_ptp(self._exposure_units), int(self._iso)
+                    stats.add_cpu("trigger", time.thread_time() - c0)
                 handle, info, used_exposure_s, used_iso = pending
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 data = self._camera.download(handle, info, delete=False)
-                self.stats.download_s += time.perf_counter() - t0
-                self.stats.bytes_downloaded += len(data)
+                c1 = time.thread_time()
+                stats.download_s += time.perf_counter() - t0
+                stats.bytes_downloaded += len(data)
+                stats.add_cpu("transfer", c1 - c0)
                 check = self.check(data, source=self.name) if self.check is not None else None
+                c2 = time.thread_time()
+                stats.add_cpu("check", c2 - c1)
                 self._camera.delete_object(handle)  # only once the frame is known to be whole
-                self.stats.captures += 1
+                stats.add_cpu("delete", time.thread_time() - c2)
+                stats.captures += 1
                 return Shot(data, used_exposure_s, used_iso, check)
             except CorruptFrameError as exc:
                 if corrupt >= self.corrupt_retries:

@@ -119,6 +119,15 @@ class SessionReport:
     link_stats: dict = field(default_factory=dict)  # camera id → LinkStats, where the links keep them
     exposure: dict = field(default_factory=dict)  # (camera, light) → PairExposure, for the pairs this run took
     max_saturated_fraction: float = 0.0  # the plan's target
+    # CPU time of the capturing threads (time.thread_time) spent by the runner itself, by phase:
+    # "write" (frame file written, fsynced, renamed, journaled), "saturation" (measured on the
+    # sample region), "pair" (the pair journaled as done); the links keep their own (LinkStats.cpu_s)
+    cpu_s: dict = field(default_factory=dict)
+    _cpu_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def add_cpu(self, phase: str, seconds: float) -> None:
+        with self._cpu_lock:
+            self.cpu_s[phase] = self.cpu_s.get(phase, 0.0) + seconds
 
     @property
     def saturated(self) -> dict:
@@ -312,13 +321,17 @@ class _SessionRun:
             if taken and shot.exposure_s >= taken[-1]:
                 stop = STOP_SHORTEST if exp.mode == "auto" else stop
                 break  # the camera cannot go shorter: this frame adds nothing
+            c0 = time.thread_time()
             self.write_frame(cam, cid, lid, shot, len(taken))
+            self.report.add_cpu("write", time.thread_time() - c0)
             taken.append(shot.exposure_s)
             if exp.mode == "fixed":
                 if shot.exposure_s <= min(taken):
                     shortest = shot
                 continue
+            c0 = time.thread_time()
             frac = self.saturated_fraction(cid, shot)
+            self.report.add_cpu("saturation", time.thread_time() - c0)
             if frac <= exp.max_saturated_fraction:
                 stop = STOP_TARGET  # this light needs no shorter exposure on this camera
                 break
@@ -328,13 +341,17 @@ class _SessionRun:
             if exp.max_brackets is not None and len(taken) >= exp.max_brackets:
                 stop = STOP_CAP
                 break
+        c0 = time.thread_time()
         if exp.mode == "fixed":
             frac = self.saturated_fraction(cid, shortest)
+        c1 = time.thread_time()
         pe = PairExposure(len(taken), min(taken), frac, stop)
         self.report.exposure[(cid, lid)] = pe
         left = {"fraction": frac, "shortest_s": pe.shortest_s, "stop": stop} \
             if frac > exp.max_saturated_fraction else None
         ds.mark_pair_done(cid, lid, len(taken), saturated=left)
+        self.report.add_cpu("saturation", c1 - c0)
+        self.report.add_cpu("pair", time.thread_time() - c1)
         return len(taken)
 
     # -- one light ----------------------------------------------------------------------------------
@@ -453,7 +470,7 @@ def run_session(
     resume: bool = False,
     session_id: str | None = None,
     progress: Callable[[int, int, str], None] | None = None,
-    max_parallel: int = 128,
+    max_parallel: int | None = None,
     free_bytes: Callable[[Path], int] | None = None,
     on_end: Callable[[SessionReport], None] | None = None,
     write_sim_truth: Callable[[Path], None] | None = None,
@@ -464,7 +481,11 @@ def run_session(
     ``free_bytes(path)`` the free space on the dataset's disk (default
     :func:`shutil.disk_usage`); ``on_end(report)`` however the run ends,
     after the manifest is final (e.g. to write the session report);
-    ``write_sim_truth``: see :func:`install_calibration`.
+    ``write_sim_truth``: see :func:`install_calibration`;
+    ``max_parallel``: the most cameras capturing at once (None: all of
+    them).  Each camera has a thread while it captures; a camera left
+    waiting for a thread starts its frames late and keeps its bus idle
+    meanwhile, so a cap below the number of cameras lengthens every light.
     """
     t0 = time.perf_counter()
     cam_ids = _select([c.id for c in rig.cameras], plan.cameras, "cameras")
@@ -480,7 +501,8 @@ def run_session(
     todo = run.todo()
     ds.journal("session_resume" if resume else "session_start", pairs_todo=report.pairs_total - report.pairs_done,
                repaired=recovered)
-    pool = ThreadPoolExecutor(max_workers=max(1, min(len(cam_ids), max_parallel)), thread_name_prefix="camera")
+    workers = len(cam_ids) if max_parallel is None else min(len(cam_ids), max_parallel)
+    pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="camera")
     try:
         run.run_passes(todo, pool, progress)
     except _Stop:

@@ -11,6 +11,11 @@ The command and event connections share one port, or use two when
 One initiator at a time, as a camera: a new InitCommandRequest replaces the
 previous connection pair.  The ``drop`` fault (and :meth:`drop`) closes
 both connections and ends the session.
+
+With a :class:`~.timing.USBBus` (``link``), a data phase to the host takes
+its turn on that shared link first: the camera waits until the link has
+carried the object at its bandwidth, as cameras sharing one bus or one
+network uplink do, then sends it.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from ..ptp.errors import PTPConnectionError, PTPTimeoutError
 from ..ptp.ptpip import (DATA_CHUNK, PROTOCOL_VERSION, DataPhase, PacketStream, PacketType, decode_name, encode_name,
                          pack_packet, receive_data_out)
 from .ptp_responder import ConnectionDropped, PTPResponder
+from .timing import USBBus
 
 __all__ = ["PTPIPServer"]
 
@@ -56,8 +62,10 @@ class PTPIPServer:
     """Serve ``responder`` over PTP/IP on ``host:port`` (0: ephemeral)."""
 
     def __init__(self, responder: PTPResponder, host: str = "127.0.0.1", port: int = 0,
-                 event_port: int | None = None, *, name: str = "btfkit-sim", guid: bytes | None = None):
+                 event_port: int | None = None, *, name: str = "btfkit-sim", guid: bytes | None = None,
+                 link: USBBus | None = None):
         self.responder = responder
+        self.link = link
         self.host = host
         self.name = name
         self.guid = guid if guid is not None else uuid.UUID(int=0xB7F0 << 112 | 1).bytes
@@ -202,11 +210,15 @@ class PTPIPServer:
         link.cmd.send(pack_packet(PacketType.OPERATION_RESPONSE, response), deadline)
         return True
 
-    @staticmethod
-    def _send_data(stream: PacketStream, tid: int, data: bytes, declared: int | None, deadline: float) -> None:
+    def _send_data(self, stream: PacketStream, tid: int, data: bytes, declared: int | None, deadline: float) -> None:
         # Like ptpip.send_data_phase, but the announced total may differ from the
         # bytes sent: that is how the truncated-object fault reaches the wire.
         total = len(data) if declared is None else declared
+        if self.link is not None:
+            _, end = self.link.reserve(len(data))
+            wait = end - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
         stream.send(pack_packet(PacketType.START_DATA, struct.pack("<IQ", tid, total)), deadline)
         view = memoryview(data)
         while len(view) > DATA_CHUNK:
