@@ -31,7 +31,7 @@ def test_bad_rig_config(tmp_path):
     _one_line_error(p, str(rig), "sample.cols")
     plan = tmp_path / "plan.toml"
     plan.write_text('sample_id = "x"\n')
-    p = run("--quiet", "capture", str(plan), "--rig", str(rig), "--out", str(tmp_path / "s"))
+    p = run("--quiet", "capture", "start", str(plan), "--rig", str(rig), "--out", str(tmp_path / "s"))
     _one_line_error(p, str(rig))
     assert not (tmp_path / "s").exists()
 

@@ -189,7 +189,7 @@ def reference(tmp_path_factory):
     (work / "plan.toml").write_text(dump_toml(SessionPlan(sample_id="c", exposure=ExposureConfig(
         mode="fixed", brackets_s=[1 / 60]))))
     tally = Tally()
-    ok, err = _run(tally, "capture", ["capture", str(work / "plan.toml"), "--out", str(work / "S"),
+    ok, err = _run(tally, "capture", ["capture", "start", str(work / "plan.toml"), "--out", str(work / "S"),
                                       "--rig", str(work / "rig.toml")], "ref")
     assert ok, err
     times = {}

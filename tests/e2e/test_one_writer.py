@@ -48,7 +48,7 @@ def test_two_capture_resumes_at_once_the_second_is_refused_and_nothing_is_taken_
     (tmp_path / "plan.toml").write_text(dump_toml(SessionPlan(sample_id="w", exposure=ExposureConfig(
         mode="fixed", brackets_s=[1 / 60]))))
     out = tmp_path / "S"
-    first = _btfkit("capture", str(tmp_path / "plan.toml"), "--out", str(out), "--rig", str(tmp_path / "rig.toml"))
+    first = _btfkit("capture", "start", str(tmp_path / "plan.toml"), "--out", str(out), "--rig", str(tmp_path / "rig.toml"))
     journal = out / "journal.jsonl"
     _wait(lambda: journal.exists() and journal.read_bytes().count(b'"pair_done"') >= 3, first)
     os.kill(first.pid, signal.SIGKILL)  # an interrupted session, as a power cut leaves it

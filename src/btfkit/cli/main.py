@@ -75,16 +75,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
 
     c = sub.add_parser("capture", help="run a session plan now, or resume an unfinished session",
-                       description="btfkit capture PLAN --out SESSION [--rig RIG]  |  btfkit capture resume SESSION")
-    c.add_argument("plan", metavar="PLAN|resume", help="session plan TOML, or the word 'resume'")
-    c.add_argument("session", nargs="?", default=None, help="with 'resume': the unfinished dataset folder")
-    c.add_argument("--out", default=None, help="new dataset folder (default: the plan's output)")
-    c.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
-    c.add_argument("--sim-faults", type=float, default=None, metavar="RATE",
-                   help="rehearsal: inject random faults into the simulated devices, RATE per operation (e.g. 0.05)")
-    c.add_argument("--sim-fault-seed", type=int, default=0, help="seed of the injected faults")
-    c.add_argument("--sim-fault-log", default=None, help="append each injected fault to this file")
-    add_json(c, "the session's summary")
+                       description="btfkit capture start PLAN --out SESSION [--rig RIG]  |  "
+                                   "btfkit capture resume SESSION")
+    cs = c.add_subparsers(dest="capture_command", required=True, metavar="ACTION")
+    st = cs.add_parser("start", help="run a session plan (TOML) now",
+                       description="btfkit capture start PLAN --out SESSION [--rig RIG]")
+    st.add_argument("plan", help="session plan TOML")
+    st.add_argument("--out", default=None, help="new dataset folder (default: the plan's output)")
+    st.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    rs = cs.add_parser("resume", help="continue an unfinished session: nothing lost, nothing duplicated",
+                       description="btfkit capture resume SESSION (the rig and plan are the ones the session recorded)")
+    rs.add_argument("session", help="the unfinished dataset folder")
+    for cp in (st, rs):
+        cp.add_argument("--sim-faults", type=float, default=None, metavar="RATE",
+                        help="rehearsal: inject random faults into the simulated devices, RATE per operation "
+                             "(e.g. 0.05)")
+        cp.add_argument("--sim-fault-seed", type=int, default=0, help="seed of the injected faults")
+        cp.add_argument("--sim-fault-log", default=None, help="append each injected fault to this file")
+        add_json(cp, "the session's summary")
 
     pr = sub.add_parser("process", help="build a BTF cube from a capture dataset")
     pr.add_argument("session", help="dataset folder")
@@ -151,13 +159,9 @@ def _cmd_capture(a) -> int:
         if not 0 <= a.sim_faults <= 0.5:
             raise ConfigError(f"--sim-faults {a.sim_faults:g}: a rate per operation in 0 … 0.5")
         faults = dict(rate=a.sim_faults, seed=a.sim_fault_seed, log_path=a.sim_fault_log)
-    if a.plan == "resume":
-        if not a.session or a.out or a.rig:
-            raise ConfigError("capture resume: give the session folder only: btfkit capture resume SESSION")
+    if a.capture_command == "resume":
         report = capture_session(None, None, a.session, resume=True, sim_faults=faults)
     else:
-        if a.session:
-            raise ConfigError(f"capture: unexpected argument {a.session!r} (did you mean --out?)")
         plan = load_toml(a.plan, SessionPlan)
         out = a.out or plan.output
         if not out:
@@ -288,10 +292,36 @@ _COMMANDS = {
 }
 
 
+#: options that may come before the command; the ones that take a value
+_TOP_OPTIONS = {"-q", "--quiet", "-v", "--verbose"}
+_TOP_VALUED = {"--log-level"}
+
+
+def old_capture_spelling(argv: list[str]) -> tuple[list[str], bool]:
+    """``btfkit capture PLAN …`` (the spelling before ``capture start``) as
+    ``btfkit capture start PLAN …``; whether it was rewritten.
+
+    >>> old_capture_spelling(["-q", "capture", "plan.toml", "--out", "s"])
+    (['-q', 'capture', 'start', 'plan.toml', '--out', 's'], True)
+    >>> old_capture_spelling(["capture", "resume", "s"])
+    (['capture', 'resume', 's'], False)
+    """
+    i = 0
+    while i < len(argv) and (argv[i] in _TOP_OPTIONS or argv[i].startswith("-v") and set(argv[i][1:]) == {"v"}
+                             or argv[i] in _TOP_VALUED or argv[i].split("=")[0] in _TOP_VALUED):
+        i += 2 if argv[i] in _TOP_VALUED else 1
+    if i + 1 < len(argv) and argv[i] == "capture" and argv[i + 1] not in ("start", "resume", "-h", "--help"):
+        return argv[:i + 1] + ["start"] + argv[i + 1:], True
+    return list(argv), False
+
+
 def main(argv=None) -> int:
+    argv, old_spelling = old_capture_spelling(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     _progress.set_quiet(args.quiet)
     configure_logging(args.quiet, args.verbose, args.log_level)
+    if old_spelling:
+        _progress.log("btfkit: note: 'btfkit capture PLAN' is deprecated; it is 'btfkit capture start PLAN' now")
     try:
         run = getattr(args, "run", None) or _COMMANDS[args.command]
         return run(args)

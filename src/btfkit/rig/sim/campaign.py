@@ -121,7 +121,7 @@ def run_campaign(workdir, *, runs: int = 3, kills: int = 2, rate: float = 0.05, 
         row = CampaignRun(r)
         for attempt in range(kills + 6):
             fresh = not (out / "manifest.json").exists()
-            args = (["capture", str(plan_path), "--out", str(out), "--rig", str(rig_path)] if fresh
+            args = (["capture", "start", str(plan_path), "--out", str(out), "--rig", str(rig_path)] if fresh
                     else ["capture", "resume", str(out)])
             args += ["--sim-faults", str(rate), "--sim-fault-seed", str(seed * 10007 + r * 101 + attempt),
                      "--sim-fault-log", str(log)]
