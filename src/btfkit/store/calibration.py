@@ -36,6 +36,13 @@ Optional radiometric sections (any version; absent until measured):
                        rgb (3), rgb_sigma (3), xy (2), nominal_intensity (3),
                        n_cameras, n_texels}}}; lights[].intensity holds the
                        measured intensity then, so processing divides by it.
+    colour:            each camera's colour transform from a colour chart
+                       (``btfkit calibrate colour``): {cameras: {id:
+                       {working_space, reference, method, settings, label,
+                       white_balance (3), ccm (3×k), chart_scale, light,
+                       delta_e_2000 {mean, median, max, fit, per_patch_…},
+                       methods [every candidate's scores]}}}; processing
+                       applies it with ``colour_matrix = "calibration"``.
 
 The intrinsics file (``format: btfkit-intrinsics``) that ``btfkit calibrate
 intrinsics`` writes and ``btfkit calibrate dome`` reads is described below.
@@ -95,6 +102,7 @@ class Calibration:
     extra: dict = field(default_factory=dict)
     noise: dict | None = None  # see the module docstring
     lights_radiometry: dict | None = None
+    colour: dict | None = None
 
     def camera(self, camera_id: str) -> CameraCalibration:
         for c in self.cameras:
@@ -145,6 +153,7 @@ class Calibration:
             **({"extra": self.extra} if self.extra else {}),
             **({"noise": self.noise} if self.noise else {}),
             **({"lights_radiometry": self.lights_radiometry} if self.lights_radiometry else {}),
+            **({"colour": self.colour} if self.colour else {}),
         }
 
 
@@ -325,7 +334,8 @@ def read_calibration(path) -> Calibration:
     return Calibration(cams, lights, grid, _str(path, "source", d.get("source", "")), _obj(path, "extra", extra),
                        noise=_noise_section(path, d["noise"], [c.id for c in cams]) if "noise" in d else None,
                        lights_radiometry=_radiometry_section(path, d["lights_radiometry"], [l.id for l in lights])
-                       if "lights_radiometry" in d else None)
+                       if "lights_radiometry" in d else None,
+                       colour=_colour_section(path, d["colour"], [c.id for c in cams]) if "colour" in d else None)
 
 
 _NOISE_CHANNELS = ("R", "G", "B")
@@ -360,6 +370,26 @@ def _radiometry_section(path, value, light_ids) -> dict:
         rec = _obj(path, w, rec)
         _positive(path, f"{w}.intensity", _array(path, f"{w}.intensity", _key(path, w, rec, "intensity"), (3,)))
     return r
+
+
+def _colour_section(path, value, camera_ids) -> dict:
+    """The ``colour`` section, checked: cameras of the file, each with a
+    working space and method named, white_balance (3) > 0 and a finite ccm (3×k)."""
+    c = _obj(path, "colour", value)
+    for cid, rec in _obj(path, "colour.cameras", _key(path, "colour", c, "cameras")).items():
+        w = f"colour.cameras.{cid}"
+        if cid not in camera_ids:
+            raise _fail(path, w, "no such camera in cameras[]")
+        rec = _obj(path, w, rec)
+        _str(path, f"{w}.working_space", _key(path, w, rec, "working_space"))
+        _str(path, f"{w}.method", _key(path, w, rec, "method"))
+        _obj(path, f"{w}.settings", rec.get("settings", {}))
+        _positive(path, f"{w}.white_balance",
+                  _array(path, f"{w}.white_balance", _key(path, w, rec, "white_balance"), (3,)))
+        ccm = _key(path, w, rec, "ccm")
+        k = len(ccm[0]) if isinstance(ccm, list) and ccm and isinstance(ccm[0], list) else 3
+        _array(path, f"{w}.ccm", ccm, (3, k))
+    return c
 
 
 def noise_model_of(cal: Calibration, camera_id: str | None = None) -> tuple[float, float] | None:
