@@ -14,6 +14,7 @@ Image folders:
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -145,4 +146,5 @@ def refine_lights(
     unknown = sorted(set(highlights) - {l.id for l in cal.lights})
     if unknown:
         raise DataError(f"light {unknown[0]!r}: not in the calibration")
-    return Calibration(cal.cameras, lights, cal.grid, cal.source, cal.extra), results
+    # every other section (noise, radiometry, colour) is kept as it was
+    return dataclasses.replace(cal, lights=lights), results
