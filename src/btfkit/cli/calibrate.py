@@ -68,8 +68,18 @@ def register(sub) -> None:
     k.add_argument("--sim", action="store_true", help="render the board on the simulated dome instead")
     k.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     k.add_argument("--report", default=None, help="folder for the HTML report")
+    k.add_argument("--radiometry", action="store_true",
+                   help="also check each light's output on the white reference against the reference's intensities")
+    k.add_argument("--white-frames", default=None, help="with --radiometry: FOLDER/<light>/<camera>.<ext> and "
+                                                        "FOLDER/off/<camera>.<ext> (default with --sim: rendered)")
+    k.add_argument("--sim-drift", type=_drift, nargs="*", default=None, metavar="LIGHT=FACTOR",
+                   help="with --sim --radiometry: scale these simulated lights' output")
     add_json(k, "the verdict and every camera's figures")
     k.set_defaults(run=_cmd_check)
+
+    from .radiometric import register as register_radiometric
+
+    register_radiometric(cs)
 
 
 def _log(msg: str) -> None:
@@ -94,6 +104,19 @@ def _vec3(text: str):
     if len(v) != 3:
         raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres, got {text!r}")
     return v
+
+
+def _drift(text: str):
+    import argparse
+
+    lid, _, factor = text.partition("=")
+    try:
+        f = float(factor)
+    except ValueError:
+        f = float("nan")
+    if not lid or not f > 0:
+        raise argparse.ArgumentTypeError(f"expected LIGHT=FACTOR with a factor > 0, got {text!r}")
+    return lid, f
 
 
 def _rig(path):
@@ -342,6 +365,13 @@ def _cmd_check(a) -> int:
             res = check_rig(rig, a.reference, out_dir=a.report, links=links)
     text = res.lines() + ([f"report {a.report}/index.html"] if a.report else [])
     cams = [{k: v for k, v in vars(c).items() if k != "texel_displacement"} for c in res.cameras]
-    emit(a, {"passed": res.passed, "cameras": cams, "report": f"{a.report}/index.html" if a.report else None},
-         "\n".join(text))
-    return 0 if res.passed else 1
+    passed, lights = res.passed, None
+    if a.radiometry:
+        from .radiometric import radiometric_check
+
+        lights_passed, lines, lights = radiometric_check(a, rig, read_calibration(a.reference))
+        text += lines
+        passed = passed and lights_passed
+    emit(a, {"passed": passed, "cameras": cams, "lights": lights,
+             "report": f"{a.report}/index.html" if a.report else None}, "\n".join(text))
+    return 0 if passed else 1

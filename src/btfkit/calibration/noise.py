@@ -1,0 +1,191 @@
+"""Sensor noise from photon transfer (EMVA Standard 1288, Release 4.0 Linear).
+
+Input: pairs of flat-field frames at several exposure times and pairs of
+dark frames (lens capped), each frame as the half-size linear RGB of
+:mod:`btfkit.processing.raw` (DN above black; a channel value is the mean
+of ``photosites[c]`` photosites: 1 for R and B, 2 for the averaged greens
+of a Bayer block).  Per channel and pair (EMVA 1288 §4.1 and §6.3):
+
+    μ = mean((A + B)/2),   σ² = n · var(A − B)/2         (n photosites averaged)
+
+over the pixels not saturated in either frame: the difference of two frames
+removes every fixed pattern, so the flat need not be uniform.  Then
+
+* **gain** K (DN per electron, §6.3): the slope of the photon transfer
+  σ²_flat − σ²_dark = K · (μ_flat − μ_dark), a least-squares line through
+  the origin over the pairs below 70 % of the saturation signal, its 1σ from
+  the residuals;
+* **read noise** σ_r (electrons, §6.4): the dark variance as a line over
+  the exposure time, σ²_dark(t) = K²·(σ_r² + μ_I·t) + 1/12 (quantisation),
+  so σ_r = √(σ²_dark(0) − 1/12)/K from its intercept;
+* **dark current** μ_I (electrons per second, §8.1): the slope of the mean
+  dark signal over the exposure time, divided by K;
+* **linearity error** (§6.5): the flat signal μ_flat − μ_dark against the
+  exposure time over the pairs between 5 % and 95 % of saturation, a
+  least-squares line, and LE = (max δ − min δ)/2 of the relative deviations
+  δ = (μ − fit)/fit, in percent.
+
+The dark mean and variance at a flat pair's exposure come from these lines,
+so dark pairs are needed at two exposure times at least (EMVA takes one at
+every flat exposure; so does ``btfkit calibrate noise --sim``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from ..errors import DataError
+from ..store.calibration import Calibration
+
+__all__ = ["PairStatistics", "ChannelNoise", "NoiseCalibration", "pair_statistics", "photon_transfer",
+           "BAYER_PHOTOSITES", "CHANNELS", "calibration_with_noise"]
+
+CHANNELS = ("R", "G", "B")
+#: Photosites averaged into each channel of a 2×2 binned Bayer block.
+BAYER_PHOTOSITES = (1, 2, 1)
+_QUANTISATION_DN2 = 1.0 / 12.0  # a uniform rounding error of ±½ DN
+_PTC_MAX = 0.70  # EMVA: the gain from the signals up to 70 % of saturation
+_LINEARITY_RANGE = (0.05, 0.95)
+
+
+@dataclass
+class PairStatistics:
+    """Mean (3,) and temporal variance (3,) per photosite of one pair, DN and DN²."""
+
+    exposure_s: float
+    mean: np.ndarray
+    variance: np.ndarray
+    n_pixels: int
+    saturated_fraction: float
+    names: tuple[str, str] = ("", "")
+
+
+@dataclass
+class ChannelNoise:
+    gain_dn_per_e: float
+    gain_sigma: float
+    read_noise_e: float
+    read_noise_sigma_e: float
+    dark_current_e_per_s: float
+    dark_current_sigma_e_per_s: float
+    linearity_error_percent: float
+    n_pairs_fit: int
+
+    @property
+    def gain_e_per_dn(self) -> float:
+        return 1.0 / self.gain_dn_per_e
+
+    @property
+    def read_noise_dn(self) -> float:
+        return self.read_noise_e * self.gain_dn_per_e
+
+
+@dataclass
+class NoiseCalibration:
+    channels: dict[str, ChannelNoise]
+    n_flat_pairs: int
+    n_dark_pairs: int
+    saturation_dn: np.ndarray
+    flats: list[PairStatistics] = field(default_factory=list)
+    darks: list[PairStatistics] = field(default_factory=list)
+
+    def record(self) -> dict:
+        """One camera's entry of the calibration file's ``noise`` section (:mod:`btfkit.store.calibration`)."""
+        return {"n_flat_pairs": self.n_flat_pairs, "n_dark_pairs": self.n_dark_pairs,
+                "channels": {c: {k: (float(v) if isinstance(v, float) else v) for k, v in asdict(r).items()}
+                             for c, r in self.channels.items()}}
+
+
+def calibration_with_noise(cal: Calibration, results: dict[str, NoiseCalibration], *, source: str) -> Calibration:
+    """``cal`` with the ``noise`` section holding ``results`` {camera: …}
+    (cameras measured before and not now are kept)."""
+    import copy
+
+    for cid in results:
+        cal.camera(cid)  # a camera the calibration does not know: DataError
+    new = copy.deepcopy(cal)
+    cams = dict((cal.noise or {}).get("cameras", {}))
+    cams.update({cid: r.record() for cid, r in results.items()})
+    new.noise = {"source": source, "cameras": cams}
+    return new
+
+
+def pair_statistics(a, b, exposure_s: float, *, saturated=None, photosites=BAYER_PHOTOSITES,
+                    names=("", "")) -> PairStatistics:
+    """Mean and temporal variance per photosite (module docstring) of the
+    frames ``a`` and ``b`` (H, W, 3) of one exposure; ``saturated`` (H, W)
+    bool marks pixels saturated in either frame (left out)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[2] != 3:
+        raise DataError(f"{names[0]}, {names[1]}: frames of one pair must both be (H, W, 3), got {a.shape} and {b.shape}")
+    ok = np.ones(a.shape[:2], bool) if saturated is None else ~np.asarray(saturated, bool)
+    n = int(ok.sum())
+    if n < 100:
+        raise DataError(f"{names[0]}, {names[1]}: fewer than 100 unsaturated pixels in the pair")
+    mean = 0.5 * (a[ok] + b[ok]).mean(axis=0)
+    variance = np.asarray(photosites, float) * 0.5 * (a[ok] - b[ok]).var(axis=0, ddof=1)
+    return PairStatistics(float(exposure_s), mean, variance, n, 1.0 - n / ok.size, tuple(names))
+
+
+def _origin_slope(x, y) -> tuple[float, float]:
+    """Least-squares slope of y = k·x and its 1σ from the residuals."""
+    sxx = float(np.dot(x, x))
+    k = float(np.dot(x, y)) / sxx
+    dof = len(x) - 1
+    s2 = float(np.sum((y - k * x) ** 2)) / dof if dof > 0 else float("nan")
+    return k, float(np.sqrt(s2 / sxx))
+
+
+def _line(x, y, what: str):
+    if len(set(np.round(x, 12))) < 2:
+        raise DataError(f"{what}: need pairs at two exposure times at least")
+    return stats.linregress(x, y)
+
+
+def _channel(c, flats, darks, saturation_dn) -> ChannelNoise:
+    td = np.array([d.exposure_s for d in darks])
+    dark_mean = _line(td, np.array([d.mean[c] for d in darks]), "dark pairs")
+    dark_var = _line(td, np.array([d.variance[c] for d in darks]), "dark pairs")
+    tf = np.array([f.exposure_s for f in flats])
+    mu = np.array([f.mean[c] for f in flats]) - (dark_mean.intercept + dark_mean.slope * tf)
+    var = np.array([f.variance[c] for f in flats]) - (dark_var.intercept + dark_var.slope * tf)
+    clean = np.array([f.saturated_fraction == 0 for f in flats])
+    fit = clean & (mu > 0) & (mu <= _PTC_MAX * saturation_dn)
+    if fit.sum() < 2:
+        raise DataError(f"channel {CHANNELS[c]}: {int(fit.sum())} flat pair(s) unsaturated and below "
+                        f"{100 * _PTC_MAX:.0f} % of saturation; the gain needs two at least")
+    k, k_sigma = _origin_slope(mu[fit], var[fit])
+    if not k > 0:
+        raise DataError(f"channel {CHANNELS[c]}: the flat pairs' variance does not grow with their signal "
+                        "(are the flats lit?)")
+    a = max(dark_var.intercept - _QUANTISATION_DN2, 0.0)
+    read_e = np.sqrt(a) / k
+    read_sigma = np.hypot(dark_var.intercept_stderr / (2 * np.sqrt(a) * k) if a > 0 else 0.0, read_e * k_sigma / k)
+    dark_e = dark_mean.slope / k
+    dark_sigma = np.hypot(dark_mean.stderr / k, dark_e * k_sigma / k)
+    lin = clean & (mu >= _LINEARITY_RANGE[0] * saturation_dn) & (mu <= _LINEARITY_RANGE[1] * saturation_dn)
+    le = float("nan")
+    if lin.sum() >= 3 and len(set(tf[lin])) >= 2:
+        line = stats.linregress(tf[lin], mu[lin])
+        pred = line.intercept + line.slope * tf[lin]
+        delta = 100.0 * (mu[lin] - pred) / pred
+        le = float((delta.max() - delta.min()) / 2)
+    return ChannelNoise(k, k_sigma, float(read_e), float(read_sigma), float(dark_e), float(dark_sigma), le,
+                        int(fit.sum()))
+
+
+def photon_transfer(flats: list[PairStatistics], darks: list[PairStatistics], saturation_dn) -> NoiseCalibration:
+    """Gain, read noise, dark current and linearity error per channel (module
+    docstring) from flat and dark pair statistics; ``saturation_dn`` (3,) the
+    saturation signal above black per channel."""
+    if len(flats) < 2:
+        raise DataError(f"{len(flats)} flat pair(s): photon transfer needs two exposure times at least")
+    if len(darks) < 2:
+        raise DataError(f"{len(darks)} dark pair(s): the read noise and dark current need two exposure times at least")
+    sat = np.broadcast_to(np.asarray(saturation_dn, float), (3,))
+    chans = {name: _channel(c, flats, darks, sat[c]) for c, name in enumerate(CHANNELS)}
+    return NoiseCalibration(chans, len(flats), len(darks), sat.copy(), list(flats), list(darks))
