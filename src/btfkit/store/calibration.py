@@ -405,3 +405,91 @@ def noise_model_of(cal: Calibration, camera_id: str | None = None) -> tuple[floa
     k = np.mean([float(c["gain_dn_per_e"]) for c in ch])  # DN per electron
     read_dn = np.mean([float(c["gain_dn_per_e"]) * float(c["read_noise_e"]) for c in ch])
     return float(1.0 / k), float(read_dn)
+
+
+# -- intrinsics files -------------------------------------------------------
+#
+# ``btfkit calibrate intrinsics`` writes one per set of cameras (JSON,
+# ``format: btfkit-intrinsics``, version 1); ``btfkit calibrate dome`` reads it:
+#
+#     cameras[]: id, width, height, K (3×3), dist (5), model (distortion model
+#                name), params ([names] of the free intrinsics), covariance
+#                (P×P of params), stats {rms_px, sigma_px, n_views, n_points,
+#                projection_sigma_rms_px, projection_sigma_max_px,
+#                working_distance_m}
+
+INTRINSICS_FORMAT = "btfkit-intrinsics"
+INTRINSICS_VERSION = 1
+
+
+@dataclass
+class CameraIntrinsics:
+    id: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    model: str
+    params: list[str]
+    covariance: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
+    atomic_write_json(path, {
+        "format": INTRINSICS_FORMAT,
+        "version": INTRINSICS_VERSION,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cameras": [
+            {"id": c.id, "width": int(c.width), "height": int(c.height), "K": np.asarray(c.K, float).tolist(),
+             "dist": np.asarray(c.dist, float).tolist(), "model": c.model, "params": list(c.params),
+             "covariance": np.asarray(c.covariance, float).tolist(), "stats": dict(c.stats)}
+            for c in cameras
+        ],
+    })
+
+
+def read_intrinsics(path) -> list[CameraIntrinsics]:
+    path = Path(path)
+    d = _read_json(path, "intrinsics", INTRINSICS_FORMAT)
+    if d.get("version") != INTRINSICS_VERSION:
+        raise DataError(f"{path}: version {d.get('version')!r} not supported")
+    out = []
+    for i, c in enumerate(_list(path, "cameras", _key(path, "(top level)", d, "cameras"))):
+        w = f"cameras[{i}]"
+        c = _obj(path, w, c)
+        names = [_str(path, f"{w}.params[{k}]", n) for k, n in enumerate(_list(path, f"{w}.params", _key(path, w, c, "params")))]
+        out.append(CameraIntrinsics(
+            _str(path, f"{w}.id", _key(path, w, c, "id")),
+            _int(path, f"{w}.width", _key(path, w, c, "width"), 1, MAX_IMAGE_SIDE),
+            _int(path, f"{w}.height", _key(path, w, c, "height"), 1, MAX_IMAGE_SIDE),
+            _camera_matrix(path, f"{w}.K", _key(path, w, c, "K")),
+            _array(path, f"{w}.dist", _key(path, w, c, "dist"), (5,)), _str(path, f"{w}.model", _key(path, w, c, "model")),
+            names, _covariance(path, f"{w}.covariance", _key(path, w, c, "covariance"), len(names)),
+            dict(_obj(path, f"{w}.stats", c.get("stats", {}))),
+        ))
+    return out
+
+
+# -- the calibration a session is processed with ------------------------------
+
+
+def session_calibration_path(session_dir, override=None) -> Path:
+    """The calibration file to process ``session_dir`` with.
+
+    ``override`` (the ``--calibration`` flag) wins when given; otherwise the
+    copy of the rig's current calibration the session took at capture start
+    (``SESSION/calibration.json``).  Either missing is a one-line
+    :class:`~btfkit.errors.ConfigError` saying how to provide one.
+    """
+    if override is not None:
+        path = Path(override)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such calibration file (given with --calibration)")
+        return path
+    path = Path(session_dir) / SESSION_CALIBRATION
+    if not path.is_file():
+        raise ConfigError(
+            f"{Path(session_dir)}: the session holds no {SESSION_CALIBRATION}: name the rig's current calibration "
+            f"in the rig file (calibration = \"FILE\") before capturing, or pass --calibration FILE")
+    return path
