@@ -62,6 +62,26 @@ def test_rig_schedule_config_and_board(tmp_path):
 def test_selftest(tmp_path):
     s = doc(run("rig", "selftest", "--json"))
     assert s["passed"] is True and all(c["passed"] for c in s["checks"]) and s["checks"]
+    assert s["skipped"] == 0 and {c["status"] for c in s["checks"]} == {"pass"}
+
+
+def test_selftest_reports_a_check_it_could_not_run_as_skipped(tmp_path):
+    """No light controller: the cameras' lit − dark check is "skipped" (not "pass"), the controller
+    "fail", and the selftest does not pass (exit 1)."""
+    from btfkit.config.loading import dump_toml
+
+    rig = default_rig()
+    lc = rig.light_controller.model_copy(update={"port": str(tmp_path / "no-such-tty"), "timeout_s": 0.2,
+                                                 "retries": 0})
+    rig = rig.model_copy(update={"cameras": rig.cameras[:2], "lights": rig.lights[:2], "light_controller": lc})
+    (tmp_path / "rig.toml").write_text(dump_toml(rig))
+    p = run("rig", "selftest", "--rig", str(tmp_path / "rig.toml"), "--json")
+    assert p.returncode == 1
+    s = doc(p)
+    status = {c["device"]: c["status"] for c in s["checks"]}
+    assert s["passed"] is False and s["skipped"] == 2
+    assert [status[f"camera {c.id}"] for c in rig.cameras] == ["skipped", "skipped"]
+    assert sorted(status.values()).count("fail") == 1 and set(status.values()) == {"fail", "skipped"}
 
 
 def test_process_does_not_replace_a_cube_of_other_inputs(session):

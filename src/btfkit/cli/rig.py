@@ -105,6 +105,8 @@ def _cmd_selftest(a) -> int:
     with _progress.progress("selftest", len(rig.lights) + len(rig.cameras)) as up:
         result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up,
                           simulator=start_simulator)
-    emit(a, {"passed": result.passed, "checks": [{"device": d, "passed": ok, "detail": t} for d, ok, t in result.lines]},
-         result.format())
+    status = {"PASS": "pass", "FAIL": "fail", "SKIP": "skipped"}  # skipped: the check could not run
+    checks = [{"device": d, "status": status[result.status(i)], "passed": ok, "detail": t}
+              for i, (d, ok, t) in enumerate(result.lines)]
+    emit(a, {"passed": result.passed, "skipped": len(result.skipped), "checks": checks}, result.format())
     return 0 if result.passed else 1
