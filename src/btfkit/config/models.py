@@ -326,8 +326,9 @@ class ProcessingConfig(_Model):
         default=0.98, gt=0, le=1,
         description="a photosite at or above black + margin·(white − black) counts as saturated")
     tile: int = Field(default=32, ge=4, le=1024, description="texel tile edge of the cube's chunks")
-    colour_matrix: Literal["dng", "identity"] | tuple[Vec3, Vec3, Vec3] = Field(
-        default="dng", description="camera RGB → XYZ: the raw file's matrices, the identity, or a 3×3 (rows)")
+    colour_matrix: Literal["dng", "identity", "calibration"] | tuple[Vec3, Vec3, Vec3] = Field(
+        default="dng", description="camera RGB → XYZ: the raw file's matrices, the identity, each camera's colour chart "
+                                   "fit in the calibration file (`btfkit calibrate colour`), or a 3×3 (rows)")
     chromatic_adaptation: Literal["Bradford", "CAT02"] = Field(
         default="Bradford", description="white-point adaptation from the scene illuminant to the working space's")
     dark_frames: dict[str, list[str]] = Field(

@@ -57,7 +57,7 @@ from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED
 from ..store.dataset import Dataset, file_problem
 from ..workers import process_pool, stop_on_signals
 from .calframes import CalibrationFrames, load_calibration_frames
-from .colour import apply_colour_matrix, colour_transform_for
+from .colour import apply_colour_transform, chart_transform_of, colour_transform_for
 from .hdr import merge_brackets
 from .options import ProcessingOptions
 from .raw import decode_raw
@@ -163,7 +163,8 @@ def process_pair(job: PairJob) -> PairResult:
         )
     notes = [f"{job.camera_id}/{job.light_id}: {w.message}" for w in caught]
     rate = frames.divide_flat(hdr.rate, job.files[0])
-    matrix, how = colour_transform_for(raws[0], opt.working_space, opt.colour_matrix, opt.chromatic_adaptation)
+    chart = chart_transform_of(cal, job.camera_id, opt.working_space) if opt.colour_matrix == "calibration" else None
+    matrix, how = colour_transform_for(raws[0], opt.working_space, opt.colour_matrix, opt.chromatic_adaptation, chart)
 
     grid = cal.grid
     px_full, seen = project_texels(cc.camera, grid)
@@ -179,7 +180,7 @@ def process_pair(job: PairJob) -> PairResult:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         btf = values / np.asarray(cc.radiometric)[None, None, :] / e_n
     bad = ~np.all(np.isfinite(btf), axis=-1)
-    btf = apply_colour_matrix(np.where(np.isfinite(btf), btf, 0.0), matrix)
+    btf = apply_colour_transform(np.where(np.isfinite(btf), btf, 0.0), matrix)
     mask = np.zeros(seen.shape, dtype=np.uint8)
     seen &= wr[..., 2] > np.cos(np.deg2rad(opt.max_view_theta_deg))
     mask[~seen] |= MASK_UNSEEN
@@ -314,6 +315,9 @@ def _selection(dataset: Dataset, calibration: Calibration, opt: ProcessingOption
     lts = lights or [l.id for l in calibration.lights if l.id in have_lights]
     if not cams or not lts:
         raise DataError(f"{dataset.path}: the dataset has no frames")
+    if opt.colour_matrix == "calibration":
+        for cid in cams:  # a camera without a usable chart fit fails before any work
+            chart_transform_of(calibration, cid, opt.working_space)
     for cid in list(opt.dark_frames) + list(opt.flat_fields):
         if cid not in cams:
             raise DataError(f"processing: calibration frames given for camera {cid!r}, which is not in {dataset.path}")

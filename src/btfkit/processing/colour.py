@@ -26,6 +26,13 @@ configuration makes an explicit choice: ``colour_matrix = "identity"``
 (camera RGB taken as the working space) or a 3×3 matrix (white-balanced
 camera RGB → working space, e.g. from a colour chart fit).
 
+``colour_matrix = "calibration"`` takes each camera's colour chart fit from
+the calibration file (``btfkit calibrate colour``): the white balance w
+(per channel) and then colour-science's correction of the recorded method
+(a 3×3 or a root-polynomial, Finlayson et al. 2015), which the fit scaled
+so that (1, 1, 1) maps to Y = 1.  Only a transform that commutes with
+exposure, T(k·x) = k·T(x), is applied; the others are refused.
+
 The simulated camera's RGB is linear Rec.709 and its DNG says so
 (ColorMatrix1 = the Rec.709 XYZ → RGB matrix under D65), so T is the
 identity for the simulator in sRGB (to the 10⁻⁶ of the DNG's rationals).
@@ -52,6 +59,9 @@ __all__ = [
     "camera_to_working_matrix",
     "colour_transform_for",
     "apply_colour_matrix",
+    "ChartTransform",
+    "chart_transform_of",
+    "apply_colour_transform",
 ]
 
 #: Working-space names → colour-science colourspaces (used linear, no transfer function).
@@ -165,18 +175,76 @@ def camera_to_working_matrix(colour_matrix_xyz_to_camera, neutral, working_space
     return to_rgb @ cat @ cam_to_xyz
 
 
-def colour_transform_for(raw, working_space: str = "sRGB", choice="dng", adaptation: str = "Bradford") -> tuple[np.ndarray, str]:
+@dataclass(frozen=True)
+class ChartTransform:
+    """A camera's colour chart transform from the calibration file:
+    rgb → correction(w ⊙ rgb) with colour-science's ``method``
+    (``settings``: its degree or terms) and ``ccm`` (3, k)."""
+
+    method: str
+    settings: dict
+    white_balance: np.ndarray
+    ccm: np.ndarray
+    label: str = ""
+
+    def __call__(self, rgb) -> np.ndarray:
+        x = np.asarray(rgb, dtype=np.float64) * self.white_balance
+        out = colour.characterisation.apply_matrix_colour_correction(x, self.ccm, method=self.method, **self.settings)
+        return np.asarray(out, dtype=np.float32)
+
+
+def chart_transform_of(cal, camera_id: str, working_space: str) -> ChartTransform:
+    """Camera ``camera_id``'s :class:`ChartTransform` from the calibration
+    ``cal``; missing, for another working space, not applicable or not
+    exposure-invariant: :class:`ConfigError` naming the camera."""
+    where = f"calibration colour.cameras.{camera_id}"
+    rec = ((cal.colour or {}).get("cameras") or {}).get(camera_id)
+    if rec is None:
+        raise ConfigError(f"processing.colour_matrix = \"calibration\": the calibration has no colour record for camera "
+                          f"{camera_id!r}: run `btfkit calibrate colour` for it")
+    if rec["working_space"] != working_space:
+        raise ConfigError(f"{where}: fitted for {rec['working_space']}, processing.working_space is {working_space}: "
+                          f"run `btfkit calibrate colour --working-space {working_space}`")
+    t = ChartTransform(str(rec["method"]), dict(rec.get("settings", {})), np.asarray(rec["white_balance"], float),
+                       np.asarray(rec["ccm"], float), str(rec.get("label", rec["method"])))
+    probe = np.array([[0.2, 0.5, 0.1], [0.9, 0.3, 0.6]])
+    try:
+        a, b = t(probe).astype(np.float64), t(4.0 * probe).astype(np.float64)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{where}: method {t.method!r} with {t.settings} cannot apply its ccm {t.ccm.shape}: {e}") from None
+    if not np.allclose(b, 4.0 * a, rtol=1e-5, atol=1e-7):
+        raise ConfigError(f"{where}: the {t.label} transform does not commute with exposure (T(k·x) ≠ k·T(x)); "
+                          "a BTF spans decades of radiance: fit a 3×3 or root-polynomial one")
+    return t
+
+
+def apply_colour_transform(rgb: np.ndarray, transform) -> np.ndarray:
+    """rgb (..., 3) through a 3×3 matrix (:func:`apply_colour_matrix`) or a :class:`ChartTransform`."""
+    if isinstance(transform, ChartTransform):
+        return transform(rgb)
+    return apply_colour_matrix(rgb, transform)
+
+
+def colour_transform_for(raw, working_space: str = "sRGB", choice="dng", adaptation: str = "Bradford",
+                         chart: ChartTransform | None = None):
     """(T, how it was chosen) for a decoded raw frame (:class:`~btfkit.processing.raw.RawImage`).
 
     ``choice``: "dng" (the file's matrices, see the module docstring),
-    "identity", or a 3×3 white-balanced camera RGB → working space matrix.
+    "identity", "calibration" (``chart``, the camera's
+    :func:`chart_transform_of`), or a 3×3 white-balanced camera RGB →
+    working space matrix.
     """
     path = Path(raw.path)
     if isinstance(choice, str):
         if choice == "identity":
             return np.eye(3), f"identity (configured: camera RGB taken as {working_space})"
+        if choice == "calibration":
+            if chart is None:
+                raise ConfigError("processing.colour_matrix = \"calibration\": no colour record was given")
+            return chart, f"colour chart fit from the calibration ({chart.label})"
         if choice != "dng":
-            raise ConfigError(f"processing.colour_matrix: {choice!r} is not 'dng', 'identity' or a 3×3 matrix")
+            raise ConfigError(f"processing.colour_matrix: {choice!r} is not 'dng', 'identity', 'calibration' "
+                              "or a 3×3 matrix")
         tags = read_dng_colour(path)
         if tags is not None:
             neutral = tags.as_shot_neutral
@@ -198,7 +266,8 @@ def colour_transform_for(raw, working_space: str = "sRGB", choice="dng", adaptat
         )
     m = np.asarray(choice, dtype=np.float64)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise ConfigError(f"processing.colour_matrix: expected 'dng', 'identity' or a finite 3×3 matrix, got shape {m.shape}")
+        raise ConfigError(f"processing.colour_matrix: expected 'dng', 'identity', 'calibration' or a finite 3×3 matrix, "
+                          f"got shape {m.shape}")
     return m, "3×3 matrix from the configuration"
 
 
