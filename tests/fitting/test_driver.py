@@ -173,3 +173,20 @@ def test_maps_show_the_parameters_and_legend_the_codes(cube, tmp_path):
     # anisotropy: 0 for a lobe with C_x = C_y, ±1 for a lobe along one axis only
     np.testing.assert_allclose(lobe_anisotropy(np.array([[-0.5, -0.5, 1.0], [-1.0, 0.0, 1.0], [0, 0.3, 1]])),
                                [0.0, 1.0, -1.0])
+
+
+def test_a_worker_keeps_a_few_cubes_open_and_forgets_them_on_request(tmp_path):
+    """OpenedCubes: the oldest cube is dropped beyond ``keep``; forget() drops all."""
+    from btfkit.fitting.driver import OpenedCubes
+
+    params, _ = default_material(SampleGrid(3, 3, 1e-4), seed=0)
+    paths = [tmp_path / f"c{i}.zarr" for i in range(3)]
+    for p in paths:
+        render_cube(p, params, bonn81().vectors[::40], bonn81().vectors[::40], tile=3)
+    held = OpenedCubes(keep=2)
+    a, b = held.get(paths[0]), held.get(paths[1])
+    assert held.get(paths[0]) is a and held.get(paths[1]) is b
+    held.get(paths[2])  # a third: the first is closed
+    assert held.get(paths[1]) is b and held.get(paths[0]) is not a
+    held.forget()
+    assert held.get(paths[1]) is not b

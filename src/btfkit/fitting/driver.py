@@ -58,7 +58,7 @@ from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
 __all__ = ["fit_tile", "fit_cube", "other_fit", "TILES_DIR", "worker_cube", "fit_worker_context", "run_jobs",
-           "forget_opened_cubes"]
+           "forget_opened_cubes", "OpenedCubes"]
 
 TILES_DIR = "tiles"
 #: rows of each tile's residual sketch beyond the largest rank asked for
@@ -67,41 +67,64 @@ _MAP_KEYS = ("rho_d", "rho_s", "lobe_c", "lobe_n", "rmse", "rel_rmse", "n_lobes"
              "criterion", "n_valid", "n_evals")
 
 
-#: the cubes a worker opened: (path, stamp) → cube; a worker's threads share it
-_OPENED: dict = {}
-_OPENED_LOCK = threading.Lock()
-#: cubes kept open per worker (the fits of a few cubes may share a threaded worker)
-_OPENED_MAX = 4
+class OpenedCubes:
+    """The cubes one worker process holds open, keyed by path and the stamp
+    of their metadata files: a worker fits many tiles of one cube, and
+    opening reads its direction tables whole.  A cube is opened again when
+    its metadata files changed (a cube written anew).  The worker's threads
+    share it (a lock guards the table); at most ``keep`` cubes stay open
+    (the fits of a few cubes may share a threaded worker)."""
+
+    def __init__(self, keep: int = 4):
+        self.keep = keep
+        self._cubes: dict = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(path: Path) -> tuple:
+        stamp = []
+        for name in ("zarr.json", "data/zarr.json", "view_dirs/zarr.json", "light_dirs/zarr.json"):
+            with contextlib.suppress(OSError):
+                st = os.stat(path / name)
+                stamp.append((st.st_ino, st.st_mtime_ns, st.st_size))
+        return str(path), tuple(stamp)
+
+    def get(self, path) -> BtfCube:
+        """The cube at ``path``, opened once (again if its metadata changed)."""
+        path = Path(path)
+        key = self._key(path)
+        with self._lock:
+            cube = self._cubes.get(key)
+        if cube is None:
+            cube = open_cube(path)  # (a missing cube: open_cube says so)
+            with self._lock:
+                stale = [k for k in self._cubes if k[0] == key[0]]
+                oldest = list(self._cubes)[:max(0, len(self._cubes) + 1 - self.keep)]
+                for k in stale + oldest:
+                    self._cubes.pop(k, None)
+                self._cubes[key] = cube
+        return cube
+
+    def forget(self) -> None:
+        """Drop every cube held."""
+        with self._lock:
+            self._cubes.clear()
+
+
+#: this process's cubes, as a worker (each worker process has its own)
+_WORKER_CUBES = OpenedCubes()
 
 
 def forget_opened_cubes() -> None:
     """Drop the cubes :func:`worker_cube` holds open in this process (after
     a job runner's work, so that no cube stays held)."""
-    with _OPENED_LOCK:
-        _OPENED.clear()
+    _WORKER_CUBES.forget()
 
 
 def worker_cube(path) -> BtfCube:
-    """The cube at ``path``, opened once per process: a worker fits many
-    tiles of one cube, and opening reads its direction tables whole.  It is
-    opened again when its metadata files changed (a cube written anew).
+    """The cube at ``path``, opened once per worker process (:class:`OpenedCubes`).
     Safe from several threads: each gets the cube its path names."""
-    path = Path(path)
-    stamp = []
-    for name in ("zarr.json", "data/zarr.json", "view_dirs/zarr.json", "light_dirs/zarr.json"):
-        with contextlib.suppress(OSError):
-            st = os.stat(path / name)
-            stamp.append((st.st_ino, st.st_mtime_ns, st.st_size))
-    key = (str(path), tuple(stamp))
-    with _OPENED_LOCK:
-        cube = _OPENED.get(key)
-    if cube is None:
-        cube = open_cube(path)  # (a missing cube: open_cube says so)
-        with _OPENED_LOCK:
-            for k in [k for k in _OPENED if k[0] == key[0]] + list(_OPENED)[:max(0, len(_OPENED) + 1 - _OPENED_MAX)]:
-                _OPENED.pop(k, None)
-            _OPENED[key] = cube
-    return cube
+    return _WORKER_CUBES.get(path)
 
 
 def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
@@ -507,7 +530,7 @@ def _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
         done[t] = data
         if progress:
             progress(len(done), len(tiles))
-    _OPENED.clear()  # tiles fitted in this process (one worker) leave no cube held
+    forget_opened_cubes()  # tiles fitted in this process (one worker) leave no cube held
     maps = _assemble(cube, tiles, done, options)
     h = s = None
     sing = np.zeros(0)
@@ -529,7 +552,7 @@ def _fit_cube(cube, out, options, workers, scheduler, progress, report, t_start)
                 s[r0:r1, c0:c1] = data["s"]
                 maps["rmse"][r0:r1, c0:c1] = data["rmse"]
                 maps["rel_rmse"][r0:r1, c0:c1] = data["rel_rmse"]
-            _OPENED.clear()
+            forget_opened_cubes()
     elapsed = time.perf_counter() - t_start
     result = _result(cube, options, maps, h, s, sing, rank, lobe_rel, resumed, len(tiles), elapsed)
     write_fit(out, result)
