@@ -63,7 +63,7 @@ from ..geometry.colour_chart import NEUTRAL_PATCHES, ColourChartLayout
 __all__ = [
     "DEFAULT_REFERENCE", "DARK_FRACTION", "METHODS", "Candidate", "ChartSamples", "MethodScore", "ColourFit",
     "patch_names", "reference_colours", "locate_chart", "sample_patches", "white_balance", "delta_e_2000",
-    "apply_candidate", "fit_colour", "colour_record", "normalise_samples",
+    "apply_candidate", "fit_colour", "colour_record", "normalise_samples", "write_colour_figure",
 ]
 
 DEFAULT_REFERENCE = "BabelColor Average"
@@ -382,3 +382,51 @@ def normalise_samples(samples: ChartSamples, camera, radiometric, light_position
     if not np.all(e > 0):
         raise DataError(f"{samples.source}: the light is below the chart's plane")
     return np.pi * rgb / (np.asarray(light_intensity, dtype=np.float64).reshape(1, 3) * e[:, None])
+
+
+def _display(rgb, working_space: str) -> np.ndarray:
+    """Linear working-space RGB → 8-bit-ready sRGB (encoded, clipped to [0, 1])."""
+    srgb = colour.RGB_to_RGB(np.asarray(rgb, dtype=np.float64), _space(working_space), colour.RGB_COLOURSPACES["sRGB"],
+                             chromatic_adaptation_transform="Bradford", apply_cctf_encoding=True)
+    return np.clip(srgb, 0.0, 1.0)
+
+
+def write_colour_figure(path, result: ColourFit, title: str = "") -> str:
+    """A PNG: the chart's swatches (each patch's reference above, its
+    colour through the chosen fit below, the held-out CIEDE2000 beside) and
+    every candidate's held-out mean, median and max CIEDE2000."""
+    from matplotlib.figure import Figure
+
+    from ..store.atomic import atomic_write_bytes
+
+    ref = _display(result.reference_rgb, result.working_space)
+    got = _display(result.corrected(), result.working_space)
+    img = np.zeros((4 * 12, 6 * 10, 3))
+    for k in range(24):
+        r, c = divmod(k, 6)
+        img[r * 12 + 1:r * 12 + 5, c * 10 + 1:c * 10 + 9] = ref[k]
+        img[r * 12 + 5:r * 12 + 9, c * 10 + 1:c * 10 + 9] = got[k]
+    fig = Figure(figsize=(11, 4.2))
+    ax = fig.add_axes((0.02, 0.08, 0.5, 0.8))
+    ax.imshow(img, interpolation="nearest")
+    for k, e in enumerate(result.chosen.held_out):
+        r, c = divmod(k, 6)
+        ax.text(c * 10 + 4.5, r * 12 + 10.2, f"ΔE₀₀ {e:.2f}", ha="center", va="center", fontsize=7, color="white")
+    ax.set_axis_off()
+    ax.set_title(f"{title}reference (top) / corrected (bottom): {result.chosen.candidate.label}", fontsize=9)
+    bx = fig.add_axes((0.6, 0.32, 0.38, 0.56))
+    labels = [s.candidate.label for s in result.scores]
+    x = np.arange(len(labels))
+    for i, (what, f) in enumerate((("median", np.median), ("mean", np.mean), ("max", np.max))):
+        bx.bar(x + (i - 1) * 0.27, [f(s.held_out) for s in result.scores], 0.27, label=f"held-out {what}")
+    bx.set_xticks(x, [("* " if s is result.chosen else "") + lab for s, lab in zip(result.scores, labels)],
+                  rotation=40, ha="right", fontsize=7)
+    bx.set_ylabel("CIEDE2000")
+    bx.legend(fontsize=7)
+    bx.set_title("every method, leave-one-out (* chosen)", fontsize=9)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    atomic_write_bytes(path, buf.getvalue())
+    return str(path)

@@ -81,6 +81,10 @@ def register(sub) -> None:
 
     register_radiometric(cs)
 
+    from .colour_chart import register as register_colour
+
+    register_colour(cs)
+
 
 def _log(msg: str) -> None:
     from ..progress import log
