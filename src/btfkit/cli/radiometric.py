@@ -15,7 +15,8 @@ import numpy as np
 
 from .output import add_json, emit
 
-__all__ = ["register", "white_frames_from_folder", "noise_pairs", "radiometric_check"]
+__all__ = ["register", "white_frames_from_folder", "write_white_frames", "noise_pairs", "radiometric_check",
+           "sim_calibration"]
 
 _RAW_EXT = (".dng", ".nef", ".cr2", ".cr3", ".arw", ".raf", ".orf", ".rw2", ".pef", ".tif", ".tiff")
 
@@ -81,7 +82,7 @@ def _frames_dir(a, stack):
     return Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="btfkit-frames-")))
 
 
-def _sim_calibration(dome, rig):
+def sim_calibration(dome, rig):
     """The simulator's geometry with the rig's nominal light intensities (what ``calibrate dome`` gives)."""
     cal = dome.true_calibration()
     for lc in cal.lights:
@@ -98,7 +99,7 @@ def _load_calibration(a, dome, rig):
         return read_calibration(a.calibration)
     if dome is None:
         raise ConfigError(f"calibrate {a.calibrate_command}: give --calibration FILE (the calibration the result is added to)")
-    return _sim_calibration(dome, rig)
+    return sim_calibration(dome, rig)
 
 
 def _pick_rig(a):
@@ -299,7 +300,7 @@ def white_frames_from_folder(folder, camera_ids, light_ids=None):
     return out
 
 
-def _write_white_frames(frames: dict, folder: Path) -> None:
+def write_white_frames(frames: dict, folder: Path) -> None:
     for cid, data in frames["off"].items():
         (folder / "off").mkdir(parents=True, exist_ok=True)
         (folder / "off" / f"{cid}.dng").write_bytes(data)
@@ -316,7 +317,7 @@ def _sim_white_folder(dome, folder: Path, seed: int, drift=None) -> Path:
     _log(f"rendering the white reference under {len(dome.lights)} lights on {len(dome.cameras)} cameras ...")
     with progress("white reference (frames)", len(dome.cameras) * (len(dome.lights) + 1)) as up:
         frames = white_reference_frames(dome, seed=seed, drift=drift, progress=lambda d, t: up(d))
-    _write_white_frames(frames, folder)
+    write_white_frames(frames, folder)
     return folder
 
 
