@@ -153,7 +153,7 @@ def _parser():
 
 
 def test_view_command_builds_typed_parameters(monkeypatch):
-    """`btfkit view` turns its options into ViewerParams (degrees as given, exposure 1 for 'auto');
+    """`btfkit view` turns its options into ViewerParams (degrees as given, exposure 'auto' by default);
     the window itself is tested under xvfb below."""
     from btfkit.viewer import app
 
@@ -164,10 +164,10 @@ def test_view_command_builds_typed_parameters(monkeypatch):
     assert a.run(a) == 0
     (p,) = seen
     assert p == app.ViewerParams(fit="FIT", materials=("M2",), size=(200, 100), view_deg=(5.0, 6.0),
-                                 lights_deg=((10.0, 20.0), (30.0, 40.0)), exposure=1.0, frames=3)
-    a = _parser().parse_args(["view", "FIT", "--exposure", "2"])
+                                 lights_deg=((10.0, 20.0), (30.0, 40.0)), exposure="auto", frames=3)
+    a = _parser().parse_args(["view", "FIT", "--exposure", "2", "--tonemap", "none"])
     a.run(a)
-    assert seen[-1].exposure == 2.0 and seen[-1].lights_deg == ((30.0, 180.0),)
+    assert seen[-1].exposure == 2.0 and seen[-1].lights_deg == ((30.0, 180.0),) and seen[-1].tonemap == "none"
 
 
 def test_render_command_writes_png_exr_and_sequences(fitted, tmp_path):
@@ -201,7 +201,7 @@ def test_interactive_viewer_under_xvfb(fitted, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
     cmd = ["xvfb-run", "-a", "-s", "-screen 0 320x240x24", sys.executable, "-m", "btfkit", "view", str(fit),
            "--cube", str(cube.path), "--size", "160x80", "--view", "0,0", "--light", "0,0", "--frames", "3",
-           "--screenshot", str(shot)]
+           "--exposure", "1", "--tonemap", "none", "--screenshot", str(shot)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "FPS" in out.stdout
@@ -218,3 +218,28 @@ def test_interactive_viewer_under_xvfb(fitted, tmp_path):
     codes = np.rint(255 * np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055))
     assert right.min() >= codes.min() - 1 and right.max() <= codes.max() + 1
     assert right.std() > 0
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="Xvfb is not installed")
+@pytest.mark.parametrize("exposure,tonemap", [("auto", "filmic"), ("0.5", "none")])
+def test_view_draws_what_render_draws(fitted, tmp_path, exposure, tonemap):
+    """The window's framebuffer (GLX under Xvfb) and btfkit render's PNG
+    (EGL) of the same fit (lobes and residual), mesh, camera and lights
+    agree within one 8-bit code: the same mesh renderer draws both, the
+    same display transform encodes them (the GPU's float-to-8-bit rounding
+    against the CPU's rint: one code at most)."""
+    _, fit = fitted
+    shot, png = tmp_path / "view.png", tmp_path / "render.png"
+    common = [str(fit), "--mesh", "sphere", "--view", "50,30", "--light", "40,200", "--light", "60,20",
+              "--tiles", "2", "--exposure", exposure, "--tonemap", tonemap]
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    view = ["xvfb-run", "-a", "-s", "-screen 0 320x240x24", sys.executable, "-m", "btfkit", "view", *common,
+            "--size", "160x120", "--frames", "3", "--screenshot", str(shot)]
+    out = subprocess.run(view, capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    a = _parser().parse_args(["render", *common, "--size", "160x120", "-o", str(png)])
+    assert a.run(a) == 0
+    seen, rendered = (cv2.imread(str(p)).astype(np.int32) for p in (shot, png))
+    assert seen.shape == rendered.shape == (120, 160, 3)
+    assert (rendered.sum(-1) > 0).mean() > 0.3  # the sphere fills the frame's middle
+    assert np.abs(seen - rendered).max() <= 1

@@ -140,7 +140,7 @@ def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):
     f16 = float16_size(load_material(fit))
     assert meta["float16_bytes"] == f16 == 2 * ROWS * COLS * (3 + 3 + 2 * 4)
     assert (exported / "material.js").stat().st_size <= 1.2 * f16
-    assert {m["name"] for m in meta["maps"]} == {"rho_d", "rho_s", "lobes"}
+    assert {m["name"] for m in meta["maps"]} == {"rho_d", "rho_s", "lobes", "lobe_blend"}
     assert all(m["dtype"] == "float16" and "binary16" in m["quantisation"] for m in meta["maps"])
 
 

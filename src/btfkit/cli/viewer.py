@@ -36,11 +36,14 @@ def _common(p) -> None:
                    help="a distant light in degrees, repeatable (default: 30,180)")
     p.add_argument("--view", type=parse_angles, default=(30.0, 0.0), metavar="THETA,PHI", help="view in degrees")
     p.add_argument("--exposure", type=_exposure, default=None, metavar="F|auto",
-                   help="linear scale before display; render: 'auto' (default) maps the lit pixels' log-average "
-                        "luminance to mid grey; view: default 1")
+                   help="linear scale before display; 'auto' (default) maps the lit pixels' log-average "
+                        "luminance to mid grey, lowered so that no highlight clips")
     p.add_argument("--ambient", type=float, default=0.0, help="uniform environment radiance")
     p.add_argument("--tiling", type=float, default=1.0, help="copies of the map per its physical size")
     p.add_argument("--tiles", type=float, default=1.0, help="mesh size in map tiles (plane side, sphere circumference)")
+    p.add_argument("--tonemap", choices=["filmic", "none"], default="filmic",
+                   help="PNG and window: roll highlights off with the ACES filmic curve (default) or none (linear, "
+                        "clipped); EXR is always linear")
 
 
 def register(sub) -> None:
@@ -53,9 +56,6 @@ def register(sub) -> None:
     r.add_argument("--frames", type=int, default=36, help="frames of a --sequence (default 36)")
     r.add_argument("--format", choices=["png", "exr"], default="png", help="sequence frame format")
     r.add_argument("--video", action="store_true", help="also encode OUTPUT/video.mp4 when ffmpeg is on the PATH")
-    r.add_argument("--tonemap", choices=["filmic", "none"], default="filmic",
-                   help="PNG: roll highlights off with the ACES filmic curve (default) or none (linear, clipped); "
-                        "EXR is always linear")
     r.set_defaults(run=run_render)
     v = sub.add_parser("view", help="interactive viewer (needs a display)")
     _common(v)
@@ -131,9 +131,9 @@ def run_render(a) -> int:
 def run_view(a) -> int:
     from ..viewer.app import ViewerParams, run_viewer
 
-    # the window's exposure is a key press away (default 1)
-    exposure = 1.0 if a.exposure in (None, "auto") else float(a.exposure)
+    exposure = "auto" if a.exposure is None else a.exposure
     return run_viewer(ViewerParams(
         fit=a.fit, materials=tuple(a.material), cube=a.cube, mesh=a.mesh, tiles=a.tiles, size=tuple(a.size),
         view_deg=tuple(a.view), lights_deg=tuple(tuple(l) for l in (a.light or [(30.0, 180.0)])),
-        exposure=exposure, ambient=a.ambient, tiling=a.tiling, frames=a.frames, screenshot=a.screenshot))
+        exposure=exposure, tonemap=a.tonemap, ambient=a.ambient, tiling=a.tiling, frames=a.frames,
+        screenshot=a.screenshot))

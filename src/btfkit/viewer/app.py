@@ -6,7 +6,10 @@ next light, A adds one, X removes the selected one; T / G double / halve
 the tiling; E / D raise / lower the exposure by one stop; M or 1–9 switch
 materials; C toggles the measured cube beside the render (with ``--cube``:
 the cube's image at the measured view and light nearest to the current
-ones, in the sample frame).  The window title shows the material's model
+ones, in the sample frame).  The frame is drawn by the mesh renderer
+(:class:`.scene.MeshRenderer`) and shown through the display transform of
+``btfkit render``'s PNGs (shaders/display.glsl), so a screenshot equals the
+render of the same camera and lights.  The window title shows the material's model
 (:meth:`Material.describe`) and frames per second.
 """
 
@@ -47,7 +50,8 @@ class ViewerParams:
     size: tuple[int, int] = (1024, 640)  # window width, height (pixels)
     view_deg: tuple[float, float] = (30.0, 0.0)  # view θ, φ
     lights_deg: tuple[tuple[float, float], ...] = ((30.0, 180.0),)  # distant lights θ, φ
-    exposure: float = 1.0  # linear scale before display
+    exposure: float | str = "auto"  # linear scale before display, or "auto" (tonemap.auto_exposure of the frame)
+    tonemap: str = "filmic"  # filmic or none, as btfkit render's PNGs
     ambient: float = 0.0  # uniform environment radiance
     tiling: float = 1.0  # copies of the map per its physical size
     frames: int | None = None  # close after this many frames (scripts, tests)
@@ -56,6 +60,10 @@ class ViewerParams:
     def __post_init__(self):
         if not self.lights_deg:
             raise BtfkitError("viewer: at least one light")
+        from .tonemap import TONEMAPS
+
+        if self.tonemap not in TONEMAPS:
+            raise BtfkitError(f"viewer: tone map {self.tonemap!r}, one of {', '.join(TONEMAPS)}")
 
 
 def run_viewer(params: ViewerParams) -> int:
@@ -96,7 +104,12 @@ class _ViewerWindow:
         self.zoom = 1.0
         self.lights = [list(np.deg2rad(l)) for l in p.lights_deg]
         self.selected = 0
-        self.tiling, self.exposure = p.tiling, p.exposure
+        self.tiling = p.tiling
+        # "auto": metered from the linear frame (tonemap.auto_exposure, as
+        # btfkit render meters its PNG) whenever what is drawn changes
+        self.auto = p.exposure == "auto"
+        self.exposure = 1.0 if self.auto else float(p.exposure)
+        self._metered = None
         self.side_by_side = self.cube is not None
         self.material_index = 0
         self.frames, self.fps, self._fps_t, self._fps_n = 0, 0.0, time.perf_counter(), 0
@@ -134,10 +147,18 @@ class _ViewerWindow:
         camera = orbit_camera(r.mesh.radius, view_theta=self.view[0], view_phi=self.view[1],
                               size=r.size, fov_deg=30.0 * self.zoom)
         r.draw(camera, self._light_objects())
+        if self.auto:
+            scene = (tuple(self.view), self.zoom, tuple(map(tuple, self.lights)), self.tiling, self.material_index,
+                     self.side_by_side)
+            if scene != self._metered:
+                from .tonemap import auto_exposure
+
+                self.exposure, self._metered = auto_exposure(r.image()), scene
         self.wnd.use()
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         self.ctx.clear(0.0, 0.0, 0.0)
         self.display["exposure"].value = float(self.exposure)
+        self.display["tonemap"].value = 1 if self.params.tonemap == "filmic" else 0
         r.colour.use(location=0)
         self.display["image"].value = 0
         self.display["flip_y"].value = True
@@ -162,6 +183,7 @@ class _ViewerWindow:
             self.cube_pair = (v, li)
         self.cube_tex.use(location=0)
         self.display["flip_y"].value = False
+        self.display["tonemap"].value = 0  # the measured cube at the render's exposure, linear
         self.display["rect"].value = (0.0, -1.0, 1.0, 1.0)
         self.quad.render(moderngl.TRIANGLE_STRIP, vertices=4)
 
@@ -217,9 +239,9 @@ class _ViewerWindow:
         elif key == keys.G:
             self.tiling /= 2.0
         elif key == keys.E:
-            self.exposure *= 2.0
+            self.auto, self.exposure = False, self.exposure * 2.0
         elif key == keys.D:
-            self.exposure /= 2.0
+            self.auto, self.exposure = False, self.exposure / 2.0
         elif key == keys.C and self.cube is not None:
             self.side_by_side = not self.side_by_side
             self._build()

@@ -295,6 +295,7 @@ _SAMPLERS = {  # uniform → (map name, filtered with the material)
     "residual_maps": ("residual_maps", True), "residual_basis": ("residual_basis", False),
     "light_lookup": ("light_lookup", False), "light_triangles": ("light_triangles", False),
     "view_lookup": ("view_lookup", False), "view_triangles": ("view_triangles", False),
+    "lobe_blend": ("lobe_blend", False),  # read by texelFetch at the footprint's first tap
     "residual_cluster": ("residual_cluster", False),  # integer ids: always nearest, read by texelFetch
     "table_directions": ("table_directions", False),  # guided only
 }

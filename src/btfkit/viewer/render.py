@@ -13,7 +13,8 @@ Two entry points:
 * :func:`evaluate_texels_gl` — one fragment per texel with per-texel
   directions, the hook that checks the shaders against the CPU model;
 * :func:`render_plane` — the sample as a textured plane seen by a perspective
-  camera under one distant light, the preview.
+  camera under one distant light, the preview (the mesh renderer's code
+  path, :mod:`.scene`).
 """
 
 from __future__ import annotations
@@ -191,6 +192,7 @@ def parameter_maps(params: LafortuneParams) -> dict[str, np.ndarray]:
         lobes[:k, ..., :3] = np.moveaxis(lobe_c, 2, 0)
         lobes[:k, ..., 3] = np.moveaxis(lobe_n, 2, 0)
     maps["lobes"] = lobes
+    maps["lobe_blend"] = lobe_blend_map(maps["rho_s"][..., :3], lobes[:k])
     _check_float16("rho_d", maps["rho_d"][..., :3], np.broadcast_to(params.rho_d, (rows, cols, 3)))
     _check_float16("rho_s", maps["rho_s"][..., :3], np.broadcast_to(params.rho_s, (rows, cols, 3)))
     _check_float16("lobe_c", np.moveaxis(lobes[:k, ..., :3], 0, 2), lobe_c)
@@ -199,22 +201,53 @@ def parameter_maps(params: LafortuneParams) -> dict[str, np.ndarray]:
     return maps
 
 
-def _bind_parameters(ctx, prog, maps, objects, *, linear: bool, repeat: bool) -> None:
-    """Upload the float16 maps, set their filters and bind them to ``prog``."""
-    layers, rows, cols, _ = maps["lobes"].shape
-    textures = {
-        "rho_d_map": ctx.texture((cols, rows), 4, maps["rho_d"].tobytes(), dtype="f2"),
-        "rho_s_map": ctx.texture((cols, rows), 4, maps["rho_s"].tobytes(), dtype="f2"),
-        "lobe_maps": ctx.texture_array((cols, rows, layers), 4, maps["lobes"].tobytes(), dtype="f2"),
-    }
-    filt = (moderngl.LINEAR, moderngl.LINEAR) if linear else (moderngl.NEAREST, moderngl.NEAREST)
-    for unit, (name, tex) in enumerate(textures.items()):
-        objects.append(tex)
-        tex.filter = filt
-        tex.repeat_x = tex.repeat_y = repeat
-        tex.use(location=unit)
-        prog[name].value = unit
-    prog["n_lobes"].value = int(maps["n_lobes"])
+#: Blend the footprint's values where parameter interpolation could be off by
+#: more than this, relative to the lobe (2⁻⁸: below an 8-bit code's step)
+BLEND_TOLERANCE = 2.0**-8
+
+
+def lobe_blend_map(rho_s, lobes) -> np.ndarray:
+    """(rows, cols) float16, 1 where a bilinear footprint whose first tap is
+    texel (r, c) — taps (r, c), (r, c+1), (r+1, c), (r+1, c+1), wrapping —
+    must blend the taps' lobe *values* instead of interpolating their
+    parameters; 0 where interpolating C and n is as good.
+
+    ρ_d and ρ_s enter the value linearly, so filtering them is filtering the
+    value; a lobe max(0, b)^n = e^g, g = n ln b, b = C·(ω_r ⊙ ω_i), does not.
+    With weights w_a summing to 1, Σ w_a e^{g_a} − e^{Σ w_a g_a} ≈
+    e^ḡ · ½ Σ w_a (g_a − ḡ)², so the relative error of parameter
+    interpolation is at most ½·Δg², Δg = max_a |g_a − ḡ|.  Where the lobe is
+    at least 2⁻⁸ of its peak, |ln b| ≤ 8 ln 2 / n̄, and near its axis
+    |ln b_a − ln b̄| ≤ ‖C_a − C̄‖ / ‖C̄‖, so
+    Δg ≤ 8 ln 2 · max_a |n_a − n̄| / n̄ + n̄ · max_a ‖C_a − C̄‖ / ‖C̄‖;
+    interpolating ρ_s with the lobe adds the covariance term
+    max_a |ρ_s,a − ρ̄_s| / ρ̄_s · Δg.  A block is blended when either exceeds
+    :data:`BLEND_TOLERANCE` (any lobe), or when C̄ = 0 while a tap's C is
+    not (a lobe on one side only).  Exponents are clamped as the shader
+    clamps them.  ``rho_s`` (rows, cols, 3) and ``lobes`` (K, rows, cols, 4)
+    as :func:`parameter_maps` lays them out (C_x, C_y, C_z, n).
+    """
+    lobes = np.asarray(lobes, dtype=np.float64)
+    rho = np.asarray(rho_s, dtype=np.float64)
+    k, rows, cols = lobes.shape[:3]
+    blend = np.zeros((rows, cols), dtype=bool)
+    if k == 0:
+        return blend.astype(np.float16)
+    shifts = ((0, 0), (0, 1), (1, 0), (1, 1))
+    taps = np.stack([np.roll(lobes, (-dr, -dc), axis=(1, 2)) for dr, dc in shifts])
+    rho_taps = np.stack([np.roll(rho, (-dr, -dc), axis=(0, 1)) for dr, dc in shifts])
+    rho_mean = rho_taps.mean(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho_spread = np.where(rho_mean > 0, np.abs(rho_taps - rho_mean).max(axis=0) / rho_mean, 0.0).max(axis=-1)
+    c, n = taps[..., :3], np.clip(taps[..., 3], constants.EXPONENT_MIN, constants.EXPONENT_MAX)
+    c_mean, n_mean = c.mean(axis=0), n.mean(axis=0)
+    c_norm = np.linalg.norm(c_mean, axis=-1)
+    c_spread = np.linalg.norm(c - c_mean, axis=-1).max(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dg = 8 * np.log(2) * np.abs(n - n_mean).max(axis=0) / n_mean + n_mean * c_spread / c_norm
+    dg = np.where(c_norm > 0, dg, np.where(c_spread > 0, np.inf, 0.0))  # C̄ = 0: equal (no lobe) or one-sided
+    blend = ((0.5 * dg**2 > BLEND_TOLERANCE) | (rho_spread * dg > BLEND_TOLERANCE)).any(axis=0)
+    return blend.astype(np.float16)
 
 
 def _direction_map(name: str, w, rows: int, cols: int) -> np.ndarray:
@@ -385,41 +418,28 @@ def render_plane(params: LafortuneParams, pitch_m: float, *, view_theta: float, 
     eye and E = ``light_irradiance`` (scalar or RGB) the irradiance at normal
     incidence; the background is black.  Row 0 of the image is its top.
     ``linear_filter`` interpolates the parameters between texels (a
-    preview); False shows each texel's own parameters.
+    preview); False shows each texel's own parameters.  Drawn by the mesh
+    renderer (:class:`.scene.MeshRenderer`) on :func:`.mesh.plane_mesh`, the
+    code path of ``btfkit render`` and ``btfkit view``.
     """
+    from .material import Material
+    from .mesh import plane_mesh
+    from .scene import Light, MeshRenderer
+
     if int(tiles) < 1:
         raise ConfigError(f"tiles: {tiles!r}, must be ≥ 1")
     tiles = int(tiles)
-    maps = parameter_maps(params)
-    rows, cols = maps["rho_d"].shape[:2]
+    rows, cols = parameter_maps(params)["rho_d"].shape[:2]
     camera = plane_camera(rows, cols, pitch_m, view_theta=view_theta, view_phi=view_phi, size=size,
                           distance=distance, fov_deg=fov_deg, tiles=tiles)
-    irradiance = np.broadcast_to(np.asarray(light_irradiance, dtype=np.float64), (3,))
-    eye = camera.centre
-    reach = 0.5 * np.hypot(rows, cols) * pitch_m * tiles
-    dist = float(np.linalg.norm(eye))
-    near = 0.5 * max(dist - reach, 1e-3 * dist)
-    far = 2.0 * (dist + reach)
-    half_x, half_y = 0.5 * cols * pitch_m * tiles, 0.5 * rows * pitch_m * tiles
-    # (x, y, u, v) at the corners; u, v run 0..tiles so the map repeats.
-    quad = np.array([[-half_x, -half_y, 0, 0], [half_x, -half_y, tiles, 0],
-                     [-half_x, half_y, 0, tiles], [half_x, half_y, tiles, tiles]], dtype=np.float32)
-    with _gl(ctx) as (ctx, objects):
-        _check_size(ctx, camera.width, camera.height, "image")
-        _check_size(ctx, cols, rows, "parameter maps")
-        prog = _program(ctx, "plane")
-        objects.append(prog)
-        _bind_parameters(ctx, prog, maps, objects, linear=linear_filter, repeat=tiles > 1)
-        prog["world_to_clip"].write(world_to_clip(camera, near, far).T.astype("f4").tobytes())
-        prog["eye"].value = tuple(float(v) for v in eye)
-        prog["light_dir"].value = tuple(float(v) for v in spherical_to_vector(light_theta, light_phi))
-        prog["irradiance"].value = tuple(float(v) for v in irradiance)
-        vbo = ctx.buffer(quad.tobytes())
-        objects.append(vbo)
-        image = _draw(ctx, objects, prog, (camera.width, camera.height),
-                      [(vbo, "2f 2f", "position", "texcoord")], moderngl.TRIANGLE_STRIP)
-    # GL's first row is the bottom one; images start at the top.
-    return np.ascontiguousarray(image[::-1]) * np.float32(exposure)
+    light = Light(tuple(float(v) for v in spherical_to_vector(light_theta, light_phi)),
+                  tuple(float(v) for v in np.broadcast_to(np.asarray(light_irradiance, np.float64), (3,))))
+    mesh = plane_mesh(cols * pitch_m * tiles, rows * pitch_m * tiles)
+    with _gl(ctx) as (ctx, _objects):
+        with MeshRenderer(ctx, Material(params, pitch_m, True), mesh, (camera.width, camera.height),
+                          linear_filter=linear_filter) as r:
+            image = r.render(camera, [light])
+    return image * np.float32(exposure)
 
 
 def save_png(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none") -> None:

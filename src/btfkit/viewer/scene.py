@@ -78,6 +78,9 @@ class MeshRenderer:
         self._objects.append(self.prog)
         bind_material(ctx, self.prog, maps, self._objects, linear=linear_filter, repeat=True,
                       cos_included=material.cos_included)
+        # bind_material put texture i on unit i; draw() binds them again, since
+        # whoever shares the context (a window's display pass) may have used
+        # those units in between
         self.textures = [o for o in self._objects if isinstance(o, (moderngl.Texture, moderngl.TextureArray))]
         self.vbo = ctx.buffer(mesh.vertex_data().tobytes())
         self._objects.append(self.vbo)
@@ -125,6 +128,8 @@ class MeshRenderer:
         for name, value in (("eye", tuple(float(v) for v in eye)), ("n_lights", len(lights))):
             if name in self.prog:  # the plain shader has no use for the eye
                 self.prog[name].value = value
+        for unit, tex in enumerate(self.textures):
+            tex.use(location=unit)
         fbo = target or self.fbo
         fbo.use()
         self.ctx.viewport = (0, 0, *self.size) if target is None else target.viewport

@@ -58,38 +58,32 @@ _DESKTOP_VERSION = "#version 330 core"
 _MAIN = re.compile(r"^void main\(\)$", re.MULTILINE)
 _OUT_COLOUR = re.compile(r"^out vec4 colour;$", re.MULTILINE)
 
-#: the display transform appended to the fragment shader: :func:`.tonemap.filmic`
-#: (Narkowicz's ACES fit) and the sRGB encoding of :func:`.render.save_png`
-_DISPLAY = """
-// Display transform (btfkit.viewer.tonemap, save_png): colour holds the
-// exposure-scaled linear value; web_display 0 keeps it linear (the auto
-// exposure pass), 1 clips and sRGB-encodes it, 2 applies the ACES filmic
-// curve first.
+#: the display transform appended to the fragment shader: shaders/display.glsl
+#: (:func:`.tonemap.filmic` and the sRGB encoding of :func:`.render.save_png`,
+#: as the desktop window applies them)
+_DISPLAY_MAIN = """
+// Display transform (display.glsl): colour holds the exposure-scaled linear
+// value; web_display 0 keeps it linear (the auto exposure pass), 1 clips
+// and sRGB-encodes it, 2 applies the ACES filmic curve first.
 uniform int web_display;
 out vec4 web_colour;
-
-vec3 web_filmic(vec3 x)
-{
-    x = max(x, vec3(0.0));
-    return clamp((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0);
-}
-
-vec3 web_srgb(vec3 x)
-{
-    x = clamp(x, 0.0, 1.0);
-    return mix(12.92 * x, 1.055 * pow(x, vec3(1.0 / 2.4)) - 0.055, vec3(greaterThan(x, vec3(0.0031308))));
-}
 
 void main()
 {
     material_main();
-    vec3 x = colour.rgb;
-    if (web_display == 2) {
-        x = web_filmic(x);
-    }
-    web_colour = web_display > 0 ? vec4(web_srgb(x), 1.0) : vec4(x, 1.0);
+    web_colour = web_display > 0 ? vec4(display_transform(colour.rgb, web_display - 1), 1.0) : vec4(colour.rgb, 1.0);
 }
 """
+
+
+def _display() -> str:
+    from importlib import resources
+
+    text = (resources.files(__package__) / "shaders" / "display.glsl").read_text(encoding="utf-8")
+    return "\n" + text + _DISPLAY_MAIN
+
+
+_DISPLAY = _display()
 
 
 def to_glsl_es(source: str, stage: str) -> str:

@@ -31,11 +31,20 @@
 // by hand (exact, the value is linear in s) and each distinct cluster of
 // the footprint is evaluated once (basis_value), two to four evaluations.
 // VIEWER_CLUSTERED (0 for one basis) leaves that code out of the program.
+//
+// Lobes across a material boundary: rho_d and rho_s enter the value
+// linearly, C and n do not, and interpolating an exponent of 2 with one of
+// 300 (or a lobe with none) makes a lobe brighter and wider than either
+// side's: a fringe.  lobe_blend (render.lobe_blend_map, computed on the
+// CPU) marks the footprints whose first tap needs the taps' lobe *values*
+// blended; there the shader evaluates each tap's lobes and weighs them
+// (taps = 4), elsewhere it interpolates the parameters (taps = 1).
 
 uniform sampler2D rho_d_map;
 uniform sampler2D rho_s_map;
 uniform sampler2DArray lobe_maps;      // layer j: (C_x, C_y, C_z, n) of lobe j
 uniform sampler2DArray residual_maps;  // s, see residual_value
+uniform sampler2D lobe_blend;          // 1: blend the lobe values of the footprint starting here
 #if VIEWER_GUIDED
 uniform sampler2D table_directions;    // texel (d, 0): light direction d; (d, 1): view direction d
 #endif
@@ -49,8 +58,12 @@ uniform bool material_repeat;  // ... and repeat (else clamp to the edge)
 
 struct Texel {
     vec3 rho_d;
-    vec3 rho_s;
-    vec4 lobes[LAF_MAX_LOBES];
+    // the lobes: tap a's weight * rho_s and its lobes (C_x, C_y, C_z, n) at
+    // a * LAF_MAX_LOBES + j, for the first `taps` taps (1: filtered
+    // parameters; 4: the footprint's own, values blended)
+    int taps;
+    vec3 tap_rho_s[4];
+    vec4 tap_lobes[4 * LAF_MAX_LOBES];
     vec4 s[VIEWER_MAX_RESIDUAL_LAYERS];  // coefficients on cluster `cluster`'s basis
     int cluster;
     // the filter footprint: taps' texels, weights and clusters; taps whose
@@ -61,12 +74,11 @@ struct Texel {
     ivec4 tap_cluster;
 };
 
-#if VIEWER_CLUSTERED
 // The texels and weights a sampler of the material reads at uv (GL's
 // LINEAR or NEAREST footprint, REPEAT or CLAMP_TO_EDGE).
 void footprint(vec2 uv, out ivec4 col, out ivec4 row, out vec4 weight)
 {
-    ivec2 size = textureSize(residual_cluster, 0);
+    ivec2 size = textureSize(rho_d_map, 0);
     vec2 st = material_repeat ? fract(uv) : uv;
     if (material_linear) {
         vec2 p = st * vec2(size) - VIEWER_TEXEL_CENTRE;
@@ -91,6 +103,8 @@ void footprint(vec2 uv, out ivec4 col, out ivec4 row, out vec4 weight)
     }
 }
 
+#if VIEWER_CLUSTERED
+
 // s = sum of the footprint's taps on cluster c, weighted.
 void cluster_coefficients(Texel t, int c, out vec4 s[VIEWER_MAX_RESIDUAL_LAYERS])
 {
@@ -111,17 +125,43 @@ Texel texel_at_uv(vec2 uv)
 {
     Texel t;
     t.rho_d = texture(rho_d_map, uv).rgb;
-    t.rho_s = texture(rho_s_map, uv).rgb;
-    for (int j = 0; j < LAF_MAX_LOBES; ++j) {
-        // layers past n_lobes may not exist; laf_brdf never reads them
-        t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
-    }
     t.cluster = 0;
     t.tap_col = t.tap_row = t.tap_cluster = ivec4(0);
     t.tap_weight = vec4(0.0);
+    bool blend = false;
+    if (material_linear && (n_lobes > 0 || residual_clusters > 1)) {
+        footprint(uv, t.tap_col, t.tap_row, t.tap_weight);
+        blend = n_lobes > 0 && texelFetch(lobe_blend, ivec2(t.tap_col.x, t.tap_row.x), 0).r != 0.0;
+    }
+    for (int i = 0; i < 4 * LAF_MAX_LOBES; ++i) {
+        t.tap_lobes[i] = vec4(0.0);
+    }
+    if (blend) {
+        t.taps = 4;
+        for (int a = 0; a < 4; ++a) {
+            ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+            t.tap_rho_s[a] = t.tap_weight[a] * texelFetch(rho_s_map, texel, 0).rgb;
+            for (int j = 0; j < LAF_MAX_LOBES; ++j) {
+                if (j < n_lobes) {
+                    t.tap_lobes[a * LAF_MAX_LOBES + j] = texelFetch(lobe_maps, ivec3(texel, j), 0);
+                }
+            }
+        }
+    } else {
+        t.taps = 1;
+        t.tap_rho_s[0] = texture(rho_s_map, uv).rgb;
+        for (int j = 0; j < LAF_MAX_LOBES; ++j) {
+            // layers past n_lobes may not exist; texel_brdf never reads them
+            if (j < n_lobes) {
+                t.tap_lobes[j] = texture(lobe_maps, vec3(uv, float(j)));
+            }
+        }
+    }
 #if VIEWER_CLUSTERED
     if (residual_clusters > 1) {
-        footprint(uv, t.tap_col, t.tap_row, t.tap_weight);
+        if (!material_linear) {
+            footprint(uv, t.tap_col, t.tap_row, t.tap_weight);
+        }
         int nearest = 0;
         for (int a = 0; a < 4; ++a) {
             t.tap_cluster[a] = texelFetch(residual_cluster, ivec2(t.tap_col[a], t.tap_row[a]), 0).r;
@@ -152,9 +192,10 @@ Texel texel_at(ivec2 texel)
 {
     Texel t;
     t.rho_d = texelFetch(rho_d_map, texel, 0).rgb;
-    t.rho_s = texelFetch(rho_s_map, texel, 0).rgb;
-    for (int j = 0; j < LAF_MAX_LOBES; ++j) {
-        t.lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(texel, j), 0) : vec4(0.0);
+    t.taps = 1;
+    t.tap_rho_s[0] = texelFetch(rho_s_map, texel, 0).rgb;
+    for (int i = 0; i < 4 * LAF_MAX_LOBES; ++i) {
+        t.tap_lobes[i] = i < n_lobes ? texelFetch(lobe_maps, ivec3(texel, i), 0) : vec4(0.0);
     }
     for (int i = 0; i < VIEWER_MAX_RESIDUAL_LAYERS; ++i) {
         t.s[i] = i < residual_layers
@@ -170,6 +211,27 @@ Texel texel_at(ivec2 texel)
     t.tap_weight = vec4(1.0, 0.0, 0.0, 0.0);
     t.tap_cluster = ivec4(t.cluster);
     return t;
+}
+
+// f_r of the texel: rho_d + sum over its taps of rho_s * sum_j lobe_j, the
+// lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).
+vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
+{
+    vec3 f_r = t.rho_d;
+    for (int a = 0; a < 4; ++a) {
+        if (a >= t.taps) {
+            break;
+        }
+        float lobe_sum = 0.0;
+        for (int j = 0; j < LAF_MAX_LOBES; ++j) {
+            if (j >= n_lobes) {
+                break;
+            }
+            lobe_sum += laf_lobe(t.tap_lobes[a * LAF_MAX_LOBES + j], wi, wr);
+        }
+        f_r += t.tap_rho_s[a] * lobe_sum;
+    }
+    return f_r;
 }
 
 // s.H of the texel at the weights' directions: its own coefficients on its
@@ -225,7 +287,7 @@ vec3 guide_pair(Texel t, vec3 l, int view, float weight)
         return vec3(0.0);
     }
     vec3 v = texelFetch(table_directions, ivec2(view, 1), 0).xyz;
-    return weight * laf_btf(laf_brdf(t.rho_d, t.rho_s, t.lobes, n_lobes, l, v), l, cos_included);
+    return weight * laf_btf(texel_brdf(t, l, v), l, cos_included);
 }
 
 // w_l * sum_b w_b g(L_light, V_b), the view vertices of the weights.
@@ -250,7 +312,7 @@ vec3 guide_at_table(Texel t, BasisWeights w)
 // The cube's value (see above) for directions in the sample frame.
 vec3 material_value(Texel t, vec3 wi, vec3 wr)
 {
-    vec3 f_r = laf_brdf(t.rho_d, t.rho_s, t.lobes, n_lobes, wi, wr);
+    vec3 f_r = texel_brdf(t, wi, wr);
     vec3 value = laf_btf(f_r, wi, cos_included);
     if (residual_groups > 0 && (!cos_included || wi.z > 0.0)) {
         BasisWeights w = basis_weights(wi, wr);
