@@ -41,7 +41,7 @@ from ..errors import DataError
 from ..store.calibration import Calibration
 
 __all__ = ["PairStatistics", "ChannelNoise", "NoiseCalibration", "pair_statistics", "photon_transfer",
-           "BAYER_PHOTOSITES", "CHANNELS", "calibration_with_noise"]
+           "BAYER_PHOTOSITES", "CHANNELS", "calibration_with_noise", "photon_transfer_figure"]
 
 CHANNELS = ("R", "G", "B")
 #: Photosites averaged into each channel of a 2×2 binned Bayer block.
@@ -189,3 +189,42 @@ def photon_transfer(flats: list[PairStatistics], darks: list[PairStatistics], sa
     sat = np.broadcast_to(np.asarray(saturation_dn, float), (3,))
     chans = {name: _channel(c, flats, darks, sat[c]) for c, name in enumerate(CHANNELS)}
     return NoiseCalibration(chans, len(flats), len(darks), sat.copy(), list(flats), list(darks))
+
+
+def photon_transfer_figure(results: dict[str, NoiseCalibration], path) -> None:
+    """PNG at ``path``: per camera, the photon transfer curve (temporal
+    variance over mean signal above dark, per channel, with the fitted gain
+    line) and the dark signal over the exposure time."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    from ..store.atomic import atomic_write_bytes
+
+    fig = Figure(figsize=(9, 3.2 * len(results)), layout="constrained")
+    axes = fig.subplots(len(results), 2, squeeze=False)
+    colours = {"R": "tab:red", "G": "tab:green", "B": "tab:blue"}
+    for (cid, res), (ptc, dark) in zip(results.items(), axes):
+        td = np.array([d.exposure_s for d in res.darks])
+        for c, name in enumerate(CHANNELS):
+            ch = res.channels[name]
+            dm = stats.linregress(td, [d.mean[c] for d in res.darks])
+            dv = stats.linregress(td, [d.variance[c] for d in res.darks])
+            tf = np.array([f.exposure_s for f in res.flats])
+            mu = np.array([f.mean[c] for f in res.flats]) - (dm.intercept + dm.slope * tf)
+            var = np.array([f.variance[c] for f in res.flats]) - (dv.intercept + dv.slope * tf)
+            ptc.plot(mu, var, "o", ms=4, color=colours[name], label=f"{name}: K {ch.gain_dn_per_e:.4f} DN/e⁻")
+            ptc.plot([0, mu.max()], [0, ch.gain_dn_per_e * mu.max()], "-", lw=0.8, color=colours[name])
+            dark.plot(td, [d.mean[c] for d in res.darks], "o-", ms=4, color=colours[name],
+                      label=f"{name}: {ch.dark_current_e_per_s:.2f} e⁻/s, read {ch.read_noise_e:.2f} e⁻")
+        ptc.axvline(_PTC_MAX * float(res.saturation_dn.min()), color="grey", lw=0.6, ls=":")
+        ptc.set(title=f"{cid}: photon transfer", xlabel="mean signal above dark (DN)", ylabel="temporal variance (DN²)")
+        dark.set(title=f"{cid}: dark signal", xlabel="exposure (s)", ylabel="mean dark signal above black (DN)")
+        ptc.legend(fontsize=8)
+        dark.legend(fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=100, format="png")
+    atomic_write_bytes(path, buf.getvalue())

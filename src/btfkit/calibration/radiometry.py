@@ -43,7 +43,7 @@ from ..store.calibration import Calibration
 
 __all__ = ["WhiteFrame", "LightRadiometry", "light_radiometry", "calibration_with_radiometry",
            "light_colour_difference", "LightDrift", "light_drift", "check_off_frame", "MIN_SNR",
-           "WHITE_REFERENCE_ALBEDO"]
+           "WHITE_REFERENCE_ALBEDO", "light_radiometry_figure"]
 
 #: The default white reference: sintered PTFE, reflectance about 0.99 over the visible.
 WHITE_REFERENCE_ALBEDO = (0.99, 0.99, 0.99)
@@ -235,3 +235,36 @@ def light_drift(reference: Calibration, now: dict[str, LightRadiometry], limit_p
         drift = 100.0 * (r.intensity / ref - 1.0)
         out.append(LightDrift(lid, bool(np.all(np.abs(drift) <= limit_percent)), drift, 100.0 * r.sigma / ref))
     return out
+
+
+def light_radiometry_figure(lights: dict[str, LightRadiometry], path, truth: dict | None = None) -> None:
+    """PNG at ``path``: each light's relative intensity with its 1σ (and the
+    truth where given), and its chromaticity on the CIE 1931 xy plane."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    from ..store.atomic import atomic_write_bytes
+
+    ids = list(lights)
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    bars, xy = fig.subplots(1, 2, width_ratios=[2, 1])
+    rel = np.array([lights[i].relative for i in ids])
+    bars.bar(ids, rel, yerr=[lights[i].relative_sigma for i in ids], color="0.7", label="measured")
+    if truth:
+        levels = np.array([np.mean(truth[i]) for i in ids])
+        bars.plot(ids, levels / levels.mean(), "k_", ms=14, label="truth")
+    bars.set(title="relative intensity", ylim=(0, max(1.3, float(rel.max()) * 1.1)))
+    bars.tick_params(axis="x", labelrotation=90, labelsize=8)
+    bars.legend(fontsize=8)
+    pts = np.array([lights[i].xy for i in ids])
+    xy.plot(pts[:, 0], pts[:, 1], "o", ms=4, color="tab:orange")
+    for i, p in zip(ids, pts):
+        xy.annotate(i, p, fontsize=6)
+    xy.set(title="chromaticity (CIE 1931)", xlabel="x", ylabel="y", aspect="equal")
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=100, format="png")
+    atomic_write_bytes(path, buf.getvalue())

@@ -35,6 +35,7 @@ def register(cs) -> None:
     n.add_argument("--frames", default=None, help="with --sim: keep the DNG frames in this folder")
     n.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames' noise")
     n.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    n.add_argument("--figure", default=None, help="PNG of the photon transfer curves and dark signals")
     add_json(n, "each camera's gain, read noise, dark current and linearity with their 1σ")
     n.set_defaults(run=_cmd_noise)
 
@@ -51,6 +52,7 @@ def register(cs) -> None:
     r.add_argument("--frames", default=None, help="with --sim: keep the DNG frames in this folder")
     r.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames' noise")
     r.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    r.add_argument("--figure", default=None, help="PNG of the lights' relative intensities and chromaticities")
     add_json(r, "each light's intensity, relative intensity and colour with their 1σ")
     r.set_defaults(run=_cmd_radiometry)
 
@@ -237,6 +239,11 @@ def _cmd_noise(a) -> int:
             lines += _noise_lines(cid, rows[cid])
     new = calibration_with_noise(cal, results, source="btfkit calibrate noise" + (" --sim" if a.sim else ""))
     write_calibration(a.out, new)
+    if a.figure:
+        from ..calibration.noise import photon_transfer_figure
+
+        photon_transfer_figure(results, a.figure)
+        lines.append(f"wrote {a.figure}")
     lines.append(f"wrote {a.out} (noise of {len(results)} camera(s); processing weights its HDR merge with it)")
     emit(a, {"out": a.out, "cameras": rows}, "\n".join(lines))
     return 0
@@ -364,6 +371,10 @@ def _cmd_radiometry(a) -> int:
     new = calibration_with_radiometry(cal, res, albedo, source="btfkit calibrate radiometry" + (" --sim" if a.sim else ""))
     write_calibration(a.out, new)
     rows, lines = {}, []
+    if a.figure:
+        from ..calibration.radiometry import light_radiometry_figure
+
+        light_radiometry_figure(res, a.figure, truth=dome.light_intensity if dome else None)
     for lid, r in res.items():
         rows[lid] = _light_row(r, dome.light_intensity[lid] if dome else None)
         line = (f"{lid}: relative {r.relative:.4f} ± {r.relative_sigma:.4f}, rgb {r.rgb[0]:.4f} {r.rgb[1]:.4f} "
@@ -377,7 +388,8 @@ def _cmd_radiometry(a) -> int:
         summary["max_delta_e_2000"] = max(r["delta_e_2000"] for r in rows.values())
         lines.append(f"worst vs truth: intensity {summary['max_intensity_error_percent']:.3f} %, "
                      f"ΔE00 {summary['max_delta_e_2000']:.3f}")
-    lines.append(f"wrote {a.out} (lights[].intensity: the measured intensities, which processing divides by)")
+    lines.append(f"wrote {a.out} (lights[].intensity: the measured intensities, which processing divides by)"
+                 + (f" and {a.figure}" if a.figure else ""))
     emit(a, {"out": a.out, **summary, "light_results": rows}, "\n".join(lines))
     return 0
 
