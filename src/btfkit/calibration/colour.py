@@ -207,7 +207,7 @@ def sample_patches(rgb, saturated, white_dn, exposure_s: float, H, layout: Colou
     of frame, saturated or dark raises :class:`DataError` naming it."""
     rgb = np.asarray(rgb, dtype=np.float64)
     h, w = rgb.shape[:2]
-    names = names or [str(k + 1) for k in range(24)]
+    names = names or patch_names()
     squares = cv2.perspectiveTransform(layout.patch_squares().reshape(-1, 1, 2), H).reshape(24, 4, 2)
     means, sds, counts = np.zeros((24, 3)), np.zeros((24, 3)), np.zeros(24, dtype=np.int64)
     white = np.asarray(white_dn, dtype=np.float64).reshape(3)

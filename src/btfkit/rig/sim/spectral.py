@@ -251,12 +251,14 @@ class ChartShot:
 
 def chart_shots(dome, light_id: str, camera_ids=None, *, layout: ColourChartLayout | None = None,
                 pitch_m: float = SIM_CHART_PITCH_M, centre=(0.0, 0.0), spectral: SpectralCamera | None = None,
-                exposure_s: float | None = None, seed: int | None = None) -> dict[str, ChartShot]:
+                exposure_s: float | None = None, seed: int | None = None,
+                supersample: int | None = None) -> dict[str, ChartShot]:
     """{camera: :class:`ChartShot`} of the chart on the dome's holder under
     light ``light_id`` alone.  ``centre`` (metres) shifts the chart on the
     holder (off-centre placements, a chart partly out of frame);
     ``exposure_s`` None: each camera's :func:`chart_exposure_s`; camera k's
-    noise is seeded by (seed (default the dome's), k, light)."""
+    noise is seeded by (seed (default the dome's), k, light); ``supersample``
+    defaults to the dome's."""
     from .dng import dng_bytes
 
     layout = layout or ColourChartLayout()
@@ -275,7 +277,7 @@ def chart_shots(dome, light_id: str, camera_ids=None, *, layout: ColourChartLayo
         # shifting the chart by o is the same as shifting camera and light by −o
         moved = PinholeCamera(cam.K, cam.dist, cam.R, cam.t + cam.R @ offset, cam.width, cam.height, name=cid)
         radiance = render_chart(scene, moved, spectral, np.asarray(lt.position, float) - offset, light,
-                                supersample=dome.supersample)
+                                supersample=dome.supersample if supersample is None else supersample)
         sensor = dome.sensor(cid)
         t = chart_exposure_s(radiance, sensor) if exposure_s is None else float(exposure_s)
         k = list(dome.cameras).index(cid)
