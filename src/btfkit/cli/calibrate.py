@@ -340,6 +340,8 @@ def _cmd_check(a) -> int:
     rig = _rig(a.rig)
     if a.sim and a.images:
         raise ConfigError("calibrate check: give CAMERA=IMAGE pairs or --sim, not both")
+    if a.radiometry and not (a.sim or a.white_frames):
+        raise ConfigError("calibrate check --radiometry: give --white-frames FOLDER (or --sim)")
     if a.images:
         ref = read_calibration(a.reference)
         images = {}
@@ -374,8 +376,8 @@ def _cmd_check(a) -> int:
         from .radiometric import radiometric_check
 
         lights_passed, lines, lights = radiometric_check(a, rig, read_calibration(a.reference))
-        text += lines
         passed = passed and lights_passed
+        text += lines + [f"check {'PASSED' if passed else 'FAILED'} (cameras and lights)"]
     emit(a, {"passed": passed, "cameras": cams, "lights": lights,
              "report": f"{a.report}/index.html" if a.report else None}, "\n".join(text))
     return 0 if passed else 1
