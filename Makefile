@@ -11,7 +11,7 @@ DEMO_OUT ?= demo-out
 # to open the HTML reports in a real browser.
 APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 gphoto2 xvfb chromium
 
-.PHONY: all setup system-deps demo test test-fast clean
+.PHONY: all setup system-deps demo test test-fast typecheck clean
 
 all: test
 
@@ -47,5 +47,10 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -n 2 --dist loadfile -q -m "not slow"
 
+# mypy on the foundation packages (the files and options: pyproject.toml, [tool.mypy]); the test suite runs
+# it too (tests/design/test_typecheck.py)
+typecheck: setup
+	$(PY) -m mypy
+
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .mypy_cache

@@ -56,7 +56,7 @@ def _split(key: str) -> tuple[str, str] | None:
 def _crc(buf) -> tuple[int, int]:
     """(bytes, CRC-32C) of a chunk as stored (hardware CRC-32C: a few GB/s)."""
     b = np.ascontiguousarray(buf.as_numpy_array()).reshape(-1).view(np.uint8)
-    return int(b.size), int(google_crc32c.value(memoryview(b)))
+    return int(b.size), int(google_crc32c.value(b.data))
 
 
 class ChunkStore(WrapperStore):
@@ -120,7 +120,9 @@ class ChunkStore(WrapperStore):
     def _note(self, key: str, value) -> None:
         parsed = _split(key) if self.writing else None
         if parsed is not None:
-            self.records.setdefault(parsed[0], {})[parsed[1]] = list(_crc(value))
+            record = self.records.setdefault(parsed[0], {})
+            assert record is not None, "an array being written keeps its record"
+            record[parsed[1]] = list(_crc(value))
 
     async def set(self, key, value) -> None:
         await self._store.set(key, value)

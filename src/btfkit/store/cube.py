@@ -133,15 +133,16 @@ class BtfCube:
     """An opened cube.  ``data`` and ``mask`` are zarr arrays (read lazily)."""
 
     path: Path
-    data: zarr.Array
-    mask: zarr.Array
+    data: zarr.Array | CheckedArray  # (opened cubes read through CheckedArray)
+    mask: zarr.Array | CheckedArray
     view_dirs: np.ndarray
     light_dirs: np.ndarray
     attrs: dict
 
     @property
     def shape(self) -> tuple[int, int, int, int, int]:
-        return tuple(self.data.shape)
+        V, L, R, C, CH = self.data.shape
+        return V, L, R, C, CH
 
     @property
     def n_views(self) -> int:
@@ -254,7 +255,7 @@ class ImageStaging:
         values = np.empty(shape + (CH,), dtype=np.float32)
         mask = np.empty(shape, dtype=np.uint8)
         for f, a, itemsize in ((self._values, values, CH * 4), (self._mask, mask, 1)):
-            view = memoryview(a.reshape(-1).view(np.uint8))
+            view = a.reshape(-1).view(np.uint8).data
             pos, off = 0, self._base[b] * itemsize
             while pos < len(view):  # pread may return less than asked
                 n = os.preadv(f.fileno(), [view[pos:]], off + pos)
@@ -305,7 +306,6 @@ class CubeWriter:
         except BaseException as e:
             self.abort(e)
             raise
-        self._staging: ImageStaging | None = None
         self._dirs = {"view": np.zeros(V, bool), "light": np.zeros(L, bool)}
         self._attrs_written = False
         if attrs is not None:

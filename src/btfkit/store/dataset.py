@@ -35,6 +35,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path, PurePosixPath
+from typing import BinaryIO
 
 from ..errors import DataError
 from .atomic import atomic_write_bytes, atomic_write_json
@@ -141,7 +142,7 @@ class Dataset:
         self._commit_lock = threading.Lock()  # one manifest rewrite at a time
         self._jlock = threading.Lock()  # appends to the journal
         self._jcond = threading.Condition()  # its group fsync
-        self._jfile = None
+        self._jfile: BinaryIO | None = None
         self._jwritten = self._jsynced = 0
         self._jsyncing = False
         self._last_commit = 0.0
@@ -360,7 +361,7 @@ class Dataset:
         notes: list[str] = []
         jpath = self.path / "journal.jsonl"
         self.close()
-        entries: list[dict] = []
+        entries: list[tuple[int, dict]] = []
         if jpath.exists():
             raw = jpath.read_bytes()
             end = raw.rfind(b"\n") + 1

@@ -65,7 +65,10 @@ def parse_direction_name(name: str) -> tuple[float, float, float, float] | None:
     """(θ_l, φ_l, θ_v, φ_v) in degrees from the last four fields of a Bonn-style
     file name (any suffix; separators space or underscore), or None."""
     m = _DIRECTION_NAME.search(PurePosixPath(name.replace("\\", "/")).name)
-    return None if m is None else tuple(float(x) for x in m.groups())
+    if m is None:
+        return None
+    tl, pl, tv, pv = (float(x) for x in m.groups())
+    return tl, pl, tv, pv
 
 
 def cube_nominal_directions(cube: BtfCube) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ from .fit import FitResult, read_fit
 __all__ = ["SCALARS", "DfmfFactors", "load_fit", "dfmf_factors"]
 
 #: --scalar name → (bytes per scalar, numpy dtype)
-SCALARS = {"half": (2, np.dtype("<f2")), "float": (4, np.dtype("<f4"))}
+SCALARS: dict[str, tuple[int, np.dtype]] = {"half": (2, np.dtype("<f2")), "float": (4, np.dtype("<f4"))}
 CHANNELS = ("R", "G", "B")
 
 

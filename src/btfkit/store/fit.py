@@ -38,6 +38,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from typing import Any
+
 import numpy as np
 import zarr
 
@@ -134,10 +136,11 @@ def _exr_parts(result: FitResult) -> dict:
             parts[f"residual{i}"] = {"R": s[..., 0, i], "G": s[..., 1, i], "B": s[..., 2, i]}
         parts["residual_basis"] = {f"c{c}h{i}": h[c, i] for c in range(h.shape[0]) for i in range(h.shape[1])}
     elif result.residual_rank:
-        s = result.residual_s
+        rs, rh = result.residual_s, result.residual_h
+        assert rs is not None and rh is not None, "a residual of rank > 0 has both factors"
         for i in range(result.residual_rank):
-            parts[f"residual{i}"] = {"R": s[..., 0, i], "G": s[..., 1, i], "B": s[..., 2, i]}
-        parts["residual_basis"] = {f"h{i}": result.residual_h[i] for i in range(result.residual_rank)}
+            parts[f"residual{i}"] = {"R": rs[..., 0, i], "G": rs[..., 1, i], "B": rs[..., 2, i]}
+        parts["residual_basis"] = {f"h{i}": rh[i] for i in range(result.residual_rank)}
     return parts
 
 
@@ -166,8 +169,10 @@ def write_fit(path, result: FitResult) -> None:
         for i, (h, s) in enumerate(zip(b.h, b.s)):
             arrays += [(f"basis_h{i}", h, "float32"), (f"basis_s{i}", s, "float32")]
     elif result.residual_rank:
-        arrays += [("residual_h", result.residual_h, "float32"), ("residual_s", result.residual_s, "float32")]
-        k, V, L = np.shape(result.residual_h)
+        h, s = result.residual_h, result.residual_s
+        assert h is not None and s is not None, "a residual of rank > 0 has both factors"
+        arrays += [("residual_h", h, "float32"), ("residual_s", s, "float32")]
+        k, V, L = np.shape(h)
         for name, dirs, n in (("view_dirs", result.view_dirs, V), ("light_dirs", result.light_dirs, L)):
             if dirs is not None:
                 if np.shape(dirs) != (n, 3):
@@ -251,9 +256,9 @@ class _FitArrays:
             parts[f"basis_h{i}"], parts[f"basis_s{i}"] = hi, si
         read = self.read
         try:
-            basis = BasisTerm(read(parts["basis_transform"], "basis_transform"), groups,
-                              [read(parts[f"basis_h{i}"], f"basis_h{i}") for i in range(len(groups))],
-                              [read(parts[f"basis_s{i}"], f"basis_s{i}") for i in range(len(groups))],
+            basis = BasisTerm(read(parts["basis_transform"], "basis_transform"), tuple(groups),
+                              tuple(read(parts[f"basis_h{i}"], f"basis_h{i}") for i in range(len(groups))),
+                              tuple(read(parts[f"basis_s{i}"], f"basis_s{i}") for i in range(len(groups))),
                               read(parts["basis_cluster"], "basis_cluster", np.int32),
                               read(vdir, "view_dirs"), read(ldir, "light_dirs"))
         except DataError as e:
@@ -308,7 +313,7 @@ def read_fit(path) -> FitResult:
     store = open_store(zpath)
     try:
         g = zarr.open_group(store=store, mode="r")
-        attrs = dict(g.attrs)
+        attrs: dict[str, Any] = dict(g.attrs)
         names = set(g.array_keys())
     except Exception as e:
         raise FormatError(f"{zpath}: not a zarr group ({e.__class__.__name__}: {e})") from None

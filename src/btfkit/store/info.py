@@ -103,7 +103,7 @@ def _stats(a: np.ndarray) -> dict:
     """min, max, mean, median of the finite entries of ``a`` (None when none)."""
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     f = a[np.isfinite(a)]
-    out = {"min": None, "max": None, "mean": None, "median": None}
+    out: dict[str, float | int | None] = {"min": None, "max": None, "mean": None, "median": None}
     if f.size:
         out = {"min": float(f.min()), "max": float(f.max()), "mean": float(f.mean()), "median": float(np.median(f))}
     if f.size != a.size:
@@ -172,7 +172,8 @@ def cube_value_ranges(cube: BtfCube, progress=None) -> dict:
     names = list(cube.attrs.get("channels") or [f"c{i}" for i in range(CH)])
     channels = {}
     for ch in range(CH):
-        entry = {"valid_samples": int(count[ch]), "min": None, "max": None, "mean": None}
+        entry: dict[str, float | int | None] = {"valid_samples": int(count[ch]), "min": None, "max": None,
+                                               "mean": None}
         if count[ch]:
             entry.update(min=float(lo[ch]), max=float(hi[ch]), mean=float(total[ch] / count[ch]))
             cum = np.cumsum(hist[ch])
@@ -291,7 +292,7 @@ def describe_fit(path) -> dict:
     p = fit.params
     R, C, CH = p.rho_d.shape
     K = p.n_lobes
-    summary = fit.attrs.get("summary") if isinstance(fit.attrs.get("summary"), dict) else {}
+    summary: dict = fit.attrs["summary"] if isinstance(fit.attrs.get("summary"), dict) else {}
     params = {}
     for name, a in (("rho_d", p.rho_d), ("rho_s", p.rho_s)):
         params[name] = {f"c{ch}": _stats(a[..., ch]) for ch in range(CH)}
@@ -342,7 +343,8 @@ def describe_fit(path) -> dict:
 
 # -- sessions ----------------------------------------------------------------
 def _journal(path: Path) -> dict:
-    events, bad, last_end, started = Counter(), 0, None, None
+    events: Counter[str] = Counter()
+    bad, last_end, started = 0, None, None
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -391,7 +393,7 @@ def describe_session(path) -> dict:
                 e["serial"].add(f.serial)
     done = ds.pairs_done
     saturated = [dict(e) for e in (m.get("saturated_pairs") or []) if isinstance(e, dict)]
-    sat_by = {"camera": Counter(), "light": Counter()}
+    sat_by: dict[str, Counter[str]] = {"camera": Counter(), "light": Counter()}
     for e in saturated:
         sat_by["camera"][str(e.get("camera"))] += 1
         sat_by["light"][str(e.get("light"))] += 1
@@ -461,7 +463,7 @@ def describe_calibration(path) -> dict:
         return {"kind": "intrinsics", "path": str(path), "created": raw.get("created"),
                 "cameras": [_intrinsics_row(c) for c in cams]}
     cal = read_calibration(path)
-    cameras = []
+    cameras: list[dict] = []
     for c in cal.cameras:
         cam = c.camera
         centre = cam.centre
@@ -520,7 +522,7 @@ def _g(x, digits: int = 4) -> str:
     return str(x)
 
 
-def _bytes(n: int) -> str:
+def _bytes(n: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
         if n < 1024 or unit == "TiB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
@@ -766,8 +768,8 @@ def _cube_thumbnails(cube: BtfCube, views, lights, size: int, progress=None):
             progress(i + 1, len(tiles))
     with np.errstate(invalid="ignore", divide="ignore"):
         img = np.moveaxis(acc / cnt[:, :, None], 2, -1).reshape(nv, nl, h, w, 3)
-    cnt = cnt.reshape(nv, nl, h, w)
-    return np.where(cnt[..., None] > 0, img, 0.0), cnt / tot.reshape(h, w)
+    counts = cnt.reshape(nv, nl, h, w)
+    return np.where(counts[..., None] > 0, img, 0.0), counts / tot.reshape(h, w)
 
 
 def write_sheet(path, out, *, max_views: int = 6, max_lights: int = 8, thumb: int = 160, progress=None) -> dict:
