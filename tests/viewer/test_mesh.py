@@ -16,7 +16,8 @@ from btfkit.cli.viewer import parse_angles, parse_size, register
 from btfkit.errors import DataError
 from btfkit.reflectance import LafortuneParams
 from btfkit.viewer.material import Material
-from btfkit.viewer.mesh import cylinder_mesh, load_obj, plane_mesh, sphere_mesh
+from btfkit.viewer.mesh import (SPHERE_FACES, cylinder_mesh, load_obj, mesh_by_name, plane_mesh, sphere_mesh,
+                               vertex_tangents)
 from btfkit.viewer.render import render_plane
 from btfkit.viewer.scene import Light, orbit_camera, render_mesh
 
@@ -32,12 +33,19 @@ def _material(rows=8, cols=12, pitch=1e-3, seed=0, lobe=True):
 
 
 def test_analytic_meshes_have_the_analytic_tangent_frames():
-    s = sphere_mesh(0.02, 48, 24)
-    away = np.abs(s.normals[:, 2]) < 0.95  # the UV frame is singular at the poles
-    e_phi = np.stack([-s.normals[:, 1], s.normals[:, 0], np.zeros(len(s.normals))], 1)
-    e_phi /= np.maximum(np.linalg.norm(e_phi, axis=1, keepdims=True), 1e-300)
-    # Averaging over the chords of neighbouring cells tilts t by ≤ the cell angle (π/24).
-    assert np.all(np.sum(s.tangents[away, :3] * e_phi[away], axis=1) > np.cos(np.pi / 24))
+    s = sphere_mesh(0.02, 48)
+    # the cube sphere's t is along ∂p/∂α of each face: the u axis projected
+    # onto the tangent plane; the chords of the cells agree with it to the
+    # cell angle (π/24 at 12 cells a face side)
+    chords = vertex_tangents(s.positions, s.normals, s.uv_m, s.triangles)
+    assert np.all(np.sum(chords[:, :3] * s.tangents[:, :3], axis=1) > np.cos(np.pi / 24))
+    n_face = len(s.positions) // 6
+    for f, (_, u_axis, _) in enumerate(SPHERE_FACES):
+        at = slice(f * n_face, (f + 1) * n_face)
+        nrm = s.normals[at]
+        e_u = np.asarray(u_axis, float) - nrm * (nrm @ np.asarray(u_axis, float))[:, None]
+        e_u /= np.linalg.norm(e_u, axis=1, keepdims=True)
+        np.testing.assert_allclose(s.tangents[at, :3], e_u, atol=1e-12)
     assert np.all(s.tangents[:, 3] == 1.0)
     np.testing.assert_allclose(np.sum(s.tangents[:, :3] * s.normals, axis=1), 0, atol=1e-12)
     c = cylinder_mesh(0.01, 0.02, 32)
@@ -47,8 +55,41 @@ def test_analytic_meshes_have_the_analytic_tangent_frames():
     np.testing.assert_allclose(p.tangents, np.tile([1.0, 0, 0, 1], (len(p.positions), 1)), atol=1e-12)
 
 
+def _edge_scales(mesh):
+    """Per triangle edge: (surface chord / texture length, the angle its
+    ends subtend at the origin)."""
+    f = mesh.triangles
+    ends = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    p, uv = mesh.positions[ends], mesh.uv_m[ends]
+    chord = np.linalg.norm(p[:, 1] - p[:, 0], axis=1)
+    unit = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    angle = np.arccos(np.clip(np.sum(unit[:, 0] * unit[:, 1], axis=1), -1, 1))
+    return chord / np.linalg.norm(uv[:, 1] - uv[:, 0], axis=1), angle
+
+
+def test_sphere_and_cylinder_keep_the_physical_scale():
+    """A texture metre stays a surface metre: along a straight texture
+    segment of length ℓ the surface path has length between σ_min·ℓ and
+    σ_max·ℓ (σ the map's Jacobian's singular values: 1 and 1 on the
+    cylinder, [2/3, 2/√3] on the equi-angular cube sphere), and the chord
+    of a path subtending angle γ is at least sinc(γ/2) of it.  The UV
+    sphere fails this (its φ scale falls to 0 at the poles: wedges)."""
+    ratio, angle = _edge_scales(cylinder_mesh(0.01, 0.02, 64))
+    assert np.all(ratio <= 1 + 1e-9) and np.all(ratio >= np.cos(np.pi / 64) - 1e-9)
+    ratio, angle = _edge_scales(sphere_mesh(0.01, 64))
+    shrink = np.sinc(angle / 2 / np.pi)  # np.sinc(x) = sin(πx)/(πx)
+    assert np.all(ratio >= 2 / 3 * shrink - 1e-9) and np.all(ratio <= 2 / np.sqrt(3) + 1e-9)
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.15)
+    # --tiles: the sphere's equator and the cylinder's circumference are
+    # ``tiles`` map widths: u spans tiles · width around them
+    for name in ("sphere", "cylinder"):
+        m = mesh_by_name(name, (0.024, 0.012), tiles=3)
+        equator = np.abs(m.positions[:, 2]) < 1e-12 if name == "sphere" else m.positions[:, 2] < 0
+        assert np.ptp(m.uv_m[equator, 0]) == pytest.approx(3 * 0.024, rel=1e-9)
+
+
 def test_obj_round_trip_and_physical_uv_scale(tmp_path):
-    s = sphere_mesh(0.02, 16, 8)
+    s = sphere_mesh(0.02, 16)
     path = tmp_path / "ball.obj"
     scale = 0.05  # metres per UV unit in the file
     lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in s.positions]
@@ -59,7 +100,7 @@ def test_obj_round_trip_and_physical_uv_scale(tmp_path):
     np.testing.assert_allclose(m.uv_m[m.triangles], s.uv_m[s.triangles], atol=1e-12)
     # Normals averaged from faces point outwards on a convex mesh.
     assert np.all(np.sum(m.normals * m.positions, axis=1) > 0)
-    # Estimated scale: UV area = surface area.  The sphere's (φ, θ) map is
+    # Estimated scale: UV area = surface area.  The cube sphere's map is
     # not equal-area, so that is √(A_xyz / A_uv) times the true metres.
     f = s.triangles
     area_xyz = np.linalg.norm(np.cross(s.positions[f[:, 1]] - s.positions[f[:, 0]],
@@ -111,12 +152,13 @@ def test_lights_add_and_ambient_is_pi_rho_d(gl_ctx):
 def test_diffuse_sphere_follows_lambert(gl_ctx):
     """Constant ρ_d: each pixel is ρ_d·E·max(0, n·l) with n the sphere's normal
     where the pixel's ray meets it; flat facets with interpolated normals
-    tilt n by ≤ the facet angle π/64, so |Δ(n·l)| ≤ sin(π/64)."""
+    tilt n by ≤ the facet angle (π/2 / 37 cells a face side, times the
+    cube sphere's largest scale 2/√3: < π/64), so |Δ(n·l)| ≤ sin(π/64)."""
     rows = cols = 4
     p = LafortuneParams(np.full((rows, cols, 3), 0.5), np.zeros((rows, cols, 3)), np.zeros((rows, cols, 0, 3)),
                         np.zeros((rows, cols, 0)))
     m = Material(p, 1e-3)
-    mesh = sphere_mesh(0.01, 128, 64)
+    mesh = sphere_mesh(0.01, 4 * 37)
     view = (1.1, 0.4)
     light = Light.distant(0.6, 2.0, 1.5)
     img = render_mesh(m, mesh, [light], view_theta=view[0], view_phi=view[1], size=(48, 48), ctx=gl_ctx)

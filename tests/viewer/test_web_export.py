@@ -144,10 +144,10 @@ def test_data_within_size_bound_and_sidecar_states_quantisation(fit, exported):
     assert all(m["dtype"] == "float16" and "binary16" in m["quantisation"] for m in meta["maps"])
 
 
-def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
-    """The page's screenshot of ``fit`` on ``mesh`` (one map tile) at
-    ``view``, LIGHT, the render's auto exposure and the filmic curve
-    against ``btfkit render``'s PNG."""
+def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW, lights=(LIGHT,), tiles: int = 1) -> None:
+    """The page's screenshot of ``fit`` on ``mesh`` (``tiles`` map tiles) at
+    ``view`` under ``lights``, the render's auto exposure and the filmic
+    curve against ``btfkit render``'s PNG."""
     from btfkit.viewer.material import load_material
     from btfkit.viewer.mesh import mesh_by_name
     from btfkit.viewer.render import save_png
@@ -155,10 +155,11 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
     from btfkit.viewer.tonemap import auto_exposure, filmic
 
     page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({view[0]}, {view[1]}); "
-                  f"btfkit.setLight({LIGHT[0]}, {LIGHT[1]}); btfkit.setTonemap('filmic'); btfkit.setMesh('{mesh}', 1)")
+                  f"btfkit.setLights({[list(l) for l in lights]}); btfkit.setTonemap('filmic'); "
+                  f"btfkit.setMesh('{mesh}', {tiles})")
     material = load_material(fit)
-    linear = render_mesh(material, mesh_by_name(mesh, material.tile_size_m, 1.0),
-                         [Light.distant(*np.deg2rad(LIGHT))], view_theta=np.deg2rad(view[0]),
+    linear = render_mesh(material, mesh_by_name(mesh, material.tile_size_m, float(tiles)),
+                         [Light.distant(*np.deg2rad(light)) for light in lights], view_theta=np.deg2rad(view[0]),
                          view_phi=np.deg2rad(view[1]), size=SIZE)
     exposure = auto_exposure(linear)
     page.evaluate("btfkit.setExposure('auto')")
@@ -173,6 +174,7 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
     # Pixels inside the sample in both images, 2 px from its outline
     # (rasterisation of an edge pixel is the implementation's choice).
     inside = cv2.erode(((shot.sum(-1) > 0) & (ref.sum(-1) > 0)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    inside &= ~uv_seams(mesh_by_name(mesh, material.tile_size_m, float(tiles)), view, SIZE)
     assert inside.mean() > 0.2  # the sample covers a quarter (plane) to a half (sphere) of the frame
     # Bound: each image is within half a code of its exact value (1 code
     # between them); the parameters are the same float16 bits in both; the
@@ -186,9 +188,12 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
     from btfkit.fitting.evaluate import evaluate
     from btfkit.geometry import spherical_to_vector
 
-    v = evaluate(fit, spherical_to_vector(*np.deg2rad(view))[None], spherical_to_vector(*np.deg2rad(LIGHT))[None])[0, 0]
-    step = max(float(np.max(np.abs(v - np.roll(v, 1, axis)) / np.maximum(np.maximum(np.abs(v), np.abs(np.roll(v, 1, axis))), 1e-6)))
-               for axis in (0, 1))
+    step = 0.0
+    for light in lights:
+        v = evaluate(fit, spherical_to_vector(*np.deg2rad(view))[None], spherical_to_vector(*np.deg2rad(light))[None])[0, 0]
+        step = max([step] + [float(np.max(np.abs(v - np.roll(v, 1, axis))
+                                          / np.maximum(np.maximum(np.abs(v), np.abs(np.roll(v, 1, axis))), 1e-6)))
+                             for axis in (0, 1)])
     eps = 2.0**-8 * step + 1e-4
     x = np.clip(linear * exposure, 1e-6, None)
     h = 1e-3
@@ -200,6 +205,27 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW) -> None:
     assert excess.max() <= 0, f"{int((excess > 0).sum())} pixels past the bound, max diff {diff[inside].max()}"
 
 
+def uv_seams(mesh, view, size) -> np.ndarray:
+    """(H, W) bool: 2 px about the cube sphere's polar faces' borders, where
+    the texture coordinates jump (which side a seam pixel takes is the
+    rasteriser's choice, like the outline's)."""
+    from btfkit.viewer.render import orbit_camera
+
+    out = np.zeros((size[1], size[0]), np.uint8)
+    if mesh.name != "sphere":
+        return out > 0
+    cam = orbit_camera(mesh.radius, view_theta=np.deg2rad(view[0]), view_phi=np.deg2rad(view[1]), size=size)
+    per_face = len(mesh.positions) // 6
+    n = int(round(np.sqrt(per_face))) - 1
+    grid = np.arange(per_face).reshape(n + 1, n + 1)
+    for face in (4, 5):
+        for border in (grid[0], grid[-1], grid[:, 0], grid[:, -1]):
+            at = face * per_face + border
+            pts = cam.project(mesh.positions[at])
+            cv2.polylines(out, [np.round(pts).astype(np.int32)], False, 1, thickness=5)
+    return out > 0
+
+
 def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path):
     page, errors, remote = open_page(browser, (exported / "index.html").as_uri())
     assert page.evaluate("!!document.getElementById('view').getContext('webgl2')")
@@ -208,21 +234,36 @@ def test_page_loads_offline_and_matches_render(fit, exported, browser, tmp_path)
     page.close()
 
 
-@pytest.mark.parametrize("model", ["factorized", "local", "hybrid", "guided"])
+@pytest.mark.parametrize("model", ["residual", "factorized", "local", "hybrid", "guided"])
 def test_every_representation_matches_render(model, browser, tmp_path):
-    """The basis term (one basis, clusters, lobes + basis, lobe-guided) as
-    the desktop viewer draws it: the same tables, the same shader code."""
+    """The basis term (lobes + residual, one basis, clusters, lobes + basis,
+    lobe-guided) as the desktop viewer draws it: the same tables, the same
+    shader code."""
     from btfkit.viewer.web import export_web
 
     from .test_representations import make_term, write
 
-    spec = {"factorized": ((1, 1, (4, 3)), {}), "local": ((2, 3, (3, 2)), {}),
-            "hybrid": ((3, 2, (2, 2)), {"n_lobes": 1, "seed": 3}), "guided": ((4, 1, (3, 2)), {"n_lobes": 1, "seed": 4})}
+    spec = {"residual": ((5, 1, (2, 1)), {"n_lobes": 2, "seed": 5}), "factorized": ((1, 1, (4, 3)), {}),
+            "local": ((2, 3, (3, 2)), {}), "hybrid": ((3, 2, (2, 2)), {"n_lobes": 1, "seed": 3}),
+            "guided": ((4, 1, (3, 2)), {"n_lobes": 1, "seed": 4})}
     term_args, kwargs = spec[model]
-    fit = write(tmp_path / model, model, make_term(*term_args), **kwargs)
+    fit = write(tmp_path / model, "lafortune" if model == "residual" else model, make_term(*term_args), **kwargs)
     export_web(fit, tmp_path / "page")
     page, errors, remote = open_page(browser, (tmp_path / "page" / "index.html").as_uri())
     matches_render(page, fit, tmp_path)
+    assert errors == [] and remote == []
+    page.close()
+
+
+@pytest.mark.parametrize("mesh,tiles", [("plane", 2), ("cylinder", 1), ("sphere", 2)])
+def test_several_lights_and_meshes_match_render(mesh, tiles, fit, exported, browser, tmp_path):
+    """Three lights (the page sums them as the desktop does) on each mesh
+    the page builds, tiled as btfkit render's --tiles."""
+    page, errors, remote = open_page(browser, (exported / "index.html").as_uri())
+    lights = ((35.0, 200.0), (60.0, 20.0), (15.0, 100.0))
+    matches_render(page, fit, tmp_path, mesh=mesh, view=(60.0, 200.0) if mesh != "plane" else VIEW,
+                   lights=lights, tiles=tiles)
+    assert page.evaluate("btfkit.state().lights.length") == 3
     assert errors == [] and remote == []
     page.close()
 

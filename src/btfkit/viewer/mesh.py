@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import ConfigError, DataError
 
-__all__ = ["Mesh", "plane_mesh", "sphere_mesh", "cylinder_mesh", "load_obj", "vertex_tangents", "mesh_by_name"]
+__all__ = ["Mesh", "SPHERE_FACES", "plane_mesh", "sphere_mesh", "cylinder_mesh", "load_obj", "vertex_tangents", "mesh_by_name"]
 
 
 @dataclass
@@ -109,16 +109,50 @@ def plane_mesh(width: float, height: float, segments: int = 1) -> Mesh:
     return _finish(pos, nrm, np.stack([u.ravel(), v.ravel()], 1), _grid_triangles(s, s), "plane")
 
 
-def sphere_mesh(radius: float, segments: int = 64, rings: int = 32) -> Mesh:
-    """Sphere about the origin.  u = r·φ runs east, v = r·(π − θ) north, so
-    the frame is right-handed (w = +1) and the map keeps its physical size
-    along the equator and every meridian."""
+#: the cube sphere's faces: (outward axis, u axis, v axis), u × v = axis so
+#: every face's frame is right-handed; the four around the equator follow
+#: one another in u (+x, +y, −x, −y), so u runs on across their seams
+SPHERE_FACES = (
+    ((1, 0, 0), (0, 1, 0), (0, 0, 1)), ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),
+    ((-1, 0, 0), (0, -1, 0), (0, 0, 1)), ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
+    ((0, 0, 1), (1, 0, 0), (0, 1, 0)), ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
+)
+
+
+def sphere_mesh(radius: float, segments: int = 64) -> Mesh:
+    """Sphere about the origin as an equi-angular cube sphere: each of the
+    six faces of a cube is projected onto the sphere through the angles
+    α, β ∈ [−π/4, π/4] (direction ∝ axis + tan α·u_axis + tan β·v_axis)
+    and gets u = r·α, v = r·β (plus the face's place in the layout: the
+    four equatorial faces side by side, u continuous around the equator).
+    Along each face's centre lines the map is isometric; elsewhere one
+    texture metre spans between 2/3 and 2/√3 metres of surface (the
+    Jacobian's singular values; at the corners), so the material keeps its
+    physical size within that range everywhere — no wedges, no poles.
+    ``segments``: cells around the equator (a quarter of them per face
+    side); the tangent is the exact ∂p/∂u direction, frames right-handed
+    (w = +1)."""
     if not radius > 0:
         raise ConfigError(f"sphere: radius {radius!r} m, must be positive")
-    phi, theta = np.meshgrid(np.linspace(0, 2 * np.pi, segments + 1), np.linspace(np.pi, 0, rings + 1))
-    nrm = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1).reshape(-1, 3)
-    uv = np.stack([radius * phi.ravel(), radius * (np.pi - theta.ravel())], 1)
-    return _finish(radius * nrm, nrm, uv, _grid_triangles(segments, rings), "sphere")
+    n = max(1, int(segments) // 4)
+    ang = np.linspace(-np.pi / 4, np.pi / 4, n + 1)
+    alpha, beta = np.meshgrid(ang, ang)
+    nrm, uv, tri, tan = [], [], [], []
+    for f, (axis, u_axis, v_axis) in enumerate(SPHERE_FACES):
+        u_axis = np.asarray(u_axis, float)
+        d = (np.asarray(axis, float) + np.tan(alpha.ravel())[:, None] * u_axis
+             + np.tan(beta.ravel())[:, None] * np.asarray(v_axis, float))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        nrm.append(d)
+        # ∂p/∂α ∝ (I − d dᵀ)·u_axis: the exact tangent along +u
+        t = u_axis - d * (d @ u_axis)[:, None]
+        tan.append(np.concatenate([t / np.linalg.norm(t, axis=1, keepdims=True), np.ones((len(d), 1))], 1))
+        col, row = (f, 1) if f < 4 else (0, 2 if f == 4 else 0)
+        uv.append(radius * np.stack([alpha.ravel() + np.pi / 4 + col * np.pi / 2,
+                                     beta.ravel() + np.pi / 4 + row * np.pi / 2], 1))
+        tri.append(_grid_triangles(n, n) + f * (n + 1) ** 2)
+    nrm = np.concatenate(nrm)
+    return Mesh(radius * nrm, nrm, np.concatenate(uv), np.concatenate(tan), np.concatenate(tri), "sphere")
 
 
 def cylinder_mesh(radius: float, height: float, segments: int = 64) -> Mesh:

@@ -46,6 +46,7 @@ import numpy as np
 
 from ..errors import DataError
 from .material import _SAMPLERS, Material, load_material, material_maps
+from .mesh import SPHERE_FACES
 from .render import MAX_LIGHTS, shader_source
 from .tonemap import KEY, X_WHITE
 
@@ -183,7 +184,7 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
         "tile_size_m": [float(x) for x in material.tile_size_m], "cos_included": bool(material.cos_included),
         "n_lobes": int(maps["n_lobes"]), "groups": int(maps["groups"]), "clusters": int(maps.get("clusters", 1)),
         "guided": bool(maps.get("guided", False)), "max_lights": MAX_LIGHTS,
-        "mesh_radius_per_tile": {m: _mesh_radius(material, m, 1.0) for m in ("plane", "sphere")},
+        "mesh_radius_per_tile": {m: _mesh_radius(material, m, 1.0) for m in ("plane", "sphere", "cylinder")},
         "maps": entries, "samplers": samplers, "float16_bytes": float16_size(material),
         "defaults": {"view": [30.0, 0.0], "light": [30.0, 180.0], "exposure": "auto", "tonemap": "filmic",
                      "mesh": "plane", "tiles": 1.0, "tiling": 1.0},
@@ -198,7 +199,8 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
         data_tag = '<script src="material.js"></script>'
     html = (_PAGE.replace("@TITLE@", _html_escape(material.name)).replace("@DATA@", data_tag)
             .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment)
-            .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE))))
+            .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE)))
+            .replace("@SPHERE_FACES@", json.dumps(SPHERE_FACES)))
     files = {"index.html": html.encode("utf-8")}
     if not single_file:
         files["material.js"] = data_js.encode("utf-8")
@@ -233,11 +235,12 @@ _PAGE = r"""<!DOCTYPE html>
 <body>
 <canvas id="view" width="800" height="600"></canvas>
 <div id="panel">
- <label>mesh <select id="mesh"><option>plane</option><option>sphere</option></select></label>
+ <label>mesh <select id="mesh"><option>plane</option><option>sphere</option><option>cylinder</option></select></label>
  <label>tiles <input id="tiles" type="number" min="1" max="16" step="1" value="1"></label>
  <label>exposure <input id="exposure" type="range" min="-8" max="8" step="0.1" value="0"> <span id="ev"></span></label>
  <label><input id="auto" type="checkbox" checked> auto exposure</label>
  <label>tone map <select id="tonemap"><option>filmic</option><option>none</option></select></label>
+ <div>light <span id="light_count"></span> <button id="light_next">next</button> <button id="light_add">add</button> <button id="light_remove">remove</button></div>
  <label>light θ <input id="light_theta" type="range" min="0" max="89" step="1"></label>
  <label>light φ <input id="light_phi" type="range" min="-180" max="180" step="1"></label>
  <div>drag: orbit · shift-drag: light</div>
@@ -259,7 +262,7 @@ const canvas = document.getElementById("view");
 const statusLine = document.getElementById("status");
 const deg = Math.PI / 180;
 const state = {
-  view: M.defaults.view.slice(), light: M.defaults.light.slice(), exposure: 1.0, auto: true,
+  view: M.defaults.view.slice(), lights: [M.defaults.light.slice()], selected: 0, exposure: 1.0, auto: true,
   tonemap: M.defaults.tonemap, mesh: M.defaults.mesh, tiles: M.defaults.tiles, tiling: M.defaults.tiling,
   fov: 30.0,
 };
@@ -330,7 +333,7 @@ function placeholder(sampler) {
   return texture({dtype: "float32", shape: [1, 1, 4], array: false}, new Float32Array(4).buffer, false);
 }
 
-// shaders/../mesh.py: plane_mesh and sphere_mesh, vertex data as Mesh.vertex_data
+// mesh.py: plane_mesh, sphere_mesh and cylinder_mesh, vertex data as Mesh.vertex_data
 // (position, normal, tangent (t, w), uv in metres), triangles counter-clockwise.
 function grid(nu, nv, vertex) {
   const v = [];
@@ -351,11 +354,33 @@ function planeMesh(w, h) {
   })};
 }
 
-function sphereMesh(r, segments, rings) {
-  return {radius: r, data: grid(segments, rings, (i, j) => {
-    const phi = 2 * Math.PI * i / segments, theta = Math.PI - Math.PI * j / rings;
-    const n = [Math.sin(theta) * Math.cos(phi), Math.sin(theta) * Math.sin(phi), Math.cos(theta)];
-    return [r * n[0], r * n[1], r * n[2], n[0], n[1], n[2], -Math.sin(phi), Math.cos(phi), 0, 1, r * phi, r * (Math.PI - theta)];
+// mesh.py's equi-angular cube sphere (SPHERE_FACES, u = r alpha, v = r beta
+// plus the face's place in the layout), n cells a face side
+const FACES = @SPHERE_FACES@;
+function sphereMesh(r, n) {
+  const out = [];
+  FACES.forEach(([axis, ua, va], f) => {
+    const col = f < 4 ? f : 0, row = f < 4 ? 1 : (f === 4 ? 2 : 0);
+    const face = grid(n, n, (i, j) => {
+      const a = -Math.PI / 4 + Math.PI / 2 * i / n, b = -Math.PI / 4 + Math.PI / 2 * j / n;
+      const d = unit([0, 1, 2].map((k) => axis[k] + Math.tan(a) * ua[k] + Math.tan(b) * va[k]));
+      // the tangent along +u: d/da of the direction, orthogonal to it (mesh.vertex_tangents
+      // averages the cells' chords; the same direction to the cell angle)
+      const t = unit(ua.map((c, k) => c - d[k] * dot(ua, d)));
+      return [r * d[0], r * d[1], r * d[2], d[0], d[1], d[2], t[0], t[1], t[2], 1,
+              r * (a + Math.PI / 4 + col * Math.PI / 2), r * (b + Math.PI / 4 + row * Math.PI / 2)];
+    });
+    for (const x of face) out.push(x);
+  });
+  return {radius: r, data: new Float32Array(out)};
+}
+
+// mesh.py's cylinder_mesh: an open tube about z, u = r phi, v = z + h / 2
+function cylinderMesh(r, h, segments) {
+  return {radius: Math.hypot(r, h / 2), data: grid(segments, 1, (i, j) => {
+    const phi = 2 * Math.PI * i / segments, z = -h / 2 + h * j;
+    const n = [Math.cos(phi), Math.sin(phi), 0];
+    return [r * n[0], r * n[1], z, n[0], n[1], 0, -n[1], n[0], 0, 1, r * phi, z + h / 2];
   })};
 }
 
@@ -363,7 +388,9 @@ function buildMesh() {
   const key = state.mesh + ":" + state.tiles;
   if (!meshes[key]) {
     const w = M.tile_size_m[0] * state.tiles, h = M.tile_size_m[1] * state.tiles;
-    const mesh = state.mesh === "sphere" ? sphereMesh(w / (2 * Math.PI), 64, 32) : planeMesh(w, h);
+    const r = w / (2 * Math.PI);  // mesh_by_name: circumference = tiles map widths
+    const mesh = state.mesh === "sphere" ? sphereMesh(r, 16) : state.mesh === "cylinder" ? cylinderMesh(r, 2 * r, 64)
+      : planeMesh(w, h);
     const vao = gl.createVertexArray(), vbo = gl.createBuffer();
     gl.bindVertexArray(vao);
     gl.bindBuffer(gl.ARRAY_BUFFER, vbo);
@@ -423,13 +450,16 @@ function draw(display, exposure) {
   gl.uniformMatrix4fv(uniforms.world_to_clip, false, cam.matrix);
   gl.uniformMatrix4fv(uniforms.model, false, new Float32Array([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]));
   gl.uniform3f(uniforms.eye, cam.eye[0], cam.eye[1], cam.eye[2]);
+  // distant lights of unit irradiance, as btfkit render's --light
   const pos = new Float32Array(4 * M.max_lights), power = new Float32Array(3 * M.max_lights);
-  const l = sph(state.light[0] * deg, state.light[1] * deg);
-  pos.set([l[0], l[1], l[2], 0]);
-  power.set([1, 1, 1]);
+  state.lights.forEach((light, i) => {
+    const l = sph(light[0] * deg, light[1] * deg);
+    pos.set([l[0], l[1], l[2], 0], 4 * i);
+    power.set([1, 1, 1], 3 * i);
+  });
   gl.uniform4fv(uniforms.light_position, pos);
   gl.uniform3fv(uniforms.light_power, power);
-  gl.uniform1i(uniforms.n_lights, 1);
+  gl.uniform1i(uniforms.n_lights, state.lights.length);
   gl.uniform3f(uniforms.ambient, 0, 0, 0);
   gl.uniform2f(uniforms.tile_size_m, M.tile_size_m[0], M.tile_size_m[1]);
   gl.uniform1f(uniforms.tiling, state.tiling);
@@ -480,7 +510,8 @@ function render() {
   gl.finish();
   syncPanel();
   statusLine.textContent = M.name + ": " + M.describe + " · view " + state.view.map((a) => a.toFixed(0)).join(",") +
-    " · light " + state.light.map((a) => a.toFixed(0)).join(",") + " · exposure " + state.exposure.toPrecision(3);
+    " · lights " + state.lights.map((l, i) => (i === state.selected ? "*" : "") + l.map((a) => a.toFixed(0)).join(",")).join(" ") +
+    " · exposure " + state.exposure.toPrecision(3);
 }
 
 let pending = false;
@@ -495,8 +526,10 @@ function syncPanel() {
   document.getElementById("auto").checked = state.auto;
   document.getElementById("exposure").value = Math.log2(state.exposure);
   document.getElementById("ev").textContent = state.exposure.toPrecision(3);
-  document.getElementById("light_theta").value = state.light[0];
-  document.getElementById("light_phi").value = state.light[1];
+  const light = state.lights[state.selected];
+  document.getElementById("light_theta").value = light[0];
+  document.getElementById("light_phi").value = light[1];
+  document.getElementById("light_count").textContent = (state.selected + 1) + " / " + state.lights.length;
 }
 
 function controls() {
@@ -506,8 +539,15 @@ function controls() {
   on("tonemap", "change", (t) => { state.tonemap = t.value; });
   on("auto", "change", (t) => { state.auto = t.checked; });
   on("exposure", "input", (t) => { state.auto = false; state.exposure = Math.pow(2, Number(t.value)); });
-  on("light_theta", "input", (t) => { state.light[0] = Number(t.value); });
-  on("light_phi", "input", (t) => { state.light[1] = Number(t.value); });
+  on("light_theta", "input", (t) => { state.lights[state.selected][0] = Number(t.value); });
+  on("light_phi", "input", (t) => { state.lights[state.selected][1] = Number(t.value); });
+  on("light_next", "click", () => { state.selected = (state.selected + 1) % state.lights.length; });
+  on("light_add", "click", () => {
+    if (state.lights.length < M.max_lights) { state.lights.push([45, 0]); state.selected = state.lights.length - 1; }
+  });
+  on("light_remove", "click", () => {
+    if (state.lights.length > 1) { state.lights.splice(state.selected, 1); state.selected = 0; }
+  });
   let drag = null;
   canvas.addEventListener("pointerdown", (e) => { drag = [e.clientX, e.clientY, e.shiftKey]; canvas.setPointerCapture(e.pointerId); });
   canvas.addEventListener("pointerup", () => { drag = null; });
@@ -515,9 +555,9 @@ function controls() {
     if (!drag) return;
     const dx = e.clientX - drag[0], dy = e.clientY - drag[1];
     drag[0] = e.clientX; drag[1] = e.clientY;
-    const target = drag[2] || e.shiftKey ? state.light : state.view;
+    const target = drag[2] || e.shiftKey ? state.lights[state.selected] : state.view;
     target[1] = ((target[1] - 0.5 * dx + 540) % 360) - 180;
-    target[0] = Math.min(state.mesh === "sphere" && target === state.view ? 179 : 89, Math.max(0, target[0] + 0.5 * dy));
+    target[0] = Math.min(state.mesh !== "plane" && target === state.view ? 179 : 89, Math.max(0, target[0] + 0.5 * dy));
     request();
   });
   canvas.addEventListener("wheel", (e) => { e.preventDefault(); state.auto = false; state.exposure *= Math.pow(2, -e.deltaY / 500); request(); }, {passive: false});
@@ -560,7 +600,11 @@ async function start() {
 
 window.btfkit = {
   material: M.name,
-  setLight(theta, phi) { state.light = [theta, phi]; render(); },
+  setLight(theta, phi) { state.lights = [[theta, phi]]; state.selected = 0; render(); },
+  setLights(list) {
+    if (!list.length || list.length > M.max_lights) throw new Error("setLights: 1.." + M.max_lights + " lights");
+    state.lights = list.map((l) => [Number(l[0]), Number(l[1])]); state.selected = 0; render();
+  },
   setView(theta, phi) { state.view = [theta, phi]; render(); },
   setExposure(x) { if (x === "auto") state.auto = true; else { state.auto = false; state.exposure = Number(x); } render(); return state.exposure; },
   setTonemap(name) { state.tonemap = name; render(); },
@@ -569,14 +613,14 @@ window.btfkit = {
   state() { return JSON.parse(JSON.stringify(state)); },
   render: render,
 };
-// the address may preset the state: ?mesh=sphere&tiles=2&view=40,20&light=30,180&exposure=0.5&tonemap=none&bare
+// the address may preset the state: ?mesh=sphere&tiles=2&view=40,20&light=30,180;60,0&exposure=0.5&tonemap=none&bare
 const query = new URLSearchParams(location.search);
 if (query.has("bare")) document.body.classList.add("bare");
 const pair = (text) => text.split(",").map(Number).slice(0, 2);
-if (query.has("mesh")) state.mesh = query.get("mesh") === "sphere" ? "sphere" : "plane";
+if (query.has("mesh")) state.mesh = ["sphere", "cylinder"].includes(query.get("mesh")) ? query.get("mesh") : "plane";
 if (query.has("tiles")) state.tiles = Math.max(1, Number(query.get("tiles")) || 1);
 if (query.has("view")) state.view = pair(query.get("view"));
-if (query.has("light")) state.light = pair(query.get("light"));
+if (query.has("light")) state.lights = query.get("light").split(";").slice(0, M.max_lights).map(pair);
 if (query.has("tonemap")) state.tonemap = query.get("tonemap") === "none" ? "none" : "filmic";
 if (query.has("exposure") && Number(query.get("exposure")) > 0) { state.auto = false; state.exposure = Number(query.get("exposure")); }
 ready = start().then(() => { window.btfkit.ready = true; }, (e) => { window.btfkit.error = String(e); console.error(String(e)); });
