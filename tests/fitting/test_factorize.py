@@ -168,9 +168,12 @@ def test_holdout_errors_are_the_interpolated_predictions(tmp_path):
 
 
 def test_guided_holdout_error_follows_its_formula(tmp_path):
-    """value(ω) = g(ω) + Σ w·(s·H − g)(table): the engine's held-out error
-    equals that formula evaluated here, and a sharp lobe the table cannot
-    interpolate is predicted far better with the guide."""
+    """value(ω) = g(ω) + Σ w·(s·H − g)(table), g = ρ_d·D + ρ_s·G with the
+    amplitudes the least-squares fit of the guide's functions to the
+    texel's table: the engine's held-out error equals that formula
+    evaluated here; a lobe the table cannot interpolate is predicted far
+    better with a guide of a slightly wrong shape, and exactly with the
+    right one."""
     dirs = np.asarray(DIRS, np.float32).astype(np.float64)
     rng = np.random.default_rng(7)
     R, C = ROWS, COLS
@@ -180,8 +183,11 @@ def test_guided_holdout_error_follows_its_formula(tmp_path):
     values = np.moveaxis(vals, (0, 1), (2, 3)).astype(np.float32)
     cube = _cube(tmp_path / "c.zarr", values)
     split = holdout_split(cube.n_views, cube.n_lights, 0.2, seed=2)
-    guide = LafortuneParams(np.zeros((R, C, 3)), params.rho_s, params.lobe_c, params.lobe_n)
-    fr = factorize_cube(cube, colour="luma-chroma", ranks=(6, 2), split=split, guides={"g": guide}, workers=1)
+    zero = np.zeros((R, C, 3))
+    wrong = LafortuneParams(zero, zero, params.lobe_c * 0.99, np.full((R, C, 1), 150.0))  # a shape, no amplitude
+    right = LafortuneParams(zero, zero, params.lobe_c, params.lobe_n)
+    fr = factorize_cube(cube, colour="luma-chroma", ranks=(6, 2), split=split, guides={"g": wrong, "r": right},
+                        workers=1)
     g = fr.guided["g"]
     term = fr.term((6, 2))
     hold = ~split.train_pairs()
@@ -189,17 +195,30 @@ def test_guided_holdout_error_follows_its_formula(tmp_path):
     vd, ld = mean_directions(cube.view_dirs), mean_directions(cube.light_dirs)
     w = pair_weights(build_lookup(ld[split.lights]), build_lookup(vd[split.views]), ld[li], vd[vi]).toarray()
     sh = table_values(term).reshape(len(split.views) * len(split.lights), R, C, 3)
-    lob = lambda wv, wl: btf_value(guide[(slice(None), slice(None), None)], wl[None, None], wv[None, None])  # noqa: E731
     tv = np.repeat(split.views, len(split.lights))
     tl = np.tile(split.lights, len(split.views))
-    g_table = np.moveaxis(lob(dirs[tv], dirs[tl]), 2, 0)  # (D_train, R, C, 3)
-    g_hold = np.moveaxis(lob(dirs[vi], dirs[li]), 2, 0)
+
+    def unit(rho_d, rho_s, wv, wl):  # one of the guide's functions at pairs (wv, wl): (D, R, C)
+        p = LafortuneParams(np.full((R, C, 3), rho_d), np.full((R, C, 3), rho_s), wrong.lobe_c, wrong.lobe_n)
+        return np.moveaxis(btf_value(p[(slice(None), slice(None), None)], wl[None, None], wv[None, None]), 2, 0)[..., 0]
+
+    b_table = np.stack([unit(1.0, 0.0, dirs[tv], dirs[tl]), unit(0.0, 1.0, dirs[tv], dirs[tl])], -1)  # (D, R, C, 2)
+    b_hold = np.stack([unit(1.0, 0.0, dirs[vi], dirs[li]), unit(0.0, 1.0, dirs[vi], dirs[li])], -1)
+    rho = np.zeros((R, C, 2, 3))
+    for r in range(R):
+        for c in range(C):
+            rho[r, c] = np.linalg.lstsq(b_table[:, r, c], sh[:, r, c], rcond=None)[0]
+    g_table = np.einsum("drcm,rcmn->drcn", b_table, rho)
+    g_hold = np.einsum("drcm,rcmn->drcn", b_hold, rho)
     pred = g_hold + np.einsum("hd,drcn->hrcn", w, sh - g_table)
     explicit = float(np.sum((pred - values[vi, li]) ** 2))
     assert np.isclose(float(g.error((6, 2), "hold").sum()), explicit, rtol=1e-4)
     assert g.rel_error((6, 2), "hold") < 0.2 * fr.rel_error((6, 2), "hold")
-    # at the fitted directions guided and plain are the same representation
-    assert g.rel_error((6, 2)) == fr.rel_error((6, 2))
+    # the right shape: the table's own amplitudes make the guide the material itself (float32 storage)
+    assert fr.guided["r"].rel_error((6, 2), "hold") < 1e-5
+    # the amplitudes the fit folder stores for the viewer are these
+    rho_d, rho_s = g.guide_amplitudes((6, 2))
+    np.testing.assert_allclose(np.stack([rho_d, rho_s], -2), rho, rtol=1e-6, atol=1e-9 * np.abs(rho).max())
 
 
 def test_dask_cluster_gives_identical_results(tmp_path):

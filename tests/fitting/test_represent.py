@@ -45,7 +45,7 @@ def test_choose_rules():
     d = Candidate("lafortune", lobes=1, floats_per_texel=10, rel_fit=0.2, rel_all=0.2)
     cands = [a, b, c, d]
     assert choose(cands, budget=12) is a  # the least score within the budget
-    # scores within 1 % of the best: the lower fitted error decides
+    # scores within 1 % of the best: the lower fitted error decides (no values per texel: no C_p charge)
     assert choose(cands, budget=30) is c
     assert choose(cands, tolerance=0.06) is b  # fewest floats meeting the tolerance
     assert choose(cands, tolerance=1e-9, budget=12) is a  # nothing meets it: as without a target
@@ -240,10 +240,20 @@ def test_choose_prefers_the_smaller_model_at_the_noise_floor():
     """Two candidates whose scores and fitted errors differ by less than the
     margin (a bigger model fitting the noise slightly better): the smaller
     wins; a fitted error lower by more than the margin still decides."""
-    small = Candidate("lafortune", lobes=1, floats_per_texel=10, rel_fit=0.00300, rel_all=0.00301)
-    big = Candidate("guided", "luma-chroma", (14, 6), lobes=1, floats_per_texel=59, rel_fit=0.00298, rel_all=0.00300)
+    n = 3 * 41 * 41  # values per texel
+    small = Candidate("lafortune", lobes=1, floats_per_texel=10, rel_fit=0.00300, rel_all=0.00301, values_per_texel=n)
+    big = Candidate("guided", "luma-chroma", (14, 6), lobes=1, floats_per_texel=59, rel_fit=0.00298, rel_all=0.00300,
+                    values_per_texel=n)
+    # C_p: 49 more floats fit the noise by ≈ σ²·49/n; the gain (0.00300² − 0.00298²) is below twice that
+    assert 0.00300 ** 2 - 0.00298 ** 2 < 2 * 0.00298 ** 2 * 49 / n
     assert choose([small, big], budget=60) is small
-    better = Candidate("factorized", "rgb", (12,), floats_per_texel=50, rel_fit=0.0020, rel_all=0.00300)
+    # a gain above it decides for the bigger model
+    bigger = Candidate("guided", "luma-chroma", (14, 6), lobes=1, floats_per_texel=59, rel_fit=0.00290,
+                       rel_all=0.00300, values_per_texel=n)
+    assert 0.00300 ** 2 - 0.00290 ** 2 > 2 * 0.00290 ** 2 * 49 / n
+    assert choose([small, bigger], budget=60) is bigger
+    better = Candidate("factorized", "rgb", (12,), floats_per_texel=50, rel_fit=0.0020, rel_all=0.00300,
+                       values_per_texel=n)
     assert choose([small, big, better], budget=60) is better
 
 

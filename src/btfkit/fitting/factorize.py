@@ -136,7 +136,8 @@ class TilePlan:
     cluster: np.ndarray | None = None  # (tr, tc) int
     params: LafortuneParams | None = None  # texel shape (tr, tc)
     truth: str | None = None  # a cube of the same shape whose values the errors are also taken against
-    #: lobes guiding the interpolation (model "guided"), by name: texel shape (tr, tc); and the held-out
+    #: lobe shapes guiding the interpolation (model "guided"), by name: texel shape (tr, tc) (their ρ are
+    #: not used: a guide's amplitudes are derived from the table, :func:`_guide_change`); and the held-out
     #: pairs' interpolation weights over the fitted pairs (sparse (D_hold, D_train))
     guides: dict | None = None
     hold_weights: object = None
@@ -177,17 +178,29 @@ def _lobes_as_stored(params: LafortuneParams, wi, wr, cos_included, shape) -> np
     return np.moveaxis(v, (0, 1), (2, 3)).astype(np.float32)
 
 
+def guide_shapes(lobes: LafortuneParams, wi_t, wr_t, cos_included) -> np.ndarray:
+    """The two functions a guide's amplitudes multiply, per texel: the
+    diffuse term (ρ_d = 1) and the lobes (ρ_s = 1) at the tile's pairs,
+    (T, 2, V, L) (grey: the amplitudes carry the colour)."""
+    T = lobes.rho_d.shape[0] * lobes.rho_d.shape[1]
+    shape = np.shape(lobes.rho_d)
+    one, zero = np.ones(shape), np.zeros(shape)
+    d = _lobe_values(LafortuneParams(one, zero, lobes.lobe_c, lobes.lobe_n), wi_t, wr_t, cos_included)[..., 0]
+    g = _lobe_values(LafortuneParams(zero, one, lobes.lobe_c, lobes.lobe_n), wi_t, wr_t, cos_included)[..., 0]
+    return np.stack([d.reshape(T, *d.shape[1:]), g.reshape(T, *g.shape[1:])], axis=1)
+
+
 def _tile_matrices(data, plan: TilePlan, guides=None):
     """(train, hold, guided) of a tile read by :func:`_read_tile`: per part
     (Y per group (T, n_g, D) float32, valid (T, D) bool, rgb values (T, D,
     3) float64 after any Lafortune part is subtracted, Σ y² per texel of the
     values as measured); hold is None without held-out pairs.
 
-    guided: per name of ``guides`` (lobes, texel shape (tr, tc)) the
-    held-out part with the values less the guide's correction g(ω) −
-    Σ w·g(table) (model "guided": value = s·H interpolated + that
-    correction), so that the held-out error of the guided representation
-    is the factorization's error against these values."""
+    guided: per name of ``guides`` (lobe shapes, texel shape (tr, tc)) the
+    guide's functions b (:func:`guide_shapes`) at the fitted pairs (T, 2,
+    D_train) and their correction at the held-out ones, b(ω) − Σ w·b(table)
+    (T, 2, D_hold), zero at invalid samples (model "guided": value = s·H
+    interpolated + ρ·that correction, :func:`_guide_change`)."""
     y, valid, wi_t, wr_t = data
     T, V, L, C = y.shape
     y_orig = y
@@ -210,12 +223,11 @@ def _tile_matrices(data, plan: TilePlan, guides=None):
     for name, lobes in (guides or {}).items():
         if hold is None:
             break
-        g = _lobe_values(lobes, wi_t, wr_t, plan.cos_included)  # (T, V, L, 3)
-        gt = g[:, train]  # (T, D_train, 3)
+        b = guide_shapes(lobes, wi_t, wr_t, plan.cos_included)  # (T, 2, V, L)
+        bt, bh = b[:, :, train], b[:, :, ~train]  # (T, 2, D_train), (T, 2, D_hold)
         w = plan.hold_weights  # sparse (D_hold, D_train), 9 weights a row
-        interp = np.moveaxis(np.asarray(w @ np.moveaxis(gt, 1, 0).reshape(gt.shape[1], -1)).reshape(
-            w.shape[0], T, C), 0, 1)
-        guided[name] = part(~train, g[:, ~train] - interp)
+        interp = np.asarray(w @ bt.reshape(-1, bt.shape[-1]).T).T.reshape(bh.shape)
+        guided[name] = (bt, (bh - interp) * hold[1][:, None, :])
     return part(train), hold, guided
 
 
@@ -386,6 +398,69 @@ def _errors_by_rank(y, valid, s, h, explicit, s_of_k):
     return out
 
 
+#: singular values of a guide's 2 × 2 Gram matrix below this fraction of
+#: the largest are dropped (a texel without lobes: only ρ_d is derived)
+GUIDE_RCOND = 1e-10
+
+
+def guide_projection(h, bt):
+    """What a guide's amplitudes need of one basis: the Gram inverse of
+    the guide's functions at the table, (T, 2, 2), and each basis
+    function's projection on them, (T, K, 2)."""
+    ainv = np.linalg.pinv(np.einsum("tmd,tqd->tmq", bt, bt), rcond=GUIDE_RCOND, hermitian=True)
+    return ainv, np.einsum("kd,tmd->tkm", h, bt)
+
+
+def guide_amplitudes(ainv, proj, s) -> np.ndarray:
+    """The amplitudes (ρ_d, ρ_s) of a guide per row of coefficients s (T,
+    n, k): the least-squares fit of the guide's two functions to the
+    texel's table Σ s·H over every fitted pair, (T, n, 2)."""
+    k = s.shape[-1]
+    return np.einsum("tmq,tnq->tnm", ainv, np.einsum("tnk,tkm->tnm", s, proj[:, :k]))
+
+
+def _guide_change(y, s, hb, guide, proj, explicit, s_of_k):
+    """(K + 1, T): what a guide adds to each rank's held-out squared error.
+
+    The guided value at a held-out pair is Σ s·(interpolated H) + ρ·Δ, Δ
+    the guide's functions less their interpolation from the table
+    (:func:`_tile_matrices`), ρ the amplitudes the table itself gives
+    (:func:`guide_amplitudes`, nothing stored per texel): so the error
+    ‖r − ρΔ‖² = ‖r‖² − 2ρ·⟨r, Δ⟩ + ρᵀ(ΔΔᵀ)ρ, with r the unguided
+    residual, and every term nests over the rank like
+    :func:`_errors_by_rank`.  y (T, n, D_hold) zero where invalid; s (T,
+    n, K); hb (K, D_hold); guide (b at the table, Δ); proj
+    (:func:`guide_projection`); ``explicit`` texels (non-nested
+    coefficients) rank by rank with ``s_of_k``."""
+    _, dl = guide
+    ainv, p = proj
+    T, n, K = s.shape
+    out = np.zeros((K + 1, T))
+    if K == 0 or T == 0:
+        return out
+    q = np.einsum("tmd,tqd->tmq", dl, dl)
+    yb = np.einsum("tnd,tmd->tnm", y, dl)
+    r = np.einsum("kd,tmd->tkm", hb, dl)
+
+    def change(rho, b, qq):
+        return np.einsum("t...m,t...m->t...", rho, np.einsum("tmq,t...q->t...m", qq, rho) - 2.0 * b)
+
+    fast = np.flatnonzero(~explicit)
+    if fast.size:
+        sf = s[fast][..., None]  # (t, n, K, 1)
+        c = np.cumsum(sf * p[fast][:, None], axis=2)  # (t, n, K, 2): Σ_{i≤k} s_i p_i
+        rho = np.einsum("tmq,tnkq->tnkm", ainv[fast], c)
+        b = yb[fast][:, :, None] - np.cumsum(sf * r[fast][:, None], axis=2)
+        out[1:, fast] = change(rho, b, q[fast]).sum(axis=1).T
+    slow = np.flatnonzero(explicit)
+    for k in range(1, K + 1) if slow.size else ():
+        sk = s_of_k(slow, k)
+        rho = guide_amplitudes(ainv[slow], p[slow], sk)
+        b = yb[slow] - np.einsum("tnk,tkm->tnm", sk, r[slow, :k])
+        out[k, slow] = change(rho, b, q[slow]).sum(axis=1)
+    return out
+
+
 def _final_job(args) -> dict:
     """Coefficients at the largest ranks and, per colour group and rank
     k = 0..k_max, the squared errors per texel on fitted and held-out pairs,
@@ -397,11 +472,9 @@ def _final_job(args) -> dict:
     cube = worker_cube(path)
     train, hold, guided = _tile_matrices(_read_tile(cube, tile), plan, plan.guides)
     refs = {"": (train, hold)}
-    refs.update({f"guided[{name}]_": (train, h) for name, h in guided.items()})
     if plan.truth is not None:  # the same parts of the noise-free cube, read once too
-        t_train, t_hold, t_guided = _tile_matrices(_read_tile(open_cube(plan.truth), tile), plan, plan.guides)
+        t_train, t_hold, _ = _tile_matrices(_read_tile(open_cube(plan.truth), tile), plan)
         refs["truth_"] = (t_train, t_hold)
-        refs.update({f"truth_guided[{name}]_": (t_train, h) for name, h in t_guided.items()})
     T = train[1].shape[0]
     cl = np.zeros(T, np.int64) if plan.cluster is None else np.asarray(plan.cluster).ravel()
     partial = ~train[1].all(axis=1)  # texels with masked fitted samples
@@ -409,6 +482,11 @@ def _final_job(args) -> dict:
     for key in refs:
         for which in ("fit", "hold"):
             out[f"{key}err_{which}"] = [np.zeros((k + 1, T)) for k in kmax]
+        for name in guided:
+            out[f"{key}guided[{name}]_err_hold"] = [np.zeros((k + 1, T)) for k in kmax]
+    for name, (bt, _) in guided.items():
+        out[f"guided[{name}]_ainv"] = np.zeros((T, 2, 2))
+        out[f"guided[{name}]_proj"] = [np.zeros((2 * k, T)) for k in kmax]
     for g, m in enumerate(train[0]):
         m = m.astype(np.float64)
         s = np.zeros((T, m.shape[1], kmax[g]))
@@ -430,6 +508,15 @@ def _final_job(args) -> dict:
                     y = part[0][g][rows].astype(np.float64)
                     out[f"{key}err_{which}"][g][:, rows] = _errors_by_rank(
                         y, part[1][rows], s[rows], hb[g][c][:kmax[g]], partial[rows], s_of_k)
+            for name, (bt, dl) in guided.items():  # the guided model: amplitudes derived from the table
+                proj = guide_projection(h, bt[rows])
+                out[f"guided[{name}]_ainv"][rows] = proj[0]
+                out[f"guided[{name}]_proj"][g][:, rows] = proj[1].reshape(len(rows), -1).T
+                for key, (_, rh) in refs.items():
+                    y = rh[0][g][rows].astype(np.float64)
+                    out[f"{key}guided[{name}]_err_hold"][g][:, rows] = out[f"{key}err_hold"][g][:, rows] + \
+                        _guide_change(y, s[rows], hold_bases[g][c][:kmax[g]], (bt[rows], dl[rows]), proj,
+                                      partial[rows], s_of_k)
         out["s"].append(s.astype(np.float32))
     for key, (rt, rh) in refs.items():
         out[key + "ss_fit"] = rt[3]
@@ -474,6 +561,23 @@ class FactorResult:
     partial: bool = False
     #: per guide name: the same factorization scored as the guided model (held-out errors differ)
     guided: dict = field(default_factory=dict)
+    #: a guided model's: the guide's Gram inverse (rows, cols, 2, 2) and, per group, every basis
+    #: function's projection on its functions (rows, cols, k_max, 2) (:meth:`guide_amplitudes`)
+    guide_ainv: np.ndarray | None = None
+    guide_proj: list | None = None
+
+    def guide_amplitudes(self, ranks) -> tuple:
+        """A guided model's amplitudes (ρ_d, ρ_s) in RGB (rows, cols, 3) at
+        ``ranks``: the least-squares fit of the guide's functions to each
+        texel's table (:func:`guide_amplitudes`), derived, not stored."""
+        R, C = self.cluster.shape
+        dec = np.zeros((R * C, 3, 2))
+        for g, (grp, k) in enumerate(zip(self.groups, self.texel_ranks(ranks))):
+            s = self.s[g][..., :k].astype(np.float64).reshape(R * C, len(grp), k)
+            dec[:, list(grp)] = guide_amplitudes(self.guide_ainv.reshape(R * C, 2, 2),
+                                                 self.guide_proj[g].reshape(R * C, -1, 2), s)
+        rgb = np.einsum("ij,tjm->tim", np.linalg.inv(self.transform), dec).reshape(R, C, 3, 2)
+        return rgb[..., 0], rgb[..., 1]
 
     def texel_ranks(self, ranks) -> list:
         """Per colour group, the rank of every texel: ``ranks`` is one rank
@@ -794,14 +898,20 @@ class _Job:
                            res["s"], view_dirs, light_dirs, seconds,
                            {k[len("truth_"):]: v for k, v in res.items() if k.startswith("truth_") and "guided" not in k},
                            bool(np.any(res["n_fit"] < 3 * self.D)))
-        out.guided = {}
-        for name in self.guides or {}:
-            tag = f"guided[{name}]_"
-            out.guided[name] = dataclasses.replace(
-                out, err_hold=res.get(tag + "err_hold", out.err_hold), guided={},
-                truth={**out.truth,
-                       **{k[len("truth_" + tag):]: v for k, v in res.items() if k.startswith("truth_" + tag)}})
+        out.guided = {name: _guided_result(out, res, f"guided[{name}]_") for name in self.guides or {}}
         return out
+
+
+def _guided_result(fr: FactorResult, res: dict, tag: str) -> FactorResult:
+    """``fr`` scored as the guided model of the guide ``tag`` of a final pass
+    ``res`` (its held-out errors; the guide's projections)."""
+    if tag + "ainv" not in res:  # no held-out pairs: the guided model is the factorization
+        return dataclasses.replace(fr, guided={})
+    R, C = fr.cluster.shape
+    proj = [p.reshape(-1, 2, R, C).transpose(2, 3, 0, 1) for p in res[tag + "proj"]]
+    return dataclasses.replace(
+        fr, err_hold=res[tag + "err_hold"], guided={}, guide_ainv=res[tag + "ainv"], guide_proj=proj,
+        truth={**fr.truth, **{k[len("truth_" + tag):]: v for k, v in res.items() if k.startswith("truth_" + tag)}})
 
 
 def _hold_weights(cube, split: Split):
@@ -868,10 +978,10 @@ def rescore(cube: BtfCube, fr: FactorResult, ranks, *, cluster_ranks=None, lobes
     hold = _holdout_bases(bases, split, cube, fr.view_dirs, fr.light_dirs) if split.n_holdout_pairs else None
     res = _final(cube, tiles, plan_of, bases, hold, ranks, run, progress, "coefficients")
     forget_opened_cubes()
-    return FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster, ranks,
-                        res["err_fit"], res.get("guided[g]_err_hold", res["err_hold"]) if guided else res["err_hold"],
-                        res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
-                        res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
+    out = FactorResult(fr.colour, fr.transform, fr.groups, split, bases, fr.singular_values, fr.cluster, ranks,
+                       res["err_fit"], res["err_hold"], res["ss_fit"], res["ss_hold"], res["n_fit"], res["n_hold"],
+                       res["s"], fr.view_dirs, fr.light_dirs, fr.seconds, partial=fr.partial)
+    return _guided_result(out, res, "guided[g]_") if guided else out
 
 
 def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) -> dict:
@@ -900,8 +1010,8 @@ def _final(cube, tiles, plan_of, bases, hold_bases, kmax, run, progress, label) 
                     out[key][g][:, r0:r1, c0:c1] = x.reshape(x.shape[0], tr, tc)
             else:
                 if key not in out:
-                    out[key] = np.zeros((R, C), a.dtype)
-                out[key][r0:r1, c0:c1] = a.reshape(tr, tc)
+                    out[key] = np.zeros((R, C) + a.shape[1:], a.dtype)
+                out[key][r0:r1, c0:c1] = a.reshape(tr, tc, *a.shape[1:])
         done += 1
         if progress:
             progress(label, done, len(tiles))

@@ -315,10 +315,10 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
         why = f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g}"
     elif choice.get("budget") is not None:
         why = (f"within {choice['budget']:g} floats per texel, of the candidates whose score is within 1 % of the "
-               "least, the one of least error on the fitted directions (within 1 % of it, the fewest floats)")
+               "least, the one of least error on the fitted directions with Mallows' C_p charge for its floats")
     else:
         why = ("of the candidates whose score is within 1 % of the least, the one of least error on the fitted "
-               "directions (within 1 % of it, the fewest floats; no tolerance or budget given)")
+               "directions with Mallows' C_p charge for its floats (no tolerance or budget given)")
     basis = ("score: the error over the fitted and held-out directions together, each held-out value predicted "
              "without it" if hold else "score: the error on the fitted directions")
     met = [c for c in chosen if choice.get("tolerance") is not None and

@@ -12,7 +12,11 @@ smaller size scored in the same final pass):
 * ``hybrid``: lobes, then a luma-chroma basis of what they leave;
 * ``guided``: a factorization of the data whose interpolation between
   directions is guided by lobes: value(ω) = g(ω) + Σ w·(s·H − g)(table),
-  with g the texel's lobes and w the viewer's interpolation weights.  At a
+  with g = ρ_d·D + ρ_s·G the texel's diffuse term and lobe shape and w
+  the viewer's interpolation weights.  Only the shape (C, n) is stored:
+  the amplitudes are the least-squares fit of D and G to the texel's own
+  table s·H, so a guide costs its shape's floats (4 per lobe, 3
+  isotropic, or about 1 when the shapes are shared per material).  At a
   measured direction it is exactly s·H (the factorization's error); in
   between, the analytic lobe carries the highlight that bilinear
   interpolation of a table cannot place (a mirror peak lies between the
@@ -27,9 +31,10 @@ does).  The choice scores a candidate by its error over *every* measured
 pair, fitted and held-out together (each held-out value predicted by a
 representation that never saw it): the error a render at any measured
 direction would show.  With a ``budget`` the least score among candidates
-within it; with a ``tolerance`` the fewest floats among candidates whose
-score meets it; with both, the fewest floats meeting the tolerance within
-the budget.
+within it (scores within 1 % count as equal, and among them the least
+fitted error with Mallows' C_p charge for the floats decides); with a
+``tolerance`` the fewest floats among candidates whose score meets it;
+with both, the fewest floats meeting the tolerance within the budget.
 
 Each family is factorized once at its largest ranks; every rank below
 (and, for the two colour groups of ``luma-chroma``, every split between
@@ -72,25 +77,26 @@ def hybrid_lobe_floats(n_lobes: int) -> int:
     return 1 + 4 * n_lobes if n_lobes else 0
 
 
-#: guide variants of the guided family: name → (isotropic lobes, grey ρ_s,
-#: lobe shapes shared by the texels of a material: the fast mode's k-means
-#: clusters per tile, ``SHARED_GUIDE_CLUSTERS`` of them)
-GUIDES = {"rgb": (False, False, False), "grey-iso": (True, True, False), "grey-shared": (False, True, True)}
+#: guide variants of the guided family: name → (isotropic lobes, lobe shapes
+#: shared by the texels of a material: the fast mode's k-means clusters per
+#: tile, ``SHARED_GUIDE_CLUSTERS`` of them).  A guide stores only its lobe
+#: shapes; its amplitudes (ρ_d, ρ_s per channel) are derived from the
+#: texel's own table (:meth:`FactorResult.guide_amplitudes`)
+GUIDES = {"per-texel": (False, False), "isotropic": (True, False), "shared": (False, True)}
 SHARED_GUIDE_CLUSTERS = 4
 
 
-def guide_floats(n_lobes: int, variant: str = "rgb", channels: int = 3, *, shapes: int = 0, texels: int = 1) -> float:
-    """A guided representation's lobes per texel: ρ_s per channel (one grey
-    value for the grey variants), and C (3; 2 when isotropic, C_x = C_y)
-    and n per lobe, or, with shared shapes, a shape index per texel and the
-    ``shapes`` distinct (C, n) counted per texel."""
-    iso, grey, shared = GUIDES[variant]
+def guide_floats(n_lobes: int, variant: str = "per-texel", *, shapes: int = 0, texels: int = 1) -> float:
+    """A guided representation's lobe shapes per texel: C (3; 2 when
+    isotropic, C_x = C_y) and n per lobe, or, shared, a shape index per
+    texel and the ``shapes`` distinct (C, n) counted per texel.  The
+    amplitudes cost nothing: they are derived from the table."""
+    iso, shared = GUIDES[variant]
     if not n_lobes:
         return 0
-    amp = 1 if grey else channels
     if shared:
-        return amp + 1 + shapes * 4 * n_lobes / max(texels, 1)
-    return amp + (3 if iso else 4) * n_lobes
+        return 1 + shapes * 4 * n_lobes / max(texels, 1)
+    return (3 if iso else 4) * n_lobes
 
 
 def distinct_shapes(params: LafortuneParams) -> int:
@@ -103,14 +109,11 @@ def distinct_shapes(params: LafortuneParams) -> int:
     return int(len(np.unique(rows, axis=0)))
 
 
-def guide_lobes(params: LafortuneParams, variant: str = "rgb") -> LafortuneParams:
-    """The lobes that guide a factorization between directions: the fit's
-    lobes with ρ_d = 0 (a smooth diffuse term interpolates well; the basis
-    holds it at the measured directions), ρ_s grey for the grey variants."""
-    rho_s = np.asarray(params.rho_s, np.float64)
-    if GUIDES[variant][1]:
-        rho_s = np.broadcast_to(rho_s.mean(axis=-1, keepdims=True), rho_s.shape).copy()
-    return LafortuneParams(np.zeros_like(params.rho_d), rho_s, params.lobe_c, params.lobe_n)
+def guide_lobes(params: LafortuneParams) -> LafortuneParams:
+    """The lobe shapes that guide a factorization between directions (a
+    lobe fit's C and n; the amplitudes are the table's)."""
+    zero = np.zeros_like(np.asarray(params.rho_d, np.float64))
+    return LafortuneParams(zero, zero.copy(), params.lobe_c, params.lobe_n)
 
 
 def hybrid_lobes(params: LafortuneParams) -> LafortuneParams:
@@ -154,6 +157,8 @@ class Candidate:
     alternations: int = 0
     #: local bases with a size per cluster: one rank tuple per cluster (else empty)
     cluster_ranks: tuple = ()
+    #: values per texel the candidate was fitted to (3 × fitted pairs; 0: unknown)
+    values_per_texel: int = 0
 
     @classmethod
     def from_dict(cls, d: dict) -> "Candidate":
@@ -242,12 +247,12 @@ def _scored(fr: FactorResult, family, lobes, seconds, grid=None, guide: str = ""
         if family == "lafortune":
             tf, bf, label_ranks, colour = float(lobe_floats(lobes)), 0, (), ""
         else:
-            lobe_fl = (guide_fl if guide_fl is not None else guide_floats(lobes, guide)) if family == "guided" \
+            lobe_fl = guide_fl if guide_fl is not None else guide_floats(lobes, guide) if family == "guided" \
                 else hybrid_lobe_floats(lobes)
             tf, bf = _floats(fr.colour, ranks, n_cl, lobe_fl, texels, D)
             label_ranks, colour = tuple(ranks), fr.colour
         c = Candidate(family, colour, label_ranks, n_cl, lobes, tf, bf, tf + bf / texels,
-                      fr.rel_error(ranks, "fit"), fr.rel_error(ranks, "hold"), seconds)
+                      fr.rel_error(ranks, "fit"), fr.rel_error(ranks, "hold"), seconds, values_per_texel=3 * D)
         c.rel_all = _combined(fr, ranks)
         if fr.truth:
             c.truth_fit = fr.rel_error(ranks, "fit", True)
@@ -350,7 +355,8 @@ def _per_cluster(fr: FactorResult, seconds: float, cap: float, budget, tolerance
         tf = 1.0 + float(counts @ (r @ sizes)) / texels
         bf = int(r.sum() * D)
         c = Candidate("local", fr.colour, tuple(int(k) for k in r.max(axis=0)), fr.n_clusters, 0, tf, bf,
-                      tf + bf / texels, fr.rel_error(r, "fit"), fr.rel_error(r, "hold"), seconds)
+                      tf + bf / texels, fr.rel_error(r, "fit"), fr.rel_error(r, "hold"), seconds,
+                      values_per_texel=3 * D)
         c.rel_all = _combined(fr, r)
         if fr.truth:
             c.truth_fit = fr.rel_error(r, "fit", True)
@@ -370,24 +376,34 @@ def _combined(fr: FactorResult, ranks) -> float:
 
 
 #: scores within this relative margin of the best count as equal: a hold-out
-#: of a few directions does not resolve smaller differences, and among them
-#: the error on the fitted directions (where a render shows the table
-#: exactly) decides; fitted errors within the margin of the least count as
-#: equal too (a larger model fits the noise a little better, which is no
-#: gain), and then the fewest floats win — the one-standard-error habit of
-#: model selection (Breiman et al. 1984; Hastie, Tibshirani & Friedman,
-#: *Elements of Statistical Learning*, 7.10)
+#: of a few directions does not resolve smaller differences
 SCORE_MARGIN = 0.01
+
+
+def fit_criterion(c: Candidate, noise: float) -> float:
+    """Mallows' C_p of a candidate in relative terms (Mallows 1973,
+    "Some comments on C_p", Technometrics 15): its squared error on the
+    fitted directions plus 2·σ²·p/N, p the floats per texel (each texel's
+    own and its share of the bases: every one fitted to the data), N the
+    values per texel, σ² the relative noise variance.  A bigger model
+    lowers the fitted error by about σ²·Δp/N by fitting the noise; C_p
+    charges twice that, so it wins only where it fits the signal better.
+    Without N (0), the fitted error alone."""
+    if not c.values_per_texel:
+        return c.rel_fit ** 2
+    return c.rel_fit ** 2 + 2.0 * noise * c.floats_per_texel / c.values_per_texel
 
 
 def choose(candidates: list[Candidate], *, tolerance: float | None = None, budget: float | None = None) -> Candidate:
     """The candidate picked by the rule of the module doc.
 
     Budget (or no target): among the candidates within the budget whose
-    score is within :data:`SCORE_MARGIN` of the least, those whose error on
-    the fitted directions is within the margin of the least of them, and of
-    those the fewest floats.  Tolerance: the fewest floats whose score
-    meets it (then the lower score); when none does, as without a target.
+    score is within :data:`SCORE_MARGIN` of the least, the one of least
+    :func:`fit_criterion` (the noise variance estimated by the least
+    squared fitted error of all candidates: the largest models reach the
+    noise), then the fewest floats.  Tolerance: the fewest floats whose
+    score meets it (then the lower score); when none does, as without a
+    target.
     """
     pool = [c for c in candidates if budget is None or c.floats_per_texel <= budget + 1e-9]
     if not pool:
@@ -400,9 +416,8 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
             return min(ok, key=lambda c: (c.floats_per_texel, c.score()))
     best = min(c.score() for c in pool)
     near = [c for c in pool if c.score() <= best * (1 + SCORE_MARGIN) + 1e-300]
-    least_fit = min(c.rel_fit for c in near)
-    near = [c for c in near if c.rel_fit <= least_fit * (1 + SCORE_MARGIN) + 1e-300]
-    return min(near, key=lambda c: (c.floats_per_texel, c.rel_fit))
+    noise = min(c.rel_fit for c in candidates if np.isfinite(c.rel_fit)) ** 2
+    return min(near, key=lambda c: (fit_criterion(c, noise), c.floats_per_texel))
 
 
 @dataclass
@@ -565,7 +580,7 @@ class _Families:
     def run(self, wanted, monitor=None) -> list:
         fams: list[_Family] = []
         if {"lafortune", "hybrid", "guided"} & set(wanted):
-            fams.append(self.lafortune("guided" in wanted))
+            fams.append(self.lafortune("guided" in wanted, shared="hybrid" in wanted))
         if "guided" in wanted:
             self.make_guides()
         for name in wanted:
@@ -583,13 +598,16 @@ class _Families:
             fams += got
         return fams
 
-    def lafortune(self, with_guides: bool) -> _Family:
+    def lafortune(self, with_guides: bool, shared: bool = False) -> _Family:
         """The lobe fits (plain; with guides also isotropic and shared per
-        material) and the lafortune family."""
+        material; ``shared``: the shapes shared per material, which hybrids
+        use too) and the lafortune family."""
         from .driver import fit_cube
 
         cube, say = self.cube, self.say
-        kinds = {(False, False)} | ({(iso, shared) for iso, _, shared in GUIDES.values()} if with_guides else set())
+        kinds = {(False, False)} | (set(GUIDES.values()) if with_guides else set())
+        if shared and self.lobes:
+            kinds.add((False, True))
         for iso, shared in sorted(kinds):
             tag = "lobes shared per material" if shared else "isotropic lobes" if iso else "lafortune lobes"
             say(tag, 0, 1)
@@ -606,9 +624,9 @@ class _Families:
         return _Family("lafortune", fr, lobe_fit.params, lobe_fit, _scored(fr, "lafortune", self.lobes, dt))
 
     def make_guides(self) -> None:
-        for v, (iso, _, shared) in GUIDES.items():
+        for v, (iso, shared) in GUIDES.items():
             fitted, dt = self.lobe_fits[(iso, shared)]
-            g = guide_lobes(fitted.params, v)
+            g = guide_lobes(fitted.params)
             fl = guide_floats(self.lobes, v, shapes=distinct_shapes(g) if shared else 0, texels=self.texels)
             self.guides[v] = (g, fitted, dt, fl)
 
@@ -658,6 +676,18 @@ class _Families:
         fr = factorize_cube(self.cube, colour=col, ranks=top_ranks, params=kept, **self.common)
         fams = [_Family("hybrid", fr, kept, lobe_fit,
                         _scored(fr, "hybrid", self.lobes, time.perf_counter() - t0, grid, cap=self.cap))]
+        if (False, True) in self.lobe_fits:
+            # the lobe shapes shared by the texels of a material, one grey ρ_s per texel: a lobe per
+            # material region costs ~2 floats per texel, and the basis holds what the shapes miss
+            t1 = time.perf_counter()
+            shared_fit, shared_dt = self.lobe_fits[(False, True)]
+            kept_s = hybrid_lobes(shared_fit.params)
+            fl = 1 + guide_floats(self.lobes, "shared", shapes=distinct_shapes(kept_s), texels=self.texels)
+            top_s, grid_s = self.top(col, 1, fl)
+            fr_s = factorize_cube(self.cube, colour=col, ranks=top_s, params=kept_s, **self.common)
+            fams.append(_Family("hybrid", fr_s, kept_s, shared_fit,
+                                _scored(fr_s, "hybrid", self.lobes, time.perf_counter() - t1 + shared_dt, grid_s,
+                                        guide="shared", cap=self.cap, guide_fl=fl)))
         if self.lobes and self.alternate:
             # alternate once: the lobes refitted to what the basis leaves, the basis to what they leave
             self.say("hybrid: lobes refitted to what the basis leaves", 0, 1)
@@ -707,6 +737,8 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     rel = np.where(fr.ss_fit > 0, np.sqrt(err / np.where(fr.ss_fit > 0, fr.ss_fit, 1.0)), 0.0)
     if fam.params is not None:
         params = fam.params
+        if fam.name == "guided" and fr.guide_ainv is not None:  # the amplitudes the table gives, for the viewer
+            params = LafortuneParams(*fr.guide_amplitudes(ranks), params.lobe_c, params.lobe_n)
         maps = dict(fam.lobe_fit.maps)
     else:
         params = LafortuneParams(np.zeros((R, C, 3)), np.zeros((R, C, 3)), np.zeros((R, C, 0, 3)), np.zeros((R, C, 0)))
