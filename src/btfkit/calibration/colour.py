@@ -63,7 +63,7 @@ from ..geometry.colour_chart import NEUTRAL_PATCHES, ColourChartLayout
 __all__ = [
     "DEFAULT_REFERENCE", "DARK_FRACTION", "METHODS", "Candidate", "ChartSamples", "MethodScore", "ColourFit",
     "patch_names", "reference_colours", "locate_chart", "sample_patches", "white_balance", "delta_e_2000",
-    "apply_candidate", "fit_colour", "colour_record", "normalise_samples", "write_colour_figure",
+    "apply_candidate", "fit_colour", "colour_record", "normalise_samples", "write_colour_figure", "score_matrix",
 ]
 
 DEFAULT_REFERENCE = "BabelColor Average"
@@ -430,3 +430,16 @@ def write_colour_figure(path, result: ColourFit, title: str = "") -> str:
     fig.savefig(buf, dpi=110, format="png")
     atomic_write_bytes(path, buf.getvalue())
     return str(path)
+
+
+def score_matrix(camera_rgb, matrix, *, reference: str = DEFAULT_REFERENCE, working_space: str = "sRGB") -> np.ndarray:
+    """CIEDE2000 per patch (24,) of a given 3×3 camera → working-space
+    ``matrix`` (e.g. the raw file's own, :mod:`btfkit.processing.colour`)
+    on the chart, after the one exposure factor that puts its neutral
+    patches' luminance on the reference's (least squares): the baseline a
+    chart fit is compared with."""
+    ref = reference_colours(reference, working_space)
+    out = np.asarray(camera_rgb, dtype=np.float64) @ np.asarray(matrix, dtype=np.float64).T
+    n = list(NEUTRAL_PATCHES)
+    y_out, y_ref = out[n].mean(axis=1), ref[n].mean(axis=1)
+    return delta_e_2000(out * (y_out @ y_ref) / (y_out @ y_out), ref, working_space)

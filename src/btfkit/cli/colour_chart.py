@@ -132,13 +132,38 @@ def _calibration(a, dome):
     return cal
 
 
-def _table(cid: str, fit) -> list[str]:
+def _file_matrix(path, working_space: str):
+    """The raw file's own camera → working-space matrix (DNG ColorMatrix or
+    LibRaw's table, as processing would take it), or None without one."""
+    from ..errors import DataError
+    from ..processing.colour import colour_transform_for
+    from ..processing.raw import decode_raw
+
+    try:
+        return colour_transform_for(decode_raw(path), working_space)[0]
+    except DataError:
+        return None
+
+
+def _neutral(path) -> np.ndarray:
+    """The file's AsShotNeutral (DNG), else (1, 1, 1)."""
+    from ..processing.colour import read_dng_colour
+
+    tags = read_dng_colour(path)
+    n = None if tags is None else tags.as_shot_neutral
+    return np.ones(3) if n is None else np.asarray(n, dtype=np.float64)
+
+
+def _table(cid: str, fit, baseline=None) -> list[str]:
     lines = [f"{cid}: CIEDE2000 of every method (held out = leave-one-out; * chosen)",
              f"  {'method':40s} {'fit med':>8s} {'held mean':>10s} {'median':>7s} {'max':>6s}  exposure-invariant"]
     for s in fit.scores:
         mark = "*" if s is fit.chosen else " "
         lines.append(f"{mark} {s.candidate.label:40s} {np.median(s.fit):8.2f} {s.held_out.mean():10.2f} "
                      f"{np.median(s.held_out):7.2f} {s.held_out.max():6.2f}  {'yes' if s.candidate.scale_invariant else 'no'}")
+    if baseline is not None:
+        lines.append(f"  {"the raw file's own matrix (no chart)":40s} {np.median(baseline):8.2f} {'':10s} {'':7s} "
+                     f"{baseline.max():6.2f}  yes")
     c = fit.chosen
     lines.append(f"  chosen {c.candidate.label}: held-out CIEDE2000 mean {c.held_out.mean():.2f}, median "
                  f"{np.median(c.held_out):.2f}, max {c.held_out.max():.2f} (patch {int(np.argmax(c.held_out)) + 1}); "
@@ -147,7 +172,8 @@ def _table(cid: str, fit) -> list[str]:
 
 
 def _cmd_colour(a) -> int:
-    from ..calibration.colour import colour_record, fit_colour, normalise_samples, patch_names, write_colour_figure
+    from ..calibration.colour import (colour_record, fit_colour, normalise_samples, patch_names, score_matrix,
+                                     write_colour_figure)
     from ..errors import ConfigError
     from ..geometry.colour_chart import ColourChartLayout
     from ..pipeline import load_rig
@@ -184,12 +210,19 @@ def _cmd_colour(a) -> int:
                                         lc.intensity if lc else None)
             _log(f"{cid}: chart found from {last.located}; fitting {cid}'s colour ...")
             fit = fit_colour(cam_rgb, reference=a.reference, working_space=a.working_space, method=a.method)
+            own = _file_matrix(paths[0], a.working_space)
+            # the file's matrix acts on white-balanced camera RGB: the file's own neutral divides first
+            baseline = None if own is None else score_matrix(
+                cam_rgb / _neutral(paths[0]), own, reference=a.reference, working_space=a.working_space)
             fig = a.figure if (a.figure and len(frames) == 1) else str(
                 Path(a.figure or a.out).with_suffix("")) + f".colour-{cid}.png"
             write_colour_figure(fig, fit, title=f"{cid}: ")
             records[cid] = colour_record(fit, light=light, images=[str(p) for p in paths] if not a.sim else [],
                                          located=last.located, figure=fig)
-            text += _table(cid, fit) + [f"  figure {fig}"]
+            if baseline is not None:
+                records[cid]["raw_file_matrix"] = {"mean": float(baseline.mean()), "median": float(np.median(baseline)),
+                                                   "max": float(baseline.max())}
+            text += _table(cid, fit, baseline) + [f"  figure {fig}"]
     section = dict(cal.colour or {})
     section["cameras"] = {**section.get("cameras", {}), **records}
     cal.colour = section
