@@ -162,7 +162,8 @@ def _table(cid: str, fit, baseline=None) -> list[str]:
         lines.append(f"{mark} {s.candidate.label:40s} {np.median(s.fit):8.2f} {s.held_out.mean():10.2f} "
                      f"{np.median(s.held_out):7.2f} {s.held_out.max():6.2f}  {'yes' if s.candidate.scale_invariant else 'no'}")
     if baseline is not None:
-        lines.append(f"  {"the raw file's own matrix (no chart)":40s} {np.median(baseline):8.2f} {'':10s} {'':7s} "
+        own = "the raw file's own matrix (no chart)"
+        lines.append(f"  {own:40s} {np.median(baseline):8.2f} {'':10s} {'':7s} "
                      f"{baseline.max():6.2f}  yes")
     c = fit.chosen
     lines.append(f"  chosen {c.candidate.label}: held-out CIEDE2000 mean {c.held_out.mean():.2f}, median "
