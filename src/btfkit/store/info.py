@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, FormatError
-from .calibration import CALIBRATION_FORMAT, INTRINSICS_FORMAT, read_calibration, read_intrinsics
+from .calibration import CALIBRATION_FORMAT, INTRINSICS_FORMAT, noise_model_of, read_calibration, read_intrinsics
 from .cube import CUBE_FORMAT, BtfCube, mask_statistics, open_cube
 from .dataset import DATASET_FORMAT, open_dataset, sha256_file
 from .fit import FIT_FORMAT, read_fit
@@ -49,8 +49,22 @@ def _json_format(path: Path) -> str | None:
 
 
 def detect(path) -> tuple[str, Path]:
-    """(kind, the path to open) of ``path``: one of :data:`KINDS`; anything
-    else is a one-line :class:`FormatError` naming it and what was expected."""
+    """What ``path`` is, and the path to open.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    (str, Path)
+        One of :data:`KINDS`, and the folder or file to open.
+
+    Raises
+    ------
+    FormatError
+        One line naming ``path`` and what was expected.
+    """
     path = Path(path)
     if not path.exists():
         raise FormatError(f"{path}: no such file or folder (expected {_EXPECTED})")
@@ -86,8 +100,20 @@ def detect(path) -> tuple[str, Path]:
 
 
 def describe(path, *, progress=None) -> dict:
-    """What ``path`` is and what it holds (see the module docstring);
-    ``progress(done, total)`` while a cube's tiles are read."""
+    """What ``path`` is and what it holds (see the module doc).
+
+    Parameters
+    ----------
+    path : path
+        A session, cube, fit, calibration or intrinsics file.
+    progress : callable, optional
+        ``progress(done, total)`` while a cube's tiles are read.
+
+    Returns
+    -------
+    dict
+        With ``kind`` and ``path``, and what that kind describes.
+    """
     kind, where = detect(path)
     if kind == "session":
         return describe_session(where)
@@ -127,10 +153,38 @@ _DECADES = (-8, 8)  # histogram range of |values| in decades
 _PER_DECADE = 40
 
 
+def _percentiles(hist: np.ndarray, count: int, lo: float, hi: float) -> dict:
+    """p1, p50, p99 and p99.9 of ``count`` values from their log histogram (bins of :data:`_PER_DECADE`
+    per decade from 10^_DECADES[0], one bin below and one above), clamped to the range seen."""
+    n_bins = (_DECADES[1] - _DECADES[0]) * _PER_DECADE
+    cum = np.cumsum(hist)
+    out = {}
+    for q in (1, 50, 99, 99.9):
+        k = int(np.searchsorted(cum, q / 100 * count))
+        if k == 0:
+            val = 0.0  # zero or negative
+        elif k > n_bins:
+            val = hi
+        else:  # geometric centre of bin k-1, clamped to the range seen
+            val = 10 ** (_DECADES[0] + (k - 0.5) / _PER_DECADE)
+        out[f"p{q:g}"] = float(np.clip(val, lo, hi))
+    return out
+
+
 def cube_value_ranges(cube: BtfCube, progress=None) -> dict:
-    """Per channel over the valid samples (mask 0): count, min, max, mean,
-    approximate percentiles; per (view, light): valid count and largest
-    value.  Read tile by tile (memory: a few tiles)."""
+    """Value ranges of a cube's valid samples (mask 0), read tile by tile.
+
+    Parameters
+    ----------
+    cube : BtfCube
+    progress : callable, optional
+
+    Returns
+    -------
+    dict
+        Per channel count, min, max, mean, approximate percentiles; per
+        (view, light) valid count and largest value.
+    """
     V, L, R, C, CH = cube.shape
     n_bins = (_DECADES[1] - _DECADES[0]) * _PER_DECADE
     hist = np.zeros((CH, n_bins + 2), np.int64)  # [≤ 10^lo (zero, negative), bins…, > 10^hi]
@@ -176,16 +230,7 @@ def cube_value_ranges(cube: BtfCube, progress=None) -> dict:
                                                "mean": None}
         if count[ch]:
             entry.update(min=float(lo[ch]), max=float(hi[ch]), mean=float(total[ch] / count[ch]))
-            cum = np.cumsum(hist[ch])
-            for q in (1, 50, 99, 99.9):
-                k = int(np.searchsorted(cum, q / 100 * count[ch]))
-                if k == 0:
-                    val = 0.0  # zero or negative
-                elif k > n_bins:
-                    val = float(hi[ch])
-                else:  # geometric centre of bin k-1, clamped to the range seen
-                    val = 10 ** (_DECADES[0] + (k - 0.5) / _PER_DECADE)
-                entry[f"p{q:g}"] = float(np.clip(val, lo[ch], hi[ch]))
+            entry.update(_percentiles(hist[ch], int(count[ch]), float(lo[ch]), float(hi[ch])))
         entry["negative"] = int(negative[ch])
         entry["non_finite_valid"] = int(non_finite[ch])
         channels[names[ch] if ch < len(names) else f"c{ch}"] = entry
@@ -228,7 +273,17 @@ def _summarise_attrs(attrs: dict, skip=()) -> dict:
 
 def describe_cube(cube: BtfCube, *, progress=None) -> dict:
     """Shape, attributes, chunking and records, mask statistics by reason,
-    value ranges per channel, per-view and per-light summaries."""
+    value ranges per channel, per-view and per-light summaries.
+
+    Parameters
+    ----------
+    cube : BtfCube
+    progress : callable, optional
+
+    Returns
+    -------
+    dict
+    """
     from .chunks import RECORD_ATTR
 
     V, L, R, C, CH = cube.shape
@@ -286,7 +341,17 @@ def _floats_per_texel(fit) -> float:
 
 
 def describe_fit(path) -> dict:
-    """Model, representation, ranks, floats per texel, parameter ranges."""
+    """Model, representation, ranks, floats per texel, parameter ranges.
+
+    Parameters
+    ----------
+    path : path
+        The fit folder.
+
+    Returns
+    -------
+    dict
+    """
     path = Path(path)
     fit = read_fit(path)
     p = fit.params
@@ -374,7 +439,16 @@ def _journal(path: Path) -> dict:
 
 def describe_session(path) -> dict:
     """Frames, brackets and exposures per camera and per light, pairs done
-    and planned, the calibration it carries, saturation when recorded."""
+    and planned, the calibration it carries, saturation when recorded.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    dict
+    """
     path = Path(path)
     ds = open_dataset(path)
     m = ds.manifest
@@ -454,7 +528,16 @@ def _theta_phi_deg(v) -> list[float]:
 
 def describe_calibration(path) -> dict:
     """Cameras (intrinsics, where they stand, reprojection RMS and
-    uncertainty), lights (positions with their σ), the sample grid."""
+    uncertainty), lights (positions with their σ), the sample grid.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    dict
+    """
     path = Path(path)
     kind, _ = detect(path)
     raw = json.loads(path.read_text(encoding="utf-8"))
@@ -497,6 +580,9 @@ def describe_calibration(path) -> dict:
         "lights": lights,
         "rms_px": {"max": max(rms), "mean": float(np.mean(rms))} if rms else None,
         "uncertainty": any("stats" in c or "sigma" in c for c in cameras) or any("position_sigma_mm" in l for l in lights),
+        "noise": {cid: {"gain_e_per_dn": g, "read_noise_dn": r} for cid in (cal.noise or {}).get("cameras", {})
+                  for g, r in [noise_model_of(cal, cid)]},
+        "lights_measured": sorted((cal.lights_radiometry or {}).get("lights", {})),
     }
 
 
@@ -540,7 +626,17 @@ def _range(s: dict) -> str:
 
 
 def format_info(info: dict) -> str:
-    """The text ``btfkit info`` prints for a :func:`describe` result."""
+    """The text ``btfkit info`` prints.
+
+    Parameters
+    ----------
+    info : dict
+        A :func:`describe` result.
+
+    Returns
+    -------
+    str
+    """
     return {"cube": _text_cube, "fit": _text_fit, "session": _text_session,
             "calibration": _text_calibration, "intrinsics": _text_intrinsics}[info["kind"]](info)
 
@@ -681,7 +777,12 @@ def _text_calibration(d: dict) -> str:
             if isinstance(st.get(key), (int, float)):
                 line += f"  {label} {_g(st[key], 3)} {unit}"
         lines.append(line)
-    lines.append(f"  lights         {len(d['lights'])}")
+    for cid, n in (d.get("noise") or {}).items():
+        lines.append(f"    {cid:<10} noise: gain {_g(n['gain_e_per_dn'], 4)} e-/DN, read noise {_g(n['read_noise_dn'], 3)} DN "
+                     "(measured)")
+    measured = d.get("lights_measured") or []
+    lines.append(f"  lights         {len(d['lights'])}"
+                 + (f"; intensities of {len(measured)} measured on a white reference" if measured else ""))
     for l in d["lights"]:
         th, ph = l["theta_phi_deg"]
         line = f"    {l['id']:<10} at θ {th:.1f}° φ {ph:.1f}°, {l['distance_m']:.3f} m, intensity {_g(l['intensity'][0], 4)}"
@@ -701,13 +802,34 @@ def _text_intrinsics(d: dict) -> str:
 
 # -- sheets --------------------------------------------------------------------
 def tone_map(x: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """Linear values → display sRGB in [0, 1], nothing clipped.  W, the
-    largest valid value, maps to 1 exactly.  When W is within
-    :data:`LINEAR_RANGE` of the median valid value k (an albedo map), the
-    map is linear, y = x / W; otherwise the logarithmic curve
-    y = ln(1 + x/k) / ln(1 + W/k), linear below the knee k and logarithmic
-    above it, so a highlight decades above the rest keeps its gradation.
-    Then the sRGB transfer curve.  Returns the image and {knee, white, curve}."""
+    """Linear values → display sRGB in [0, 1], nothing clipped.
+
+    W, the largest valid value, maps to 1 exactly.  When W is within
+    :data:`LINEAR_RANGE` of the median valid value k (an albedo map), the map
+    is linear, y = x / W; otherwise the logarithmic curve y = ln(1 + x/k) /
+    ln(1 + W/k), linear below the knee k and logarithmic above it, so a
+    highlight decades above the rest keeps its gradation.  Then the sRGB
+    transfer curve.
+
+    Parameters
+    ----------
+    x : ndarray
+    valid : ndarray of bool, optional
+        Which entries count for W and k (default: the finite ones).
+
+    Returns
+    -------
+    image : ndarray
+        In [0, 1].
+    curve : dict
+        ``knee``, ``white`` and ``curve`` ("linear" or "log").
+
+    Examples
+    --------
+    >>> img, c = tone_map(np.array([0.0, 0.5, 1.0]))
+    >>> c["curve"], img.round(3).tolist()
+    ('linear', [0.0, 0.735, 1.0])
+    """
     x = np.asarray(x, dtype=np.float64)
     ok = np.isfinite(x)
     if valid is not None:
@@ -773,10 +895,29 @@ def _cube_thumbnails(cube: BtfCube, views, lights, size: int, progress=None):
 
 
 def write_sheet(path, out, *, max_views: int = 6, max_lights: int = 8, thumb: int = 160, progress=None) -> dict:
-    """A PNG thumbnail sheet of a cube (a grid of (view, light) images,
-    labelled with their ids and nominal directions, one tone mapping for
-    all: :func:`tone_map`) or of a fit (its parameter maps).  Returns what
-    was drawn."""
+    """A PNG thumbnail sheet of a cube or of a fit.
+
+    A cube's is a grid of (view, light) images labelled with their ids and
+    nominal directions, one tone mapping for all (:func:`tone_map`); a fit's
+    shows its parameter maps.
+
+    Parameters
+    ----------
+    path : path
+        The cube or fit.
+    out : path
+        The PNG.
+    max_views, max_lights : int
+        The most rows and columns of a cube's sheet.
+    thumb : int
+        Thumbnail side in pixels.
+    progress : callable, optional
+
+    Returns
+    -------
+    dict
+        What was drawn.
+    """
     kind, where = detect(path)
     if kind == "cube":
         return _cube_sheet(open_cube(where), out, max_views, max_lights, thumb, progress)
