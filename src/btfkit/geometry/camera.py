@@ -17,9 +17,31 @@ __all__ = ["PinholeCamera", "look_at"]
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """World → camera rotation R and translation t for a camera at ``eye``
-    looking at ``target``.  The image's "up" (−y) points as close to ``up`` as
-    possible; when the view is parallel to ``up`` the world +y axis is used."""
+    """World → camera rotation and translation for a camera at ``eye`` looking at ``target``.
+
+    The image's "up" (−y) points as close to ``up`` as possible; when the
+    view is parallel to ``up`` the world +y axis is used.
+
+    Parameters
+    ----------
+    eye, target : array_like, shape (3,)
+        The camera centre and the point it looks at (world frame, metres).
+    up : array_like, shape (3,)
+        The world direction the image's up should follow.
+
+    Returns
+    -------
+    R : ndarray, shape (3, 3)
+        World → camera rotation (camera z along the view, OpenCV's convention).
+    t : ndarray, shape (3,)
+        Translation: ``x_cam = R @ x_world + t``.
+
+    Examples
+    --------
+    >>> R, t = look_at([0, 0, 1], [0, 0, 0], up=(0, 1, 0))
+    >>> (R @ [0, 0, 0] + t).round(12).tolist()  # the target lies on the optical axis, 1 m ahead
+    [0.0, 0.0, 1.0]
+    """
     eye = np.asarray(eye, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     z = target - eye

@@ -24,7 +24,23 @@ __all__ = [
 def spherical_to_vector(theta, phi) -> np.ndarray:
     """Unit vector (x, y, z) for inclination ``theta`` and azimuth ``phi``.
 
-    x = sin θ cos φ, y = sin θ sin φ, z = cos θ; broadcasts, last axis is xyz.
+    x = sin θ cos φ, y = sin θ sin φ, z = cos θ.
+
+    Parameters
+    ----------
+    theta, phi : array_like
+        Radians; they broadcast against each other.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        The last axis is xyz.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> spherical_to_vector(np.pi / 2, np.pi / 2).round(12).tolist()
+    [0.0, 1.0, 0.0]
     """
     theta, phi = np.broadcast_arrays(np.asarray(theta, dtype=np.float64), np.asarray(phi, dtype=np.float64))
     s = np.sin(theta)
@@ -32,10 +48,27 @@ def spherical_to_vector(theta, phi) -> np.ndarray:
 
 
 def vector_to_spherical(v) -> tuple[np.ndarray, np.ndarray]:
-    """(θ, φ) of vectors ``v`` (..., 3); they need not be unit length.
+    """(θ, φ) of vectors ``v``; they need not be unit length.
 
-    θ ∈ [0, π], φ ∈ [0, 2π).  φ is 0 at the poles (where it is undefined).
-    A zero vector gives θ = 0.
+    φ is 0 at the poles (where it is undefined); a zero vector gives θ = 0.
+
+    Parameters
+    ----------
+    v : array_like, shape (..., 3)
+
+    Returns
+    -------
+    theta : ndarray, shape (...)
+        In [0, π].
+    phi : ndarray, shape (...)
+        In [0, 2π).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> th, ph = vector_to_spherical([0.0, -2.0, 0.0])
+    >>> float(np.degrees(th)), float(np.degrees(ph))
+    (90.0, 270.0)
     """
     v = np.asarray(v, dtype=np.float64)
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
@@ -87,9 +120,19 @@ class DirectionSet:
 def dome_rings(name: str, rings) -> DirectionSet:
     """Directions on rings of constant θ.
 
-    ``rings`` is a sequence of ``(theta_deg, count)`` or
-    ``(theta_deg, count, phi_offset_deg)``; within a ring φ = offset + 360°·k/n,
-    k = 0..n-1, ring by ring in the given order, φ ascending.
+    Within a ring φ = offset + 360°·k/n, k = 0..n-1, ring by ring in the
+    given order, φ ascending.
+
+    Parameters
+    ----------
+    name : str
+        The set's name.
+    rings : sequence of tuple
+        ``(theta_deg, count)`` or ``(theta_deg, count, phi_offset_deg)``.
+
+    Returns
+    -------
+    DirectionSet
     """
     thetas, phis = [], []
     for ring in rings:
@@ -106,14 +149,36 @@ BONN81_RINGS = ((0.0, 1), (15.0, 6), (30.0, 12), (45.0, 18), (60.0, 20), (75.0, 
 
 
 def bonn81() -> DirectionSet:
-    """The 81-direction Bonn sampling used by the UBO2003 database."""
+    """The 81-direction Bonn sampling used by the UBO2003 database.
+
+    Rings θ = 0, 15, 30, 45, 60, 75° with 1, 6, 12, 18, 20, 24 directions.
+
+    Returns
+    -------
+    DirectionSet
+
+    Examples
+    --------
+    >>> d = bonn81()
+    >>> d.vectors.shape
+    (81, 3)
+    """
     return dome_rings("bonn81", BONN81_RINGS)
 
 
 def mean_directions(dirs) -> np.ndarray:
-    """Each direction of a per-texel table (N, rows, cols, 3), as a cube
-    stores them, seen from the sample as a whole: the normalised mean over
-    texels, (N, 3)."""
+    """Each direction of a per-texel table seen from the sample as a whole.
+
+    Parameters
+    ----------
+    dirs : array_like, shape (N, rows, cols, 3)
+        Per-texel unit vectors, as a cube stores them.
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+        The normalised mean over texels.
+    """
     d = np.asarray(dirs, dtype=np.float64)
     m = d.reshape(d.shape[0], -1, 3).mean(axis=1)
     return m / np.linalg.norm(m, axis=1, keepdims=True)

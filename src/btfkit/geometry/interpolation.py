@@ -58,7 +58,24 @@ _SQRT2 = np.sqrt(2.0)
 
 
 def equal_area(w) -> np.ndarray:
-    """q(ω) = (ω_x, ω_y)·√(2/(1 + max(ω_z, 0))), (..., 3) → (..., 2)."""
+    """The equal-area projection of the upper hemisphere onto the plane.
+
+    q(ω) = (ω_x, ω_y)·√(2/(1 + max(ω_z, 0))).
+
+    Parameters
+    ----------
+    w : array_like, shape (..., 3)
+        Unit directions.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+
+    Examples
+    --------
+    >>> equal_area([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]).round(12).tolist()  # the pole, a horizon point
+    [[0.0, 0.0], [1.414213562373, 0.0]]
+    """
     w = np.asarray(w, dtype=np.float64)
     return w[..., :2] * np.sqrt(2.0 / (1.0 + np.maximum(w[..., 2], 0.0)))[..., None]
 
@@ -97,7 +114,19 @@ class DirectionLookup:
 
 
 def build_lookup(directions, *, name: str = "directions") -> DirectionLookup:
-    """Triangulate ``directions`` (N, 3) above the horizon (see module doc)."""
+    """Triangulate ``directions`` above the horizon (see the module doc).
+
+    Parameters
+    ----------
+    directions : array_like, shape (N, 3)
+        Unit directions.
+    name : str
+        What they are, in error messages.
+
+    Returns
+    -------
+    DirectionLookup
+    """
     d = np.asarray(directions, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3 or len(d) < 1:
         raise DataError(f"{name}: shape {d.shape}, expected (N ≥ 1, 3)")
@@ -139,8 +168,20 @@ def _barycentric(lookup: DirectionLookup, t, q):
 
 
 def interpolation_weights(lookup: DirectionLookup, w):
-    """(direction indices (..., 3) int, weights (..., 3)) of directions ``w``
-    (..., 3): the walk and clamping of the module doc, in float64."""
+    """Interpolation weights of directions ``w`` in ``lookup``: the walk and clamping of the module doc, in float64.
+
+    Parameters
+    ----------
+    lookup : DirectionLookup
+    w : array_like, shape (..., 3)
+
+    Returns
+    -------
+    indices : ndarray of int, shape (..., 3)
+        The directions of the triangle each of ``w`` falls in.
+    weights : ndarray, shape (..., 3)
+        Their barycentric weights (non-negative, summing to 1).
+    """
     q = equal_area(w)
     cell = np.clip(np.floor((q / _SQRT2 + 1.0) * LOOKUP_SIZE / 2.0).astype(np.int64), 0, LOOKUP_SIZE - 1)
     t = lookup.grid[cell[..., 1], cell[..., 0]]
@@ -157,7 +198,20 @@ def interpolation_weights(lookup: DirectionLookup, w):
 
 
 def interpolate_basis(h, lights: DirectionLookup, views: DirectionLookup, wi, wr) -> np.ndarray:
-    """H_k(ω_i, ω_r) (..., k) from ``h`` (k, V, L) at directions (..., 3)."""
+    """H_k(ω_i, ω_r) from a table ``h`` over (view, light) directions.
+
+    Parameters
+    ----------
+    h : array_like, shape (k, V, L)
+    lights, views : DirectionLookup
+        The lookups of the table's L light and V view directions.
+    wi, wr : array_like, shape (..., 3)
+        Light and view directions.
+
+    Returns
+    -------
+    ndarray, shape (..., k)
+    """
     h = np.asarray(h, dtype=np.float64)
     li, lw = interpolation_weights(lights, wi)
     vi, vw = interpolation_weights(views, wr)
@@ -169,11 +223,22 @@ def interpolate_basis(h, lights: DirectionLookup, views: DirectionLookup, wi, wr
 
 
 def pair_weights(lights: DirectionLookup, views: DirectionLookup, wi, wr):
-    """The interpolation of a (view, light) table at N direction pairs as a
-    sparse matrix (N, V·L) (scipy CSR, 9 weights a row): column v·L + l
-    weighs table entry [v, l].  ``interpolate_basis`` is ``W @ h.reshape(k,
-    V·L).T``; any other table over the same directions (a per-texel lobe
-    evaluated there, say) interpolates the same way."""
+    """The interpolation of a (view, light) table at N direction pairs, as a sparse matrix.
+
+    Column v·L + l weighs table entry [v, l].  :func:`interpolate_basis` is
+    ``W @ h.reshape(k, V·L).T``; any other table over the same directions (a
+    per-texel lobe evaluated there, say) interpolates the same way.
+
+    Parameters
+    ----------
+    lights, views : DirectionLookup
+    wi, wr : array_like, shape (N, 3)
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (N, V·L)
+        9 weights a row.
+    """
     from scipy import sparse
 
     li, lw = interpolation_weights(lights, np.reshape(wi, (-1, 3)))

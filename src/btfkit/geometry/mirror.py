@@ -9,8 +9,20 @@ __all__ = ["specular_point"]
 
 
 def specular_point(centre, radius: float, eye, light) -> np.ndarray:
-    """The point (3,) of the sphere (centre, radius) where ``eye`` sees the
-    mirror image of a point at ``light``."""
+    """The point of a mirror sphere where ``eye`` sees the image of a point at ``light``.
+
+    Parameters
+    ----------
+    centre : array_like, shape (3,)
+    radius : float
+    eye, light : array_like, shape (3,)
+        Both outside the sphere.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        On the sphere, where the surface normal bisects the directions to ``eye`` and ``light``.
+    """
     o = np.asarray(centre, np.float64)
     c = np.asarray(eye, np.float64) - o
     l = np.asarray(light, np.float64) - o

@@ -39,7 +39,13 @@ __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_wri
 
 
 def fsync_dir(path) -> None:
-    """fsync a directory so a rename inside it is durable."""
+    """fsync a directory so that a rename inside it is durable.
+
+    Parameters
+    ----------
+    path : path
+        The directory.
+    """
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -54,10 +60,32 @@ def fsync_dir(path) -> None:
 
 @contextlib.contextmanager
 def atomic_path(path, suffix: str | None = None):
-    """Yield a temporary path beside ``path``; on success fsync it and rename
-    it onto ``path``; on error remove it and leave ``path`` untouched.
+    """Yield a temporary path beside ``path``; on success fsync it and rename it onto ``path``.
 
-    ``suffix`` keeps an extension for writers that choose the format by name.
+    On an error (any exception, KeyboardInterrupt included) the temporary
+    file is removed and ``path`` is left untouched.
+
+    Parameters
+    ----------
+    path : path
+        The file to write; its folder is made if missing.
+    suffix : str, optional
+        The temporary name's extension, for writers that choose the format by
+        name (default: that of ``path``).
+
+    Yields
+    ------
+    Path
+        The temporary file to write.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+    >>> with atomic_path(out) as tmp:
+    ...     _ = tmp.write_text("done")
+    >>> out.read_text(), sorted(p.name for p in out.parent.iterdir())
+    ('done', ['a.txt'])
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -80,23 +108,58 @@ def atomic_path(path, suffix: str | None = None):
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_path`).
+
+    Parameters
+    ----------
+    path : path
+    data : bytes
+    """
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
 
 
 def atomic_write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically, UTF-8 encoded.
+
+    Parameters
+    ----------
+    path : path
+    text : str
+    """
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_json(path, obj) -> None:
+    """Write ``obj`` to ``path`` atomically as indented JSON.
+
+    Parameters
+    ----------
+    path : path
+    obj : JSON-serialisable
+        NaN and infinities are refused (``ValueError``): JSON has neither.
+    """
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
 @contextlib.contextmanager
 def atomic_directory(path):
-    """Yield a temporary folder beside ``path``; on success replace ``path``
-    with it (an existing folder is moved aside first and removed only after
-    the rename succeeded); on error remove the temporary folder."""
+    """Yield a temporary folder beside ``path``; on success replace ``path`` with it.
+
+    An existing folder at ``path`` is moved aside first and removed only
+    after the rename succeeded; on an error the temporary folder is removed
+    and ``path`` is left as it was.
+
+    Parameters
+    ----------
+    path : path
+        The folder to write.
+
+    Yields
+    ------
+    Path
+        The temporary folder to fill.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
@@ -128,16 +191,40 @@ class LockedError(DataError):
 
 
 def lock_path(path) -> Path:
-    """The lock file of output ``path``: ``.NAME.lock`` beside it (beside,
-    not inside: a cube folder is replaced whole by its rename)."""
+    """The lock file of output ``path``: ``.NAME.lock`` beside it.
+
+    Beside, not inside: a cube folder is replaced whole by its rename.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    Path
+
+    Examples
+    --------
+    >>> lock_path("/data/cube.zarr").as_posix()
+    '/data/.cube.zarr.lock'
+    """
     path = Path(path)
     return path.parent / f".{path.name}.lock"
 
 
 def stale_temporaries(path) -> list[Path]:
-    """Temporary files and folders of ``path`` (:func:`atomic_path`,
-    :func:`atomic_directory`) beside it: only meaningful while holding its
-    lock, when whoever made them is gone."""
+    """Temporary files and folders of ``path`` beside it (:func:`atomic_path`, :func:`atomic_directory`).
+
+    Only meaningful while holding its lock, when whoever made them is gone.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    list of Path
+    """
     path = Path(path)
     if not path.parent.is_dir():
         return []
@@ -189,12 +276,26 @@ def _acquire(lock: Path, folder: Path, what: str) -> int:
 
 @contextlib.contextmanager
 def exclusive_lock(path, what: str, *, log=None):
-    """Hold the exclusive lock of output ``path`` (a folder or file) while
-    the block runs; ``what`` says what is written (in the error a second
-    writer gets).  Raises :class:`LockedError` at once when another process
-    or thread holds it; the same thread may nest.  Stale temporaries beside
-    ``path`` are removed and reported through ``log(message)`` (default:
-    :func:`btfkit.progress.log`)."""
+    """Hold the exclusive lock of output ``path`` (a folder or file) while the block runs.
+
+    The same thread may nest.  Stale temporaries beside ``path`` are removed
+    and reported.
+
+    Parameters
+    ----------
+    path : path
+        The output the lock guards (:func:`lock_path`).
+    what : str
+        What is written, in the error a second writer gets.
+    log : callable, optional
+        ``log(message)`` for the removed temporaries (default:
+        :func:`btfkit.progress.log`).
+
+    Raises
+    ------
+    LockedError
+        At once, when another process or thread holds the lock.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     lock = lock_path(path)

@@ -149,14 +149,38 @@ class ChunkStore(WrapperStore):
 
 
 def open_store(path, *, writing: bool = False) -> ChunkStore:
-    """A :class:`ChunkStore` over the local folder ``path``: a new one to
-    write, or one to read (records are added by :func:`record_of`)."""
+    """A :class:`ChunkStore` over the local folder ``path``.
+
+    Parameters
+    ----------
+    path : path
+    writing : bool
+        A new store that records every chunk it writes; else one to read
+        (records are added by :func:`record_of`).
+
+    Returns
+    -------
+    ChunkStore
+    """
     return ChunkStore(LocalStore(str(path), read_only=not writing), root=path, writing=writing)
 
 
 def record_of(store: ChunkStore, name: str, array) -> dict | None:
-    """The chunk record of array ``name`` (None without one), validated,
-    and registered with ``store`` so reads check it."""
+    """The chunk record of array ``name``, validated and registered with ``store`` so that reads check it.
+
+    Parameters
+    ----------
+    store : ChunkStore
+    name : str
+        The array's name in its group.
+    array : zarr.Array
+        The opened array (its attributes hold the record).
+
+    Returns
+    -------
+    dict or None
+        Chunk key → [bytes, crc32c]; None when the array has no record.
+    """
     record = array.attrs.get(RECORD_ATTR)
     if record is None:
         store.records[name] = None
@@ -173,9 +197,21 @@ def record_of(store: ChunkStore, name: str, array) -> dict | None:
 
 
 def check_chunk_files(root, name: str, record: dict | None) -> None:
-    """Compare array ``name``'s record with the chunk files in the folder
-    ``root``: a recorded chunk that is absent, or a file the record does not
-    list, is a :class:`FormatError` (nothing is read)."""
+    """Compare array ``name``'s record with the chunk files in the folder ``root`` (nothing is read).
+
+    Parameters
+    ----------
+    root : path
+        The group's folder.
+    name : str
+    record : dict or None
+        From :func:`record_of`; None checks nothing.
+
+    Raises
+    ------
+    FormatError
+        For a recorded chunk that is absent, or a file the record does not list.
+    """
     if record is None:
         return
     base = Path(root) / name
@@ -271,11 +307,35 @@ class CheckedArray:
 
 
 def open_group_array(root, group, store: ChunkStore, names: set, name: str, dtype: str, ndim: int | None = None):
-    """Array ``name`` of the opened zarr ``group`` at ``root`` (its store
-    ``store``, its array names ``names``), checked before use: present,
-    its metadata readable, of ``dtype`` (and ``ndim`` axes), and its chunk
-    files as its record says (:func:`check_chunk_files`).  Each failure is
-    a one-line FormatError naming the array."""
+    """Array ``name`` of an opened zarr group, checked before use.
+
+    Present, its metadata readable, of ``dtype`` (and ``ndim`` axes), and its
+    chunk files as its record says (:func:`check_chunk_files`).
+
+    Parameters
+    ----------
+    root : path
+        The group's folder (in messages and for the chunk files).
+    group : zarr.Group
+    store : ChunkStore
+        The group's store.
+    names : set of str
+        The group's array names.
+    name : str
+    dtype : str
+        The expected dtype, e.g. "float32".
+    ndim : int, optional
+        The expected number of axes.
+
+    Returns
+    -------
+    zarr.Array
+
+    Raises
+    ------
+    FormatError
+        One line naming the array, for each failure.
+    """
     if name not in names:
         raise FormatError(f"{root}: missing array {name!r}")
     try:

@@ -81,17 +81,43 @@ DEFAULT_BLOCK_BYTES = 256 << 20
 
 
 def mask_reasons(bits: int) -> list[str]:
-    """The names of the reasons set in a mask value, e.g. 5 → ["saturated", "unseen"]."""
+    """The names of the reasons set in a mask value.
+
+    Parameters
+    ----------
+    bits : int
+        A mask value (0: valid).
+
+    Returns
+    -------
+    list of str
+
+    Examples
+    --------
+    >>> mask_reasons(5)
+    ['saturated', 'unseen']
+    >>> mask_reasons(0)
+    []
+    """
     return [name for bit, name in MASK_REASONS.items() if int(bits) & bit]
 
 
 def mask_statistics(cube: "BtfCube", progress=None) -> dict:
     """Mask counts of a cube, read tile by tile (bounded memory).
 
-    Returns ``{"samples": N, "valid": n, "valid_fraction": f, "reasons":
-    {name: {"count": n, "fraction": f}}}`` over every (view, light, texel)
-    sample; a sample with several reasons counts under each of them.
-    ``progress(done, total)`` is called per tile.
+    A sample with several reasons counts under each of them.
+
+    Parameters
+    ----------
+    cube : BtfCube
+    progress : callable, optional
+        ``progress(done, total)`` per tile.
+
+    Returns
+    -------
+    dict
+        ``{"samples": N, "valid": n, "valid_fraction": f, "reasons": {name:
+        {"count": n, "fraction": f}}}`` over every (view, light, texel) sample.
     """
     counts = {name: 0 for name in MASK_REASONS.values()}
     valid = 0
@@ -111,8 +137,23 @@ def mask_statistics(cube: "BtfCube", progress=None) -> dict:
 
 
 def cube_metadata(n_channels: int, attrs: dict) -> dict:
-    """The group attributes of a cube: the format keys plus ``attrs``, which
-    must hold ``working_space`` and ``cos_included``."""
+    """The group attributes of a cube: the format keys plus ``attrs``.
+
+    Parameters
+    ----------
+    n_channels : int
+    attrs : dict
+        Must hold ``working_space`` and ``cos_included``.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    DataError
+        When a required attribute is missing or wrong.
+    """
     for key in ("working_space", "cos_included"):
         if key not in attrs:
             raise ValueError(f"cube attrs need {key!r}")
@@ -452,8 +493,25 @@ class CubeWriter:
 
 
 def create_cube(path, shape, *, tile: int = 32, attrs: dict | None = None, block_bytes: int = DEFAULT_BLOCK_BYTES) -> CubeWriter:
-    """Start streaming a cube of ``shape`` (V, L, R, C, CH) to ``path``
-    (see :class:`CubeWriter` and the module docstring for the memory bound)."""
+    """Start streaming a cube to ``path`` (see :class:`CubeWriter` and the module doc for the memory bound).
+
+    Parameters
+    ----------
+    path : path
+    shape : tuple of int
+        (V, L, R, C, CH).
+    tile : int
+        Texels per side of a chunk.
+    attrs : dict, optional
+        Cube attributes (:func:`cube_metadata`); may be set later on the writer.
+    block_bytes : int
+        The staging's block size, the rechunk's memory bound.
+
+    Returns
+    -------
+    CubeWriter
+        A context manager; the cube appears at ``path`` when it commits.
+    """
     return CubeWriter(path, shape, tile=tile, attrs=attrs, block_bytes=block_bytes)
 
 
@@ -469,8 +527,24 @@ def write_cube(
 ) -> BtfCube:
     """Write a whole cube atomically (a temporary folder renamed into place).
 
-    ``attrs`` must contain ``working_space`` and ``cos_included``; the format
-    keys are added here.
+    Parameters
+    ----------
+    path : path
+    data : ndarray, shape (V, L, R, C, CH)
+    mask : ndarray, shape (V, L, R, C)
+        Mask bits (:data:`MASK_REASONS`).
+    view_dirs, light_dirs : ndarray, shape (V or L, R, C, 3)
+        Per-texel unit directions.
+    attrs : dict
+        Must contain ``working_space`` and ``cos_included``; the format keys
+        are added here.
+    tile : int
+        Texels per side of a chunk.
+
+    Returns
+    -------
+    BtfCube
+        The cube as written, opened.
     """
     data = np.asarray(data, dtype=np.float32)
     V, L, R, C, CH = data.shape
@@ -514,6 +588,20 @@ def open_cube(path) -> BtfCube:
     chunk present (a listing, see :mod:`btfkit.store.chunks`).  Reads then
     check each chunk's bytes, so a chunk deleted or damaged later is a
     :class:`FormatError` naming it, never the fill value.
+
+    Parameters
+    ----------
+    path : path
+        The cube folder.
+
+    Returns
+    -------
+    BtfCube
+
+    Raises
+    ------
+    FormatError
+        For anything that is not a readable cube of this version.
     """
     path = Path(path)
     if not path.exists():

@@ -52,6 +52,19 @@ def _now() -> str:
 
 
 def sha256_file(path, bufsize: int = 1 << 20) -> str:
+    """The sha256 of a file's bytes, read in blocks.
+
+    Parameters
+    ----------
+    path : path
+    bufsize : int
+        Bytes read at a time.
+
+    Returns
+    -------
+    str
+        Hex digest.
+    """
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while chunk := f.read(bufsize):
@@ -60,8 +73,21 @@ def sha256_file(path, bufsize: int = 1 << 20) -> str:
 
 
 def file_problem(path, size: int, sha256: str) -> str | None:
-    """Why the file at ``path`` is not the one a manifest lists with ``size``
-    bytes and ``sha256`` (missing, another size, other bytes); None if it is."""
+    """Why the file at ``path`` is not the one a manifest lists.
+
+    Parameters
+    ----------
+    path : path
+    size : int
+        The listed size in bytes.
+    sha256 : str
+        The listed hex digest.
+
+    Returns
+    -------
+    str or None
+        Missing, another size or other bytes; None if it is the file.
+    """
     path = Path(path)
     try:
         if not path.is_file():
@@ -431,7 +457,28 @@ class Dataset:
 
 
 def create_dataset(path, *, session_id: str, sample_id: str, rig: dict, plan: dict | None = None, notes: str = "") -> Dataset:
-    """Create a new, empty dataset folder.  Refuses to touch an existing one."""
+    """Create a new, empty dataset folder (manifest and journal).
+
+    Parameters
+    ----------
+    path : path
+        Must not hold a dataset already.
+    session_id, sample_id : str
+    rig : dict
+        The rig configuration as recorded.
+    plan : dict, optional
+        The session plan as recorded.
+    notes : str
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DataError
+        When a dataset already exists there (nothing is touched).
+    """
     path = Path(path)
     if (path / "manifest.json").exists():
         raise DataError(f"{path}: a dataset already exists here (refusing to overwrite it)")
@@ -492,7 +539,22 @@ def _check_plan_and_rig(mpath: Path, manifest: dict) -> None:
 
 
 def open_dataset(path) -> Dataset:
-    """Open a dataset folder and validate its manifest."""
+    """Open a dataset folder and validate its manifest.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DataError
+        One line naming the file and key: no folder, no manifest, bad JSON,
+        another format or version, a missing or mistyped key.
+    """
     path = Path(path)
     mpath = path / "manifest.json"
     if not path.is_dir():

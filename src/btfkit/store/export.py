@@ -39,8 +39,23 @@ _DTYPES = {"half": np.float16, "float": np.float32}
 
 
 def bonn_angle(deg: float) -> str:
-    """An angle as Bonn file names write it, to 0.1°: ``015`` when that is a
-    whole degree, ``023.5`` otherwise."""
+    """An angle as Bonn file names write it, to 0.1°.
+
+    Parameters
+    ----------
+    deg : float
+        Degrees.
+
+    Returns
+    -------
+    str
+        Three digits for a whole degree, else with one decimal.
+
+    Examples
+    --------
+    >>> bonn_angle(15), bonn_angle(23.5)
+    ('015', '023.5')
+    """
     d = round(float(deg), 1)
     if d == int(d):
         return f"{int(d):03d}"
@@ -54,7 +69,27 @@ def _azimuth(deg: float) -> float:
 
 
 def direction_file_name(index: int, light_deg, view_deg, suffix: str = ".exr", prefix: str = "", sep: str = "_") -> str:
-    """``{prefix}{index:05d}_tl…_pl…_tv…_pv…{suffix}`` for (θ, φ) pairs in degrees."""
+    """The Bonn-style file name of one (light, view) direction pair.
+
+    Parameters
+    ----------
+    index : int
+        The image index (light · V + view).
+    light_deg, view_deg : (float, float)
+        (θ, φ) in degrees; φ is written in [0, 360).
+    suffix, prefix, sep : str
+        The extension, a leading text and the field separator.
+
+    Returns
+    -------
+    str
+        ``{prefix}{index:05d}_tl…_pl…_tv…_pv…{suffix}``.
+
+    Examples
+    --------
+    >>> direction_file_name(84, (15, 0), (15, 120))
+    '00084_tl015_pl000_tv015_pv120.exr'
+    """
     (tl, pl), (tv, pv) = light_deg, view_deg
     parts = [f"{index:05d}", "tl" + bonn_angle(tl), "pl" + bonn_angle(_azimuth(pl)),
              "tv" + bonn_angle(tv), "pv" + bonn_angle(_azimuth(pv))]
@@ -62,8 +97,25 @@ def direction_file_name(index: int, light_deg, view_deg, suffix: str = ".exr", p
 
 
 def parse_direction_name(name: str) -> tuple[float, float, float, float] | None:
-    """(θ_l, φ_l, θ_v, φ_v) in degrees from the last four fields of a Bonn-style
-    file name (any suffix; separators space or underscore), or None."""
+    """The directions in the last four fields of a Bonn-style file name (any suffix; separators space or underscore).
+
+    Parameters
+    ----------
+    name : str
+        A file name or path.
+
+    Returns
+    -------
+    (float, float, float, float) or None
+        (θ_l, φ_l, θ_v, φ_v) in degrees; None for a name without them.
+
+    Examples
+    --------
+    >>> parse_direction_name("tex/00084_tl015_pl000_tv015_pv120.exr")
+    (15.0, 0.0, 15.0, 120.0)
+    >>> parse_direction_name("notes.txt") is None
+    True
+    """
     m = _DIRECTION_NAME.search(PurePosixPath(name.replace("\\", "/")).name)
     if m is None:
         return None
@@ -72,9 +124,19 @@ def parse_direction_name(name: str) -> tuple[float, float, float, float] | None:
 
 
 def cube_nominal_directions(cube: BtfCube) -> tuple[np.ndarray, np.ndarray]:
-    """Nominal (θ, φ) in degrees of every view (V, 2) and light (L, 2): the
-    cube's ``*_theta_phi_deg`` attributes, else the directions at the texel
-    nearest the sample centre."""
+    """Nominal (θ, φ) in degrees of every view and light of a cube.
+
+    Parameters
+    ----------
+    cube : BtfCube
+
+    Returns
+    -------
+    views : ndarray, shape (V, 2)
+    lights : ndarray, shape (L, 2)
+        The cube's ``*_theta_phi_deg`` attributes, else the directions at the
+        texel nearest the sample centre.
+    """
     out = []
     for key, dirs in (("view_theta_phi_deg", cube.view_dirs), ("light_theta_phi_deg", cube.light_dirs)):
         nominal = cube.attrs.get(key)

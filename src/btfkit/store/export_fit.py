@@ -57,7 +57,16 @@ class DfmfFactors:
 
 
 def load_fit(fit) -> tuple[FitResult, str]:
-    """(FitResult, the name to put in messages) from a fit folder or a FitResult."""
+    """A fit and the name to put in messages, from a fit folder or a FitResult.
+
+    Parameters
+    ----------
+    fit : path or FitResult
+
+    Returns
+    -------
+    (FitResult, str)
+    """
     if isinstance(fit, FitResult):
         return fit, "fit"
     path = Path(fit)
@@ -122,12 +131,25 @@ def _angles(dirs: np.ndarray, what: str, name: str) -> np.ndarray:
 
 
 def dfmf_factors(fit, *, scalar: str = "half") -> DfmfFactors:
-    """Check that ``fit`` (a folder or a FitResult) is a single-cluster
-    factorized fit and return its DFMF matrices in ``scalar`` ("half" or
-    "float").  DataError/FormatError, naming the fit and what is wrong,
-    for lobes, clusters, non-zero diffuse/specular terms, directions below
-    the horizon, and values the scalar cannot hold (the array, channel and
-    index)."""
+    """The DFMF matrices of a single-cluster factorized fit, in ``scalar``.
+
+    Parameters
+    ----------
+    fit : path or FitResult
+    scalar : {"half", "float"}
+        The stored scalar.
+
+    Returns
+    -------
+    DfmfFactors
+
+    Raises
+    ------
+    DataError, FormatError
+        Naming the fit and what is wrong: lobes, clusters, non-zero
+        diffuse/specular terms, directions below the horizon, and values the
+        scalar cannot hold (the array, channel and index).
+    """
     if scalar not in SCALARS:
         raise DataError(f"scalar must be one of {', '.join(SCALARS)}, not {scalar!r}")
     size, dtype = SCALARS[scalar]

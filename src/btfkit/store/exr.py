@@ -20,12 +20,20 @@ _DTYPES = {"half": np.float16, "float": np.float32}
 
 
 def write_exr_parts(path, parts: dict[str, dict[str, np.ndarray]], *, precision: str = "float", attributes: dict | None = None) -> None:
-    """Write a multi-part EXR: ``parts`` maps part name → {channel: (H, W) array}.
+    """Write a multi-part EXR atomically.
 
     Channels of one part share a size; parts may differ (each has its own
     data window), and all share one display window, the smallest holding
-    every part, as OpenEXR requires of a multi-part file.  ``attributes``
-    (str/float/int values) go into every part's header.
+    every part, as OpenEXR requires of a multi-part file.
+
+    Parameters
+    ----------
+    path : path
+    parts : dict
+        Part name → {channel: (H, W) array}.
+    precision : {"float", "half"}
+    attributes : dict, optional
+        str/float/int values that go into every part's header.
     """
     dtype = _DTYPES[precision]
     sizes = [np.shape(a)[:2] for channels in parts.values() for a in channels.values()]
@@ -44,7 +52,17 @@ def write_exr_parts(path, parts: dict[str, dict[str, np.ndarray]], *, precision:
 
 
 def read_exr_parts(path) -> dict[str, dict[str, np.ndarray]]:
-    """Read every part of an EXR: part name → {channel: array}."""
+    """Read every part of an EXR.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    dict
+        Part name → {channel: array}.
+    """
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{path}: no such file")
@@ -61,7 +79,16 @@ def read_exr_parts(path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def write_exr_rgb(path, rgb: np.ndarray, *, precision: str = "half", attributes: dict | None = None) -> None:
-    """Write an (H, W, 3) linear image as a single-part RGB EXR."""
+    """Write a linear image as a single-part RGB EXR, atomically.
+
+    Parameters
+    ----------
+    path : path
+    rgb : ndarray, shape (H, W, 3)
+    precision : {"half", "float"}
+    attributes : dict, optional
+        Header attributes.
+    """
     rgb = np.asarray(rgb)
     write_exr_parts(
         path,
@@ -72,6 +99,21 @@ def write_exr_rgb(path, rgb: np.ndarray, *, precision: str = "half", attributes:
 
 
 def read_exr_rgb(path) -> np.ndarray:
+    """Read the R, G, B channels of an EXR's first part.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    ndarray of float32, shape (H, W, 3)
+
+    Raises
+    ------
+    FormatError
+        When the part has no R, G, B channels.
+    """
     parts = read_exr_parts(path)
     ch = next(iter(parts.values()))
     try:

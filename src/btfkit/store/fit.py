@@ -145,7 +145,14 @@ def _exr_parts(result: FitResult) -> dict:
 
 
 def write_fit(path, result: FitResult) -> None:
-    """Write ``FIT/params.zarr`` and ``FIT/params.exr`` atomically."""
+    """Write ``FIT/params.zarr`` and ``FIT/params.exr`` atomically.
+
+    Parameters
+    ----------
+    path : path
+        The fit folder (made if missing).
+    result : FitResult
+    """
     path = Path(path)
     p = result.params
     R, C = p.rho_d.shape[:2]

@@ -581,7 +581,7 @@ def describe_calibration(path) -> dict:
         "rms_px": {"max": max(rms), "mean": float(np.mean(rms))} if rms else None,
         "uncertainty": any("stats" in c or "sigma" in c for c in cameras) or any("position_sigma_mm" in l for l in lights),
         "noise": {cid: {"gain_e_per_dn": g, "read_noise_dn": r} for cid in (cal.noise or {}).get("cameras", {})
-                  for g, r in [noise_model_of(cal, cid)]},
+                  for g, r in [noise_model_of(cal, cid) or (None, None)]},
         "lights_measured": sorted((cal.lights_radiometry or {}).get("lights", {})),
     }
 
