@@ -29,7 +29,18 @@ def _key_path(loc) -> str:
 
 
 def format_validation_error(source: str, err: ValidationError) -> str:
-    """One line: ``source: key.path: message (got …)`` for the first error."""
+    """The first error of a validation as one line: ``source: key.path: message (got …)``.
+
+    Parameters
+    ----------
+    source : str
+        The file (or other source) named at the start.
+    err : pydantic.ValidationError
+
+    Returns
+    -------
+    str
+    """
     errors = err.errors()
     first = errors[0]
     msg = first["msg"].removeprefix("Value error, ")  # a validator's own words
@@ -48,7 +59,17 @@ def format_validation_error(source: str, err: ValidationError) -> str:
 
 
 def validation_problems(source: str, err: ValidationError) -> list[str]:
-    """Every problem of ``err``, one line each (as :func:`format_validation_error`)."""
+    """Every problem of a validation, one line each (as :func:`format_validation_error`).
+
+    Parameters
+    ----------
+    source : str
+    err : pydantic.ValidationError
+
+    Returns
+    -------
+    list of str
+    """
     out = []
     for e in err.errors():
         msg = {"extra_forbidden": "unknown key", "missing": "required key is missing"}.get(
@@ -62,17 +83,55 @@ def validation_problems(source: str, err: ValidationError) -> list[str]:
 
 
 def infer_kind(data: dict, models: dict) -> str:
-    """The kind (a key of ``models``, name → pydantic model) whose top-level
-    fields the table ``data`` shares most keys with (ties: the first)."""
+    """The kind of configuration a table is: the model whose top-level fields it shares most keys with.
+
+    Parameters
+    ----------
+    data : dict
+        A parsed TOML table.
+    models : dict
+        Kind → pydantic model class.
+
+    Returns
+    -------
+    str
+        A key of ``models`` (ties: the first).
+
+    Examples
+    --------
+    >>> from btfkit.config import RigConfig, SessionPlan
+    >>> infer_kind({"sample_id": "wool-01", "lights": "all"}, {"rig": RigConfig, "plan": SessionPlan})
+    'plan'
+    """
     keys = set(data)
     score = {k: len(keys & set(m.model_fields)) - len(keys - set(m.model_fields)) for k, m in models.items()}
     return max(models, key=lambda k: score[k])
 
 
 def check_toml(path, models: dict, kind: str | None = None) -> tuple[str, object | None, list[str]]:
-    """(kind, the validated model or None, every problem as a line) of a
-    TOML file; ``kind`` None: inferred from its keys (:func:`infer_kind`).
-    A file that cannot be read or parsed raises ConfigError."""
+    """Validate a TOML file and list every problem.
+
+    Parameters
+    ----------
+    path : path
+    models : dict
+        Kind → pydantic model class.
+    kind : str, optional
+        A key of ``models``; None infers it from the file's keys (:func:`infer_kind`).
+
+    Returns
+    -------
+    kind : str
+    model : pydantic.BaseModel or None
+        The validated model, None when there are problems.
+    problems : list of str
+        One line each, naming the file and the key.
+
+    Raises
+    ------
+    ConfigError
+        When the file cannot be read or is not TOML.
+    """
     path = Path(path)
     text = _read_text(path)
     try:
@@ -87,7 +146,36 @@ def check_toml(path, models: dict, kind: str | None = None) -> tuple[str, object
 
 
 def parse_toml(text: str, model: type[M], source: str = "<string>") -> M:
-    """Parse TOML text into ``model``; raise ConfigError naming ``source``."""
+    """Parse TOML text into ``model``.
+
+    Parameters
+    ----------
+    text : str
+    model : type
+        A pydantic model class.
+    source : str
+        The name in error messages.
+
+    Returns
+    -------
+    model
+        The validated instance.
+
+    Raises
+    ------
+    ConfigError
+        One line naming ``source``, the key and the problem.
+
+    Examples
+    --------
+    >>> from btfkit.config import ExposureConfig
+    >>> parse_toml("brackets_s = [0.01, 0.1]", ExposureConfig).brackets_s
+    [0.01, 0.1]
+    >>> parse_toml('mode = "sometimes"', ExposureConfig, "plan.toml")
+    Traceback (most recent call last):
+    ...
+    btfkit.errors.ConfigError: plan.toml: mode: Input should be 'fixed' or 'auto' (got 'sometimes')
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -113,14 +201,37 @@ def _read_text(path: Path) -> str:
 
 
 def load_toml(path, model: type[M]) -> M:
-    """Load and validate a TOML file."""
+    """Load and validate a TOML file.
+
+    Parameters
+    ----------
+    path : path
+    model : type
+        A pydantic model class.
+
+    Returns
+    -------
+    model
+        The validated instance.
+
+    Raises
+    ------
+    ConfigError
+        For a missing or unreadable file, bad TOML or an invalid value, naming
+        the file and the key.
+    """
     path = Path(path)
     text = _read_text(path)
     return parse_toml(text, model, str(path))
 
 
 def default_rig():
-    """The embedded simulated dome (``btfkit/config/default_rig.toml``)."""
+    """The embedded simulated dome (``btfkit/config/default_rig.toml``).
+
+    Returns
+    -------
+    RigConfig
+    """
     from .models import RigConfig
 
     text = resources.files(__package__).joinpath("default_rig.toml").read_text(encoding="utf-8")
@@ -160,7 +271,23 @@ def _toml_table(data: dict, prefix: str, out: list[str]) -> None:
 
 
 def dump_toml(model: BaseModel) -> str:
-    """A config model as TOML text that :func:`parse_toml` reads back to an equal model."""
+    """A config model as TOML text that :func:`parse_toml` reads back to an equal model.
+
+    Parameters
+    ----------
+    model : pydantic.BaseModel
+
+    Returns
+    -------
+    str
+
+    Examples
+    --------
+    >>> from btfkit.config import ExposureConfig
+    >>> e = ExposureConfig(mode="fixed", brackets_s=[0.01])
+    >>> parse_toml(dump_toml(e), ExposureConfig) == e
+    True
+    """
     out: list[str] = []
     _toml_table(model.model_dump(mode="json"), "", out)
     return "\n".join(out).lstrip("\n") + "\n"

@@ -100,7 +100,13 @@ def _table(model: type[BaseModel]) -> list[str]:
 
 
 def reference_markdown() -> str:
-    """docs/configuration.md: one table per stage's model (key, type, default, range, meaning)."""
+    """The text of docs/configuration.md: one table per stage's model (key, type, default, range, meaning).
+
+    Returns
+    -------
+    str
+        Markdown.
+    """
     lines = [
         "# Configuration reference",
         "",
