@@ -226,3 +226,55 @@ def test_cli_exit_code_says_incomplete(tmp_path):
     p = subprocess.run([sys.executable, "-m", "btfkit", "--quiet", "capture", "resume", str(tmp_path / "s")],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and "complete: 2 of 2" in p.stdout  # nothing left to do
+
+
+class Gathering:
+    """A camera link whose first capture waits until ``barrier``'s other cameras are capturing too."""
+
+    def __init__(self, link, barrier):
+        self.link, self.barrier, self.first = link, barrier, True
+        self.id, self.serial = link.id, link.serial
+
+    def capture(self, exposure_s, iso):
+        if self.first:
+            self.first = False
+            self.barrier.wait()  # BrokenBarrierError after its timeout: a camera never got a thread
+        return self.link.capture(exposure_s, iso)
+
+
+def test_every_camera_captures_at_once_by_default(tmp_path):
+    """No camera waits for another's frames to get its thread: a camera left waiting would keep its bus
+    idle while the others download (with 151 cameras and a cap of 128 threads, a light took 1.7x as long)."""
+    import contextlib
+    import threading
+
+    import numpy as np
+
+    from btfkit.rig.camera_link import PTPCameraLink
+    from btfkit.rig.sim.dng import dng_bytes
+    from btfkit.rig.sim.ptp_responder import PTPResponder
+    from btfkit.rig.sim.ptpip_server import PTPIPServer
+    from btfkit.rig.sim.sensor import SensorModel
+
+    rig = small_rig(cams=3, lights=1)
+    plan = SessionPlan(sample_id="s", exposure=ExposureConfig(mode="fixed", brackets_s=[1 / 500]))
+    sensor = SensorModel(width=32, height=32)
+    blob = dng_bytes(np.full((32, 32), 1000, np.uint16), sensor, exposure_s=1 / 500, iso=100)
+    _, _, lights = links(rig)
+    with contextlib.ExitStack() as stack:
+        servers = {c.id: stack.enter_context(PTPIPServer(PTPResponder(lambda t, iso: blob, serial=c.serial)))
+                   for c in rig.cameras}
+
+        def wired():
+            out = {c.id: stack.enter_context(PTPCameraLink(c.id, c.serial, servers[c.id].url, timeout_s=5,
+                                                           capture_timeout_s=5)) for c in rig.cameras}
+            return out
+
+        barrier = threading.Barrier(len(rig.cameras), timeout=20)
+        report = run_session(rig, plan, tmp_path / "s", {k: Gathering(v, barrier) for k, v in wired().items()},
+                             lights)
+        assert report.complete and not barrier.broken
+        # a cap below the cameras still takes every pair, in turns
+        report = run_session(rig, plan, tmp_path / "t", wired(), lights, max_parallel=1)
+        assert report.complete and report.frames == 3
+        assert set(report.cpu_s) >= {"write", "pair"}  # the runner's own CPU by phase

@@ -20,6 +20,12 @@ the per-texel modes (accurate, balanced) and the baselines then run on a
 stripe of its first rows (the same values: the noise is drawn per stripe of
 tiles), and every error is scored on that stripe so that the ratios
 compare the same texels.  The fast runs' time is that of the whole cube.
+
+A ``read pass`` row times one read of the whole cube as a fit reads it
+(every tile's values, mask and directions, decompressed, by ``workers``
+threads), right before the fast runs, in the same run and on the same
+files; the ``s/read`` column is each run's time per texel over that of the
+read pass: how far a mode is from being limited by reading its input.
 """
 
 from __future__ import annotations
@@ -201,6 +207,26 @@ def _pca_row(part, truth, dirs, stripe: int, n_rows: int, seed: int) -> BenchRow
     return BenchRow("pca", {"floats_per_texel": 10}, mat.shape[0], dt, mat.shape[0] / dt, rel, psnr)
 
 
+def read_pass(cube, workers: int, tile: int) -> BenchRow:
+    """One read of every tile of ``cube`` (as :func:`driver.fit_cube`'s workers read them) by ``workers`` threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    tiles = [(r0, min(r0 + tile, cube.rows), c0, min(c0 + tile, cube.cols))
+             for r0 in range(0, cube.rows, tile) for c0 in range(0, cube.cols, tile)]
+
+    def read(t):
+        values, mask, wi, wr = cube.read_tile(*t)
+        return values.nbytes + mask.nbytes
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        nbytes = sum(pool.map(read, tiles))
+    dt = time.perf_counter() - t0
+    texels = cube.rows * cube.cols
+    return BenchRow("read pass", {"threads": workers, "GB": round(nbytes / 1e9, 2)}, texels, dt, texels / dt,
+                    float("nan"), float("nan"))
+
+
 def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, seed: int = 0, runs=None,
               workdir=None, cache_dir=None, rows: int | None = None, step: int | None = None,
               progress=None) -> dict:
@@ -240,9 +266,13 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, s
         part = cube if stripe == n_rows else _cached_cube(cubes / f"{name}_stripe{stripe}.zarr", truth[:stripe], dirs,
                                                           sigma, seed, tile)
         out, fitted = [], {}
+        read_row = None
         for i, (mode, knobs) in enumerate(runs):
             on_stripe = mode != "fast"
             target = part if on_stripe else cube
+            if not on_stripe and read_row is None:
+                say("one read pass of the cube")
+                read_row = read_pass(cube, workers, tile)
             say(f"{mode} {knobs}")
             opts = FitOptions(mode=mode, cos_included=True, seed=seed, **knobs)
             t0 = time.perf_counter()
@@ -258,13 +288,18 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, s
                               fitted[acc] if acc is not None else None))
         say("truncated PCA")
         out.append(_pca_row(part, truth, dirs, stripe, n_rows, seed))
+        if read_row is None:
+            say("one read pass of the cube")
+            read_row = read_pass(cube, workers, tile)
+        out.append(read_row)
     if acc is not None:
         for r in out:
-            if r.method != "scipy lm":
+            if r.method not in ("scipy lm", "read pass"):
                 r.rel_rmse_accurate = out[acc].rel_rmse
     setup = {"size": size, "rows": n_rows, "cols": n_rows, "views": len(dirs), "lights": len(dirs),
              "noise": noise, "workers": workers, "stripe_rows": stripe, "seed": seed,
-             "accurate_texels_per_s": out[acc].texels_per_s if acc is not None else None}
+             "accurate_texels_per_s": out[acc].texels_per_s if acc is not None else None,
+             "read_texels_per_s": read_row.texels_per_s}
     return {"setup": setup, "rows": out}
 
 
@@ -299,15 +334,17 @@ def format_table(result: dict) -> str:
     """The benchmark as a text table, ratios against the accurate mode."""
     s = result["setup"]
     acc_speed = s.get("accurate_texels_per_s") or float("nan")
+    read_speed = s.get("read_texels_per_s") or float("nan")
     lines = [f"fit modes on a {s['rows']}x{s['cols']} texel x {s['views']}x{s['lights']} direction cube, "
              f"noise {s['noise']:g}, {s['workers']} workers; errors on the first {s['stripe_rows']} rows "
              f"(scipy: on its texels, against accurate on the same texels)",
              f"{'method':<38} {'texels':>7} {'s':>8} {'texels/s':>9} {'rel RMSE':>9} {'PSNR dB':>8} "
-             f"{'speed/acc':>9} {'err/acc':>8}",
-             "-" * 104]
+             f"{'speed/acc':>9} {'err/acc':>8} {'s/read':>7}",
+             "-" * 112]
     for r in result["rows"]:
         lines.append(f"{_label(r):<38} {r.texels:>7d} {r.seconds:>8.2f} {r.texels_per_s:>9.1f} {r.rel_rmse:>9.6f} "
-                     f"{r.psnr:>8.2f} {r.texels_per_s / acc_speed:>9.2f} {r.rel_rmse / r.rel_rmse_accurate:>8.3f}")
+                     f"{r.psnr:>8.2f} {r.texels_per_s / acc_speed:>9.2f} {r.rel_rmse / r.rel_rmse_accurate:>8.3f} "
+                     f"{read_speed / r.texels_per_s:>7.2f}")
     return "\n".join(lines)
 
 

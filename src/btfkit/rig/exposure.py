@@ -14,7 +14,6 @@ same rule the processing uses to mask a sample (``saturation_margin``).
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import dataclass
 
@@ -88,17 +87,10 @@ def region_saturated_fraction(data: bytes, region: tuple[np.ndarray, tuple[int, 
                               margin: float = 0.98, source: str = "frame") -> float:
     """Fraction of the raw pixels inside ``region`` (from :func:`sample_region`;
     None: the whole frame) at or above ``margin`` × the white level."""
-    import rawpy
+    from .frame_check import at_or_above, raw_visible
 
-    from .frame_check import CorruptFrameError
-
-    try:
-        with rawpy.imread(io.BytesIO(data)) as r:
-            visible = r.raw_image_visible
-            white = float(r.white_level)
-            saturated = visible >= margin * white
-    except (rawpy.LibRawError, OSError, ValueError) as exc:
-        raise CorruptFrameError(f"{source}: LibRaw cannot read the frame ({exc.__class__.__name__})") from None
+    visible, white = raw_visible(data, source=source)  # a view of the stored pixels where it can be
+    saturated = at_or_above(visible, margin * white)
     if region is None:
         return float(np.count_nonzero(saturated)) / saturated.size
     mask = _region_mask(region[0], region[1], saturated.shape)
