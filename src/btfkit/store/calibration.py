@@ -158,6 +158,13 @@ class Calibration:
 
 
 def write_calibration(path, cal: Calibration) -> None:
+    """Write a calibration file atomically (JSON).
+
+    Parameters
+    ----------
+    path : path
+    cal : Calibration
+    """
     atomic_write_json(path, cal.to_dict())
 
 
@@ -276,10 +283,24 @@ def _read_json(path: Path, what: str, fmt: str) -> dict:
 
 
 def read_calibration(path) -> Calibration:
-    """Read a calibration file; any missing key, wrong type or value no
-    camera can have (K with focal lengths ≤ 0, R not a rotation, radiometric
-    or intensity ≤ 0, a grid larger than :data:`MAX_GRID_SIDE`) is a
-    one-line :class:`DataError` naming the file and the field."""
+    """Read a calibration file, every field checked.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    Calibration
+
+    Raises
+    ------
+    DataError
+        One line naming the file and the field, for any missing key, wrong
+        type or value no camera can have (K with focal lengths ≤ 0, R not a
+        rotation, radiometric or intensity ≤ 0, a grid larger than
+        :data:`MAX_GRID_SIDE`).
+    """
     path = Path(path)
     d = _read_json(path, "calibration", CALIBRATION_FORMAT)
     if d.get("version") not in _READABLE_VERSIONS or isinstance(d.get("version"), bool):
@@ -393,9 +414,20 @@ def _colour_section(path, value, camera_ids) -> dict:
 
 
 def noise_model_of(cal: Calibration, camera_id: str | None = None) -> tuple[float, float] | None:
-    """(gain e⁻/DN, read noise DN) of the calibration's measured sensor noise:
-    camera ``camera_id``'s averaged over its channels, or with no camera the
-    average over every measured camera; None when there is none."""
+    """The calibration's measured sensor noise.
+
+    Parameters
+    ----------
+    cal : Calibration
+    camera_id : str, optional
+        One camera's, averaged over its channels; None: the average over every
+        measured camera.
+
+    Returns
+    -------
+    (float, float) or None
+        (gain e⁻/DN, read noise DN); None when there is none.
+    """
     cams = (cal.noise or {}).get("cameras", {})
     picked = [cams[camera_id]] if camera_id is not None and camera_id in cams else (
         list(cams.values()) if camera_id is None else [])
@@ -436,6 +468,13 @@ class CameraIntrinsics:
 
 
 def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
+    """Write an intrinsics file (one entry per camera) atomically.
+
+    Parameters
+    ----------
+    path : path
+    cameras : list of CameraIntrinsics
+    """
     atomic_write_json(path, {
         "format": INTRINSICS_FORMAT,
         "version": INTRINSICS_VERSION,
@@ -450,6 +489,21 @@ def write_intrinsics(path, cameras: list[CameraIntrinsics]) -> None:
 
 
 def read_intrinsics(path) -> list[CameraIntrinsics]:
+    """Read an intrinsics file, every field checked.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    list of CameraIntrinsics
+
+    Raises
+    ------
+    DataError
+        One line naming the file and the field.
+    """
     path = Path(path)
     d = _read_json(path, "intrinsics", INTRINSICS_FORMAT)
     if d.get("version") != INTRINSICS_VERSION:
@@ -477,10 +531,22 @@ def read_intrinsics(path) -> list[CameraIntrinsics]:
 def session_calibration_path(session_dir, override=None) -> Path:
     """The calibration file to process ``session_dir`` with.
 
-    ``override`` (the ``--calibration`` flag) wins when given; otherwise the
-    copy of the rig's current calibration the session took at capture start
-    (``SESSION/calibration.json``).  Either missing is a one-line
-    :class:`~btfkit.errors.ConfigError` saying how to provide one.
+    Parameters
+    ----------
+    session_dir : path
+    override : path, optional
+        The ``--calibration`` flag: wins when given.
+
+    Returns
+    -------
+    Path
+        ``override``, else the copy of the rig's current calibration the
+        session took at capture start (``SESSION/calibration.json``).
+
+    Raises
+    ------
+    ConfigError
+        One line saying how to provide one, when the file is missing.
     """
     if override is not None:
         path = Path(override)
