@@ -15,7 +15,7 @@ technician can pick how many to take.
 Frames go through DNG files and the cube builder's decoding, as in the
 commands.  Medians over the seeds.
 
-    python benchmarks/bench_radiometry.py [--smoke] [--seeds S] [--pairs 2,3,5,10,20] [--cameras 1,2,5]
+    python benchmarks/bench_radiometry.py [--smoke] [--seeds S] [--pairs 3,5,10,20] [--cameras 1,2,5]
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--smoke", action="store_true", help="a tiny run (CI)")
     ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--pairs", default="2,3,5,10,20")
+    ap.add_argument("--pairs", default="3,5,10,20")
     ap.add_argument("--cameras", default="1,2,5")
     ap.add_argument("--lights", type=int, default=20)
     a = ap.parse_args(argv)

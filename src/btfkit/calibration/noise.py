@@ -9,7 +9,8 @@ of a Bayer block).  Per channel and pair (EMVA 1288 §4.1 and §6.3):
     μ = mean((A + B)/2),   σ² = n · var(A − B)/2         (n photosites averaged)
 
 over the pixels not saturated in either frame: the difference of two frames
-removes every fixed pattern, so the flat need not be uniform.  Then
+removes every fixed pattern, so the flat need not be uniform.  A pair with
+more than 0.1 % of its pixels saturated is left out of the fits.  Then
 
 * **gain** K (DN per electron, §6.3): the slope of the photon transfer
   σ²_flat − σ²_dark = K · (μ_flat − μ_dark), a least-squares line through
@@ -49,6 +50,9 @@ BAYER_PHOTOSITES = (1, 2, 1)
 _QUANTISATION_DN2 = 1.0 / 12.0  # a uniform rounding error of ±½ DN
 _PTC_MAX = 0.70  # EMVA: the gain from the signals up to 70 % of saturation
 _LINEARITY_RANGE = (0.05, 0.95)
+#: A pair with more saturated pixels than this is near saturation: left out
+#: of the fits (fewer are hot pixels, left out pixel by pixel).
+_MAX_SATURATED = 1e-3
 
 
 @dataclass
@@ -153,7 +157,7 @@ def _channel(c, flats, darks, saturation_dn) -> ChannelNoise:
     tf = np.array([f.exposure_s for f in flats])
     mu = np.array([f.mean[c] for f in flats]) - (dark_mean.intercept + dark_mean.slope * tf)
     var = np.array([f.variance[c] for f in flats]) - (dark_var.intercept + dark_var.slope * tf)
-    clean = np.array([f.saturated_fraction == 0 for f in flats])
+    clean = np.array([f.saturated_fraction <= _MAX_SATURATED for f in flats])
     fit = clean & (mu > 0) & (mu <= _PTC_MAX * saturation_dn)
     if fit.sum() < 2:
         raise DataError(f"channel {CHANNELS[c]}: {int(fit.sum())} flat pair(s) unsaturated and below "

@@ -207,8 +207,8 @@ def _cmd_noise(a) -> int:
         if a.sim:
             if a.images or a.dark:
                 raise ConfigError("calibrate noise: give images or --sim, not both")
-            if a.exposures < 2:
-                raise ConfigError(f"--exposures {a.exposures}: photon transfer needs two at least")
+            if a.exposures < 3:  # the longest reaches 90 % of the range, above the 70 % the gain is fitted to
+                raise ConfigError(f"--exposures {a.exposures}: three at least (two below 70 % of saturation)")
             from ..rig.sim.dome import SimDome
 
             dome = SimDome(rig)
