@@ -199,6 +199,10 @@ class SimConfig(_Model):
     light_colour_spread: float = Field(
         default=0.0, ge=0, le=0.2,
         description="relative standard deviation of each light's channel ratios about the nominal colour (seeded)")
+    spectral_camera: Literal["Nikon 5100 (NPL)", "Sigma SDMerill (NPL)"] | None = Field(
+        default=None,
+        description="render every frame through this camera's measured spectral sensitivities (colour-science) under "
+                    "the lights' LED spectrum; unset: an ideal linear Rec.709 camera")
 
 
 SIM_TRUTH_CALIBRATION = "sim-truth"  # RigConfig.calibration: the simulator's exact calibration

@@ -75,3 +75,28 @@ def test_the_dng_carries_the_cameras_white_and_a_spectral_matrix(dome):
     np.testing.assert_allclose(tags.as_shot_neutral, white / white.max(), atol=1e-6)  # 6-digit rationals
     cm = tags.matrices[0][1]
     assert not np.allclose(cm, np.eye(3), atol=0.05)
+
+
+@pytest.mark.parametrize("tint", [(1.0, 1.0, 1.0), (1.15, 1.0, 0.8)])
+def test_the_dome_and_the_chart_see_through_the_same_camera(tint):
+    """A white surface seen through the RGB scene's tensor and through the
+    spectra directly gives the same camera response (the Mallett–Yuksel
+    basis adds up to 1, so white upsamples to a flat reflectance)."""
+    cam = sp.SpectralCamera()
+    via_rgb = sp.camera_radiance(np.ones(3), tint, sp.rgb_camera_tensor(cam))
+    direct = cam.response(sp.light_spectrum(tint))
+    np.testing.assert_allclose(via_rgb, direct, rtol=5e-5)
+
+
+def test_a_spectral_dome_writes_the_cameras_raw_colour(tmp_path):
+    rig = load_rig(None)
+    rig = rig.model_copy(update={"sim": rig.sim.model_copy(update={"spectral_camera": "Nikon 5100 (NPL)",
+                                                                   "supersample": 1})})
+    dome = SimDome(rig)
+    dome.light_on = "L00"
+    p = tmp_path / "f.dng"
+    p.write_bytes(dome.capture_dng("cam0", 0.002))
+    cm, neutral = sp.dng_colour(dome.spectral)
+    tags = read_dng_colour(p)
+    np.testing.assert_allclose(tags.as_shot_neutral, neutral, atol=1e-6)
+    np.testing.assert_allclose(tags.matrices[0][1], cm, atol=1e-6)

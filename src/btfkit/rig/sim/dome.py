@@ -6,6 +6,13 @@ radiance the sample sends it under the light that is on, exposes its Bayer
 sensor with noise and returns a DNG.  Every frame is reproducible: its noise
 is seeded from (seed, camera, light, exposure, how many frames that camera
 took with that light and exposure).
+
+With the rig's ``[sim] spectral_camera`` the camera is a measured one
+(:mod:`.spectral`): the RGB scene, rendered under a white light, is taken
+to spectra by the Mallett–Yuksel basis and seen through the camera's
+sensitivities under the light's LED spectrum (:func:`.spectral.rgb_camera_tensor`),
+and the DNG carries that camera's D65 ColorMatrix and raw white.  Unset, the
+camera is an ideal linear Rec.709 one.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from .markers import default_marker_layout
 from .material import default_material
 from .optics import CameraFootprint, SimScene, camera_footprint, render_radiance
 from .sensor import SensorModel, expose
+from .spectral import SpectralCamera, camera_radiance, dng_colour, rgb_camera_tensor
 
 __all__ = ["SimDome", "SimCamera", "SimLights", "camera_from_config", "true_light_intensities"]
 
@@ -85,6 +93,9 @@ class SimDome:
         self.lights = {l.id: l for l in rig.lights}
         self.light_intensity = true_light_intensities(rig.lights, sim.light_intensity_spread,
                                                       sim.light_colour_spread, self.seed)
+        # a measured camera (rig [sim] spectral_camera) sees the RGB scene through its spectra
+        self.spectral = SpectralCamera(sim.spectral_camera) if sim.spectral_camera else None
+        self._tensor = rgb_camera_tensor(self.spectral) if self.spectral else None
         self._footprints: dict[str, CameraFootprint] = {}
         self._radiance: dict[tuple[str, str], np.ndarray] = {}
         self._counts: dict[tuple, int] = {}
@@ -142,9 +153,10 @@ class SimDome:
         key = (camera_id, light_id)
         if key not in self._radiance:
             l = self.lights[light_id]
-            self._radiance[key] = render_radiance(
-                self.scene, self.footprint(camera_id), np.asarray(l.position, float), self.light_intensity[light_id]
-            )
+            intensity = self.light_intensity[light_id]
+            rad = render_radiance(self.scene, self.footprint(camera_id), np.asarray(l.position, float),
+                                  intensity if self.spectral is None else np.ones(3))
+            self._radiance[key] = rad if self.spectral is None else camera_radiance(rad, intensity, self._tensor)
         return self._radiance[key]
 
     def capture_dng(self, camera_id: str, exposure_s: float, iso: int = 100) -> bytes:
@@ -170,7 +182,9 @@ class SimDome:
             radiance = self.radiance(camera_id, None)
         sensor = self.sensor(camera_id)
         mosaic = expose(radiance, exposure_s, sensor, rng)
-        return dng_bytes(mosaic, sensor, exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id])
+        cm, neutral = dng_colour(self.spectral) if self.spectral else (None, None)
+        return dng_bytes(mosaic, sensor, exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id],
+                         colour_matrix=cm, as_shot_neutral=neutral)
 
 
 @dataclass

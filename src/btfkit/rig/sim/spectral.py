@@ -41,6 +41,11 @@ the calibration scores against.  The card around the patches is black
 (0.04) with white (0.8) around the markers, all spectrally flat; the holder
 around the card is :mod:`.markers`' grey plate with its own ring of markers.
 
+The dome's own frames go through the same camera when the rig sets
+``[sim] spectral_camera`` (:func:`rgb_camera_tensor`: the RGB scene's
+reflectances taken to spectra by the same basis); the chart is always
+rendered through a measured camera, the dome's or by default the D5100.
+
 The chart lies flat on the holder (z = 0), centred on the sample's centre,
 its rows along +x, read upright from above when "up" is +y
 (:mod:`btfkit.geometry.colour_chart`).
@@ -63,7 +68,7 @@ __all__ = [
     "SPECTRAL_SHAPE", "CHART_REFLECTANCES", "CAMERA_SENSITIVITIES", "LIGHT_SPECTRUM", "CARD_BLACK", "CARD_WHITE",
     "SpectralCamera", "ChartScene", "chart_reflectances", "light_spectrum", "patch_responses",
     "render_chart", "xyz_to_camera_matrix", "chart_exposure_s", "expose_chart", "SIM_CHART_PITCH_M", "ChartShot",
-    "chart_shots",
+    "chart_shots", "rgb_camera_tensor", "camera_radiance", "dng_colour",
 ]
 
 SPECTRAL_SHAPE = colour.SpectralShape(380, 730, 10)
@@ -120,6 +125,35 @@ class SpectralCamera:
         return np.asarray(spectral_radiance, dtype=np.float64) @ self.sensitivities * SPECTRAL_SHAPE.interval
 
 
+def rgb_camera_tensor(camera: SpectralCamera) -> np.ndarray:
+    """W (3, 3, 3): W[c, k, j] = k·Σ_λ B_c(λ) B_k(λ) I₀(λ) S_j(λ) Δλ, so
+    that a surface of RGB reflectance ρ (upsampled to ρ(λ) = Σ_c ρ_c B_c(λ)
+    by the Mallett–Yuksel basis) under a light of RGB intensity I (its
+    spectrum Σ_k I_k B_k(λ)·I₀(λ), :func:`light_spectrum`) gives camera
+    channel j the response Σ_c Σ_k ρ_c I_k W[c, k, j]."""
+    basis = _aligned(colour.recovery.MSDS_BASIS_FUNCTIONS_sRGB_MALLETT2019)
+    i0 = light_spectrum((1.0, 1.0, 1.0), camera.base) / basis.sum(axis=1)
+    return np.einsum("lc,lk,l,lj->ckj", basis, basis, i0, camera.sensitivities) * SPECTRAL_SHAPE.interval
+
+
+def camera_radiance(rgb_per_unit_light, intensity, tensor) -> np.ndarray:
+    """Camera-channel radiance (..., 3) of a scene rendered in RGB under a
+    light of unit intensity (``rgb_per_unit_light`` (..., 3): f_c·cos θ_i/d²
+    per channel) when the light's RGB intensity is ``intensity``
+    (:func:`rgb_camera_tensor`)."""
+    rgb = np.asarray(rgb_per_unit_light, dtype=np.float32)
+    m = np.einsum("k,ckj->cj", np.asarray(intensity, dtype=np.float64), tensor).astype(np.float32)
+    return rgb @ m
+
+
+def dng_colour(camera: SpectralCamera) -> tuple[np.ndarray, np.ndarray]:
+    """(ColorMatrix1, AsShotNeutral) the camera's DNG states: the maker's
+    D65 matrix (:func:`xyz_to_camera_matrix`) and its raw white under the
+    untinted light."""
+    white = camera.response(light_spectrum((1.0, 1.0, 1.0), camera.base))
+    return xyz_to_camera_matrix(camera), white / white.max()
+
+
 def patch_responses(camera: SpectralCamera, light, reflectances=None) -> np.ndarray:
     """(24, 3) camera response k·Σ ρ I S_c Δλ to each patch per unit
     cos θ_i/(π d²): the noise-free raw colour of the chart, the ground truth
@@ -129,14 +163,18 @@ def patch_responses(camera: SpectralCamera, light, reflectances=None) -> np.ndar
     return camera.response(rho * np.asarray(light, dtype=np.float64)[None, :])
 
 
-def xyz_to_camera_matrix(camera: SpectralCamera, light) -> np.ndarray:
-    """A maker's ColorMatrix for the camera's DNG: the 3×3 M (XYZ → camera)
-    that best maps the CIE 1931 colour matching functions onto the camera's
-    sensitivities, weighted by the light (least squares over wavelength),
-    scaled so that the light's white XYZ (Y = 1) maps to a camera white
-    whose largest channel is 1.  It is the usual estimate from spectral
-    data, not a fit to the chart."""
+def xyz_to_camera_matrix(camera: SpectralCamera, light=None) -> np.ndarray:
+    """A maker's ColorMatrix1 for the camera's DNG (CalibrationIlluminant1
+    D65): the 3×3 M (XYZ → camera) that best maps the CIE 1931 colour
+    matching functions onto the camera's sensitivities, weighted by the
+    illuminant (least squares over wavelength; ``light`` (n,), default CIE
+    D65), scaled so that its white XYZ (Y = 1) maps to a camera white whose
+    largest channel is 1.  It is the usual estimate from spectral data, made
+    for daylight as the tag says, not for the dome's lights and not a fit
+    to the chart."""
     cmfs = _aligned(colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"])
+    if light is None:
+        light = _aligned(colour.SDS_ILLUMINANTS["D65"])
     w = np.asarray(light, dtype=np.float64)[:, None]
     m, *_ = np.linalg.lstsq(cmfs * w, camera.sensitivities * w, rcond=None)
     M = m.T
@@ -262,14 +300,14 @@ def chart_shots(dome, light_id: str, camera_ids=None, *, layout: ColourChartLayo
     from .dng import dng_bytes
 
     layout = layout or ColourChartLayout()
-    spectral = spectral or SpectralCamera()
+    spectral = spectral or dome.spectral or SpectralCamera()  # the dome's measured camera, else the default one
     scene = ChartScene(layout, float(pitch_m), dome.markers)
     lt = dome.lights[light_id]
     light = light_spectrum(dome.light_intensity[light_id], spectral.base)  # what the light really emits
     ids = list(dome.cameras) if camera_ids is None else list(camera_ids)
     base = dome.seed if seed is None else int(seed)
     offset = np.array([centre[0], centre[1], 0.0])
-    cm = xyz_to_camera_matrix(spectral, light)
+    cm = xyz_to_camera_matrix(spectral)
     white = spectral.response(light)
     out = {}
     for cid in ids:
