@@ -383,6 +383,9 @@ def _cmd_radiometry(a) -> int:
             line += f"  [vs truth: {rows[lid]['intensity_error_percent']:.3f} %, ΔE00 {rows[lid]['delta_e_2000']:.3f}]"
         lines.append(line)
     summary = {"lights": len(res), "frames": n_frames + len({c for v in frames.values() for c in v})}
+    if dome is not None and not (rig.sim and (rig.sim.light_intensity_spread or rig.sim.light_colour_spread)):
+        lines.append("note: the simulated lights emit their nominal intensities (the rig's [sim] "
+                     "light_intensity_spread and light_colour_spread are 0)")
     if dome is not None:
         summary["max_intensity_error_percent"] = max(r["intensity_error_percent"] for r in rows.values())
         summary["max_delta_e_2000"] = max(r["delta_e_2000"] for r in rows.values())
