@@ -49,21 +49,42 @@ def link_options(plan: SessionPlan) -> dict:
 
 def capture_session(rig: RigConfig | None, plan: SessionPlan | None, out, *, resume=False, seed=None, dome=None,
                     wire=None, free_bytes=None, sim_faults=None):
-    """Run ``plan`` on the devices of ``rig`` through their wires (PTP over USB
-    or PTP/IP, lights over a serial port) into the dataset ``out``;
-    simulated devices are started for entries marked ``sim``.
+    """Run ``plan`` on the devices of ``rig`` through their wires into the dataset ``out``.
 
-    At the start the rig's current calibration is copied into the dataset
-    (``calibration.json``); on a simulated dome the simulator's exact
-    calibration goes to ``sim-truth/calibration.json``, for scoring, and
-    stands in as the current one only where the rig names ``"sim-truth"`` or
-    no calibration (see :func:`btfkit.rig.session.install_calibration`).
+    PTP over USB or PTP/IP, lights over a serial port; simulated devices are
+    started for entries marked ``sim``.  At the start the rig's current
+    calibration is copied into the dataset (``calibration.json``); on a
+    simulated dome the simulator's exact calibration goes to
+    ``sim-truth/calibration.json``, for scoring, and stands in as the current
+    one only where the rig names ``"sim-truth"`` or no calibration (see
+    :func:`btfkit.rig.session.install_calibration`).  The session report is
+    written into the dataset either way.
 
-    ``resume``: continue the unfinished session at ``out`` with the rig and
-    plan it was started with (``rig`` and ``plan`` may be None).  The
-    session report is written into the dataset either way.  ``sim_faults``:
-    inject random faults into the simulated devices (see
-    :class:`~btfkit.rig.sim.faults.FaultInjector`).
+    Parameters
+    ----------
+    rig : RigConfig or None
+    plan : SessionPlan or None
+        Both may be None with ``resume``.
+    out : path
+        The dataset folder.
+    resume : bool
+        Continue the unfinished session at ``out`` with the rig and plan it
+        was started with.
+    seed : int, optional
+        The simulator's seed.
+    dome : SimDome, optional
+        A simulated dome to use instead of starting one.
+    wire : str, optional
+        "usb" or "ptpip" for the simulated cameras.
+    free_bytes : callable, optional
+        ``free_bytes(path)``: the bytes free where the dataset is (default: the disk's).
+    sim_faults : dict, optional
+        Inject random faults into the simulated devices (see
+        :class:`~btfkit.rig.sim.faults.FaultInjector`).
+
+    Returns
+    -------
+    SessionReport
     """
     from .rig.connect import connect_rig
     from .rig.sim.devices import start_simulator
@@ -337,8 +358,23 @@ def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthCompar
 
 
 def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
-    """Simulate, process, fit and render; compare with the ground truth (:func:`evaluate_against_truth`);
-    return (and write) the summary."""
+    """Simulate, process, fit and render; compare with the ground truth (:func:`evaluate_against_truth`).
+
+    Parameters
+    ----------
+    out : path
+        The output folder.
+    rig_path : path, optional
+        A rig TOML (default: the embedded simulated dome).
+    seed : int, optional
+        The simulator's seed (default: the rig's).
+    workers : int, optional
+
+    Returns
+    -------
+    dict
+        The summary (also written to ``out/summary.json``).
+    """
     from .rig.sim.dome import SimDome
 
     out = Path(out)

@@ -136,12 +136,25 @@ def check_calibration(
 ) -> CheckResult:
     """Compare ``reference`` with board detections made now (one per camera).
 
-    ``placement``: "reference" — the board lies in its reference placement
-    (the dome frame's definition, e.g. in the holder's jig), so every camera
-    is judged against the known board pose; "estimate" — anywhere on the
-    holder, its pose estimated from the other cameras (step 1 above).  With
-    narrow lenses two cameras fix the board's depth poorly, so "estimate"
-    needs several cameras around the dome to tell a moved one."""
+    Parameters
+    ----------
+    reference : Calibration
+    detections : dict
+        Camera → :class:`BoardDetection`.
+    board : BoardConfig
+    thresholds : CalibrationCheckConfig, optional
+        The limits (default: the defaults).
+    placement : {"reference", "estimate"}
+        "reference": the board lies in its reference placement (the dome
+        frame's definition, e.g. in the holder's jig), so every camera is judged
+        against the known board pose; "estimate": anywhere on the holder, its
+        pose estimated from the other cameras (step 1 above; with narrow
+        lenses it needs several cameras around the dome to tell a moved one).
+
+    Returns
+    -------
+    CheckResult
+    """
     th = thresholds or CalibrationCheckConfig()
     obj_all = board_corner_points(board)
     pts = texel_grid_points(reference.grid)
@@ -204,13 +217,33 @@ def check_rig(
     iso: int = 100,
     light: str | None = None,
 ) -> CheckResult:
-    """The pre-session check of ``rig`` against the calibration file
-    ``reference_path``: one frame of the board on the holder in its reference
-    placement per camera (:func:`.capture.board_detections`: rendered on the
-    simulated dome ``dome`` or for simulated cameras, taken through
-    ``links`` on a real rig), judged by :func:`check_calibration` with the
-    rig's ``[check]`` limits.  With ``out_dir``, the HTML report (and the
-    raw frames of real cameras) are written there."""
+    """The pre-session check of ``rig`` against the calibration file ``reference_path``.
+
+    One frame of the board on the holder in its reference placement per
+    camera (:func:`.capture.board_detections`: rendered on the simulated dome
+    or for simulated cameras, taken through ``links`` on a real rig), judged
+    by :func:`check_calibration` with the rig's ``[check]`` limits.
+
+    Parameters
+    ----------
+    rig : RigConfig
+    reference_path : path
+        The calibration file checked against.
+    out_dir : path, optional
+        Where the HTML report (and the raw frames of real cameras) go.
+    links : optional
+        The opened devices of a real rig.
+    dome : SimDome, optional
+        The simulated dome to render on.
+    exposure_s : float
+    iso : int
+    light : str, optional
+        The light that is on for the frames.
+
+    Returns
+    -------
+    CheckResult
+    """
     from ..store.calibration import read_calibration
     from .capture import board_detections
 

@@ -231,14 +231,39 @@ def calibrate_dome(
     refine_intrinsics: bool = True,
     init: str = "chained",
 ) -> DomeResult:
-    """Dome calibration from ``detections[camera][frame]`` (views that are
-    not ``ok`` are ignored).  ``init``: the bundle adjustment's starting
-    poses, "chained" (PnP of each view chained from the reference frame) or
-    "multiview" (``cv2.calibrateMultiviewExtended``; the chained poses where
-    it cannot run: one camera, or input OpenCV refuses; ``DomeResult.init``
-    says which was used).  Raises DataError when a camera shares no frame
-    (directly or through other cameras) with the reference frame, and
-    FitError when the solution is not determined."""
+    """Dome calibration from board detections (views that are not ``ok`` are ignored).
+
+    Parameters
+    ----------
+    detections : dict
+        ``detections[camera][frame]``: a :class:`BoardDetection`.
+    intrinsics : dict
+        Camera → :class:`IntrinsicsResult`, the bundle adjustment's start.
+    board : BoardConfig
+    grid : SampleGrid
+        The texel grid whose displacement the uncertainty is reported in.
+    reference : int
+        The frame whose board pose defines the dome frame.
+    refine_intrinsics : bool
+        Refine the intrinsics in the bundle adjustment.
+    init : {"chained", "multiview"}
+        The starting poses: PnP of each view chained from the reference frame,
+        or ``cv2.calibrateMultiviewExtended`` (the chained poses where it
+        cannot run: one camera, or input OpenCV refuses; ``DomeResult.init``
+        says which was used).
+
+    Returns
+    -------
+    DomeResult
+
+    Raises
+    ------
+    DataError
+        When a camera shares no frame (directly or through other cameras)
+        with the reference frame.
+    FitError
+        When the solution is not determined.
+    """
     if init not in INITIALISATIONS:
         raise DataError(f"dome calibration: unknown initialisation {init!r} (choose from {', '.join(INITIALISATIONS)})")
     obs = {(c, f): d for c, per in detections.items() for f, d in per.items() if d is not None and d.ok}

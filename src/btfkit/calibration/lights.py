@@ -77,9 +77,27 @@ def locate_light(
     pixel_sigma: float = 0.1,
     name: str = "light",
 ) -> LightResult:
-    """Light position from highlights.  ``observations``: (camera, highlight
-    pixel (2,), sphere centre (3,), sphere radius) for every camera × sphere
-    that saw it; ``nominal``: the dome geometry's position (the prior)."""
+    """Light position from highlights on mirror spheres.
+
+    Parameters
+    ----------
+    observations : list of tuple
+        (camera, highlight pixel (2,), sphere centre (3,), sphere radius) for
+        every camera × sphere that saw the light.
+    nominal : array_like, shape (3,)
+        The dome geometry's position: the prior.
+    prior_sigma_m : float
+        The prior's σ per axis (metres).
+    pixel_sigma : float
+        The highlight pixels' σ.
+    name : str
+        The light's name in messages.
+
+    Returns
+    -------
+    LightResult
+        The position, its covariance and residuals.
+    """
     if len(observations) < 1:
         raise FitError(f"{name}: no highlight observations")
     L0 = np.asarray(nominal, np.float64)

@@ -478,13 +478,31 @@ def fit_cube(cube: BtfCube | str, out_path, options: FitOptions | None = None, *
              mode: str | None = None, scheduler=None, progress=None, report: bool = True) -> FitResult:
     """Fit every texel of ``cube``; write ``out_path`` and return the result.
 
-    options: :class:`FitOptions` (default: its defaults, balanced, one lobe, the cube's
-    cos θ_i convention); ``mode`` overrides ``options.mode``; workers:
-    local processes (default all cores); scheduler: a Dask scheduler
-    address ("tcp://host:8786") or a ``distributed.Client`` — then tiles
-    run there instead; ``progress(done_tiles, total_tiles)`` after each
-    tile (resumed tiles count as done at once); report: write
-    ``report.md`` and figures.
+    Tiles are saved as they finish, so a rerun into the same folder resumes.
+
+    Parameters
+    ----------
+    cube : BtfCube or path
+    out_path : path
+        The fit folder.
+    options : FitOptions, optional
+        Default: its defaults (balanced, one lobe, the cube's cos θ_i convention).
+    workers : int, optional
+        Local processes (default: all cores).
+    mode : str, optional
+        Overrides ``options.mode``.
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address ("tcp://host:8786") or a client: the tiles
+        run there instead.
+    progress : callable, optional
+        ``progress(done_tiles, total_tiles)`` after each tile (resumed tiles
+        count as done at once).
+    report : bool
+        Write ``report.md`` and its figures.
+
+    Returns
+    -------
+    FitResult
     """
     t_start = time.perf_counter()
     if not isinstance(cube, BtfCube):
