@@ -85,9 +85,7 @@ def lobes(seed: int, k: int) -> LafortuneParams:
 def write(path, model: str, term: BasisTerm, n_lobes: int = 0, cos_included: bool = True, seed: int = 0):
     z = np.zeros((ROWS, COLS))
     attrs = {"model": model, "pitch_m": 1e-3, "cos_included": cos_included, "n_lobes": n_lobes}
-    p = lobes(seed, n_lobes)
-    if model == "guided":  # the guide lobes: ρ_d = 0 (the basis holds the data itself)
-        p = LafortuneParams(np.zeros_like(p.rho_d), p.rho_s, p.lobe_c, p.lobe_n)
+    p = lobes(seed, n_lobes)  # a guided fit's guide: ρ_d and ρ_s as derived from its table, C and n
     write_fit(path, FitResult(p, z, z.copy(), attrs, basis=term))
     return path
 
