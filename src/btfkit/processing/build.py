@@ -116,19 +116,31 @@ class PairResult:
         return iter((self.camera_index, self.light_index, self.values, self.mask))
 
 
-_FRAMES_CACHE: dict[tuple, CalibrationFrames] = {}
-_FRAMES_LOCK = threading.Lock()  # a worker's threads may ask for different cameras' frames at once
+class WorkerFrames:
+    """The dark and flat frames one worker process holds: one camera's at a time (a worker's pairs come
+    camera by camera), loaded once; its threads may ask for different cameras' frames at once."""
+
+    def __init__(self):
+        self._key: tuple | None = None
+        self._frames: CalibrationFrames | None = None
+        self._lock = threading.Lock()
+
+    def get(self, job: PairJob) -> CalibrationFrames:
+        key = (job.camera_id, job.dark_frames, job.flat_fields)
+        with self._lock:
+            if self._frames is None or self._key != key:
+                self._frames = load_calibration_frames(job.dark_frames, job.flat_fields,
+                                                       source=f"camera {job.camera_id}")
+                self._key = key
+            return self._frames
+
+
+#: this process's calibration frames, as a worker (each worker process has its own)
+_WORKER_FRAMES = WorkerFrames()
 
 
 def _calibration_frames(job: PairJob) -> CalibrationFrames:
-    key = (job.camera_id, job.dark_frames, job.flat_fields)
-    with _FRAMES_LOCK:
-        frames = _FRAMES_CACHE.get(key)
-        if frames is None:
-            frames = load_calibration_frames(job.dark_frames, job.flat_fields, source=f"camera {job.camera_id}")
-            _FRAMES_CACHE.clear()  # one camera's frames at a time per worker
-            _FRAMES_CACHE[key] = frames
-    return frames
+    return _WORKER_FRAMES.get(job)
 
 
 def process_pair(job: PairJob) -> PairResult:
