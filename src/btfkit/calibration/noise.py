@@ -14,11 +14,12 @@ more than 0.1 % of its pixels saturated is left out of the fits.  Then
 
 * **gain** K (DN per electron, §6.3): the slope of the photon transfer
   σ²_flat − σ²_dark = K · (μ_flat − μ_dark), a least-squares line through
-  the origin over the pairs below 70 % of the saturation signal, its 1σ from
-  the residuals;
+  the origin over the pairs below 70 % of the saturation signal, its 1σ the
+  larger of the residuals' and the one each pair's own sampling variance
+  gives (2σ⁴/(N − 1) for N pixels);
 * **read noise** σ_r (electrons, §6.4): the dark variance as a line over
   the exposure time, σ²_dark(t) = K²·(σ_r² + μ_I·t) + 1/12 (quantisation),
-  so σ_r = √(σ²_dark(0) − 1/12)/K from its intercept;
+  so σ_r = √(σ²_dark(0) − 1/12)/K from its intercept (1σ likewise);
 * **dark current** μ_I (electrons per second, §8.1): the slope of the mean
   dark signal over the exposure time, divided by K;
 * **linearity error** (§6.5): the flat signal μ_flat − μ_dark against the
@@ -65,6 +66,15 @@ class PairStatistics:
     n_pixels: int
     saturated_fraction: float
     names: tuple[str, str] = ("", "")
+    photosites: tuple[int, int, int] = BAYER_PHOTOSITES
+
+    def variance_of_variance(self) -> np.ndarray:
+        """Sampling variance (3,) of ``variance``: 2σ⁴/(N − 1) (Gaussian noise)."""
+        return 2.0 * self.variance**2 / (self.n_pixels - 1)
+
+    def variance_of_mean(self) -> np.ndarray:
+        """Sampling variance (3,) of ``mean``: σ²/(2·n·N) (two frames, n photosites a value, N values)."""
+        return self.variance / (2.0 * np.asarray(self.photosites, float) * self.n_pixels)
 
 
 @dataclass
@@ -132,16 +142,28 @@ def pair_statistics(a, b, exposure_s: float, *, saturated=None, photosites=BAYER
         raise DataError(f"{names[0]}, {names[1]}: fewer than 100 unsaturated pixels in the pair")
     mean = 0.5 * (a[ok] + b[ok]).mean(axis=0)
     variance = np.asarray(photosites, float) * 0.5 * (a[ok] - b[ok]).var(axis=0, ddof=1)
-    return PairStatistics(float(exposure_s), mean, variance, n, 1.0 - n / ok.size, tuple(names))
+    return PairStatistics(float(exposure_s), mean, variance, n, 1.0 - n / ok.size, tuple(names),
+                          tuple(int(p) for p in photosites))
 
 
-def _origin_slope(x, y) -> tuple[float, float]:
-    """Least-squares slope of y = k·x and its 1σ from the residuals."""
+def _origin_slope(x, y, var_y) -> tuple[float, float]:
+    """Least-squares slope of y = k·x and its 1σ: the larger of the one from
+    the residuals and the one the points' own sampling variances ``var_y`` give."""
     sxx = float(np.dot(x, x))
     k = float(np.dot(x, y)) / sxx
     dof = len(x) - 1
-    s2 = float(np.sum((y - k * x) ** 2)) / dof if dof > 0 else float("nan")
-    return k, float(np.sqrt(s2 / sxx))
+    s2 = float(np.sum((y - k * x) ** 2)) / dof if dof > 0 else 0.0
+    propagated = float(np.dot(x**2, var_y)) / sxx**2
+    return k, float(np.sqrt(max(s2 / sxx, propagated)))
+
+
+def _line_sigmas(x, var_y) -> tuple[float, float]:
+    """1σ of a least-squares line's intercept and slope from the points' sampling variances ``var_y``."""
+    dx = x - x.mean()
+    sxx = float(np.dot(dx, dx))
+    c_slope = dx / sxx
+    c_intercept = 1.0 / len(x) - x.mean() * c_slope
+    return float(np.sqrt(np.dot(c_intercept**2, var_y))), float(np.sqrt(np.dot(c_slope**2, var_y)))
 
 
 def _line(x, y, what: str):
@@ -162,15 +184,18 @@ def _channel(c, flats, darks, saturation_dn) -> ChannelNoise:
     if fit.sum() < 2:
         raise DataError(f"channel {CHANNELS[c]}: {int(fit.sum())} flat pair(s) unsaturated and below "
                         f"{100 * _PTC_MAX:.0f} % of saturation; the gain needs two at least")
-    k, k_sigma = _origin_slope(mu[fit], var[fit])
+    var_var = np.array([f.variance_of_variance()[c] for f in flats])
+    k, k_sigma = _origin_slope(mu[fit], var[fit], var_var[fit])
     if not k > 0:
         raise DataError(f"channel {CHANNELS[c]}: the flat pairs' variance does not grow with their signal "
                         "(are the flats lit?)")
     a = max(dark_var.intercept - _QUANTISATION_DN2, 0.0)
+    a_sigma = max(dark_var.intercept_stderr, _line_sigmas(td, np.array([d.variance_of_variance()[c] for d in darks]))[0])
     read_e = np.sqrt(a) / k
-    read_sigma = np.hypot(dark_var.intercept_stderr / (2 * np.sqrt(a) * k) if a > 0 else 0.0, read_e * k_sigma / k)
+    read_sigma = np.hypot(a_sigma / (2 * np.sqrt(a) * k) if a > 0 else 0.0, read_e * k_sigma / k)
     dark_e = dark_mean.slope / k
-    dark_sigma = np.hypot(dark_mean.stderr / k, dark_e * k_sigma / k)
+    slope_sigma = max(dark_mean.stderr, _line_sigmas(td, np.array([d.variance_of_mean()[c] for d in darks]))[1])
+    dark_sigma = np.hypot(slope_sigma / k, dark_e * k_sigma / k)
     lin = clean & (mu >= _LINEARITY_RANGE[0] * saturation_dn) & (mu <= _LINEARITY_RANGE[1] * saturation_dn)
     le = float("nan")
     if lin.sum() >= 3 and len(set(tf[lin])) >= 2:
