@@ -583,6 +583,9 @@ def describe_calibration(path) -> dict:
         "noise": {cid: {"gain_e_per_dn": g, "read_noise_dn": r} for cid in (cal.noise or {}).get("cameras", {})
                   for g, r in [noise_model_of(cal, cid) or (None, None)]},
         "lights_measured": sorted((cal.lights_radiometry or {}).get("lights", {})),
+        "colour": {cid: {"method": r.get("label", r["method"]), "working_space": r["working_space"],
+                         "delta_e_2000_median": (r.get("delta_e_2000") or {}).get("median")}
+                   for cid, r in (cal.colour or {}).get("cameras", {}).items()},
     }
 
 
@@ -780,6 +783,10 @@ def _text_calibration(d: dict) -> str:
     for cid, n in (d.get("noise") or {}).items():
         lines.append(f"    {cid:<10} noise: gain {_g(n['gain_e_per_dn'], 4)} e-/DN, read noise {_g(n['read_noise_dn'], 3)} DN "
                      "(measured)")
+    for cid, c in (d.get("colour") or {}).items():
+        de = c["delta_e_2000_median"]
+        lines.append(f"    {cid:<10} colour: {c['method']} → {c['working_space']}"
+                     + (f", held-out CIEDE2000 median {de:.2f} on the chart" if isinstance(de, (int, float)) else ""))
     measured = d.get("lights_measured") or []
     lines.append(f"  lights         {len(d['lights'])}"
                  + (f"; intensities of {len(measured)} measured on a white reference" if measured else ""))
