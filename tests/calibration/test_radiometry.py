@@ -132,3 +132,18 @@ def test_bad_white_reference_input(dome, measured, tmp_path):
         white_frames_from_folder(tmp_path / "empty", ["a"])
     with pytest.raises(DataError, match="albedo"):
         light_radiometry({}, cal, (1.5, 1.0, 1.0))
+
+
+def test_the_light_positions_uncertainty_counts(dome, measured, tmp_path):
+    """A 10 mm 1σ position at 0.8 m makes the intensity uncertain by 2·10/800 = 2.5 %."""
+    cal, res = measured
+    import copy
+
+    loose = copy.deepcopy(cal)
+    for lc in loose.lights:
+        lc.covariance = np.eye(3) * 0.01**2
+    frames = _frames(dome, tmp_path / "loose", seed=2)
+    out = light_radiometry(frames, loose, WHITE_REFERENCE_ALBEDO)
+    for lid, r in out.items():
+        d = np.linalg.norm(cal.light(lid).position)
+        assert np.allclose(r.sigma / r.intensity, np.hypot(res[lid].sigma / res[lid].intensity, 2 * 0.01 / d), rtol=1e-6)

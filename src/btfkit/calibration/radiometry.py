@@ -16,7 +16,9 @@ with the light's calibrated position.  A camera's estimate is the mean over
 the target's texels (a border of ``border`` texels left out, and texels with
 a saturated pixel), its 1σ the standard error of that mean; the light's is
 the mean over the cameras, its 1σ the standard error over them combined with
-the cameras' own.  Because the same k_c divides the sample's rate in
+the cameras' own and, where the calibration gives the light position's
+covariance, with the position's (I ∝ d²: 2·σ_d/d along the line from the
+sample centre to the light).  Because the same k_c divides the sample's rate in
 processing, the BTF value then rests on the white reference: k_c cancels.
 
 From the intensities: ``relative``, the light's mean over channels over the
@@ -148,6 +150,10 @@ def light_radiometry(frames: dict[str, dict[str, WhiteFrame]], cal: Calibration,
             raise DataError(f"light {lid}: no signal on the white reference (median SNR {seen}; needs "
                             f"{MIN_SNR:g}): the light does not switch on")
         mean, sigma = _combine(ests)
+        if lc.covariance is not None:  # I ∝ d²: the position's 1σ along the line to the sample centre
+            d = float(np.linalg.norm(lc.position))
+            along = np.asarray(lc.position, float) / d
+            sigma = np.hypot(sigma, mean * 2.0 * np.sqrt(max(float(along @ lc.covariance @ along), 0.0)) / d)
         out[lid] = LightRadiometry(lid, mean, sigma, len(ests), sum(e[2] for e in ests), per_camera=per_cam)
     _relative_and_colour(out, colourspace)
     return out
