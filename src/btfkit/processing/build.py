@@ -426,7 +426,9 @@ def build_cube(
     cameras, lights : list of str, optional
         A selection of ids (default: every one with frames, in the calibration's order).
     gain_e_per_dn, read_noise_dn : float, optional
-        The sensor's noise model (:func:`noise_model_from_rig`).
+        The sensor's noise model (:func:`noise_model_from_rig`); a camera
+        whose noise the calibration holds (``btfkit calibrate noise``) uses
+        its own instead.
     workers : int, optional
         Local processes (default: all cores).
     progress : callable, optional
