@@ -205,6 +205,8 @@ def sample_patches(rgb, saturated, white_dn, exposure_s: float, H, layout: Colou
     ``rgb`` (h, w, 3) DN above black, ``saturated`` (h, w) bool, ``white_dn``
     (3,) the range above black, ``H`` from :func:`locate_chart`.  A patch out
     of frame, saturated or dark raises :class:`DataError` naming it."""
+    if not (np.isfinite(exposure_s) and exposure_s > 0):
+        raise DataError(f"{source}: no exposure time in the file")
     rgb = np.asarray(rgb, dtype=np.float64)
     h, w = rgb.shape[:2]
     names = names or patch_names()
@@ -230,8 +232,6 @@ def sample_patches(rgb, saturated, white_dn, exposure_s: float, H, layout: Colou
         if frac < DARK_FRACTION:
             raise DataError(f"{what} is too dark (brightest channel at {100 * frac:.2f} % of the range, need "
                             f"≥ {100 * DARK_FRACTION:g} %): raise the exposure")
-    if not (np.isfinite(exposure_s) and exposure_s > 0):
-        raise DataError(f"{source}: no exposure time in the file")
     return ChartSamples(means / exposure_s, sds / exposure_s, counts, squares, source)
 
 
