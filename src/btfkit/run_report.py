@@ -1,12 +1,12 @@
 """The renders and the HTML report of ``btfkit run`` (see :mod:`btfkit.run`).
 
-Images for people are tone mapped, never clipped: luminance is mapped
-logarithmically, the median lit luminance to sRGB mid-grey and the
-brightest pixel (of the image, or of the set of images shown together) to
-white, so every factor of brightness gets the same share of the display
-and a glossy highlight thousands of times brighter than the diffuse
-surround keeps its shape (:func:`tone_map`); colour is kept by scaling
-RGB.  Measured and fitted images of a pair share one mapping.
+Images for people are tone mapped as the viewer's previews are, never
+clipped (:func:`tone_map`, :mod:`btfkit.viewer.tonemap`): the lit pixels'
+log-average luminance at the photographic key, the filmic curve with a
+logarithmic shoulder that brings the brightest pixel (of the image, or of
+the set shown together) just below white, so a glossy highlight thousands
+of times brighter than the diffuse surround keeps its shape.  Measured and
+fitted images of a pair share one mapping.
 
 The report is one HTML file: every image is a ``data:`` URI (PNG, base64),
 the calibration check's report is embedded (``iframe srcdoc``) with its
@@ -41,65 +41,34 @@ def _luminance(rgb: np.ndarray) -> np.ndarray:
 
 
 def tone_exposure(images, valid=None) -> tuple[float, float]:
-    """(exposure, white) for a set of linear images shown together: the
-    exposure that puts the median lit luminance at 1, and the brightest
-    exposed luminance (at least 1)."""
-    lum = np.concatenate([_luminance(np.maximum(np.asarray(im, np.float64), 0)).ravel() for im in images])
+    """(exposure, white) for a set of linear images shown together, as the
+    viewer's previews take them (:mod:`btfkit.viewer.tonemap`): the
+    exposure mapping the lit pixels' log-average luminance to the key,
+    and the brightest exposed channel, which the tone curve keeps below
+    white."""
+    from .viewer.tonemap import auto_exposure, brightest
+
+    rgb = np.concatenate([np.maximum(np.asarray(im, np.float64), 0).reshape(-1, 3) for im in images])
     if valid is not None:
-        lum = lum[np.concatenate([np.asarray(v).ravel() for v in valid])]
-    lit = lum[lum > 0]
-    exposure = 1.0 / float(np.median(lit)) if lit.size else 1.0
-    white = max(float(lit.max()) * exposure, 1.0) if lit.size else 1.0
-    return exposure, white
-
-
-#: display value of the median (sRGB mid-grey, 0.18 linear)
-_MID = 0.4614
-
-
-def _log_gain(white: float) -> float:
-    """k with log1p(k)/log1p(k·white) = the mid-grey display value (bisection on log k)."""
-    lo, hi = -12.0, 30.0
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        k = np.exp(mid)
-        if np.log1p(k) / np.log1p(k * white) < _MID:
-            lo = mid
-        else:
-            hi = mid
-    return float(np.exp(0.5 * (lo + hi)))
+        rgb = rgb[np.concatenate([np.asarray(v).ravel() for v in valid])]
+    exposure = auto_exposure(rgb)
+    return exposure, exposure * brightest(rgb)
 
 
 def tone_map(linear, exposure: float, white: float | None) -> np.ndarray:
-    """Linear RGB (H, W, 3) → display uint8, never clipped.
-
-    ``white`` None: linear, sRGB encoded (an exposure that puts the
-    brightest pixel at 1).  Otherwise luminance L (× ``exposure``: the
-    median at 1) is mapped logarithmically, D = log(1 + k·L) / log(1 +
-    k·white), k such that the median lands on sRGB mid-grey and ``white``
-    on 1: every factor of brightness gets the same share of the display
-    range, so a highlight thousands of times brighter than the rest keeps
-    its shape.  When the image spans too little range for that (white <
-    1 / mid-grey), it is shown linearly, the median at 0.18.  Colour: RGB
-    scaled in linear light to the luminance that displays as D, a saturated
-    colour divided by its largest channel, then sRGB encoded.
-    """
-    import colour
+    """Linear RGB (H, W, 3) → display uint8, never clipped: the viewer's
+    preview transform (:func:`btfkit.viewer.tonemap.display_encode` of the
+    exposed values, its shoulder keeping ``white`` below code 255),
+    so the report's images are ``btfkit render``'s.  ``white`` None:
+    linear, sRGB encoded (an exposure that puts the brightest pixel at 1),
+    a saturated colour divided by its largest channel."""
+    from .viewer.tonemap import display_encode
 
     rgb = np.maximum(np.nan_to_num(np.asarray(linear, np.float64), nan=0.0, posinf=0.0), 0.0) * exposure
-    if white is None or white * _MID <= 1.0 + 1e-9:
-        lin = rgb if white is None else rgb * 0.18
-        lin /= np.maximum(lin.max(axis=-1, keepdims=True), 1.0)
-        encoded = colour.cctf_encoding(np.clip(lin, 0.0, 1.0), function="sRGB")
-        return np.rint(np.clip(encoded, 0.0, 1.0) * 255.0).astype(np.uint8)
-    lum = _luminance(rgb)
-    k = _log_gain(white)
-    shown = np.log1p(k * lum) / np.log1p(k * white)  # display value of the luminance
-    target = colour.cctf_decoding(shown, function="sRGB")  # the linear luminance that displays as that
-    scale = np.where(lum > 0, target / np.where(lum > 0, lum, 1.0), 0.0)
-    mapped = rgb * scale[..., None]  # colour ratios kept in linear light, as a photograph's
-    mapped /= np.maximum(mapped.max(axis=-1, keepdims=True), 1.0)  # a saturated colour keeps its hue
-    encoded = colour.cctf_encoding(np.clip(mapped, 0.0, 1.0), function="sRGB")
+    if white is None:
+        encoded = display_encode(rgb / np.maximum(rgb.max(axis=-1, keepdims=True), 1.0), "none")
+    else:
+        encoded = display_encode(rgb, "filmic", white)
     return np.rint(np.clip(encoded, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 

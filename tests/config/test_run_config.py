@@ -69,18 +69,27 @@ def test_stage_records_survive_a_reopen_and_refuse_foreign_files(tmp_path):
         StageRecords(tmp_path, tmp_path / "session")
 
 
-def test_tone_map_keeps_a_highlight_3000_times_brighter_in_shape():
+def test_tone_map_keeps_a_highlight_3000_times_brighter_in_shape(tmp_path):
+    import cv2
+
+    from btfkit.viewer.render import save_png
+
     rng = np.random.default_rng(0)
     img = np.repeat(rng.uniform(0.08, 0.12, (32, 32, 1)), 3, axis=-1)  # grey: luminance = each channel
     img[10, 10:20] = 300.0 * np.linspace(0.5, 1.0, 10)[:, None]  # a highlight with a 2:1 gradient inside it
     exposure, white = tone_exposure([img])
     lum = tone_map(img, exposure, white).astype(int)[..., 0]
     row = lum[10, 10:20]
-    assert row[-1] == 255 and np.count_nonzero(lum == 255) == 1  # only the brightest pixel reaches white
-    assert np.all(np.diff(row) > 0) and row[-1] - row[0] >= 10  # the gradient stays visible (≥ 10 codes)
-    assert abs(np.median(lum) - 118) <= 2  # the median at sRGB mid-grey (0.18 linear)
-    low = tone_map(img[20:, 20:], *tone_exposure([img[20:, 20:]])).astype(int)  # little range: linear
-    assert low.max() < 255 and abs(np.median(low) - 118) <= 2
+    assert lum.max() == row[-1] == 254  # the brightest pixel just below white, nothing clipped
+    # the gradient stays visible: its stop gets the shoulder's 255·s·ln 2 codes
+    from btfkit.viewer.tonemap import shoulder
+
+    slope = shoulder(white)[1]
+    assert np.all(np.diff(row) >= 0) and abs((row[-1] - row[0]) - 255 * slope * np.log(2)) <= 1 and row[-1] > row[0]
+    assert np.median(lum) > 100  # the surround is not sunk into black by the highlight
+    # one tone curve: the report's images are btfkit render's PNGs (auto exposure, filmic)
+    save_png(tmp_path / "p.png", img, exposure="auto", tonemap="filmic")
+    assert np.array_equal(cv2.imread(str(tmp_path / "p.png"))[..., 0], lum)
 
 
 def test_pairs_run_from_mirror_to_off_specular_and_include_a_held_out_one():

@@ -53,24 +53,59 @@ def test_render_preview_keeps_the_highlight_unclipped(fitted, tmp_path):
     pre = cv2.imread(str(tmp_path / "pre.png"))
     assert (lin == 255).any()  # the linear, over-exposed render clips …
     assert not (pre == 255).any() and pre.max() > 128  # … the preview does not, and is not dark
-    peak = np.unravel_index(np.argmax(lin.sum(axis=2)), lin.shape[:2])
+    from btfkit.store.exr import read_exr_rgb
+
+    c = parser.parse_args(["render", *common, "-o", str(tmp_path / "lin.exr")])
+    assert c.run(c) == 0
+    linear = read_exr_rgb(tmp_path / "lin.exr")
+    peak = np.unravel_index(np.argmax(linear.sum(axis=2)), linear.shape[:2])  # the true peak, not a clipped one
     assert pre.sum(axis=2)[peak] >= np.percentile(pre.sum(axis=2), 95)
     with pytest.raises(SystemExit):
         parser.parse_args(["render", *common, "--exposure", "-1", "-o", str(tmp_path / "x.png")])
 
 
-def test_auto_exposure_keeps_a_bright_highlight_below_code_255(tmp_path):
-    """A highlight 400× the rest: the key alone would clip it; the exposure
-    is lowered until its brightest channel reaches X_WHITE, where the
-    filmic curve's 8-bit code is still 254 — and the rest is not black."""
+def test_a_bright_highlight_stays_below_code_255_and_the_rest_is_not_black(tmp_path):
+    """A dark diffuse surround and a highlight 400× (and 10⁶×) brighter:
+    the exposure follows the luminance (the surround at the key), the
+    logarithmic shoulder lands the brightest channel on code 254 and keeps
+    the highlight's own gradient visible: a stop above the knee gets
+    255·s·ln 2 codes, s = (D_WHITE − D(k)) / ln(white/k)."""
     from btfkit.viewer.render import save_png
-    from btfkit.viewer.tonemap import X_WHITE, filmic
+    from btfkit.viewer.tonemap import KNEE_MIN, shoulder
 
-    img = np.full((16, 16, 3), 0.1)
-    img[4:6, 4:6] = [40.0, 30.0, 20.0]
-    e = auto_exposure(img)
-    assert e == pytest.approx(X_WHITE / 40.0, rel=1e-12) and e < KEY / np.exp(np.mean(np.log(img @ [0.2126, 0.7152, 0.0722])))
-    assert filmic(X_WHITE * 1.0001) > filmic(X_WHITE)  # still on the rising shoulder, not clipped flat
-    save_png(tmp_path / "h.png", img, exposure="auto", tonemap="filmic")
-    codes = cv2.imread(str(tmp_path / "h.png"))
-    assert codes.max() == 254 and codes[0, 0].max() > 0
+    for peak in (40.0, 1e5):
+        img = np.full((16, 16, 3), 0.1)
+        img[4, 4:8] = np.linspace(0.5, 1.0, 4)[:, None] * [peak, 0.75 * peak, 0.5 * peak]
+        e = auto_exposure(img)
+        lum = img @ [0.2126, 0.7152, 0.0722]
+        assert e == pytest.approx(KEY / np.exp(np.mean(np.log(lum))), rel=1e-12)  # the key, not the highlight
+        k, s = shoulder(e * peak)
+        assert k == pytest.approx(KNEE_MIN, rel=1e-12)  # more than two stops past the curve's top
+        save_png(tmp_path / "h.png", img, exposure="auto", tonemap="filmic")
+        codes = cv2.imread(str(tmp_path / "h.png"))[..., ::-1].astype(int)
+        assert codes.max() == 254  # the brightest channel, just below white
+        assert codes[0, 0].min() >= 100  # the surround near mid grey, not black
+        red = codes[4, 4:8, 0]
+        assert abs((red[-1] - red[0]) - 255 * s * np.log(2)) <= 1  # the highlight's own 2:1 gradient
+        assert np.all(np.diff(red) >= 0)
+
+
+def test_the_shoulder_joins_the_curve():
+    """Continuous at the knee, monotone, below the plain curve, the
+    brightest value on D_WHITE; the knee coming down from the curve's top
+    (where white passes x_w: no jump) to the key over SHOULDER_STOPS."""
+    from btfkit.viewer.tonemap import (D_WHITE, KNEE_MIN, SHOULDER_STOPS, X_D_WHITE, X_WHITE, display_encode,
+                                       shoulder)
+
+    assert shoulder(X_D_WHITE) is None and shoulder(np.nan) is None and X_D_WHITE < X_WHITE
+    assert shoulder(X_D_WHITE * (1 + 1e-9))[0] == pytest.approx(X_D_WHITE, rel=1e-6)
+    assert shoulder(X_D_WHITE * 2**SHOULDER_STOPS)[0] == pytest.approx(KNEE_MIN, rel=1e-12)
+    for white in (6.5, 20.0, 500.0, 1e8):
+        k, s = shoulder(white)
+        assert KNEE_MIN <= k < X_D_WHITE
+        x = np.sort(np.concatenate([np.geomspace(1e-4, white, 4001), [k * (1 - 1e-9), k, k * (1 + 1e-9)]]))
+        d = display_encode(x, "filmic", white)
+        assert np.all(np.diff(d) >= 0) and np.all(d <= display_encode(x, "filmic", X_D_WHITE) + 1e-12)
+        assert display_encode(np.array(white), "filmic", white) == pytest.approx(D_WHITE, abs=1e-12)
+        near = display_encode(np.array([k * (1 - 1e-9), k * (1 + 1e-9)]), "filmic", white)
+        assert abs(near[1] - near[0]) < 1e-8

@@ -152,7 +152,8 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW, lights=(
     from btfkit.viewer.mesh import mesh_by_name
     from btfkit.viewer.render import save_png
     from btfkit.viewer.scene import Light, render_mesh
-    from btfkit.viewer.tonemap import auto_exposure, filmic
+    from btfkit.viewer.tonemap import auto_exposure, display_encode
+    from btfkit.viewer.tonemap import brightest as brightest_channel
 
     page.evaluate(f"btfkit.setSize({SIZE[0]}, {SIZE[1]}); btfkit.setView({view[0]}, {view[1]}); "
                   f"btfkit.setLights({[list(l) for l in lights]}); btfkit.setTonemap('filmic'); "
@@ -184,7 +185,7 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW, lights=(
     # neighbours across the map's wrap included, as REPEAT filters), and
     # float32 arithmetic (exp2/log2 of n·log2 b, the basis lookups) adds
     # ≤ 1e-4 relative: ε = 2^-8·step + 1e-4.  A relative ε moves a code by
-    # 255·|d sRGB(filmic(x)) / d ln x|·ε.
+    # 255·|d display_encode(x) / d ln x|·ε.
     from btfkit.fitting.evaluate import evaluate
     from btfkit.geometry import spherical_to_vector
 
@@ -197,8 +198,8 @@ def matches_render(page, fit, tmp_path, mesh: str = "plane", view=VIEW, lights=(
     eps = 2.0**-8 * step + 1e-4
     x = np.clip(linear * exposure, 1e-6, None)
     h = 1e-3
-    srgb = lambda v: np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1 / 2.4) - 0.055)  # noqa: E731
-    slope = np.abs(srgb(filmic(x * np.exp(h))) - srgb(filmic(x * np.exp(-h)))) / (2 * h)
+    white = exposure * brightest_channel(linear)  # the shoulder's, as both apply it
+    slope = np.abs(display_encode(x * np.exp(h), "filmic", white) - display_encode(x * np.exp(-h), "filmic", white)) / (2 * h)
     bound = 1 + 255 * slope * eps
     diff = np.abs(shot - ref)
     excess = diff[inside] - bound[inside]

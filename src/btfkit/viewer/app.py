@@ -109,7 +109,7 @@ class _ViewerWindow:
         # btfkit render meters its PNG) whenever what is drawn changes
         self.auto = p.exposure == "auto"
         self.exposure = 1.0 if self.auto else float(p.exposure)
-        self._metered = None
+        self._metered, self.shoulder = None, (0.0, 0.0)
         self.side_by_side = self.cube is not None
         self.material_index = 0
         self.frames, self.fps, self._fps_t, self._fps_n = 0, 0.0, time.perf_counter(), 0
@@ -147,18 +147,22 @@ class _ViewerWindow:
         camera = orbit_camera(r.mesh.radius, view_theta=self.view[0], view_phi=self.view[1],
                               size=r.size, fov_deg=30.0 * self.zoom)
         r.draw(camera, self._light_objects())
-        if self.auto:
-            scene = (tuple(self.view), self.zoom, tuple(map(tuple, self.lights)), self.tiling, self.material_index,
-                     self.side_by_side)
-            if scene != self._metered:
-                from .tonemap import auto_exposure
+        scene = (tuple(self.view), self.zoom, tuple(map(tuple, self.lights)), self.tiling, self.material_index,
+                 self.side_by_side, self.auto, self.exposure)
+        if scene != self._metered:  # meter what is drawn, as save_png meters its image
+            from .tonemap import auto_exposure, brightest, shoulder
 
-                self.exposure, self._metered = auto_exposure(r.image()), scene
+            image = r.image()
+            if self.auto:
+                self.exposure = auto_exposure(image)
+            self.shoulder = shoulder(self.exposure * brightest(image)) or (0.0, 0.0)
+            self._metered = scene[:-1] + (self.exposure,)
         self.wnd.use()
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         self.ctx.clear(0.0, 0.0, 0.0)
         self.display["exposure"].value = float(self.exposure)
         self.display["tonemap"].value = 1 if self.params.tonemap == "filmic" else 0
+        self.display["knee"].value, self.display["slope"].value = self.shoulder
         r.colour.use(location=0)
         self.display["image"].value = 0
         self.display["flip_y"].value = True

@@ -22,9 +22,10 @@ from .scene import Light, MeshRenderer, orbit_camera, turntable
 __all__ = ["save_image", "render_sequence", "encode_video"]
 
 
-def save_image(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none") -> float:
+def save_image(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none",
+               white: float | None = None) -> float:
     """``.png``: 8-bit sRGB (:func:`save_png`, with ``exposure`` a number or
-    "auto" and ``tonemap``); ``.exr``: linear half-float RGB of
+    "auto", ``tonemap`` and ``white``); ``.exr``: linear half-float RGB of
     exposure·image (scene-referred, for compositing: never tone mapped, and
     "auto" is 1).  Returns the exposure used."""
     path = Path(path)
@@ -33,7 +34,7 @@ def save_image(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "no
         from .tonemap import resolve_exposure
 
         exposure = resolve_exposure(exposure, linear_rgb)
-        save_png(path, linear_rgb, exposure, tonemap)
+        save_png(path, linear_rgb, exposure, tonemap, white)
         return exposure
     elif suffix == ".exr":
         exposure = 1.0 if exposure == "auto" else float(exposure)
@@ -52,10 +53,13 @@ def render_sequence(ctx, material, mesh, out_dir, *, kind: str, frames: int, vie
 
     ``kind`` "turntable": the mesh turns by 2π·i/frames about z under
     ``lights``; "light-sweep": the first light (distant, its elevation kept)
-    moves to azimuth φ₀ + 2π·i/frames.  ``exposure`` "auto" is taken from
-    the first frame and kept for all (no flicker); ``tonemap`` as
-    :func:`save_image`.
+    moves to azimuth φ₀ + 2π·i/frames.  One exposure and one tone curve
+    for all frames (no flicker): ``exposure`` "auto" meters all frames
+    together, and the filmic shoulder keeps the brightest channel of any
+    frame below code 255; ``tonemap`` as :func:`save_image`.
     """
+    from .tonemap import brightest, resolve_exposure
+
     if kind not in ("turntable", "light-sweep"):
         raise ConfigError(f"sequence kind {kind!r}: turntable or light-sweep")
     if frames < 1:
@@ -66,7 +70,7 @@ def render_sequence(ctx, material, mesh, out_dir, *, kind: str, frames: int, vie
     out.mkdir(parents=True, exist_ok=True)
     camera = orbit_camera(mesh.radius, view_theta=view_theta, view_phi=view_phi, size=size)
     lights = list(lights)
-    paths = []
+    paths, images = [], []
     with MeshRenderer(ctx, material, mesh, size) as r:
         r.set_uniforms(tiling=tiling, exposure=1.0, ambient=ambient)
         for i in range(frames):
@@ -79,9 +83,13 @@ def render_sequence(ctx, material, mesh, out_dir, *, kind: str, frames: int, vie
                 theta = float(np.arccos(np.clip(first[2] / np.linalg.norm(first), -1, 1)))
                 phi = float(np.arctan2(first[1], first[0])) + step
                 frame_lights = [Light.distant(theta, phi, lights[0].power)] + lights[1:]
-            path = out / f"frame_{i:04d}.{fmt}"
-            exposure = save_image(path, r.render(camera, frame_lights, model=model), exposure, tonemap)
-            paths.append(path)
+            images.append(r.render(camera, frame_lights, model=model))
+    if exposure == "auto" and fmt == "png":
+        exposure = resolve_exposure("auto", np.concatenate(images))
+    white = (1.0 if exposure == "auto" else float(exposure)) * max(brightest(im) for im in images)
+    for i, image in enumerate(images):
+        paths.append(out / f"frame_{i:04d}.{fmt}")
+        save_image(paths[-1], image, exposure, tonemap, white)
     return paths
 
 

@@ -25,7 +25,6 @@ from importlib import resources
 from pathlib import Path
 
 import cv2
-import colour
 import moderngl
 import numpy as np
 
@@ -442,18 +441,19 @@ def render_plane(params: LafortuneParams, pitch_m: float, *, view_theta: float, 
     return image * np.float32(exposure)
 
 
-def save_png(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none") -> None:
+def save_png(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none", white: float | None = None) -> None:
     """Write linear RGB (H, W, 3) as an 8-bit sRGB PNG, atomically.
 
     Values are scaled by ``exposure`` (a number, or "auto":
-    :func:`.tonemap.auto_exposure`), tone mapped (``tonemap`` "filmic":
-    :func:`.tonemap.filmic`; "none": as they are), encoded with the sRGB
-    transfer function (IEC 61966-2-1, via ``colour.cctf_encoding``),
-    clipped to [0, 1] and rounded to 8 bits; +inf saturates to white.  The
+    :func:`.tonemap.auto_exposure`), tone mapped and sRGB-encoded
+    (:func:`.tonemap.display_encode`: ``tonemap`` "filmic", its shoulder
+    keeping ``white`` — by default the image's brightest exposed channel —
+    below code 255; "none": linear, clipped to [0, 1]) and rounded to 8
+    bits; +inf saturates to white.  The
     file is written to a temporary name beside ``path``, fsynced and
     renamed, so an existing file is never left half-written.
     """
-    from .tonemap import apply_tonemap, resolve_exposure
+    from .tonemap import display_encode, resolve_exposure
 
     path = Path(path)
     rgb = np.asarray(linear_rgb, dtype=np.float64)
@@ -462,8 +462,7 @@ def save_png(path, linear_rgb, exposure: float | str = 1.0, tonemap: str = "none
     if np.isnan(rgb).any():
         idx = tuple(int(i) for i in np.argwhere(np.isnan(rgb))[0])
         raise DataError(f"{path}: image pixel {idx[:2]} channel {idx[2]} is NaN")
-    scaled = np.clip(apply_tonemap(rgb * resolve_exposure(exposure, rgb), tonemap), 0.0, 1.0)  # the sRGB curve is for [0, 1]
-    encoded = np.clip(colour.cctf_encoding(scaled, function="sRGB"), 0.0, 1.0)
+    encoded = np.clip(display_encode(rgb * resolve_exposure(exposure, rgb), tonemap, white), 0.0, 1.0)
     codes = np.rint(encoded * 255.0).astype(np.uint8)
     ok, png = cv2.imencode(".png", np.ascontiguousarray(codes[..., ::-1]))  # OpenCV wants BGR
     if not ok:

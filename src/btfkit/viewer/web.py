@@ -48,7 +48,7 @@ from ..errors import DataError
 from .material import _SAMPLERS, Material, load_material, material_maps
 from .mesh import SPHERE_FACES
 from .render import MAX_LIGHTS, shader_source
-from .tonemap import KEY, X_WHITE
+from .tonemap import D_WHITE, KEY, KNEE_MIN, SHOULDER_STOPS, X_D_WHITE, X_WHITE
 
 __all__ = ["ES_VERSION", "to_glsl_es", "web_shaders", "encode_array", "float16_size", "export_web"]
 
@@ -67,12 +67,15 @@ _DISPLAY_MAIN = """
 // value; web_display 0 keeps it linear (the auto exposure pass), 1 clips
 // and sRGB-encodes it, 2 applies the ACES filmic curve first.
 uniform int web_display;
+uniform float web_knee;   // the logarithmic shoulder (tonemap.shoulder; 0: none)
+uniform float web_slope;
 out vec4 web_colour;
 
 void main()
 {
     material_main();
-    web_colour = web_display > 0 ? vec4(display_transform(colour.rgb, web_display - 1), 1.0) : vec4(colour.rgb, 1.0);
+    web_colour = web_display > 0 ? vec4(display_transform(colour.rgb, web_display - 1, web_knee, web_slope), 1.0)
+                                 : vec4(colour.rgb, 1.0);
 }
 """
 
@@ -200,6 +203,8 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
     html = (_PAGE.replace("@TITLE@", _html_escape(material.name)).replace("@DATA@", data_tag)
             .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment)
             .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE)))
+            .replace("@D_WHITE@", repr(float(D_WHITE))).replace("@KNEE_MIN@", repr(float(KNEE_MIN)))
+            .replace("@X_D_WHITE@", repr(float(X_D_WHITE))).replace("@SHOULDER_STOPS@", repr(float(SHOULDER_STOPS)))
             .replace("@SPHERE_FACES@", json.dumps(SPHERE_FACES)))
     files = {"index.html": html.encode("utf-8")}
     if not single_file:
@@ -257,7 +262,9 @@ _PAGE = r"""<!DOCTYPE html>
 "use strict";
 (function () {
 const M = window.BTFKIT_MATERIAL;
-const KEY = @KEY@, X_WHITE = @X_WHITE@;  // btfkit.viewer.tonemap's auto exposure
+// btfkit.viewer.tonemap's constants
+const KEY = @KEY@, X_WHITE = @X_WHITE@, D_WHITE = @D_WHITE@, KNEE_MIN = @KNEE_MIN@, X_D_WHITE = @X_D_WHITE@,
+  SHOULDER_STOPS = @SHOULDER_STOPS@;
 const canvas = document.getElementById("view");
 const statusLine = document.getElementById("status");
 const deg = Math.PI / 180;
@@ -442,7 +449,7 @@ function camera(radius, W, H) {
   return {matrix: out, eye: eye};
 }
 
-function draw(display, exposure) {
+function draw(display, exposure, bend) {
   const mesh = buildMesh();
   const W = canvas.width, H = canvas.height;
   const cam = camera(mesh.radius, W, H);
@@ -465,6 +472,8 @@ function draw(display, exposure) {
   gl.uniform1f(uniforms.tiling, state.tiling);
   gl.uniform1f(uniforms.exposure, exposure);
   gl.uniform1i(uniforms.web_display, display);
+  gl.uniform1f(uniforms.web_knee, bend[0]);
+  gl.uniform1f(uniforms.web_slope, bend[1]);
   gl.viewport(0, 0, W, H);
   gl.enable(gl.DEPTH_TEST);
   gl.enable(gl.CULL_FACE);
@@ -477,9 +486,19 @@ function draw(display, exposure) {
   gl.bindVertexArray(null);
 }
 
-// tonemap.auto_exposure: the lit pixels' log-average luminance to the key 0.18,
-// lowered so that their brightest channel stays at or below X_WHITE, from a linear float32 frame
-function autoExposure() {
+// tonemap.shoulder: [knee, slope per unit ln x] of the logarithmic shoulder for the brightest
+// exposed value, [0, 0] when the filmic curve holds it
+const filmicCurve = (x) => { x = Math.max(x, 0); return Math.min(1, (x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14)); };
+const srgb = (y) => { y = Math.min(1, Math.max(0, y)); return y <= 0.0031308 ? 12.92 * y : 1.055 * Math.pow(y, 1 / 2.4) - 0.055; };
+function shoulder(white) {
+  if (!(isFinite(white) && white > X_D_WHITE)) return [0, 0];
+  const k = X_D_WHITE * Math.pow(KNEE_MIN / X_D_WHITE, Math.min(1, Math.log2(white / X_D_WHITE) / SHOULDER_STOPS));
+  return [k, (D_WHITE - srgb(filmicCurve(k))) / Math.log(white / k)];
+}
+
+// tonemap.auto_exposure and tonemap.brightest from a linear float32 frame: [the exposure that
+// maps the lit pixels' log-average luminance to the key, their brightest channel]
+function meter() {
   const W = canvas.width, H = canvas.height;
   const fbo = gl.createFramebuffer(), colour = gl.createTexture(), depth = gl.createRenderbuffer();
   gl.activeTexture(gl.TEXTURE0 + spareUnit);  // not a unit the material's samplers use
@@ -491,7 +510,7 @@ function autoExposure() {
   gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, colour, 0);
   gl.framebufferRenderbuffer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, gl.RENDERBUFFER, depth);
   const pixels = new Float32Array(4 * W * H);
-  draw(0, 1.0);
+  draw(0, 1.0, [0, 0]);
   gl.readPixels(0, 0, W, H, gl.RGBA, gl.FLOAT, pixels);
   gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   gl.deleteFramebuffer(fbo); gl.deleteTexture(colour); gl.deleteRenderbuffer(depth);
@@ -501,12 +520,14 @@ function autoExposure() {
     const y = 0.2126 * r + 0.7152 * g + 0.0722 * b;
     if (y > 0 && isFinite(y)) { sum += Math.log(y); n += 1; brightest = Math.max(brightest, r, g, b); }
   }
-  return n ? Math.min(KEY / Math.exp(sum / n), X_WHITE / brightest) : 1.0;
+  return [n ? KEY / Math.exp(sum / n) : 1.0, brightest];
 }
 
 function render() {
-  if (state.auto) state.exposure = autoExposure();
-  draw(state.tonemap === "filmic" ? 2 : 1, state.exposure);
+  const [exposure, brightest] = meter();
+  if (state.auto) state.exposure = exposure;
+  state.shoulder = shoulder(state.exposure * brightest);
+  draw(state.tonemap === "filmic" ? 2 : 1, state.exposure, state.shoulder);
   gl.finish();
   syncPanel();
   statusLine.textContent = M.name + ": " + M.describe + " · view " + state.view.map((a) => a.toFixed(0)).join(",") +
@@ -574,7 +595,7 @@ async function start() {
   if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) fail("link: " + gl.getProgramInfoLog(prog));
   gl.useProgram(prog);
   for (const name of ["world_to_clip", "model", "eye", "light_position", "light_power", "n_lights", "ambient",
-                      "tile_size_m", "tiling", "exposure", "web_display"]) uniforms[name] = gl.getUniformLocation(prog, name);
+                      "tile_size_m", "tiling", "exposure", "web_display", "web_knee", "web_slope"]) uniforms[name] = gl.getUniformLocation(prog, name);
   const info = {};
   for (const m of M.maps) info[m.name] = m;
   let unit = 0;

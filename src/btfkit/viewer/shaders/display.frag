@@ -6,11 +6,13 @@
 uniform sampler2D image;
 uniform float exposure;
 uniform int tonemap;  // 1: filmic, 0: none
+uniform float knee;   // the logarithmic shoulder (tonemap.shoulder; 0: none)
+uniform float slope;
 uniform bool flip_y;
 in vec2 uv;
 out vec4 colour;
 void main()
 {
     vec2 at = flip_y ? vec2(uv.x, 1.0 - uv.y) : uv;
-    colour = vec4(display_transform(texture(image, at).rgb * exposure, tonemap), 1.0);
+    colour = vec4(display_transform(texture(image, at).rgb * exposure, tonemap, knee, slope), 1.0);
 }

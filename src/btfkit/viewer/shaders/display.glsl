@@ -1,7 +1,8 @@
-// The display transform of btfkit.viewer.tonemap and render.save_png, for
-// the window (display.frag) and the web page: exposure-scaled linear RGB,
-// optionally the ACES filmic curve (Narkowicz's fit), then clipped and
-// sRGB-encoded (IEC 61966-2-1).
+// The display transform of btfkit.viewer.tonemap.display_encode, for the
+// window (display.frag) and the web page: exposure-scaled linear RGB, the
+// ACES filmic curve (Narkowicz's fit) or none, sRGB-encoded (IEC
+// 61966-2-1); with `knee` > 0 the logarithmic shoulder above it,
+// D = D(knee) + slope * ln(x / knee) (tonemap.shoulder).
 
 vec3 display_filmic(vec3 x)
 {
@@ -15,8 +16,16 @@ vec3 display_srgb(vec3 x)
     return mix(12.92 * x, 1.055 * pow(x, vec3(1.0 / 2.4)) - 0.055, vec3(greaterThan(x, vec3(0.0031308))));
 }
 
-// tonemap 1: filmic, 0: none (linear, clipped)
-vec3 display_transform(vec3 scaled, int tonemap)
+// tonemap 1: filmic (knee, slope: tonemap.shoulder; knee 0: none), 0: none (linear, clipped)
+vec3 display_transform(vec3 scaled, int tonemap, float knee, float slope)
 {
-    return display_srgb(tonemap == 1 ? display_filmic(scaled) : scaled);
+    if (tonemap != 1) {
+        return display_srgb(scaled);
+    }
+    vec3 d = display_srgb(display_filmic(scaled));
+    if (knee > 0.0) {
+        vec3 bent = display_srgb(display_filmic(vec3(knee))) + slope * log(max(scaled, vec3(knee)) / knee);
+        d = mix(d, clamp(bent, 0.0, 1.0), vec3(greaterThan(scaled, vec3(knee))));
+    }
+    return d;
 }
