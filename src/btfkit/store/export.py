@@ -203,6 +203,15 @@ def _direction_header(v: int, l: int, view_deg, light_deg, vvec, lvec) -> dict:
     }
 
 
+def _write_direction(path: Path, header: dict, img: np.ndarray, mask: np.ndarray, names: list, dtype) -> None:
+    """One direction pair's image: its colour channels as ``dtype`` and the mask as UINT, atomically."""
+    channels = {n: np.ascontiguousarray(img[..., k], dtype=dtype) for k, n in enumerate(names)}
+    channels["mask"] = np.ascontiguousarray(mask, dtype=np.uint32)
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, channels) as f:
+            f.write(str(tmp))
+
+
 def export_exr(
     cube,
     out_dir,
@@ -272,12 +281,8 @@ def export_exr(
                         "export with precision 'float'"
                     )
                 header = {**common, **_direction_header(v, l, view_deg, light_deg, vvec, lvec)}
-                channels = {n: np.ascontiguousarray(img[..., k], dtype=dtype) for k, n in enumerate(names)}
-                channels["mask"] = np.ascontiguousarray(masks[i, j], dtype=np.uint32)
                 path = out_dir / direction_file_name(l * V + v, light_deg[l], view_deg[v])
-                with atomic_path(path) as tmp:
-                    with OpenEXR.File(header, channels) as f:
-                        f.write(str(tmp))
+                _write_direction(path, header, img, masks[i, j], names, dtype)
                 written.append(path)
                 if progress:
                     progress(len(written), total)
