@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     frames = a.frames or (3 if a.smoke else 20)
     ctx = create_context()
     mat = material(rows=16 if a.smoke else 64, cols=16 if a.smoke else 64)
-    mesh = sphere_mesh(mat.tile_size_m[0] / (2 * np.pi), 32 if a.smoke else 64, 16 if a.smoke else 32)
+    mesh = sphere_mesh(mat.tile_size_m[0] / (2 * np.pi), 32 if a.smoke else 64)
     print(f"viewer FPS on {ctx.info['GL_RENDERER']} ({frames} frames each; baseline: plain textured shader)")
     print(f"{'size':>11} {'lights':>6} {'material fps':>13} {'plain fps':>10} {'ratio':>7}")
     print("-" * 51)

@@ -48,7 +48,8 @@ def test_blend_map_marks_boundaries_only():
 
 def test_blend_map_at_its_tolerance():
     """Exponents differing by Δ = 2·δ·n̄ give Δg = 8 ln 2·δ: blended just
-    past ½Δg² = tolerance, not just below it."""
+    past ½Δg² = tolerance, not just below it; a lobe that is a small share
+    of the value (a bright diffuse term) needs a larger difference."""
     n0 = 100.0
     delta = np.sqrt(2 * BLEND_TOLERANCE) / (8 * np.log(2))
     for factor, blended in ((0.99, False), (1.01, True)):
@@ -56,8 +57,10 @@ def test_blend_map_at_its_tolerance():
         lobes = np.zeros((1, 2, 2, 4))
         lobes[0, ..., :3] = (-1.0, -1.0, 1.0)
         lobes[0, :, 0, 3], lobes[0, :, 1, 3] = n0 * (1 - d), n0 * (1 + d)
-        rho = np.ones((2, 2, 3))
-        assert lobe_blend_map(rho, lobes).astype(bool).all() == blended
+        rho = np.ones((2, 2, 3))  # no diffuse term: the lobe is the whole value
+        assert lobe_blend_map(0 * rho, rho, lobes).astype(bool).all() == blended
+        # ρ_d = 9 ρ_s: the lobe is at most a tenth of the value
+        assert not lobe_blend_map(9 * rho, rho, lobes).any()
 
 
 @pytest.mark.parametrize("left,right", [(MATTE, GLOSSY), (GLOSSY, BARE)], ids=["matte-glossy", "glossy-bare"])

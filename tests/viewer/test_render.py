@@ -228,7 +228,7 @@ _NUMBER = re.compile(r"(?<![\w.])(\d+\.\d*|\.\d+|\d+)([eE][+-]?\d+)?(?![\w.])")
 
 def test_shader_files_hold_no_model_constants():
     files = sorted(p for p in SHADERS.iterdir() if p.suffix in {".glsl", ".vert", ".frag"})
-    expected = {"lafortune.glsl", "plane.vert", "plane.frag", "texels.vert", "texels.frag"}
+    expected = {"lafortune.glsl", "material.glsl", "mesh.vert", "mesh.frag", "texels.vert", "texels.frag"}
     assert {p.name for p in files} >= expected
     forbidden = {EXPONENT_MIN, EXPONENT_MAX, BASE_MIN, float(MAX_LOBES)}
     for p in files:
@@ -240,7 +240,7 @@ def test_shader_files_hold_no_model_constants():
     model = (SHADERS / "lafortune.glsl").read_text()
     for name in ("LAF_EXPONENT_MIN", "LAF_EXPONENT_MAX", "LAF_BASE_MIN", "LAF_MAX_LOBES"):
         assert name in model
-    for name in ("texels.frag", "plane.frag", "texels.vert", "plane.vert"):
+    for name in ("texels.frag", "mesh.frag", "texels.vert", "mesh.vert"):
         lines = render.shader_source(name).split("\n")
         assert lines[0].startswith("#version")
         assert "\n".join(lines[1:5]) == constants.glsl_defines()

@@ -205,3 +205,28 @@ def test_fit_with_residual_carries_its_direction_tables(fitted, tmp_path):
     g.attrs["source"] = str(tmp_path / "no-such-cube.zarr")  # the fit alone: its cube out of reach
     mat = load_material(moved)
     assert mat.residual is not None
+
+
+def test_direction_cells_give_the_walks_triangle():
+    """Where the cell table says a cell lies inside triangle t, every
+    direction in that cell is interpolated over t's vertices, as the walk
+    finds; most of the hemisphere is such cells, so the shaders rarely walk."""
+    from btfkit.viewer.residual import CELL_TABLE_SIZE, direction_cells
+
+    lookup = build_lookup(bonn81().vectors)
+    cells = direction_cells(lookup)
+    assert cells.shape == (CELL_TABLE_SIZE, CELL_TABLE_SIZE) and cells.dtype == np.float32
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(20000, 3))
+    w[:, 2] = np.abs(w[:, 2])
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    q = equal_area(w)
+    cell = np.clip(np.floor((q / np.sqrt(2) + 1) * CELL_TABLE_SIZE / 2).astype(int), 0, CELL_TABLE_SIZE - 1)
+    entry = cells[cell[:, 1], cell[:, 0]]
+    inside = entry >= 0
+    assert inside.mean() > 0.75
+    index, _ = interpolation_weights(lookup, w)
+    np.testing.assert_array_equal(np.sort(lookup.triangles[entry[inside].astype(int)], 1), np.sort(index[inside], 1))
+    # elsewhere: a start for the walk, a valid triangle
+    start = -1 - entry[~inside]
+    assert np.all((start >= 0) & (start < len(lookup.triangles)) & (start == np.round(start)))

@@ -95,8 +95,9 @@ def test_exported_shader_is_the_desktop_shader_translated(groups, clusters, guid
     from btfkit.viewer.web import ES_VERSION, _DISPLAY, _PRECISION, web_shaders
 
     vertex, fragment = web_shaders({"groups": np.asarray(groups), "clusters": np.asarray(clusters),
-                                    "guided": np.asarray(guided)})
-    options = dict(groups=groups, clustered=clusters > 1, guided=guided)
+                                    "guided": np.asarray(guided), "n_lobes": np.asarray(2),
+                                    "lobe_blend": np.ones((2, 2), np.float16)})
+    options = dict(groups=groups, clustered=clusters > 1, guided=guided, lobes=2, blend=True)
     desktop_v, desktop_f = shader_source("mesh.vert", **options), shader_source("mesh.frag", **options)
     head = f"{ES_VERSION}\n{_PRECISION}"
     assert vertex == head + desktop_v.partition("\n")[2]

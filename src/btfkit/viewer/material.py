@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import DataError
 from ..geometry import mean_directions
 from ..reflectance import LafortuneParams
-from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup
+from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup, direction_cells
 
 #: the fit models the viewer draws (``attrs.model`` of a fit)
 MODELS = ("lafortune", "hybrid", "factorized", "local", "guided")
@@ -206,7 +206,8 @@ def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "
     layer c·G + g = s[c, 4g..4g+3]; ``residual_basis`` (clusters·G, V, L, 4)
     float32 with layer q·G + g = H_{q, 4g..4g+3} of cluster q;
     ``residual_cluster`` (rows, cols) int32 (all 0 with one cluster); the
-    two direction tables; ``groups`` G and ``clusters``; for a guided basis
+    two direction tables and their cell tables (``*_cells``,
+    :func:`.residual.direction_cells`); ``groups`` G and ``clusters``; for a guided basis
     ``guided`` and ``table_directions`` (2, max(L, V), 4) float32, row 0
     the light directions, row 1 the view directions, by index.  ``name``
     (the material) prefixes the errors."""
@@ -255,8 +256,8 @@ def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "
     maps = {"residual_maps": np.ascontiguousarray(layers), "residual_basis": np.ascontiguousarray(basis),
             "residual_cluster": np.ascontiguousarray(cluster),
             "light_triangles": residual.lights.table(), "view_triangles": residual.views.table(),
-            "light_lookup": residual.lights.grid.astype(np.float32),
-            "view_lookup": residual.views.grid.astype(np.float32), "groups": np.asarray(g),
+            "light_cells": direction_cells(residual.lights), "view_cells": direction_cells(residual.views),
+            "groups": np.asarray(g),
             "clusters": np.asarray(n_cl), "guided": np.asarray(bool(residual.guided))}
     if residual.guided:
         ld, vd = residual.table_directions()
@@ -293,8 +294,8 @@ def _texture(ctx, name, a):
 _SAMPLERS = {  # uniform → (map name, filtered with the material)
     "rho_d_map": ("rho_d", True), "rho_s_map": ("rho_s", True), "lobe_maps": ("lobes", True),
     "residual_maps": ("residual_maps", True), "residual_basis": ("residual_basis", False),
-    "light_lookup": ("light_lookup", False), "light_triangles": ("light_triangles", False),
-    "view_lookup": ("view_lookup", False), "view_triangles": ("view_triangles", False),
+    "light_cells": ("light_cells", False), "light_triangles": ("light_triangles", False),
+    "view_cells": ("view_cells", False), "view_triangles": ("view_triangles", False),
     "lobe_blend": ("lobe_blend", False),  # read by texelFetch at the footprint's first tap
     "residual_cluster": ("residual_cluster", False),  # integer ids: always nearest, read by texelFetch
     "table_directions": ("table_directions", False),  # guided only

@@ -53,7 +53,8 @@ _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 MAX_LIGHTS = 8
 
 
-def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bool = False) -> str:
+def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bool = False,
+                   lobes: int | None = None, blend: bool = True) -> str:
     """``#define`` lines of the viewer's own limits (after the model's).
 
     ``groups`` RGBA groups of basis functions (⌈K/4⌉) and ``clustered``
@@ -62,17 +63,28 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
     :func:`material_program` compiles just what its material needs, since
     llvmpipe's compile time grows with the unrolled basis loops.
     ``guided`` compiles in the lobe-guided interpolation of a ``guided``
-    fit (the lobes at the 9 table pairs, ``VIEWER_GUIDED``).
+    fit (the lobes at the 9 table pairs, ``VIEWER_GUIDED``).  ``lobes``
+    (default MAX_LOBES) is the material's lobe count and ``blend`` whether
+    its lobe_blend map marks any footprint (``VIEWER_BLEND``): llvmpipe
+    executes both sides of a branch, so code a material cannot reach is
+    left out of its program rather than branched around.
     """
     g = MAX_RESIDUAL_RANK // 4 if groups is None else int(groups)
     if not 0 <= g <= MAX_RESIDUAL_RANK // 4:
         raise DataError(f"basis groups {g}: outside 0..{MAX_RESIDUAL_RANK // 4}")
+    k = MAX_LOBES if lobes is None else int(lobes)
+    if not 0 <= k <= MAX_LOBES:
+        raise DataError(f"lobes {k}: outside 0..{MAX_LOBES}")
     return "\n".join([
         f"#define VIEWER_MAX_LIGHTS {MAX_LIGHTS}",
         f"#define VIEWER_MAX_RESIDUAL_GROUPS {g}",
+        f"#define VIEWER_RESIDUAL_LAYERS {3 * g}",  # R, G and B coefficients per group
         f"#define VIEWER_MAX_RESIDUAL_LAYERS {max(3 * g, 1)}",  # a GLSL array needs an element
         f"#define VIEWER_CLUSTERED {int(bool(clustered))}",
         f"#define VIEWER_GUIDED {int(bool(guided))}",
+        f"#define VIEWER_LOBES {k}",
+        f"#define VIEWER_LOBE_ARRAY {max(k, 1)}",  # a GLSL array needs an element
+        f"#define VIEWER_BLEND {int(bool(blend) and k > 0)}",
         f"#define VIEWER_WALK_STEPS {WALK_STEPS}",
         f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
         f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
@@ -81,13 +93,14 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
     ])
 
 
-def shader_source(name: str, *, groups: int | None = None, clustered: bool = True, guided: bool = False) -> str:
+def shader_source(name: str, *, groups: int | None = None, clustered: bool = True, guided: bool = False,
+                  lobes: int | None = None, blend: bool = True) -> str:
     """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
     replaced (recursively, each file once) by that file from ``shaders/``,
     and the model's ``#define`` lines, then the viewer's
     (:func:`viewer_defines` of ``groups``, ``clustered``, ``guided``),
     inserted right after the ``#version`` line (GLSL requires ``#version``
-    first)."""
+    first); ``lobes`` and ``blend`` as :func:`viewer_defines`."""
     folder = resources.files(__package__) / "shaders"
     seen: set[str] = set()
 
@@ -102,12 +115,19 @@ def shader_source(name: str, *, groups: int | None = None, clustered: bool = Tru
     first, _, rest = text.partition("\n")
     if not first.startswith("#version"):
         raise DataError(f"shader {name}: first line must be #version, got {first!r}")
-    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered, guided)}\n{rest}"
+    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered, guided, lobes, blend)}\n{rest}"
 
 
-def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None, *, groups: int | None = None,
-             clustered: bool = True, guided: bool = False) -> moderngl.Program:
-    options = dict(groups=groups, clustered=clustered, guided=guided)
+def program_options(maps: dict) -> dict:
+    """The :func:`shader_source` options of the material of ``maps``: its
+    basis groups, clusters, guidance, lobe count and whether any footprint
+    blends lobe values."""
+    return dict(groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1,
+                guided=bool(maps.get("guided", False)), lobes=int(maps["n_lobes"]),
+                blend=bool(np.any(maps["lobe_blend"])) if "lobe_blend" in maps else True)
+
+
+def _program(ctx: moderngl.Context, stem: str, vertex: str | None = None, **options) -> moderngl.Program:
     return ctx.program(
         vertex_shader=shader_source(f"{vertex or stem}.vert", **options),
         fragment_shader=shader_source(f"{stem}.frag", **options),
@@ -118,9 +138,10 @@ def material_program(ctx: moderngl.Context, stem: str, maps: dict, vertex: str |
     """Program ``stem`` compiled for the material of ``maps``
     (:func:`btfkit.viewer.material.material_maps`): as many basis groups as
     it has, the cluster code only when it is clustered, the lobe-guided
-    interpolation only for a guided material."""
-    return _program(ctx, stem, vertex, groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1,
-                    guided=bool(maps.get("guided", False)))
+    interpolation only for a guided material, its own number of lobes and
+    the value blending of lobes only where its lobe_blend map marks a
+    footprint (:func:`program_options`)."""
+    return _program(ctx, stem, vertex, **program_options(maps))
 
 
 @contextlib.contextmanager
@@ -191,7 +212,7 @@ def parameter_maps(params: LafortuneParams) -> dict[str, np.ndarray]:
         lobes[:k, ..., :3] = np.moveaxis(lobe_c, 2, 0)
         lobes[:k, ..., 3] = np.moveaxis(lobe_n, 2, 0)
     maps["lobes"] = lobes
-    maps["lobe_blend"] = lobe_blend_map(maps["rho_s"][..., :3], lobes[:k])
+    maps["lobe_blend"] = lobe_blend_map(maps["rho_d"][..., :3], maps["rho_s"][..., :3], lobes[:k])
     _check_float16("rho_d", maps["rho_d"][..., :3], np.broadcast_to(params.rho_d, (rows, cols, 3)))
     _check_float16("rho_s", maps["rho_s"][..., :3], np.broadcast_to(params.rho_s, (rows, cols, 3)))
     _check_float16("lobe_c", np.moveaxis(lobes[:k, ..., :3], 0, 2), lobe_c)
@@ -205,7 +226,7 @@ def parameter_maps(params: LafortuneParams) -> dict[str, np.ndarray]:
 BLEND_TOLERANCE = 2.0**-8
 
 
-def lobe_blend_map(rho_s, lobes) -> np.ndarray:
+def lobe_blend_map(rho_d, rho_s, lobes) -> np.ndarray:
     """(rows, cols) float16, 1 where a bilinear footprint whose first tap is
     texel (r, c) — taps (r, c), (r, c+1), (r+1, c), (r+1, c+1), wrapping —
     must blend the taps' lobe *values* instead of interpolating their
@@ -220,11 +241,15 @@ def lobe_blend_map(rho_s, lobes) -> np.ndarray:
     |ln b_a − ln b̄| ≤ ‖C_a − C̄‖ / ‖C̄‖, so
     Δg ≤ 8 ln 2 · max_a |n_a − n̄| / n̄ + n̄ · max_a ‖C_a − C̄‖ / ‖C̄‖;
     interpolating ρ_s with the lobe adds the covariance term
-    max_a |ρ_s,a − ρ̄_s| / ρ̄_s · Δg.  A block is blended when either exceeds
-    :data:`BLEND_TOLERANCE` (any lobe), or when C̄ = 0 while a tap's C is
-    not (a lobe on one side only).  Exponents are clamped as the shader
-    clamps them.  ``rho_s`` (rows, cols, 3) and ``lobes`` (K, rows, cols, 4)
-    as :func:`parameter_maps` lays them out (C_x, C_y, C_z, n).
+    max_a |ρ_s,a − ρ̄_s| / ρ̄_s · Δg.  Relative to the whole value the error
+    is that times the lobe's share of it, at most σ = ρ̄_s P / (ρ̄_d + ρ̄_s P)
+    with P = max(1, max_k |C̄_k|)^n̄ the lobe's largest value (|ω_r ⊙ ω_i|
+    sums to ≤ 1), the largest over the channels.  A block is blended when
+    either term times σ exceeds :data:`BLEND_TOLERANCE` (any lobe), or when
+    C̄ = 0 while a tap's C is not (a lobe on one side only).  Exponents are
+    clamped as the shader clamps them.  ``rho_d``, ``rho_s`` (rows, cols, 3)
+    and ``lobes`` (K, rows, cols, 4) as :func:`parameter_maps` lays them out
+    (C_x, C_y, C_z, n).
     """
     lobes = np.asarray(lobes, dtype=np.float64)
     rho = np.asarray(rho_s, dtype=np.float64)
@@ -236,6 +261,7 @@ def lobe_blend_map(rho_s, lobes) -> np.ndarray:
     taps = np.stack([np.roll(lobes, (-dr, -dc), axis=(1, 2)) for dr, dc in shifts])
     rho_taps = np.stack([np.roll(rho, (-dr, -dc), axis=(0, 1)) for dr, dc in shifts])
     rho_mean = rho_taps.mean(axis=0)
+    diffuse = np.stack([np.roll(np.asarray(rho_d, np.float64), (-dr, -dc), axis=(0, 1)) for dr, dc in shifts]).mean(0)
     with np.errstate(divide="ignore", invalid="ignore"):
         rho_spread = np.where(rho_mean > 0, np.abs(rho_taps - rho_mean).max(axis=0) / rho_mean, 0.0).max(axis=-1)
     c, n = taps[..., :3], np.clip(taps[..., 3], constants.EXPONENT_MIN, constants.EXPONENT_MAX)
@@ -245,7 +271,13 @@ def lobe_blend_map(rho_s, lobes) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         dg = 8 * np.log(2) * np.abs(n - n_mean).max(axis=0) / n_mean + n_mean * c_spread / c_norm
     dg = np.where(c_norm > 0, dg, np.where(c_spread > 0, np.inf, 0.0))  # C̄ = 0: equal (no lobe) or one-sided
-    blend = ((0.5 * dg**2 > BLEND_TOLERANCE) | (rho_spread * dg > BLEND_TOLERANCE)).any(axis=0)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        peak = np.maximum(1.0, np.abs(c_mean).max(axis=-1)) ** n_mean  # (K, rows, cols)
+        lobe = rho_mean[None] * peak[..., None]
+        share = np.nan_to_num(lobe / (diffuse[None] + lobe), nan=1.0).max(axis=-1)  # ∞/∞: the lobe is all
+    share = np.where(rho_mean.max(-1)[None] > 0, share, 0.0)
+    error = np.maximum(0.5 * dg**2, rho_spread * dg)
+    blend = (np.nan_to_num(error * share, nan=np.inf) > BLEND_TOLERANCE).any(axis=0)
     return blend.astype(np.float16)
 
 
@@ -315,8 +347,10 @@ def evaluate_texels_gl(params: LafortuneParams, wi, wr, cos_included: bool = Tru
             objects.append(tex)
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             tex.use(location=unit)
-            prog[name].value = unit
-        prog["at_uv"].value = uv is not None
+            if name in prog:  # a material without lobes or basis does not look at ω_r
+                prog[name].value = unit
+        if "at_uv" in prog:
+            prog["at_uv"].value = uv is not None
         out = _draw(ctx, objects, prog, size, [], moderngl.TRIANGLE_STRIP, vertices=4)
     return out  # framebuffer row y is texel row y: no flip
 

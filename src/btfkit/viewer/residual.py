@@ -31,6 +31,8 @@ from ..reflectance.basis import MAX_RANK
 
 __all__ = [
     "LOOKUP_SIZE",
+    "CELL_TABLE_SIZE",
+    "direction_cells",
     "WALK_STEPS",
     "WALK_TOLERANCE",
     "MAX_RESIDUAL_RANK",
@@ -51,6 +53,50 @@ __all__ = [
 #: 9·⌈K/4⌉ float32 fetches (3 light × 3 view vertices per group of four),
 #: 72 at K = 32.
 MAX_RESIDUAL_RANK = MAX_RANK
+
+
+#: cells a side of the viewer's direction cell table (see :func:`direction_cells`)
+CELL_TABLE_SIZE = 256
+
+
+def direction_cells(lookup: DirectionLookup, size: int = CELL_TABLE_SIZE) -> np.ndarray:
+    """(size, size) float32 over the lookup's square [−√2, √2]² of the
+    equal-area plane (row = q_y): t where the cell lies inside triangle t
+    (its four corners have barycentric coordinates ≥ 0 in t: triangles are
+    convex), else −1 − s with s a triangle holding the cell's first corner
+    (one step or two from the one holding the direction), or the lookup
+    grid's starting triangle where no triangle holds it (``LOOKUP_SIZE``
+    divides ``size``).
+
+    The shaders' interpolation weights read one cell: inside a triangle
+    they take it at once (no walk, 4 texel fetches instead of ~7 — the walk
+    was most of the basis term's cost); elsewhere they walk, as
+    :func:`interpolation_weights` does, from a nearby start.  Inside a
+    triangle the walk ends there as well, so the weights are the CPU
+    reference's (on an edge the two triangles' weights agree).
+    """
+    if size % LOOKUP_SIZE:
+        raise DataError(f"cell table size {size}: must be a multiple of {LOOKUP_SIZE}")
+    sqrt2 = np.sqrt(2.0)
+    step = 2 * sqrt2 / size
+    corners = np.linspace(-sqrt2, sqrt2, size + 1)
+    # vertices in q: b = T(q − r) is (1, 0), (0, 1) at the first two and 0 at r
+    inv = np.linalg.inv(lookup.transform)
+    verts = np.stack([lookup.origin + inv[:, :, 0], lookup.origin + inv[:, :, 1], lookup.origin], axis=1)
+    pure = np.full((size, size), -1, np.int64)
+    owner = np.full((size + 1, size + 1), -1, np.int64)  # a triangle holding each corner
+    for t in range(len(verts)):
+        lo = np.clip(np.floor((verts[t].min(0) + sqrt2) / step).astype(int), 0, size)
+        hi = np.clip(np.ceil((verts[t].max(0) + sqrt2) / step).astype(int), 0, size)
+        cx, cy = np.meshgrid(corners[lo[0]:hi[0] + 1], corners[lo[1]:hi[1] + 1])
+        b01 = np.einsum("ij,...j->...i", lookup.transform[t], np.stack([cx, cy], -1) - lookup.origin[t])
+        inside = (b01.min(-1) >= 0) & (1 - b01.sum(-1) >= 0)
+        whole = inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
+        pure[lo[1]:hi[1], lo[0]:hi[0]][whole] = t
+        owner[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1][inside] = t
+    coarse = np.arange(size) * LOOKUP_SIZE // size
+    start = np.where(owner[:-1, :-1] >= 0, owner[:-1, :-1], lookup.grid[coarse[:, None], coarse[None, :]])
+    return np.where(pure >= 0, pure, -1 - start).astype(np.float32)
 
 
 def residual_value(s, h, lights: DirectionLookup, views: DirectionLookup, wi, wr, cluster=None) -> np.ndarray:

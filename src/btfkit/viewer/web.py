@@ -47,7 +47,7 @@ import numpy as np
 from ..errors import DataError
 from .material import _SAMPLERS, Material, load_material, material_maps
 from .mesh import SPHERE_FACES
-from .render import MAX_LIGHTS, shader_source
+from .render import MAX_LIGHTS, program_options, shader_source
 from .tonemap import D_WHITE, KEY, KNEE_MIN, SHOULDER_STOPS, X_D_WHITE, X_WHITE
 
 __all__ = ["ES_VERSION", "to_glsl_es", "web_shaders", "encode_array", "float16_size", "export_web"]
@@ -113,8 +113,7 @@ def to_glsl_es(source: str, stage: str) -> str:
 def web_shaders(maps: dict) -> tuple[str, str]:
     """(vertex, fragment) GLSL ES 3.00 of the desktop mesh program compiled
     for ``maps`` (as :func:`.render.material_program` would)."""
-    options = dict(groups=int(maps["groups"]), clustered=int(maps.get("clusters", 1)) > 1,
-                   guided=bool(maps.get("guided", False)))
+    options = program_options(maps)
     return (to_glsl_es(shader_source("mesh.vert", **options), "vertex"),
             to_glsl_es(shader_source("mesh.frag", **options), "fragment"))
 

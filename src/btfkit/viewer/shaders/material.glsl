@@ -39,6 +39,7 @@
 // CPU) marks the footprints whose first tap needs the taps' lobe *values*
 // blended; there the shader evaluates each tap's lobes and weighs them
 // (taps = 4), elsewhere it interpolates the parameters (taps = 1).
+// VIEWER_BLEND (0 when the map marks nothing) leaves that code out.
 
 uniform sampler2D rho_d_map;
 uniform sampler2D rho_s_map;
@@ -51,19 +52,22 @@ uniform sampler2D table_directions;    // texel (d, 0): light direction d; (d, 1
 #if VIEWER_CLUSTERED
 uniform isampler2D residual_cluster;   // cluster per texel (r), nearest
 #endif
-uniform int n_lobes;
+// the material's lobe count, a compile-time constant of its program (so
+// that a material without lobes carries no lobe code: llvmpipe runs both
+// sides of a branch)
+const int n_lobes = VIEWER_LOBES;
 uniform bool cos_included;
 uniform bool material_linear;  // the material's samplers filter linearly
 uniform bool material_repeat;  // ... and repeat (else clamp to the edge)
 
 struct Texel {
     vec3 rho_d;
-    // the lobes: tap a's weight * rho_s and its lobes (C_x, C_y, C_z, n) at
-    // a * LAF_MAX_LOBES + j, for the first `taps` taps (1: filtered
-    // parameters; 4: the footprint's own, values blended)
+    // the lobes: rho_s and (C_x, C_y, C_z, n) per lobe, filtered (taps = 1),
+    // or the first tap's own, rho_s times its weight, with the other three
+    // taps read in texel_brdf (taps = 4: values blended)
     int taps;
-    vec3 tap_rho_s[4];
-    vec4 tap_lobes[4 * LAF_MAX_LOBES];
+    vec3 rho_s;
+    vec4 lobes[VIEWER_LOBE_ARRAY];
     vec4 s[VIEWER_MAX_RESIDUAL_LAYERS];  // coefficients on cluster `cluster`'s basis
     int cluster;
     // the filter footprint: taps' texels, weights and clusters; taps whose
@@ -129,32 +133,24 @@ Texel texel_at_uv(vec2 uv)
     t.tap_col = t.tap_row = t.tap_cluster = ivec4(0);
     t.tap_weight = vec4(0.0);
     bool blend = false;
-    if (material_linear && (n_lobes > 0 || residual_clusters > 1)) {
+    if (material_linear && (VIEWER_BLEND != 0 || residual_clusters > 1)) {
         footprint(uv, t.tap_col, t.tap_row, t.tap_weight);
-        blend = n_lobes > 0 && texelFetch(lobe_blend, ivec2(t.tap_col.x, t.tap_row.x), 0).r != 0.0;
+#if VIEWER_BLEND
+        blend = texelFetch(lobe_blend, ivec2(t.tap_col.x, t.tap_row.x), 0).r != 0.0;
+#endif
     }
-    for (int i = 0; i < 4 * LAF_MAX_LOBES; ++i) {
-        t.tap_lobes[i] = vec4(0.0);
-    }
+    t.taps = blend ? 4 : 1;
     if (blend) {
-        t.taps = 4;
-        for (int a = 0; a < 4; ++a) {
-            ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
-            t.tap_rho_s[a] = t.tap_weight[a] * texelFetch(rho_s_map, texel, 0).rgb;
-            for (int j = 0; j < LAF_MAX_LOBES; ++j) {
-                if (j < n_lobes) {
-                    t.tap_lobes[a * LAF_MAX_LOBES + j] = texelFetch(lobe_maps, ivec3(texel, j), 0);
-                }
-            }
+        ivec2 first = ivec2(t.tap_col.x, t.tap_row.x);
+        t.rho_s = t.tap_weight.x * texelFetch(rho_s_map, first, 0).rgb;
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+            t.lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(first, j), 0) : vec4(0.0);
         }
     } else {
-        t.taps = 1;
-        t.tap_rho_s[0] = texture(rho_s_map, uv).rgb;
-        for (int j = 0; j < LAF_MAX_LOBES; ++j) {
+        t.rho_s = texture(rho_s_map, uv).rgb;
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
             // layers past n_lobes may not exist; texel_brdf never reads them
-            if (j < n_lobes) {
-                t.tap_lobes[j] = texture(lobe_maps, vec3(uv, float(j)));
-            }
+            t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
         }
     }
 #if VIEWER_CLUSTERED
@@ -193,9 +189,9 @@ Texel texel_at(ivec2 texel)
     Texel t;
     t.rho_d = texelFetch(rho_d_map, texel, 0).rgb;
     t.taps = 1;
-    t.tap_rho_s[0] = texelFetch(rho_s_map, texel, 0).rgb;
-    for (int i = 0; i < 4 * LAF_MAX_LOBES; ++i) {
-        t.tap_lobes[i] = i < n_lobes ? texelFetch(lobe_maps, ivec3(texel, i), 0) : vec4(0.0);
+    t.rho_s = texelFetch(rho_s_map, texel, 0).rgb;
+    for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+        t.lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(texel, j), 0) : vec4(0.0);
     }
     for (int i = 0; i < VIEWER_MAX_RESIDUAL_LAYERS; ++i) {
         t.s[i] = i < residual_layers
@@ -214,23 +210,26 @@ Texel texel_at(ivec2 texel)
 }
 
 // f_r of the texel: rho_d + sum over its taps of rho_s * sum_j lobe_j, the
-// lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).
+// lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).  Taps 1-3
+// of a blended footprint are read here, in a loop that llvmpipe skips
+// where no fragment of a block needs them.
 vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
-    vec3 f_r = t.rho_d;
-    for (int a = 0; a < 4; ++a) {
-        if (a >= t.taps) {
-            break;
-        }
-        float lobe_sum = 0.0;
-        for (int j = 0; j < LAF_MAX_LOBES; ++j) {
-            if (j >= n_lobes) {
-                break;
-            }
-            lobe_sum += laf_lobe(t.tap_lobes[a * LAF_MAX_LOBES + j], wi, wr);
-        }
-        f_r += t.tap_rho_s[a] * lobe_sum;
+    float lobe_sum = 0.0;
+    for (int j = 0; j < n_lobes; ++j) {
+        lobe_sum += laf_lobe(t.lobes[j], wi, wr);
     }
+    vec3 f_r = t.rho_d + t.rho_s * lobe_sum;
+#if VIEWER_BLEND
+    for (int a = 1; a < t.taps; ++a) {
+        ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+        float tap_sum = 0.0;
+        for (int j = 0; j < n_lobes; ++j) {
+            tap_sum += laf_lobe(texelFetch(lobe_maps, ivec3(texel, j), 0), wi, wr);
+        }
+        f_r += t.tap_weight[a] * texelFetch(rho_s_map, texel, 0).rgb * tap_sum;
+    }
+#endif
     return f_r;
 }
 
@@ -258,9 +257,6 @@ vec3 basis_value(Texel t, BasisWeights w)
         }
         done |= ivec4(equal(t.tap_cluster, ivec4(c)));
         for (int g = 0; g < VIEWER_MAX_RESIDUAL_GROUPS; ++g) {
-            if (g >= residual_groups) {
-                break;
-            }
             vec4 h = basis_functions(c, g, w);
             for (int a = 0; a < 4; ++a) {
                 if (t.tap_cluster[a] != c || t.tap_weight[a] == 0.0) {
@@ -309,13 +305,27 @@ vec3 guide_at_table(Texel t, BasisWeights w)
 }
 #endif
 
-// The cube's value (see above) for directions in the sample frame.
-vec3 material_value(Texel t, vec3 wi, vec3 wr)
+// The view direction's interpolation weights, found once per fragment
+// for every light (only a basis uses them).
+DirectionWeights material_view(vec3 wr)
+{
+    DirectionWeights view;
+    view.index = ivec3(0);
+    view.weight = vec3(0.0);
+    if (residual_groups > 0) {
+        view = view_weights(wr);
+    }
+    return view;
+}
+
+// The cube's value (see above) for directions in the sample frame, the
+// view's weights from material_view(wr).
+vec3 material_value_at(Texel t, vec3 wi, vec3 wr, DirectionWeights view)
 {
     vec3 f_r = texel_brdf(t, wi, wr);
     vec3 value = laf_btf(f_r, wi, cos_included);
     if (residual_groups > 0 && (!cos_included || wi.z > 0.0)) {
-        BasisWeights w = basis_weights(wi, wr);
+        BasisWeights w = pair_weights(wi, view);
         value += basis_value(t, w);
 #if VIEWER_GUIDED
         value -= guide_at_table(t, w);
@@ -324,10 +334,15 @@ vec3 material_value(Texel t, vec3 wi, vec3 wr)
     return value;
 }
 
+vec3 material_value(Texel t, vec3 wi, vec3 wr)
+{
+    return material_value_at(t, wi, wr, material_view(wr));
+}
+
 // What a renderer adds per light: the irradiance-normalised radiance,
 // i.e. the cube value with max(0, cos theta_i) applied once.
-vec3 material_radiance(Texel t, vec3 wi, vec3 wr)
+vec3 material_radiance(Texel t, vec3 wi, vec3 wr, DirectionWeights view)
 {
-    vec3 value = material_value(t, wi, wr);
+    vec3 value = material_value_at(t, wi, wr, view);
     return cos_included ? value : value * max(wi.z, 0.0);
 }

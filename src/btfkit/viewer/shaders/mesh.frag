@@ -33,6 +33,7 @@ void main()
     mat3 frame = mat3(t, world_tangent.w * cross(n, t), n);  // sample -> world
     vec3 wr = normalize(eye - world_position) * frame;       // world -> sample
     Texel texel = texel_at_uv(surface_m * tiling / tile_size_m);
+    DirectionWeights view = material_view(wr);
     vec3 total = VIEWER_PI * texel.rho_d * ambient;
     for (int i = 0; i < VIEWER_MAX_LIGHTS; ++i) {
         if (i >= n_lights) {
@@ -42,7 +43,7 @@ void main()
         float d2 = dot(to_light, to_light);
         vec3 wi = (to_light * inversesqrt(d2)) * frame;
         vec3 irradiance = light_position[i].w > 0.0 ? light_power[i] / d2 : light_power[i];
-        total += irradiance * material_radiance(texel, wi, wr);
+        total += irradiance * material_radiance(texel, wi, wr, view);
     }
     colour = vec4(total * exposure, 1.0);
 }

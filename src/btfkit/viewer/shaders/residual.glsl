@@ -1,9 +1,12 @@
 // The tabulated basis s(x)·H_c(x)(w_i, w_r) between measured directions,
 // as btfkit.viewer.residual computes it on the CPU: each direction set is
 // triangulated in the Lambert azimuthal equal-area projection
-// q = xy * sqrt(2 / (1 + z)); a lookup grid gives a starting triangle, a
-// short walk finds the containing one, and H is interpolated bilinearly
-// over the (light triangle) x (view triangle) vertex pairs.  It is the
+// q = xy * sqrt(2 / (1 + z)); a cell table (residual.direction_cells)
+// gives the containing triangle at once where its cell lies inside one,
+// else the lookup grid's starting triangle for a short walk, and H is
+// interpolated bilinearly over the (light triangle) x (view triangle)
+// vertex pairs.  The view's weights are found once per fragment
+// (view_weights), the light's per light.  It is the
 // residual of a Lafortune fit, the basis of a hybrid and the whole BTF of
 // a factorized or local fit, always in its RGB form (per-channel
 // coefficients on the concatenated bases, BasisTerm.rgb_form).
@@ -14,13 +17,17 @@
 // residual_basis layer c * residual_groups + g, texel (light, view):
 // H_{c, 4g..4g+3}[view][light] of cluster c (c = 0 without clusters).
 
-uniform sampler2D light_lookup;
+uniform sampler2D light_cells;  // residual.direction_cells: t >= 0 inside triangle t, -1 - start elsewhere
 uniform sampler2D light_triangles;
-uniform sampler2D view_lookup;
+uniform sampler2D view_cells;
 uniform sampler2D view_triangles;
 uniform sampler2DArray residual_basis;
-uniform int residual_groups;    // ceil(rank / 4); 0 without a basis
-uniform int residual_layers;    // layers of residual_maps in use: 3 groups
+// ceil(rank / 4), 0 without a basis, and the layers of residual_maps in
+// use (3 groups): compile-time constants of the program (material_program
+// compiles one per material), so that every index into a Texel's
+// coefficient array is a constant and the arrays stay in registers
+const int residual_groups = VIEWER_MAX_RESIDUAL_GROUPS;
+const int residual_layers = VIEWER_RESIDUAL_LAYERS;
 uniform int residual_clusters;  // bases in residual_basis (1: one for all texels)
 
 vec2 equal_area(vec3 w)
@@ -37,15 +44,23 @@ vec3 barycentric(sampler2D triangles, int t, vec2 q)
 }
 
 // Direction indices and weights of direction w in one triangulated set.
-void interpolation_weights(sampler2D lookup, sampler2D triangles, vec3 w,
-                           out ivec3 index, out vec3 weight)
+struct DirectionWeights {
+    ivec3 index;
+    vec3 weight;
+};
+
+DirectionWeights interpolation_weights(sampler2D cells, sampler2D triangles, vec3 w)
 {
     vec2 q = equal_area(w);
-    int size = textureSize(lookup, 0).x;
+    int size = textureSize(cells, 0).x;
     ivec2 cell = ivec2(floor((q * VIEWER_INV_SQRT2 + 1.0) * float(size) / 2.0));
     cell = clamp(cell, ivec2(0), ivec2(size - 1));
-    int t = int(texelFetch(lookup, cell, 0).r);
+    float entry = texelFetch(cells, cell, 0).r;
+    int t = int(entry >= 0.0 ? entry : -1.0 - entry);
     for (int step = 0; step < VIEWER_WALK_STEPS; ++step) {
+        if (entry >= 0.0) {
+            break;  // the cell lies inside triangle t
+        }
         vec3 b = barycentric(triangles, t, q);
         float low = min(b.x, min(b.y, b.z));
         // the CPU's argmin: first of equal minima
@@ -57,8 +72,15 @@ void interpolation_weights(sampler2D lookup, sampler2D triangles, vec3 w,
         t = next;
     }
     vec3 b = max(barycentric(triangles, t, q), vec3(0.0));
-    weight = b / (b.x + b.y + b.z);
-    index = ivec3(texelFetch(triangles, ivec2(2 * t, 0), 0).xyz);
+    DirectionWeights out_w;
+    out_w.weight = b / (b.x + b.y + b.z);
+    out_w.index = ivec3(texelFetch(triangles, ivec2(2 * t, 0), 0).xyz);
+    return out_w;
+}
+
+DirectionWeights view_weights(vec3 wr)
+{
+    return interpolation_weights(view_cells, view_triangles, wr);
 }
 
 // The interpolation weights of one (light, view) pair, shared by every
@@ -70,12 +92,20 @@ struct BasisWeights {
     vec3 vw;
 };
 
+BasisWeights pair_weights(vec3 wi, DirectionWeights view)
+{
+    DirectionWeights light = interpolation_weights(light_cells, light_triangles, wi);
+    BasisWeights w;
+    w.li = light.index;
+    w.lw = light.weight;
+    w.vi = view.index;
+    w.vw = view.weight;
+    return w;
+}
+
 BasisWeights basis_weights(vec3 wi, vec3 wr)
 {
-    BasisWeights w;
-    interpolation_weights(light_lookup, light_triangles, wi, w.li, w.lw);
-    interpolation_weights(view_lookup, view_triangles, wr, w.vi, w.vw);
-    return w;
+    return pair_weights(wi, view_weights(wr));
 }
 
 // sum_b wv_b * H[view_b][light] of layer `layer`, four basis functions at once.
@@ -101,9 +131,6 @@ vec3 basis_sum(vec4 s[VIEWER_MAX_RESIDUAL_LAYERS], int cluster, BasisWeights w)
 {
     vec3 total = vec3(0.0);
     for (int g = 0; g < VIEWER_MAX_RESIDUAL_GROUPS; ++g) {
-        if (g >= residual_groups) {
-            break;
-        }
         vec4 h = basis_functions(cluster, g, w);
         total += vec3(dot(s[g], h), dot(s[residual_groups + g], h),
                       dot(s[2 * residual_groups + g], h));
