@@ -20,7 +20,8 @@ from .errors import BtfkitError, DataError
 from .store.atomic import atomic_write_json, atomic_write_text, exclusive_lock
 
 __all__ = ["load_rig", "capture_session", "pre_session_check", "post_session_run", "run_demo", "format_summary",
-           "demo_plan", "evaluate_against_truth", "TruthComparison"]
+           "demo_plan", "evaluate_against_truth", "TruthComparison", "sim_radiometric_calibration",
+           "sim_colour_calibration", "compare_calibrations"]
 
 
 def load_rig(path=None) -> RigConfig:
@@ -433,3 +434,127 @@ def format_summary(s: dict) -> str:
     for k, v in s["outputs"].items():
         lines.append(f"  {k:<10} {v}")
     return "\n".join(lines)
+
+
+# -- nominal against calibrated: the same simulated session processed twice ----------------------
+
+
+def sim_radiometric_calibration(dome, cal, folder, *, cameras=None, lights=None, seed: int = 0):
+    """``cal`` with each light's intensity measured on the simulated white
+    reference, as ``btfkit calibrate radiometry --sim`` does (frames through
+    DNG files in ``folder``)."""
+    from .calibration.radiometry import WHITE_REFERENCE_ALBEDO, calibration_with_radiometry, light_radiometry
+    from .cli.radiometric import white_frames_from_folder, write_white_frames
+    from .rig.sim.radiometric_scenes import white_reference_frames
+
+    cams = list(dome.cameras) if cameras is None else list(cameras)
+    write_white_frames(white_reference_frames(dome, lights, cams, seed=seed), folder)
+    res = light_radiometry(white_frames_from_folder(folder, cams), cal, WHITE_REFERENCE_ALBEDO)
+    return calibration_with_radiometry(cal, res, WHITE_REFERENCE_ALBEDO, source="calibrate radiometry --sim")
+
+
+def sim_colour_calibration(dome, cal, light_id: str, folder, *, cameras=None):
+    """``cal`` with each camera's colour chart fit (``colour`` section), the
+    chart rendered from spectra under ``light_id`` and read on the scale of
+    ``cal``'s intensity of that light, as ``btfkit calibrate colour --sim
+    --light ID`` does."""
+    from .calibration.colour import colour_record, fit_colour, locate_chart, normalise_samples, sample_patches
+    from .geometry.colour_chart import ColourChartLayout
+    from .processing.raw import decode_raw
+    from .rig.sim.spectral import chart_shots
+
+    layout, lc, records = ColourChartLayout(), cal.light(light_id), {}
+    for cid, shot in chart_shots(dome, light_id, cameras).items():
+        path = Path(folder) / f"chart_{cid}.dng"
+        path.write_bytes(shot.dng)
+        raw = decode_raw(path)
+        s = sample_patches(raw.rgb, raw.saturated, raw.white_dn, raw.exposure_s,
+                           locate_chart(raw.rgb, layout, source=str(path))[0], layout)
+        cc = cal.camera(cid)
+        rgb = normalise_samples(s, cc.camera, cc.radiometric, lc.position, lc.intensity)
+        records[cid] = colour_record(fit_colour(rgb), light=light_id)
+    cal.colour = {"cameras": {**(cal.colour or {}).get("cameras", {}), **records}}
+    return cal
+
+
+def _cube_against_truth(cube, dome) -> dict:
+    """Relative RMSE of the cube's values against the material's, and the
+    median / 95th percentile CIEDE2000 of their reflectance factors π·value/cos θ_i
+    (region interiors, valid samples)."""
+    from .calibration.colour import delta_e_2000
+
+    data, valid = np.asarray(cube.data[...], np.float64), np.asarray(cube.mask[...]) == 0
+    c = evaluate_against_truth(data, valid, cube.light_dirs, cube.view_dirs, dome.material, dome.material,
+                               dome.regions)
+    from .reflectance import btf_value
+    from .reflectance.materials import material_region_interior
+
+    wi = np.asarray(cube.light_dirs, np.float64)[None]
+    gt = btf_value(dome.material, wi, np.asarray(cube.view_dirs, np.float64)[:, None], cos_included=True)
+    sel = valid & material_region_interior(dome.regions, margin=1)[None, None]
+    cos = np.broadcast_to(wi[..., 2], sel.shape)[sel][:, None]
+    de = delta_e_2000(np.pi * data[sel] / cos, np.pi * gt[sel] / cos)
+    return {"rel_rmse": c.errors["measured_vs_truth_rel_rmse"], "delta_e_median": float(np.median(de)),
+            "delta_e_p95": float(np.percentile(de, 95)), "samples": int(sel.sum())}
+
+
+def compare_calibrations(rig: RigConfig, out, *, cameras=None, lights=None, chart_light=None, seed=None,
+                         exposure_s=None) -> dict:
+    """The same simulated session processed twice, each cube against the simulator's truth.
+
+    ``nominal``: the simulator's geometry with the rig's nominal light
+    intensities and the raw files' own colour matrices (``colour_matrix =
+    "dng"``), what a dome calibrated for geometry alone gives; ``calibrated``:
+    the lights measured on the white reference
+    (:func:`sim_radiometric_calibration`) and, where the rig's ``[sim]
+    spectral_camera`` puts a measured camera behind the dome (the camera
+    the simulated chart is seen by), each camera's chart transform fitted
+    under ``chart_light`` (default the light nearest the zenith)
+    (:func:`sim_colour_calibration`, ``colour_matrix = "calibration"``);
+    with the ideal camera the calibrated cube keeps the files' (identity)
+    matrices.
+
+    Returns
+    -------
+    dict
+        {"nominal": errors, "calibrated": errors} (:func:`_cube_against_truth`'s
+        keys), "colour": whether the chart was used, and "lights": {light:
+        {"nominal", "measured", "true"} RGB intensity (the true one as the
+        cameras see it, :meth:`~btfkit.rig.sim.dome.SimDome.seen_light_intensity`)}.
+    """
+    from .cli.radiometric import sim_calibration
+    from .processing.build import build_cube
+    from .processing.options import ProcessingOptions
+    from .rig.session import run_session
+    from .rig.sim.dome import SimCamera, SimDome, SimLights
+    from .store.dataset import open_dataset
+
+    out = Path(out)
+    dome = SimDome(rig, seed=seed)
+    cams = list(dome.cameras) if cameras is None else list(cameras)
+    ids = list(dome.lights) if lights is None else list(lights)
+    plan = demo_plan().model_copy(update={"cameras": cams, "lights": ids})
+    if exposure_s is not None:
+        plan = plan.model_copy(update={"exposure": ExposureConfig(mode="fixed", brackets_s=[float(exposure_s)])})
+    log(f"capturing {len(cams)} cameras × {len(ids)} lights on the simulated dome ...")
+    run_session(rig, plan, out / "session", {c: SimCamera(dome, c) for c in cams}, SimLights(dome))
+    nominal = sim_calibration(dome, rig)
+    chart_light = chart_light or max(ids, key=lambda l: dome.lights[l].position[2] / np.linalg.norm(dome.lights[l].position))
+    (out / "white").mkdir(parents=True, exist_ok=True)
+    log("calibrating the lights on the white reference and the colour on the chart ...")
+    measured = sim_radiometric_calibration(dome, sim_calibration(dome, rig), out / "white", cameras=cams,
+                                           lights=sorted(set(ids) | {chart_light}))
+    chart = dome.spectral is not None
+    if chart:
+        measured = sim_colour_calibration(dome, measured, chart_light, out / "white", cameras=cams)
+    sc = dome.sensor_cfg
+    result: dict = {"colour": chart, "lights": {l: {"nominal": nominal.light(l).intensity, "measured":
+                                                    measured.light(l).intensity, "true": dome.seen_light_intensity(l)}
+                                                for l in ids}}
+    for name, cal, matrix in (("nominal", nominal, "dng"), ("calibrated", measured, "calibration" if chart else "dng")):
+        log(f"processing with the {name} calibration ...")
+        cube = build_cube(open_dataset(out / "session"), cal, out / f"{name}.zarr",
+                          config=ProcessingOptions(colour_matrix=matrix), gain_e_per_dn=sc.gain_e_per_dn,
+                          read_noise_dn=sc.read_noise_e / sc.gain_e_per_dn, workers=1)
+        result[name] = _cube_against_truth(cube, dome)
+    return result

@@ -58,8 +58,24 @@ def test_the_simulated_lights_are_unequal_and_seeded(dome, rig):
     assert np.all(np.abs(true / nominal - 1).max(axis=1) > 0.01)  # every light differs from nominal
     again = SimDome(rig)
     assert all(np.array_equal(again.light_intensity[k], v) for k, v in dome.light_intensity.items())
-    plain = SimDome(default_rig())
-    assert all(np.array_equal(plain.light_intensity[l.id], l.intensity) for l in default_rig().lights)
+    equal = rig.model_copy(update={"sim": rig.sim.model_copy(update={"light_intensity_spread": 0.0,
+                                                                      "light_colour_spread": 0.0})})
+    plain = SimDome(equal)
+    assert all(np.array_equal(plain.light_intensity[l.id], l.intensity) for l in equal.lights)
+
+
+def test_the_embedded_domes_lights_are_unequal():
+    """The default rig's lights differ from their nominal intensity, so a
+    cube divided by the nominal ones is off: by about the 10 % spread."""
+    rig = default_rig()
+    dome = SimDome(rig)
+    ratio = np.array([dome.light_intensity[l.id] / np.asarray(l.intensity) for l in rig.lights])
+    assert rig.sim.light_intensity_spread == 0.1 and rig.sim.light_colour_spread == 0.05
+    assert np.all(np.abs(ratio - 1).max(axis=1) > 0.005)
+    # the brightness factors: N(1, 0.1²) over 20 lights, their sample 1σ within a χ² 99.9 % band
+    assert 0.05 < np.std(ratio.mean(axis=1), ddof=1) < 0.16
+    true = {c.id: c.intensity for c in dome.true_calibration().lights}
+    assert all(np.array_equal(true[lid], v) for lid, v in dome.light_intensity.items())  # "sim-truth" holds them
 
 
 def test_intensities_and_colours_are_the_lights(dome, measured):

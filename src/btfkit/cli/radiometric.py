@@ -374,9 +374,9 @@ def _cmd_radiometry(a) -> int:
     if a.figure:
         from ..calibration.radiometry import light_radiometry_figure
 
-        light_radiometry_figure(res, a.figure, truth=dome.light_intensity if dome else None)
+        light_radiometry_figure(res, a.figure, truth={l: dome.seen_light_intensity(l) for l in res} if dome else None)
     for lid, r in res.items():
-        rows[lid] = _light_row(r, dome.light_intensity[lid] if dome else None)
+        rows[lid] = _light_row(r, dome.seen_light_intensity(lid) if dome else None)
         line = (f"{lid}: relative {r.relative:.4f} ± {r.relative_sigma:.4f}, rgb {r.rgb[0]:.4f} {r.rgb[1]:.4f} "
                 f"{r.rgb[2]:.4f}, xy {r.xy[0]:.4f} {r.xy[1]:.4f}, {r.n_cameras} cameras, {r.n_texels} texels")
         if dome is not None:

@@ -140,6 +140,25 @@ class SimDome:
             source="simulator ground truth",
         )
 
+    def seen_light_intensity(self, light_id: str) -> np.ndarray:
+        """(3,) what the cameras' channels see of light ``light_id`` on a
+        spectrally flat white: its RGB intensity for the ideal camera; for a
+        measured one (``[sim] spectral_camera``) the camera's response to the
+        light's spectrum (on the scale of :meth:`radiometric`).  What a
+        white-reference radiometry measures."""
+        return np.asarray(self.camera_radiance(np.ones(3), self.light_intensity[light_id]), dtype=np.float64)
+
+    def camera_radiance(self, rgb_per_unit_light, intensity) -> np.ndarray:
+        """Camera-channel radiance (..., 3) of a scene rendered in RGB under a
+        white light of unit intensity, lit by a light of RGB ``intensity``."""
+        if self.spectral is None:
+            return np.asarray(rgb_per_unit_light) * np.asarray(intensity, dtype=np.float64)
+        return camera_radiance(rgb_per_unit_light, intensity, self._tensor)
+
+    def dng_colour(self):
+        """(ColorMatrix1, AsShotNeutral) the cameras' DNGs carry (None, None: the ideal camera's identity)."""
+        return dng_colour(self.spectral) if self.spectral else (None, None)
+
     # -- rendering ---------------------------------------------------------
     def footprint(self, camera_id: str) -> CameraFootprint:
         if camera_id not in self._footprints:
@@ -182,7 +201,7 @@ class SimDome:
             radiance = self.radiance(camera_id, None)
         sensor = self.sensor(camera_id)
         mosaic = expose(radiance, exposure_s, sensor, rng)
-        cm, neutral = dng_colour(self.spectral) if self.spectral else (None, None)
+        cm, neutral = self.dng_colour()
         return dng_bytes(mosaic, sensor, exposure_s=exposure_s, iso=iso, model="SimCam", serial=self.serials[camera_id],
                          colour_matrix=cm, as_shot_neutral=neutral)
 

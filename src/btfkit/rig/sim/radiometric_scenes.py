@@ -14,7 +14,10 @@
   BRDF albedo/π) put on the holder in place of the sample, lit by each
   light alone, seen by every camera, plus one frame per camera with every
   light off.  The lights emit what the dome's lights really emit
-  (:attr:`.dome.SimDome.light_intensity`), not the rig's nominal values.
+  (:attr:`.dome.SimDome.light_intensity`), not the rig's nominal values; a
+  measured camera (``[sim] spectral_camera``) sees the white through its
+  sensitivities under each light's spectrum
+  (:meth:`.dome.SimDome.seen_light_intensity`).
   ``dead`` lights stay dark (they do not switch on), ``stuck`` lights are on
   in every frame (they do not switch off), and ``drift`` scales a light's
   output, for the check's tests.
@@ -99,10 +102,14 @@ def _white_scene(dome, albedo) -> SimScene:
 
 
 def _white_radiance(dome, scene, footprints, camera_id, light_id, intensity):
+    """Camera-channel radiance of the target; a measured camera sees the
+    (spectrally flat) white through its sensitivities under the light's spectrum."""
     if camera_id not in footprints:  # the target is uniform: one ray per pixel is enough
         footprints[camera_id] = camera_footprint(scene, dome.cameras[camera_id], supersample=1)
     pos = np.asarray(dome.lights[light_id].position, dtype=np.float64)
-    return render_radiance(scene, footprints[camera_id], pos, intensity)
+    if dome.spectral is None:
+        return render_radiance(scene, footprints[camera_id], pos, intensity)
+    return dome.camera_radiance(render_radiance(scene, footprints[camera_id], pos, np.ones(3)), intensity)
 
 
 def _exposure_for(dome, camera_id, radiances, fraction=0.5) -> float:
@@ -141,7 +148,9 @@ def white_reference_frames(dome, light_ids=None, camera_ids=None, *, albedo=WHIT
         for kind, lid, radiance in frames:
             code = 0 if lid is None else list(dome.lights).index(lid) + 1
             mosaic = expose(radiance, t, s, _rng(dome, seed, cid, kind, code))
-            dng = dng_bytes(mosaic, s, exposure_s=t, iso=100, model="SimCam", serial=dome.serials[cid])
+            cm, neutral = dome.dng_colour()
+            dng = dng_bytes(mosaic, s, exposure_s=t, iso=100, model="SimCam", serial=dome.serials[cid],
+                            colour_matrix=cm, as_shot_neutral=neutral)
             if lid is None:
                 out["off"][cid] = dng
             else:
