@@ -1,18 +1,32 @@
-"""Frames per second of the material shader against resolution and lights.
+"""Frame rate of the material shader against a plain textured shader, on the
+desktop (moderngl, EGL) and in the browser (the exported page in headless
+Chromium, software WebGL2), and where the material's time goes.
 
-One fitted-looking material (3 lobes, rank-4 residual over Bonn 81) on a
-sphere, drawn offscreen on one context by the full material shader and, as
-the baseline, by a plain textured shader (diffuse map, Lambert term) on the
-same mesh, lights and context.  Each frame ends with ctx.finish(), so the
-time is the GPU's (Mesa llvmpipe on a machine without one).
+The material looks like a fit of the simulated sample: three bands (matte,
+glossy, brushed) of three lobes each with smoothly varying albedo and
+exponents, so that the lobes blend by value along the bands' borders only,
+and a rank-4 basis over Bonn 81.  It is drawn on a sphere under 1 … 8
+distant lights.  The baseline is shaders/plain.frag — the diffuse map and a
+Lambert term under the same lights — on the same mesh, lights and context
+(the same page in the browser), so every figure is a ratio measured in one
+run: material fps / plain fps.  Each figure is the best of ``--repeats``
+runs of ``--frames`` frames, each run ending in ctx.finish() (a pixel read
+in the page), so the time is the GPU's (Mesa llvmpipe or SwiftShader on a
+machine without one).
 
-    python benchmarks/bench_viewer.py [--smoke] [--frames N]
+The breakdown draws the same material without parts of it — the diffuse
+term alone, the lobes, the basis — at 256² under 1 and 8 lights.
+
+    python benchmarks/bench_viewer.py [--smoke] [--frames N] [--no-browser]
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -24,52 +38,144 @@ from btfkit.viewer.mesh import sphere_mesh
 from btfkit.viewer.residual import build_lookup
 from btfkit.viewer.scene import Light, MeshRenderer, orbit_camera
 
+# per band: lobes (C, n) and the lobes' ρ_s
+_BANDS = (
+    ([(-1.0, -1.0, 1.0, 2.0), (-0.5, -0.5, 0.6, 1.0), (0.4, 0.4, 0.5, 3.0)], 0.02),
+    ([(-1.0, -1.0, 1.0, 300.0), (-0.98, -0.98, 0.98, 60.0), (0.5, 0.5, 0.6, 4.0)], 20.0),
+    ([(-1.0, -0.3, 1.0, 30.0), (-0.6, -0.2, 0.7, 8.0), (0.3, 0.3, 0.4, 2.0)], 2.0),
+)
 
-def material(seed: int = 0, rows: int = 64, cols: int = 64) -> Material:
+
+def material(seed: int = 0, rows: int = 64, cols: int = 64, lobes: bool = True, basis: bool = True) -> Material:
     rng = np.random.default_rng(seed)
-    c = np.broadcast_to(np.array([[-1.0, -1.0, 1.0], [-0.9, -0.6, 0.9], [0.7, 0.7, 0.7]]), (rows, cols, 3, 3))
-    p = LafortuneParams(rng.uniform(0, 0.5, (rows, cols, 3)), rng.uniform(0, 1, (rows, cols, 3)), c.copy(),
-                        rng.uniform(5, 200, (rows, cols, 3)))
-    d = bonn81().vectors
-    lookup = build_lookup(d)
-    res = Residual(rng.normal(0, 0.01, (rows, cols, 3, 4)), rng.normal(0, 0.1, (4, 81, 81)), lookup, lookup)
+    r, c = np.mgrid[:rows, :cols] / max(rows, cols)
+    wave = 1 + 0.2 * np.sin(2 * np.pi * (2 * r + c))[..., None]  # smooth albedo and exponent variation
+    band = (3 * np.arange(cols)) // cols
+    rho_d = np.broadcast_to([0.14, 0.10, 0.07], (rows, cols, 3)) * wave
+    lobe = np.array([[l[:3] for l in _BANDS[b][0]] for b in band])  # (cols, 3, 3)
+    n = np.array([[l[3] for l in _BANDS[b][0]] for b in band])[None] * wave
+    rho_s = np.broadcast_to(np.array([_BANDS[b][1] for b in band])[None, :, None], (rows, cols, 3))
+    k = 3 if lobes else 0
+    p = LafortuneParams(rho_d, rho_s.copy(), np.broadcast_to(lobe, (rows, cols, 3, 3))[..., :k, :].copy(),
+                        n[..., :k].copy())
+    res = None
+    if basis:
+        lookup = build_lookup(bonn81().vectors)
+        res = Residual(0.01 * (1 + r[..., None, None]) * rng.normal(0, 1, (1, 1, 3, 4)),
+                       rng.normal(0, 0.1, (4, 81, 81)), lookup, lookup)
     return Material(p, 1e-4, True, res)
 
 
-def fps(ctx, mat, mesh, size, n_lights, shader, frames) -> float:
-    lights = [Light.distant(np.deg2rad(20 + 40 * i / max(n_lights, 1)), 2 * np.pi * i / max(n_lights, 1))
-              for i in range(n_lights)]
+def lights(n: int) -> list[Light]:
+    return [Light.distant(np.deg2rad(20 + 40 * i / max(n, 1)), 2 * np.pi * i / max(n, 1)) for i in range(n)]
+
+
+def desktop_ms(ctx, mat, mesh, size, n_lights, shader, frames, repeats) -> float:
+    """Best milliseconds per frame of ``repeats`` runs."""
     with MeshRenderer(ctx, mat, mesh, size, shader=shader) as r:
         cam = orbit_camera(mesh.radius, view_theta=0.8, view_phi=0.3, size=size)
-        r.draw(cam, lights)
+        r.draw(cam, lights(n_lights))
         ctx.finish()  # warm-up: shader compilation, uploads
-        t = time.perf_counter()
-        for _ in range(frames):
-            r.draw(cam, lights)
-        ctx.finish()
-        return frames / (time.perf_counter() - t)
+        best = np.inf
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for _ in range(frames):
+                r.draw(cam, lights(n_lights))
+            ctx.finish()
+            best = min(best, (time.perf_counter() - t) / frames * 1e3)
+        return best
+
+
+def browser_ratios(mat, sizes, light_counts, frames, repeats):
+    """{(size, lights): (material ms, plain ms)} of the exported page in
+    headless Chromium, or None (with the reason printed) without one."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        print("browser: playwright is not installed; skipped")
+        return None
+    if chromium is None:
+        print("browser: Debian chromium is not installed; skipped")
+        return None
+    from btfkit.viewer.web import export_material
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+        export_material(mat, Path(tmp) / "page")
+        browser = p.chromium.launch(executable_path=chromium, headless=True,
+                                    args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        page = browser.new_page(viewport={"width": 1100, "height": 1100})
+        page.goto((Path(tmp) / "page" / "index.html").as_uri() + "?bare&mesh=sphere&view=46,17")
+        page.wait_for_function("window.btfkit && (window.btfkit.ready || window.btfkit.error)", timeout=60000)
+        if page.evaluate("window.btfkit.error || null"):
+            print(f"browser: the page failed: {page.evaluate('window.btfkit.error')}")
+            return None
+        renderer = page.evaluate("(() => { const gl = document.getElementById('view').getContext('webgl2');"
+                                 " const e = gl.getExtension('WEBGL_debug_renderer_info');"
+                                 " return e ? gl.getParameter(e.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER); })()")
+        for size in sizes:
+            for n in light_counts:
+                dirs = [[20 + 40 * i / n, 360 * i / n] for i in range(n)]
+                page.evaluate(f"btfkit.setSize({size[0]}, {size[1]}); btfkit.setLights({dirs})")
+                best = None
+                for _ in range(repeats):
+                    t = page.evaluate(f"btfkit.frameTimes({frames})")
+                    best = (t["material"], t["plain"]) if best is None else (min(best[0], t["material"]),
+                                                                               min(best[1], t["plain"]))
+                out[size, n] = best
+        browser.close()
+    return renderer, out
+
+
+def _row(size, n, full, plain) -> str:
+    return (f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / full:>13.1f} {1e3 / plain:>10.1f} {plain / full:>7.3f}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, a few frames (seconds)")
     ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--no-browser", action="store_true", help="the desktop only")
     a = ap.parse_args(argv)
     sizes = [(64, 64), (128, 128)] if a.smoke else [(256, 256), (512, 512), (1024, 1024)]
     light_counts = [1, 4] if a.smoke else [1, 2, 4, 8]
-    frames = a.frames or (3 if a.smoke else 20)
+    frames = a.frames or (3 if a.smoke else 10)
+    repeats = a.repeats or (1 if a.smoke else 3)
+    side = 16 if a.smoke else 64
     ctx = create_context()
-    mat = material(rows=16 if a.smoke else 64, cols=16 if a.smoke else 64)
+    mat = material(rows=side, cols=side)
     mesh = sphere_mesh(mat.tile_size_m[0] / (2 * np.pi), 32 if a.smoke else 64)
-    print(f"viewer FPS on {ctx.info['GL_RENDERER']} ({frames} frames each; baseline: plain textured shader)")
-    print(f"{'size':>11} {'lights':>6} {'material fps':>13} {'plain fps':>10} {'ratio':>7}")
-    print("-" * 51)
+    header = f"{'size':>11} {'lights':>6} {'material fps':>13} {'plain fps':>10} {'ratio':>7}"
+    print(f"desktop: {ctx.info['GL_RENDERER']} (best of {repeats} × {frames} frames; baseline: plain textured shader)")
+    print(header + "\n" + "-" * len(header))
     for size in sizes:
         for n in light_counts:
-            full = fps(ctx, mat, mesh, size, n, "mesh", frames)
-            plain = fps(ctx, mat, mesh, size, n, "plain", frames)
-            print(f"{size[0]:>5}×{size[1]:<5} {n:>6} {full:>13.1f} {plain:>10.1f} {full / plain:>7.3f}")
+            full = desktop_ms(ctx, mat, mesh, size, n, "mesh", frames, repeats)
+            plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)
+            print(_row(size, n, full, plain))
+    size = sizes[0]
+    parts = {"diffuse only": material(rows=side, cols=side, lobes=False, basis=False),
+             "lobes": material(rows=side, cols=side, basis=False),
+             "basis": material(rows=side, cols=side, lobes=False), "lobes + basis": mat}
+    print(f"\nwhere the time goes at {size[0]}×{size[1]} (ratio to the plain shader; ms per frame)")
+    for n in (1, light_counts[-1]):
+        plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)
+        cells = [f"plain {plain:.1f} ms"]
+        for name, m in parts.items():
+            t = desktop_ms(ctx, m, mesh, size, n, "mesh", frames, repeats)
+            cells.append(f"{name} {plain / t:.3f} ({t:.1f} ms)")
+        print(f"  {n} light{'s' if n > 1 else ''}: " + ", ".join(cells))
     ctx.release()
+    if not a.no_browser:
+        got = browser_ratios(mat, sizes[:2], light_counts, frames, repeats)
+        if got is not None:
+            renderer, times = got
+            print(f"\nbrowser: headless Chromium, {renderer} (the exported page; same material, mesh and lights)")
+            print(header + "\n" + "-" * len(header))
+            for (size, n), (full, plain) in times.items():
+                print(_row(size, n, full, plain))
     return 0
 
 

@@ -50,7 +50,7 @@ from .mesh import SPHERE_FACES
 from .render import MAX_LIGHTS, program_options, shader_source
 from .tonemap import D_WHITE, KEY, KNEE_MIN, SHOULDER_STOPS, X_D_WHITE, X_WHITE
 
-__all__ = ["ES_VERSION", "to_glsl_es", "web_shaders", "encode_array", "float16_size", "export_web"]
+__all__ = ["ES_VERSION", "to_glsl_es", "web_shaders", "encode_array", "float16_size", "export_web", "export_material"]
 
 ES_VERSION = "#version 300 es"
 _PRECISION = ("precision highp float;\nprecision highp int;\nprecision highp sampler2D;\n"
@@ -167,7 +167,14 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: exists and is not a folder")
-    material = load_material(fit_path, cube_path)
+    return export_material(load_material(fit_path, cube_path), out, single_file=single_file, progress=progress)
+
+
+def export_material(material: Material, out_dir, *, single_file: bool = False, progress=None) -> dict:
+    """:func:`export_web` of a :class:`Material` already in memory."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a folder")
     maps = material_maps(material)
     vertex, fragment = web_shaders(maps)
     entries, blobs = [], {}
@@ -201,6 +208,7 @@ def export_web(fit_path, out_dir, *, single_file: bool = False, cube_path=None, 
         data_tag = '<script src="material.js"></script>'
     html = (_PAGE.replace("@TITLE@", _html_escape(material.name)).replace("@DATA@", data_tag)
             .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment)
+            .replace("@PLAIN_FRAGMENT@", to_glsl_es(shader_source("plain.frag"), "fragment"))
             .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE)))
             .replace("@D_WHITE@", repr(float(D_WHITE))).replace("@KNEE_MIN@", repr(float(KNEE_MIN)))
             .replace("@X_D_WHITE@", repr(float(X_D_WHITE))).replace("@SHOULDER_STOPS@", repr(float(SHOULDER_STOPS)))
@@ -257,6 +265,9 @@ _PAGE = r"""<!DOCTYPE html>
 <script id="fragment-shader" type="x-shader/x-fragment">
 @FRAGMENT@
 </script>
+<script id="plain-fragment-shader" type="x-shader/x-fragment">
+@PLAIN_FRAGMENT@
+</script>
 <script>
 "use strict";
 (function () {
@@ -272,7 +283,8 @@ const state = {
   tonemap: M.defaults.tonemap, mesh: M.defaults.mesh, tiles: M.defaults.tiles, tiling: M.defaults.tiling,
   fov: 30.0,
 };
-let gl = null, prog = null, meshes = {}, uniforms = {}, ready = null, spareUnit = 0;
+let gl = null, prog = null, meshes = {}, ready = null, spareUnit = 0, rhoDUnit = 0;
+const programs = {};
 
 function fail(message) {
   statusLine.textContent = "error: " + message;
@@ -448,11 +460,15 @@ function camera(radius, W, H) {
   return {matrix: out, eye: eye};
 }
 
-function draw(display, exposure, bend) {
+const UNIFORMS = ["world_to_clip", "model", "eye", "light_position", "light_power", "n_lights", "ambient",
+                  "tile_size_m", "tiling", "exposure", "web_display", "web_knee", "web_slope"];
+
+function draw(display, exposure, bend, program) {
   const mesh = buildMesh();
   const W = canvas.width, H = canvas.height;
   const cam = camera(mesh.radius, W, H);
-  gl.useProgram(prog);
+  const uniforms = (program || programs.material).uniforms;
+  gl.useProgram((program || programs.material).program);
   gl.uniformMatrix4fv(uniforms.world_to_clip, false, cam.matrix);
   gl.uniformMatrix4fv(uniforms.model, false, new Float32Array([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]));
   gl.uniform3f(uniforms.eye, cam.eye[0], cam.eye[1], cam.eye[2]);
@@ -593,8 +609,8 @@ async function start() {
   gl.linkProgram(prog);
   if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) fail("link: " + gl.getProgramInfoLog(prog));
   gl.useProgram(prog);
-  for (const name of ["world_to_clip", "model", "eye", "light_position", "light_power", "n_lights", "ambient",
-                      "tile_size_m", "tiling", "exposure", "web_display", "web_knee", "web_slope"]) uniforms[name] = gl.getUniformLocation(prog, name);
+  programs.material = {program: prog, uniforms: {}};
+  for (const name of UNIFORMS) programs.material.uniforms[name] = gl.getUniformLocation(prog, name);
   const info = {};
   for (const m of M.maps) info[m.name] = m;
   let unit = 0;
@@ -606,6 +622,7 @@ async function start() {
     gl.activeTexture(gl.TEXTURE0 + unit);  // texture() binds on the active unit
     if (m) texture(m, buffer, s.filtered); else placeholder(s);
     gl.uniform1i(loc, unit);
+    if (s.uniform === "rho_d_map") rhoDUnit = unit;
     unit += 1;
   }
   spareUnit = unit;
@@ -618,7 +635,46 @@ async function start() {
   render();
 }
 
+// The benchmark's baseline (shaders/plain.frag: the diffuse map under the same lights, a
+// Lambert term) on the same context, mesh and attribute locations.
+function plainProgram() {
+  if (!programs.plain) {
+    const p = gl.createProgram();
+    for (const name of ["position", "normal", "tangent", "uv_m"]) {
+      const loc = gl.getAttribLocation(prog, name);
+      if (loc >= 0) gl.bindAttribLocation(p, loc, name);
+    }
+    gl.attachShader(p, compile(gl.VERTEX_SHADER, "vertex-shader"));
+    gl.attachShader(p, compile(gl.FRAGMENT_SHADER, "plain-fragment-shader"));
+    gl.linkProgram(p);
+    if (!gl.getProgramParameter(p, gl.LINK_STATUS)) fail("plain link: " + gl.getProgramInfoLog(p));
+    gl.useProgram(p);
+    gl.uniform1i(gl.getUniformLocation(p, "rho_d_map"), rhoDUnit);
+    programs.plain = {program: p, uniforms: {}};
+    for (const name of UNIFORMS) programs.plain.uniforms[name] = gl.getUniformLocation(p, name);
+  }
+  return programs.plain;
+}
+
+// Milliseconds per frame of the material's program and of the plain one, each drawn
+// `frames` times at the current state (the GPU's time: gl.finish and a pixel read after each run).
+function frameTimes(frames) {
+  const out = {}, pixel = new Uint8Array(4);
+  for (const [name, program] of [["material", programs.material], ["plain", plainProgram()]]) {
+    draw(2, state.exposure, [0, 0], program);
+    gl.finish();
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+    const t0 = performance.now();
+    for (let i = 0; i < frames; ++i) draw(2, state.exposure, [0, 0], program);
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+    out[name] = (performance.now() - t0) / frames;
+  }
+  render();
+  return out;
+}
+
 window.btfkit = {
+  frameTimes: frameTimes,
   material: M.name,
   setLight(theta, phi) { state.lights = [[theta, phi]]; state.selected = 0; render(); },
   setLights(list) {
