@@ -334,10 +334,21 @@ def _demo_preview(path: Path, fit) -> None:
     save_png(path, img, exposure="auto", tonemap="filmic")  # as btfkit render's previews: no highlight clipped
 
 
-def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthComparison) -> dict:
+def _demo_calibration(out: Path, rig, dome) -> dict:
+    """Which calibration the demo's cube was made with, and how far the simulated lights are from nominal."""
+    from .store.dataset import open_dataset
+
+    record = open_dataset(out / "session").manifest.get("calibration") or {}
+    off = max(float(np.max(np.abs(dome.light_intensity[l.id] / np.asarray(l.intensity, float) - 1)))
+              for l in rig.lights)
+    return {"origin": record.get("origin"), "lights_off_nominal_percent": 100 * off}
+
+
+def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthComparison, calibration: dict) -> dict:
     return {
         "out": str(out),
         "rig": rig.name,
+        "calibration": calibration,
         "cameras": cube.n_views,
         "lights": cube.n_lights,
         "texels": [cube.rows, cube.cols],
@@ -397,7 +408,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     comparison = evaluate_against_truth(cube.data[...], np.asarray(cube.mask[...]) == 0, cube.light_dirs,
                                         cube.view_dirs, fit.params, dome.material, dome.regions)
     _error_map_png(out / "error_map.png", comparison.per_texel, dome.regions)
-    summary = _demo_summary(out, rig, cube, report, timings, comparison)
+    summary = _demo_summary(out, rig, cube, report, timings, comparison, _demo_calibration(out, rig, dome))
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.txt", format_summary(summary) + "\n")
     return summary
@@ -412,7 +423,10 @@ def format_summary(s: dict) -> str:
     ]
     for k, v in s["timings_s"].items():
         lines.append(f"  {k[:-2]:<10} {v:8.2f} s")
-    e = s["errors"]
+    e, c = s["errors"], s.get("calibration") or {}
+    if c.get("origin"):
+        lines += ["", f"calibration: {c['origin']} (the lights emit up to {c['lights_off_nominal_percent']:.1f} % off "
+                      "their nominal intensity; a measured calibration takes them from `btfkit calibrate radiometry`)"]
     lines += [
         "",
         "BTF values, relative RMSE against the simulator's ground truth (region interiors, valid samples):",

@@ -52,6 +52,9 @@ def test_demo_errors_against_ground_truth(demo):
     samples (grazing light, dark glossy base) raise it: 2 % bounds the RMS.
     """
     _, s = demo
+    # the dome's lights are unequal; the session's calibration (the simulator's) holds what they emit
+    assert s["calibration"]["origin"].startswith("simulator ground truth")
+    assert s["calibration"]["lights_off_nominal_percent"] > 10
     e = s["errors"]
     assert e["valid_fraction"] > 0.95
     assert e["measured_vs_truth_rel_rmse"] < 0.02

@@ -64,6 +64,7 @@ __all__ = [
     "DEFAULT_REFERENCE", "DARK_FRACTION", "METHODS", "Candidate", "ChartSamples", "MethodScore", "ColourFit",
     "patch_names", "reference_colours", "locate_chart", "sample_patches", "white_balance", "delta_e_2000",
     "apply_candidate", "fit_colour", "colour_record", "normalise_samples", "write_colour_figure", "score_matrix",
+    "held_out_errors",
 ]
 
 DEFAULT_REFERENCE = "BabelColor Average"
@@ -312,6 +313,20 @@ def _score(camera_rgb, reference_rgb, candidate, working_space) -> MethodScore:
         wk, ck = _fit(camera_rgb, reference_rgb, candidate, keep)
         held[k] = delta_e_2000(apply_candidate(camera_rgb[k] * wk, candidate, ck), reference_rgb[k], working_space)
     return MethodScore(candidate, fit, held, wb, np.asarray(ccm, dtype=np.float64))
+
+
+def held_out_errors(camera_rgb, keep, candidate: Candidate, *, reference: str = DEFAULT_REFERENCE,
+                    working_space: str = "sRGB") -> np.ndarray:
+    """CIEDE2000 of the patches not in ``keep`` (24,) bool, predicted by the
+    white balance and ``candidate``'s correction fitted on those in it (a
+    chart with fewer patches); at least one neutral patch must be kept."""
+    cam = np.asarray(camera_rgb, dtype=np.float64).reshape(24, 3)
+    keep = np.asarray(keep, dtype=bool).reshape(24)
+    if not any(keep[k] for k in NEUTRAL_PATCHES) or keep.all():
+        raise DataError("held-out patches: keep at least one neutral patch and leave at least one patch out")
+    ref = reference_colours(reference, working_space)
+    wb, ccm = _fit(cam, ref, candidate, keep)
+    return delta_e_2000(apply_candidate(cam[~keep] * wb, candidate, ccm), ref[~keep], working_space)
 
 
 def fit_colour(camera_rgb, *, reference: str = DEFAULT_REFERENCE, working_space: str = "sRGB",
