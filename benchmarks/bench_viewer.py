@@ -3,8 +3,9 @@ desktop (moderngl, EGL) and in the browser (the exported page in headless
 Chromium, software WebGL2), and where the material's time goes.
 
 The material looks like a fit of the simulated sample: three bands (matte,
-glossy, brushed) of three lobes each with smoothly varying albedo and
-exponents, so that the lobes blend by value along the bands' borders only,
+glossy, brushed) of three lobes each with smoothly varying albedo (±20 %)
+and exponents (±1 %, a fit's scatter), so that the lobes blend by value
+along the bands' borders only,
 and a rank-4 basis over Bonn 81.  It is drawn on a sphere under 1 … 8
 distant lights.  The baseline is shaders/plain.frag — the diffuse map and a
 Lambert term under the same lights — on the same mesh, lights and context
@@ -49,11 +50,11 @@ _BANDS = (
 def material(seed: int = 0, rows: int = 64, cols: int = 64, lobes: bool = True, basis: bool = True) -> Material:
     rng = np.random.default_rng(seed)
     r, c = np.mgrid[:rows, :cols] / max(rows, cols)
-    wave = 1 + 0.2 * np.sin(2 * np.pi * (2 * r + c))[..., None]  # smooth albedo and exponent variation
+    wave = np.sin(2 * np.pi * (2 * r + c))[..., None]  # smooth variation: ±20 % albedo, ±1 % exponents
     band = (3 * np.arange(cols)) // cols
-    rho_d = np.broadcast_to([0.14, 0.10, 0.07], (rows, cols, 3)) * wave
+    rho_d = np.broadcast_to([0.14, 0.10, 0.07], (rows, cols, 3)) * (1 + 0.2 * wave)
     lobe = np.array([[l[:3] for l in _BANDS[b][0]] for b in band])  # (cols, 3, 3)
-    n = np.array([[l[3] for l in _BANDS[b][0]] for b in band])[None] * wave
+    n = np.array([[l[3] for l in _BANDS[b][0]] for b in band])[None] * (1 + 0.01 * wave)
     rho_s = np.broadcast_to(np.array([_BANDS[b][1] for b in band])[None, :, None], (rows, cols, 3))
     k = 3 if lobes else 0
     p = LafortuneParams(rho_d, rho_s.copy(), np.broadcast_to(lobe, (rows, cols, 3, 3))[..., :k, :].copy(),
@@ -70,20 +71,23 @@ def lights(n: int) -> list[Light]:
     return [Light.distant(np.deg2rad(20 + 40 * i / max(n, 1)), 2 * np.pi * i / max(n, 1)) for i in range(n)]
 
 
-def desktop_ms(ctx, mat, mesh, size, n_lights, shader, frames, repeats) -> float:
-    """Best milliseconds per frame of ``repeats`` runs."""
+def desktop_ms(ctx, mat, mesh, size, n_lights, shader, frames, repeats) -> tuple[float, float]:
+    """Best (wall, CPU) milliseconds per frame of ``repeats`` runs; CPU: the
+    process's time over all its threads (llvmpipe's rasteriser threads),
+    which other work on a shared machine disturbs less than the wall clock."""
     with MeshRenderer(ctx, mat, mesh, size, shader=shader) as r:
         cam = orbit_camera(mesh.radius, view_theta=0.8, view_phi=0.3, size=size)
         r.draw(cam, lights(n_lights))
         ctx.finish()  # warm-up: shader compilation, uploads
-        best = np.inf
+        wall = cpu = np.inf
         for _ in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for _ in range(frames):
                 r.draw(cam, lights(n_lights))
             ctx.finish()
-            best = min(best, (time.perf_counter() - t) / frames * 1e3)
-        return best
+            wall = min(wall, (time.perf_counter() - t) / frames * 1e3)
+            cpu = min(cpu, (time.process_time() - c) / frames * 1e3)
+        return wall, cpu
 
 
 def browser_ratios(mat, sizes, light_counts, frames, repeats):
@@ -128,8 +132,9 @@ def browser_ratios(mat, sizes, light_counts, frames, repeats):
     return renderer, out
 
 
-def _row(size, n, full, plain) -> str:
-    return (f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / full:>13.1f} {1e3 / plain:>10.1f} {plain / full:>7.3f}")
+def _row(size, n, full, plain, cpu=None) -> str:
+    line = f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / full:>13.1f} {1e3 / plain:>10.1f} {plain / full:>7.3f}"
+    return line if cpu is None else line + f" {cpu[1] / cpu[0]:>9.3f}"
 
 
 def main(argv=None) -> int:
@@ -148,24 +153,25 @@ def main(argv=None) -> int:
     mat = material(rows=side, cols=side)
     mesh = sphere_mesh(mat.tile_size_m[0] / (2 * np.pi), 32 if a.smoke else 64)
     header = f"{'size':>11} {'lights':>6} {'material fps':>13} {'plain fps':>10} {'ratio':>7}"
-    print(f"desktop: {ctx.info['GL_RENDERER']} (best of {repeats} × {frames} frames; baseline: plain textured shader)")
-    print(header + "\n" + "-" * len(header))
+    print(f"desktop: {ctx.info['GL_RENDERER']} (best of {repeats} × {frames} frames; baseline: plain textured shader;"
+          " ratio of frame rates, and of CPU times)")
+    print(header + f" {'CPU ratio':>9}\n" + "-" * (len(header) + 10))
     for size in sizes:
         for n in light_counts:
             full = desktop_ms(ctx, mat, mesh, size, n, "mesh", frames, repeats)
             plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)
-            print(_row(size, n, full, plain))
+            print(_row(size, n, full[0], plain[0], (full[1], plain[1])))
     size = sizes[0]
     parts = {"diffuse only": material(rows=side, cols=side, lobes=False, basis=False),
              "lobes": material(rows=side, cols=side, basis=False),
              "basis": material(rows=side, cols=side, lobes=False), "lobes + basis": mat}
-    print(f"\nwhere the time goes at {size[0]}×{size[1]} (ratio to the plain shader; ms per frame)")
+    print(f"\nwhere the time goes at {size[0]}×{size[1]} (CPU ms per frame, and the plain shader's / it)")
     for n in (1, light_counts[-1]):
-        plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)
-        cells = [f"plain {plain:.1f} ms"]
+        plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)[1]
+        cells = [f"plain {plain:.1f}"]
         for name, m in parts.items():
-            t = desktop_ms(ctx, m, mesh, size, n, "mesh", frames, repeats)
-            cells.append(f"{name} {plain / t:.3f} ({t:.1f} ms)")
+            t = desktop_ms(ctx, m, mesh, size, n, "mesh", frames, repeats)[1]
+            cells.append(f"{name} {t:.1f} ({plain / t:.3f})")
         print(f"  {n} light{'s' if n > 1 else ''}: " + ", ".join(cells))
     ctx.release()
     if not a.no_browser:
