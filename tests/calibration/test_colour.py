@@ -97,6 +97,28 @@ def test_fit_on_the_simulator_meets_the_target(sampled, dome):
     assert abs(white[1] - 1) < 1e-6
 
 
+def test_held_out_patches_of_a_subset_fit(sampled, dome):
+    """All but one patch kept: the held-out error is the leave-one-out score;
+    a Luther camera is predicted exactly from 8 patches; a subset without a
+    neutral, or keeping every patch, is refused."""
+    s, _, _, _ = sampled
+    cal = dome.true_calibration()
+    cam = cc.normalise_samples(s, cal.camera("cam0").camera, cal.camera("cam0").radiometric)
+    fit = cc.fit_colour(cam)
+    for k in (0, 5, 20):
+        keep = np.arange(24) != k
+        got = cc.held_out_errors(cam, keep, fit.chosen.candidate)
+        assert got.shape == (1,) and got[0] == pytest.approx(fit.chosen.held_out[k], rel=1e-9, abs=1e-12)
+    ref = cc.reference_colours()
+    luther = 5.0 * ref @ np.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1], [0.1, 0.2, 0.7]]).T
+    keep = np.isin(np.arange(24), [0, 2, 5, 9, 13, 18, 20, 23])
+    assert cc.held_out_errors(luther, keep, cc.METHODS[0]).max() < 1e-6
+    with pytest.raises(DataError, match="neutral"):
+        cc.held_out_errors(cam, np.arange(24) < 18, cc.METHODS[0])
+    with pytest.raises(DataError, match="leave at least one"):
+        cc.held_out_errors(cam, np.ones(24, bool), cc.METHODS[0])
+
+
 def _with_record(cal, fit):
     cal.colour = {"cameras": {"cam0": cc.colour_record(fit, light="L00")}}
     return cal
