@@ -141,6 +141,9 @@ class TilePlan:
     #: pairs' interpolation weights over the fitted pairs (sparse (D_hold, D_train))
     guides: dict | None = None
     hold_weights: object = None
+    #: per group, the rank of each texel of the tile (tr, tc): the coefficients are kept at it (those of
+    #: texels with masked samples solved at it), zero above
+    texel_ranks: list | None = None
 
 
 def _tile_dirs(wi, wr):
@@ -461,6 +464,17 @@ def _guide_change(y, s, hb, guide, proj, explicit, s_of_k):
     return out
 
 
+def _at_texel_ranks(s, m, valid, partial, cl, bases, kr) -> np.ndarray:
+    """Coefficients s (T, n, K) kept at each texel's rank kr (T,), zero
+    above; a texel with masked samples solved again at its rank (its
+    least-squares coefficients are not nested)."""
+    s = s * (np.arange(s.shape[-1]) < kr[:, None])[:, None, :]
+    for t in np.flatnonzero(partial & (kr > 0)):
+        k = int(kr[t])
+        s[t, :, :k] = _coefficients(m[t:t + 1], valid[t:t + 1], bases[cl[t]][:k])[0]
+    return s
+
+
 def _final_job(args) -> dict:
     """Coefficients at the largest ranks and, per colour group and rank
     k = 0..k_max, the squared errors per texel on fitted and held-out pairs,
@@ -517,6 +531,8 @@ def _final_job(args) -> dict:
                     out[f"{key}guided[{name}]_err_hold"][g][:, rows] = out[f"{key}err_hold"][g][:, rows] + \
                         _guide_change(y, s[rows], hold_bases[g][c][:kmax[g]], (bt[rows], dl[rows]), proj,
                                       partial[rows], s_of_k)
+        if plan.texel_ranks is not None:
+            s = _at_texel_ranks(s, m, train[1], partial, cl, bases[g], np.asarray(plan.texel_ranks[g]).ravel())
         out["s"].append(s.astype(np.float32))
     for key, (rt, rh) in refs.items():
         out[key + "ss_fit"] = rt[3]
@@ -573,7 +589,9 @@ class FactorResult:
         R, C = self.cluster.shape
         dec = np.zeros((R * C, 3, 2))
         for g, (grp, k) in enumerate(zip(self.groups, self.texel_ranks(ranks))):
-            s = self.s[g][..., :k].astype(np.float64).reshape(R * C, len(grp), k)
+            s = self.s[g].astype(np.float64)
+            s = s * (np.arange(s.shape[-1]) < np.asarray(k)[..., None, None])  # a rank per texel, or one for all
+            s = s.reshape(R * C, len(grp), s.shape[-1])
             dec[:, list(grp)] = guide_amplitudes(self.guide_ainv.reshape(R * C, 2, 2),
                                                  self.guide_proj[g].reshape(R * C, -1, 2), s)
         rgb = np.einsum("ij,tjm->tim", np.linalg.inv(self.transform), dec).reshape(R, C, 3, 2)
@@ -581,11 +599,17 @@ class FactorResult:
 
     def texel_ranks(self, ranks) -> list:
         """Per colour group, the rank of every texel: ``ranks`` is one rank
-        per group (all clusters alike: ints) or one row per cluster
-        (n_clusters, n_groups) (rank maps (rows, cols))."""
+        per group (all clusters alike: ints), one row per cluster
+        (n_clusters, n_groups), or one rank map per group (n_groups, rows,
+        cols) (rank maps (rows, cols))."""
         r = np.asarray(ranks, np.int64)
         if r.ndim == 1:
             return [int(k) for k in r]
+        if r.ndim == 3:
+            if r.shape != (len(self.groups),) + self.cluster.shape:
+                raise ValueError(f"rank maps of shape {r.shape}, expected ({len(self.groups)}, "
+                                 f"{self.cluster.shape[0]}, {self.cluster.shape[1]})")
+            return list(r)
         if r.shape != (self.n_clusters, len(self.groups)):
             raise ValueError(f"cluster ranks of shape {r.shape}, expected ({self.n_clusters}, {len(self.groups)})")
         return [r[self.cluster, g] for g in range(len(self.groups))]
@@ -626,6 +650,14 @@ class FactorResult:
         truncated (exact where no sample is masked: the bases are
         orthonormal)."""
         V, L = len(self.view_dirs), len(self.light_dirs)
+        if ranks is not None and np.ndim(ranks) == 3:  # a rank per texel: coefficients above each texel's zero
+            maps = self.texel_ranks(ranks)
+            h, s = [], []
+            for g, m in enumerate(maps):
+                k = int(m.max())
+                h.append(np.stack([b[:k].reshape(k, V, L) for b in self.bases[g]]))
+                s.append(self.s[g][..., :k] * (np.arange(k) < m[..., None])[:, :, None, :])
+            return BasisTerm(self.transform, self.groups, h, s, self.cluster, self.view_dirs, self.light_dirs)
         if ranks is not None and np.ndim(ranks) == 2:  # a rank per cluster: zero functions above each cluster's
             r = np.asarray(ranks, np.int64)
             h, s = [], []
@@ -947,14 +979,16 @@ def _holdout_bases(bases, split: Split, cube, view_dirs, light_dirs):
 
 
 def rescore(cube: BtfCube, fr: FactorResult, ranks, *, cluster_ranks=None, lobes: LafortuneParams | None = None,
-            guided: bool = False, run, progress=None) -> FactorResult:
+            guided: bool = False, run, progress=None, texel_ranks=None) -> FactorResult:
     """``fr`` at smaller ``ranks`` (one per group; ``cluster_ranks``: one row
     per cluster, the functions above a cluster's ranks zero), its
     coefficients and errors from one more pass on the same bases: what a
     texel with masked samples needs, whose least-squares coefficients at a
     lower rank are not the truncation of those at the largest.  ``lobes``:
     the lafortune part subtracted first (hybrids) or, with ``guided``, the
-    guide of a guided model; ``run``: a :func:`job_runner`."""
+    guide of a guided model; ``run``: a :func:`job_runner`;
+    ``texel_ranks``: one rank map per group (rows, cols), the coefficients
+    kept at each texel's rank (``ranks`` then the largest)."""
     from .driver import forget_opened_cubes
 
     tiles = [tuple(int(v) for v in t) for t in cube.tiles()]
@@ -967,7 +1001,8 @@ def rescore(cube: BtfCube, fr: FactorResult, ranks, *, cluster_ranks=None, lobes
         part = None if lobes is None else lobes[r0:r1, c0:c1]
         return TilePlan(fr.transform, fr.groups, split, cube.cos_included,
                         fr.cluster[r0:r1, c0:c1] if clustered else None,
-                        None if guided else part, None, {"g": part} if guided else None, weights)
+                        None if guided else part, None, {"g": part} if guided else None, weights,
+                        None if texel_ranks is None else [m[r0:r1, c0:c1] for m in texel_ranks])
 
     ranks = tuple(int(k) for k in ranks)
     bases = [[b[:k] for b in bg] for bg, k in zip(fr.bases, ranks)]

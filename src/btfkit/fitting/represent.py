@@ -159,6 +159,8 @@ class Candidate:
     cluster_ranks: tuple = ()
     #: values per texel the candidate was fitted to (3 × fitted pairs; 0: unknown)
     values_per_texel: int = 0
+    #: ranks per texel: the multiplier of the allocation (:func:`texel_ranks.ranks_at`; NaN: one rank)
+    texel_lambda: float = math.nan
 
     @classmethod
     def from_dict(cls, d: dict) -> "Candidate":
@@ -166,7 +168,7 @@ class Candidate:
         c = cls(**{k: v for k, v in d.items() if k in names})
         c.ranks, c.grid_ranks = tuple(c.ranks), tuple(c.grid_ranks)
         c.cluster_ranks = tuple(tuple(int(k) for k in r) for r in c.cluster_ranks)
-        for k in ("rel_fit", "rel_hold", "rel_all", "truth_fit", "truth_hold"):
+        for k in ("rel_fit", "rel_hold", "rel_all", "truth_fit", "truth_hold", "texel_lambda"):
             if getattr(c, k) is None:
                 setattr(c, k, math.nan)
         return c
@@ -177,14 +179,22 @@ class Candidate:
         if self.lobes:
             parts.append(f"{self.lobes} {self.guide + ' ' if self.guide else ''}lobe{'s' if self.lobes > 1 else ''}")
         if self.ranks:
-            parts.append(f"{self.colour} rank {'≤' if self.cluster_ranks else ''}{'+'.join(map(str, self.ranks))}")
+            upto = "≤" if self.cluster_ranks or self.per_texel else ""
+            parts.append(f"{self.colour} rank {upto}{'+'.join(map(str, self.ranks))}")
         if self.clusters > 1:
             parts.append(f"{self.clusters} clusters")
         if self.cluster_ranks:
             parts.append("ranks per cluster")
+        if self.per_texel:
+            parts.append("ranks per texel")
         if self.alternations:
             parts.append("alternated")
         return " ".join(parts)
+
+    @property
+    def per_texel(self) -> bool:
+        """Whether each texel has its own ranks (:mod:`texel_ranks`)."""
+        return bool(np.isfinite(self.texel_lambda))
 
     @property
     def rank_spec(self):
@@ -363,6 +373,46 @@ def _per_cluster(fr: FactorResult, seconds: float, cap: float, budget, tolerance
             c.truth_hold = fr.rel_error(r, "hold", True)
         c.grid_ranks = c.ranks
         c.cluster_ranks = tuple(tuple(int(k) for k in row) for row in r)
+        if c.floats_per_texel <= cap + 1e-9:
+            out.append(c)
+    return out
+
+
+def _per_texel(fr: FactorResult, family: str, seconds: float, cap: float, budget, tolerance, *, lobes: int = 0,
+               guide: str = "", guide_fl: float = 0.0) -> list[Candidate]:
+    """Candidates of one basis with a rank per texel (:mod:`texel_ranks`):
+    at the budget (without one, the ladder of sizes of the local
+    candidates up to ``cap``) and, with a tolerance, the fewest floats
+    meeting it; ``guide_fl`` floats per texel of a guide on top."""
+    from .texel_ranks import allocate_texel_ranks
+
+    if fr.n_clusters > 1:
+        return []
+    specs = []
+    room = (lambda b: None if b is None else b - guide_fl)
+    for b in ([budget] if budget is not None else
+              list(np.arange(CLUSTER_LADDER_STEP, cap + 1e-9, CLUSTER_LADDER_STEP)) + [cap]):
+        specs.append(allocate_texel_ranks(fr, budget=room(float(b))))
+    if tolerance is not None:
+        specs.append(allocate_texel_ranks(fr, tolerance=tolerance, budget=room(budget)))
+    texels = fr.cluster.size
+    D = len(fr.view_dirs) * len(fr.light_dirs)
+    out, seen = [], set()
+    for a in specs:
+        if a is None or not a.varies or (a.floats, a.error) in seen:  # one rank everywhere: a grid candidate
+            continue
+        seen.add((a.floats, a.error))
+        maps = np.stack(a.maps)
+        tf = a.texel_floats + guide_fl
+        c = Candidate(family, fr.colour, a.caps, 1, lobes, tf, a.basis_floats, tf + a.basis_floats / texels,
+                      fr.rel_error(maps, "fit"), fr.rel_error(maps, "hold"), seconds, values_per_texel=3 * D,
+                      texel_lambda=a.lam)
+        c.rel_all = _combined(fr, maps)
+        if fr.truth:
+            c.truth_fit = fr.rel_error(maps, "fit", True)
+            c.truth_hold = fr.rel_error(maps, "hold", True)
+        c.grid_ranks = a.caps
+        c.guide = guide
         if c.floats_per_texel <= cap + 1e-9:
             out.append(c)
     return out
@@ -657,15 +707,23 @@ class _Families:
         fr = factorize_cube(self.cube, colour=col, ranks=top_ranks, guides=use, **self.common)
         dt = time.perf_counter() - t0
         fams = []
+        free = self.ranks is None  # sizes are chosen (not fixed by --rank): ranks per texel too
         if name != "guided":
-            fams.append(_Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=self.cap)))
+            fam = _Family("factorized", fr, None, None, _scored(fr, "factorized", 0, dt, grid, cap=self.cap))
+            if free:
+                fam.candidates += _per_texel(fr, "factorized", dt, self.cap, self.budget, self.tolerance)
+            fams.append(fam)
         for v, g in use.items():  # the same factorization, its interpolation guided by lobes
             _, fitted, guide_dt, fl = self.guides[v]
             top_g = self.top(col, 1, fl)[0] if self.ranks is None else top_ranks
             grid_g = grid or [r for r in rank_grid(top_ranks) if all(a <= b for a, b in zip(r, top_g))]
-            fams.append(_Family("guided", fr.guided[v], g, fitted,
-                                _scored(fr.guided[v], "guided", self.lobes, dt + guide_dt, grid_g, guide=v,
-                                        cap=self.cap, guide_fl=fl)))
+            fam = _Family("guided", fr.guided[v], g, fitted,
+                          _scored(fr.guided[v], "guided", self.lobes, dt + guide_dt, grid_g, guide=v,
+                                  cap=self.cap, guide_fl=fl))
+            if free:
+                fam.candidates += _per_texel(fr.guided[v], "guided", dt + guide_dt, self.cap, self.budget,
+                                             self.tolerance, lobes=self.lobes, guide=v, guide_fl=fl)
+            fams.append(fam)
         return fams
 
     def hybrid(self, t0) -> list:
@@ -726,10 +784,14 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     R, C = cube.rows, cube.cols
     fr = fam.fr
     ranks = best.rank_spec
+    if best.per_texel:
+        from .texel_ranks import ranks_at
+
+        ranks = np.stack(ranks_at(fr, best.texel_lambda).maps)
     term = None
     if best.ranks:
-        if fr.partial and (best.cluster_ranks or tuple(ranks) != tuple(fr.ranks)):
-            fr = _refit(cube, fr, best, fam, common)  # masked texels: their own least squares at these ranks
+        if fr.partial and (best.cluster_ranks or best.per_texel or tuple(ranks) != tuple(fr.ranks)):
+            fr = _refit(cube, fr, best, fam, common, ranks)  # masked texels: their own least squares at these ranks
         term = fr.term(ranks)
     err = fr.error(ranks, "fit")
     n = np.maximum(fr.n_fit, 1)
@@ -790,10 +852,11 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     return result
 
 
-def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common) -> FactorResult:
+def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common, ranks) -> FactorResult:
     """The coefficients of a smaller size than the family's largest: one
     more pass on the same bases (least squares on masked texels)."""
     from .factorize import rescore
 
     return rescore(cube, fr, best.grid_ranks, cluster_ranks=best.cluster_ranks or None, lobes=fam.params,
-                   guided=fam.name == "guided", run=common["run"], progress=common.get("progress"))
+                   guided=fam.name == "guided", run=common["run"], progress=common.get("progress"),
+                   texel_ranks=list(ranks) if best.per_texel else None)
