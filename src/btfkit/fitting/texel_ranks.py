@@ -37,8 +37,8 @@ from .factorize import FactorResult
 
 __all__ = ["TexelRanks", "allocate_texel_ranks", "ranks_at"]
 
-#: bisection steps on log λ (from 10⁻¹⁶ to 1 of Σy²: far finer than one float per texel)
-BISECTION_STEPS = 64
+#: bisection steps on log λ (10⁻¹⁶ to 1 of Σy²: a step of 10⁻¹³ in log λ, far finer than a float per texel)
+BISECTION_STEPS = 48
 
 
 @dataclass
