@@ -486,18 +486,50 @@ def fit_representation(cube, out_path, *, representation: str = "auto", lobes: i
                        truth=None, monitor=None, alternate: bool = True) -> FitResult:
     """Fit ``cube`` with one representation or choose among them.
 
-    representation: one of :data:`REPRESENTATIONS` ("auto": every family);
-    ranks: a fixed rank tuple (one per colour group) instead of a ladder;
-    clusters: texel clusters of ``local``; lobes: of ``lafortune`` and
-    ``hybrid``; tolerance / budget: the choice (module doc; without either,
-    a budget of 60 floats per texel bounds the ladders); holdout: fraction of
-    views and lights held out; mode: of the lobe fits.  Writes the chosen
-    representation to ``out_path`` with ``report.md`` listing every
-    candidate; ``progress(stage, done, total)``.  Benchmarks: ``cap``
-    bounds the sizes tried (default the budget, else 60 floats per texel);
-    ``truth`` a noise-free cube the candidates are also scored against;
-    ``monitor()`` a context manager with ``.peak`` (bytes) around each
-    family, stored in the candidates.
+    Parameters
+    ----------
+    cube : BtfCube or path
+        The BTF cube.
+    out_path : path
+        The fit folder written: the chosen representation, ``report.md``
+        listing every candidate, ``candidates.png`` and ``maps.png``.
+    representation : str
+        One of :data:`REPRESENTATIONS` ("auto": every family).
+    lobes : int
+        Lobes of the ``lafortune`` fits, of hybrids and guides (0: none).
+    colour : str, optional
+        "rgb" or "luma-chroma" for the bases (default: both tried).
+    ranks : tuple of int, optional
+        A fixed rank per colour group instead of every size.
+    clusters : int
+        Texel clusters of ``local``.
+    tolerance, budget : float, optional
+        The choice: the fewest floats per texel whose relative RMSE meets
+        ``tolerance``, or the best within ``budget`` floats per texel
+        (module doc; without either, sizes up to 60 floats per texel).
+    holdout : float
+        Fraction of the views and of the lights held out of every fit.
+    seed : int
+        Seed of the hold-out, the clusterings and the subspaces.
+    mode : str
+        Mode of the lobe fits ("fast", "balanced", "accurate").
+    workers : int, optional
+        Local processes; ``scheduler`` a Dask client instead.
+    progress : callable, optional
+        ``progress(stage, done, total)``.
+    report : bool
+        Write ``report.md`` and its figures.
+    families, cap, truth, monitor, alternate
+        Benchmarks: the families tried; the largest size tried (default
+        the budget, else 60); a noise-free cube the candidates are also
+        scored against; ``monitor()`` a context manager with ``.peak``
+        (bytes) around each family; hybrids alternate once.
+
+    Returns
+    -------
+    FitResult
+        The chosen representation as written; ``attrs["summary"]`` holds
+        every candidate's sizes and errors.
     """
     t_start = time.perf_counter()
     if representation not in REPRESENTATIONS:
