@@ -45,5 +45,7 @@ def test_a_measured_camera_needs_the_lights_and_the_chart(tmp_path, camera):
     r = compare_calibrations(_rig(camera), tmp_path, cameras=["cam0"], lights=LIGHTS)
     n, c = r["nominal"], r["calibrated"]
     assert r["colour"] is True
+    for lid, v in r["lights"].items():  # the white seen through the camera: its response to each light within 1 %
+        assert np.all(np.abs(v["measured"] / v["true"] - 1) < 0.01), lid
     assert c["rel_rmse"] < n["rel_rmse"] and c["delta_e_median"] < n["delta_e_median"], r
     assert c["samples"] == n["samples"] > 0
