@@ -51,7 +51,8 @@ def test_rectified_values_match_truth(dot_cube):
     # per-photosite relative noise of the dark material (shot + read); binning
     # and bilinear resampling only average it, so it bounds the spread
     sc = dome.sensor_cfg
-    electrons = 0.01 * cos_i.min() * np.linalg.norm(dome.lights["L00"].position) ** -2 * sc.sensitivity[1] * 0.01
+    dimmest = min(float(dome.light_intensity[lid].min()) for lid in ("L00", "L07"))  # the lights are unequal
+    electrons = 0.01 * cos_i.min() * dimmest * np.linalg.norm(dome.lights["L00"].position) ** -2 * sc.sensitivity[1] * 0.01
     sigma = np.sqrt(electrons + sc.read_noise_e**2) / electrons
     assert rel.std() < sigma
     # no bias beyond 4 standard errors of the mean
