@@ -425,8 +425,8 @@ def format_summary(s: dict) -> str:
         lines.append(f"  {k[:-2]:<10} {v:8.2f} s")
     e, c = s["errors"], s.get("calibration") or {}
     if c.get("origin"):
-        lines += ["", f"calibration: {c['origin']} (the lights emit up to {c['lights_off_nominal_percent']:.1f} % off "
-                      "their nominal intensity; a measured calibration takes them from `btfkit calibrate radiometry`)"]
+        lines += ["", f"calibration: {c['origin']}; it holds what the lights emit "
+                      f"(up to {c['lights_off_nominal_percent']:.1f} % off their nominal intensity in a channel)"]
     lines += [
         "",
         "BTF values, relative RMSE against the simulator's ground truth (region interiors, valid samples):",
