@@ -528,6 +528,20 @@ def compare_calibrations(rig: RigConfig, out, *, cameras=None, lights=None, char
     with the ideal camera the calibrated cube keeps the files' (identity)
     matrices.
 
+    Parameters
+    ----------
+    rig : RigConfig
+        A simulated rig (its seed, lights' spread and ``spectral_camera``).
+    out : path
+        A folder for the session, the calibration frames and both cubes.
+    cameras, lights : list of str, optional
+        The session's selection (default: all).
+    chart_light : str, optional
+    seed : int, optional
+        The simulator's seed (default: the rig's).
+    exposure_s : float, optional
+        One fixed exposure instead of the demo's auto exposure.
+
     Returns
     -------
     dict
