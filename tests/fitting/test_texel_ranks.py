@@ -129,3 +129,12 @@ def test_masked_texels_are_solved_at_their_own_rank(tmp_path):
     ok = mask == 0
     rel = np.sqrt(np.sum(((got - values) ** 2)[ok]) / np.sum((values ** 2)[ok]))
     np.testing.assert_allclose(rel, chosen["rel_fit"], rtol=1e-3)
+
+
+def test_the_report_lists_the_share_of_texels_per_rank(tmp_path):
+    rng = np.random.default_rng(5)
+    values = _two_regions(rng, 16, 16)
+    fit_representation(_cube(tmp_path / "c.zarr", values), tmp_path / "fit", representation="factorized",
+                       tolerance=1e-4, workers=1, colour="rgb")
+    report = (tmp_path / "fit" / "report.md").read_text()
+    assert "Ranks per texel (share of the texels): RGB 1: 50 %, 3: 50 %" in report

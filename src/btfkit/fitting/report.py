@@ -337,11 +337,26 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
             counts = np.bincount(np.asarray(result.basis.cluster).ravel(), minlength=len(c["cluster_ranks"]))
             lines += ["", "Ranks per cluster (texels): " + ", ".join(
                 f"{i}: {'+'.join(map(str, r))} ({n})" for i, (r, n) in enumerate(zip(c["cluster_ranks"], counts)))]
+        if "ranks per texel" in c.get("label", "") and result.basis is not None:
+            lines += ["", "Ranks per texel (share of the texels): " + "; ".join(_texel_rank_shares(result.basis))]
     if hold:
         lines += ["", f"Held out: views {s.get('holdout_views')}, lights {s.get('holdout_lights')} "
                       "(every pair with a held-out view or light), predicted by interpolating between the "
                       "fitted directions as the viewer does."]
     return lines
+
+
+def _texel_rank_shares(basis) -> list:
+    """Per colour group of a fit with ranks per texel, the share of texels
+    at each rank (the functions whose coefficients are not all zero)."""
+    names = {1: ["RGB"], 2: ["luminance", "colour"]}.get(len(basis.s), [f"group {g}" for g in range(len(basis.s))])
+    out = []
+    for name, s in zip(names, basis.s):
+        s = np.asarray(s)
+        k = np.where(np.any(s != 0, axis=-2), np.arange(1, s.shape[-1] + 1), 0).max(axis=-1).ravel()
+        ranks, counts = np.unique(k, return_counts=True)
+        out.append(f"{name} " + ", ".join(f"{r}: {100 * n / k.size:.0f} %" for r, n in zip(ranks, counts)))
+    return out
 
 
 def _candidate_tables(cands: list) -> list:
