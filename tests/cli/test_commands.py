@@ -1,5 +1,6 @@
 """The command set as users meet it: the README's command table against the parser's ``--help``, and
-``capture start`` / ``capture resume`` as subcommands (the earlier ``capture PLAN`` still accepted)."""
+``capture start`` / ``capture resume`` and ``export exr|ubo2014|web`` as subcommands (the earlier ``capture PLAN``
+and ``export CUBE|FIT [--format F]`` still accepted)."""
 
 import argparse
 import re
@@ -7,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from btfkit.cli.main import build_parser, main, old_capture_spelling
+from btfkit.cli.importing import old_export_spelling
+from btfkit.cli.main import build_parser, command_index, main, old_capture_spelling
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 
@@ -106,3 +108,62 @@ def test_the_earlier_spelling_runs_and_says_it_is_deprecated(tmp_path, capsys):
     assert code != 0 and not (tmp_path / "S").exists()
     assert err[0] == "btfkit: note: 'btfkit capture PLAN' is deprecated; it is 'btfkit capture start PLAN' now"
     assert err[1].startswith("btfkit: error: ") and "missing.toml" in err[1]
+
+
+def test_export_targets_are_subcommands(capsys):
+    p = build_parser()
+    a = p.parse_args(["export", "exr", "C", "--out", "D", "--views", "0,2-3", "--json"])
+    assert (a.export_target, a.cube, a.out, a.views, a.lights, a.precision, a.json) == \
+        ("exr", "C", "D", [0, 2, 3], None, "half", True)
+    a = p.parse_args(["export", "ubo2014", "F", "--out", "m.btf", "--scalar", "float"])
+    assert (a.export_target, a.fit, a.out, a.scalar) == ("ubo2014", "F", "m.btf", "float")
+    a = p.parse_args(["export", "web", "F", "--out", "D", "--single-file", "--cube", "C"])
+    assert (a.export_target, a.fit, a.out, a.single_file, a.cube) == ("web", "F", "D", True, "C")
+    for argv, option in ((["export", "web", "F", "--out", "D", "--views", "1"], "--views"),
+                         (["export", "ubo2014", "F", "--out", "m.btf", "--precision", "float"], "--precision"),
+                         (["export", "exr", "C", "--out", "D", "--scalar", "half"], "--scalar")):
+        with pytest.raises(SystemExit) as e:  # each target takes only its own options
+            p.parse_args(argv)
+        assert e.value.code == 2
+        assert f"unrecognized arguments: {option}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["export", "CUBE", "--out", "D"], ["export", "exr", "CUBE", "--out", "D"]),
+    (["-q", "export", "--out", "D", "--format", "ubo2014", "FIT", "--scalar", "float"],
+     ["-q", "export", "ubo2014", "--out", "D", "FIT", "--scalar", "float"]),
+    (["--log-level", "info", "export", "--views", "1", "C", "--format=exr", "--out", "D"],
+     ["--log-level", "info", "export", "exr", "--views", "1", "C", "--out", "D"]),
+])
+def test_the_earlier_export_spelling_is_rewritten(argv, expected):
+    rewritten, note = old_export_spelling(argv, command_index(argv))
+    assert rewritten == expected and note.startswith("btfkit: note: 'btfkit export ")
+
+
+def test_the_earlier_export_spelling_finds_a_fit_by_its_params(tmp_path):
+    (tmp_path / "fit" / "params.zarr").mkdir(parents=True)
+    argv, note = old_export_spelling(["export", str(tmp_path / "fit"), "--out", "m.btf"], 0)
+    assert argv == ["export", "ubo2014", str(tmp_path / "fit"), "--out", "m.btf"]
+    assert note == "btfkit: note: 'btfkit export FIT' is deprecated; it is 'btfkit export ubo2014 FIT' now"
+
+
+@pytest.mark.parametrize("argv", [["export", "exr", "C"], ["export", "web", "F", "--out", "D"], ["export", "--help"],
+                                  ["export"], ["export", "--out", "D"], ["fit", "export", "--out", "x"]])
+def test_other_export_lines_are_left_alone(argv):
+    assert old_export_spelling(argv, command_index(argv)) == (argv, None)
+
+
+def test_the_earlier_export_spelling_runs_and_says_so_unless_quiet(tmp_path, capsys):
+    code = main(["export", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "E")])
+    err = capsys.readouterr().err.splitlines()
+    assert code != 0 and not (tmp_path / "E").exists()
+    assert err[0] == "btfkit: note: 'btfkit export CUBE' is deprecated; it is 'btfkit export exr CUBE' now"
+    assert err[1].startswith("btfkit: error: ") and "missing.zarr" in err[1] and len(err) == 2
+    try:
+        code = main(["export", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "E"), "--quiet"])
+        err = capsys.readouterr().err.splitlines()
+        assert code != 0 and len(err) == 1 and err[0].startswith("btfkit: error: ")
+    finally:
+        from btfkit import progress
+
+        progress.set_quiet(False)

@@ -2,6 +2,7 @@
 values (same texel, same directions, same cos θ_i convention); fits DFMF
 cannot hold are refused with one line and nothing written."""
 
+import json
 import math
 
 import numpy as np
@@ -202,30 +203,57 @@ def one_line_error(code, err, *needles):
 
 def test_cli_exports_a_fit(fit_dir, tmp_path, cli):
     out = tmp_path / "m.btf"
-    code, text, err = cli("export", str(fit_dir), "--out", str(out))  # detected by params.zarr
+    code, text, err = cli("export", "ubo2014", str(fit_dir), "--out", str(out))
     assert code == 0, err
     assert "UBO2014 DFMF" in text and "half" in text
+    assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f2")
+    code, text, err = cli("export", "ubo2014", str(fit_dir), "--scalar", "float", "--out", str(out), "--json")
+    assert code == 0, err
+    assert json.loads(text) == {"out": str(out), "format": "ubo2014", "scalar": "float", "bytes": out.stat().st_size}
+    assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f4")
+    # the cube path, with its own options
+    cube = import_ubo2014(out, tmp_path / "c.zarr")
+    code, text, err = cli("export", "exr", str(cube.path), "--out", str(tmp_path / "exr"), "--views", "0",
+                          "--lights", "0-1", "--json")
+    assert code == 0, err
+    report = json.loads(text)
+    assert len(list((tmp_path / "exr").iterdir())) == report["images"] == 2
+    assert sorted(report["files"]) == sorted(str(p) for p in (tmp_path / "exr").iterdir())
+
+
+def test_cli_earlier_spelling_still_exports(fit_dir, tmp_path, cli):
+    out = tmp_path / "m.btf"
+    code, text, err = cli("export", str(fit_dir), "--out", str(out))  # a fit: detected by params.zarr
+    assert code == 0, err
     assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f2")
     code, text, err = cli("export", str(fit_dir), "--format", "ubo2014", "--scalar", "float", "--out", str(out))
     assert code == 0, err
     assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f4")
-    # the cube path still works, with its own options
     cube = import_ubo2014(out, tmp_path / "c.zarr")
     code, text, err = cli("export", str(cube.path), "--out", str(tmp_path / "exr"), "--views", "0", "--lights", "0-1")
     assert code == 0, err
     assert len(list((tmp_path / "exr").iterdir())) == 2
 
 
-def test_cli_refusals(tmp_path, cli):
+def test_cli_refusals(tmp_path, cli, capsys):
     out = tmp_path / "m.btf"
     out.write_bytes(b"keep me")
     write_fit(tmp_path / "hybrid", make_fit(model="hybrid", lobes=1))
-    one_line_error(*cli("export", str(tmp_path / "hybrid"), "--out", str(out))[::2], "hybrid", "only factorized")
+    one_line_error(*cli("export", "ubo2014", str(tmp_path / "hybrid"), "--out", str(out))[::2], "hybrid",
+                   "only factorized")
     write_fit(tmp_path / "big", make_fit(scale=1e5))
-    one_line_error(*cli("export", str(tmp_path / "big"), "--out", str(out))[::2], "big", "--scalar float")
+    one_line_error(*cli("export", "ubo2014", str(tmp_path / "big"), "--out", str(out))[::2], "big", "--scalar float")
     write_fit(tmp_path / "local", make_fit(model="local", clusters=2))
-    one_line_error(*cli("export", str(tmp_path / "local"), "--out", str(out))[::2], "local", "2 texel clusters")
-    one_line_error(*cli("export", str(tmp_path / "nope"), "--format", "ubo2014", "--out", str(out))[::2],
+    one_line_error(*cli("export", "ubo2014", str(tmp_path / "local"), "--out", str(out))[::2], "local",
+                   "2 texel clusters")
+    one_line_error(*cli("export", "ubo2014", str(tmp_path / "nope"), "--out", str(out))[::2],
                    "nope", "no such fit folder")
-    one_line_error(*cli("export", str(tmp_path / "big"), "--views", "0", "--out", str(out))[::2], "--views")
+    one_line_error(*cli("export", str(tmp_path / "nope"), "--format", "ubo2014", "--out", str(out))[::2],
+                   "nope", "no such fit folder")  # the earlier spelling
+    # a DFMF file holds every direction: --views is an option of export exr only (a usage error, exit 2)
+    for argv in (["ubo2014", str(tmp_path / "big")], [str(tmp_path / "big")]):
+        with pytest.raises(SystemExit) as e:
+            cli("export", *argv, "--views", "0", "--out", str(out))
+        assert e.value.code == 2
+        assert "unrecognized arguments: --views 0" in capsys.readouterr().err
     assert out.read_bytes() == b"keep me"

@@ -190,5 +190,5 @@ def test_corrupt_chunk_stops_fit_and_export_at_their_tile_reads(tmp_path, capsys
     assert main(["--quiet", "fit", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "fit"), "--workers", "1"]) != 0
     _one_line(capsys, "data/c/0/0/1/0/0", "chunk corrupt")
     assert not (tmp_path / "fit" / "params.zarr").exists()
-    assert main(["--quiet", "export", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "exr")]) != 0
+    assert main(["--quiet", "export", "exr", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "exr")]) != 0
     _one_line(capsys, "data/c/0/0/1/0/0", "chunk corrupt")

@@ -8,6 +8,7 @@ light in the page moves the highlight where the CPU model puts it.
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -337,13 +338,24 @@ def test_single_file_page_renders_alone(fit, browser, tmp_path):
     page.close()
 
 
+def test_cli_json_reports_the_files_written(fit, tmp_path):
+    run = subprocess.run([sys.executable, "-m", "btfkit", "export", "web", str(fit), "--out", str(tmp_path / "p"),
+                          "--json"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout)
+    assert report["files"] == {p.name: p.stat().st_size for p in (tmp_path / "p").iterdir()}
+    assert report["bytes"] == sum(report["files"].values())
+    assert report["data_bytes"] == (tmp_path / "p" / "material.js").stat().st_size
+
+
 def test_cli_refuses_bad_use_and_leaves_files_alone(fit, tmp_path):
     occupied = tmp_path / "taken"
     occupied.write_text("keep")
     cases = [(["web", str(fit), "--out", str(occupied)], "exists and is not a folder"),
              (["web", str(tmp_path / "nofit"), "--out", str(tmp_path / "a")], "not a fit"),
              (["web", str(fit), "--out", str(tmp_path / "b"), "--views", "1"], "--views"),
-             ([str(fit), "--out", str(tmp_path / "c.btf"), "--single-file"], "--single-file")]
+             (["ubo2014", str(fit), "--out", str(tmp_path / "c.btf"), "--single-file"], "--single-file"),
+             ([str(fit), "--out", str(tmp_path / "c.btf"), "--single-file"], "--single-file")]  # earlier spelling
     for args, message in cases:
         run = subprocess.run([sys.executable, "-m", "btfkit", "export", *args], capture_output=True, text=True,
                              timeout=120)

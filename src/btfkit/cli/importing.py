@@ -1,13 +1,14 @@
-"""``btfkit import`` and ``btfkit export``: Bonn BTF databases in; OpenEXR images (a cube), a UBO2014 DFMF
-file (a factorized fit) or a WebGL2 page (any fit, ``export web``) out."""
+"""``btfkit import`` and ``btfkit export exr|ubo2014|web``: Bonn BTF databases in; OpenEXR images (a cube),
+a UBO2014 DFMF file (a factorized fit) or a WebGL2 page (any fit) out."""
 
 from __future__ import annotations
 
 import argparse
 
 from .. import progress as _progress
+from .output import add_json, emit
 
-__all__ = ["register", "parse_indices"]
+__all__ = ["register", "parse_indices", "old_export_spelling", "EXPORT_TARGETS"]
 
 
 def parse_indices(text: str) -> list[int]:
@@ -45,27 +46,83 @@ def register(sub) -> None:
     i.set_defaults(run=_cmd_import)
 
     e = sub.add_parser(
-        "export", help="export a cube as OpenEXR images per (view, light), or a factorized fit as a UBO2014 DFMF .btf",
-        description="btfkit export CUBE --out DIR [--format exr]  |  btfkit export FIT --out FILE.btf [--format ubo2014]"
-                    "  |  btfkit export web FIT --out DIR [--single-file]. "
-                    "A fit folder (one with params.zarr) exports as ubo2014 by default, anything else as exr; "
-                    "'web' writes a self-contained WebGL2 viewer page of the fit.")
-    e.add_argument("source", metavar="CUBE|FIT", nargs="+",
-                   help="cube folder, or fit folder (factorized, one cluster); 'web FIT' for the browser page")
-    e.add_argument("--out", required=True, help="output folder (exr) or .btf file (ubo2014)")
-    e.add_argument("--format", choices=["exr", "ubo2014"], default=None,
-                   help="exr: one OpenEXR image per (view, light) of a cube; ubo2014: a factorized fit as one DFMF "
-                        ".btf file (default: ubo2014 for a fit folder, exr otherwise)")
-    e.add_argument("--views", type=parse_indices, default=None, help="exr: view indices, e.g. 0,3,5-8 (default all)")
-    e.add_argument("--lights", type=parse_indices, default=None, help="exr: light indices (default all)")
-    e.add_argument("--precision", choices=["half", "float"], default=None, help="exr: channel type (default half)")
-    e.add_argument("--scalar", choices=["half", "float"], default=None,
-                   help="ubo2014: stored scalar, half (2 bytes, default) or float (4 bytes)")
-    e.add_argument("--single-file", action="store_true",
-                   help="web: everything in one index.html (default: index.html, material.js, material.json)")
-    e.add_argument("--cube", default=None, help="web: the fitted cube, for a residual's direction tables "
+        "export", help="export a cube as OpenEXR images, a factorized fit as a UBO2014 .btf, or a fit as a web page",
+        description="btfkit export exr CUBE --out DIR  |  btfkit export ubo2014 FIT --out FILE.btf  |  "
+                    "btfkit export web FIT --out DIR [--single-file].  (The earlier 'btfkit export CUBE|FIT "
+                    "[--format exr|ubo2014]' still works and says it is deprecated.)")
+    es = e.add_subparsers(dest="export_target", required=True, metavar="TARGET")
+    x = es.add_parser("exr", help="one OpenEXR image per (view, light) of a cube",
+                      description="btfkit export exr CUBE --out DIR [--views 0,3,5-8] [--lights …] "
+                                  "[--precision half|float]")
+    x.add_argument("cube", metavar="CUBE", help="cube folder (zarr): a processed, imported or reconstructed cube")
+    x.add_argument("--out", required=True, help="output folder (made if missing); one view_V_light_L EXR per pair")
+    x.add_argument("--views", type=parse_indices, default=None, help="view indices, e.g. 0,3,5-8 (default all)")
+    x.add_argument("--lights", type=parse_indices, default=None, help="light indices, e.g. 0-3 (default all)")
+    x.add_argument("--precision", choices=["half", "float"], default="half",
+                   help="channel type (default half; a value half cannot hold is an error, use float)")
+    add_json(x, "the images written")
+    x.set_defaults(run=_cmd_export_exr)
+    u = es.add_parser("ubo2014", help="a factorized fit (one cluster) as a Bonn UBO2014 DFMF .btf file",
+                      description="btfkit export ubo2014 FIT --out FILE.btf [--scalar half|float]")
+    u.add_argument("fit", metavar="FIT", help="fit folder of a factorized fit with one texel cluster")
+    u.add_argument("--out", required=True, help=".btf file to write (a file there is replaced only by a complete one)")
+    u.add_argument("--scalar", choices=["half", "float"], default="half",
+                   help="stored scalar, half (2 bytes, default) or float (4 bytes, for values half cannot hold)")
+    add_json(u, "the file written")
+    u.set_defaults(run=_cmd_export_ubo2014)
+    w = es.add_parser("web", help="a self-contained WebGL2 viewer page of any fit (offline, file://)",
+                      description="btfkit export web FIT --out DIR [--single-file] [--cube CUBE]")
+    w.add_argument("fit", metavar="FIT", help="fit folder")
+    w.add_argument("--out", required=True, help="output folder (made if missing)")
+    w.add_argument("--single-file", action="store_true",
+                   help="everything in one index.html (default: index.html, material.js, material.json)")
+    w.add_argument("--cube", default=None, help="the fitted cube, for a residual's direction tables "
                    "(default: the fit's own tables or source cube)")
-    e.set_defaults(run=_cmd_export)
+    add_json(w, "the files written and their sizes")
+    w.set_defaults(run=_cmd_export_web)
+
+
+EXPORT_TARGETS = ("exr", "ubo2014", "web")
+#: the options of the earlier ``btfkit export SOURCE`` that take a value
+_OLD_EXPORT_VALUED = {"--out", "--format", "--views", "--lights", "--precision", "--scalar", "--cube", "--log-level"}
+
+
+def old_export_spelling(argv: list[str], at: int) -> tuple[list[str], str | None]:
+    """``btfkit export SOURCE [--format F] …`` (the spelling before the
+    targets were subcommands), with the command word at ``argv[at]``, as
+    ``btfkit export F SOURCE …``: F is the ``--format`` given, else
+    ``ubo2014`` for a fit folder (one with params.zarr) and ``exr`` for
+    anything else.  Returns the command line and the deprecation note (None
+    when it was not rewritten).
+
+    >>> old_export_spelling(["-q", "export", "c.zarr", "--format=exr", "--out", "d"], 1)[0]
+    ['-q', 'export', 'exr', 'c.zarr', '--out', 'd']
+    >>> old_export_spelling(["export", "web", "f", "--out", "d"], 0)
+    (['export', 'web', 'f', '--out', 'd'], None)
+    """
+    from pathlib import Path
+
+    if not (at + 1 < len(argv) and argv[at] == "export" and argv[at + 1] not in (*EXPORT_TARGETS, "-h", "--help")):
+        return list(argv), None
+    rest, fmt, source, i = [], None, None, at + 1
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--format" or arg.startswith("--format="):
+            fmt = arg.split("=", 1)[1] if "=" in arg else (argv[i + 1] if i + 1 < len(argv) else None)
+            i += 1 if "=" in arg else 2
+            continue
+        step = 2 if arg in _OLD_EXPORT_VALUED else 1
+        if source is None and not arg.startswith("-"):
+            source = arg
+        rest += argv[i:i + step]
+        i += step
+    if source is None:
+        return list(argv), None
+    target = fmt or ("ubo2014" if (Path(source) / "params.zarr").exists() else "exr")
+    what = "CUBE" if target == "exr" else "FIT"
+    note = (f"btfkit: note: 'btfkit export {what}{' --format ' + fmt if fmt else ''}' is deprecated; "
+            f"it is 'btfkit export {target} {what}' now")
+    return argv[:at + 1] + [target] + rest, note
 
 
 def _cmd_import(a) -> int:
@@ -93,53 +150,36 @@ def _cmd_import(a) -> int:
     return 0
 
 
-def _cmd_export(a) -> int:
-    from pathlib import Path
-
-    from ..errors import ConfigError
-
-    if a.source[0] == "web":
-        return _cmd_export_web(a)
-    if len(a.source) != 1:
-        raise ConfigError(f"export takes one CUBE or FIT, got {' '.join(a.source)!r} (or 'web FIT')")
-    if a.single_file or a.cube is not None:
-        raise ConfigError("--single-file and --cube apply to 'btfkit export web FIT'")
-    a.source = a.source[0]
-    fmt = a.format or ("ubo2014" if (Path(a.source) / "params.zarr").exists() else "exr")
-    if fmt == "ubo2014":
-        from ..processing.formats.ubo2014_write import export_fit_ubo2014
-
-        given = [f"--{n}" for n in ("views", "lights", "precision") if getattr(a, n) is not None]
-        if given:
-            raise ConfigError(f"{' and '.join(given)} apply to --format exr; a DFMF file holds every direction "
-                              "(use --scalar for its precision)")
-        out = export_fit_ubo2014(a.source, a.out, scalar=a.scalar or "half")
-        print(f"wrote {out} (UBO2014 DFMF, {a.scalar or 'half'} scalars, {out.stat().st_size} bytes)")
-        return 0
-    if a.scalar is not None:
-        raise ConfigError("--scalar applies to --format ubo2014 (a fit); use --precision for exr images")
+def _cmd_export_exr(a) -> int:
     from ..store.export import export_exr
 
-    with _progress.progress("export", None) as up:
-        paths = export_exr(a.source, a.out, views=a.views, lights=a.lights, precision=a.precision or "half",
-                           progress=up)
-    print(f"wrote {len(paths)} EXR images into {a.out}")
+    with _progress.progress("export exr", None) as up:
+        paths = export_exr(a.cube, a.out, views=a.views, lights=a.lights, precision=a.precision, progress=up)
+    emit(a, {"out": a.out, "format": "exr", "precision": a.precision, "images": len(paths), "files": paths},
+         f"wrote {len(paths)} EXR images into {a.out}")
+    return 0
+
+
+def _cmd_export_ubo2014(a) -> int:
+    from ..processing.formats.ubo2014_write import export_fit_ubo2014
+
+    out = export_fit_ubo2014(a.fit, a.out, scalar=a.scalar)
+    size = out.stat().st_size
+    emit(a, {"out": out, "format": "ubo2014", "scalar": a.scalar, "bytes": size},
+         f"wrote {out} (UBO2014 DFMF, {a.scalar} scalars, {size} bytes)")
     return 0
 
 
 def _cmd_export_web(a) -> int:
-    from ..errors import ConfigError
     from ..viewer.web import export_web
 
-    if len(a.source) != 2:
-        raise ConfigError("export web takes one fit folder: btfkit export web FIT --out DIR")
-    given = [f"--{n}" for n in ("format", "views", "lights", "precision", "scalar") if getattr(a, n) is not None]
-    if given:
-        raise ConfigError(f"{' and '.join(given)}: not options of export web (it takes --out, --single-file, --cube)")
     with _progress.progress("export web", None) as up:
-        meta = export_web(a.source[1], a.out, single_file=a.single_file, cube_path=a.cube, progress=up)
+        meta = export_web(a.fit, a.out, single_file=a.single_file, cube_path=a.cube, progress=up)
     total = sum(meta["files"].values())
-    print(f"wrote {a.out}/index.html ({', '.join(f'{k} {v} bytes' for k, v in meta['files'].items())}; "
-          f"material data {meta['data_bytes']} bytes = {meta['data_bytes'] / meta['float16_bytes']:.2f}× the fit's "
-          f"float16 size, {total} bytes in all) — {meta['name']}: {meta['describe']}")
+    emit(a, {"out": a.out, "format": "web", "name": meta["name"], "describe": meta["describe"],
+             "files": meta["files"], "bytes": total, "data_bytes": meta["data_bytes"],
+             "float16_bytes": meta["float16_bytes"]},
+         f"wrote {a.out}/index.html ({', '.join(f'{k} {v} bytes' for k, v in meta['files'].items())}; "
+         f"material data {meta['data_bytes']} bytes = {meta['data_bytes'] / meta['float16_bytes']:.2f}× the fit's "
+         f"float16 size, {total} bytes in all) — {meta['name']}: {meta['describe']}")
     return 0

@@ -297,6 +297,19 @@ _TOP_OPTIONS = {"-q", "--quiet", "-v", "--verbose"}
 _TOP_VALUED = {"--log-level"}
 
 
+def command_index(argv: list[str]) -> int:
+    """Where the command word is in ``argv`` (after the options that may come before it).
+
+    >>> command_index(["-vv", "--log-level", "info", "fit", "c"])
+    3
+    """
+    i = 0
+    while i < len(argv) and (argv[i] in _TOP_OPTIONS or argv[i].startswith("-v") and set(argv[i][1:]) == {"v"}
+                             or argv[i] in _TOP_VALUED or argv[i].split("=")[0] in _TOP_VALUED):
+        i += 2 if argv[i] in _TOP_VALUED else 1
+    return i
+
+
 def old_capture_spelling(argv: list[str]) -> tuple[list[str], bool]:
     """``btfkit capture PLAN …`` (the spelling before ``capture start``) as
     ``btfkit capture start PLAN …``; whether it was rewritten.
@@ -306,22 +319,24 @@ def old_capture_spelling(argv: list[str]) -> tuple[list[str], bool]:
     >>> old_capture_spelling(["capture", "resume", "s"])
     (['capture', 'resume', 's'], False)
     """
-    i = 0
-    while i < len(argv) and (argv[i] in _TOP_OPTIONS or argv[i].startswith("-v") and set(argv[i][1:]) == {"v"}
-                             or argv[i] in _TOP_VALUED or argv[i].split("=")[0] in _TOP_VALUED):
-        i += 2 if argv[i] in _TOP_VALUED else 1
+    i = command_index(argv)
     if i + 1 < len(argv) and argv[i] == "capture" and argv[i + 1] not in ("start", "resume", "-h", "--help"):
         return argv[:i + 1] + ["start"] + argv[i + 1:], True
     return list(argv), False
 
 
 def main(argv=None) -> int:
+    from .importing import old_export_spelling
+
     argv, old_spelling = old_capture_spelling(list(sys.argv[1:] if argv is None else argv))
+    argv, old_export = old_export_spelling(argv, command_index(argv))
     args = build_parser().parse_args(argv)
     _progress.set_quiet(args.quiet)
     configure_logging(args.quiet, args.verbose, args.log_level)
     if old_spelling:
         _progress.log("btfkit: note: 'btfkit capture PLAN' is deprecated; it is 'btfkit capture start PLAN' now")
+    if old_export:
+        _progress.log(old_export)
     try:
         run = getattr(args, "run", None) or _COMMANDS[args.command]
         return run(args)

@@ -45,7 +45,7 @@ def test_import_and_export_a_dfmf_file(tmp_path, cli):
     assert code == 0, err
     assert "2 views × 3 lights × 3×4 texels" in out
     assert open_cube(tmp_path / "c.zarr").cos_included
-    code, out, err = cli("export", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "exr"), "--views", "1",
+    code, out, err = cli("export", "exr", str(tmp_path / "c.zarr"), "--out", str(tmp_path / "exr"), "--views", "1",
                          "--lights", "0-1", "--precision", "float")
     assert code == 0, err
     names = sorted(x.name for x in (tmp_path / "exr").iterdir())
@@ -75,4 +75,5 @@ def test_corrupt_inputs_exit_with_one_line(tmp_path, cli):
     assert not (tmp_path / "c.zarr").exists()
     (tmp_path / "x.dat").write_bytes(b"nothing")
     one_line_error(*cli("import", str(tmp_path / "x.dat"), "--out", str(tmp_path / "c.zarr"))[::2], "x.dat")
-    one_line_error(*cli("export", str(tmp_path / "nocube.zarr"), "--out", str(tmp_path / "e"))[::2], "nocube.zarr")
+    one_line_error(*cli("export", "exr", str(tmp_path / "nocube.zarr"), "--out", str(tmp_path / "e"))[::2],
+                   "nocube.zarr")
