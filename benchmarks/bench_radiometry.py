@@ -163,7 +163,7 @@ def colour_table(patches, draws):
         print(f"{n:>7} " + " ".join(f"{med:>26.2f} {mx:>6.2f}" for med, mx in cells))
 
 
-def cube_table(n_cameras: int, n_lights: int):
+def cube_table(n_cameras: int, n_lights: int, supersample: int | None = None):
     from btfkit.pipeline import compare_calibrations
 
     print()
@@ -172,7 +172,8 @@ def cube_table(n_cameras: int, n_lights: int):
     print("-" * 59)
     for spectral in (None, "Nikon 5100 (NPL)"):
         rig = default_rig()
-        rig = rig.model_copy(update={"sim": rig.sim.model_copy(update={"spectral_camera": spectral})})
+        sim = {"spectral_camera": spectral, **({"supersample": supersample} if supersample else {})}
+        rig = rig.model_copy(update={"sim": rig.sim.model_copy(update=sim)})
         with tempfile.TemporaryDirectory() as d:
             r = compare_calibrations(rig, d, cameras=[c.id for c in rig.cameras][:n_cameras],
                                      lights=[l.id for l in rig.lights][:n_lights])
@@ -200,7 +201,7 @@ def main(argv=None) -> int:
     noise_table([int(x) for x in a.pairs.split(",")], a.seeds)
     lights_table([int(x) for x in a.cameras.split(",")], a.seeds, a.lights)
     colour_table([int(x) for x in a.patches.split(",")], a.draws)
-    cube_table(a.cube_cameras, a.cube_lights)
+    cube_table(a.cube_cameras, a.cube_lights, supersample=1 if a.smoke else None)
     return 0
 
 
