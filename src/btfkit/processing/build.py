@@ -2,8 +2,9 @@
 
 For every (camera, light): decode each bracket (linear, 2×2 CFA binning),
 subtract the dark frame, merge the brackets (noise-optimal HDR, exposure
-ratios checked against the pixels), divide by the flat field, rectify onto
-the texel grid, convert to the BTF value of DESIGN.md
+ratios checked against the pixels), each photosite of a 2×2 block apart,
+divide by the flat field, rectify onto the texel grid (each channel the
+mean of its photosites wholly inside the texel), convert to the BTF value of DESIGN.md
 
     BTF = L / E_n,   L = rate / k_cam,   E_n = I / d²
 
@@ -21,7 +22,7 @@ rechunked block by block, after the pool has shut down.  Peak memory is
 therefore about the larger of
 
     workers × one pair (its decoded brackets, float32, plus the merge's
-              float64 temporaries: ≈ (4·B + 8·4)·H/2·W/2·3 bytes, B brackets)
+              float64 temporaries: ≈ (7·B + 32)·H/2·W/2·4 bytes, B brackets)
   + 2 × workers finished texel images (rows·cols·3 float32)        (pairs)
 
     3 × ``memory_bytes`` (one staging block, zarr's contiguous and
@@ -61,7 +62,8 @@ from .colour import apply_colour_transform, chart_transform_of, colour_transform
 from .hdr import merge_brackets
 from .options import ProcessingOptions
 from .raw import decode_raw
-from .rectify import cfa_channel_offsets, flag_at, project_texels, sample_channels_at, texel_directions
+from .rectify import (cfa_channel_offsets, flag_at, pixel_texels, project_texels, sample_channels_at, texel_directions,
+                      texel_site_means)
 from .resample import resample_block
 
 __all__ = ["PairJob", "PairResult", "process_pair", "build_cube", "cube_inputs", "noise_model_from_rig"]
@@ -130,7 +132,7 @@ class WorkerFrames:
         with self._lock:
             if self._frames is None or self._key != key:
                 self._frames = load_calibration_frames(job.dark_frames, job.flat_fields,
-                                                       source=f"camera {job.camera_id}")
+                                                       source=f"camera {job.camera_id}", planes=True)
                 self._key = key
             return self._frames
 
@@ -161,7 +163,8 @@ def process_pair(job: PairJob) -> PairResult:
                 f"{cc.camera.width}×{cc.camera.height}"
             )
     frames = _calibration_frames(job) if (job.dark_frames or job.flat_fields) else CalibrationFrames()
-    images = [frames.subtract_dark(r.rgb, t, f) for r, t, f in zip(raws, job.exposures_s, job.files)]
+    # every photosite of a 2×2 block apart (``planes``), so that rectification can use each where it was measured
+    images = [frames.subtract_dark(r.planes, t, f) for r, t, f in zip(raws, job.exposures_s, job.files)]
     isos = [r.iso for r in raws]
     relative_gain = [iso / opt.reference_iso for iso in isos] if all(isos) else None
     with warnings.catch_warnings(record=True) as caught:
@@ -177,15 +180,10 @@ def process_pair(job: PairJob) -> PairResult:
     rate = frames.divide_flat(hdr.rate, job.files[0])
     chart = chart_transform_of(cal, job.camera_id, opt.working_space) if opt.colour_matrix == "calibration" else None
     matrix, how = colour_transform_for(raws[0], opt.working_space, opt.colour_matrix, opt.chromatic_adaptation, chart)
-
     grid = cal.grid
-    px_full, seen = project_texels(cc.camera, grid)
-    offsets = cfa_channel_offsets(raws[0].pattern)
-    values = sample_channels_at(rate, px_full, offsets)
-
-    def touched(flags):  # a texel whose bilinear neighbours (any channel) include a flagged pixel
-        return np.any([flag_at(flags, (px_full - off) / 2.0) for off in offsets], axis=0)
-
+    values, (saturated, dark, invalid) = _rectified(rate, raws[0].pattern, cc.camera, grid,
+                                                    (hdr.saturated, hdr.dark, hdr.invalid))
+    _, seen = project_texels(cc.camera, grid)
     wr, _ = texel_directions(grid, cc.camera.centre)
     wi, dist_l = texel_directions(grid, lc.position)
     e_n = lc.intensity[None, None, :] / (dist_l**2)[..., None]
@@ -196,11 +194,33 @@ def process_pair(job: PairJob) -> PairResult:
     mask = np.zeros(seen.shape, dtype=np.uint8)
     seen &= wr[..., 2] > np.cos(np.deg2rad(opt.max_view_theta_deg))
     mask[~seen] |= MASK_UNSEEN
-    mask[seen & touched(hdr.saturated)] |= MASK_SATURATED
-    mask[seen & touched(hdr.dark)] |= MASK_DARK
+    mask[seen & saturated] |= MASK_SATURATED
+    mask[seen & dark] |= MASK_DARK
     mask[wi[..., 2] <= 0] |= MASK_SHADOWED
-    mask[seen & (bad | touched(hdr.invalid))] |= MASK_INVALID
+    mask[seen & (bad | invalid)] |= MASK_INVALID
     return PairResult(job.camera_index, job.light_index, btf.astype(np.float32), mask, matrix, how, notes)
+
+
+def _rectified(planes, pattern, camera, grid, flags):
+    """Texel values (rows, cols, 3) of a merged rate image given per photosite (``planes``), and per flag
+    image whether the texel inherits it: each channel the mean of its photosites wholly inside the texel;
+    a channel with none there (a texel narrower than about 3 pixels) sampled bilinearly at its CFA site,
+    flagged by its bilinear neighbours (:mod:`.rectify`)."""
+    texel_of_pixel = pixel_texels(camera, grid)
+    values, counts, flagged = texel_site_means(planes, pattern, texel_of_pixel, (grid.rows, grid.cols), flags)
+    short = counts == 0
+    if short.any():
+        px_full, _ = project_texels(camera, grid)
+        offsets = cfa_channel_offsets(pattern)
+        pattern = np.asarray(pattern)
+        rgb = np.stack([planes[..., [2 * a + b for a in range(2) for b in range(2) if pattern[a, b] == ch]].mean(-1)
+                        for ch in range(3)], axis=-1)
+        values = np.where(short, sample_channels_at(rgb, px_full, offsets), values)
+        some = short.any(axis=-1)
+        for i, f in enumerate(flags):
+            near = np.any([flag_at(f, (px_full - off) / 2.0) for off in offsets], axis=0)
+            flagged[i] = flagged[i] | (some & near)
+    return values, flagged
 
 
 def _paths(dataset: Dataset, paths) -> tuple[str, ...]:

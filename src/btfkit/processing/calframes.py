@@ -34,22 +34,25 @@ __all__ = ["CalibrationFrames", "load_calibration_frames", "mean_frame"]
 EXPOSURE_MATCH = 0.01
 
 
-def mean_frame(paths) -> tuple[np.ndarray, np.ndarray, float | None]:
-    """Mean (H/2, W/2, 3) DN above black of the raw files ``paths``, where any
-    of them is saturated, and their common exposure (None if unstated)."""
+def mean_frame(paths, *, planes: bool = False) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """Mean (H/2, W/2, 3) DN above black of the raw files ``paths`` (with
+    ``planes``: (H/2, W/2, 4), each photosite of the 2×2 block apart, as
+    :attr:`RawImage.planes`), where any of them is saturated, and their
+    common exposure (None if unstated)."""
     total, bad, exposure = None, None, None
     for p in paths:
         r = decode_raw(p)
+        values = r.planes if planes else r.rgb
         if total is None:
-            total, bad, exposure = r.rgb.astype(np.float64), r.saturated.copy(), r.exposure_s
+            total, bad, exposure = values.astype(np.float64), r.saturated.copy(), r.exposure_s
         else:
-            if r.rgb.shape != total.shape:
+            if values.shape != total.shape:
                 raise DataError(f"{p}: {r.rgb.shape[1] * 2}×{r.rgb.shape[0] * 2} differs from {paths[0]}")
             if (exposure is None) != (r.exposure_s is None) or (
                 exposure is not None and abs(r.exposure_s / exposure - 1) > EXPOSURE_MATCH
             ):
                 raise DataError(f"{p}: exposure {r.exposure_s} s differs from {paths[0]} ({exposure} s)")
-            total += r.rgb
+            total += values
             bad |= r.saturated
     if total is None:
         raise DataError("calibration frames: no files given")
@@ -58,8 +61,9 @@ def mean_frame(paths) -> tuple[np.ndarray, np.ndarray, float | None]:
 
 @dataclass
 class CalibrationFrames:
-    """Dark means by exposure {t_s: (H/2, W/2, 3)} and the flat-field response
-    (H/2, W/2, 3) (None: no correction) of one camera."""
+    """Dark means by exposure {t_s: (H/2, W/2, C)} and the flat-field response
+    (H/2, W/2, C) (None: no correction) of one camera; C is 3 (RGB) or 4
+    (the photosites of each 2×2 block, ``planes``)."""
 
     darks: dict[float, np.ndarray] = field(default_factory=dict)
     flat: np.ndarray | None = None
@@ -92,9 +96,11 @@ class CalibrationFrames:
         return (rate / self.flat).astype(np.float32)
 
 
-def load_calibration_frames(dark_paths=(), flat_paths=(), *, min_flat: float = 0.05, source: str = "") -> CalibrationFrames:
+def load_calibration_frames(dark_paths=(), flat_paths=(), *, min_flat: float = 0.05, source: str = "",
+                            planes: bool = False) -> CalibrationFrames:
     """Average the dark frames per exposure and build the flat response
-    (see the module docstring) from raw files."""
+    (see the module docstring) from raw files; ``planes``: per photosite of
+    each 2×2 block (:attr:`RawImage.planes`) instead of per RGB channel."""
     by_t: dict[float, list] = {}
     for p in dark_paths:
         t = decode_raw(p).exposure_s
@@ -104,13 +110,13 @@ def load_calibration_frames(dark_paths=(), flat_paths=(), *, min_flat: float = 0
         by_t.setdefault(key, []).append(p)
     darks = {}
     for t, ps in by_t.items():
-        mean, hot, _ = mean_frame(ps)
+        mean, hot, _ = mean_frame(ps, planes=planes)
         mean[hot] = np.nan  # saturated in the dark: nothing left to measure there
         darks[t] = mean.astype(np.float32)
     cf = CalibrationFrames(darks, None, source)
     flat_paths = list(flat_paths)
     if flat_paths:
-        mean, sat, t = mean_frame(flat_paths)
+        mean, sat, t = mean_frame(flat_paths, planes=planes)
         if t is not None and cf.darks:
             d = cf.dark_for(t, str(flat_paths[0]))
             mean = mean - d

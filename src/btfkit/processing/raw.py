@@ -5,7 +5,11 @@ red and the blue photosite are taken as they are, the two greens are
 averaged, and each photosite's black level (``black_level_per_channel``) is
 subtracted.  Values stay in DN above black: not normalised, not clipped at 0
 (so that the mean of dark pixels stays unbiased for HDR merging), no white
-balance, no colour matrix.
+balance, no colour matrix.  The four photosites of each block are also kept
+apart, in ``planes`` (H/2, W/2, 4), block order (0, 0), (0, 1), (1, 0),
+(1, 1) (``pattern`` says which channel each is), for work that needs each
+photosite where it was measured (rectification: a texel's value is the mean
+of the photosites that lie wholly inside it).
 
 Geometry: half-size pixel (i, j) covers full-resolution pixels
 (x, y) ∈ {2j, 2j+1} × {2i, 2i+1}, so its centre is at full-resolution pixel
@@ -57,7 +61,8 @@ class RawImage:
     channel indices (0 R, 1 G, 2 B) of the CFA block; colour_desc LibRaw's
     colour letters (e.g. "RGBG"); rgb_xyz_matrix (3, 3) XYZ → camera RGB or
     None when the file has none; exposure_s and iso as the file states
-    (None when absent); path of the file.
+    (None when absent); path of the file; planes (H/2, W/2, 4) float32 DN
+    above black of each photosite of a block, block order (module docstring).
     """
 
     rgb: np.ndarray
@@ -70,6 +75,7 @@ class RawImage:
     iso: float | None
     path: Path
     black_clipped: np.ndarray | None = None
+    planes: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- TIFF layout
@@ -215,6 +221,7 @@ def _half_size(raw, path: Path, saturation_fraction: float = 1.0, floor_dn: int 
             raise DataError(f"{path}: BlackLevel {black[index]:g} is not below WhiteLevel {white[index]:g} "
                             f"({desc[index] if index < len(desc) else index} photosites): no range for a signal")
     rgb = np.zeros((h2, w2, 3), dtype=np.float32)
+    planes = np.empty((h2, w2, 4), dtype=np.float32)
     saturated = np.zeros((h2, w2), dtype=bool)
     clipped = np.zeros((h2, w2), dtype=bool)
     white_dn = np.full(3, np.inf)
@@ -223,13 +230,14 @@ def _half_size(raw, path: Path, saturation_fraction: float = 1.0, floor_dn: int 
             index = int(block[a, b])
             ch = pattern[a, b]
             site = img[a : 2 * h2 : 2, b : 2 * w2 : 2]
-            rgb[..., ch] += site.astype(np.float32) - np.float32(black[index])
+            planes[..., 2 * a + b] = site.astype(np.float32) - np.float32(black[index])
+            rgb[..., ch] += planes[..., 2 * a + b]
             level = black[index] + saturation_fraction * (white[index] - black[index])
             saturated |= site >= (white[index] if saturation_fraction >= 1 else level)
             clipped |= site <= floor_dn
             white_dn[ch] = min(white_dn[ch], white[index] - black[index])
     rgb[..., 1] *= np.float32(0.5)
-    return rgb, saturated, white_dn.astype(np.float32), pattern, desc, clipped
+    return rgb, saturated, white_dn.astype(np.float32), pattern, desc, clipped, planes
 
 
 def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> RawImage:
@@ -264,7 +272,8 @@ def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> 
         with rawpy.imread(str(p)) as raw:
             if digest is not None and raw_pixels_digest(raw.raw_image) != digest:
                 raise DataError(f"{p}: raw pixels do not match the file's NewRawImageDigest (corrupt)")
-            rgb, saturated, white_dn, pattern, desc, clipped = _half_size(raw, p, saturation_fraction, floor_dn)
+            rgb, saturated, white_dn, pattern, desc, clipped, planes = _half_size(raw, p, saturation_fraction,
+                                                                                  floor_dn)
             table = np.asarray(raw.rgb_xyz_matrix, dtype=np.float64)
             rows = [desc.index(ch) for ch in "RGB"]
             other = raw.other
@@ -299,4 +308,5 @@ def decode_raw(path, *, saturation_fraction: float = 1.0, floor_dn: int = 0) -> 
         iso=float(other.iso_speed) if other.iso_speed > 0 else None,
         path=p,
         black_clipped=clipped,
+        planes=planes,
     )

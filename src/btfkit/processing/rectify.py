@@ -1,9 +1,31 @@
 """Rectification: resample a camera image onto the sample's texel grid.
 
-Each texel centre X (sample frame, z = 0) is projected through the
-calibrated camera (pinhole + OpenCV distortion); the image is sampled there
-by bilinear interpolation (``cv2.remap``, INTER_LINEAR).  Texels whose four
-bilinear neighbours include a flagged pixel inherit the flag.
+A texel's value in each colour channel is the mean of that channel's
+photosites whose pixel lies wholly inside the texel's image (the texel
+square on z = 0 seen through the calibrated camera: pinhole + OpenCV
+distortion).  A pixel lies wholly inside a texel when its four corners,
+traced to the plane z = 0, land in that texel (a texel is convex, and over
+one pixel the mapping is affine to well below a pixel).  Every channel so
+measures the same surface, the texel and nothing beside it: a texel next to
+a much brighter one (a glossy band in its highlight beside a matte one)
+keeps its own colour.  Interpolating between pixels instead (bilinear, at
+each channel's CFA site) reaches up to two pixels past the texel centre,
+and by a different amount in each channel, because R, G and B are sampled
+on different lattices: at a step in radiance just beside the texel, R can
+read the dark side while G and B already pick up the bright one (a cyan or
+magenta fringe tens of times brighter than the texel).
+
+A texel, flagged pixels: a texel inherits the flags (saturated, dark,
+invalid) of every pixel whose photosites enter its mean.
+
+Small texels.  A channel's photosites lie on a 2-pixel lattice (green's on
+a checkerboard), so a texel narrower than about 3 pixels in the image may
+hold no photosite of some channel wholly.  That channel is then sampled at
+the texel centre by bilinear interpolation of the 2×2-binned image at the
+channel's own CFA site (below), and the texel inherits the flags of its
+bilinear neighbours: the value then blends the texels around it (a limit of
+the camera's resolution, not of the method); ``texel_site_means`` reports
+how many photosites each value rests on (0: interpolated).
 
 Images decoded at half size (2×2 CFA binning) have pixel (i, j) centred at
 full-resolution coordinates (2j + 0.5, 2i + 0.5), so a full-resolution
@@ -11,8 +33,8 @@ position x maps to (x − 0.5)/2 in the binned image.  Each colour channel of
 a binned pixel, though, was measured at its own CFA site(s): for RGGB, R at
 (2j, 2i), B at (2j + 1, 2i + 1), G at the mean of its two sites.  Sampling
 every channel at the block centre would shift R and B by half a
-full-resolution pixel in opposite directions (colour fringes at edges), so
-each channel is sampled at its own site offset (``cfa_channel_offsets``).
+full-resolution pixel in opposite directions, so each channel is sampled at
+its own site offset (``cfa_channel_offsets``).
 
 Directions are exact per texel (near cameras and lights): ω_r from the texel
 centre to the camera centre, ω_i to the light, and the irradiance a light
@@ -26,7 +48,8 @@ import numpy as np
 
 from ..geometry import PinholeCamera, SampleGrid
 
-__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "cfa_channel_offsets", "sample_channels_at"]
+__all__ = ["texel_directions", "project_texels", "sample_at", "flag_at", "cfa_channel_offsets", "sample_channels_at",
+           "pixel_texels", "texel_site_means"]
 
 
 def texel_directions(grid: SampleGrid, point) -> tuple[np.ndarray, np.ndarray]:
@@ -109,3 +132,63 @@ def flag_at(flags: np.ndarray, px: np.ndarray) -> np.ndarray:
             f[inside] = flags[yi[inside], xi[inside]]
             out |= f & matters
     return out.reshape(shape)
+
+
+def pixel_texels(camera: PinholeCamera, grid: SampleGrid) -> np.ndarray:
+    """(H, W) int64: the flat texel index (row·cols + col) of every
+    full-resolution pixel that lies wholly inside one texel (its four
+    corners traced to z = 0 land in that texel), −1 for every other pixel
+    (across a texel boundary, off the sample, or a ray that misses the
+    plane)."""
+    w, h = int(camera.width), int(camera.height)
+    if camera.centre[2] <= 0:
+        return np.full((h, w), -1, dtype=np.int64)
+    ys, xs = np.mgrid[0 : h + 1, 0 : w + 1]
+    corners = np.stack([xs - 0.5, ys - 0.5], axis=-1).reshape(-1, 2).astype(np.float64)
+    pts, ok = camera.intersect_plane_z0(corners)
+    row, col = grid.xy_to_texel(pts[:, 0], pts[:, 1])
+    with np.errstate(invalid="ignore"):
+        r = np.floor(row + 0.5)
+        c = np.floor(col + 0.5)
+    ok &= (r >= 0) & (r < grid.rows) & (c >= 0) & (c < grid.cols)
+    index = np.where(ok, np.where(ok, r, 0) * grid.cols + np.where(ok, c, 0), -1).astype(np.int64)
+    index = index.reshape(h + 1, w + 1)
+    tl, tr, bl, br = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
+    return np.where((tl == tr) & (tl == bl) & (tl == br), tl, -1)
+
+
+def texel_site_means(planes: np.ndarray, pattern, texel_of_pixel: np.ndarray, shape, flags=()):
+    """Per texel and channel, the mean of the photosites wholly inside it
+    (module docstring).
+
+    planes (h, w, 4): the photosites of each 2×2 block, block order (0, 0),
+    (0, 1), (1, 0), (1, 1); pattern 2×2 channel indices (0 R, 1 G, 2 B);
+    texel_of_pixel (2h, 2w) from :func:`pixel_texels` (extra rows or columns
+    are ignored); shape (rows, cols) of the grid; flags: (h, w) bool images
+    of blocks.  Returns values (rows, cols, 3) float64 (NaN where a channel
+    has no photosite; a non-finite photosite makes its texel's value
+    non-finite), counts (rows, cols, 3) int64 photosites per value, and per
+    flag image a (rows, cols) bool: some photosite entering the texel's
+    value belongs to a flagged block."""
+    planes = np.asarray(planes)
+    pattern = np.asarray(pattern)
+    h, w = planes.shape[:2]
+    n = int(shape[0]) * int(shape[1])
+    sums = np.zeros((3, n))
+    counts = np.zeros((3, n), dtype=np.int64)
+    hits = [np.zeros(n, dtype=np.int64) for _ in flags]
+    for a in range(2):
+        for b in range(2):
+            ch = int(pattern[a, b])
+            t = np.asarray(texel_of_pixel)[a : 2 * h : 2, b : 2 * w : 2]
+            inside = t >= 0
+            ti = t[inside]
+            sums[ch] += np.bincount(ti, weights=planes[..., 2 * a + b][inside].astype(np.float64), minlength=n)
+            counts[ch] += np.bincount(ti, minlength=n)
+            for hit, f in zip(hits, flags):
+                hit += np.bincount(ti, weights=np.asarray(f, dtype=np.float64)[inside], minlength=n).astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        values = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    grid_shape = (int(shape[0]), int(shape[1]))
+    return (np.moveaxis(values, 0, -1).reshape(*grid_shape, 3), np.moveaxis(counts, 0, -1).reshape(*grid_shape, 3),
+            [hit.reshape(grid_shape) > 0 for hit in hits])
