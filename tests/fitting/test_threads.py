@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from btfkit.fitting import FitOptions, fit_cube
-from btfkit.fitting.samples import _table_groups, cube_direction_groups
+from btfkit.fitting.samples import WorkerDirectionGroups, _table_groups, cube_direction_groups
 from btfkit.fitting.synthetic import render_cube
 from btfkit.geometry import SampleGrid, bonn81
 from btfkit.reflectance import LafortuneParams
@@ -56,6 +56,23 @@ def test_direction_groups_from_four_threads_with_two_tables_are_always_their_own
     assert sum(calls) == 12000 and wrong == [], f"{len(wrong)} of {sum(calls)} calls returned the other table's groups"
     # what the cache hands out cannot be changed by one caller under another
     assert not cube_direction_groups(*tables[0], 12).flags.writeable
+
+
+def test_each_worker_holds_its_own_last_tables():
+    tables = [_tables(3), _tables(4)]
+    want = [_table_groups(wi, wr, 12) for wi, wr in tables]
+    a, b = WorkerDirectionGroups(), WorkerDirectionGroups()
+    first = a.get(*tables[0], 12)
+    np.testing.assert_array_equal(first, want[0])
+    np.testing.assert_array_equal(b.get(*tables[1], 12), want[1])  # another worker's entry leaves a's alone
+    assert a.get(*tables[0], 12) is first  # the same tables: the held labels, not computed again
+    other = a.get(*tables[0], 8)  # another group count is other labels
+    assert other is not first and int(other.max()) + 1 != int(first.max()) + 1
+    np.testing.assert_array_equal(other, _table_groups(*tables[0], 8))
+    a.forget()
+    again = a.get(*tables[0], 12)
+    assert again is not first
+    np.testing.assert_array_equal(again, want[0])
 
 
 # fast passes on direction groups (fast_directions < D), the cache's users

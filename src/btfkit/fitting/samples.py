@@ -12,6 +12,7 @@ with weight > 0.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -20,7 +21,7 @@ import numpy as np
 from ..errors import FitError
 
 __all__ = ["TileSamples", "tile_samples", "cube_tile_samples", "stratified_directions", "grid_groups",
-           "direction_groups", "cube_direction_groups"]
+           "direction_groups", "cube_direction_groups", "WorkerDirectionGroups"]
 
 
 @dataclass
@@ -353,27 +354,51 @@ def direction_groups(samples: TileSamples, n_groups: int):
     return grid_groups(pm, n_groups)
 
 
-#: the last tile's direction tables and their groups (tiles of a cube often
-#: share them): one immutable tuple (n_groups, wi, wr, labels), replaced
-#: whole, so that a thread reads one entry, never parts of two
-_LAST_GROUPS: list = [None]
+class WorkerDirectionGroups:
+    """The direction groups of the last direction tables one worker process
+    asked for: a worker reads many tiles of one cube, and tiles of a cube
+    often share their tables.  One entry (n_groups, wi, wr, labels), replaced
+    whole under a lock, so that a thread reads one entry, never parts of
+    two; the labels are computed outside it (threads with other tables do
+    not wait) and handed out read-only."""
+
+    def __init__(self):
+        self._last: tuple | None = None
+        self._lock = threading.Lock()
+
+    def get(self, wi, wr, n_groups: int) -> np.ndarray:
+        """:func:`cube_direction_groups` of these tables, computed once while
+        they are the last ones asked for."""
+        wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
+        with self._lock:
+            last = self._last
+        if last is not None and last[0] == n_groups and last[1].shape == wi.shape and last[2].shape == wr.shape \
+                and np.array_equal(last[1], wi, equal_nan=True) and np.array_equal(last[2], wr, equal_nan=True):
+            return last[3]
+        labels = _table_groups(wi, wr, n_groups)
+        labels.setflags(write=False)  # shared by every caller with these tables
+        with self._lock:
+            self._last = (n_groups, wi.copy(), wr.copy(), labels)
+        return labels
+
+    def forget(self) -> None:
+        """Drop the entry held."""
+        with self._lock:
+            self._last = None
+
+
+#: this process's direction groups, as a worker (each worker process has its own)
+_WORKER_GROUPS = WorkerDirectionGroups()
 
 
 def cube_direction_groups(wi, wr, n_groups: int) -> np.ndarray:
     """:func:`grid_groups` labels (V·L,) of a tile's directions, view-major,
     from its light (L, tr, tc, 3) and view (V, tr, tc, 3) tables: p is
     ω_r ⊙ ω_i averaged over the tile's texels with finite directions.
-    The result (read-only) depends on the tables only, not on what other
-    threads ask for at the same time."""
-    wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
-    last = _LAST_GROUPS[0]
-    if last is not None and last[0] == n_groups and last[1].shape == wi.shape and last[2].shape == wr.shape \
-            and np.array_equal(last[1], wi, equal_nan=True) and np.array_equal(last[2], wr, equal_nan=True):
-        return last[3]
-    labels = _table_groups(wi, wr, n_groups)
-    labels.setflags(write=False)  # shared by every caller with these tables
-    _LAST_GROUPS[0] = (n_groups, wi.copy(), wr.copy(), labels)
-    return labels
+    The result (read-only, computed once per worker process for the tables
+    it last saw: :class:`WorkerDirectionGroups`) depends on the tables
+    only, not on what other threads ask for at the same time."""
+    return _WORKER_GROUPS.get(wi, wr, n_groups)
 
 
 def _table_groups(wi, wr, n_groups):
