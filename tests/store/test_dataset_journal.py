@@ -37,3 +37,24 @@ def test_verify_names_pairs_the_plan_asks_for(tmp_path):
     ds.commit()
     assert open_dataset(tmp_path / "s").verify() == [
         "camera b under light L2: not captured completely (1 frame(s) of an unfinished bracket set)"]
+
+
+def test_manifest_rewrites_list_exactly_the_current_frames(tmp_path):
+    """The entries kept between rewrites follow re-takes, dropped pairs and edits of an earlier snapshot."""
+    from dataclasses import asdict
+
+    ds = create_dataset(tmp_path / "s", session_id="m", sample_id="x", rig={})
+    for light in ("L0", "L1"):
+        for b in range(2):
+            ds.add_frame(bytes([b]) * 10, camera="c0", serial="S0", light=light, exposure_s=0.01, iso=100, bracket=b)
+    ds.commit()
+    first = json.loads((tmp_path / "s" / "manifest.json").read_text())["frames"]
+    assert first == [asdict(f) for f in ds.frames] and len(first) == 4
+    ds.manifest["frames"][0]["size"] = -1  # an edit of the snapshot in memory does not reach the next rewrite
+    ds.add_frame(b"retaken", camera="c0", serial="S0", light="L0", exposure_s=0.02, iso=100, bracket=1)
+    ds.drop_pair("c0", "L1")
+    ds.commit()
+    frames = json.loads((tmp_path / "s" / "manifest.json").read_text())["frames"]
+    assert frames == [asdict(f) for f in ds.frames]
+    assert [(f["light"], f["bracket"], f["size"]) for f in frames] == [("L0", 0, 10), ("L0", 1, 7)]
+    assert [asdict(f) for f in open_dataset(tmp_path / "s").frames] == frames

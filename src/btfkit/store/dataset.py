@@ -176,6 +176,7 @@ class Dataset:
         self._frames: dict[tuple[str, str, int], Frame] = {}
         self._by_pair: dict[tuple[str, str], dict[int, Frame]] = {}
         self._duplicates: list[Frame] = []  # repeated keys in a damaged manifest, for verify()
+        self._records: dict[Frame, dict] = {}  # manifest entries of listed frames (see _frame_records)
         for i, f in enumerate(manifest.get("frames", [])):
             self._put(self._frame(i, f), duplicates=self._duplicates)
         self._saturated: dict[tuple[str, str], dict] = {
@@ -435,6 +436,19 @@ class Dataset:
             self.commit()
         return notes
 
+    def _frame_records(self) -> list[dict]:
+        """The frames as manifest entries (a fresh dict each).  A frame's entry
+        is made once and kept while the frame is listed (frames are
+        immutable), so a rewrite of a long session's manifest does not hold
+        the writers for a conversion of every frame again."""
+        cache = self._records
+        records: dict[Frame, dict] = {}
+        for f in self._frames.values():
+            r = cache.get(f)
+            records[f] = r if r is not None else asdict(f)
+        self._records = records
+        return [dict(r) for r in records.values()]
+
     def commit(self, *, min_interval_s: float = 0.0, **manifest_fields) -> None:
         """Rewrite manifest.json atomically with the current frame list.
 
@@ -448,7 +462,7 @@ class Dataset:
             with self._lock:  # a snapshot; writers wait only for this, not for the file
                 self._last_commit = time.monotonic()
                 self.manifest.update(manifest_fields)
-                self.manifest["frames"] = [asdict(f) for f in self.frames]
+                self.manifest["frames"] = self._frame_records()
                 self.manifest["pairs_done"] = [[c, l, n] for (c, l), n in self._pairs_done.items()]
                 self.manifest["saturated_pairs"] = [dict(v) for k, v in self._saturated.items() if k in self._pairs_done]
                 self.manifest["updated"] = _now()
