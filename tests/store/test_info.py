@@ -149,12 +149,16 @@ def test_tone_map_keeps_highlights_unclipped():
     ramp = np.linspace(100.0, 1000.0, 50)
     x = np.concatenate([np.full(500, 0.05), ramp])[:, None].repeat(3, 1)
     y, tone = tone_map(x)
-    assert tone["white"] == 1000.0 and y.max() == pytest.approx(1.0) and y.min() >= 0
+    # the sheets use the previews' transform itself: auto exposure, filmic curve, logarithmic shoulder
+    from btfkit.viewer.tonemap import D_WHITE, auto_exposure, display_encode
+
+    np.testing.assert_array_equal(y, display_encode(x * auto_exposure(x), "filmic"))
+    assert tone["white"] == pytest.approx(1000.0, rel=1e-12) and y.max() == pytest.approx(D_WHITE) and y.min() >= 0
     hi = y[500:, 0]
     # every step of the highlight ramp stays distinguishable in 8 bits: no plateau at white
     assert np.all(np.diff(np.round(hi * 255)) >= 0) and len(np.unique(np.round(hi * 255))) >= 10
-    # only the top 5 % of the ramp reaches white (8-bit rounding), not the whole highlight
-    assert ramp[np.round(hi * 255) == 255].min() >= 0.95 * ramp.max()
+    # the brightest at code 254, nothing at 255
+    assert np.round(y * 255).max() == 254
 
 
 def test_sheets_of_cube_and_fit(tmp_path):

@@ -27,6 +27,7 @@ from .calibration import CALIBRATION_FORMAT, INTRINSICS_FORMAT, noise_model_of, 
 from .cube import CUBE_FORMAT, BtfCube, mask_statistics, open_cube
 from .dataset import DATASET_FORMAT, open_dataset, sha256_file
 from .fit import FIT_FORMAT, read_fit
+from .tonemap import auto_exposure, brightest, display_encode, shoulder
 
 __all__ = ["KINDS", "detect", "describe", "describe_cube", "describe_fit", "describe_session",
            "describe_calibration", "cube_value_ranges", "format_info", "tone_map", "write_sheet"]
@@ -809,53 +810,46 @@ def _text_intrinsics(d: dict) -> str:
 
 # -- sheets --------------------------------------------------------------------
 def tone_map(x: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """Linear values → display sRGB in [0, 1], nothing clipped.
-
-    W, the largest valid value, maps to 1 exactly.  When W is within
-    :data:`LINEAR_RANGE` of the median valid value k (an albedo map), the map
-    is linear, y = x / W; otherwise the logarithmic curve y = ln(1 + x/k) /
-    ln(1 + W/k), linear below the knee k and logarithmic above it, so a
-    highlight decades above the rest keeps its gradation.  Then the sRGB
-    transfer curve.
+    """Linear RGB (..., 3) → display sRGB in [0, 1], nothing clipped: the
+    preview transform of renders (:func:`btfkit.store.tonemap.display_encode`):
+    the exposure that puts the valid pixels' log-average luminance at the
+    key 0.18, the filmic curve, and above a knee the logarithmic shoulder
+    that brings the brightest valid channel W to code 254.
 
     Parameters
     ----------
     x : ndarray
+        (..., 3) linear values.
     valid : ndarray of bool, optional
-        Which entries count for W and k (default: the finite ones).
+        Which pixels count for the exposure and W (default: the finite ones).
 
     Returns
     -------
     image : ndarray
         In [0, 1].
     curve : dict
-        ``knee``, ``white`` and ``curve`` ("linear" or "log").
+        ``exposure``, ``white`` (W, linear), ``knee`` (linear, where the
+        shoulder starts; None without one) and ``curve`` ("filmic").
 
     Examples
     --------
-    >>> img, c = tone_map(np.array([0.0, 0.5, 1.0]))
-    >>> c["curve"], img.round(3).tolist()
-    ('linear', [0.0, 0.735, 1.0])
+    >>> img, c = tone_map(np.array([[0.0, 0.0, 0.0], [0.18, 0.18, 0.18]]))
+    >>> round(c["exposure"], 6), img.round(3).tolist()
+    (1.0, [[0.0, 0.0, 0.0], [0.553, 0.553, 0.553]])
     """
     x = np.asarray(x, dtype=np.float64)
-    ok = np.isfinite(x)
+    ok = np.isfinite(x).all(-1)
     if valid is not None:
-        ok &= valid[..., None] if x.ndim == valid.ndim + 1 else valid
-    v = x[ok]
-    pos = v[v > 0]
-    if not pos.size:
-        return np.zeros_like(x), {"knee": 0.0, "white": 0.0, "curve": "linear"}
-    white = float(pos.max())
-    knee = float(np.median(pos))
-    x = np.clip(np.where(np.isfinite(x), x, 0.0), 0.0, white)
-    curve = "linear" if white <= LINEAR_RANGE * knee else "log"
-    y = x / white if curve == "linear" else np.log1p(x / knee) / np.log1p(white / knee)
-    srgb = np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1 / 2.4) - 0.055)
-    return srgb, {"knee": knee, "white": white, "curve": curve}
-
-
-#: the largest ratio of maximum to median that :func:`tone_map` shows linearly
-LINEAR_RANGE = 16.0
+        ok &= np.broadcast_to(valid, ok.shape)
+    x = np.where(np.isfinite(x), np.maximum(x, 0.0), 0.0)
+    exposure = auto_exposure(x[ok])
+    white = brightest(x[ok] * exposure)
+    if not white > 0:
+        return np.zeros_like(x), {"exposure": exposure, "white": 0.0, "knee": None, "curve": "filmic"}
+    bend = shoulder(white)
+    shown = display_encode(x * exposure, "filmic", white)
+    return shown, {"exposure": exposure, "white": white / exposure, "knee": None if bend is None else bend[0] / exposure,
+                   "curve": "filmic"}
 
 
 def _pick(n: int, k: int) -> list[int]:
@@ -987,8 +981,9 @@ def _cube_sheet(cube: BtfCube, out, max_views, max_lights, thumb, progress) -> d
             if j == 0:
                 ax.set_ylabel(f"view {vids[v]}\nθ {vdeg[v, 0]:.0f}° φ {vdeg[v, 1]:.0f}°", fontsize=8)
     fig.suptitle(f"{cube.path.name}: {V} views × {L} lights × {R}×{C} texels (shown: {len(views)} × {len(lights)})\n"
-                 + (f"tone: logarithmic above the median {tone['knee']:.3g}" if tone["curve"] == "log" else "tone: linear")
-                 + f", white = the maximum {tone['white']:.4g} sr⁻¹ (nothing clipped); magenta = no valid sample",
+                 + f"tone: the render previews' (key 0.18 at exposure {tone['exposure']:.3g}, filmic"
+                 + (f", logarithmic above {tone['knee']:.3g} sr⁻¹" if tone["knee"] is not None else "")
+                 + f"), nothing clipped: the maximum {tone['white']:.4g} sr⁻¹ at code 254 at most; magenta = no valid sample",
                  fontsize=9, y=1 - 0.08 / height, va="top")
     _save(plt, fig, out)
     return {"kind": "cube", "out": str(out), "views": views, "lights": lights, "tone": tone,
@@ -1040,7 +1035,7 @@ def _fit_sheet(path, out) -> dict:
         if how == "rgb":
             shown, tone = tone_map(a if a.shape[-1] >= 3 else np.repeat(a[..., :1], 3, -1))
             ax.imshow(shown[..., :3], interpolation="nearest")
-            title += f"\n{tone['curve']}, max {tone['white']:.3g} → white"
+            title += f"\nthe previews' curve, max {tone['white']:.3g}"
         elif how == "signed_rgb":
             m = float(np.abs(finite).max()) if finite.size else 1.0
             ax.imshow(0.5 + 0.5 * np.clip(a / (m or 1.0), -1, 1), interpolation="nearest")
