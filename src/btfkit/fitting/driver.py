@@ -58,7 +58,7 @@ from .samples import cube_tile_samples
 from .selection import choose_residual_rank
 
 __all__ = ["fit_tile", "fit_cube", "other_fit", "TILES_DIR", "worker_cube", "fit_worker_context", "run_jobs",
-           "forget_opened_cubes", "OpenedCubes"]
+           "forget_opened_cubes", "OpenedCubes", "SubtractedBasis"]
 
 TILES_DIR = "tiles"
 #: rows of each tile's residual sketch beyond the largest rank asked for
@@ -117,8 +117,10 @@ _WORKER_CUBES = OpenedCubes()
 
 def forget_opened_cubes() -> None:
     """Drop the cubes :func:`worker_cube` holds open in this process (after
-    a job runner's work, so that no cube stays held)."""
+    a job runner's work, so that no cube stays held), and the basis
+    :class:`SubtractedBasis` holds."""
     _WORKER_CUBES.forget()
+    _WORKER_BASIS.forget()
 
 
 def worker_cube(path) -> BtfCube:
@@ -143,28 +145,52 @@ def _read_samples(cube: BtfCube, tile, options: FitOptions | None = None):
     return cube_tile_samples(values, mask, wi, wr, cos_included=cube.cos_included, n_groups=groups)
 
 
-#: the basis a worker last read for ``FitOptions.subtract_basis``: (path, stamp, basis)
-_SUBTRACT: list = [None]
+class SubtractedBasis:
+    """The basis of ``FitOptions.subtract_basis`` one worker process last
+    read, keyed by its path and the stamp of its metadata file: every tile
+    of a fit subtracts the same basis.  One entry, replaced whole under a
+    lock (the worker's threads share it); read again when the fit changed."""
+
+    def __init__(self):
+        self._held = None
+        self._lock = threading.Lock()
+
+    def get(self, path: Path):
+        """The basis of the fit at ``path`` (a ``ConfigError`` when it has none)."""
+        from ..store.fit import read_fit
+
+        path = Path(path)
+        st = os.stat(path / "params.zarr" / "zarr.json")
+        stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+        with self._lock:
+            held = self._held
+        if held is not None and held[0] == path and held[1] == stamp:
+            return held[2]
+        basis = read_fit(path).basis
+        if basis is None:
+            raise ConfigError(f"{path}: FitOptions.subtract_basis names a fit without a basis")
+        with self._lock:
+            self._held = (path, stamp, basis)
+        return basis
+
+    def forget(self) -> None:
+        """Drop the basis held."""
+        with self._lock:
+            self._held = None
+
+
+#: this process's subtracted basis, as a worker (each worker process has its own)
+_WORKER_BASIS = SubtractedBasis()
 
 
 def _basis_table(options: FitOptions, cube: BtfCube, tile) -> np.ndarray:
     """The basis of ``options.subtract_basis`` at the tile's fitted pairs,
     (V, L, tr, tc, C) with zeros at held-out pairs (masked in the fit)."""
     from ..reflectance.basis import table_values
-    from ..store.fit import read_fit
     from .factorize import holdout_split
 
     path = Path(options.subtract_basis)
-    st = os.stat(path / "params.zarr" / "zarr.json")
-    stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
-    held = _SUBTRACT[0]  # one read of the slot: threads replace it whole
-    if held is not None and held[0] == path and held[1] == stamp:
-        basis = held[2]
-    else:
-        basis = read_fit(path).basis
-        if basis is None:
-            raise ConfigError(f"{path}: FitOptions.subtract_basis names a fit without a basis")
-        _SUBTRACT[0] = (path, stamp, basis)
+    basis = _WORKER_BASIS.get(path)
     split = holdout_split(cube.n_views, cube.n_lights, options.holdout, options.holdout_seed)
     if basis.h[0].shape[2:] != (len(split.train_views), len(split.train_lights)):
         raise ConfigError(f"{path}: its basis is over {basis.h[0].shape[2:]} directions, the fitted pairs of "
