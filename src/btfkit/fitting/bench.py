@@ -291,16 +291,15 @@ def run_bench(size: str = "default", *, workers: int = 2, noise: float = 0.01, s
         if read_row is None:
             say("one read pass of the cube")
             read_row = read_pass(cube, workers, tile)
-        out.append(read_row)
     if acc is not None:
         for r in out:
-            if r.method not in ("scipy lm", "read pass"):
+            if r.method != "scipy lm":
                 r.rel_rmse_accurate = out[acc].rel_rmse
     setup = {"size": size, "rows": n_rows, "cols": n_rows, "views": len(dirs), "lights": len(dirs),
              "noise": noise, "workers": workers, "stripe_rows": stripe, "seed": seed,
              "accurate_texels_per_s": out[acc].texels_per_s if acc is not None else None,
              "read_texels_per_s": read_row.texels_per_s}
-    return {"setup": setup, "rows": out}
+    return {"setup": setup, "rows": out, "read": read_row}
 
 
 def _cached_cube(path, truth, dirs, sigma, seed, tile):
@@ -345,11 +344,17 @@ def format_table(result: dict) -> str:
         lines.append(f"{_label(r):<38} {r.texels:>7d} {r.seconds:>8.2f} {r.texels_per_s:>9.1f} {r.rel_rmse:>9.6f} "
                      f"{r.psnr:>8.2f} {r.texels_per_s / acc_speed:>9.2f} {r.rel_rmse / r.rel_rmse_accurate:>8.3f} "
                      f"{read_speed / r.texels_per_s:>7.2f}")
+    r = result.get("read")
+    if r is not None:  # one read of the whole cube: no error, the unit of the s/read column
+        lines.append(f"{_label(r):<38} {r.texels:>7d} {r.seconds:>8.2f} {r.texels_per_s:>9.1f} {'-':>9} {'-':>8} "
+                     f"{r.texels_per_s / acc_speed:>9.2f} {'-':>8} {1.0:>7.2f}")
     return "\n".join(lines)
 
 
 def to_json(result: dict) -> str:
-    return json.dumps({"setup": result["setup"], "rows": [asdict(r) for r in result["rows"]]})
+    read = result.get("read")
+    return json.dumps({"setup": result["setup"], "rows": [asdict(r) for r in result["rows"]],
+                       "read": None if read is None else asdict(read)})
 
 
 def pareto_plot(result: dict, path) -> None:
