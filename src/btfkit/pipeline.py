@@ -7,6 +7,7 @@ everything with the simulator's ground truth.
 
 from __future__ import annotations
 
+import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ import numpy as np
 
 from .progress import log, progress
 from .config import ExposureConfig, RigConfig, SessionPlan, default_rig, load_toml
-from .errors import BtfkitError, DataError
+from .errors import BtfkitError, ConfigError, DataError
 from .store.atomic import atomic_write_json, atomic_write_text, exclusive_lock
 
 __all__ = ["load_rig", "capture_session", "pre_session_check", "post_session_run", "run_demo", "format_summary",
@@ -218,11 +219,28 @@ def _error_map_png(path, rel_map, regions):
 _DEMO_OUTPUTS = ("session", "cube.zarr", "fit", "preview.png", "error_map.png", "summary.json", "summary.txt")
 
 
-def _clear_demo_output(out: Path) -> None:
-    """Make ``out`` ready for a demo: an earlier demo's outputs go, anything else is refused."""
+def demo_inputs(rig_path, seed) -> dict:
+    """What a demo's outputs depend on: the rig file's content (or the embedded rig) and the seed."""
+    import hashlib
+
+    rig = None if rig_path is None else hashlib.sha256(Path(rig_path).read_bytes()).hexdigest()
+    return {"rig_sha256": rig, "seed": seed}
+
+
+def _clear_demo_output(out: Path, inputs: dict, force: bool = False) -> None:
+    """Make ``out`` ready for a demo: an earlier demo's outputs of the same
+    ``inputs`` (or any, with ``force``) go, anything else is refused."""
     if out.exists() and any(out.iterdir()):
         if not (out / "summary.json").exists():
             raise DataError(f"{out}: exists and is not an earlier demo output (refusing to overwrite it)")
+        try:
+            old = json.loads((out / "summary.json").read_text()).get("inputs")
+        except (OSError, ValueError, AttributeError):
+            old = None
+        if old != inputs and not force:
+            why = "it records no inputs" if old is None else \
+                ", ".join(k for k in inputs if old.get(k) != inputs[k]) + " differ"
+            raise ConfigError(f"{out}: holds a demo of other inputs ({why}): --force replaces it")
         import shutil
 
         for name in _DEMO_OUTPUTS:
@@ -369,7 +387,7 @@ def _demo_summary(out: Path, rig, cube, report, timings, comparison: TruthCompar
     }
 
 
-def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
+def run_demo(out, *, rig_path=None, seed=None, workers=None, force=False) -> dict:
     """Simulate, process, fit and render; compare with the ground truth (:func:`evaluate_against_truth`).
 
     Parameters
@@ -381,6 +399,8 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     seed : int, optional
         The simulator's seed (default: the rig's).
     workers : int, optional
+    force : bool
+        Replace an earlier demo of another rig or seed in ``out`` (refused without it).
 
     Returns
     -------
@@ -390,7 +410,8 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
     from .rig.sim.dome import SimDome
 
     out = Path(out)
-    _clear_demo_output(out)
+    inputs = demo_inputs(rig_path, seed)
+    _clear_demo_output(out, inputs, force)
     rig = load_rig(rig_path)
     timings: dict = {}
     with _timed(timings, "capture_s"):
@@ -409,6 +430,7 @@ def run_demo(out, *, rig_path=None, seed=None, workers=None) -> dict:
                                         cube.view_dirs, fit.params, dome.material, dome.regions)
     _error_map_png(out / "error_map.png", comparison.per_texel, dome.regions)
     summary = _demo_summary(out, rig, cube, report, timings, comparison, _demo_calibration(out, rig, dome))
+    summary["inputs"] = inputs
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.txt", format_summary(summary) + "\n")
     return summary

@@ -284,8 +284,12 @@ def _check_inputs(session: Path, out: Path, calibration) -> Path:
 class _Stages:
     """Runs a stage unless its recorded inputs and output are unchanged; keeps what ran and how long."""
 
-    def __init__(self, records: StageRecords):
+    #: input keys that name an upstream stage's output: a stage that follows a rerun upstream is not refused
+    UPSTREAM = ("cube", "fit", "renders")
+
+    def __init__(self, records: StageRecords, force: bool = False):
         self.records = records
+        self.force = force
         self.ran: dict[str, bool] = {}
         self.seconds: dict[str, float] = {}
 
@@ -303,6 +307,8 @@ class _Stages:
             log(f"run: {name}: up to date, skipped")
             self.ran[name], self.seconds[name] = False, 0.0
             return rec["result"]
+        if rec and rec.get("status") == "done" and rec.get("key") != key and not self.force:
+            self._refuse(name, rec.get("inputs") or {}, inputs)
         resume = bool(rec) and rec.get("status") == "started" and rec.get("key") == key
         why = ("continuing an interrupted run" if resume else "first run" if rec is None
                else "inputs changed" if rec.get("key") != key else "its output changed or is missing"
@@ -316,12 +322,22 @@ class _Stages:
         self.ran[name], self.seconds[name] = True, dt
         return records.get(name)["result"]
 
+    def _refuse(self, name: str, old: dict, new: dict) -> None:
+        """A finished stage made from other inputs (not only a rerun upstream) is not redone without --force."""
+        differ = [k for k in sorted(set(old) | set(new))
+                  if k not in (*self.UPSTREAM, "version") and old.get(k) != new.get(k)]
+        if differ:
+            where = self.records.path.parent
+            raise ConfigError(f"{where}: its {name} stage was made from other inputs ({', '.join(differ)} "
+                              f"{'differ' if len(differ) > 1 else 'differs'}): --force redoes it")
 
-def _run_stages(session: Path, out: Path, cal_path: Path, cfg: RunConfig, paths: dict, workers, client, say):
+
+def _run_stages(session: Path, out: Path, cal_path: Path, cfg: RunConfig, paths: dict, workers, client, say,
+                force: bool = False):
     """The four stages in order (the caller holds the run lock): their records and results."""
     _remove_temporaries(out)
     records = StageRecords(out, session)
-    stages = _Stages(records)
+    stages = _Stages(records, force)
     base = {"manifest_sha256": _sha256(session / "manifest.json"), "calibration": str(cal_path.resolve()),
             "calibration_sha256": _sha256(cal_path)}
     proc_opts = {k: v for k, v in cfg.processing.model_dump(mode="json").items() if k not in _NOT_IN_KEY}
@@ -369,7 +385,7 @@ def _run_stages(session: Path, out: Path, cal_path: Path, cfg: RunConfig, paths:
 
 
 def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibration=None, workers=None,
-                 progress=None) -> dict:
+                 progress=None, force=False) -> dict:
     """Process, fit, render and report one session into ``out_dir``.
 
     Stages whose inputs are unchanged since they last completed are skipped
@@ -391,6 +407,10 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
         A calibration file instead of the session's own.
     workers : int, optional
         Local processes (default: the config's, else all cores).
+    force : bool
+        Redo a finished stage whose own inputs (session, calibration, the
+        stage's options) differ from the ones it was made from; without it
+        such a run is refused before anything is written (``ConfigError``).
     progress : callable, optional
         ``progress(stage, done, total)``.
 
@@ -416,7 +436,7 @@ def run_pipeline(session_dir, out_dir, *, config=None, scheduler=None, calibrati
     paths = {"cube": out / "cube.zarr", "fit": out / "fit", "renders": out / "renders", "report": out / "report.html"}
     try:
         with _run_lock(out):
-            r = _run_stages(session, out, cal_path, cfg, paths, workers, client, say)
+            r = _run_stages(session, out, cal_path, cfg, paths, workers, client, say, force)
     finally:
         clients.close()
 

@@ -79,7 +79,7 @@ def write_board_pdf(path, cfg: BoardConfig, margin_m: float = 0.01) -> Path:
     ``margin_m`` on every side (and a legend band), at exact scale."""
     path = Path(path)
     fig = _figure(cfg, margin_m, pixels_per_square=240)
-    fig.savefig(path, format="pdf")
+    fig.savefig(path, format="pdf", metadata={"CreationDate": None})  # the same board: the same bytes
     return path
 
 

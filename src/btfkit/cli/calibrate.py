@@ -8,6 +8,7 @@ calibration, report) and prints a short summary.
 from __future__ import annotations
 
 from .output import add_json, emit
+from .overwrite import add_force, staged_file, staged_folder, write_calibration_output
 
 __all__ = ["register"]
 
@@ -20,6 +21,7 @@ def register(sub) -> None:
     b.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     b.add_argument("--out", required=True, help="output path without extension")
     b.add_argument("--dpi", type=int, default=600, help="resolution of the PNG (default 600)")
+    add_force(b, "a board file")
     add_json(b, "the files written and the board's size")
     b.set_defaults(run=_cmd_board)
 
@@ -33,6 +35,7 @@ def register(sub) -> None:
     i.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     i.add_argument("--model", default="auto", help="lens model: auto (chosen by held-out views), pinhole, "
                                                    "radial, rational …; see docs/calibration.md")
+    add_force(i, "a camera's intrinsics in --out (other cameras' are kept; adding one keeps a dated backup)")
     add_json(i, "each camera's intrinsics record")
     i.set_defaults(run=_cmd_intrinsics)
 
@@ -44,6 +47,7 @@ def register(sub) -> None:
     d.add_argument("--views", type=int, default=8, help="with --sim and no intrinsics: board views per camera")
     d.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames and their noise")
     d.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    add_force(d, "a calibration at --out")
     add_json(d, "each camera's pose fit and its uncertainty")
     d.set_defaults(run=_cmd_dome)
 
@@ -59,6 +63,7 @@ def register(sub) -> None:
     l.add_argument("--lights", default=None, help="with --sim: comma-separated light ids (default: all)")
     l.add_argument("--seed", type=int, default=0, help="with --sim: seed of the highlights' noise")
     l.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    add_force(l, "a calibration at --out other than --calibration (--out = --calibration keeps a dated backup)")
     add_json(l, "each light's refined position and its uncertainty")
     l.set_defaults(run=_cmd_lights)
 
@@ -143,8 +148,13 @@ def _cmd_board(a) -> int:
     from ..calibration.board import write_board_pdf, write_board_png
 
     rig = _rig(a.rig)
-    png = write_board_png(a.out + ".png", rig.board, dpi=a.dpi)
-    pdf = write_board_pdf(a.out + ".pdf", rig.board)
+    from pathlib import Path
+
+    out = Path(a.out)
+    with staged_folder(out.parent, a.force) as tmp:
+        write_board_png(tmp / (out.name + ".png"), rig.board, dpi=a.dpi)
+        write_board_pdf(tmp / (out.name + ".pdf"), rig.board)
+    png, pdf = Path(a.out + ".png"), Path(a.out + ".pdf")
     emit(a, {"png": png, "pdf": pdf, "dpi": a.dpi, "board": rig.board.model_dump()},
          f"wrote {png} ({a.dpi} dpi) and {pdf}: print at 100 %")
     return 0
@@ -191,9 +201,13 @@ def _cmd_intrinsics(a) -> int:
         cid = a.camera or "camera"
         _log(f"calibrating the intrinsics of {cid} from {sum(d.ok for d in dets)} views ...")
         results[cid] = calibrate_intrinsics(dets, model=a.model, name=cid)
-    keep = [c for c in read_intrinsics(a.out) if c.id not in results] if Path(a.out).exists() else []
+    had = read_intrinsics(a.out) if Path(a.out).exists() else []
+    keep = [c for c in had if c.id not in results]
     records = [intrinsics_record(r, cid) for cid, r in results.items()]
-    write_intrinsics(a.out, keep + records)
+    adding = len(keep) == len(had)  # only new cameras: an update of the file in place, with a backup
+    for note in write_calibration_output(a.out, lambda tmp: write_intrinsics(tmp, keep + records), a.force,
+                                         updated=a.out if adding else None):
+        _log(note)
     emit(a, {"out": a.out, "cameras": records},
          "\n".join([_intrinsics_line(cid, r) for cid, r in results.items()] + [f"wrote {a.out}"]))
     return 0
@@ -257,7 +271,8 @@ def _cmd_dome(a) -> int:
     cal = calibration_from_results(res, grid, nominal_lights(rig), serials=serials,
                                    radiometric={c: dome.radiometric(c) for c in res.cameras} if dome else None,
                                    source="btfkit calibrate dome" + (" --sim" if a.sim else ""))
-    write_calibration(a.out, cal)
+    for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, cal), a.force):
+        _log(note)
     pts = texel_grid_points(grid)
     lines, rows = [], {}
     for cid, r in res.cameras.items():
@@ -312,7 +327,9 @@ def _cmd_lights(a) -> int:
     before = {l.id: l.position for l in cal.lights}
     _log(f"refining {len(highlights)} light positions ...")
     new, results = refine_lights(cal, highlights, centre, radius, prior_sigma_m=a.prior_sigma_m, pixel_sigma=a.pixel_sigma)
-    write_calibration(a.out, new)
+    for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
+                                         updated=a.calibration):
+        _log(note)
     lines, rows = [], {}
     for lid, r in results.items():
         shift = 1000 * float(np.linalg.norm(r.position - before[lid]))

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .output import add_json, emit
+from .overwrite import add_force, write_calibration_output
 
 __all__ = ["register"]
 
@@ -58,6 +59,7 @@ def register(cs) -> None:
     c.add_argument("--frames", default=None, help="with --sim: keep the DNG frames in this folder")
     c.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames' noise")
     c.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
+    add_force(c, "a calibration at --out other than --calibration (--out = --calibration keeps a dated backup)")
     add_json(c, "each camera's chosen transform and every method's CIEDE2000")
     c.set_defaults(run=_cmd_colour)
 
@@ -202,7 +204,7 @@ def _cmd_colour(a) -> int:
                                   "took the images?")
             frames = {cid: list(a.images)}
         lc = cal.light(light) if light else None
-        records, text = {}, []
+        records, text, figures = {}, [], []
         for cid, paths in frames.items():
             cc = cal.camera(cid)
             rgb, last = _chart_rgb(paths, layout, a.corners, names)
@@ -217,7 +219,7 @@ def _cmd_colour(a) -> int:
                 cam_rgb / _neutral(paths[0]), own, reference=a.reference, working_space=a.working_space)
             fig = a.figure if (a.figure and len(frames) == 1) else str(
                 Path(a.figure or a.out).with_suffix("")) + f".colour-{cid}.png"
-            write_colour_figure(fig, fit, title=f"{cid}: ")
+            figures.append((fig, fit, cid))  # written with the calibration (after its check)
             records[cid] = colour_record(fit, light=light, images=[str(p) for p in paths] if not a.sim else [],
                                          located=last.located, figure=fig)
             if baseline is not None:
@@ -227,7 +229,11 @@ def _cmd_colour(a) -> int:
     section = dict(cal.colour or {})
     section["cameras"] = {**section.get("cameras", {}), **records}
     cal.colour = section
-    write_calibration(a.out, cal)
+    for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, cal), a.force,
+                                         updated=a.calibration):
+        _log(note)
+    for fig, fit, cid in figures:
+        write_colour_figure(fig, fit, title=f"{cid}: ")
     text.append(f"wrote {a.out} (colour section: {', '.join(records)}); process with colour_matrix = \"calibration\"")
     emit(a, {"out": a.out, "light": light, "cameras": records}, "\n".join(text))
     return 0

@@ -84,6 +84,9 @@ def register(sub) -> None:
                                                           "cube's rms (the representations suite uses 0.003)")
     b.add_argument("--plot", default=None, help="write the Pareto plot (PNG) here (representations: one per "
                                                 "material beside it, NAME_<material>.png)")
+    b.add_argument("--force", action="store_true",
+                   help="replace --plot files that are there (a measurement is never the same twice: without "
+                        "--force an existing plot is refused before the benchmark runs)")
     b.add_argument("--suite", choices=["all", "modes", "representations"], default="all",
                    help="the Lafortune fit modes, the representations on foreign materials, or both")
     b.add_argument("--seed", type=int, default=0, help="seed of the materials, noise and fits (default 0)")
@@ -141,6 +144,8 @@ def _cmd_bench(a) -> int:
     from ..fitting.bench import format_table, pareto_plot, run_bench, to_json
 
     size = "smoke" if a.smoke else "full" if a.full else "default"
+    if a.plot and not a.force:
+        _refuse_plots(a)
     say = None if a.json else (lambda m: print(f"... {m}", file=sys.stderr, flush=True))
     out = {}
     if a.suite in ("all", "modes"):
@@ -169,6 +174,20 @@ def _cmd_bench(a) -> int:
     if a.json:
         print(json.dumps(out))
     return 0
+
+
+def _refuse_plots(a) -> None:
+    """The Pareto plots of an earlier benchmark at --plot are not replaced without --force."""
+    from pathlib import Path
+
+    from .overwrite import refusal
+
+    plot = Path(a.plot)
+    there = [plot] if a.suite in ("all", "modes") and plot.exists() else []
+    if a.suite in ("all", "representations"):
+        there += sorted(plot.parent.glob(f"{plot.stem}_*.png"))
+    if there:
+        raise refusal(there[0], "holds the plot of an earlier benchmark")
 
 
 def _refuse_other_fit(a, why: str | None) -> None:

@@ -4,9 +4,11 @@ a UBO2014 DFMF file (a factorized fit) or a WebGL2 page (any fit) out."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from .. import progress as _progress
 from .output import add_json, emit
+from .overwrite import add_force, staged_file, staged_folder
 
 __all__ = ["register", "parse_indices", "old_export_spelling", "EXPORT_TARGETS"]
 
@@ -43,6 +45,7 @@ def register(sub) -> None:
     i.add_argument("--memory-mb", type=float, default=None,
                    help="memory bound: UBO2014 refuses a header whose one tile needs more (default 1024), UBO2003 "
                         "rechunks in blocks of this size (default 256)")
+    add_force(i, "a cube at --out")
     i.set_defaults(run=_cmd_import)
 
     e = sub.add_parser(
@@ -60,6 +63,7 @@ def register(sub) -> None:
     x.add_argument("--lights", type=parse_indices, default=None, help="light indices, e.g. 0-3 (default all)")
     x.add_argument("--precision", choices=["half", "float"], default="half",
                    help="channel type (default half; a value half cannot hold is an error, use float)")
+    add_force(x, "an EXR image in --out")
     add_json(x, "the images written")
     x.set_defaults(run=_cmd_export_exr)
     u = es.add_parser("ubo2014", help="a factorized fit (one cluster) as a Bonn UBO2014 DFMF .btf file",
@@ -68,6 +72,7 @@ def register(sub) -> None:
     u.add_argument("--out", required=True, help=".btf file to write (a file there is replaced only by a complete one)")
     u.add_argument("--scalar", choices=["half", "float"], default="half",
                    help="stored scalar, half (2 bytes, default) or float (4 bytes, for values half cannot hold)")
+    add_force(u, "a .btf file at --out")
     add_json(u, "the file written")
     u.set_defaults(run=_cmd_export_ubo2014)
     w = es.add_parser("web", help="a self-contained WebGL2 viewer page of any fit (offline, file://)",
@@ -78,6 +83,7 @@ def register(sub) -> None:
                    help="everything in one index.html (default: index.html, material.js, material.json)")
     w.add_argument("--cube", default=None, help="the fitted cube, for a residual's direction tables "
                    "(default: the fit's own tables or source cube)")
+    add_force(w, "a file of the page in --out")
     add_json(w, "the files written and their sizes")
     w.set_defaults(run=_cmd_export_web)
 
@@ -144,7 +150,11 @@ def _cmd_import(a) -> int:
             raise ConfigError(f"--memory-mb must be at least 1, got {a.memory_mb}")
         kwargs["memory_bytes"] = int(a.memory_mb * 2**20)
     with _progress.progress(f"import {fmt}", None) as up:
-        cube = import_source(a.source, a.out, format=fmt, progress=up, **kwargs)
+        with staged_folder(a.out, a.force, whole=True) as tmp:
+            import_source(a.source, tmp, format=fmt, progress=up, **kwargs)
+    from ..store.cube import open_cube
+
+    cube = open_cube(a.out)
     print(f"cube {a.out}: {cube.n_views} views × {cube.n_lights} lights × {cube.rows}×{cube.cols} texels "
           f"(from {cube.attrs.get('source_format', fmt)})")
     return 0
@@ -154,7 +164,9 @@ def _cmd_export_exr(a) -> int:
     from ..store.export import export_exr
 
     with _progress.progress("export exr", None) as up:
-        paths = export_exr(a.cube, a.out, views=a.views, lights=a.lights, precision=a.precision, progress=up)
+        with staged_folder(a.out, a.force) as tmp:
+            paths = export_exr(a.cube, tmp, views=a.views, lights=a.lights, precision=a.precision, progress=up)
+    paths = [Path(a.out) / Path(p).name for p in paths]
     emit(a, {"out": a.out, "format": "exr", "precision": a.precision, "images": len(paths), "files": paths},
          f"wrote {len(paths)} EXR images into {a.out}")
     return 0
@@ -163,7 +175,9 @@ def _cmd_export_exr(a) -> int:
 def _cmd_export_ubo2014(a) -> int:
     from ..processing.formats.ubo2014_write import export_fit_ubo2014
 
-    out = export_fit_ubo2014(a.fit, a.out, scalar=a.scalar)
+    with staged_file(a.out, a.force) as tmp:
+        export_fit_ubo2014(a.fit, tmp, scalar=a.scalar)
+    out = Path(a.out)
     size = out.stat().st_size
     emit(a, {"out": out, "format": "ubo2014", "scalar": a.scalar, "bytes": size},
          f"wrote {out} (UBO2014 DFMF, {a.scalar} scalars, {size} bytes)")
@@ -174,7 +188,8 @@ def _cmd_export_web(a) -> int:
     from ..viewer.web import export_web
 
     with _progress.progress("export web", None) as up:
-        meta = export_web(a.fit, a.out, single_file=a.single_file, cube_path=a.cube, progress=up)
+        with staged_folder(a.out, a.force) as tmp:
+            meta = export_web(a.fit, tmp, single_file=a.single_file, cube_path=a.cube, progress=up)
     total = sum(meta["files"].values())
     emit(a, {"out": a.out, "format": "web", "name": meta["name"], "describe": meta["describe"],
              "files": meta["files"], "bytes": total, "data_bytes": meta["data_bytes"],

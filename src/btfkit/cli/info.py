@@ -6,6 +6,7 @@ import json
 import math
 
 from .. import progress as _progress
+from .overwrite import add_force, staged_file
 
 __all__ = ["register"]
 
@@ -19,6 +20,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the same as JSON")
     p.add_argument("--sheet", default=None, metavar="PNG",
                    help="also write a thumbnail sheet: (view, light) images of a cube, parameter maps of a fit")
+    add_force(p, "a --sheet PNG")
     p.add_argument("--views", type=int, default=6, help="--sheet of a cube: views shown, spread evenly (default 6)")
     p.add_argument("--lights", type=int, default=8, help="--sheet of a cube: lights shown, spread evenly (default 8)")
     p.set_defaults(run=_cmd_info)
@@ -37,7 +39,9 @@ def _cmd_info(a) -> int:
         info = describe(a.path)
     if a.sheet:
         with _progress.progress("sheet (tiles)", None) as up:
-            info["sheet"] = write_sheet(a.path, a.sheet, max_views=a.views, max_lights=a.lights, progress=up)
+            with staged_file(a.sheet, a.force) as tmp:
+                info["sheet"] = write_sheet(a.path, tmp, max_views=a.views, max_lights=a.lights, progress=up)
+            info["sheet"] = _sheet_named(info["sheet"], tmp, a.sheet)
     if a.json:
         print(json.dumps(_finite(info), indent=2, default=str, allow_nan=False))
     else:
@@ -45,6 +49,13 @@ def _cmd_info(a) -> int:
         if a.sheet:
             print(f"  sheet          {a.sheet}")
     return 0
+
+
+def _sheet_named(sheet, tmp, path):
+    """``write_sheet``'s answer with the sheet's own path for the temporary one it was written to."""
+    if isinstance(sheet, dict):
+        return {k: _sheet_named(v, tmp, path) for k, v in sheet.items()}
+    return path if str(sheet) == str(tmp) else sheet
 
 
 def _finite(x):

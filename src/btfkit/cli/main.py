@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     d.add_argument("--json", action="store_true", help="print the summary as JSON")
     d.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
+    d.add_argument("--force", action="store_true",
+                   help="replace an earlier demo in --out made with another rig or seed")
 
     c = sub.add_parser("capture", help="run a session plan now, or resume an unfinished session",
                        description="btfkit capture start PLAN --out SESSION [--rig RIG]  |  "
@@ -141,7 +143,7 @@ _GROUP_MODULES += ("run", "info")  # btfkit run: cli/run.py; btfkit info: cli/in
 def _cmd_demo(a) -> int:
     from ..pipeline import format_summary, run_demo
 
-    summary = run_demo(a.out, rig_path=a.rig, seed=a.seed, workers=a.workers)
+    summary = run_demo(a.out, rig_path=a.rig, seed=a.seed, workers=a.workers, force=a.force)
     if a.json:
         print(json.dumps(summary, indent=2))
     else:

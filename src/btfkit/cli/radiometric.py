@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .output import add_json, emit
+from .overwrite import add_force, write_calibration_output
 
 __all__ = ["register", "white_frames_from_folder", "write_white_frames", "noise_pairs", "radiometric_check",
            "sim_calibration"]
@@ -36,6 +37,7 @@ def register(cs) -> None:
     n.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames' noise")
     n.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     n.add_argument("--figure", default=None, help="PNG of the photon transfer curves and dark signals")
+    add_force(n, "a calibration at --out other than --calibration (--out = --calibration keeps a dated backup)")
     add_json(n, "each camera's gain, read noise, dark current and linearity with their 1σ")
     n.set_defaults(run=_cmd_noise)
 
@@ -53,6 +55,7 @@ def register(cs) -> None:
     r.add_argument("--seed", type=int, default=0, help="with --sim: seed of the frames' noise")
     r.add_argument("--rig", default=None, help="rig TOML (default: the embedded simulated dome)")
     r.add_argument("--figure", default=None, help="PNG of the lights' relative intensities and chromaticities")
+    add_force(r, "a calibration at --out other than --calibration (--out = --calibration keeps a dated backup)")
     add_json(r, "each light's intensity, relative intensity and colour with their 1σ")
     r.set_defaults(run=_cmd_radiometry)
 
@@ -238,7 +241,9 @@ def _cmd_noise(a) -> int:
             rows[cid] = _noise_row(results[cid], _noise_truth(dome, cid) if dome else None)
             lines += _noise_lines(cid, rows[cid])
     new = calibration_with_noise(cal, results, source="btfkit calibrate noise" + (" --sim" if a.sim else ""))
-    write_calibration(a.out, new)
+    for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
+                                         updated=a.calibration):
+        _log(note)
     if a.figure:
         from ..calibration.noise import photon_transfer_figure
 
@@ -369,7 +374,9 @@ def _cmd_radiometry(a) -> int:
     _log(f"light intensities from {n_frames} frames of the white reference ({len(frames)} lights) ...")
     res = light_radiometry(frames, cal, albedo, border=a.border)
     new = calibration_with_radiometry(cal, res, albedo, source="btfkit calibrate radiometry" + (" --sim" if a.sim else ""))
-    write_calibration(a.out, new)
+    for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
+                                         updated=a.calibration):
+        _log(note)
     rows, lines = {}, []
     if a.figure:
         from ..calibration.radiometry import light_radiometry_figure

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from .. import progress as _progress
+from .overwrite import add_force, staged_folder
 
 __all__ = ["register"]
 
@@ -19,6 +20,7 @@ def register(sub) -> None:
                         "or the directions of another cube")
     r.add_argument("--tile", type=int, default=32, help="texel tile of a cube chunk (default 32)")
     r.add_argument("--json", action="store_true", help="print {out, shape, model} as JSON")
+    add_force(r, "a cube at --out")
     r.set_defaults(run=_cmd_reconstruct)
 
 
@@ -26,7 +28,11 @@ def _cmd_reconstruct(a) -> int:
     from ..fitting.evaluate import reconstruct
 
     with _progress.progress("reconstruct (tile stripes)", None) as up:
-        cube = reconstruct(a.fit, a.out, a.directions, tile=a.tile, progress=up, source=f"reconstruct:{a.fit}")
+        with staged_folder(a.out, a.force, whole=True) as tmp:
+            reconstruct(a.fit, tmp, a.directions, tile=a.tile, progress=up, source=f"reconstruct:{a.fit}")
+    from ..store.cube import open_cube
+
+    cube = open_cube(a.out)
     model = cube.attrs["representation"]
     if a.json:
         print(json.dumps({"out": str(a.out), "shape": list(cube.shape), "model": model}))

@@ -22,6 +22,9 @@ def register(sub) -> None:
     r.add_argument("--scheduler", default=None, help="Dask scheduler address: processing and fitting run there")
     r.add_argument("--workers", type=int, default=None, help="local processes (default: the config's, else all cores)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--force", action="store_true",
+                   help="redo finished stages made from other inputs (another session, calibration or options); "
+                        "without it such a run is refused")
     r.set_defaults(run=_cmd_run)
 
 
@@ -38,7 +41,7 @@ def _cmd_run(a) -> int:
             state["up"](done, total)
 
         summary = run_pipeline(a.session, a.out, config=a.config, scheduler=a.scheduler, calibration=a.calibration,
-                               workers=a.workers, progress=progress)
+                               workers=a.workers, progress=progress, force=a.force)
     if a.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .overwrite import add_force, staged_file, staged_folder
+
 __all__ = ["register", "parse_angles", "parse_size"]
 
 
@@ -56,6 +58,7 @@ def register(sub) -> None:
     r.add_argument("--frames", type=int, default=36, help="frames of a --sequence (default 36)")
     r.add_argument("--format", choices=["png", "exr"], default="png", help="sequence frame format")
     r.add_argument("--video", action="store_true", help="also encode OUTPUT/video.mp4 when ffmpeg is on the PATH")
+    add_force(r, "an image (or a sequence's frame)")
     r.set_defaults(run=run_render)
     v = sub.add_parser("view", help="interactive viewer (needs a display)")
     _common(v)
@@ -107,9 +110,10 @@ def run_render(a) -> int:
     ctx = create_context()
     try:
         if a.sequence:
-            paths = render_sequence(ctx, material, mesh, a.output, kind=a.sequence, frames=a.frames,
-                                    view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=exposure,
-                                    ambient=a.ambient, tiling=a.tiling, fmt=a.format, tonemap=a.tonemap)
+            with staged_folder(a.output, a.force) as tmp:
+                paths = render_sequence(ctx, material, mesh, tmp, kind=a.sequence, frames=a.frames,
+                                        view_theta=vt, view_phi=vp, lights=lights, size=a.size, exposure=exposure,
+                                        ambient=a.ambient, tiling=a.tiling, fmt=a.format, tonemap=a.tonemap)
             print(f"wrote {len(paths)} frames to {a.output} — {material.name}: {material.describe()}")
             if a.video:
                 if a.format != "png":
@@ -120,7 +124,8 @@ def run_render(a) -> int:
         else:
             img = render_mesh(material, mesh, lights, view_theta=vt, view_phi=vp, size=a.size,
                               ambient=a.ambient, tiling=a.tiling, ctx=ctx)
-            used = save_image(a.output, img, exposure=exposure, tonemap=a.tonemap)
+            with staged_file(a.output, a.force) as tmp:
+                used = save_image(tmp, img, exposure=exposure, tonemap=a.tonemap)
             how = "" if str(a.output).lower().endswith(".exr") else f" (exposure {used:.3g}, tone map {a.tonemap})"
             print(f"wrote {a.output}{how} — {material.name}: {material.describe()}")
     finally:
