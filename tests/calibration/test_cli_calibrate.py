@@ -126,3 +126,37 @@ def test_errors_are_one_line(tmp_path, capsys, argv, message):
     assert main(["calibrate", *[a.format(tmp=tmp_path) for a in argv]]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_calibration_of_other_images_is_not_replaced_without_force(tmp_path, small_rig_file, capsys):
+    """calibrate lights: --out holding another calibration is refused (one
+    line naming it and --force, the file as it was); the same inputs again
+    leave it as it was; --force replaces it; --out = --calibration (the
+    documented update in place) keeps the previous file as a dated backup
+    and says so."""
+    rig_path, rig = small_rig_file
+    r = ["--rig", str(rig_path), "--quiet"]
+    cal, out = tmp_path / "cal.json", tmp_path / "out.json"
+    write_calibration(cal, SimDome(rig).true_calibration())
+
+    def lights(seed, *more, into=out, source=cal):
+        code = main(["calibrate", "lights", "--sim", "--calibration", str(source), "--out", str(into),
+                     "--seed", str(seed), *r, *more])
+        return code, capsys.readouterr()
+
+    assert lights(0)[0] == 0
+    first = out.read_bytes()
+    code, cap = lights(1)
+    lines = [l for l in cap.err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and str(out) in lines[0] and "--force" in lines[0], cap.err
+    assert out.read_bytes() == first and not list(tmp_path.glob(".*partial*"))
+    code, cap = lights(0)
+    assert code == 0 and out.read_bytes() == first and "unchanged" in cap.err
+    assert lights(1, "--force")[0] == 0
+    forced = out.read_bytes()
+    assert forced != first
+    code, cap = lights(2, into=out, source=out)
+    backups = sorted(tmp_path.glob("out.*.json"))
+    assert code == 0 and len(backups) == 1 and backups[0].read_bytes() == forced
+    assert f"kept the previous out.json as {backups[0]}" in cap.err
+    assert out.read_bytes() != forced

@@ -7,6 +7,8 @@ calibration, report) and prints a short summary.
 
 from __future__ import annotations
 
+import sys
+
 from .output import add_json, emit
 from .overwrite import add_force, staged_file, staged_folder, write_calibration_output
 
@@ -207,7 +209,7 @@ def _cmd_intrinsics(a) -> int:
     adding = len(keep) == len(had)  # only new cameras: an update of the file in place, with a backup
     for note in write_calibration_output(a.out, lambda tmp: write_intrinsics(tmp, keep + records), a.force,
                                          updated=a.out if adding else None):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     emit(a, {"out": a.out, "cameras": records},
          "\n".join([_intrinsics_line(cid, r) for cid, r in results.items()] + [f"wrote {a.out}"]))
     return 0
@@ -272,7 +274,7 @@ def _cmd_dome(a) -> int:
                                    radiometric={c: dome.radiometric(c) for c in res.cameras} if dome else None,
                                    source="btfkit calibrate dome" + (" --sim" if a.sim else ""))
     for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, cal), a.force):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     pts = texel_grid_points(grid)
     lines, rows = [], {}
     for cid, r in res.cameras.items():
@@ -329,7 +331,7 @@ def _cmd_lights(a) -> int:
     new, results = refine_lights(cal, highlights, centre, radius, prior_sigma_m=a.prior_sigma_m, pixel_sigma=a.pixel_sigma)
     for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
                                          updated=a.calibration):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     lines, rows = [], {}
     for lid, r in results.items():
         shift = 1000 * float(np.linalg.norm(r.position - before[lid]))

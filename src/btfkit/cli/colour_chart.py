@@ -10,6 +10,8 @@ back the same way.
 
 from __future__ import annotations
 
+import sys
+
 import tempfile
 from pathlib import Path
 
@@ -231,7 +233,7 @@ def _cmd_colour(a) -> int:
     cal.colour = section
     for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, cal), a.force,
                                          updated=a.calibration):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     for fig, fit, cid in figures:
         write_colour_figure(fig, fit, title=f"{cid}: ")
     text.append(f"wrote {a.out} (colour section: {', '.join(records)}); process with colour_matrix = \"calibration\"")

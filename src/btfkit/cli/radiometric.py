@@ -8,6 +8,8 @@ with ``--sim`` the simulated dome writes its DNG frames into a folder first
 
 from __future__ import annotations
 
+import sys
+
 import tempfile
 from pathlib import Path
 
@@ -243,7 +245,7 @@ def _cmd_noise(a) -> int:
     new = calibration_with_noise(cal, results, source="btfkit calibrate noise" + (" --sim" if a.sim else ""))
     for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
                                          updated=a.calibration):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     if a.figure:
         from ..calibration.noise import photon_transfer_figure
 
@@ -376,7 +378,7 @@ def _cmd_radiometry(a) -> int:
     new = calibration_with_radiometry(cal, res, albedo, source="btfkit calibrate radiometry" + (" --sim" if a.sim else ""))
     for note in write_calibration_output(a.out, lambda tmp: write_calibration(tmp, new), a.force,
                                          updated=a.calibration):
-        _log(note)
+        print(f"btfkit: note: {note}", file=sys.stderr)
     rows, lines = {}, []
     if a.figure:
         from ..calibration.radiometry import light_radiometry_figure
