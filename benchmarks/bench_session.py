@@ -198,7 +198,7 @@ def main(argv=None) -> int:
                    help="the simulated cameras in worker processes (out), in this process (in), or both, one after the other")
     a = p.parse_args(argv)
     if a.smoke:
-        a.cameras, a.lights, a.per_bus, a.size_kb = 4, 3, 2, 16.0
+        a.cameras, a.lights, a.per_bus, a.size_kb, a.scale = 4, 3, 2, 16.0, 0.1
     blob = bench_frame(int(a.size_kb * 1000))
     size = len(blob)
     # an object occupies its bus as long as the real file would, times the scale
