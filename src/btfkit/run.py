@@ -148,6 +148,7 @@ class StageRecords:
     def __init__(self, out: Path, session: Path):
         self.path = out / "stages.json"
         self.data = {"format": RUN_FORMAT, "version": RUN_VERSION, "session": str(session), "stages": {}}
+        self.previous_session = None  # the session the folder's stages were made from, if any
         if self.path.exists():
             try:
                 data = json.loads(self.path.read_text())
@@ -157,6 +158,7 @@ class StageRecords:
                 raise DataError(f"{self.path}: format is {data.get('format') if isinstance(data, dict) else None!r}, "
                                 f"expected {RUN_FORMAT!r}")
             self.data = data
+            self.previous_session = data.get("session")
             self.data["session"] = str(session)
 
     def get(self, name: str) -> dict | None:
@@ -323,9 +325,13 @@ class _Stages:
         return records.get(name)["result"]
 
     def _refuse(self, name: str, old: dict, new: dict) -> None:
-        """A finished stage made from other inputs (not only a rerun upstream) is not redone without --force."""
-        differ = [k for k in sorted(set(old) | set(new))
-                  if k not in (*self.UPSTREAM, "version") and old.get(k) != new.get(k)]
+        """A finished stage made from other inputs (not only a rerun upstream) is not redone without
+        --force.  New frames in the same session (a resumed capture) are not other inputs."""
+        before = self.records.previous_session
+        other_session = before is not None and before != self.records.data["session"]
+        differ = ["session"] if other_session else []
+        differ += [k for k in sorted(set(old) | set(new)) if k not in (*self.UPSTREAM, "version", "manifest_sha256")
+                   and old.get(k) != new.get(k)]
         if differ:
             where = self.records.path.parent
             raise ConfigError(f"{where}: its {name} stage was made from other inputs ({', '.join(differ)} "

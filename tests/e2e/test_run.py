@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from btfkit.config import ExposureConfig, SessionPlan, default_rig
+from btfkit.errors import ConfigError
 from btfkit.rig.session import run_session
 from btfkit.rig.sim.dome import SimCamera, SimDome, SimLights
 from btfkit.run import output_identity, run_pipeline
@@ -230,7 +231,10 @@ def test_changed_fit_option_redoes_the_fit_not_the_processing(killed_at_random, 
     cube_id = output_identity(out / "cube.zarr")
     seeded = tmp_path / "seeded.toml"
     seeded.write_text(cfg.read_text().replace('mode = "fast"', 'mode = "fast"\nseed = 1'))
-    s = run_pipeline(sess, out, config=seeded)
+    with pytest.raises(ConfigError, match=r"its fit stage was made from other inputs \(fit differs\): --force redoes it"):
+        run_pipeline(sess, out, config=seeded)
+    assert output_identity(out / "cube.zarr") == cube_id
+    s = run_pipeline(sess, out, config=seeded, force=True)
     ran = {n: st["ran"] for n, st in s["stages"].items()}
     assert ran == {"process": False, "fit": True, "render": True, "report": True}
     assert output_identity(out / "cube.zarr") == cube_id
@@ -238,7 +242,7 @@ def test_changed_fit_option_redoes_the_fit_not_the_processing(killed_at_random, 
     # and a render option redoes only the renders and the report
     small = tmp_path / "small.toml"
     small.write_text(seeded.read_text().replace("turntable_frames = 2", "turntable_frames = 1"))
-    s = run_pipeline(sess, out, config=small)
+    s = run_pipeline(sess, out, config=small, force=True)
     assert {n: st["ran"] for n, st in s["stages"].items()} == {"process": False, "fit": False, "render": True,
                                                                "report": True}
 
