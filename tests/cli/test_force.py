@@ -214,3 +214,24 @@ def test_run_stage_of_other_inputs_is_refused(tmp_path):
     assert again.run("render", {"cube": "c2", "render": {"size": 1}}, [target], work("up"))["text"] == "up"
     forced = _Stages(StageRecords(out, tmp_path / "s"), force=True)
     assert forced.run("render", {"cube": "c2", "render": {"size": 3}}, [target], work("three"))["text"] == "three"
+
+
+def test_selftest_frames_of_an_earlier_test_are_refused_before_it_runs(tmp_path, cli):
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "c0_dark.dng").write_bytes(b"earlier")
+    code, out, err = cli("rig", "selftest", "--out", str(tmp_path / "frames"))
+    assert code != 0 and str(tmp_path / "frames") in err and "--force" in err and out == ""
+    assert (tmp_path / "frames" / "c0_dark.dng").read_bytes() == b"earlier"
+
+
+def test_campaign_runs_of_an_earlier_campaign_are_refused_or_removed_with_force(tmp_path, cli):
+    from btfkit.cli.rig import _clear_campaign
+
+    (tmp_path / "c" / "run0").mkdir(parents=True)
+    (tmp_path / "c" / "run0" / "manifest.json").write_text("{}")
+    (tmp_path / "c" / "notes.txt").write_text("kept")
+    code, out, err = cli("rig", "campaign", "--out", str(tmp_path / "c"), "--runs", "1")
+    assert code != 0 and "earlier campaign" in err and "--force" in err
+    assert (tmp_path / "c" / "run0" / "manifest.json").exists()
+    _clear_campaign(tmp_path / "c", force=True)
+    assert not (tmp_path / "c" / "run0").exists() and (tmp_path / "c" / "notes.txt").read_text() == "kept"

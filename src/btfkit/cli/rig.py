@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from .. import progress as _progress
 from .output import add_json, emit
+from .overwrite import refusal
 
 __all__ = ["register"]
 
@@ -32,6 +34,9 @@ def register(sub) -> None:
     st.add_argument("--wire", choices=["usb", "ptpip"], default=None, help="wire of simulated cameras (default: the rig's)")
     st.add_argument("--exposure", type=float, default=1 / 60, help="exposure time in seconds (default 1/60)")
     st.add_argument("--out", default=None, help="keep the test frames in this folder")
+    st.add_argument("--force", action="store_true",
+                    help="replace the frames of an earlier test in --out (refused without it: frames are never the "
+                         "same twice)")
     add_json(st, "every check and the verdict")
     st.set_defaults(run=_cmd_selftest)
 
@@ -42,6 +47,9 @@ def register(sub) -> None:
     cp.add_argument("--seed", type=int, default=0, help="seed of the faults and kills (default 0)")
     cp.add_argument("--wire", choices=["usb", "ptpip"], default="usb", help="wire of the simulated cameras (default usb)")
     cp.add_argument("--out", default=None, help="keep the runs' datasets here (default: a temporary folder)")
+    cp.add_argument("--force", action="store_true",
+                    help="remove an earlier campaign's runs in --out first (refused without it: they would be "
+                         "resumed and mixed with this one)")
     cp.set_defaults(run=_cmd_campaign)
 
 
@@ -50,6 +58,8 @@ def _cmd_campaign(a) -> int:
 
     from ..rig.sim.campaign import format_campaign, run_campaign
 
+    if a.out:
+        _clear_campaign(Path(a.out), a.force)
     with tempfile.TemporaryDirectory(prefix="btfkit-campaign-") as tmp:
         with _progress.progress("campaign runs", a.runs) as up:
             rows = run_campaign(a.out or tmp, runs=a.runs, kills=a.kills, rate=a.rate, seed=a.seed, wire=a.wire,
@@ -96,11 +106,24 @@ def _cmd_list(a) -> int:
     return 0
 
 
+def _clear_campaign(out: Path, force: bool) -> None:
+    """An earlier campaign's files in ``out`` are refused, or removed with ``force``."""
+    import shutil
+
+    earlier = sorted([*out.glob("run[0-9]*"), *(out / n for n in ("rig.toml", "plan.toml") if (out / n).exists())])
+    if earlier and not force:
+        raise refusal(out, "holds an earlier campaign's runs")
+    for p in earlier:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
 def _cmd_selftest(a) -> int:
     from ..pipeline import load_rig
     from ..rig.inventory import selftest
     from ..rig.sim.devices import start_simulator
 
+    if a.out and Path(a.out).is_dir() and any(Path(a.out).iterdir()) and not a.force:
+        raise refusal(a.out, "holds the frames of an earlier test")
     rig = load_rig(a.rig)
     with _progress.progress("selftest", len(rig.lights) + len(rig.cameras)) as up:
         result = selftest(rig, wire=a.wire, exposure_s=a.exposure, out=a.out, progress=up,
