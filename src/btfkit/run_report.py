@@ -537,7 +537,8 @@ def _mask_section(cube, processed, session: Path) -> str:
     rows = [("valid", f"{s['valid']:,}", f"{100 * s['valid_fraction']:.3f} %")]
     meaning = {"saturated": "at the white level in every bracket", "shadowed": "light below the horizon",
                "unseen": "outside the image or too grazing", "invalid": "not finite",
-               "unsampled": "outside the measured directions (resampling)", "dark": "at the ADC floor in every bracket"}
+               "unsampled": "outside the measured directions (resampling)", "dark": "at the ADC floor in every bracket",
+               "unresolved": "a colour not resolved inside the texel, beside a step"}
     for name in MASK_REASONS.values():
         r = s["reasons"].get(name, {"count": 0, "fraction": 0.0})
         frac = f"{100 * r['fraction']:.3f} %"

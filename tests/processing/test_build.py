@@ -91,5 +91,12 @@ def test_grid_with_more_texels_than_cv2_remap_takes(dot_session):
     big, small = pair(182), pair(180)
     assert big.values.shape == (182, 182, 3)
     np.testing.assert_array_equal(big.values[1:-1, 1:-1], small.values)
-    np.testing.assert_array_equal(big.mask[1:-1, 1:-1], small.mask)
+    # texels of a pixel or so hold no whole photosite of some colour: the small grid's outer ring has no
+    # neighbour outside to tell a step by, so it may be masked unresolved where the large grid's is not
+    from btfkit.store.cube import MASK_UNRESOLVED
+
+    ring = np.ones(small.mask.shape, bool)
+    ring[1:-1, 1:-1] = False
+    keep = np.where(ring, np.uint8(~MASK_UNRESOLVED & 0xFF), np.uint8(0xFF))
+    np.testing.assert_array_equal(big.mask[1:-1, 1:-1] & keep, small.mask & keep)
     assert (small.mask == 0).mean() > 0.5  # the comparison is over measured texels

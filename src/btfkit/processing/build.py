@@ -53,8 +53,8 @@ from ..config import ProcessingConfig
 from ..errors import DataError
 from ..geometry import bonn81, vector_to_spherical
 from ..store.calibration import Calibration, noise_model_of
-from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNSEEN, ImageStaging,
-                          create_cube)
+from ..store.cube import (MASK_DARK, MASK_INVALID, MASK_SATURATED, MASK_SHADOWED, MASK_UNRESOLVED, MASK_UNSEEN,
+                          ImageStaging, create_cube)
 from ..store.dataset import Dataset, file_problem
 from ..workers import process_pool, stop_on_signals
 from .calframes import CalibrationFrames, load_calibration_frames
@@ -181,8 +181,9 @@ def process_pair(job: PairJob) -> PairResult:
     chart = chart_transform_of(cal, job.camera_id, opt.working_space) if opt.colour_matrix == "calibration" else None
     matrix, how = colour_transform_for(raws[0], opt.working_space, opt.colour_matrix, opt.chromatic_adaptation, chart)
     grid = cal.grid
-    values, (saturated, dark, invalid) = _rectified(rate, raws[0].pattern, cc.camera, grid,
-                                                    (hdr.saturated, hdr.dark, hdr.invalid))
+    variance = None if hdr.variance is None else frames.divide_flat(frames.divide_flat(hdr.variance))
+    values, (saturated, dark, invalid), unresolved = _rectified(rate, variance, raws[0].pattern, cc.camera, grid,
+                                                                (hdr.saturated, hdr.dark, hdr.invalid))
     _, seen = project_texels(cc.camera, grid)
     wr, _ = texel_directions(grid, cc.camera.centre)
     wi, dist_l = texel_directions(grid, lc.position)
@@ -196,31 +197,62 @@ def process_pair(job: PairJob) -> PairResult:
     mask[~seen] |= MASK_UNSEEN
     mask[seen & saturated] |= MASK_SATURATED
     mask[seen & dark] |= MASK_DARK
+    mask[seen & unresolved] |= MASK_UNRESOLVED
     mask[wi[..., 2] <= 0] |= MASK_SHADOWED
     mask[seen & (bad | invalid)] |= MASK_INVALID
     return PairResult(job.camera_index, job.light_index, btf.astype(np.float32), mask, matrix, how, notes)
 
 
-def _rectified(planes, pattern, camera, grid, flags):
-    """Texel values (rows, cols, 3) of a merged rate image given per photosite (``planes``), and per flag
-    image whether the texel inherits it: each channel the mean of its photosites wholly inside the texel;
-    a channel with none there (a texel narrower than about 3 pixels) sampled bilinearly at its CFA site,
-    flagged by its bilinear neighbours (:mod:`.rectify`)."""
+def _rectified(planes, variance, pattern, camera, grid, flags):
+    """Texel values (rows, cols, 3) of a merged rate image given per photosite (``planes``, its ``variance``
+    or None), per flag image whether the texel inherits it, and which texels are unresolved: each channel
+    the mean of its photosites wholly inside the texel; a channel with none there (a texel narrower than
+    about 3 pixels) sampled bilinearly at its CFA site, flagged by its bilinear neighbours, and unresolved
+    where the texel sits beside a step (:func:`_beside_step`) (:mod:`.rectify`)."""
     texel_of_pixel = pixel_texels(camera, grid)
-    values, counts, flagged = texel_site_means(planes, pattern, texel_of_pixel, (grid.rows, grid.cols), flags)
+    shape = (grid.rows, grid.cols)
+    values, counts, flagged = texel_site_means(planes, pattern, texel_of_pixel, shape, flags)
     short = counts == 0
-    if short.any():
-        px_full, _ = project_texels(camera, grid)
-        offsets = cfa_channel_offsets(pattern)
-        pattern = np.asarray(pattern)
-        rgb = np.stack([planes[..., [2 * a + b for a in range(2) for b in range(2) if pattern[a, b] == ch]].mean(-1)
-                        for ch in range(3)], axis=-1)
-        values = np.where(short, sample_channels_at(rgb, px_full, offsets), values)
-        some = short.any(axis=-1)
-        for i, f in enumerate(flags):
-            near = np.any([flag_at(f, (px_full - off) / 2.0) for off in offsets], axis=0)
-            flagged[i] = flagged[i] | (some & near)
-    return values, flagged
+    some = short.any(axis=-1)
+    if not some.any():
+        return values, flagged, some
+    px_full, _ = project_texels(camera, grid)
+    offsets = cfa_channel_offsets(pattern)
+    pattern = np.asarray(pattern)
+    sites = [[2 * a + b for a in range(2) for b in range(2) if pattern[a, b] == ch] for ch in range(3)]
+    bilinear = sample_channels_at(np.stack([planes[..., i].mean(-1) for i in sites], axis=-1), px_full, offsets)
+    for i, f in enumerate(flags):
+        near = np.any([flag_at(f, (px_full - off) / 2.0) for off in offsets], axis=0)
+        flagged[i] = flagged[i] | (some & near)
+    values = np.where(short, bilinear, values)
+    if variance is None:
+        var_g = np.zeros(shape)
+    else:  # a whole-photosite mean's variance, or a bilinear sample's (at most the binned pixels' own)
+        var_mean = texel_site_means(variance, pattern, texel_of_pixel, shape)[0][..., 1] / np.maximum(counts[..., 1], 1)
+        var_binned = np.stack([variance[..., i].mean(-1) / len(i) for i in sites], axis=-1)
+        var_g = np.where(short[..., 1], sample_channels_at(var_binned, px_full, offsets)[..., 1], var_mean)
+    return values, flagged, some & _beside_step(values[..., 1], var_g)
+
+
+def _beside_step(g, var_g, k: float = 5.0):
+    """(rows, cols) bool: a texel whose green means ``g`` (their variance ``var_g``) with its two neighbours
+    along a row, a column or a diagonal depart from a straight line by more than ``k`` standard deviations
+    of their noise, |g₋ + g₊ − 2g| > k·√(var₋ + var₊ + 4 var), or with a neighbour missing (the sample's
+    edge) or not finite.  Across a smooth change (a highlight) a bilinear sample at each channel's own
+    CFA site is right to first order; beside a step it blends the neighbour into each channel by a
+    different amount."""
+    gp = np.pad(np.asarray(g, dtype=np.float64), 1, constant_values=np.nan)
+    vp = np.pad(np.asarray(var_g, dtype=np.float64), 1, constant_values=np.nan)
+    R, C = np.shape(g)
+    out = np.zeros((R, C), dtype=bool)
+    centre = gp[1:-1, 1:-1]
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        lo = gp[1 - dr : 1 - dr + R, 1 - dc : 1 - dc + C]
+        hi = gp[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C]
+        v = vp[1 - dr : 1 - dr + R, 1 - dc : 1 - dc + C] + vp[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C] + 4 * vp[1:-1, 1:-1]
+        with np.errstate(invalid="ignore"):
+            out |= ~(np.abs(lo + hi - 2 * centre) <= k * np.sqrt(v))
+    return out
 
 
 def _paths(dataset: Dataset, paths) -> tuple[str, ...]:

@@ -53,6 +53,7 @@ __all__ = [
     "MASK_INVALID",
     "MASK_UNSAMPLED",
     "MASK_DARK",
+    "MASK_UNRESOLVED",
     "MASK_REASONS",
     "mask_reasons",
     "mask_statistics",
@@ -74,7 +75,9 @@ MASK_UNSEEN = np.uint8(4)  # texel outside the image or seen from below the hori
 MASK_INVALID = np.uint8(8)  # NaN/inf in the input
 MASK_UNSAMPLED = np.uint8(16)  # resampled direction outside the measured directions
 MASK_DARK = np.uint8(32)  # clipped at the ADC's floor in every exposure (value is an upper bound)
-MASK_REASONS = {1: "saturated", 2: "shadowed", 4: "unseen", 8: "invalid", 16: "unsampled", 32: "dark"}
+MASK_UNRESOLVED = np.uint8(64)  # a colour channel not resolved inside the texel, beside a step: its value blends the neighbours'
+MASK_REASONS = {1: "saturated", 2: "shadowed", 4: "unseen", 8: "invalid", 16: "unsampled", 32: "dark",
+                64: "unresolved"}
 
 #: Default memory for one staging block (see the module docstring).
 DEFAULT_BLOCK_BYTES = 256 << 20
