@@ -71,11 +71,11 @@ def dfmf(path, seed):
                       views, lights, 4, 3, cosine_flag=1)
 
 
-def lafortune_fit(path, seed, n=4):
+def lafortune_fit(path, seed, R=4, C=4):
     rng = np.random.default_rng(seed)
-    p = LafortuneParams(0.2 + 0.5 * rng.random((n, n, 3)), 0.5 * rng.random((n, n, 3)), -rng.random((n, n, 1, 3)),
-                        1 + 30 * rng.random((n, n, 1)))
-    write_fit(path, FitResult(p, rng.random((n, n)), rng.random((n, n)),
+    p = LafortuneParams(0.2 + 0.5 * rng.random((R, C, 3)), 0.5 * rng.random((R, C, 3)), -rng.random((R, C, 1, 3)),
+                        1 + 30 * rng.random((R, C, 1)))
+    write_fit(path, FitResult(p, rng.random((R, C)), rng.random((R, C)),
                               {"pitch_m": 1e-3, "cos_included": True, "working_space": "sRGB"}))
     return path
 
@@ -137,10 +137,10 @@ def test_export_web(tmp_path, cli):
                 [out], str(out))
 
 
-def test_reconstruct(tmp_path, cli):
-    a, b = lafortune_fit(tmp_path / "fa", 1), lafortune_fit(tmp_path / "fb", 2)
+def test_reconstruct(tmp_path, cli, cubes):
+    a, b = lafortune_fit(tmp_path / "fa", 1, 3, 4), lafortune_fit(tmp_path / "fb", 2, 3, 4)
     out = tmp_path / "rec.zarr"
-    args = ["--directions", "bonn81", "--tile", "4", "--out", str(out)]
+    args = ["--directions", str(cubes[0]), "--tile", "4", "--out", str(out)]  # the cube's 2 views × 3 lights
     check_force(cli, ["reconstruct", str(a), *args], ["reconstruct", str(b), *args], [out], str(out))
 
 
@@ -235,3 +235,12 @@ def test_campaign_runs_of_an_earlier_campaign_are_refused_or_removed_with_force(
     assert (tmp_path / "c" / "run0" / "manifest.json").exists()
     _clear_campaign(tmp_path / "c", force=True)
     assert not (tmp_path / "c" / "run0").exists() and (tmp_path / "c" / "notes.txt").read_text() == "kept"
+
+
+def test_check_report_of_an_earlier_check_is_refused_before_it_runs(tmp_path, cli):
+    (tmp_path / "rep").mkdir()
+    (tmp_path / "rep" / "index.html").write_text("earlier")
+    code, out, err = cli("calibrate", "check", "--reference", str(tmp_path / "cal.json"), "--sim",
+                         "--report", str(tmp_path / "rep"))
+    assert code != 0 and str(tmp_path / "rep") in err and "--force" in err and out == ""
+    assert (tmp_path / "rep" / "index.html").read_text() == "earlier"

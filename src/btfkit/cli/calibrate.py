@@ -8,9 +8,10 @@ calibration, report) and prints a short summary.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from .output import add_json, emit
-from .overwrite import add_force, staged_file, staged_folder, write_calibration_output
+from .overwrite import add_force, refusal, staged_folder, write_calibration_output
 
 __all__ = ["register"]
 
@@ -81,6 +82,8 @@ def register(sub) -> None:
                                                         "FOLDER/off/<camera>.<ext> (default with --sim: rendered)")
     k.add_argument("--sim-drift", type=_drift, nargs="*", default=None, metavar="LIGHT=FACTOR",
                    help="with --sim --radiometry: scale these simulated lights' output")
+    k.add_argument("--force", action="store_true",
+                   help="replace the report of an earlier check in --report (refused without it, before the check)")
     add_json(k, "the verdict and every camera's figures")
     k.set_defaults(run=_cmd_check)
 
@@ -150,8 +153,6 @@ def _cmd_board(a) -> int:
     from ..calibration.board import write_board_pdf, write_board_png
 
     rig = _rig(a.rig)
-    from pathlib import Path
-
     out = Path(a.out)
     with staged_folder(out.parent, a.force) as tmp:
         write_board_png(tmp / (out.name + ".png"), rig.board, dpi=a.dpi)
@@ -163,8 +164,6 @@ def _cmd_board(a) -> int:
 
 
 def _cmd_intrinsics(a) -> int:
-    from pathlib import Path
-
     from ..calibration.detect import detect_board
     from ..calibration.intrinsics import calibrate_intrinsics
     from ..calibration.output import intrinsics_record
@@ -356,6 +355,8 @@ def _cmd_check(a) -> int:
     from ..errors import ConfigError
     from ..store.calibration import read_calibration
 
+    if a.report and (Path(a.report) / "index.html").exists() and not a.force:
+        raise refusal(a.report, "holds the report of an earlier check")
     rig = _rig(a.rig)
     if a.sim and a.images:
         raise ConfigError("calibrate check: give CAMERA=IMAGE pairs or --sim, not both")

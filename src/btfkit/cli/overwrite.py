@@ -120,6 +120,7 @@ def staged_folder(path, force: bool, whole: bool = False):
     The temporary folder of ``whole=True`` is not made: the writer makes it.
     Refuses, changing nothing, when there is a difference and not ``force``."""
     path = Path(path)
+    made = not path.exists()  # a folder made here goes again when the writing fails
     if whole:
         tmp = _temp_beside(path)
     else:  # the folder is made if missing (nothing is refused then); the new files are staged inside it
@@ -157,6 +158,10 @@ def staged_folder(path, force: bool, whole: bool = False):
             if not (path / f).exists() or f in changed:
                 (path / f).parent.mkdir(parents=True, exist_ok=True)
                 os.replace(tmp / f, path / f)
+    except BaseException:
+        if made and not whole:
+            shutil.rmtree(path, ignore_errors=True)
+        raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
