@@ -244,3 +244,10 @@ def test_check_report_of_an_earlier_check_is_refused_before_it_runs(tmp_path, cl
                          "--report", str(tmp_path / "rep"))
     assert code != 0 and str(tmp_path / "rep") in err and "--force" in err and out == ""
     assert (tmp_path / "rep" / "index.html").read_text() == "earlier"
+
+
+def test_view_screenshot_of_an_earlier_view_is_refused_before_the_window_opens(tmp_path, cli):
+    shot = tmp_path / "shot.png"
+    shot.write_bytes(b"earlier")
+    code, _, err = cli("view", str(lafortune_fit(tmp_path / "f", 1)), "--screenshot", str(shot), "--frames", "1")
+    assert code != 0 and str(shot) in err and "--force" in err and shot.read_bytes() == b"earlier"

@@ -67,6 +67,8 @@ def register(sub) -> None:
                    help="further fit folders to switch between (keys 1-9)")
     v.add_argument("--frames", type=int, default=None, help="close after this many frames (scripts, tests)")
     v.add_argument("--screenshot", default=None, help="write the last frame to this PNG")
+    v.add_argument("--force", action="store_true",
+                   help="replace a --screenshot file that is there (refused without it, before the window opens)")
     v.set_defaults(run=run_view)
 
 
@@ -136,6 +138,12 @@ def run_render(a) -> int:
 def run_view(a) -> int:
     from ..viewer.app import ViewerParams, run_viewer
 
+    from pathlib import Path
+
+    from .overwrite import refusal
+
+    if a.screenshot and Path(a.screenshot).exists() and not a.force:
+        raise refusal(a.screenshot, "holds an earlier screenshot")
     exposure = "auto" if a.exposure is None else a.exposure
     return run_viewer(ViewerParams(
         fit=a.fit, materials=tuple(a.material), cube=a.cube, mesh=a.mesh, tiles=a.tiles, size=tuple(a.size),
