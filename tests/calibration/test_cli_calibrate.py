@@ -160,3 +160,25 @@ def test_a_calibration_of_other_images_is_not_replaced_without_force(tmp_path, s
     assert code == 0 and len(backups) == 1 and backups[0].read_bytes() == forced
     assert f"kept the previous out.json as {backups[0]}" in cap.err
     assert out.read_bytes() != forced
+
+
+def test_intrinsics_of_a_camera_are_not_replaced_without_force(tmp_path, small_rig_file, capsys):
+    """Another calibration of a camera already in --out is refused (file as
+    it was); adding a camera updates the file in place with a dated backup."""
+    rig_path, _ = small_rig_file
+    out = tmp_path / "intr.json"
+
+    def intrinsics(camera, seed, *more):
+        code = main(["calibrate", "intrinsics", "--sim", "--camera", camera, "--views", "8", "--seed", str(seed),
+                     "--out", str(out), "--rig", str(rig_path), "--quiet", *more])
+        return code, capsys.readouterr()
+
+    code, cap = intrinsics("a", 0)
+    assert code == 0, cap.err
+    first = out.read_bytes()
+    code, cap = intrinsics("a", 1)
+    assert code == 2 and str(out) in cap.err and "--force" in cap.err and out.read_bytes() == first
+    code, cap = intrinsics("b", 0)
+    backups = list(tmp_path.glob("intr.*.json"))
+    assert code == 0 and len(backups) == 1 and backups[0].read_bytes() == first and "kept the previous" in cap.err
+    assert [c.id for c in read_intrinsics(out)] == ["a", "b"]
