@@ -47,7 +47,12 @@ def test_rectified_values_match_truth(dot_cube):
     far[1:-1, 1:-1] = True  # the outer texels blend with the (brighter) holder
     far[BRIGHT[0] - 3 : BRIGHT[0] + 4, BRIGHT[1] - 3 : BRIGHT[1] + 4] = False
     rel = (data - truth)[:, :, far] / truth[:, :, far]
-    assert np.all(np.asarray(cube.mask[...]) == 0)
+    mask = np.asarray(cube.mask[...])
+    # valid, but for outer texels seen 2.3 pixels tall (the cameras at 55°) that hold no whole photosite of
+    # a colour beside the brighter holder and no neighbour to take it from: unresolved
+    from btfkit.store.cube import MASK_UNRESOLVED
+
+    assert np.all(mask[:, :, 1:-1, 1:-1] == 0) and set(np.unique(mask)) <= {0, MASK_UNRESOLVED}
     # per-photosite relative noise of the dark material (shot + read); binning
     # and bilinear resampling only average it, so it bounds the spread
     sc = dome.sensor_cfg

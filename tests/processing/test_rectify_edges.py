@@ -66,7 +66,8 @@ def test_every_texel_keeps_its_grey_beside_a_bright_one(checker):
     deviations of one photosite's noise (a 100:1 step leaking a tenth of a photosite into a dark texel
     would be 10 times that), or the texel is masked; the three channels therefore agree as well.
     Nothing here saturates; the two cameras at 55° see a texel 2.3 pixels tall, where some texels hold no
-    whole photosite of a colour: those beside a step are masked unresolved, no others."""
+    whole photosite of a colour: beside a step that colour comes from neighbours on the same square, and
+    only a texel with none (a square's corner, the sample's edge) is masked unresolved."""
     dome, cube = checker
     data = np.asarray(cube.data[...])
     mask = np.asarray(cube.mask[...])
@@ -74,8 +75,9 @@ def test_every_texel_keeps_its_grey_beside_a_bright_one(checker):
     truth = np.broadcast_to(rho[None, None, :, :, None] * np.asarray(cube.light_dirs)[None, :, :, :, 2:3], data.shape)
     sigma = _relative_sigma(dome, cube, rho)[None]
     valid = mask == 0
-    # masked only as unresolved (a colour with no whole photosite in a small texel, beside a step), and only
-    # next to a step: a texel whose 3 × 3 neighbourhood lies inside one square and the sample never is
+    # masked only as unresolved (a colour with no whole photosite in a small texel, beside a step, and no
+    # neighbour to take it from), and only next to a step: never a texel whose 3 × 3 neighbourhood lies
+    # inside one square and the sample
     assert set(np.unique(mask)) <= {0, MASK_UNRESOLVED}
     padded = np.pad(rho, 1, constant_values=np.nan)
     windows = np.lib.stride_tricks.sliding_window_view(padded, (3, 3))

@@ -206,9 +206,11 @@ def process_pair(job: PairJob) -> PairResult:
 def _rectified(planes, variance, pattern, camera, grid, flags):
     """Texel values (rows, cols, 3) of a merged rate image given per photosite (``planes``, its ``variance``
     or None), per flag image whether the texel inherits it, and which texels are unresolved: each channel
-    the mean of its photosites wholly inside the texel; a channel with none there (a texel narrower than
-    about 3 pixels) sampled bilinearly at its CFA site, flagged by its bilinear neighbours, and unresolved
-    where the texel sits beside a step (:func:`_beside_step`) (:mod:`.rectify`)."""
+    the mean of its photosites wholly inside the texel.  A channel with none there (a texel narrower than
+    about 3 pixels): sampled bilinearly at its CFA site (flagged by its bilinear neighbours) where the texel
+    sits in smooth surroundings; beside a step, the texel's green times that channel's ratio to green in
+    its neighbours on the step's near side (:func:`_from_neighbours`); unresolved where there is no such
+    neighbour (:mod:`.rectify`)."""
     texel_of_pixel = pixel_texels(camera, grid)
     shape = (grid.rows, grid.cols)
     values, counts, flagged = texel_site_means(planes, pattern, texel_of_pixel, shape, flags)
@@ -224,6 +226,7 @@ def _rectified(planes, variance, pattern, camera, grid, flags):
     for i, f in enumerate(flags):
         near = np.any([flag_at(f, (px_full - off) / 2.0) for off in offsets], axis=0)
         flagged[i] = flagged[i] | (some & near)
+    whole = values
     values = np.where(short, bilinear, values)
     if variance is None:
         var_g = np.zeros(shape)
@@ -231,28 +234,62 @@ def _rectified(planes, variance, pattern, camera, grid, flags):
         var_mean = texel_site_means(variance, pattern, texel_of_pixel, shape)[0][..., 1] / np.maximum(counts[..., 1], 1)
         var_binned = np.stack([variance[..., i].mean(-1) / len(i) for i in sites], axis=-1)
         var_g = np.where(short[..., 1], sample_channels_at(var_binned, px_full, offsets)[..., 1], var_mean)
-    return values, flagged, some & _beside_step(values[..., 1], var_g)
+    smooth = _smooth_axes(values[..., 1], var_g)
+    beside = some & ~smooth.all(axis=0)
+    values, unresolved = _from_neighbours(values, whole, short & beside[..., None], smooth)
+    return values, flagged, unresolved
 
 
-def _beside_step(g, var_g, k: float = 5.0):
-    """(rows, cols) bool: a texel whose green means ``g`` (their variance ``var_g``) with its two neighbours
-    along a row, a column or a diagonal depart from a straight line by more than ``k`` standard deviations
-    of their noise, |g₋ + g₊ − 2g| > k·√(var₋ + var₊ + 4 var), or with a neighbour missing (the sample's
-    edge) or not finite.  Across a smooth change (a highlight) a bilinear sample at each channel's own
-    CFA site is right to first order; beside a step it blends the neighbour into each channel by a
-    different amount."""
-    gp = np.pad(np.asarray(g, dtype=np.float64), 1, constant_values=np.nan)
-    vp = np.pad(np.asarray(var_g, dtype=np.float64), 1, constant_values=np.nan)
-    R, C = np.shape(g)
-    out = np.zeros((R, C), dtype=bool)
-    centre = gp[1:-1, 1:-1]
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        lo = gp[1 - dr : 1 - dr + R, 1 - dc : 1 - dc + C]
-        hi = gp[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C]
-        v = vp[1 - dr : 1 - dr + R, 1 - dc : 1 - dc + C] + vp[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C] + 4 * vp[1:-1, 1:-1]
+_AXES = ((0, 1), (1, 0), (1, 1), (1, -1))  # along a row, a column and the two diagonals
+
+
+def _shifted(a, dr: int, dc: int):
+    """a[r + dr, c + dc] (NaN outside)."""
+    p = np.pad(np.asarray(a, dtype=np.float64), 1, constant_values=np.nan)
+    R, C = np.shape(a)
+    return p[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C]
+
+
+def _smooth_axes(g, var_g, k: float = 5.0):
+    """(4, rows, cols) bool: along each of :data:`_AXES`, the green means ``g`` (their variance ``var_g``)
+    of a texel and its two neighbours lie on a straight line within ``k`` standard deviations of their noise,
+    |g₋ + g₊ − 2g| ≤ k·√(var₋ + var₊ + 4 var) (False with a neighbour missing, at the sample's edge, or not
+    finite).  Across a smooth change (a highlight) a bilinear sample at each channel's own CFA site is right
+    to first order; beside a step it blends the neighbour into each channel by a different amount."""
+    out = []
+    for dr, dc in _AXES:
+        d2 = _shifted(g, -dr, -dc) + _shifted(g, dr, dc) - 2 * np.asarray(g, dtype=np.float64)
+        v = _shifted(var_g, -dr, -dc) + _shifted(var_g, dr, dc) + 4 * np.asarray(var_g, dtype=np.float64)
         with np.errstate(invalid="ignore"):
-            out |= ~(np.abs(lo + hi - 2 * centre) <= k * np.sqrt(v))
-    return out
+            out.append(np.abs(d2) <= k * np.sqrt(v))
+    return np.stack(out)
+
+
+def _from_neighbours(values, whole, missing, smooth):
+    """Channels ``missing`` (rows, cols, 3) of texels beside a step, each the texel's own green times the
+    mean ratio of that channel to green, both from whole photosites, of its neighbours along the axes on
+    which it is ``smooth`` (no step between them: the same surface, the same colour).  A texel whose green
+    is not from whole photosites, or with no such neighbour, keeps its value and is returned as unresolved."""
+    values = values.copy()
+    unresolved = np.zeros(missing.shape[:2], dtype=bool)
+    g = whole[..., 1]
+    for ch in (0, 2, 1):
+        need = missing[..., ch]
+        if not need.any():
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = whole[..., ch] / g
+        total, n = np.zeros(need.shape), np.zeros(need.shape)
+        for ok, (dr, dc) in zip(smooth, _AXES):
+            for sign in (1, -1):
+                r = _shifted(ratio, sign * dr, sign * dc)
+                use = ok & np.isfinite(r)
+                total += np.where(use, r, 0.0)
+                n += use
+        got = need & (n > 0) & np.isfinite(g)
+        values[..., ch] = np.where(got, g * total / np.maximum(n, 1), values[..., ch])
+        unresolved |= need & ~got
+    return values, unresolved
 
 
 def _paths(dataset: Dataset, paths) -> tuple[str, ...]:

@@ -20,12 +20,14 @@ invalid) of every pixel whose photosites enter its mean.
 
 Small texels.  A channel's photosites lie on a 2-pixel lattice (green's on
 a checkerboard), so a texel narrower than about 3 pixels in the image may
-hold no photosite of some channel wholly.  That channel is then sampled at
-the texel centre by bilinear interpolation of the 2×2-binned image at the
-channel's own CFA site (below), and the texel inherits the flags of its
-bilinear neighbours: the value then blends the texels around it (a limit of
-the camera's resolution, not of the method); ``texel_site_means`` reports
-how many photosites each value rests on (0: interpolated).
+hold no photosite of some channel wholly.  Where the texel's surroundings
+are smooth, that channel is sampled at the texel centre by bilinear
+interpolation of the 2×2-binned image at the channel's own CFA site
+(below), right to first order, and the texel inherits the flags of its
+bilinear neighbours; beside a step the cube builder takes the channel's
+ratio to green from neighbours on the step's near side, or masks the
+texel (:mod:`.build`).  ``texel_site_means`` reports how many photosites
+each value rests on.
 
 Images decoded at half size (2×2 CFA binning) have pixel (i, j) centred at
 full-resolution coordinates (2j + 0.5, 2i + 0.5), so a full-resolution
