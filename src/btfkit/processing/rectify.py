@@ -143,9 +143,24 @@ def pixel_texels(camera: PinholeCamera, grid: SampleGrid) -> np.ndarray:
     (across a texel boundary, off the sample, or a ray that misses the
     plane)."""
     w, h = int(camera.width), int(camera.height)
+    out = np.full((h, w), -1, dtype=np.int64)
     if camera.centre[2] <= 0:
-        return np.full((h, w), -1, dtype=np.int64)
-    ys, xs = np.mgrid[0 : h + 1, 0 : w + 1]
+        return out
+    # only the pixels around the sample's image are traced: its outline (every texel corner on the edge)
+    # projected, 2 pixels of margin
+    edge = np.concatenate([np.stack([np.full(grid.cols + 1, r), np.arange(grid.cols + 1) - 0.5], -1)
+                           for r in (-0.5, grid.rows - 0.5)]
+                          + [np.stack([np.arange(grid.rows + 1) - 0.5, np.full(grid.rows + 1, c)], -1)
+                             for c in (-0.5, grid.cols - 0.5)])
+    ex, ey = grid.texel_to_xy(edge[:, 0], edge[:, 1])
+    outline = camera.project(np.stack([ex, ey, np.zeros_like(ex)], -1))
+    if not np.all(np.isfinite(outline)):
+        return out
+    x0, y0 = (max(0, int(np.floor(v.min())) - 2) for v in (outline[:, 0], outline[:, 1]))
+    x1, y1 = min(w, int(np.ceil(outline[:, 0].max())) + 3), min(h, int(np.ceil(outline[:, 1].max())) + 3)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
     corners = np.stack([xs - 0.5, ys - 0.5], axis=-1).reshape(-1, 2).astype(np.float64)
     pts, ok = camera.intersect_plane_z0(corners)
     row, col = grid.xy_to_texel(pts[:, 0], pts[:, 1])
@@ -154,9 +169,10 @@ def pixel_texels(camera: PinholeCamera, grid: SampleGrid) -> np.ndarray:
         c = np.floor(col + 0.5)
     ok &= (r >= 0) & (r < grid.rows) & (c >= 0) & (c < grid.cols)
     index = np.where(ok, np.where(ok, r, 0) * grid.cols + np.where(ok, c, 0), -1).astype(np.int64)
-    index = index.reshape(h + 1, w + 1)
+    index = index.reshape(y1 - y0 + 1, x1 - x0 + 1)
     tl, tr, bl, br = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
-    return np.where((tl == tr) & (tl == bl) & (tl == br), tl, -1)
+    out[y0:y1, x0:x1] = np.where((tl == tr) & (tl == bl) & (tl == br), tl, -1)
+    return out
 
 
 def texel_site_means(planes: np.ndarray, pattern, texel_of_pixel: np.ndarray, shape, flags=()):
