@@ -7,7 +7,10 @@ Speed (images per second, ratio = btfkit time / baseline time):
   ``postprocess`` (half_size, linear, no auto-brightening);
 - HDR merge of 3 brackets: ``merge_brackets`` vs OpenCV's ``MergeDebevec``;
 - rectification: ``sample_channels_at`` (per-CFA-site bilinear) vs one plain
-  ``cv2.remap`` of the RGB image at the same positions;
+  ``cv2.remap`` of the RGB image at the same positions; the cube builder's
+  rectification (each channel the mean of its photosites wholly inside the
+  texel: ``pixel_texels`` + ``texel_site_means``) of the default dome's
+  cameras vs ``sample_channels_at`` at the same texels;
 - cube build memory: traced peak of streaming V×L images into a cube
   (``create_cube``) against the cube's size;
 - cube build end to end (``build_cube``, process pool and staging file) of
@@ -110,6 +113,34 @@ def bench_rectify(h: int, w: int, texels: int, repeat: int):
     m = ((px - 0.5) / 2).astype(np.float32)
     t_b, _ = timed(lambda: cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR), repeat)
     return ("rectification", f"{w}×{h} → {texels}²", 1 / t_o, "images/s", t_o / t_b, "vs one cv2.remap")
+
+
+def bench_rectify_whole(repeat: int):
+    from btfkit.config import default_rig
+    from btfkit.processing.rectify import (cfa_channel_offsets, pixel_texels, project_texels, sample_channels_at,
+                                           texel_site_means)
+    from btfkit.rig.sim.dome import SimDome
+
+    cal = SimDome(default_rig()).true_calibration()
+    grid, pattern = cal.grid, np.array([[0, 1], [1, 2]])
+    cams = [c.camera for c in cal.cameras]
+    rng = np.random.default_rng(4)
+    planes = [rng.uniform(0, 1, (c.height // 2, c.width // 2, 4)).astype(np.float32) for c in cams]
+
+    def whole():
+        for c, pl in zip(cams, planes):
+            texel_site_means(pl, pattern, pixel_texels(c, grid), (grid.rows, grid.cols))
+
+    def bilinear():
+        for c, pl in zip(cams, planes):
+            rgb = np.stack([pl[..., 0], pl[..., 1:3].mean(-1), pl[..., 3]], -1)
+            sample_channels_at(rgb, project_texels(c, grid)[0], cfa_channel_offsets(pattern))
+
+    t_o, _ = timed(whole, repeat)
+    t_b, _ = timed(bilinear, repeat)
+    c = cams[0]
+    return ("rectification, whole", f"{c.width}×{c.height} → {grid.rows}²", len(cams) / t_o, "images/s", t_o / t_b,
+            "vs sample_channels_at")
 
 
 def bench_build_memory(work: Path, V: int, L: int, R: int):
@@ -397,11 +428,11 @@ def main(argv=None):
             return
         if a.smoke:
             rows = [bench_decode(work, 128, 96, 4), bench_merge(96, 128, 2), bench_rectify(96, 128, 32, 3),
-                    bench_build_memory(work, 5, 5, 64)]
+                    bench_rectify_whole(1), bench_build_memory(work, 5, 5, 64)]
             n = 200
         else:
             rows = [bench_decode(work, 640, 480, 20), bench_merge(480, 640, 5), bench_rectify(480, 640, 256, 10),
-                    bench_build_memory(work, 81, 81, 128)]
+                    bench_rectify_whole(5), bench_build_memory(work, 81, 81, 128)]
             n = 5000
         build = bench_build_full(work / "e2e", *((3, 32, 128, 96) if a.smoke else (9, 256, 1280, 960)), workers)
         print(f"{'stage':<24} {'size':<18} {'rate':>10} {'unit':<10} {'ratio':>7}  baseline")
