@@ -63,8 +63,8 @@ def _relative_sigma(dome, cube, rho):
 
 def test_every_texel_keeps_its_grey_beside_a_bright_one(checker):
     """Each channel of every valid texel, the squares' edges included, is ρ_d·cos θ_i within 5 standard
-    deviations of one photosite's noise (a 100:1 step leaking a tenth of a photosite into a dark texel
-    would be 10 times that), or the texel is masked; the three channels therefore agree as well.
+    deviations of its noise (a 100:1 step leaking a tenth of a photosite into a dark texel would be
+    several times that), or the texel is masked; the three channels therefore agree as well.
     Nothing here saturates; the two cameras at 55° see a texel 2.3 pixels tall, where some texels hold no
     whole photosite of a colour: beside a step that colour comes from neighbours on the same square, and
     only a texel with none (a square's corner, the sample's edge) is masked unresolved."""
@@ -85,13 +85,16 @@ def test_every_texel_keeps_its_grey_beside_a_bright_one(checker):
     assert not (mask[:, :, flat] != 0).any()
     assert valid.mean() > 0.8
     rel = (data - truth) / truth
+    # a value is a mean of photosites, or (a colour taken from a neighbour) the texel's green times the
+    # neighbour's ratio of that colour to green: three such means, noise at most √3 σ
+    sigma = np.sqrt(3) * sigma
     worst = np.abs(rel / sigma)[valid]
     v, l, r, c, ch = np.unravel_index(np.argmax(np.where(valid[..., None], np.abs(rel / sigma), 0)), rel.shape)
     assert worst.max() < 5, (f"view {cube.attrs['view_ids'][v]} light {cube.attrs['light_ids'][l]} texel ({r}, {c}): "
                              f"{data[v, l, r, c]} against {truth[v, l, r, c, 0]:.4g}, {worst.max():.3g} σ")
     # chroma: the channels of a texel agree as their noise allows (the grey stays grey)
     spread = (data.max(-1) - data.min(-1)) / truth[..., 0]
-    assert np.all(spread[valid] < 10 * np.broadcast_to(sigma.max(-1), spread.shape)[valid])
+    assert np.all(spread[valid] < 5 * np.sqrt(2) * np.broadcast_to(sigma.max(-1), spread.shape)[valid])
 
 
 def test_site_means_take_only_photosites_wholly_inside():

@@ -245,9 +245,10 @@ _AXES = ((0, 1), (1, 0), (1, 1), (1, -1))  # along a row, a column and the two d
 
 def _shifted(a, dr: int, dc: int):
     """a[r + dr, c + dc] (NaN outside)."""
-    p = np.pad(np.asarray(a, dtype=np.float64), 1, constant_values=np.nan)
+    k = max(abs(dr), abs(dc), 1)
+    p = np.pad(np.asarray(a, dtype=np.float64), k, constant_values=np.nan)
     R, C = np.shape(a)
-    return p[1 + dr : 1 + dr + R, 1 + dc : 1 + dc + C]
+    return p[k + dr : k + dr + R, k + dc : k + dc + C]
 
 
 def _smooth_axes(g, var_g, k: float = 5.0):
@@ -268,7 +269,8 @@ def _smooth_axes(g, var_g, k: float = 5.0):
 def _from_neighbours(values, whole, missing, smooth):
     """Channels ``missing`` (rows, cols, 3) of texels beside a step, each the texel's own green times the
     mean ratio of that channel to green, both from whole photosites, of its neighbours along the axes on
-    which it is ``smooth`` (no step between them: the same surface, the same colour).  A texel whose green
+    which it is ``smooth`` (no step between them: the same surface, the same colour), or where they have
+    none, of the texels after them (the texel between smooth along the axis too).  A texel whose green
     is not from whole photosites, or with no such neighbour, keeps its value and is returned as unresolved."""
     values = values.copy()
     unresolved = np.zeros(missing.shape[:2], dtype=bool)
@@ -280,12 +282,15 @@ def _from_neighbours(values, whole, missing, smooth):
         with np.errstate(invalid="ignore", divide="ignore"):
             ratio = whole[..., ch] / g
         total, n = np.zeros(need.shape), np.zeros(need.shape)
-        for ok, (dr, dc) in zip(smooth, _AXES):
-            for sign in (1, -1):
-                r = _shifted(ratio, sign * dr, sign * dc)
-                use = ok & np.isfinite(r)
-                total += np.where(use, r, 0.0)
-                n += use
+        for far in (1, 2):  # the next texel along a smooth axis, or where it has none, the one after
+            for ok, (dr, dc) in zip(smooth, _AXES):
+                for sign in (1, -1):
+                    r = _shifted(ratio, far * sign * dr, far * sign * dc)
+                    use = ok & np.isfinite(r) & (n == 0 if far == 2 else True)
+                    if far == 2:  # no step between: the texel in between smooth along the axis as well
+                        use &= _shifted(ok, sign * dr, sign * dc) > 0
+                    total += np.where(use, r, 0.0)
+                    n += use
         got = need & (n > 0) & np.isfinite(g)
         values[..., ch] = np.where(got, g * total / np.maximum(n, 1), values[..., ch])
         unresolved |= need & ~got
