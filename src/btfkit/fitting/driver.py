@@ -210,8 +210,38 @@ def _sketch_rank(options: FitOptions) -> int:
     return k + _SKETCH_MARGIN
 
 
+#: mallopt parameters of glibc's malloc.h
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+#: freed memory at the top of the heap the allocator keeps for the next tile
+_KEEP_FREED = 1 << 30
+_ALLOCATOR_SET = False
+
+
+def keep_freed_memory() -> None:
+    """Have glibc's allocator reuse freed memory for a tile's large arrays,
+    once per process: by default an array over 32 MiB is a fresh mapping
+    whose pages the kernel zeroes on first touch, and for a tile of all
+    81×81 directions that costs several times the arithmetic on the arrays
+    (mallopt: no mapping per allocation, no trimming below ``_KEEP_FREED``).
+    Nothing changes where the C library has no ``mallopt``."""
+    global _ALLOCATOR_SET
+    if _ALLOCATOR_SET:
+        return
+    _ALLOCATOR_SET = True
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    if mallopt(_M_TRIM_THRESHOLD, _KEEP_FREED):
+        mallopt(_M_MMAP_MAX, 0)
+
+
 def fit_tile(args) -> dict:
     """Pass 1 of one tile: (cube path, (r0, r1, c0, c1), options) → arrays."""
+    keep_freed_memory()
     path, tile, options = args
     cube = worker_cube(path)
     source = tile_source(cube, tile)  # before the read: what is fitted is no older than this

@@ -95,6 +95,11 @@ def strata_weights(valid, bins, chosen_dirs, n_bins):
     the bin's valid directions over its valid chosen ones, so that the
     weighted sum over the chosen directions estimates the sum over the bin
     (stratified sampling)."""
+    if valid.all():  # the same counts for every texel
+        pop = np.bincount(bins, minlength=n_bins).astype(np.float64)
+        chosen = np.bincount(bins[chosen_dirs], minlength=n_bins).astype(np.float64)
+        w = np.where(chosen > 0, pop / np.where(chosen > 0, chosen, 1.0), 0.0)
+        return np.broadcast_to(w, (len(valid), n_bins)).copy()
     onehot = (bins[:, None] == np.arange(n_bins)).astype(np.float64)  # (D, nb)
     pop = valid.astype(np.float64) @ onehot
     chosen = valid[:, chosen_dirs].astype(np.float64) @ onehot[chosen_dirs]
@@ -123,32 +128,42 @@ class GroupSums:
         order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
         starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
         nq = cw + self.n_ch
-        # at² and at·yt of every direction are kept: the final all-direction solve's products
+        # at² and at·yt of every direction are kept (the final all-direction
+        # solve's products): formed in place, w·p in a block's buffer
         self.stat = np.empty((t, nq, d))
         self.sums = np.empty((t, nq + 3, g))
-        q = np.empty((min(t, BLOCK), nq + 3, d))
+        wp = np.empty((min(t, BLOCK), 3, d))
         for b0 in range(0, t, BLOCK):
             sl = slice(b0, b0 + BLOCK)
-            qb = self.products(yt[sl], at[sl], pt[sl], out=q[: len(yt[sl])])
-            self.stat[sl] = qb[:, :nq]
-            self.sums[sl] = np.add.reduceat(qb if order is None else np.take(qb, order, axis=2), starts, axis=2)
+            qb = self.products(yt[sl], at[sl], pt[sl], out=(self.stat[sl], wp[: len(yt[sl])]))
+            for rows, q in zip((slice(0, nq), slice(nq, nq + 3)), qb):
+                self.sums[sl, rows] = np.add.reduceat(q if order is None else np.take(q, order, axis=2), starts,
+                                                      axis=2)
 
     def full_sums(self, pos):
         """(stat, s_aa, s_ay, s_yy, n_obs) of texels ``self.idx[pos]`` on
         every direction, as ``Batch`` forms them, from the kept products."""
         cw, n_ch = self.cw, self.n_ch
-        tot = self.sums[pos, : cw + n_ch].sum(axis=2)
-        return self.stat[pos], tot[:, :cw], tot[:, cw:], self.s_yy_c[pos], self.n_obs[pos]
+        pos = np.asarray(pos)
+        tot = take_rows(self.sums, pos)[:, : cw + n_ch].sum(axis=2)
+        # a view of the kept products where the texels are a contiguous run
+        return (take_rows(self.stat, pos), tot[:, :cw], tot[:, cw:], take_rows(self.s_yy_c, pos),
+                take_rows(self.n_obs, pos))
 
     def products(self, yt, at, pt, out=None):
-        """(T, Q, M) rows at², at·yt, w·p."""
+        """(T, Q, M) rows at², at·yt, w·p; with ``out`` = (an array for
+        the rows at², at·yt, one for w·p) those two arrays."""
         cw, n_ch = self.cw, self.n_ch
-        q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2])) if out is None else out
-        np.multiply(at, at, out=q[:, :cw])
-        np.multiply(at if cw == n_ch else np.broadcast_to(at, yt.shape), yt, out=q[:, cw : cw + n_ch])
-        w = q[:, 0] if cw == 1 else q[:, :cw].sum(axis=1)
-        np.multiply(w[:, None], pt, out=q[:, cw + n_ch :])
-        return q
+        if out is None:
+            q = np.empty((yt.shape[0], cw + n_ch + 3, yt.shape[2]))
+            stat, wp = q[:, : cw + n_ch], q[:, cw + n_ch :]
+        else:
+            stat, wp = out
+        np.multiply(at, at, out=stat[:, :cw])
+        np.multiply(at if cw == n_ch else np.broadcast_to(at, yt.shape), yt, out=stat[:, cw : cw + n_ch])
+        w = stat[:, 0] if cw == 1 else stat[:, :cw].sum(axis=1)
+        np.multiply(w[:, None], pt, out=wp)
+        return q if out is None else out
 
     def batch(self, samples: TileSamples, options: FitOptions, n_lobes, layout, high=None) -> "Batch":
         """The pseudo-samples of every group, less the directions ``high``
