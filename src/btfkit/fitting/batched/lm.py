@@ -175,15 +175,16 @@ class Batch:
 
     def step_system(self, x, terms=None):
         """(JᵀJ, Jᵀr) (T, P, P), (T, P) in the solver's variables z;
-        ``terms``: the lobe terms at x, when a cost evaluation kept them."""
+        ``terms``: the lobe terms at x, when a cost evaluation kept them,
+        optionally followed by its albedos (ρ_d, α)."""
         if terms is None:
             v, logb, bm, c, n = self.terms(x)
         else:
-            (v, logb, bm), (c, n) = terms, self.lobes(x)
+            (v, logb, bm), (c, n) = terms[:3], self.lobes(x)
         t, k, d = v.shape
         g1 = ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
         s = self.column(v, n)
-        rho_d, al = self.albedos(s)
+        rho_d, al = self.albedos(s) if terms is None or len(terms) < 5 else terms[3:5]
         r = self.residual(s, rho_d, al)  # (T, C, D)
         at = self.at
         cw, n_ch, nx = at.shape[1], r.shape[1], 4 * k
@@ -306,7 +307,8 @@ def lm(batch: Batch, x, iterations, xtol):
         z_new = np.clip(z[idx] + delta, lo, hi)
         x_new = normalise(expand_lobes(layout, z_new, k))
         z_new = reduce_lobes(layout, x_new)
-        f_new, _, _, _, terms_new = work.cost(x_new, keep=True)
+        f_new, rd_new, al_new, _, terms_new = work.cost(x_new, keep=True)
+        terms_new = terms_new + (rd_new, al_new)  # the albedos at z_new too: step_system needs them
         upd = ~done[idx]
         evals[idx[upd]] += 1
         better = (f_new < f[idx]) & upd
