@@ -2,11 +2,12 @@
 desktop (moderngl, EGL) and in the browser (the exported page in headless
 Chromium, software WebGL2), and where the material's time goes.
 
-The material looks like a fit of the simulated sample: three bands (matte,
-glossy, brushed) of three lobes each with smoothly varying albedo (±20 %)
-and exponents (±1 %, a fit's scatter), so that the lobes blend by value
-along the bands' borders only,
-and a rank-4 basis over Bonn 81.  It is drawn on a sphere under 1 … 8
+Two materials, both shaped like a fit of the simulated sample: three bands
+(matte, glossy, brushed) with smoothly varying albedo (±20 %) and exponents
+(±1 %, a fit's scatter), so that the lobes blend by value along the bands'
+borders only.  "demo" is what ``btfkit demo`` fits (one Lafortune lobe
+per texel, no residual); "full" has three lobes per texel and a rank-4
+basis over Bonn 81 (a hybrid or residual fit).  It is drawn on a sphere under 1 … 8
 distant lights.  The baseline is shaders/plain.frag — the diffuse map and a
 Lambert term under the same lights — on the same mesh, lights and context
 (the same page in the browser), so every figure is a ratio measured in one
@@ -15,10 +16,10 @@ runs of ``--frames`` frames, each run ending in ctx.finish() (a pixel read
 in the page), so the time is the GPU's (Mesa llvmpipe or SwiftShader on a
 machine without one).
 
-The breakdown draws the same material without parts of it — the diffuse
+The breakdown draws the full material without parts of it — the diffuse
 term alone, the lobes, the basis — at 256² under 1 and 8 lights.
 
-    python benchmarks/bench_viewer.py [--smoke] [--frames N] [--no-browser]
+    python benchmarks/bench_viewer.py [--smoke] [--frames N] [--sizes 256,512] [--no-browser]
 """
 
 from __future__ import annotations
@@ -47,7 +48,9 @@ _BANDS = (
 )
 
 
-def material(seed: int = 0, rows: int = 64, cols: int = 64, lobes: bool = True, basis: bool = True) -> Material:
+def material(seed: int = 0, rows: int = 64, cols: int = 64, lobes: int = 3, basis: bool = True) -> Material:
+    """The benchmark's material: the first ``lobes`` (0 … 3) lobes of each
+    band, with the rank-4 basis or without."""
     rng = np.random.default_rng(seed)
     r, c = np.mgrid[:rows, :cols] / max(rows, cols)
     wave = np.sin(2 * np.pi * (2 * r + c))[..., None]  # smooth variation: ±20 % albedo, ±1 % exponents
@@ -56,7 +59,7 @@ def material(seed: int = 0, rows: int = 64, cols: int = 64, lobes: bool = True, 
     lobe = np.array([[l[:3] for l in _BANDS[b][0]] for b in band])  # (cols, 3, 3)
     n = np.array([[l[3] for l in _BANDS[b][0]] for b in band])[None] * (1 + 0.01 * wave)
     rho_s = np.broadcast_to(np.array([_BANDS[b][1] for b in band])[None, :, None], (rows, cols, 3))
-    k = 3 if lobes else 0
+    k = int(lobes)
     p = LafortuneParams(rho_d, rho_s.copy(), np.broadcast_to(lobe, (rows, cols, 3, 3))[..., :k, :].copy(),
                         n[..., :k].copy())
     res = None
@@ -132,9 +135,20 @@ def browser_ratios(mat, sizes, light_counts, frames, repeats):
     return renderer, out
 
 
-def _row(size, n, full, plain, cpu=None) -> str:
-    line = f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / full:>13.1f} {1e3 / plain:>10.1f} {plain / full:>7.3f}"
-    return line if cpu is None else line + f" {cpu[1] / cpu[0]:>9.3f}"
+def _row(size, n, plain, results) -> str:
+    """One table row: the plain shader's fps, then per material its fps,
+    ratio of frame rates and (desktop) ratio of CPU times."""
+    line = f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / plain[0]:>10.1f}"
+    for full in results:
+        line += f" {1e3 / full[0]:>9.1f} {plain[0] / full[0]:>7.3f}"
+        if len(full) > 1:
+            line += f" {plain[1] / full[1]:>7.3f}"
+    return line
+
+
+def _header(names, cpu: bool) -> str:
+    cols = "".join(f" {name + ' fps':>9} {'ratio':>7}" + (f" {'CPU':>7}" if cpu else "") for name in names)
+    return f"{'size':>11} {'lights':>6} {'plain fps':>10}" + cols
 
 
 def main(argv=None) -> int:
@@ -143,29 +157,34 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-browser", action="store_true", help="the desktop only")
+    ap.add_argument("--sizes", default=None, help="comma-separated square sizes (default 256,512,1024)")
     a = ap.parse_args(argv)
     sizes = [(64, 64), (128, 128)] if a.smoke else [(256, 256), (512, 512), (1024, 1024)]
+    if a.sizes:
+        sizes = [(int(v), int(v)) for v in a.sizes.split(",")]
     light_counts = [1, 4] if a.smoke else [1, 2, 4, 8]
     frames = a.frames or (3 if a.smoke else 10)
     repeats = a.repeats or (1 if a.smoke else 3)
     side = 16 if a.smoke else 64
     ctx = create_context()
     mat = material(rows=side, cols=side)
+    mats = {"demo": material(rows=side, cols=side, lobes=1, basis=False), "full": mat}
     mesh = sphere_mesh(mat.tile_size_m[0] / (2 * np.pi), 32 if a.smoke else 64)
-    header = f"{'size':>11} {'lights':>6} {'material fps':>13} {'plain fps':>10} {'ratio':>7}"
     print(f"desktop: {ctx.info['GL_RENDERER']} (best of {repeats} × {frames} frames; baseline: plain textured shader;"
-          " ratio of frame rates, and of CPU times)")
-    print(header + f" {'CPU ratio':>9}\n" + "-" * (len(header) + 10))
+          " per material: fps, ratio of frame rates, ratio of CPU times)")
+    header = _header(mats, cpu=True)
+    print(header + "\n" + "-" * len(header))
     for size in sizes:
         for n in light_counts:
-            full = desktop_ms(ctx, mat, mesh, size, n, "mesh", frames, repeats)
             plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)
-            print(_row(size, n, full[0], plain[0], (full[1], plain[1])))
+            got = [desktop_ms(ctx, m, mesh, size, n, "mesh", frames, repeats) for m in mats.values()]
+            print(_row(size, n, plain, got))
     size = sizes[0]
-    parts = {"diffuse only": material(rows=side, cols=side, lobes=False, basis=False),
-             "lobes": material(rows=side, cols=side, basis=False),
-             "basis": material(rows=side, cols=side, lobes=False), "lobes + basis": mat}
-    print(f"\nwhere the time goes at {size[0]}×{size[1]} (CPU ms per frame, and the plain shader's / it)")
+    parts = {"diffuse only": material(rows=side, cols=side, lobes=0, basis=False),
+             "one lobe": mats["demo"], "lobes": material(rows=side, cols=side, basis=False),
+             "basis": material(rows=side, cols=side, lobes=0), "lobes + basis": mat}
+    print(f"\nwhere the full material's time goes at {size[0]}×{size[1]} (CPU ms per frame, and the plain"
+          " shader's / it)")
     for n in (1, light_counts[-1]):
         plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)[1]
         cells = [f"plain {plain:.1f}"]
@@ -175,13 +194,20 @@ def main(argv=None) -> int:
         print(f"  {n} light{'s' if n > 1 else ''}: " + ", ".join(cells))
     ctx.release()
     if not a.no_browser:
-        got = browser_ratios(mat, sizes[:2], light_counts, frames, repeats)
-        if got is not None:
-            renderer, times = got
-            print(f"\nbrowser: headless Chromium, {renderer} (the exported page; same material, mesh and lights)")
+        got = {name: browser_ratios(m, sizes[:2], light_counts, frames, repeats) for name, m in mats.items()}
+        if all(g is not None for g in got.values()):
+            renderer = next(iter(got.values()))[0]
+            print(f"\nbrowser: headless Chromium, {renderer} (the exported pages; same materials, mesh and lights;"
+                  " each ratio against the plain shader on its own page; plain fps: the demo page's)")
+            header = _header(mats, cpu=False)
             print(header + "\n" + "-" * len(header))
-            for (size, n), (full, plain) in times.items():
-                print(_row(size, n, full, plain))
+            first = next(iter(got.values()))[1]
+            for (size, n), (_, plain) in first.items():
+                line = f"{size[0]:>5}×{size[1]:<5} {n:>6} {1e3 / plain:>10.1f}"
+                for g in got.values():
+                    full, own = g[1][size, n]
+                    line += f" {1e3 / full:>9.1f} {own / full:>7.3f}"
+                print(line)
     return 0
 
 
