@@ -383,18 +383,18 @@ def _per_texel(fr: FactorResult, family: str, seconds: float, cap: float, budget
     """Candidates of one basis with a rank per texel (:mod:`texel_ranks`):
     at the budget (without one, the ladder of sizes of the local
     candidates up to ``cap``) and, with a tolerance, the fewest floats
-    meeting it; ``guide_fl`` floats per texel of a guide on top."""
-    from .texel_ranks import allocate_texel_ranks
+    meeting it;
+    ``guide_fl`` floats per texel of a guide on top."""
+    from .texel_ranks import TexelPath, allocate_texel_ranks
 
     if fr.n_clusters > 1:
         return []
-    specs = []
+    path = TexelPath(fr)  # the error curves read once, the λ path shared by every target
     room = (lambda b: None if b is None else b - guide_fl)
-    for b in ([budget] if budget is not None else
-              list(np.arange(CLUSTER_LADDER_STEP, cap + 1e-9, CLUSTER_LADDER_STEP)) + [cap]):
-        specs.append(allocate_texel_ranks(fr, budget=room(float(b))))
+    specs = [path.allocate(budget=room(float(b))) for b in ([budget] if budget is not None else
+             list(np.arange(CLUSTER_LADDER_STEP, cap + 1e-9, CLUSTER_LADDER_STEP)) + [cap])]
     if tolerance is not None:
-        specs.append(allocate_texel_ranks(fr, tolerance=tolerance, budget=room(budget)))
+        specs.append(allocate_texel_ranks(path, tolerance=tolerance, budget=room(budget)))
     texels = fr.cluster.size
     D = len(fr.view_dirs) * len(fr.light_dirs)
     out, seen = [], set()

@@ -35,10 +35,7 @@ import numpy as np
 
 from .factorize import FactorResult
 
-__all__ = ["TexelRanks", "allocate_texel_ranks", "ranks_at"]
-
-#: bisection steps on log λ (10⁻¹⁶ to 1 of Σy²: a step of 10⁻¹³ in log λ, far finer than a float per texel)
-BISECTION_STEPS = 48
+__all__ = ["TexelRanks", "TexelPath", "allocate_texel_ranks", "ranks_at"]
 
 
 @dataclass
@@ -64,66 +61,119 @@ class TexelRanks:
         return any(int(m.min()) != int(m.max()) for m in self.maps)
 
 
-def _errors(fr: FactorResult) -> list:
-    """Per group (K + 1, T): fitted plus held-out squared errors."""
-    return [(a + b).reshape(a.shape[0], -1) for a, b in zip(fr.err_fit, fr.err_hold)]
+class TexelPath:
+    """The allocations of one factorization along λ: its error curves held
+    once (per group (K + 1, T), fitted plus held-out), the path sampled on
+    a geometric grid of λ, and each target found by bisection between the
+    two grid points around it."""
+
+    #: grid points of λ over 10⁻¹⁶ … 1 of Σy² (a factor 2.2 apart), and bisection steps between two of them
+    GRID = 48
+    REFINE = 14
+
+    def __init__(self, fr: FactorResult):
+        self.errs = [np.ascontiguousarray((a + b).reshape(a.shape[0], -1)) for a, b in zip(fr.err_fit, fr.err_hold)]
+        self.sizes = [len(g) for g in fr.groups]
+        self.shape = fr.cluster.shape
+        self.D = len(fr.view_dirs) * len(fr.light_dirs)
+        self.ss = float(fr.ss_fit.sum() + fr.ss_hold.sum())
+        self._grid: list | None = None
+        self._buf = [np.empty_like(e) for e in self.errs]
+
+    def at(self, lam: float) -> TexelRanks:
+        """The allocation of multiplier ``lam`` (module doc).  The first group
+        (RGB or luminance) keeps at least one function per texel."""
+        R, C = self.shape
+        T = R * C
+        maps, caps, coef, error = [], [], 0.0, 0.0
+        for g, (e, n) in enumerate(zip(self.errs, self.sizes)):
+            K = e.shape[0] - 1
+            lo = 1 if g == 0 else 0
+            vals = np.add(e, (lam * n) * np.arange(K + 1)[:, None], out=self._buf[g])
+            vals[:lo] = np.inf
+            # the least with at most K' functions, per K' and summed over the texels
+            obj = np.minimum.accumulate(vals, axis=0).sum(axis=1) + lam * self.D * np.arange(K + 1)
+            obj[:lo] = np.inf
+            cap = int(np.argmin(obj))
+            k = np.argmin(vals[:cap + 1], axis=0)
+            maps.append(k.reshape(R, C).astype(np.int64))
+            caps.append(cap)
+            coef += n * float(k.sum())
+            error += float(np.take_along_axis(e, k[None], axis=0).sum())
+        texel_floats = coef / T + 1.0
+        basis_floats = int(sum(caps) * self.D)
+        return TexelRanks(float(lam), maps, tuple(caps), texel_floats + basis_floats / T, texel_floats,
+                          basis_floats, error)
+
+    def grid(self) -> list:
+        """(log λ, allocation) at the grid points, λ rising (size falling)."""
+        if self._grid is None:
+            logs = np.linspace(math.log(self.ss * 1e-16), math.log(self.ss), self.GRID)
+            self._grid = [(float(x), self.at(math.exp(x))) for x in logs]
+        return self._grid
+
+    def _largest_ok(self, ok) -> TexelRanks | None:
+        """The allocation of the largest λ for which ``ok`` holds, where ok
+        holds below some λ and fails above it."""
+        pts = self.grid()
+        if not ok(pts[0][1]):
+            return None
+        i = max(j for j, (_, a) in enumerate(pts) if ok(a))
+        if i == len(pts) - 1:
+            return pts[-1][1]
+        lo, hi = pts[i][0], pts[i + 1][0]
+        best = pts[i][1]
+        for _ in range(self.REFINE):
+            mid = 0.5 * (lo + hi)
+            a = self.at(math.exp(mid))
+            if ok(a):
+                lo, best = mid, a
+            else:
+                hi = mid
+        return best
+
+    def _smallest_ok(self, ok) -> TexelRanks | None:
+        """The allocation of the smallest λ for which ``ok`` holds, where ok
+        fails below some λ and holds above it."""
+        pts = self.grid()
+        if not ok(pts[-1][1]):
+            return None
+        i = min(j for j, (_, a) in enumerate(pts) if ok(a))
+        if i == 0:
+            return pts[0][1]
+        lo, hi = pts[i - 1][0], pts[i][0]
+        best = pts[i][1]
+        for _ in range(self.REFINE):
+            mid = 0.5 * (lo + hi)
+            a = self.at(math.exp(mid))
+            if ok(a):
+                hi, best = mid, a
+            else:
+                lo = mid
+        return best
+
+    def allocate(self, *, budget: float | None = None, tolerance: float | None = None) -> TexelRanks | None:
+        """See :func:`allocate_texel_ranks`."""
+        if self.ss <= 0 or (budget is None and tolerance is None):
+            return None
+        within = (lambda a: budget is None or a.floats <= budget + 1e-9)
+        if tolerance is not None:  # the error grows with λ: the largest λ meeting it is the smallest model
+            return self._largest_ok(lambda a: within(a) and a.error <= tolerance ** 2 * self.ss)
+        return self._smallest_ok(within)  # the size falls with λ: the smallest λ within the budget
 
 
 def ranks_at(fr: FactorResult, lam: float) -> TexelRanks:
-    """The allocation of multiplier ``lam`` (module doc).  The first group
-    (RGB or luminance) keeps at least one function per texel."""
-    errs = _errors(fr)
-    R, C = fr.cluster.shape
-    T = R * C
-    D = len(fr.view_dirs) * len(fr.light_dirs)
-    maps, caps, coef, error = [], [], 0.0, 0.0
-    for g, (e, grp) in enumerate(zip(errs, fr.groups)):
-        n = len(grp)
-        K = e.shape[0] - 1
-        lo = 1 if g == 0 else 0
-        vals = e + lam * n * np.arange(K + 1)[:, None]
-        vals[:lo] = np.inf
-        best = np.minimum.accumulate(vals, axis=0)  # (K + 1, T): the least with at most K' functions
-        obj = best.sum(axis=1) + lam * D * np.arange(K + 1)
-        obj[:lo] = np.inf
-        cap = int(np.argmin(obj))
-        k = np.argmin(vals[:cap + 1], axis=0)
-        maps.append(k.reshape(R, C).astype(np.int64))
-        caps.append(cap)
-        coef += n * float(k.sum())
-        error += float(e[k, np.arange(T)].sum())
-    texel_floats = coef / T + 1.0
-    basis_floats = int(sum(caps) * D)
-    return TexelRanks(float(lam), maps, tuple(caps), texel_floats + basis_floats / T, texel_floats, basis_floats,
-                      error)
+    """The allocation of multiplier ``lam`` (:meth:`TexelPath.at`)."""
+    return TexelPath(fr).at(lam)
 
 
-def allocate_texel_ranks(fr: FactorResult, *, budget: float | None = None,
+def allocate_texel_ranks(fr: FactorResult | TexelPath, *, budget: float | None = None,
                          tolerance: float | None = None) -> TexelRanks | None:
     """The texels' ranks of the largest λ meeting ``tolerance`` (relative
     RMSE over fitted and held-out pairs) within ``budget`` floats per
     texel, or of the smallest λ within ``budget`` alone; None when even
     the largest ranks miss the tolerance or the smallest exceed the
-    budget."""
-    ss = float(fr.ss_fit.sum() + fr.ss_hold.sum())
-    if ss <= 0 or (budget is None and tolerance is None):
-        return None
-    lo, hi = math.log(ss * 1e-16), math.log(ss)
-
-    def ok(r: TexelRanks) -> bool:
-        return (budget is None or r.floats <= budget + 1e-9) and \
-            (tolerance is None or r.error <= tolerance ** 2 * ss)
-
-    if tolerance is not None:  # the error grows with λ: the largest λ meeting it is the smallest model
-        if not ok(ranks_at(fr, math.exp(lo))):
-            return None
-        for _ in range(BISECTION_STEPS):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if ok(ranks_at(fr, math.exp(mid))) else (lo, mid)
-        return ranks_at(fr, math.exp(lo))
-    if not ok(ranks_at(fr, math.exp(hi))):  # the size falls with λ: the smallest λ within the budget
-        return None
-    for _ in range(BISECTION_STEPS):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if ok(ranks_at(fr, math.exp(mid))) else (mid, hi)
-    return ranks_at(fr, math.exp(hi))
+    budget.  ``fr``: a factorization, or its :class:`TexelPath` to share
+    the path between several targets."""
+    path = fr if isinstance(fr, TexelPath) else TexelPath(fr)
+    return path.allocate(budget=budget, tolerance=tolerance)
