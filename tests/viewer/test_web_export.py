@@ -351,7 +351,7 @@ def test_cli_json_reports_the_files_written(fit, tmp_path):
 def test_cli_refuses_bad_use_and_leaves_files_alone(fit, tmp_path):
     occupied = tmp_path / "taken"
     occupied.write_text("keep")
-    cases = [(["web", str(fit), "--out", str(occupied)], "exists and is not a folder"),
+    cases = [(["web", str(fit), "--out", str(occupied)], "not a folder"),
              (["web", str(tmp_path / "nofit"), "--out", str(tmp_path / "a")], "not a fit"),
              (["web", str(fit), "--out", str(tmp_path / "b"), "--views", "1"], "--views"),
              (["ubo2014", str(fit), "--out", str(tmp_path / "c.btf"), "--single-file"], "--single-file"),

@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import DataError
 from ..geometry import mean_directions
 from ..reflectance import LafortuneParams
-from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup, direction_cells
+from .residual import MAX_RESIDUAL_RANK, DirectionLookup, build_lookup, direction_cells, triangle_table
 
 #: the fit models the viewer draws (``attrs.model`` of a fit)
 MODELS = ("lafortune", "hybrid", "factorized", "local", "guided")
@@ -255,7 +255,7 @@ def residual_maps(residual: Residual | None, rows: int, cols: int, name: str = "
     basis = np.moveaxis(h_pad.reshape(n_cl * g, 4, V, L), 1, -1)  # (q·G + g, V, L, 4)
     maps = {"residual_maps": np.ascontiguousarray(layers), "residual_basis": np.ascontiguousarray(basis),
             "residual_cluster": np.ascontiguousarray(cluster),
-            "light_triangles": residual.lights.table(), "view_triangles": residual.views.table(),
+            "light_triangles": triangle_table(residual.lights), "view_triangles": triangle_table(residual.views),
             "light_cells": direction_cells(residual.lights), "view_cells": direction_cells(residual.views),
             "groups": np.asarray(g),
             "clusters": np.asarray(n_cl), "guided": np.asarray(bool(residual.guided))}

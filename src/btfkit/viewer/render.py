@@ -33,7 +33,7 @@ from ..geometry import PinholeCamera, look_at, spherical_to_vector
 from ..reflectance import LafortuneParams, MAX_LOBES
 from ..reflectance import constants
 from .gl import create_context
-from .residual import MAX_RESIDUAL_RANK, WALK_STEPS, WALK_TOLERANCE
+from .residual import MAX_RESIDUAL_RANK, MAX_TABLE_DIRECTIONS, WALK_STEPS, WALK_TOLERANCE
 
 __all__ = [
     "shader_source",
@@ -86,6 +86,7 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
         f"#define VIEWER_LOBE_ARRAY {max(k, 1)}",  # a GLSL array needs an element
         f"#define VIEWER_BLEND {int(bool(blend) and k > 0)}",
         f"#define VIEWER_WALK_STEPS {WALK_STEPS}",
+        f"#define VIEWER_TABLE_DIRECTIONS {MAX_TABLE_DIRECTIONS}",
         f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
         f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
         f"#define VIEWER_PI {np.pi:.9e}",

@@ -33,6 +33,8 @@ __all__ = [
     "LOOKUP_SIZE",
     "CELL_TABLE_SIZE",
     "direction_cells",
+    "triangle_table",
+    "MAX_TABLE_DIRECTIONS",
     "WALK_STEPS",
     "WALK_TOLERANCE",
     "MAX_RESIDUAL_RANK",
@@ -57,6 +59,35 @@ MAX_RESIDUAL_RANK = MAX_RANK
 
 #: cells a side of the viewer's direction cell table (see :func:`direction_cells`)
 CELL_TABLE_SIZE = 256
+
+
+#: most directions a triangle table packs (two indices per float32, exactly)
+MAX_TABLE_DIRECTIONS = 4096
+
+
+def triangle_table(lookup: DirectionLookup) -> np.ndarray:
+    """(2, 2S, 4) float32 texture of the lookup's S triangles as the shaders
+    read them: row 0, column 2t: T row-major; column 2t + 1: (r_x, r_y,
+    i_0 + 4096 i_1, i_2), r the origin and i the vertex direction indices;
+    row 1, column 2t: the neighbours opposite each vertex (−1 on the hull).
+
+    A direction inside a cell of the cell table takes its triangle's
+    weights and directions from the two texels of row 0; only the walk
+    reads row 1.  Two indices below 4096 share a float32 exactly (their
+    packed value is below 2²⁴).
+    """
+    n_dirs = int(lookup.triangles.max()) + 1 if len(lookup.triangles) else 0
+    if n_dirs > MAX_TABLE_DIRECTIONS:
+        raise DataError(f"direction table: {n_dirs} directions, at most {MAX_TABLE_DIRECTIONS} can be drawn")
+    s = len(lookup.triangles)
+    out = np.zeros((2, s, 2, 4), dtype=np.float32)
+    out[0, :, 0] = lookup.transform.reshape(s, 4)
+    out[0, :, 1, :2] = lookup.origin
+    tri = lookup.triangles.astype(np.int64)
+    out[0, :, 1, 2] = tri[:, 0] + MAX_TABLE_DIRECTIONS * tri[:, 1]
+    out[0, :, 1, 3] = tri[:, 2]
+    out[1, :, 0, :3] = lookup.neighbours
+    return out.reshape(2, 2 * s, 4)
 
 
 def direction_cells(lookup: DirectionLookup, size: int = CELL_TABLE_SIZE) -> np.ndarray:

@@ -11,9 +11,11 @@
 // a factorized or local fit, always in its RGB form (per-channel
 // coefficients on the concatenated bases, BasisTerm.rgb_form).
 //
-// *_triangles, triangle t: texel (2t, 0) direction index per vertex,
-// (2t + 1, 0) neighbour opposite each vertex (-1 on the hull), (2t, 1) the
-// barycentric transform T row-major, (2t + 1, 1) its origin r.
+// *_triangles (residual.triangle_table), triangle t: texel (2t, 0) the
+// barycentric transform T row-major, (2t + 1, 0) its origin r and the
+// vertices' direction indices (i_0 + VIEWER_TABLE_DIRECTIONS i_1, i_2),
+// (2t, 1) the neighbour opposite each vertex (-1 on the hull): a direction
+// inside a cell reads two texels of its triangle, the walk also row 1.
 // residual_basis layer c * residual_groups + g, texel (light, view):
 // H_{c, 4g..4g+3}[view][light] of cluster c (c = 0 without clusters).
 
@@ -35,11 +37,25 @@ vec2 equal_area(vec3 w)
     return w.xy * sqrt(2.0 / (1.0 + max(w.z, 0.0)));
 }
 
-vec3 barycentric(sampler2D triangles, int t, vec2 q)
+// Row 0 of triangle t's two texels (residual.triangle_table): T row-major,
+// and (r, packed vertex indices).
+struct Triangle {
+    vec4 m;
+    vec4 o;
+};
+
+Triangle triangle_at(sampler2D triangles, int t)
 {
-    vec4 m = texelFetch(triangles, ivec2(2 * t, 1), 0);
-    vec2 d = q - texelFetch(triangles, ivec2(2 * t + 1, 1), 0).xy;
-    vec2 b = vec2(m.x * d.x + m.y * d.y, m.z * d.x + m.w * d.y);
+    Triangle tri;
+    tri.m = texelFetch(triangles, ivec2(2 * t, 0), 0);
+    tri.o = texelFetch(triangles, ivec2(2 * t + 1, 0), 0);
+    return tri;
+}
+
+vec3 barycentric(Triangle tri, vec2 q)
+{
+    vec2 d = q - tri.o.xy;
+    vec2 b = vec2(tri.m.x * d.x + tri.m.y * d.y, tri.m.z * d.x + tri.m.w * d.y);
     return vec3(b, 1.0 - b.x - b.y);
 }
 
@@ -57,24 +73,27 @@ DirectionWeights interpolation_weights(sampler2D cells, sampler2D triangles, vec
     cell = clamp(cell, ivec2(0), ivec2(size - 1));
     float entry = texelFetch(cells, cell, 0).r;
     int t = int(entry >= 0.0 ? entry : -1.0 - entry);
+    Triangle tri = triangle_at(triangles, t);
     for (int step = 0; step < VIEWER_WALK_STEPS; ++step) {
         if (entry >= 0.0) {
             break;  // the cell lies inside triangle t
         }
-        vec3 b = barycentric(triangles, t, q);
+        vec3 b = barycentric(tri, q);
         float low = min(b.x, min(b.y, b.z));
         // the CPU's argmin: first of equal minima
         int j = b.x == low ? 0 : (b.y == low ? 1 : 2);
-        int next = int(texelFetch(triangles, ivec2(2 * t + 1, 0), 0)[j]);
+        int next = int(texelFetch(triangles, ivec2(2 * t, 1), 0)[j]);
         if (!(low < -VIEWER_WALK_TOLERANCE) || next < 0) {
             break;
         }
         t = next;
+        tri = triangle_at(triangles, t);
     }
-    vec3 b = max(barycentric(triangles, t, q), vec3(0.0));
+    vec3 b = max(barycentric(tri, q), vec3(0.0));
     DirectionWeights out_w;
     out_w.weight = b / (b.x + b.y + b.z);
-    out_w.index = ivec3(texelFetch(triangles, ivec2(2 * t, 0), 0).xyz);
+    int pair = int(tri.o.z);
+    out_w.index = ivec3(pair % VIEWER_TABLE_DIRECTIONS, pair / VIEWER_TABLE_DIRECTIONS, int(tri.o.w));
     return out_w;
 }
 
