@@ -90,6 +90,7 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
         f"#define VIEWER_WALK_TOLERANCE {WALK_TOLERANCE:.9e}",
         f"#define VIEWER_INV_SQRT2 {1 / np.sqrt(2.0):.9e}",
         f"#define VIEWER_PI {np.pi:.9e}",
+        "#define VIEWER_TAPS 4",  # texels of a linear filter's footprint
         "#define VIEWER_TEXEL_CENTRE 0.5",  # texel i covers [i, i + 1): its centre is i + ½
     ])
 

@@ -68,6 +68,12 @@ struct Texel {
     int taps;
     vec3 rho_s;
     vec4 lobes[VIEWER_LOBE_ARRAY];
+#if VIEWER_BLEND
+    // taps 1-3 of a blended footprint: their rho_s and lobes (tap a, lobe
+    // j at (a - 1) * VIEWER_LOBE_ARRAY + j), read once per fragment
+    vec3 tap_rho_s[VIEWER_TAPS - 1];
+    vec4 tap_lobes[(VIEWER_TAPS - 1) * VIEWER_LOBE_ARRAY];
+#endif
     vec4 s[VIEWER_MAX_RESIDUAL_LAYERS];  // coefficients on cluster `cluster`'s basis
     int cluster;
     // the filter footprint: taps' texels, weights and clusters; taps whose
@@ -140,6 +146,25 @@ Texel texel_at_uv(vec2 uv)
 #endif
     }
     t.taps = blend ? 4 : 1;
+#if VIEWER_BLEND
+    for (int a = 0; a < VIEWER_TAPS - 1; ++a) {
+        t.tap_rho_s[a] = vec3(0.0);
+    }
+    for (int j = 0; j < (VIEWER_TAPS - 1) * VIEWER_LOBE_ARRAY; ++j) {
+        t.tap_lobes[j] = vec4(0.0);
+    }
+    // llvmpipe runs both sides of an if but leaves a loop that no fragment
+    // of a block enters: this one runs once where the lobes blend
+    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
+        for (int a = 1; a < VIEWER_TAPS; ++a) {
+            ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+            t.tap_rho_s[a - 1] = texelFetch(rho_s_map, texel, 0).rgb;
+            for (int j = 0; j < n_lobes; ++j) {
+                t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j] = texelFetch(lobe_maps, ivec3(texel, j), 0);
+            }
+        }
+    }
+#endif
     if (blend) {
         ivec2 first = ivec2(t.tap_col.x, t.tap_row.x);
         t.rho_s = t.tap_weight.x * texelFetch(rho_s_map, first, 0).rgb;
@@ -211,8 +236,9 @@ Texel texel_at(ivec2 texel)
 
 // f_r of the texel: rho_d + sum over its taps of rho_s * sum_j lobe_j, the
 // lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).  Taps 1-3
-// of a blended footprint are read here, in a loop that llvmpipe skips
-// where no fragment of a block needs them.
+// of a blended footprint were read with the texel (once per fragment, not
+// per light); their lobes are evaluated here in a loop of at most one
+// pass, which llvmpipe skips where no fragment of a block needs it.
 vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
     float lobe_sum = 0.0;
@@ -221,13 +247,14 @@ vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
     }
     vec3 f_r = t.rho_d + t.rho_s * lobe_sum;
 #if VIEWER_BLEND
-    for (int a = 1; a < t.taps; ++a) {
-        ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
-        float tap_sum = 0.0;
-        for (int j = 0; j < n_lobes; ++j) {
-            tap_sum += laf_lobe(texelFetch(lobe_maps, ivec3(texel, j), 0), wi, wr);
+    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
+        for (int a = 1; a < VIEWER_TAPS; ++a) {
+            float tap_sum = 0.0;
+            for (int j = 0; j < n_lobes; ++j) {
+                tap_sum += laf_lobe(t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j], wi, wr);
+            }
+            f_r += t.tap_weight[a] * t.tap_rho_s[a - 1] * tap_sum;
         }
-        f_r += t.tap_weight[a] * texelFetch(rho_s_map, texel, 0).rgb * tap_sum;
     }
 #endif
     return f_r;
