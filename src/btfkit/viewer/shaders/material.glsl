@@ -153,8 +153,8 @@ Texel texel_at_uv(vec2 uv)
     for (int j = 0; j < (VIEWER_TAPS - 1) * VIEWER_LOBE_ARRAY; ++j) {
         t.tap_lobes[j] = vec4(0.0);
     }
-    // llvmpipe runs both sides of an if but leaves a loop that no fragment
-    // of a block enters: this one runs once where the lobes blend
+    // once where the lobes blend (a loop rather than an if: a GPU skips it
+    // where no fragment of a group enters; llvmpipe masks either way)
     for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
         for (int a = 1; a < VIEWER_TAPS; ++a) {
             ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
@@ -238,7 +238,7 @@ Texel texel_at(ivec2 texel)
 // lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).  Taps 1-3
 // of a blended footprint were read with the texel (once per fragment, not
 // per light); their lobes are evaluated here in a loop of at most one
-// pass, which llvmpipe skips where no fragment of a block needs it.
+// pass (llvmpipe masks it: every fragment pays for the 3 K lobes).
 vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
     float lobe_sum = 0.0;
