@@ -207,6 +207,7 @@ def test_cli_exports_a_fit(fit_dir, tmp_path, cli):
     assert code == 0, err
     assert "UBO2014 DFMF" in text and "half" in text
     assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f2")
+    out = tmp_path / "m32.btf"
     code, text, err = cli("export", "ubo2014", str(fit_dir), "--scalar", "float", "--out", str(out), "--json")
     assert code == 0, err
     assert json.loads(text) == {"out": str(out), "format": "ubo2014", "scalar": "float", "bytes": out.stat().st_size}
@@ -226,6 +227,7 @@ def test_cli_earlier_spelling_still_exports(fit_dir, tmp_path, cli):
     code, text, err = cli("export", str(fit_dir), "--out", str(out))  # a fit: detected by params.zarr
     assert code == 0, err
     assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f2")
+    out = tmp_path / "m32.btf"
     code, text, err = cli("export", str(fit_dir), "--format", "ubo2014", "--scalar", "float", "--out", str(out))
     assert code == 0, err
     assert read_ubo2014_layout(out).channels[0].scalar == np.dtype("<f4")

@@ -884,7 +884,7 @@ def _write(cube, out, fam: _Family, best: Candidate, everything, split, choice, 
     return result
 
 
-def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common, ranks) -> FactorResult:
+def _refit(cube, fr: FactorResult, best: Candidate, fam: _Family, common, ranks=None) -> FactorResult:
     """The coefficients of a smaller size than the family's largest: one
     more pass on the same bases (least squares on masked texels)."""
     from .factorize import rescore
