@@ -287,7 +287,8 @@ class _Stages:
     """Runs a stage unless its recorded inputs and output are unchanged; keeps what ran and how long."""
 
     #: input keys that name an upstream stage's output: a stage that follows a rerun upstream is not refused
-    UPSTREAM = ("cube", "fit", "renders")
+    #: per stage, the inputs that are earlier stages' outputs (redone upstream, not other inputs)
+    UPSTREAM = {"process": (), "fit": ("cube",), "render": ("cube", "fit"), "report": ("cube", "fit", "renders")}
 
     def __init__(self, records: StageRecords, force: bool = False):
         self.records = records
@@ -330,8 +331,8 @@ class _Stages:
         before = self.records.previous_session
         other_session = before is not None and before != self.records.data["session"]
         differ = ["session"] if other_session else []
-        differ += [k for k in sorted(set(old) | set(new)) if k not in (*self.UPSTREAM, "version", "manifest_sha256")
-                   and old.get(k) != new.get(k)]
+        differ += [k for k in sorted(set(old) | set(new))
+                   if k not in (*self.UPSTREAM[name], "version", "manifest_sha256") and old.get(k) != new.get(k)]
         if differ:
             where = self.records.path.parent
             raise ConfigError(f"{where}: its {name} stage was made from other inputs ({', '.join(differ)} "
