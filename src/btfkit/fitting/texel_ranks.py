@@ -112,44 +112,27 @@ class TexelPath:
             self._grid = [(float(x), self.at(math.exp(x))) for x in logs]
         return self._grid
 
-    def _largest_ok(self, ok) -> TexelRanks | None:
-        """The allocation of the largest λ for which ``ok`` holds, where ok
-        holds below some λ and fails above it."""
+    def _edge(self, ok, largest: bool) -> TexelRanks | None:
+        """The allocation at the edge of the λ over which ``ok`` holds: the
+        largest λ when ok holds below some λ and fails above it
+        (``largest``), else the smallest, ok failing below and holding
+        above; None when it holds nowhere on the grid."""
         pts = self.grid()
-        if not ok(pts[0][1]):
+        inside = [j for j, (_, a) in enumerate(pts) if ok(a)]
+        if not inside:
             return None
-        i = max(j for j, (_, a) in enumerate(pts) if ok(a))
-        if i == len(pts) - 1:
-            return pts[-1][1]
-        lo, hi = pts[i][0], pts[i + 1][0]
-        best = pts[i][1]
+        i = max(inside) if largest else min(inside)
+        j = i + 1 if largest else i - 1
+        if not 0 <= j < len(pts):
+            return pts[i][1]
+        ok_x, out_x, best = pts[i][0], pts[j][0], pts[i][1]
         for _ in range(self.REFINE):
-            mid = 0.5 * (lo + hi)
+            mid = 0.5 * (ok_x + out_x)
             a = self.at(math.exp(mid))
             if ok(a):
-                lo, best = mid, a
+                ok_x, best = mid, a
             else:
-                hi = mid
-        return best
-
-    def _smallest_ok(self, ok) -> TexelRanks | None:
-        """The allocation of the smallest λ for which ``ok`` holds, where ok
-        fails below some λ and holds above it."""
-        pts = self.grid()
-        if not ok(pts[-1][1]):
-            return None
-        i = min(j for j, (_, a) in enumerate(pts) if ok(a))
-        if i == 0:
-            return pts[0][1]
-        lo, hi = pts[i - 1][0], pts[i][0]
-        best = pts[i][1]
-        for _ in range(self.REFINE):
-            mid = 0.5 * (lo + hi)
-            a = self.at(math.exp(mid))
-            if ok(a):
-                hi, best = mid, a
-            else:
-                lo = mid
+                out_x = mid
         return best
 
     def allocate(self, *, budget: float | None = None, tolerance: float | None = None) -> TexelRanks | None:
@@ -158,8 +141,8 @@ class TexelPath:
             return None
         within = (lambda a: budget is None or a.floats <= budget + 1e-9)
         if tolerance is not None:  # the error grows with λ: the largest λ meeting it is the smallest model
-            return self._largest_ok(lambda a: within(a) and a.error <= tolerance ** 2 * self.ss)
-        return self._smallest_ok(within)  # the size falls with λ: the smallest λ within the budget
+            return self._edge(lambda a: within(a) and a.error <= tolerance ** 2 * self.ss, largest=True)
+        return self._edge(within, largest=False)  # the size falls with λ: the smallest λ within the budget
 
 
 def ranks_at(fr: FactorResult, lam: float) -> TexelRanks:
