@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from btfkit.errors import ConfigError
-from btfkit.fitting.represent import Candidate, choose, fit_representation, max_ranks, rank_grid
+from btfkit.fitting.represent import Candidate, choose, factorization_floor, fit_representation, max_ranks, rank_grid
 from btfkit.fitting.synthetic import render_cube
 from btfkit.geometry import bonn81
 from btfkit.reflectance import LafortuneParams
@@ -316,3 +316,26 @@ def test_fit_does_not_replace_another_finished_fit_without_force(tmp_path, capsy
     assert main([*args, "--budget", "20"]) == 2
     assert "budget 30.0 → 20.0" in capsys.readouterr().err
     assert read_fit(tmp_path / "rep").attrs["choice"]["budget"] == 30.0
+
+
+def test_choose_keeps_no_candidate_worse_than_the_plain_factorization_on_measured_directions():
+    """A guide with the best score but a fitted error above the plain
+    factorization's of the same budget is passed over for one that is not
+    (C_p decides, so a bigger model fitting the noise does not pass)."""
+    n = 3 * 81 * 81
+    plain = Candidate("factorized", "rgb", (2,), floats_per_texel=8.6, rel_fit=0.0913, rel_all=0.80,
+                      values_per_texel=n)
+    iso = Candidate("guided", "luma-chroma", (1, 1), lobes=1, guide="isotropic", floats_per_texel=8.6,
+                    rel_fit=0.1267, rel_all=0.30, values_per_texel=n)
+    shared = Candidate("guided", "luma-chroma", (2, 1), lobes=1, guide="shared", floats_per_texel=9.9,
+                       rel_fit=0.0900, rel_all=0.60, values_per_texel=n)
+    assert factorization_floor([plain, iso, shared], 0.003 ** 2) == [plain, shared]
+    assert choose([plain, iso, shared], budget=10) is shared
+    assert choose([plain, iso], budget=10) is plain  # nothing else represents the measurements as well
+    # without a plain factorization in the pool (a lobes-only fit) there is no floor
+    assert choose([iso, shared], budget=10) is iso
+    # the floor is C_p's, not the raw fitted error: a model that is 0.1 % lower by fitting noise does not pass
+    big = Candidate("guided", "luma-chroma", (20, 5), lobes=1, guide="isotropic", floats_per_texel=59,
+                    rel_fit=0.0030 * 0.9995, rel_all=0.1, values_per_texel=n)
+    ref = Candidate("factorized", "rgb", (2,), floats_per_texel=10, rel_fit=0.0030, rel_all=0.5, values_per_texel=n)
+    assert big.rel_fit < ref.rel_fit and choose([ref, big], budget=60) is ref

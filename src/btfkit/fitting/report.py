@@ -313,12 +313,12 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
                f"{choice['budget']:g} floats per texel")
     elif choice.get("tolerance") is not None:
         why = f"the fewest floats per texel whose error is ≤ {choice['tolerance']:g}"
-    elif choice.get("budget") is not None:
-        why = (f"within {choice['budget']:g} floats per texel, of the candidates whose score is within 1 % of the "
-               "least, the one of least error on the fitted directions with Mallows' C_p charge for its floats")
     else:
-        why = ("of the candidates whose score is within 1 % of the least, the one of least error on the fitted "
-               "directions with Mallows' C_p charge for its floats (no tolerance or budget given)")
+        within = (f"within {choice['budget']:g} floats per texel" if choice.get("budget") is not None
+                  else "(no tolerance or budget given)")
+        why = (f"{within}, of the candidates at least as close to the measured directions as the best plain "
+               "factorization (Mallows' C_p), those whose score is within 1 % of the least, the one of least "
+               "error on the fitted directions with C_p's charge for its floats")
     basis = ("score: the error over the fitted and held-out directions together, each held-out value predicted "
              "without it" if hold else "score: the error on the fitted directions")
     met = [c for c in chosen if choice.get("tolerance") is not None and

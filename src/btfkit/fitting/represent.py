@@ -31,8 +31,10 @@ does).  The choice scores a candidate by its error over *every* measured
 pair, fitted and held-out together (each held-out value predicted by a
 representation that never saw it): the error a render at any measured
 direction would show.  With a ``budget`` the least score among candidates
-within it (scores within 1 % count as equal, and among them the least
-fitted error with Mallows' C_p charge for the floats decides); with a
+within it that represent the measured directions at least as well as the
+best plain factorization within it (by Mallows' C_p, :func:`factorization_floor`;
+scores within 1 % count as equal, and among them the least fitted error
+with C_p's charge for the floats decides); with a
 ``tolerance`` the fewest floats among candidates whose score meets it;
 with both, the fewest floats meeting the tolerance within the budget.
 
@@ -60,7 +62,7 @@ from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
 from .options import FitOptions
 
-__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "allocate_cluster_ranks", "fit_representation", "choice_of",
+__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "factorization_floor", "allocate_cluster_ranks", "fit_representation", "choice_of",
            "other_representation"]
 
 REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "guided", "auto")
@@ -447,8 +449,9 @@ def fit_criterion(c: Candidate, noise: float) -> float:
 def choose(candidates: list[Candidate], *, tolerance: float | None = None, budget: float | None = None) -> Candidate:
     """The candidate picked by the rule of the module doc.
 
-    Budget (or no target): among the candidates within the budget whose
-    score is within :data:`SCORE_MARGIN` of the least, the one of least
+    Budget (or no target): among the candidates within the budget that
+    pass :func:`factorization_floor` and whose score is within
+    :data:`SCORE_MARGIN` of the least, the one of least
     :func:`fit_criterion` (the noise variance estimated by the least
     squared fitted error of all candidates: the largest models reach the
     noise), then the fewest floats.  Tolerance: the fewest floats whose
@@ -464,10 +467,29 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
         ok = [c for c in pool if c.score() <= tolerance]
         if ok:
             return min(ok, key=lambda c: (c.floats_per_texel, c.score()))
+    noise = min(c.rel_fit for c in candidates if np.isfinite(c.rel_fit)) ** 2
+    pool = factorization_floor(pool, noise)
     best = min(c.score() for c in pool)
     near = [c for c in pool if c.score() <= best * (1 + SCORE_MARGIN) + 1e-300]
-    noise = min(c.rel_fit for c in candidates if np.isfinite(c.rel_fit)) ** 2
     return min(near, key=lambda c: (fit_criterion(c, noise), c.floats_per_texel))
+
+
+def factorization_floor(pool: list[Candidate], noise: float) -> list[Candidate]:
+    """The candidates of ``pool`` that represent the measured directions at
+    least as well as the best plain factorization in it (family
+    ``factorized``, one basis for all texels), by :func:`fit_criterion`:
+    C_p estimates each one's error against the noise-free values, so a
+    bigger model does not pass by fitting the noise.  A truncated
+    factorization is the least-squares optimum of its size on the measured
+    directions (Eckart–Young), so lobes, guides and clusters have to earn
+    their floats there before their interpolation between directions may
+    decide.  Without a plain factorization in the pool, the pool."""
+    plain = [fit_criterion(c, noise) for c in pool
+             if c.family == "factorized" and c.clusters <= 1 and np.isfinite(c.rel_fit)]
+    if not plain:
+        return pool
+    floor = min(plain)
+    return [c for c in pool if fit_criterion(c, noise) <= floor]
 
 
 @dataclass
