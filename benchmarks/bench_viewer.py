@@ -19,7 +19,8 @@ machine without one).
 The breakdown draws the full material without parts of it — the diffuse
 term alone, the lobes, the basis — at 256² under 1 and 8 lights.
 
-    python benchmarks/bench_viewer.py [--smoke] [--frames N] [--sizes 256,512] [--no-browser]
+    python benchmarks/bench_viewer.py [--smoke] [--frames N] [--sizes 256,512] [--lights 1,8]
+        [--no-breakdown] [--no-browser]
 """
 
 from __future__ import annotations
@@ -158,11 +159,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-browser", action="store_true", help="the desktop only")
     ap.add_argument("--sizes", default=None, help="comma-separated square sizes (default 256,512,1024)")
+    ap.add_argument("--lights", default=None, help="comma-separated light counts (default 1,2,4,8)")
+    ap.add_argument("--no-breakdown", action="store_true", help="leave out where the full material's time goes")
     a = ap.parse_args(argv)
     sizes = [(64, 64), (128, 128)] if a.smoke else [(256, 256), (512, 512), (1024, 1024)]
     if a.sizes:
         sizes = [(int(v), int(v)) for v in a.sizes.split(",")]
     light_counts = [1, 4] if a.smoke else [1, 2, 4, 8]
+    if a.lights:
+        light_counts = [int(v) for v in a.lights.split(",")]
     frames = a.frames or (3 if a.smoke else 10)
     repeats = a.repeats or (1 if a.smoke else 3)
     side = 16 if a.smoke else 64
@@ -180,12 +185,13 @@ def main(argv=None) -> int:
             got = [desktop_ms(ctx, m, mesh, size, n, "mesh", frames, repeats) for m in mats.values()]
             print(_row(size, n, plain, got))
     size = sizes[0]
-    parts = {"diffuse only": material(rows=side, cols=side, lobes=0, basis=False),
+    parts = {} if a.no_breakdown else {"diffuse only": material(rows=side, cols=side, lobes=0, basis=False),
              "one lobe": mats["demo"], "lobes": material(rows=side, cols=side, basis=False),
              "basis": material(rows=side, cols=side, lobes=0), "lobes + basis": mat}
-    print(f"\nwhere the full material's time goes at {size[0]}×{size[1]} (CPU ms per frame, and the plain"
-          " shader's / it)")
-    for n in (1, light_counts[-1]):
+    if parts:
+        print(f"\nwhere the full material's time goes at {size[0]}×{size[1]} (CPU ms per frame, and the plain"
+              " shader's / it)")
+    for n in (1, light_counts[-1]) if parts else ():
         plain = desktop_ms(ctx, mat, mesh, size, n, "plain", frames, repeats)[1]
         cells = [f"plain {plain:.1f}"]
         for name, m in parts.items():

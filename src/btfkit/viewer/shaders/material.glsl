@@ -145,7 +145,12 @@ Texel texel_at_uv(vec2 uv)
         blend = texelFetch(lobe_blend, ivec2(t.tap_col.x, t.tap_row.x), 0).r != 0.0;
 #endif
     }
-    t.taps = blend ? 4 : 1;
+    t.taps = blend ? VIEWER_TAPS : 1;
+    t.rho_s = texture(rho_s_map, uv).rgb;
+    for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+        // layers past n_lobes may not exist; texel_brdf never reads them
+        t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
+    }
 #if VIEWER_BLEND
     for (int a = 0; a < VIEWER_TAPS - 1; ++a) {
         t.tap_rho_s[a] = vec3(0.0);
@@ -153,31 +158,32 @@ Texel texel_at_uv(vec2 uv)
     for (int j = 0; j < (VIEWER_TAPS - 1) * VIEWER_LOBE_ARRAY; ++j) {
         t.tap_lobes[j] = vec4(0.0);
     }
-    // once where the lobes blend (a loop rather than an if: a GPU skips it
-    // where no fragment of a group enters; llvmpipe masks either way)
-    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
-        for (int a = 1; a < VIEWER_TAPS; ++a) {
-            ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
-            t.tap_rho_s[a - 1] = texelFetch(rho_s_map, texel, 0).rgb;
-            for (int j = 0; j < n_lobes; ++j) {
-                t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j] = texelFetch(lobe_maps, ivec3(texel, j), 0);
+    // where the lobes blend, the footprint's own texels in place of the
+    // filtered ones: tap a in pass a (a loop rather than an if: llvmpipe
+    // masks an if, and runs a loop's first pass always but its later ones
+    // only for a group of fragments that needs them, so elsewhere this
+    // costs one tap's fetches)
+    for (int a = 0; a < (blend ? VIEWER_TAPS : 0); ++a) {
+        ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+        vec3 rho_s = texelFetch(rho_s_map, texel, 0).rgb;
+        vec4 lobes[VIEWER_LOBE_ARRAY];
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+            lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(texel, j), 0) : vec4(0.0);
+        }
+        if (a == 0) {
+            t.rho_s = t.tap_weight.x * rho_s;
+            t.lobes = lobes;
+        }
+        for (int b = 1; b < VIEWER_TAPS; ++b) {
+            if (a == b) {
+                t.tap_rho_s[b - 1] = rho_s;
+                for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+                    t.tap_lobes[(b - 1) * VIEWER_LOBE_ARRAY + j] = lobes[j];
+                }
             }
         }
     }
 #endif
-    if (blend) {
-        ivec2 first = ivec2(t.tap_col.x, t.tap_row.x);
-        t.rho_s = t.tap_weight.x * texelFetch(rho_s_map, first, 0).rgb;
-        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
-            t.lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(first, j), 0) : vec4(0.0);
-        }
-    } else {
-        t.rho_s = texture(rho_s_map, uv).rgb;
-        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
-            // layers past n_lobes may not exist; texel_brdf never reads them
-            t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
-        }
-    }
 #if VIEWER_CLUSTERED
     if (residual_clusters > 1) {
         if (!material_linear) {
@@ -237,27 +243,54 @@ Texel texel_at(ivec2 texel)
 // f_r of the texel: rho_d + sum over its taps of rho_s * sum_j lobe_j, the
 // lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).  Taps 1-3
 // of a blended footprint were read with the texel (once per fragment, not
-// per light); their lobes are evaluated here in a loop of at most one
-// pass (llvmpipe masks it: every fragment pays for the 3 K lobes).
+// per light); their lobes are evaluated here in the passes of a loop that
+// only groups of fragments with a blended footprint enter on llvmpipe
+// (which masks an if rather than branching, but leaves a loop once every
+// fragment of the group has left it).
+#if VIEWER_BLEND
+// Lobe j of tap a: the texel's own (a = 0) or tap a's of a blended
+// footprint, chosen with constant array indices only.
+vec4 tap_lobe(Texel t, int a, int j)
+{
+    vec4 lobe = t.lobes[j];
+    for (int b = 1; b < VIEWER_TAPS; ++b) {
+        lobe = a == b ? t.tap_lobes[(b - 1) * VIEWER_LOBE_ARRAY + j] : lobe;
+    }
+    return lobe;
+}
+
+// rho_s of tap a times its weight (a = 0: the texel's, already weighted).
+vec3 tap_rho_s(Texel t, int a)
+{
+    vec3 rho_s = t.rho_s;
+    for (int b = 1; b < VIEWER_TAPS; ++b) {
+        rho_s = a == b ? t.tap_weight[b] * t.tap_rho_s[b - 1] : rho_s;
+    }
+    return rho_s;
+}
+#endif
+
 vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
+#if VIEWER_BLEND
+    // tap a in pass a: llvmpipe runs passes 1-3 only for a group of
+    // fragments with a blended footprint
+    vec3 f_r = t.rho_d;
+    for (int a = 0; a < t.taps; ++a) {
+        float lobe_sum = 0.0;
+        for (int j = 0; j < n_lobes; ++j) {
+            lobe_sum += laf_lobe(tap_lobe(t, a, j), wi, wr);
+        }
+        f_r += tap_rho_s(t, a) * lobe_sum;
+    }
+    return f_r;
+#else
     float lobe_sum = 0.0;
     for (int j = 0; j < n_lobes; ++j) {
         lobe_sum += laf_lobe(t.lobes[j], wi, wr);
     }
-    vec3 f_r = t.rho_d + t.rho_s * lobe_sum;
-#if VIEWER_BLEND
-    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
-        for (int a = 1; a < VIEWER_TAPS; ++a) {
-            float tap_sum = 0.0;
-            for (int j = 0; j < n_lobes; ++j) {
-                tap_sum += laf_lobe(t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j], wi, wr);
-            }
-            f_r += t.tap_weight[a] * t.tap_rho_s[a - 1] * tap_sum;
-        }
-    }
+    return t.rho_d + t.rho_s * lobe_sum;
 #endif
-    return f_r;
 }
 
 // s.H of the texel at the weights' directions: its own coefficients on its
