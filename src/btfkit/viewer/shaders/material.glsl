@@ -274,15 +274,17 @@ vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
 #if VIEWER_BLEND
     // tap a in pass a: llvmpipe runs passes 1-3 only for a group of
-    // fragments with a blended footprint
+    // fragments with a blended footprint (the test at the end: one at the
+    // start would cost a masked pass 1 everywhere)
     vec3 f_r = t.rho_d;
-    for (int a = 0; a < t.taps; ++a) {
+    int a = 0;
+    do {
         float lobe_sum = 0.0;
         for (int j = 0; j < n_lobes; ++j) {
             lobe_sum += laf_lobe(tap_lobe(t, a, j), wi, wr);
         }
         f_r += tap_rho_s(t, a) * lobe_sum;
-    }
+    } while (++a < t.taps);
     return f_r;
 #else
     float lobe_sum = 0.0;

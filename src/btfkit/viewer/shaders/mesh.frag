@@ -35,15 +35,18 @@ void main()
     Texel texel = texel_at_uv(surface_m * tiling / tile_size_m);
     DirectionWeights view = material_view(wr);
     vec3 total = VIEWER_PI * texel.rho_d * ambient;
-    for (int i = 0; i < VIEWER_MAX_LIGHTS; ++i) {
-        if (i >= n_lights) {
-            break;
-        }
-        vec3 to_light = light_position[i].xyz - light_position[i].w * world_position;
-        float d2 = dot(to_light, to_light);
-        vec3 wi = (to_light * inversesqrt(d2)) * frame;
-        vec3 irradiance = light_position[i].w > 0.0 ? light_power[i] / d2 : light_power[i];
-        total += irradiance * material_radiance(texel, wi, wr, view);
+    if (n_lights > 0) {
+        // a loop that tests at its end: llvmpipe runs every pass of a loop it
+        // enters in full (masked), so a test at the start would cost a pass
+        // past the last light
+        int i = 0;
+        do {
+            vec3 to_light = light_position[i].xyz - light_position[i].w * world_position;
+            float d2 = dot(to_light, to_light);
+            vec3 wi = (to_light * inversesqrt(d2)) * frame;
+            vec3 irradiance = light_position[i].w > 0.0 ? light_power[i] / d2 : light_power[i];
+            total += irradiance * material_radiance(texel, wi, wr, view);
+        } while (++i < min(n_lights, VIEWER_MAX_LIGHTS));
     }
     colour = vec4(total * exposure, 1.0);
 }
