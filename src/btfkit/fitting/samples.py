@@ -33,7 +33,9 @@ class TileSamples:
     order (D,): the cube's direction index of each sample column, when the
     columns are not in the cube's order (None: they are); groups (D,): the
     direction group of each column (:func:`direction_groups`), when known,
-    non-decreasing when the columns were sorted by it.
+    non-decreasing when the columns were sorted by it; mean_p (D, 3): the
+    mean p of each column over the texels where it is valid, when the
+    reader had it at hand (None: :func:`stratified_directions` forms it).
     """
 
     y: np.ndarray
@@ -43,6 +45,7 @@ class TileSamples:
     shape: tuple[int, int]
     order: np.ndarray | None = None
     groups: np.ndarray | None = None
+    mean_p: np.ndarray | None = None
 
     @property
     def n_texels(self) -> int:
@@ -199,7 +202,7 @@ def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int 
     cube's layout, where a direction's values are one contiguous block."""
     V, L, tr, tc, n_ch = values.shape
     t, d = tr * tc, V * L
-    order = groups = None
+    order = groups = mean_p = None
     if n_groups is not None and d > n_groups:
         labels = cube_direction_groups(wi, wr, n_groups)
         order = np.argsort(labels, kind="stable")
@@ -221,6 +224,8 @@ def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int 
             a[...] = np.maximum(np.nan_to_num(wi_t[..., 2]), 0.0)[:, :, None, :]
     else:
         yt, pt, a, ok = _sorted_columns(values, mask, wi, wr, order)
+        if ok.all():  # every sample valid: the mean p of each direction is the tables' (kept per worker)
+            mean_p = _WORKER_GROUPS.mean_products(wi, wr, n_groups)[order]
     if not cos_included:
         a = ok.astype(np.float64)
     yt, pt, a, ok = yt.reshape(t, n_ch, d), pt.reshape(t, 3, d), a.reshape(t, d), ok.reshape(t, d)
@@ -228,7 +233,7 @@ def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int 
         keep = ok[:, None, :]
         yt, pt, a = np.where(keep, yt, 0.0), np.where(keep, pt, 0.0), np.where(ok, a, 0.0)
     w = ok.astype(np.float64)[..., None]
-    samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc), order, groups)
+    samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc), order, groups, mean_p)
     nval = np.count_nonzero(ok, axis=1) * n_ch
     rms = np.sqrt(np.einsum("tcd,tcd->t", yt, yt) / np.maximum(nval, 1))
     # the cached properties, from the arrays just built (weights are 0 or 1;
@@ -293,9 +298,11 @@ def stratified_directions(samples: TileSamples, n_keep: int, seed: int, n_bins: 
     d = samples.n_directions
     if d <= n_keep:
         return None
-    valid = samples.valid
-    count = np.count_nonzero(valid, axis=0)
-    pm = np.einsum("tdk,td->dk", samples.p, valid.astype(np.float64)) / np.maximum(count, 1)[:, None]
+    pm = samples.mean_p
+    if pm is None:
+        valid = samples.valid
+        count = np.count_nonzero(valid, axis=0)
+        pm = np.einsum("tdk,td->dk", samples.p, valid.astype(np.float64)) / np.maximum(count, 1)[:, None]
     cos_m = np.clip(pm[:, 2] - pm[:, 0] - pm[:, 1], -1.0, 1.0)
     bins = np.minimum((np.arccos(cos_m) / math.pi * n_bins).astype(np.intp), n_bins - 1)
     pop = np.bincount(bins, minlength=n_bins)
@@ -369,17 +376,29 @@ class WorkerDirectionGroups:
     def get(self, wi, wr, n_groups: int) -> np.ndarray:
         """:func:`cube_direction_groups` of these tables, computed once while
         they are the last ones asked for."""
+        return self._entry(wi, wr, n_groups)[3]
+
+    def mean_products(self, wi, wr, n_groups: int) -> np.ndarray:
+        """(V·L, 3) the mean p = ω_r ⊙ ω_i of each direction over the texels
+        with finite directions (what the groups of these tables are formed
+        from), read-only."""
+        return self._entry(wi, wr, n_groups)[4]
+
+    def _entry(self, wi, wr, n_groups: int) -> tuple:
         wi, wr = np.asarray(wi, np.float64), np.asarray(wr, np.float64)
         with self._lock:
             last = self._last
         if last is not None and last[0] == n_groups and last[1].shape == wi.shape and last[2].shape == wr.shape \
                 and np.array_equal(last[1], wi, equal_nan=True) and np.array_equal(last[2], wr, equal_nan=True):
-            return last[3]
-        labels = _table_groups(wi, wr, n_groups)
-        labels.setflags(write=False)  # shared by every caller with these tables
+            return last
+        pm = _table_mean_products(wi, wr)
+        labels = grid_groups(pm, n_groups)
+        for q in (labels, pm):
+            q.setflags(write=False)  # shared by every caller with these tables
+        entry = (n_groups, wi.copy(), wr.copy(), labels, pm)
         with self._lock:
-            self._last = (n_groups, wi.copy(), wr.copy(), labels)
-        return labels
+            self._last = entry
+        return entry
 
     def forget(self) -> None:
         """Drop the entry held."""
@@ -401,11 +420,16 @@ def cube_direction_groups(wi, wr, n_groups: int) -> np.ndarray:
     return _WORKER_GROUPS.get(wi, wr, n_groups)
 
 
-def _table_groups(wi, wr, n_groups):
+def _table_mean_products(wi, wr):
+    """(V·L, 3) mean over the texels with finite directions of ω_r ⊙ ω_i."""
     fi = np.all(np.isfinite(wi), axis=-1)
     fr = np.all(np.isfinite(wr), axis=-1)
     wi0 = np.where(fi[..., None], wi, 0.0).reshape(wi.shape[0], -1, 3)
     wr0 = np.where(fr[..., None], wr, 0.0).reshape(wr.shape[0], -1, 3)
     s = np.einsum("vtk,ltk->vlk", wr0, wi0)
     n = np.einsum("vt,lt->vl", fr.reshape(fr.shape[0], -1).astype(np.float64), fi.reshape(fi.shape[0], -1).astype(np.float64))
-    return grid_groups((s / np.maximum(n, 1.0)[..., None]).reshape(-1, 3), n_groups)
+    return (s / np.maximum(n, 1.0)[..., None]).reshape(-1, 3)
+
+
+def _table_groups(wi, wr, n_groups):
+    return grid_groups(_table_mean_products(wi, wr), n_groups)

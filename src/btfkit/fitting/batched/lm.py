@@ -25,6 +25,8 @@ _EXACT_COST = 1e-6
 #: an accepted step whose cost decrease is below this fraction of the noise
 #: variance (cost / values) ends a texel's iterations
 _CHI2_STOP = 1e-3
+#: values (texels × shapes × lobes × directions) per block of Batch.costs
+_SHAPES_BLOCK = 1 << 18
 
 
 class Batch:
@@ -58,6 +60,7 @@ class Batch:
             self.s_yy = np.einsum("tcd,tcd->tc", yt, yt)
             # values per texel (the cost's noise scale is cost / n_obs)
             self.n_obs = n_obs(at, yt.shape[1])
+        self._rows = None  # the buffer of step_system's rows (formed when first needed)
         self.unit = np.ones(len(yt))  # the cost of values at rms 1 (round-off test)
         self.offset = np.zeros(len(yt))  # the cost's part no parameter changes (grouped batches)
 
@@ -68,7 +71,7 @@ class Batch:
 
     def subset(self, idx) -> "Batch":
         """The batch of texels ``idx`` (its arrays indexed, its sums kept)."""
-        sums = tuple(q[idx] for q in (self.stat, self.s_aa, self.s_ay, self.s_yy, self.n_obs))
+        sums = tuple(None if q is None else q[idx] for q in (self.stat, self.s_aa, self.s_ay, self.s_yy, self.n_obs))
         b = Batch(self.yt[idx], self.at[idx], self.pt[idx], self.albedo_max[idx], self.n_lobes, self.layout, sums)
         b.unit, b.offset = self.unit[idx], self.offset[idx]
         return b
@@ -96,10 +99,16 @@ class Batch:
         """Bounded (ρ_d, α) (T, C) for the lobe column S (T, D); with
         ``stats`` also (Σ at²S, Σ at²S², Σ at·yt·S)."""
         cw = self.at.shape[1]
-        m = (self.stat @ s[..., None])[..., 0]  # (T, Cw + C)
-        s_ss = ((self.stat[:, :cw] @ (s * s)[..., None]))[..., 0]
-        rd, al = nnls2_batched(self.s_aa, m[:, :cw], s_ss, self.s_ay, m[:, cw:], self.albedo_max[:, None])
-        return (rd, al, (m[:, :cw], s_ss, m[:, cw:])) if stats else (rd, al)
+        if self.stat is not None:
+            m = (self.stat @ s[..., None])[..., 0]  # (T, Cw + C)
+            s_as, s_sy = m[:, :cw], m[:, cw:]
+            s_ss = ((self.stat[:, :cw] @ (s * s)[..., None]))[..., 0]
+        else:  # with u = at·S: Σ at u, Σ u², Σ yt u
+            u = self.at * s[:, None, :]
+            s_as, s_ss = np.einsum("tcd,tcd->tc", self.at, u), np.einsum("tcd,tcd->tc", u, u)
+            s_sy = (self.yt @ u[:, 0, :, None])[..., 0] if cw == 1 else np.einsum("tcd,tcd->tc", self.yt, u)
+        rd, al = nnls2_batched(self.s_aa, s_as, s_ss, self.s_ay, s_sy, self.albedo_max[:, None])
+        return (rd, al, (s_as, s_ss, s_sy)) if stats else (rd, al)
 
     def residual(self, s, rho_d, al):
         """yt − at·(ρ_d + α·S) (T, C, D)."""
@@ -133,6 +142,34 @@ class Batch:
         f += self.offset
         out = np.where(np.isfinite(f), f, np.inf), rho_d, al, s
         return out + ((v, logb, bm),) if keep else out
+
+    def costs(self, xs):
+        """Projected costs (T, S) of S lobe shapes per texel, xs (T, S, K, 4),
+        from the normal equations (for ranking: a near-exact fit loses
+        digits to cancellation, not its order), a block of shapes at a time
+        so that the temporaries stay cache-sized."""
+        t, ns = xs.shape[:2]
+        cw = self.at.shape[1]
+        out = np.empty((t, ns))
+        per = max(1, _SHAPES_BLOCK // max(t * self.yt.shape[2] * self.n_lobes, 1))
+        pt = self.pt[:, None]
+        s_aa, s_ay, s_yy = self.s_aa[..., None], self.s_ay[..., None], self.s_yy[..., None]
+        for s0 in range(0, ns, per):
+            x = xs[:, s0 : s0 + per]
+            c = x[..., :3].copy()
+            c[..., 0, :] /= np.maximum(np.max(np.abs(c[..., 0, :]), axis=-1), 1e-12)[..., None]
+            n = np.exp(x[..., 3])
+            v = lobe_terms(c, n, pt)[0]  # (T, S', K, D)
+            col = (v[:, :, 0] if v.shape[2] == 1 else v.sum(axis=2)) * ((n[..., 0] + 2.0) / _TWO_PI)[..., None]
+            m = self.stat @ np.swapaxes(col, 1, 2)  # (T, Cw + C, S')
+            s_ss = self.stat[:, :cw] @ np.swapaxes(col * col, 1, 2)
+            s_as, s_sy = m[:, :cw], m[:, cw:]
+            rd, al = nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, self.albedo_max[:, None, None])
+            with np.errstate(over="ignore", invalid="ignore"):
+                f = s_yy - 2.0 * (rd * s_ay + al * s_sy) + rd * rd * s_aa + 2.0 * rd * al * s_as + al * al * s_ss
+                f = f.sum(axis=1) + self.offset[:, None]
+            out[:, s0 : s0 + per] = np.where(np.isfinite(f), f, np.inf)
+        return out
 
     def gauge(self, c):
         """dx/dz (T, 4K, P): the lobe variables x of the solver's z, the
@@ -181,47 +218,19 @@ class Batch:
             v, logb, bm, c, n = self.terms(x)
         else:
             (v, logb, bm), (c, n) = terms[:3], self.lobes(x)
-        t, k, d = v.shape
-        g1 = ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
         s = self.column(v, n)
         rho_d, al = self.albedos(s) if terms is None or len(terms) < 5 else terms[3:5]
-        r = self.residual(s, rho_d, al)  # (T, C, D)
-        at = self.at
-        cw, n_ch, nx = at.shape[1], r.shape[1], 4 * k
-        # per weight channel the rows [G (nx), √w a, √w a S] with
-        # dS/dC_jk = g₁ n_j v_j p_k / b_j, dS/dlog n_j = g₁ n_j v_j log b_j (+ n₁L/2π for j = 1)
-        m_all = []
-        for ci in range(cw):
-            a_c = at[:, ci]
-            rows = np.empty((t, nx + 2, d))
-            for j in range(k):
-                nv = v[:, j] * (g1 * n[:, j, None])
-                np.multiply((nv / bm[:, j] * a_c)[:, None, :], self.pt, out=rows[:, 4 * j : 4 * j + 3])
-                np.multiply(nv * logb[:, j], a_c, out=rows[:, 4 * j + 3])
-            rows[:, 3] += (n[:, 0] / _TWO_PI)[:, None] * (v[:, 0] if k == 1 else v.sum(axis=1)) * a_c
-            rows[:, nx] = a_c
-            np.multiply(a_c, s, out=rows[:, nx + 1])
-            rr = r if cw == 1 else r[:, ci : ci + 1]
-            m_all.append(np.concatenate([rows @ np.swapaxes(rows, 1, 2), rows @ np.swapaxes(rr, 1, 2)], axis=2))
-        m = np.stack(m_all, axis=1)  # (T, Cw, nx + 2, nx + 2 + Cr)
-        a_gg = m[:, :, :nx, :nx]
-        b_gq = m[:, :, :nx, nx : nx + 2]
-        e_qq = m[:, :, nx : nx + 2, nx : nx + 2]
-        g_r = np.swapaxes(m[:, :, :nx, nx + 2 :], 2, 3)  # (T, Cw, Cr, nx)
-        h_r = np.swapaxes(m[:, :, nx : nx + 2, nx + 2 :], 2, 3)  # (T, Cw, Cr, 2)
-        if cw == 1:  # shared weights: one block for every channel
-            a_gg, b_gq, e_qq = (np.broadcast_to(q, (t, n_ch) + q.shape[2:]) for q in (a_gg, b_gq, e_qq))
-            g_r, h_r = g_r[:, 0], h_r[:, 0]
+        if self.at.shape[1] == 1:
+            a_gg, b_gq, e_qq, g_r, h_r = self._products_shared(v, logb, bm, n, s, rho_d, al)
         else:
-            g_r, h_r = g_r[:, :, 0], h_r[:, :, 0]
+            a_gg, b_gq, e_qq, g_r, h_r = self._products_per_channel(v, logb, bm, n, s, rho_d, al)
+        nx = 4 * v.shape[1]
         # Kaufman: project off the free linear columns of each channel
         free = np.stack([rho_d > 0, (al > 0) & (al < self.albedo_max[:, None])], axis=-1)  # (T, C, 2)
         b_f = b_gq * free[:, :, None, :]
         e_f = e_qq * (free[..., :, None] & free[..., None, :]) + np.eye(2) * (~free)[..., None]
         rhs = np.concatenate([np.swapaxes(b_f, 2, 3), (h_r * free)[..., None]], axis=3)  # (T, C, 2, nx + 1)
-        with np.errstate(all="ignore"):
-            sol = np.linalg.solve(e_f, rhs)
-        sol = np.where(np.isfinite(sol), sol, 0.0)
+        sol = _solve2(e_f, rhs)
         a2 = (al * al)[..., None, None]
         jtj = np.sum(a2 * (a_gg - b_f @ sol[..., :nx]), axis=1)
         jtr = -np.sum(al[..., None] * (g_r - (b_f @ sol[..., nx:])[..., 0]), axis=1)
@@ -229,6 +238,76 @@ class Batch:
         jtj = np.swapaxes(jz, 1, 2) @ jtj @ jz
         jtr = (np.swapaxes(jz, 1, 2) @ jtr[..., None])[..., 0]
         return jtj, jtr
+
+    def _lobe_rows(self, rows, v, logb, bm, n, s, a_c):
+        """Fill rows (T, nx + 2, D) with [G (nx), √w a, √w a S] of weight
+        channel ``a_c`` (T, D): dS/dC_jk = g₁ n_j v_j p_k / b_j,
+        dS/dlog n_j = g₁ n_j v_j log b_j (+ n₁ L/2π for j = 1)."""
+        k = v.shape[1]
+        nx = 4 * k
+        g1 = ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
+        for j in range(k):
+            nv = v[:, j] * (g1 * n[:, j, None])
+            np.multiply((nv / bm[:, j] * a_c)[:, None, :], self.pt, out=rows[:, 4 * j : 4 * j + 3])
+            np.multiply(nv * logb[:, j], a_c, out=rows[:, 4 * j + 3])
+        rows[:, 3] += (n[:, 0] / _TWO_PI)[:, None] * (v[:, 0] if k == 1 else v.sum(axis=1)) * a_c
+        rows[:, nx] = a_c
+        np.multiply(a_c, s, out=rows[:, nx + 1])
+
+    def _products_shared(self, v, logb, bm, n, s, rho_d, al):
+        """GᵀG, GᵀQ, QᵀQ (T, C, ·, ·) and Gᵀr, Qᵀr (T, C, ·) with one weight
+        row for every channel: one product of the rows [G Q] with [G Q yt]
+        (the values kept in the rows' buffer), and Gᵀr_c, Qᵀr_c formed from
+        it as [G Q]ᵀyt_c − ρ_c [G Q]ᵀa − α_c [G Q]ᵀ(a S), without the
+        residual."""
+        t, k, d = v.shape
+        nx, n_ch = 4 * k, self.yt.shape[1]
+        ext = self._rows_buffer()
+        self._lobe_rows(ext[:, : nx + 2], v, logb, bm, n, s, self.at[:, 0])
+        m = ext[:, : nx + 2] @ np.swapaxes(ext, 1, 2)  # (T, nx + 2, nx + 2 + C)
+        gram = m[:, :, : nx + 2]
+        rr = m[:, :, nx + 2 :] - gram[:, :, nx : nx + 1] * rho_d[:, None, :] - gram[:, :, nx + 1 : nx + 2] * al[:, None, :]
+        a_gg, b_gq, e_qq = (np.broadcast_to(q[:, None], (t, n_ch) + q.shape[1:])
+                            for q in (gram[:, :nx, :nx], gram[:, :nx, nx:], gram[:, nx:, nx:]))
+        return a_gg, b_gq, e_qq, np.swapaxes(rr[:, :nx], 1, 2), np.swapaxes(rr[:, nx:], 1, 2)
+
+    def _rows_buffer(self):
+        """(T, nx + 2 + C, D): rows for the lobe derivatives and linear
+        columns, then the values yt (copied in once per batch)."""
+        if self._rows is None:
+            nx, (t, n_ch, d) = 4 * self.n_lobes, self.yt.shape
+            self._rows = np.empty((t, nx + 2 + n_ch, d))
+            self._rows[:, nx + 2 :] = self.yt
+        return self._rows
+
+    def _products_per_channel(self, v, logb, bm, n, s, rho_d, al):
+        """As :meth:`_products_shared` for weights per channel: per weight
+        channel the product of the rows [G Q] with [G Q r_c]."""
+        t, k, d = v.shape
+        r = self.residual(s, rho_d, al)  # (T, C, D)
+        nx = 4 * k
+        m_all = []
+        for ci in range(self.at.shape[1]):
+            rows = np.empty((t, nx + 2, d))
+            self._lobe_rows(rows, v, logb, bm, n, s, self.at[:, ci])
+            rr = r[:, ci : ci + 1]
+            m_all.append(np.concatenate([rows @ np.swapaxes(rows, 1, 2), rows @ np.swapaxes(rr, 1, 2)], axis=2))
+        m = np.stack(m_all, axis=1)  # (T, C, nx + 2, nx + 3)
+        g_r = np.swapaxes(m[:, :, :nx, nx + 2 :], 2, 3)[:, :, 0]  # (T, C, nx)
+        h_r = np.swapaxes(m[:, :, nx : nx + 2, nx + 2 :], 2, 3)[:, :, 0]  # (T, C, 2)
+        return m[:, :, :nx, :nx], m[:, :, :nx, nx : nx + 2], m[:, :, nx : nx + 2, nx : nx + 2], g_r, h_r
+
+
+def _solve2(e, rhs):
+    """e⁻¹ rhs for symmetric 2×2 matrices e (…, 2, 2) by the explicit
+    inverse; 0 where e is singular or the result is not finite."""
+    e00, e01, e11 = e[..., 0, 0], e[..., 0, 1], e[..., 1, 1]
+    with np.errstate(all="ignore"):
+        inv_det = 1.0 / (e00 * e11 - e01 * e01)
+        r0, r1 = rhs[..., 0, :], rhs[..., 1, :]
+        sol = np.stack([(e11[..., None] * r0 - e01[..., None] * r1) * inv_det[..., None],
+                        (e00[..., None] * r1 - e01[..., None] * r0) * inv_det[..., None]], axis=-2)
+    return np.where(np.isfinite(sol), sol, 0.0)
 
 
 def n_obs(at, n_ch):
@@ -258,80 +337,88 @@ def expand_lobes(layout: Layout, z, k):
 
 def lm(batch: Batch, x, iterations, xtol):
     """Run LM from x (T, K, 4) for at most ``iterations`` steps per texel;
-    returns (x, cost, evals, converged)."""
+    returns (x, cost, evals, converged).
+
+    Each trial point's cost evaluation keeps its lobe terms and albedos,
+    and the normal equations of the accepted points that iterate on are
+    formed from them right away (a refused step reuses its own)."""
     layout = batch.layout
     lo, hi = layout.bounds()
-    k = batch.n_lobes
-    t = x.shape[0]
+    k, t = batch.n_lobes, x.shape[0]
     if t == 0:
         return x, np.zeros(0), np.zeros(0, np.int32), np.zeros(0, bool)
     x = normalise(x)
     z = reduce_lobes(layout, x)
-    f = batch.cost(x)[0]
-    p = z.shape[1]
+    f, rd, al, _, terms = batch.cost(x, keep=True)
+    jtj, jtr = batch.step_system(x, terms + (rd, al))
     lam = np.full(t, _LAMBDA0)
     evals = np.ones(t, np.int32)
     done = np.zeros(t, bool)
-    stale = np.ones(t, bool)  # normal equations to (re)compute at z
-    jtj, jtr = np.zeros((t, p, p)), np.zeros((t, p))
-    # lobe terms at z from the accepted trial step (saves their recomputation)
-    kept, have = None, np.zeros(t, bool)
     work, widx = batch, np.arange(t)  # the working set: a compacted copy of the batch
-    for _ in range(iterations):
+    for it in range(iterations):
         live = ~done[widx]
         if not live.any():
             break
         if np.count_nonzero(live) < _COMPACT * widx.size:
             work, widx = work.subset(np.flatnonzero(live)), widx[live]
-            live = np.ones(widx.size, bool)
-        need = live & stale[widx]
-        if need.any():
-            loc = np.flatnonzero(need)
-            g = widx[loc]
-            sub = work if loc.size == widx.size else work.subset(loc)
-            pre = tuple(q[g] for q in kept) if kept is not None and have[g].all() else None
-            jtj[g], jtr[g] = sub.step_system(expand_lobes(layout, z[g], k), pre)
-            stale[g] = False
         idx = widx  # every texel of the working set takes a trial step (done ones are not updated)
-        a = jtj[idx]
-        diag = np.einsum("tpp->tp", a)
-        floor = 1e-12 * np.max(diag, axis=1, keepdims=True) + 1e-300
-        damp = lam[idx, None] * np.maximum(diag, floor)
-        a = a + damp[..., None] * np.eye(p)
-        with np.errstate(all="ignore"):
-            try:
-                delta = -np.linalg.solve(a, jtr[idx][..., None])[..., 0]
-            except np.linalg.LinAlgError:
-                delta = -np.stack([np.linalg.lstsq(ai, gi, rcond=None)[0] for ai, gi in zip(a, jtr[idx])])
-        delta = np.where(np.isfinite(delta), delta, 0.0)
-        z_new = np.clip(z[idx] + delta, lo, hi)
+        z_new = np.clip(z[idx] + _damped_step(jtj[idx], jtr[idx], lam[idx]), lo, hi)
         x_new = normalise(expand_lobes(layout, z_new, k))
         z_new = reduce_lobes(layout, x_new)
         f_new, rd_new, al_new, _, terms_new = work.cost(x_new, keep=True)
-        terms_new = terms_new + (rd_new, al_new)  # the albedos at z_new too: step_system needs them
         upd = ~done[idx]
         evals[idx[upd]] += 1
-        better = (f_new < f[idx]) & upd
+        f_old = f[idx]
+        better = (f_new < f_old) & upd
         step = np.max(np.abs(z_new - z[idx]) / (np.abs(z[idx]) + 1.0), axis=1)
-        rel = (f[idx] - f_new) / np.maximum(f[idx], 1e-300)
+        rel = (f_old - f_new) / np.maximum(f_old, 1e-300)
         # converged: an accepted step that changed little, a cost decrease far
         # below the noise (f/N estimates σ²; a decrease of _CHI2_STOP·σ² is a
         # change of about √_CHI2_STOP standard errors; on noise-free data f
         # falls by a large factor per step and this never stops the run), or
         # a cost at round-off
-        small = better & ((step < xtol) | (rel < xtol**2) | ((f[idx] - f_new) * work.n_obs < _CHI2_STOP * f[idx]))
-        tiny = f[idx] <= 1e-28 * work.yt.shape[2] * work.unit
+        small = better & ((step < xtol) | (rel < xtol**2) | ((f_old - f_new) * work.n_obs < _CHI2_STOP * f_old))
+        tiny = f_old <= 1e-28 * work.yt.shape[2] * work.unit
         z[idx[better]] = z_new[better]
         f[idx[better]] = f_new[better]
-        stale[idx[better]] = True
-        if kept is None:
-            kept = tuple(np.empty((t,) + q.shape[1:]) for q in terms_new)
-        for q, qn in zip(kept, terms_new):
-            q[idx[better]] = qn[better]
-        have[idx[better]] = True
         lam[idx] = np.where(better, lam[idx] / 3.0, np.where(upd, lam[idx] * 4.0, lam[idx]))
         done[idx] |= upd & (small | tiny | (lam[idx] > _LAMBDA_MAX))
+        go = better & ~done[idx]  # accepted and iterating on: the normal equations at the new point
+        if it + 1 < iterations and go.any():
+            _refresh_system(work, x_new, terms_new + (rd_new, al_new), go, (jtj, jtr), idx)
     return normalise(expand_lobes(layout, z, k)), f, evals, done
+
+
+#: the normal equations of accepted points are formed on the whole working
+#: set (and the others' dropped) when at least this fraction was accepted,
+#: else on a copy of the accepted texels' rows
+_SYSTEM_ALL = 0.5
+
+
+def _damped_step(jtj, jtr, lam):
+    """The LM step −(JᵀJ + λ·diag(JᵀJ))⁻¹Jᵀr (T, P), 0 where not finite."""
+    p = jtj.shape[1]
+    diag = np.einsum("tpp->tp", jtj)
+    floor = 1e-12 * np.max(diag, axis=1, keepdims=True) + 1e-300
+    a = jtj + (lam[:, None] * np.maximum(diag, floor))[..., None] * np.eye(p)
+    with np.errstate(all="ignore"):
+        try:
+            delta = -np.linalg.solve(a, jtr[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            delta = -np.stack([np.linalg.lstsq(ai, gi, rcond=None)[0] for ai, gi in zip(a, jtr)])
+    return np.where(np.isfinite(delta), delta, 0.0)
+
+
+def _refresh_system(work: Batch, x_new, terms, go, system, idx):
+    """(JᵀJ, Jᵀr) = ``system`` of texels ``idx[go]`` set to those at their
+    points of x_new (rows of ``work``), from that evaluation's ``terms``."""
+    jtj, jtr = system
+    g = np.flatnonzero(go)
+    if g.size >= _SYSTEM_ALL * go.size:
+        a, b = work.step_system(x_new, terms)
+        jtj[idx[g]], jtr[idx[g]] = a[g], b[g]
+    else:
+        jtj[idx[g]], jtr[idx[g]] = work.subset(g).step_system(x_new[g], tuple(q[g] for q in terms))
 
 
 def predicted_decrease(batch: Batch, x, rho_d, al, s, terms, jtj):

@@ -68,21 +68,17 @@ def screen(batch: Batch, cands, probe=None):
         cands = cands[np.unique(screen(pb, cands)[2])]
     if cands.ndim == 3:
         cands = np.broadcast_to(cands, (t,) + cands.shape)
-    best_f = np.full(t, np.inf)
-    best = cands[:, 0].copy()
-    best_j = np.zeros(t, np.intp)
-    layout = batch.layout
     lo, hi = (b.reshape(-1, 4) for b in pr.bounds(batch.n_lobes))
-    for s in range(cands.shape[1]):
-        xs = cands[:, s]
-        if layout.isotropic:
-            xs = xs.copy()
-            xs[..., 0] = xs[..., 1] = (xs[..., 0] + xs[..., 1]) / 2
-        xs = normalise(np.clip(xs, lo, hi))
-        f = batch.cost(xs)[0]
-        better = f < best_f
-        best[better], best_f[better], best_j[better] = xs[better], f[better], s
-    return best, best_f, best_j
+    xs = cands
+    if batch.layout.isotropic:
+        xs = xs.copy()
+        xs[..., 0] = xs[..., 1] = (xs[..., 0] + xs[..., 1]) / 2
+    ns, k = xs.shape[1], xs.shape[2]
+    xs = normalise(np.clip(xs, lo, hi).reshape(t * ns, k, 4)).reshape(t, ns, k, 4)
+    f = batch.costs(xs)
+    best_j = np.argmin(f, axis=1)  # the first of equal costs
+    rows = np.arange(t)
+    return xs[rows, best_j], f[rows, best_j], best_j
 
 
 def neighbour_candidates(x, shape):

@@ -15,6 +15,8 @@ from .lm import Batch, lm, n_obs
 
 #: texels per block of the all-direction evaluations (cache-sized temporaries)
 BLOCK = 32
+#: texels per block of the group sums formed from a tile's arrays
+_SUMS_BLOCK = 4
 
 
 def texel_weights(samples: TileSamples, idx):
@@ -110,45 +112,45 @@ class GroupSums:
     """Per texel and direction group (``labels`` (D,), G groups) the sums
     over the group's directions of at² (Cw rows), at·yt (C rows) and
     w·p (3 rows) with w = Σ_Cw at², formed in one pass over the tile's
-    values (a block of texels at a time; contiguous segments when the
-    columns are sorted by group, as the cube reader leaves them); the
+    values (a few texels at a time, so that their products stay in cache;
+    contiguous segments when the columns are sorted by group, as the cube
+    reader leaves them); the
     totals of a group less some of its directions give the pseudo-samples
     of :meth:`batch`."""
 
     def __init__(self, samples: TileSamples, idx, labels):
         yt, at, pt, scale, _ = samples.weighted
-        yt, at, pt = take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx)
         self.idx, self.labels, self.scale = idx, labels, take_rows(scale, idx)
         self.n_groups = g = int(labels.max()) + 1
-        t, self.n_ch, d = yt.shape
-        self.cw = cw = at.shape[1]
-        self.s_yy_c = np.einsum("tcd,tcd->tc", yt, yt)  # Σ yt² over every direction, per channel
+        self.n_ch, self.cw = yt.shape[1], at.shape[1]
+        self._form_sums(take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx), g)
         self.s_yy = self.s_yy_c.sum(axis=1)
+
+    def _form_sums(self, yt, at, pt, g):
+        """The group sums, Σ yt² per channel and the values per texel of these arrays."""
+        labels = self.labels
+        t, _, d = yt.shape
+        self.s_yy_c = np.einsum("tcd,tcd->tc", yt, yt)  # Σ yt² over every direction, per channel
         self.n_obs = n_obs(at, self.n_ch)
         order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
         starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
-        nq = cw + self.n_ch
-        # at² and at·yt of every direction are kept (the final all-direction
-        # solve's products): formed in place, w·p in a block's buffer
-        self.stat = np.empty((t, nq, d))
+        nq = self.cw + self.n_ch
         self.sums = np.empty((t, nq + 3, g))
-        wp = np.empty((min(t, BLOCK), 3, d))
-        for b0 in range(0, t, BLOCK):
-            sl = slice(b0, b0 + BLOCK)
-            qb = self.products(yt[sl], at[sl], pt[sl], out=(self.stat[sl], wp[: len(yt[sl])]))
-            for rows, q in zip((slice(0, nq), slice(nq, nq + 3)), qb):
-                self.sums[sl, rows] = np.add.reduceat(q if order is None else np.take(q, order, axis=2), starts,
-                                                      axis=2)
+        q = np.empty((min(t, _SUMS_BLOCK), nq + 3, d))
+        for b0 in range(0, t, _SUMS_BLOCK):
+            sl = slice(b0, b0 + _SUMS_BLOCK)
+            qb = q[: len(yt[sl])]
+            self.products(yt[sl], at[sl], pt[sl], out=(qb[:, :nq], qb[:, nq:]))
+            self.sums[sl] = np.add.reduceat(qb if order is None else np.take(qb, order, axis=2), starts, axis=2)
 
     def full_sums(self, pos):
         """(stat, s_aa, s_ay, s_yy, n_obs) of texels ``self.idx[pos]`` on
-        every direction, as ``Batch`` forms them, from the kept products."""
+        every direction, as ``Batch`` forms them; stat None (the batch
+        forms its products with the lobe column when it needs them)."""
         cw, n_ch = self.cw, self.n_ch
         pos = np.asarray(pos)
         tot = take_rows(self.sums, pos)[:, : cw + n_ch].sum(axis=2)
-        # a view of the kept products where the texels are a contiguous run
-        return (take_rows(self.stat, pos), tot[:, :cw], tot[:, cw:], take_rows(self.s_yy_c, pos),
-                take_rows(self.n_obs, pos))
+        return None, tot[:, :cw], tot[:, cw:], take_rows(self.s_yy_c, pos), take_rows(self.n_obs, pos)
 
     def products(self, yt, at, pt, out=None):
         """(T, Q, M) rows at², at·yt, w·p; with ``out`` = (an array for
