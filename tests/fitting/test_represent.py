@@ -320,8 +320,10 @@ def test_fit_does_not_replace_another_finished_fit_without_force(tmp_path, capsy
 
 def test_choose_keeps_no_candidate_worse_than_the_plain_factorization_on_measured_directions():
     """A guide with the best score but a fitted error above the plain
-    factorization's of the same budget is passed over for one that is not
-    (C_p decides, so a bigger model fitting the noise does not pass)."""
+    truncated SVD's of the same budget is passed over for one that is not
+    (C_p decides, so a bigger model fitting the noise does not pass); other
+    factorizations (ranks per texel, luma-chroma) are candidates like any
+    other, not the floor."""
     n = 3 * 81 * 81
     plain = Candidate("factorized", "rgb", (2,), floats_per_texel=8.6, rel_fit=0.0913, rel_all=0.80,
                       values_per_texel=n)
@@ -331,6 +333,9 @@ def test_choose_keeps_no_candidate_worse_than_the_plain_factorization_on_measure
                        rel_fit=0.0900, rel_all=0.60, values_per_texel=n)
     assert factorization_floor([plain, iso, shared], 0.003 ** 2) == [plain, shared]
     assert choose([plain, iso, shared], budget=10) is shared
+    per_texel = Candidate("factorized", "luma-chroma", (3, 1), floats_per_texel=9.1, rel_fit=0.065, rel_all=1.0,
+                          values_per_texel=n, texel_lambda=1e-6)
+    assert choose([plain, iso, shared, per_texel], budget=10) is shared
     assert choose([plain, iso], budget=10) is plain  # nothing else represents the measurements as well
     # without a plain factorization in the pool (a lobes-only fit) there is no floor
     assert choose([iso, shared], budget=10) is iso

@@ -316,8 +316,8 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
     else:
         within = (f"within {choice['budget']:g} floats per texel" if choice.get("budget") is not None
                   else "(no tolerance or budget given)")
-        why = (f"{within}, of the candidates at least as close to the measured directions as the best plain "
-               "factorization (Mallows' C_p), those whose score is within 1 % of the least, the one of least "
+        why = (f"{within}, of the candidates at least as close to the measured directions as the plain "
+               "truncated SVD (Mallows' C_p), those whose score is within 1 % of the least, the one of least "
                "error on the fitted directions with C_p's charge for its floats")
     basis = ("score: the error over the fitted and held-out directions together, each held-out value predicted "
              "without it" if hold else "score: the error on the fitted directions")

@@ -32,7 +32,7 @@ pair, fitted and held-out together (each held-out value predicted by a
 representation that never saw it): the error a render at any measured
 direction would show.  With a ``budget`` the least score among candidates
 within it that represent the measured directions at least as well as the
-best plain factorization within it (by Mallows' C_p, :func:`factorization_floor`;
+plain truncated SVD within it (by Mallows' C_p, :func:`factorization_floor`;
 scores within 1 % count as equal, and among them the least fitted error
 with C_p's charge for the floats decides); with a
 ``tolerance`` the fewest floats among candidates whose score meets it;
@@ -476,16 +476,16 @@ def choose(candidates: list[Candidate], *, tolerance: float | None = None, budge
 
 def factorization_floor(pool: list[Candidate], noise: float) -> list[Candidate]:
     """The candidates of ``pool`` that represent the measured directions at
-    least as well as the best plain factorization in it (family
-    ``factorized``, one basis for all texels), by :func:`fit_criterion`:
+    least as well as the plain truncated SVD in it (family ``factorized``,
+    one basis shared by R, G and B, one rank for all texels: what a lab
+    stores a BTF as without further thought), by :func:`fit_criterion`:
     C_p estimates each one's error against the noise-free values, so a
-    bigger model does not pass by fitting the noise.  A truncated
-    factorization is the least-squares optimum of its size on the measured
-    directions (Eckart–Young), so lobes, guides and clusters have to earn
-    their floats there before their interpolation between directions may
-    decide.  Without a plain factorization in the pool, the pool."""
-    plain = [fit_criterion(c, noise) for c in pool
-             if c.family == "factorized" and c.clusters <= 1 and np.isfinite(c.rel_fit)]
+    bigger model does not pass by fitting the noise.  Lobes, guides and
+    clusters have to do at least that well on what was measured before
+    their interpolation between directions may decide.  Without such a
+    candidate in the pool, the pool."""
+    plain = [fit_criterion(c, noise) for c in pool if c.family == "factorized" and c.colour == "rgb"
+             and c.clusters <= 1 and not c.per_texel and np.isfinite(c.rel_fit)]
     if not plain:
         return pool
     floor = min(plain)
