@@ -221,28 +221,33 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
         inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
         rd = np.where(ok, (s_ss * s_ay - s_as * s_sy) * inv_det, -1.0)
         rs = np.where(ok, (s_aa * s_sy - s_as * s_ay) * inv_det, -1.0)
-        inv_aa = np.where(s_aa > 0, 1.0 / np.where(s_aa > 0, s_aa, 1.0), 0.0)
-        inv_ss = np.where(s_ss > 0, 1.0 / np.where(s_ss > 0, s_ss, 1.0), 0.0)
     s_max = np.broadcast_to(s_max, np.shape(rd))
     feasible = ok & (rd >= 0.0) & (rs >= 0.0) & (rs <= s_max)
     if feasible.all():
         return rd, rs
+    # the edges, only where the unconstrained minimum is not feasible
+    bad = ~feasible
+    s_aa, s_as, s_ss, s_ay, s_sy, s_max = (q[bad] for q in (s_aa, s_as, s_ss, s_ay, s_sy, s_max))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_aa = np.where(s_aa > 0, 1.0 / np.where(s_aa > 0, s_aa, 1.0), 0.0)
+        inv_ss = np.where(s_ss > 0, 1.0 / np.where(s_ss > 0, s_ss, 1.0), 0.0)
     finite_max = np.where(np.isfinite(s_max), s_max, 0.0)
-    zero = np.zeros_like(rd)
+    zero = np.zeros_like(s_aa)
     with np.errstate(invalid="ignore", over="ignore"):  # an infinite lobe column (n·log b overflowed): NaN, never taken
         cands = [
             (np.maximum(s_ay, 0.0) * inv_aa, zero),
             (zero, np.minimum(np.maximum(s_sy, 0.0) * inv_ss, s_max)),
             (np.maximum(s_ay - finite_max * s_as, 0.0) * inv_aa, finite_max),
         ]
-    best_d, best_s = np.zeros_like(rd), np.zeros_like(rd)
-    best_q = np.zeros_like(rd)
+    best_d, best_s = np.zeros_like(s_aa), np.zeros_like(s_aa)
+    best_q = np.zeros_like(s_aa)
     for d, s in cands:
         with np.errstate(invalid="ignore", over="ignore"):
             q = d * (d * s_aa + 2.0 * s * s_as - 2.0 * s_ay) + s * (s * s_ss - 2.0 * s_sy)
         better = q < best_q  # False where q is NaN: such a candidate is never taken
         best_d, best_s, best_q = np.where(better, d, best_d), np.where(better, s, best_s), np.where(better, q, best_q)
-    return np.where(feasible, rd, best_d), np.where(feasible, rs, best_s)
+    rd[bad], rs[bad] = best_d, best_s
+    return rd, rs
 
 
 class TexelProblem:
