@@ -218,9 +218,12 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
     det = s_aa * s_ss - s_as * s_as
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ok = det > COLLINEAR * s_aa * s_ss
-        inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        rd = np.where(ok, (s_ss * s_ay - s_as * s_sy) * inv_det, -1.0)
-        rs = np.where(ok, (s_aa * s_sy - s_as * s_ay) * inv_det, -1.0)
+        rd = s_ss * s_ay
+        rd -= s_as * s_sy
+        rd /= det
+        rs = s_aa * s_sy
+        rs -= s_as * s_ay
+        rs /= det
     s_max = np.broadcast_to(s_max, np.shape(rd))
     feasible = ok & (rd >= 0.0) & (rs >= 0.0) & (rs <= s_max)
     if feasible.all():
@@ -246,6 +249,7 @@ def nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, s_max):
             q = d * (d * s_aa + 2.0 * s * s_as - 2.0 * s_ay) + s * (s * s_ss - 2.0 * s_sy)
         better = q < best_q  # False where q is NaN: such a candidate is never taken
         best_d, best_s, best_q = np.where(better, d, best_d), np.where(better, s, best_s), np.where(better, q, best_q)
+    rd, rs = np.array(rd), np.array(rs)  # arrays also where the arguments were scalars
     rd[bad], rs[bad] = best_d, best_s
     return rd, rs
 

@@ -127,6 +127,12 @@ class TileSamples:
         pt = np.ascontiguousarray(np.swapaxes(self.p, 1, 2))
         return yt, at, pt, scale, uniform
 
+    @cached_property
+    def weighted_sq(self) -> np.ndarray:
+        """(T, C) Σ yt² over every direction per channel (yt of :attr:`weighted`)."""
+        yt = self.weighted[0]
+        return np.einsum("tcd,tcd->tc", yt, yt)
+
     def take(self, texels=None, directions=None) -> "TileSamples":
         """The samples of some texels and/or directions (copies)."""
         t = slice(None) if texels is None else np.asarray(texels)
@@ -235,11 +241,12 @@ def cube_tile_samples(values, mask, wi, wr, *, cos_included=True, n_groups: int 
     w = ok.astype(np.float64)[..., None]
     samples = TileSamples(np.swapaxes(yt, 1, 2), w, a, np.swapaxes(pt, 1, 2), (tr, tc), order, groups, mean_p)
     nval = np.count_nonzero(ok, axis=1) * n_ch
-    rms = np.sqrt(np.einsum("tcd,tcd->t", yt, yt) / np.maximum(nval, 1))
+    sq = np.einsum("tcd,tcd->tc", yt, yt)
+    rms = np.sqrt(sq.sum(axis=1) / np.maximum(nval, 1))
     # the cached properties, from the arrays just built (weights are 0 or 1;
     # y is 0 where invalid, so a positive value is a positive valid value)
     live = np.any(yt.reshape(t, -1) > 0, axis=1)
-    samples.__dict__.update(valid=ok, rms=rms, live=live, has_data=np.any(ok, axis=1),
+    samples.__dict__.update(valid=ok, rms=rms, live=live, has_data=np.any(ok, axis=1), weighted_sq=sq,
                             weighted=(yt, a[:, None, :], pt, np.where(rms > 0, rms, 1.0), True))
     return samples
 

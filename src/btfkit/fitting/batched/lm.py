@@ -99,10 +99,9 @@ class Batch:
         """Bounded (ρ_d, α) (T, C) for the lobe column S (T, D); with
         ``stats`` also (Σ at²S, Σ at²S², Σ at·yt·S)."""
         cw = self.at.shape[1]
-        if self.stat is not None:
-            m = (self.stat @ s[..., None])[..., 0]  # (T, Cw + C)
-            s_as, s_sy = m[:, :cw], m[:, cw:]
-            s_ss = ((self.stat[:, :cw] @ (s * s)[..., None]))[..., 0]
+        if self.stat is not None:  # one product with [S, S²]: Σ at²S, Σ at·yt·S and Σ at²S²
+            m = self.stat @ np.stack([s, s * s], axis=2)  # (T, Cw + C, 2)
+            s_as, s_sy, s_ss = m[:, :cw, 0], m[:, cw:, 0], m[:, :cw, 1]
         else:  # with u = at·S: Σ at u, Σ u², Σ yt u
             u = self.at * s[:, None, :]
             s_as, s_ss = np.einsum("tcd,tcd->tc", self.at, u), np.einsum("tcd,tcd->tc", u, u)
@@ -248,7 +247,9 @@ class Batch:
         g1 = ((n[:, 0] + 2.0) / _TWO_PI)[:, None]
         for j in range(k):
             nv = v[:, j] * (g1 * n[:, j, None])
-            np.multiply((nv / bm[:, j] * a_c)[:, None, :], self.pt, out=rows[:, 4 * j : 4 * j + 3])
+            u = np.divide(nv, bm[:, j])
+            u *= a_c
+            np.multiply(u[:, None, :], self.pt, out=rows[:, 4 * j : 4 * j + 3])
             np.multiply(nv * logb[:, j], a_c, out=rows[:, 4 * j + 3])
         rows[:, 3] += (n[:, 0] / _TWO_PI)[:, None] * (v[:, 0] if k == 1 else v.sum(axis=1)) * a_c
         rows[:, nx] = a_c

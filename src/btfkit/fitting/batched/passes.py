@@ -367,16 +367,16 @@ def _neighbour_pass(samples: TileSamples, batch: Batch, idx, x_none, state, iter
     t, k = samples.n_texels, xt.shape[1]
     full = np.broadcast_to(x_none, (t, k, 4)).copy()
     full[idx] = xt
-    nb = neighbour_candidates(full, samples.shape)[idx]
+    nb = neighbour_candidates(full, samples.shape)[idx, 1:]
     # a neighbour outside the fitted set offers the placeholder; harmless
-    x2 = screen(batch, nb)[0]
-    moved = np.any(x2 != xt, axis=(1, 2))
+    x2, f2, _ = screen(batch, nb)
+    moved = (f2 < f) & np.any(x2 != xt, axis=(1, 2))  # the texel's own cost is the first pass's
     if np.any(moved):
         m = np.flatnonzero(moved)
         xm, fm, evm, convm = lm(batch.subset(m), x2[m], iterations, xtol)
         keep = fm < f[m]
         xt[m[keep]], conv[m[keep]] = xm[keep], convm[keep]
-        evals[m] += evm + 5
+        evals[m] += evm + nb.shape[1]
 
 
 def _statuses(samples: TileSamples, fit_mask, idx, converged):

@@ -87,7 +87,9 @@ def highlight_directions(samples: TileSamples, idx, x, n_keep):
             key = base[:, 0]
         else:
             key = np.max(n[sl, :, None] * np.log(np.maximum(base, BASE_MIN)), axis=1)
-        key = np.where(take_rows(valid, i) & (take_rows(samples.a, i) > 0), key, -np.inf)
+        ok = take_rows(valid, i) & (take_rows(samples.a, i) > 0)
+        if not ok.all():
+            key = np.where(ok, key, -np.inf)
         out[sl] = np.argpartition(-key, n_keep - 1, axis=1)[:, :n_keep]
     return out
 
@@ -114,23 +116,22 @@ class GroupSums:
     w·p (3 rows) with w = Σ_Cw at², formed in one pass over the tile's
     values (a few texels at a time, so that their products stay in cache;
     contiguous segments when the columns are sorted by group, as the cube
-    reader leaves them); the
-    totals of a group less some of its directions give the pseudo-samples
-    of :meth:`batch`."""
+    reader leaves them); the totals of a group less some of its directions
+    give the pseudo-samples of :meth:`batch`."""
 
     def __init__(self, samples: TileSamples, idx, labels):
         yt, at, pt, scale, _ = samples.weighted
         self.idx, self.labels, self.scale = idx, labels, take_rows(scale, idx)
         self.n_groups = g = int(labels.max()) + 1
         self.n_ch, self.cw = yt.shape[1], at.shape[1]
-        self._form_sums(take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx), g)
+        self.s_yy_c = take_rows(samples.weighted_sq, idx)  # Σ yt² over every direction, per channel
         self.s_yy = self.s_yy_c.sum(axis=1)
+        self._form_sums(take_rows(yt, idx), take_rows(at, idx), take_rows(pt, idx), g)
 
     def _form_sums(self, yt, at, pt, g):
-        """The group sums, Σ yt² per channel and the values per texel of these arrays."""
+        """The group sums and the values per texel of these arrays."""
         labels = self.labels
         t, _, d = yt.shape
-        self.s_yy_c = np.einsum("tcd,tcd->tc", yt, yt)  # Σ yt² over every direction, per channel
         self.n_obs = n_obs(at, self.n_ch)
         order = None if np.all(np.diff(labels) >= 0) else np.argsort(labels, kind="stable")
         starts = np.searchsorted(labels if order is None else labels[order], np.arange(g))
