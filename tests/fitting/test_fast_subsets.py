@@ -295,3 +295,56 @@ def test_a_batch_subset_is_the_batch_of_those_texels():
         np.testing.assert_array_equal(a, b)
     for a, b in zip(sub.step_system(x[some]), alone.step_system(x[some])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_screening_costs_are_the_cost_of_each_shape(monkeypatch):
+    """``Batch.costs`` evaluates S shapes per texel at once, a block of
+    shapes at a time: each column is ``Batch.cost`` of that shape (a noisy
+    tile, where the normal-equation form loses ~1e−12 of the cost)."""
+    s = _noisy_tile(600, seed=21, rows=2, cols=3)
+    opts = FitOptions(mode="fast")
+    for k, block in ((1, 1 << 18), (2, 1)):  # one block of shapes, and one shape per block
+        monkeypatch.setattr(sys.modules["btfkit.fitting.batched.lm"], "_SHAPES_BLOCK", block)
+        batch, _, _ = bt.texel_batch(s, opts, np.arange(s.n_texels), k, pr.Layout(k, False))
+        xs = np.stack([_random_lobes(s.n_texels, k, seed=22 + j) for j in range(5)], axis=1)
+        want = np.stack([batch.cost(xs[:, j])[0] for j in range(5)], axis=1)
+        np.testing.assert_allclose(batch.costs(xs), want, rtol=1e-9)
+
+
+def test_normal_equations_are_the_same_with_weights_shared_or_per_channel():
+    """Shared weights form Jᵀr as [G Q]ᵀyt less the linear terms (no
+    residual), weights per channel from the residual: given the same
+    weight in every channel, the two step systems agree."""
+    wi, wr = bonn_pairs(500, seed=23)
+    truth = two_materials(2, 2, seed=23)
+    rng = np.random.default_rng(23)
+    y = btf_value(truth[:, None], wi[None], wr[None]) + rng.normal(0, 0.01, (4, 500, 3))
+    w = rng.uniform(0.5, 2.0, (4, 500))
+    shared = tile_samples(y, wi, wr, weights=w)
+    per = tile_samples(y, wi, wr, weights=np.repeat(w[..., None], 3, axis=2))
+    for k, iso in ((1, False), (2, True)):
+        layout = pr.Layout(k, iso)
+        a = bt.texel_batch(shared, FitOptions(), np.arange(4), k, layout)[0]
+        b = bt.texel_batch(per, FitOptions(), np.arange(4), k, layout)[0]
+        assert a.at.shape[1] == 1 and b.at.shape[1] == 3
+        x = _random_lobes(4, k, seed=24, iso=iso)
+        for p, q in zip(a.step_system(x), b.step_system(x)):
+            np.testing.assert_allclose(p, q, rtol=1e-9, atol=1e-12 * np.abs(q).max())
+
+
+def test_the_readers_mean_products_are_those_of_its_samples():
+    """With every sample valid the reader takes each direction's mean p from
+    the worker's direction tables; it is the mean over the tile's samples
+    (what the stratified subset is binned by).  A masked sample leaves it
+    to be formed from the samples."""
+    rng = np.random.default_rng(25)
+    V, L, tr, tc = 9, 8, 2, 3
+    values = rng.uniform(0.01, 1, (V, L, tr, tc, 3)).astype(np.float32)
+    v, lt = bonn81().vectors[rng.choice(81, V, replace=False)], bonn81().vectors[rng.choice(81, L, replace=False)]
+    wr = np.broadcast_to(v[:, None, None], (V, tr, tc, 3)) + rng.normal(0, 0.01, (V, tr, tc, 3))
+    wi = np.broadcast_to(lt[:, None, None], (L, tr, tc, 3)) + rng.normal(0, 0.01, (L, tr, tc, 3))
+    mask = np.zeros((V, L, tr, tc), np.uint8)
+    srt = cube_tile_samples(values, mask, wi, wr, n_groups=12)
+    np.testing.assert_allclose(srt.mean_p, srt.p.mean(axis=0), rtol=1e-12, atol=1e-15)
+    mask[2, 3, 1, 1] = 1
+    assert cube_tile_samples(values, mask, wi, wr, n_groups=12).mean_p is None
