@@ -229,20 +229,7 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
     with peak_rss() as mem:
         run.baseline, base_s, _ = _baseline_svd(noisy, clean, split, cfg["budgets"], texels)
     run.family_rows.append(("baseline numpy.linalg.svd", base_s, texels / base_s, mem.peak))
-    for b in run.baseline:
-        try:
-            c = choose(run.candidates, budget=b["budget"])
-        except Exception:
-            run.choices.append({"budget": b["budget"], "label": "-", "floats": math.nan, "truth_fit": math.nan,
-                                "truth_hold": math.nan})
-            continue
-        # is there a candidate within the budget meeting both targets against the baseline (truth known)?
-        both = [d for d in run.candidates if d.floats_per_texel <= b["budget"] + 1e-9 and b["rank"]
-                and d.truth_fit <= b["truth_fit"] and d.truth_hold <= 0.8 * b["truth_hold"]]
-        best_both = min(both, key=lambda d: d.truth_fit) if both else None
-        run.choices.append({"budget": b["budget"], "label": c.label, "floats": c.floats_per_texel,
-                            "truth_fit": c.truth_fit, "truth_hold": c.truth_hold,
-                            "both": None if best_both is None else best_both.label})
+    run.choices = budget_choices(run.candidates, run.baseline)
     # the tolerance as `btfkit fit --representation auto --tolerance T` runs it: no hold-out, so a
     # candidate's score is its error on the fitted directions
     fitted_only = [dataclasses.replace(c, rel_all=math.nan) for c in run.candidates]
@@ -260,6 +247,26 @@ def run_material(name, cfg, *, noise, seed, workers, folder, tolerance, progress
                      "per_family": per_family}
     shutil.rmtree(out, ignore_errors=True)
     return run
+
+
+def budget_choices(candidates: list[Candidate], baseline: list[dict]) -> list[dict]:
+    """Per budget of ``baseline``: the choice, and whether any candidate within
+    the budget meets both targets against the baseline (the truth known)."""
+    out = []
+    for b in baseline:
+        try:
+            c = choose(candidates, budget=b["budget"])
+        except Exception:
+            out.append({"budget": b["budget"], "label": "-", "floats": math.nan, "truth_fit": math.nan,
+                        "truth_hold": math.nan})
+            continue
+        both = [d for d in candidates if d.floats_per_texel <= b["budget"] + 1e-9 and b["rank"]
+                and d.truth_fit <= b["truth_fit"] and d.truth_hold <= 0.8 * b["truth_hold"]]
+        best_both = min(both, key=lambda d: d.truth_fit) if both else None
+        out.append({"budget": b["budget"], "label": c.label, "floats": c.floats_per_texel,
+                    "truth_fit": c.truth_fit, "truth_hold": c.truth_hold,
+                    "both": None if best_both is None else best_both.label})
+    return out
 
 
 def _big_run(cfg, *, seed, workers, folder, progress=None) -> dict:
