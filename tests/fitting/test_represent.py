@@ -344,3 +344,22 @@ def test_choose_keeps_no_candidate_worse_than_the_plain_factorization_on_measure
                     rel_fit=0.0030 * 0.9995, rel_all=0.1, values_per_texel=n)
     ref = Candidate("factorized", "rgb", (2,), floats_per_texel=10, rel_fit=0.0030, rel_all=0.5, values_per_texel=n)
     assert big.rel_fit < ref.rel_fit and choose([ref, big], budget=60) is ref
+
+
+def test_report_names_what_the_floor_passed_over():
+    """report.md says which better-scoring candidates the choice passed over
+    for representing the measured directions worse than the plain SVD."""
+    from btfkit.fitting.report import _passed_over
+
+    n = 3 * 81 * 81
+    plain = Candidate("factorized", "rgb", (2,), floats_per_texel=8.6, rel_fit=0.0913, rel_all=0.80, values_per_texel=n)
+    iso = Candidate("guided", "luma-chroma", (1, 1), lobes=1, guide="isotropic", floats_per_texel=8.6,
+                    rel_fit=0.1267, rel_all=0.30, values_per_texel=n)
+    shared = Candidate("guided", "luma-chroma", (2, 1), lobes=1, guide="shared", floats_per_texel=9.9,
+                       rel_fit=0.0900, rel_all=0.60, values_per_texel=n, chosen=True)
+    cands = [c.to_dict() for c in (plain, iso, shared)]
+    (line,) = [l for l in _passed_over(cands, {"budget": 10}, [shared.to_dict()]) if l]
+    assert line.startswith("Passed over: 1 candidate ") and iso.label in line and "score 0.30000" in line
+    # nothing better passed over: no line
+    assert _passed_over(cands, {"budget": 10}, [iso.to_dict()]) == []
+    assert _passed_over(cands, {"tolerance": 0.5}, [shared.to_dict()]) == []

@@ -332,6 +332,7 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
     ]
     if met:
         lines += ["", f"No candidate met the tolerance {choice['tolerance']:g}: the one of least error was taken."]
+    lines += _passed_over(s.get("candidates", []), choice, chosen)
     for c in chosen:
         if c.get("cluster_ranks") and result.basis is not None:
             counts = np.bincount(np.asarray(result.basis.cluster).ravel(), minlength=len(c["cluster_ranks"]))
@@ -344,6 +345,33 @@ def _choice_lines(result: FitResult, s: dict, choice: dict, chosen: list, hold: 
                       "(every pair with a held-out view or light), predicted by interpolating between the "
                       "fitted directions as the viewer does."]
     return lines
+
+
+def _passed_over(cands: list, choice: dict, chosen: list) -> list:
+    """A line naming the candidates of a better score than the chosen one's
+    that the choice passed over because they represent the measured
+    directions worse than the plain truncated SVD within the budget."""
+    from .represent import Candidate, factorization_floor, fit_criterion, svd_floor
+
+    if not chosen or not cands or choice.get("tolerance") is not None:
+        return []
+    all_c = [Candidate.from_dict(d) for d in cands]
+    budget = choice.get("budget")
+    pool = [c for c in all_c if budget is None or c.floats_per_texel <= budget + 1e-9]
+    fits = [c.rel_fit for c in all_c if np.isfinite(c.rel_fit)]
+    if not pool or not fits:
+        return []
+    noise = min(fits) ** 2
+    kept = {id(c) for c in factorization_floor(pool, noise)}
+    score = Candidate.from_dict(chosen[0]).score()
+    out = sorted((c for c in pool if id(c) not in kept and c.score() < score), key=lambda c: c.score())
+    if not out:
+        return []
+    floor = svd_floor(pool, noise)
+    b = out[0]
+    return ["", f"Passed over: {len(out)} candidate{'s' if len(out) > 1 else ''} of a lower score that represent "
+                f"the measured directions worse than the plain truncated SVD (C_p {floor:.3g}); the best of them "
+                f"{b.label}: score {b.score():.5f}, fitted {b.rel_fit:.5f}, C_p {fit_criterion(b, noise):.3g}."]
 
 
 def _texel_rank_shares(basis) -> list:

@@ -62,7 +62,7 @@ from ..store.fit import FitResult, write_fit
 from .factorize import FactorResult, factorize_cube, holdout_split, job_runner
 from .options import FitOptions
 
-__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "factorization_floor", "allocate_cluster_ranks", "fit_representation", "choice_of",
+__all__ = ["REPRESENTATIONS", "Candidate", "max_ranks", "rank_grid", "lobe_floats", "hybrid_lobe_floats", "hybrid_lobes", "guide_floats", "guide_lobes", "choose", "factorization_floor", "svd_floor", "allocate_cluster_ranks", "fit_representation", "choice_of",
            "other_representation"]
 
 REPRESENTATIONS = ("lafortune", "factorized", "local", "hybrid", "guided", "auto")
@@ -484,12 +484,16 @@ def factorization_floor(pool: list[Candidate], noise: float) -> list[Candidate]:
     clusters have to do at least that well on what was measured before
     their interpolation between directions may decide.  Without such a
     candidate in the pool, the pool."""
+    floor = svd_floor(pool, noise)
+    return pool if floor is None else [c for c in pool if fit_criterion(c, noise) <= floor]
+
+
+def svd_floor(pool: list[Candidate], noise: float) -> float | None:
+    """The least :func:`fit_criterion` of the plain truncated SVDs in
+    ``pool`` (:func:`factorization_floor`); None without one."""
     plain = [fit_criterion(c, noise) for c in pool if c.family == "factorized" and c.colour == "rgb"
              and c.clusters <= 1 and not c.per_texel and np.isfinite(c.rel_fit)]
-    if not plain:
-        return pool
-    floor = min(plain)
-    return [c for c in pool if fit_criterion(c, noise) <= floor]
+    return min(plain) if plain else None
 
 
 @dataclass
