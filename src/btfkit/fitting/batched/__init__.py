@@ -82,6 +82,7 @@ from .reduced import (
     highlight_directions,
     refine_on_highlights,
     strata_weights,
+    take_columns,
     take_rows,
     texel_batch,
     texel_weights,
@@ -92,5 +93,5 @@ __all__ = [
     "eligible", "expand_lobes", "fit_lobes_batched", "fit_setup", "gathered_batch", "highlight_directions", "lm",
     "n_direction_groups", "n_obs", "neighbour_candidates", "nnls2_batched", "normalise", "polish",
     "predicted_decrease", "reduce_lobes", "refine_on_highlights", "screen", "solve_albedos", "strata_weights",
-    "take_rows", "texel_batch", "texel_weights",
+    "take_columns", "take_rows", "texel_batch", "texel_weights",
 ]

@@ -46,6 +46,17 @@ def take_rows(arr, idx):
     return arr[idx]
 
 
+def take_columns(arr, cols):
+    """arr (T, R, D) at columns ``cols`` (T, M) per texel: (T, R, M), as
+    ``np.take_along_axis``; one gather of flat indices where arr is
+    contiguous (several times faster)."""
+    if not arr.flags.c_contiguous:
+        return np.take_along_axis(arr, cols[:, None, :], axis=2)
+    t, r, d = arr.shape
+    base = (np.arange(t)[:, None, None] * r + np.arange(r)[None, :, None]) * d
+    return np.take(arr.reshape(-1), base + cols[:, None, :])
+
+
 def gathered_batch(samples: TileSamples, options: FitOptions, idx, dirs, n_lobes, layout, dir_weight=None):
     """The batch of texels ``idx`` on directions ``dirs`` (T, M) per texel,
     (M,) shared or None (all), the weights times ``dir_weight`` (T, M); in
@@ -56,7 +67,7 @@ def gathered_batch(samples: TileSamples, options: FitOptions, idx, dirs, n_lobes
     if dirs is not None and dirs.ndim == 1:
         yt, at, pt = yt[:, :, dirs], at[:, :, dirs], pt[:, :, dirs]
     elif dirs is not None:
-        yt, at, pt = (np.take_along_axis(q, dirs[:, None, :], axis=2) for q in (yt, at, pt))
+        yt, at, pt = (take_columns(q, dirs) for q in (yt, at, pt))
     bound = albedo_bound(options, len(scale))
     if dir_weight is None:
         batch = Batch(yt, at, pt, bound, n_lobes, layout)
@@ -177,7 +188,7 @@ class GroupSums:
         if high is not None and high.shape[1]:
             yt, at, pt, _, _ = samples.weighted
             yt, at, pt = take_rows(yt, self.idx), take_rows(at, self.idx), take_rows(pt, self.idx)
-            parts = [np.take_along_axis(q, high[:, None, :], axis=2) for q in (yt, at, pt)]
+            parts = [take_columns(q, high) for q in (yt, at, pt)]
             hq = self.products(*parts)  # (T, Q, M)
             flat = (np.arange(t)[:, None] * g + self.labels[high]).ravel()
             sums = sums.copy()
