@@ -15,8 +15,11 @@ variable projection method for solving separable nonlinear least squares
 problems", BIT 15, 1975); it keeps the step from fighting the re-solved
 albedos.  With G = √w·a·∂S/∂x and Q = √w·[a, a·S] the free columns,
 JᵀJ = Σ_c α_c² (GᵀG − GᵀQ (QᵀQ)⁻¹ QᵀG) and Jᵀr = −Σ_c α_c (Gᵀr_c −
-GᵀQ (QᵀQ)⁻¹ Qᵀr_c): one product [G Q]ᵀ[G Q r] per texel gives every term,
-so the long direction axis is reduced once per step.  Steps are clipped to
+GᵀQ (QᵀQ)⁻¹ Qᵀr_c): one product [G Q]ᵀ[G Q yt] per texel gives every term
+([G Q]ᵀr_c is [G Q]ᵀyt_c − ρ_c [G Q]ᵀa − α_c [G Q]ᵀ(a S); with weights per
+channel the product is [G Q]ᵀ[G Q r]), so the long direction axis is
+reduced once per step, and the normal equations of an accepted trial
+point are formed from its own cost evaluation.  Steps are clipped to
 the bounds of ``problem.bounds`` (a projected LM) and the first lobe is
 renormalised to max|C| = 1 after every step, which does not change the cost.
 
