@@ -88,3 +88,30 @@ def test_no_colour_outside_the_two_sides(left, right, gl_ctx):
     assert (off[inside] <= bound[inside]).all(), f"max off-segment {off[inside].max():.3g}"
     # the highlight does cross the boundary: both sides are seen in it
     assert (t[inside] > 0.1).any() and (t[inside] < 0.9).any()
+
+
+@pytest.mark.parametrize("n_lights", [0, 1, 3])
+def test_both_loop_forms_draw_the_same(n_lights, gl_ctx, monkeypatch):
+    """The loops over the lights and over a blended footprint's taps, tested
+    at their end (the desktop's programs) or at their start (the exported
+    page's, render.viewer_defines), draw the same image across the matte /
+    glossy boundary under no light (ambient only), one and several.  Both
+    forms do the same float32 operations in the same order, so the images
+    agree to float32 rounding (a compiler may still contract a·b + c
+    differently in the two: 1e-6 of the brightest pixel)."""
+    from btfkit.viewer import render
+    from btfkit.viewer.mesh import sphere_mesh
+
+    mat = Material(banded(MATTE, GLOSSY), PITCH)
+    assert parameter_maps(mat.params)["lobe_blend"].any()  # the blended taps are drawn
+    mesh = sphere_mesh(COLS * PITCH / (2 * np.pi), 24)
+    lights = [Light.distant(np.deg2rad(20.0 + 15 * i), 2.0 * i) for i in range(n_lights)]
+    source = render.shader_source
+    images = []
+    for end_tested in (True, False):
+        monkeypatch.setattr(render, "shader_source",
+                            lambda name, _e=end_tested, **kw: source(name, **{**kw, "end_tested_loops": _e}))
+        images.append(render_mesh(mat, mesh, lights, view_theta=0.6, view_phi=0.3, size=(96, 96), ambient=0.05,
+                                  ctx=gl_ctx))
+    assert images[0].max() > 0
+    np.testing.assert_allclose(images[1], images[0], rtol=0, atol=1e-6 * images[0].max())

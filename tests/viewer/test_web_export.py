@@ -98,8 +98,13 @@ def test_exported_shader_is_the_desktop_shader_translated(groups, clusters, guid
     vertex, fragment = web_shaders({"groups": np.asarray(groups), "clusters": np.asarray(clusters),
                                     "guided": np.asarray(guided), "n_lobes": np.asarray(2),
                                     "lobe_blend": np.ones((2, 2), np.float16)})
-    options = dict(groups=groups, clustered=clusters > 1, guided=guided, lobes=2, blend=True)
+    # the page's loops test at their start (render.viewer_defines): one
+    # #define apart from the desktop program, the source otherwise the same
+    options = dict(groups=groups, clustered=clusters > 1, guided=guided, lobes=2, blend=True, end_tested_loops=False)
     desktop_v, desktop_f = shader_source("mesh.vert", **options), shader_source("mesh.frag", **options)
+    default_f = shader_source("mesh.frag", **{**options, "end_tested_loops": True})
+    assert default_f.count("#define VIEWER_END_TESTED_LOOPS 1") == 1
+    assert default_f.replace("#define VIEWER_END_TESTED_LOOPS 1", "#define VIEWER_END_TESTED_LOOPS 0") == desktop_f
     head = f"{ES_VERSION}\n{_PRECISION}"
     assert vertex == head + desktop_v.partition("\n")[2]
     # undo the fragment shader's two renames and the appended display transform

@@ -54,7 +54,7 @@ MAX_LIGHTS = 8
 
 
 def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bool = False,
-                   lobes: int | None = None, blend: bool = True) -> str:
+                   lobes: int | None = None, blend: bool = True, end_tested_loops: bool = True) -> str:
     """``#define`` lines of the viewer's own limits (after the model's).
 
     ``groups`` RGBA groups of basis functions (⌈K/4⌉) and ``clustered``
@@ -68,6 +68,15 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
     its lobe_blend map marks any footprint (``VIEWER_BLEND``): llvmpipe
     executes both sides of a branch, so code a material cannot reach is
     left out of its program rather than branched around.
+
+    ``end_tested_loops`` (``VIEWER_END_TESTED_LOOPS``): the loops over the
+    lights and over a blended footprint's taps test at their end.  llvmpipe
+    runs a loop's first pass, and every later pass it starts, in full for a
+    group of fragments (masked, never branched around), so a test at the
+    start costs a pass past the last light, and the taps a masked pass
+    everywhere; SwiftShader (the browser's software WebGL) is faster with
+    the tests at the start, so the exported page compiles them so (the two
+    forms give the same values, bit for bit).
     """
     g = MAX_RESIDUAL_RANK // 4 if groups is None else int(groups)
     if not 0 <= g <= MAX_RESIDUAL_RANK // 4:
@@ -92,17 +101,18 @@ def viewer_defines(groups: int | None = None, clustered: bool = True, guided: bo
         f"#define VIEWER_PI {np.pi:.9e}",
         "#define VIEWER_TAPS 4",  # texels of a linear filter's footprint
         "#define VIEWER_TEXEL_CENTRE 0.5",  # texel i covers [i, i + 1): its centre is i + ½
+        f"#define VIEWER_END_TESTED_LOOPS {int(bool(end_tested_loops))}",
     ])
 
 
 def shader_source(name: str, *, groups: int | None = None, clustered: bool = True, guided: bool = False,
-                  lobes: int | None = None, blend: bool = True) -> str:
+                  lobes: int | None = None, blend: bool = True, end_tested_loops: bool = True) -> str:
     """The GLSL text of shader ``name`` as compiled: ``#include "file"`` lines
     replaced (recursively, each file once) by that file from ``shaders/``,
     and the model's ``#define`` lines, then the viewer's
     (:func:`viewer_defines` of ``groups``, ``clustered``, ``guided``),
     inserted right after the ``#version`` line (GLSL requires ``#version``
-    first); ``lobes`` and ``blend`` as :func:`viewer_defines`."""
+    first); ``lobes``, ``blend`` and ``end_tested_loops`` as :func:`viewer_defines`."""
     folder = resources.files(__package__) / "shaders"
     seen: set[str] = set()
 
@@ -117,7 +127,8 @@ def shader_source(name: str, *, groups: int | None = None, clustered: bool = Tru
     first, _, rest = text.partition("\n")
     if not first.startswith("#version"):
         raise DataError(f"shader {name}: first line must be #version, got {first!r}")
-    return f"{first}\n{constants.glsl_defines()}\n{viewer_defines(groups, clustered, guided, lobes, blend)}\n{rest}"
+    defines = viewer_defines(groups, clustered, guided, lobes, blend, end_tested_loops)
+    return f"{first}\n{constants.glsl_defines()}\n{defines}\n{rest}"
 
 
 def program_options(maps: dict) -> dict:

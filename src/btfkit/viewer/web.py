@@ -112,8 +112,9 @@ def to_glsl_es(source: str, stage: str) -> str:
 
 def web_shaders(maps: dict) -> tuple[str, str]:
     """(vertex, fragment) GLSL ES 3.00 of the desktop mesh program compiled
-    for ``maps`` (as :func:`.render.material_program` would)."""
-    options = program_options(maps)
+    for ``maps`` (as :func:`.render.material_program` would, with its loops
+    tested at their start: ``end_tested_loops`` of :func:`.render.viewer_defines`)."""
+    options = dict(program_options(maps), end_tested_loops=False)  # SwiftShader's choice (render.viewer_defines)
     return (to_glsl_es(shader_source("mesh.vert", **options), "vertex"),
             to_glsl_es(shader_source("mesh.frag", **options), "fragment"))
 
@@ -208,7 +209,7 @@ def export_material(material: Material, out_dir, *, single_file: bool = False, p
         data_tag = '<script src="material.js"></script>'
     html = (_PAGE.replace("@TITLE@", _html_escape(material.name)).replace("@DATA@", data_tag)
             .replace("@VERTEX@", vertex).replace("@FRAGMENT@", fragment)
-            .replace("@PLAIN_FRAGMENT@", to_glsl_es(shader_source("plain.frag"), "fragment"))
+            .replace("@PLAIN_FRAGMENT@", to_glsl_es(shader_source("plain.frag", end_tested_loops=False), "fragment"))
             .replace("@KEY@", repr(float(KEY))).replace("@X_WHITE@", repr(float(X_WHITE)))
             .replace("@D_WHITE@", repr(float(D_WHITE))).replace("@KNEE_MIN@", repr(float(KNEE_MIN)))
             .replace("@X_D_WHITE@", repr(float(X_D_WHITE))).replace("@SHOULDER_STOPS@", repr(float(SHOULDER_STOPS)))

@@ -163,24 +163,25 @@ Texel texel_at_uv(vec2 uv)
     // masks an if, and runs a loop's first pass always but its later ones
     // only for a group of fragments that needs them, so elsewhere this
     // costs one tap's fetches)
+    // (every index into the texel's arrays a constant: a variable one
+    // would send them to memory on some compilers, SwiftShader's included)
     for (int a = 0; a < (blend ? VIEWER_TAPS : 0); ++a) {
-        ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
-        vec3 rho_s = texelFetch(rho_s_map, texel, 0).rgb;
-        vec4 lobes[VIEWER_LOBE_ARRAY];
-        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
-            lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(texel, j), 0) : vec4(0.0);
-        }
-        if (a == 0) {
-            t.rho_s = t.tap_weight.x * rho_s;
-            t.lobes = lobes;
-        }
+        ivec2 texel = ivec2(t.tap_col.x, t.tap_row.x);
         for (int b = 1; b < VIEWER_TAPS; ++b) {
-            if (a == b) {
-                t.tap_rho_s[b - 1] = rho_s;
-                for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
-                    t.tap_lobes[(b - 1) * VIEWER_LOBE_ARRAY + j] = lobes[j];
-                }
+            texel = a == b ? ivec2(t.tap_col[b], t.tap_row[b]) : texel;
+        }
+        vec3 rho_s = texelFetch(rho_s_map, texel, 0).rgb;
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+            vec4 lobe = j < n_lobes ? texelFetch(lobe_maps, ivec3(texel, j), 0) : vec4(0.0);
+            t.lobes[j] = a == 0 ? lobe : t.lobes[j];
+            for (int b = 1; b < VIEWER_TAPS; ++b) {
+                int k = (b - 1) * VIEWER_LOBE_ARRAY + j;
+                t.tap_lobes[k] = a == b ? lobe : t.tap_lobes[k];
             }
+        }
+        t.rho_s = a == 0 ? t.tap_weight.x * rho_s : t.rho_s;
+        for (int b = 1; b < VIEWER_TAPS; ++b) {
+            t.tap_rho_s[b - 1] = a == b ? rho_s : t.tap_rho_s[b - 1];
         }
     }
 #endif
@@ -243,47 +244,33 @@ Texel texel_at(ivec2 texel)
 // f_r of the texel: rho_d + sum over its taps of rho_s * sum_j lobe_j, the
 // lobes summed in order j = 0, 1, ... as on the CPU (laf_brdf).  Taps 1-3
 // of a blended footprint were read with the texel (once per fragment, not
-// per light); their lobes are evaluated here in the passes of a loop that
-// only groups of fragments with a blended footprint enter on llvmpipe
-// (which masks an if rather than branching, but leaves a loop once every
-// fragment of the group has left it).
-#if VIEWER_BLEND
-// Lobe j of tap a: the texel's own (a = 0) or tap a's of a blended
-// footprint, chosen with constant array indices only.
-vec4 tap_lobe(Texel t, int a, int j)
-{
-    vec4 lobe = t.lobes[j];
-    for (int b = 1; b < VIEWER_TAPS; ++b) {
-        lobe = a == b ? t.tap_lobes[(b - 1) * VIEWER_LOBE_ARRAY + j] : lobe;
-    }
-    return lobe;
-}
-
-// rho_s of tap a times its weight (a = 0: the texel's, already weighted).
-vec3 tap_rho_s(Texel t, int a)
-{
-    vec3 rho_s = t.rho_s;
-    for (int b = 1; b < VIEWER_TAPS; ++b) {
-        rho_s = a == b ? t.tap_weight[b] * t.tap_rho_s[b - 1] : rho_s;
-    }
-    return rho_s;
-}
-#endif
-
+// per light); their lobes are evaluated here, in code that only groups of
+// fragments with a blended footprint run: llvmpipe masks an if rather than
+// branching, but leaves a loop once every fragment of the group has left
+// it (VIEWER_END_TESTED_LOOPS, see render.viewer_defines).
 vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
 {
-#if VIEWER_BLEND
-    // tap a in pass a: llvmpipe runs passes 1-3 only for a group of
-    // fragments with a blended footprint (the test at the end: one at the
-    // start would cost a masked pass 1 everywhere)
+#if VIEWER_BLEND && VIEWER_END_TESTED_LOOPS
+    // tap a in pass a, the test at the end: llvmpipe runs passes 1-3 only
+    // for a group of fragments with a blended footprint, and a test at the
+    // start would cost a masked pass 1 everywhere (render.viewer_defines).
+    // Tap a's lobes and rho_s are picked with constant array indices only.
     vec3 f_r = t.rho_d;
     int a = 0;
     do {
         float lobe_sum = 0.0;
         for (int j = 0; j < n_lobes; ++j) {
-            lobe_sum += laf_lobe(tap_lobe(t, a, j), wi, wr);
+            vec4 lobe = t.lobes[j];
+            for (int b = 1; b < VIEWER_TAPS; ++b) {
+                lobe = a == b ? t.tap_lobes[(b - 1) * VIEWER_LOBE_ARRAY + j] : lobe;
+            }
+            lobe_sum += laf_lobe(lobe, wi, wr);
         }
-        f_r += tap_rho_s(t, a) * lobe_sum;
+        vec3 rho_s = t.rho_s;  // tap 0's, already weighted
+        for (int b = 1; b < VIEWER_TAPS; ++b) {
+            rho_s = a == b ? t.tap_weight[b] * t.tap_rho_s[b - 1] : rho_s;
+        }
+        f_r += rho_s * lobe_sum;
     } while (++a < t.taps);
     return f_r;
 #else
@@ -291,7 +278,20 @@ vec3 texel_brdf(Texel t, vec3 wi, vec3 wr)
     for (int j = 0; j < n_lobes; ++j) {
         lobe_sum += laf_lobe(t.lobes[j], wi, wr);
     }
-    return t.rho_d + t.rho_s * lobe_sum;
+    vec3 f_r = t.rho_d + t.rho_s * lobe_sum;
+#if VIEWER_BLEND
+    // taps 1-3 in one pass, entered only where the footprint blends
+    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
+        for (int a = 1; a < VIEWER_TAPS; ++a) {
+            float tap_sum = 0.0;
+            for (int j = 0; j < n_lobes; ++j) {
+                tap_sum += laf_lobe(t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j], wi, wr);
+            }
+            f_r += t.tap_weight[a] * t.tap_rho_s[a - 1] * tap_sum;
+        }
+    }
+#endif
+    return f_r;
 #endif
 }
 

@@ -26,6 +26,16 @@ in vec2 surface_m;
 
 out vec4 colour;
 
+// Light i's contribution at the fragment.
+vec3 light_term(int i, Texel texel, vec3 wr, mat3 frame, DirectionWeights view)
+{
+    vec3 to_light = light_position[i].xyz - light_position[i].w * world_position;
+    float d2 = dot(to_light, to_light);
+    vec3 wi = (to_light * inversesqrt(d2)) * frame;
+    vec3 irradiance = light_position[i].w > 0.0 ? light_power[i] / d2 : light_power[i];
+    return irradiance * material_radiance(texel, wi, wr, view);
+}
+
 void main()
 {
     vec3 n = normalize(world_normal);
@@ -35,18 +45,22 @@ void main()
     Texel texel = texel_at_uv(surface_m * tiling / tile_size_m);
     DirectionWeights view = material_view(wr);
     vec3 total = VIEWER_PI * texel.rho_d * ambient;
+#if VIEWER_END_TESTED_LOOPS
+    // the test at the end: llvmpipe would run a masked pass past the last
+    // light (render.viewer_defines)
     if (n_lights > 0) {
-        // a loop that tests at its end: llvmpipe runs every pass of a loop it
-        // enters in full (masked), so a test at the start would cost a pass
-        // past the last light
         int i = 0;
         do {
-            vec3 to_light = light_position[i].xyz - light_position[i].w * world_position;
-            float d2 = dot(to_light, to_light);
-            vec3 wi = (to_light * inversesqrt(d2)) * frame;
-            vec3 irradiance = light_position[i].w > 0.0 ? light_power[i] / d2 : light_power[i];
-            total += irradiance * material_radiance(texel, wi, wr, view);
+            total += light_term(i, texel, wr, frame, view);
         } while (++i < min(n_lights, VIEWER_MAX_LIGHTS));
     }
+#else
+    for (int i = 0; i < VIEWER_MAX_LIGHTS; ++i) {
+        if (i >= n_lights) {
+            break;
+        }
+        total += light_term(i, texel, wr, frame, view);
+    }
+#endif
     colour = vec4(total * exposure, 1.0);
 }
