@@ -205,7 +205,7 @@ class Batch:
             nv = v[:, j] * (g1 * n[:, j])[:, None] * h
             g[:, j, :3] = (self.pt @ (nv / bm[:, j])[..., None])[..., 0]
             g[:, j, 3] = np.einsum("td,td->t", nv, logb[:, j])
-        g[:, 0, 3] += n[:, 0] / _TWO_PI * np.einsum("td,td->t", v.sum(axis=1), h)
+        g[:, 0, 3] += n[:, 0] / _TWO_PI * np.einsum("td,td->t", v[:, 0] if k == 1 else v.sum(axis=1), h)
         jz = self.gauge(c)
         return -(np.swapaxes(jz, 1, 2) @ g.reshape(t, 4 * k, 1))[..., 0]
 
