@@ -153,6 +153,7 @@ class Batch:
         per = max(1, _SHAPES_BLOCK // max(t * self.yt.shape[2] * self.n_lobes, 1))
         pt = self.pt[:, None]
         s_aa, s_ay, s_yy = self.s_aa[..., None], self.s_ay[..., None], self.s_yy[..., None]
+        stat = self.stat if self.stat is not None else np.concatenate([self.at * self.at, self.at * self.yt], axis=1)
         for s0 in range(0, ns, per):
             x = xs[:, s0 : s0 + per]
             c = x[..., :3].copy()
@@ -160,8 +161,8 @@ class Batch:
             n = np.exp(x[..., 3])
             v = lobe_terms(c, n, pt)[0]  # (T, S', K, D)
             col = (v[:, :, 0] if v.shape[2] == 1 else v.sum(axis=2)) * ((n[..., 0] + 2.0) / _TWO_PI)[..., None]
-            m = self.stat @ np.swapaxes(col, 1, 2)  # (T, Cw + C, S')
-            s_ss = self.stat[:, :cw] @ np.swapaxes(col * col, 1, 2)
+            m = stat @ np.swapaxes(col, 1, 2)  # (T, Cw + C, S')
+            s_ss = stat[:, :cw] @ np.swapaxes(col * col, 1, 2)
             s_as, s_sy = m[:, :cw], m[:, cw:]
             rd, al = nnls2_batched(s_aa, s_as, s_ss, s_ay, s_sy, self.albedo_max[:, None, None])
             with np.errstate(over="ignore", invalid="ignore"):
