@@ -146,11 +146,6 @@ Texel texel_at_uv(vec2 uv)
 #endif
     }
     t.taps = blend ? VIEWER_TAPS : 1;
-    t.rho_s = texture(rho_s_map, uv).rgb;
-    for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
-        // layers past n_lobes may not exist; texel_brdf never reads them
-        t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
-    }
 #if VIEWER_BLEND
     for (int a = 0; a < VIEWER_TAPS - 1; ++a) {
         t.tap_rho_s[a] = vec3(0.0);
@@ -158,13 +153,18 @@ Texel texel_at_uv(vec2 uv)
     for (int j = 0; j < (VIEWER_TAPS - 1) * VIEWER_LOBE_ARRAY; ++j) {
         t.tap_lobes[j] = vec4(0.0);
     }
+#endif
+#if VIEWER_BLEND && VIEWER_END_TESTED_LOOPS
+    t.rho_s = texture(rho_s_map, uv).rgb;
+    for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+        // layers past n_lobes may not exist; texel_brdf never reads them
+        t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
+    }
     // where the lobes blend, the footprint's own texels in place of the
-    // filtered ones: tap a in pass a (a loop rather than an if: llvmpipe
-    // masks an if, and runs a loop's first pass always but its later ones
-    // only for a group of fragments that needs them, so elsewhere this
-    // costs one tap's fetches)
-    // (every index into the texel's arrays a constant: a variable one
-    // would send them to memory on some compilers, SwiftShader's included)
+    // filtered ones: tap a in pass a (llvmpipe runs the first pass of a
+    // loop always, masked, but later ones only for a group of fragments
+    // that needs them, so elsewhere this costs one tap's fetches).  Every
+    // index into the texel's arrays is a constant.
     for (int a = 0; a < (blend ? VIEWER_TAPS : 0); ++a) {
         ivec2 texel = ivec2(t.tap_col.x, t.tap_row.x);
         for (int b = 1; b < VIEWER_TAPS; ++b) {
@@ -182,6 +182,33 @@ Texel texel_at_uv(vec2 uv)
         t.rho_s = a == 0 ? t.tap_weight.x * rho_s : t.rho_s;
         for (int b = 1; b < VIEWER_TAPS; ++b) {
             t.tap_rho_s[b - 1] = a == b ? rho_s : t.tap_rho_s[b - 1];
+        }
+    }
+#else
+#if VIEWER_BLEND
+    // taps 1-3 once where the lobes blend (a loop rather than an if: a
+    // GPU or SwiftShader skips it where no fragment of a group enters)
+    for (int once = 0; once < t.taps + 1 - VIEWER_TAPS; ++once) {
+        for (int a = 1; a < VIEWER_TAPS; ++a) {
+            ivec2 texel = ivec2(t.tap_col[a], t.tap_row[a]);
+            t.tap_rho_s[a - 1] = texelFetch(rho_s_map, texel, 0).rgb;
+            for (int j = 0; j < n_lobes; ++j) {
+                t.tap_lobes[(a - 1) * VIEWER_LOBE_ARRAY + j] = texelFetch(lobe_maps, ivec3(texel, j), 0);
+            }
+        }
+    }
+#endif
+    if (blend) {
+        ivec2 first = ivec2(t.tap_col.x, t.tap_row.x);
+        t.rho_s = t.tap_weight.x * texelFetch(rho_s_map, first, 0).rgb;
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+            t.lobes[j] = j < n_lobes ? texelFetch(lobe_maps, ivec3(first, j), 0) : vec4(0.0);
+        }
+    } else {
+        t.rho_s = texture(rho_s_map, uv).rgb;
+        for (int j = 0; j < VIEWER_LOBE_ARRAY; ++j) {
+            // layers past n_lobes may not exist; texel_brdf never reads them
+            t.lobes[j] = j < n_lobes ? texture(lobe_maps, vec3(uv, float(j))) : vec4(0.0);
         }
     }
 #endif
