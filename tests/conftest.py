@@ -31,3 +31,17 @@ def _cli_process_state_restored():
             root.addHandler(h)
     for name, lvl in levels.items():
         logging.getLogger(name).setLevel(lvl)
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run the command line in this process: ``cli(*args)`` gives (exit
+    code, stdout, stderr) of ``btfkit --quiet ARGS``."""
+    from btfkit.cli.main import main
+
+    def run(*args):
+        code = main(["--quiet", *args])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

@@ -9,25 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from btfkit import progress
-from btfkit.cli.main import main
 from btfkit.geometry import bonn81
 from btfkit.processing.formats.ubo2014_write import write_dfmf
 from btfkit.reflectance import LafortuneParams
 from btfkit.reflectance.basis import LUMA_CHROMA, BasisTerm
 from btfkit.store.fit import FitResult, write_fit
-
-
-@pytest.fixture
-def cli(capsys):
-    """Run the command line in this process: (exit code, stdout, stderr)."""
-    def run(*args):
-        code = main(["--quiet", *args])
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    yield run
-    progress.set_quiet(False)
 
 
 def snapshot(*paths) -> dict:

@@ -8,8 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from btfkit import progress
-from btfkit.cli.main import main
 from btfkit.errors import DataError, FormatError
 from btfkit.geometry import bonn81, spherical_to_vector
 from btfkit.processing.formats.ubo2014 import import_ubo2014, read_ubo2014_layout
@@ -180,17 +178,6 @@ def test_refusals_leave_the_existing_file(tmp_path):
 
 
 # ------------------------------------------------------------------ command line
-
-
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        code = main(["--quiet", *args])
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    yield run
-    progress.set_quiet(False)
 
 
 def one_line_error(code, err, *needles):

@@ -4,26 +4,11 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
-from btfkit import progress
-from btfkit.cli.main import main
 from btfkit.geometry import dome_rings
 from btfkit.processing.formats.ubo2003 import write_ubo2003
 from btfkit.processing.formats.ubo2014_write import write_dfmf
 from btfkit.store.cube import open_cube
-
-
-@pytest.fixture
-def cli(capsys):
-    """Run the command line in this process: (exit code, stdout, stderr)."""
-    def run(*args):
-        code = main(["--quiet", *args])
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    yield run
-    progress.set_quiet(False)
 
 
 def one_line_error(code, err, *needles):
