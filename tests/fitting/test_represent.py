@@ -343,6 +343,8 @@ def test_choose_keeps_no_candidate_worse_than_the_plain_factorization_on_measure
     big = Candidate("guided", "luma-chroma", (20, 5), lobes=1, guide="isotropic", floats_per_texel=59,
                     rel_fit=0.0030 * 0.9995, rel_all=0.1, values_per_texel=n)
     ref = Candidate("factorized", "rgb", (2,), floats_per_texel=10, rel_fit=0.0030, rel_all=0.5, values_per_texel=n)
+    # its gain in squared error is below the σ²·2Δp/N that C_p charges for its 49 more floats
+    assert ref.rel_fit ** 2 - big.rel_fit ** 2 < 2 * big.rel_fit ** 2 * (59 - 10) / n
     assert big.rel_fit < ref.rel_fit and choose([ref, big], budget=60) is ref
 
 
